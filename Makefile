@@ -1,0 +1,27 @@
+# Two commands on a fresh machine:
+#   make run    train, evaluate and report the double integrator into runs/double_integrator
+#   make test   the whole test suite
+# Both create the virtual environment .venv when it is missing. constraints.txt pins
+# torch==2.13.0, the CPU build on local disk (any other version downloads a CUDA build).
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+RUN_DIR ?= runs/double_integrator
+
+.PHONY: run test lint venv
+
+venv: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml constraints.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check -c constraints.txt -e '.[baselines,plot,export,dev]'
+	touch $@
+
+run: $(VENV)/.installed
+	$(VENV)/bin/nldpc --threads 1 run --out $(RUN_DIR)
+
+test: $(VENV)/.installed
+	$(PY) -m pytest
+
+lint: $(VENV)/.installed
+	$(VENV)/bin/ruff check src tests benchmarks

@@ -1,0 +1,44 @@
+"""nldpc: certified learning-based predictive control.
+
+Train explicit neural control policies by differentiating through closed-loop rollouts
+of a known plant, jointly with an input-convex neural Lyapunov function (Mukherjee et
+al., "Neural Lyapunov Differentiable Predictive Control").
+
+The public API is re-exported here; see the README for a worked example.
+"""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+from .artifacts import TrainedRun, load
+from .builders import build_lyapunov, build_plant, build_policy, build_problem, make_splits
+from .config import ConfigError, ExperimentConfig, config_from_dict, default_config_path, load_config
+from .evaluation import EvaluationResult, evaluate, rollout_metrics, uniform_box_states
+from .experiment import evaluate_run, train_run
+from .loss import LossTerms, nldpc_loss
+from .lqr import lqr_gain, solve_dare
+from .lyapunov import ICNNLyapunov, QuadraticLyapunov
+from .plants import FunctionPlant, LinearPlant, Plant
+from .policy import MLPPolicy
+from .problem import ControlProblem, NormalStates, SampledStates, UniformStates
+from .rollout import Trajectory, closed_loop, open_loop
+from .sets import Box, InequalitySet
+from .storage import CorruptFileError
+from .training import TrainingDiverged, TrainingResult, train
+
+__all__ = [
+    "__version__",
+    "Box", "InequalitySet",
+    "Plant", "LinearPlant", "FunctionPlant",
+    "ControlProblem", "NormalStates", "UniformStates", "SampledStates",
+    "MLPPolicy", "ICNNLyapunov", "QuadraticLyapunov",
+    "Trajectory", "closed_loop", "open_loop",
+    "LossTerms", "nldpc_loss",
+    "train", "TrainingResult", "TrainingDiverged",
+    "evaluate", "EvaluationResult", "rollout_metrics", "uniform_box_states",
+    "ExperimentConfig", "ConfigError", "load_config", "config_from_dict", "default_config_path",
+    "build_plant", "build_problem", "build_policy", "build_lyapunov", "make_splits",
+    "train_run", "evaluate_run", "load", "TrainedRun", "CorruptFileError",
+    "solve_dare", "lqr_gain",
+]

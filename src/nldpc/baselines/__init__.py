@@ -1,0 +1,12 @@
+"""Numerical baselines for constrained linear plants: exact optimal costs, clipped LQR, linear MPC.
+
+Everything here imports with numpy alone; the solvers (``clarabel``, ``osqp``,
+``scipy``) are the optional ``baselines`` extra and are imported only when a
+baseline is built: ``pip install 'nldpc[baselines]'``.
+"""
+
+from .lqr import ClippedLQR
+from .mpc import LinearMPC
+from .optimal import OptimalCosts, optimal_costs
+
+__all__ = ["ClippedLQR", "LinearMPC", "OptimalCosts", "optimal_costs"]

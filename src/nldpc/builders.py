@@ -1,0 +1,179 @@
+"""From a validated :class:`~nldpc.config.ExperimentConfig` to problem, models and data."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .config import ConfigError, ExperimentConfig
+from .lqr import lqr_gain
+from .lyapunov import ICNNLyapunov, QuadraticLyapunov
+from .plants import LinearPlant, Plant
+from .policy import MLPPolicy
+from .problem import ControlProblem, NormalStates, UniformStates
+from .sets import Box
+
+__all__ = ["build_plant", "build_problem", "build_policy", "build_lyapunov", "make_splits", "Splits"]
+
+
+def _vec(value, n: int, where: str) -> torch.Tensor:
+    arr = np.asarray(value, dtype=float).reshape(-1)
+    if arr.size == 1:
+        arr = np.full(n, arr.item())
+    if arr.size != n:
+        raise ConfigError(f"{where}: expected a number or {n} numbers, got {arr.size}")
+    return torch.as_tensor(arr, dtype=torch.get_default_dtype())
+
+
+def build_plant(cfg: ExperimentConfig) -> Plant:
+    """The plant named by ``cfg.plant``."""
+    pc = cfg.plant
+    if pc.type == "linear":
+        if pc.A is None or pc.B is None:
+            raise ConfigError("plant: type = 'linear' needs both A and B")
+        try:
+            return LinearPlant(pc.A, pc.B)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+    from .userplant import load_user_plant
+
+    return load_user_plant(pc.factory, pc.kwargs)
+
+
+def _box(lo, hi, n: int, name: str) -> Box:
+    lo_t = _vec(lo, n, f"constraints.{name}_min")
+    hi_t = _vec(hi, n, f"constraints.{name}_max")
+    bad = torch.nonzero(lo_t > hi_t).flatten().tolist()
+    if bad:
+        i = bad[0]
+        raise ConfigError(
+            f"constraints.{name}_min[{i}] = {lo_t[i].item()} is above {name}_max[{i}] = {hi_t[i].item()}"
+        )
+    return Box(lo_t, hi_t)
+
+
+def build_problem(cfg: ExperimentConfig, plant: Plant | None = None) -> ControlProblem:
+    """The :class:`ControlProblem` of a config (the plant is built unless given)."""
+    plant = plant or build_plant(cfg)
+    nx, nu = plant.nx, plant.nu
+    c, o, s = cfg.constraints, cfg.objective, cfg.initial_states
+    state_set = _box(c.x_min, c.x_max, nx, "x")
+    input_set = _box(c.u_min, c.u_max, nu, "u")
+    terminal = None
+    if (c.terminal_min is None) != (c.terminal_max is None):
+        raise ConfigError("constraints: give both terminal_min and terminal_max, or neither")
+    if c.terminal_min is not None:
+        terminal = _box(c.terminal_min, c.terminal_max, nx, "terminal")
+    if s.distribution == "normal":
+        dist = NormalStates(_vec(s.scale, nx, "initial_states.scale"))
+    else:
+        lo, hi = _vec(s.low, nx, "initial_states.low"), _vec(s.high, nx, "initial_states.high")
+        if (lo > hi).any():
+            raise ConfigError("initial_states: low must not exceed high")
+        dist = UniformStates(lo, hi)
+    try:
+        problem = ControlProblem(
+            plant=plant, horizon=o.horizon, Q_x=_weight(o.Q_x), Q_u=_weight(o.Q_u),
+            state_set=state_set, input_set=input_set, terminal_set=terminal, initial_states=dist,
+            Q_V=o.Q_V, Q_h=o.Q_h, Q_g=o.Q_g, Q_terminal=o.Q_terminal, decrease_rate=o.decrease_rate,
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    if o.terminal_cost == "dare":
+        _, P = _lqr(problem)
+        object.__setattr__(problem, "terminal_cost", torch.as_tensor(P, dtype=torch.get_default_dtype()))
+    return problem
+
+
+def _weight(q):
+    return np.asarray(q, dtype=float)
+
+
+def _lqr(problem: ControlProblem) -> tuple[np.ndarray, np.ndarray]:
+    A, B = problem.plant.linearization()
+    try:
+        return lqr_gain(A, B, problem.Q_x.double().numpy(), problem.Q_u.double().numpy())
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise ConfigError(f"LQR of the linearized plant failed: {exc}") from None
+
+
+def build_policy(cfg: ExperimentConfig, problem: ControlProblem) -> MLPPolicy:
+    """The policy network of a config; ``base = "lqr"`` uses the DARE of the linearization."""
+    pc = cfg.policy
+    gains = None
+    if pc.base == "lqr":
+        A, B = problem.plant.linearization()
+        K, _ = _lqr(problem)
+        gains = MLPPolicy.predictive_gains(A, B, K, problem.horizon)
+    scale = None
+    if pc.input_scale == "state_box":
+        box = problem.state_set
+        scale = torch.maximum(box.upper.abs(), box.lower.abs())
+        if not torch.isfinite(scale).all():
+            raise ConfigError("policy.input_scale = 'state_box' needs finite state bounds")
+    sat_box = problem.input_set if pc.saturation != "none" else None
+    try:
+        return MLPPolicy(
+            problem.nx, problem.nu, problem.horizon, layers=pc.layers, width=pc.width,
+            activation_name=pc.activation, bias=pc.bias, saturation=pc.saturation,
+            u_lower=None if sat_box is None else sat_box.lower, u_upper=None if sat_box is None else sat_box.upper,
+            zero_at_origin=pc.zero_at_origin, base_gains=gains, input_scale=scale,
+        )
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def build_lyapunov(cfg: ExperimentConfig, problem: ControlProblem) -> torch.nn.Module:
+    """The Lyapunov candidate of a config."""
+    lc = cfg.lyapunov
+    if lc.type == "icnn":
+        return ICNNLyapunov(problem.nx, layers=lc.layers, width=lc.width, activation_name=lc.activation,
+                            eps=lc.eps, smooth_d=lc.smooth_d)
+    return QuadraticLyapunov(problem.nx, eps=lc.eps)
+
+
+@dataclass(frozen=True)
+class Splits:
+    """Initial states of the train, dev and test splits, each ``(n, nx)``."""
+
+    train: torch.Tensor
+    dev: torch.Tensor
+    test: torch.Tensor
+
+
+def make_splits(cfg: ExperimentConfig, problem: ControlProblem) -> Splits:
+    """Sample the train/dev/test initial states from the config's distribution and seed.
+
+    With ``initial_states.stabilizable_only`` states that no admissible input sequence
+    can bring to the origin (a QP per state, :func:`nldpc.baselines.optimal_costs`)
+    are rejected and resampled.
+    """
+    s = cfg.initial_states
+    n = s.n_train + s.n_dev + s.n_test
+    gen = torch.Generator().manual_seed(int(cfg.seed))
+    if not s.stabilizable_only:
+        X = problem.initial_states.sample(n, generator=gen)
+    else:
+        from .baselines import optimal_costs
+
+        try:
+            data = problem.linear_box_data()
+        except ValueError as exc:
+            raise ConfigError(f"initial_states.stabilizable_only: {exc}") from None
+        kept: list[torch.Tensor] = []
+        total = 0
+        for _ in range(50):
+            cand = problem.initial_states.sample(max(n, 256), generator=gen)
+            res = optimal_costs(data["A"], data["B"], cand.double().numpy(), steps=50,
+                                **{k: data[k] for k in ("Q_x", "Q_u", "x_lb", "x_ub", "u_lb", "u_ub")})
+            good = cand[torch.as_tensor(res.feasible)]
+            kept.append(good)
+            total += good.shape[0]
+            if total >= n:
+                break
+        else:
+            raise ConfigError("initial_states.stabilizable_only: too few stabilizable states in the distribution")
+        X = torch.cat(kept)[:n]
+    return Splits(X[: s.n_train], X[s.n_train: s.n_train + s.n_dev], X[s.n_train + s.n_dev:])

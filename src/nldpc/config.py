@@ -1,0 +1,372 @@
+"""TOML experiment configs mapped onto frozen dataclasses, validated before any work.
+
+Every section is a dataclass below; unknown keys are rejected with a "did you mean" hint,
+and every value is checked for type, shape and range, with errors that name the file,
+the field, what was expected and what was given.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import types
+import typing
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, replace
+from pathlib import Path
+from typing import Literal, Union, get_args, get_origin
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python < 3.11
+    import tomli as tomllib  # type: ignore[no-redef]
+
+__all__ = [
+    "ConfigError", "ExperimentConfig", "PlantConfig", "ConstraintsConfig", "ObjectiveConfig",
+    "InitialStatesConfig", "PolicyConfig", "LyapunovConfig", "TrainingConfig", "EvaluationConfig",
+    "load_config", "config_from_dict", "config_to_toml", "default_config_path", "with_overrides",
+]
+
+Vector = Union[float, tuple[float, ...]]  # noqa: UP007 - runtime-inspected annotation
+Matrix = tuple[tuple[float, ...], ...]
+
+
+class ConfigError(ValueError):
+    """A config value is missing, unknown, of the wrong type or out of range."""
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """``type = "linear"`` with ``A``, ``B``; or ``type = "python"`` with ``factory``
+    (``"path/to/file.py:make_plant"`` or ``"package.module:make_plant"``) and ``kwargs``."""
+
+    type: Literal["linear", "python"] = "linear"
+    A: Matrix | None = None
+    B: Matrix | None = None
+    factory: str | None = None
+    kwargs: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ConstraintsConfig:
+    """Boxes on states, inputs and the terminal state; scalars broadcast to every coordinate."""
+
+    x_min: Vector = -math.inf
+    x_max: Vector = math.inf
+    u_min: Vector = -math.inf
+    u_max: Vector = math.inf
+    terminal_min: Vector | None = None
+    terminal_max: Vector | None = None
+
+
+@dataclass(frozen=True)
+class ObjectiveConfig:
+    """Horizon, stage weights, penalty weights (paper eq. DPC) and the terminal cost."""
+
+    horizon: int = 1
+    Q_x: Vector | Matrix = 1.0
+    Q_u: Vector | Matrix = 1.0
+    Q_V: float = 1.0
+    Q_h: float = 1.0
+    Q_g: float = 1.0
+    Q_terminal: float = 0.0
+    terminal_cost: Literal["none", "dare"] = "none"
+    decrease_rate: float = 0.0
+
+
+@dataclass(frozen=True)
+class InitialStatesConfig:
+    """Distribution and number of initial states of the train/dev/test splits."""
+
+    distribution: Literal["normal", "uniform"] = "normal"
+    scale: Vector = 1.0
+    low: Vector = -1.0
+    high: Vector = 1.0
+    n_train: int = 1000
+    n_dev: int = 1000
+    n_test: int = 1000
+    stabilizable_only: bool = False
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """MLP policy (paper eq. dnn) and the structural options of :class:`nldpc.MLPPolicy`."""
+
+    layers: int = 4
+    width: int = 20
+    activation: Literal["relu", "tanh", "elu", "gelu", "softplus", "leaky_relu", "smooth_relu"] = "relu"
+    bias: bool = True
+    saturation: Literal["none", "clamp", "tanh"] = "none"
+    zero_at_origin: bool = False
+    base: Literal["none", "lqr"] = "none"
+    input_scale: Literal["none", "state_box"] = "none"
+
+
+@dataclass(frozen=True)
+class LyapunovConfig:
+    """ICNN (paper eq. ICNN) or quadratic Lyapunov candidate."""
+
+    type: Literal["icnn", "quadratic"] = "icnn"
+    layers: int = 8
+    width: int = 40
+    activation: Literal["relu", "smooth_relu", "softplus", "leaky_relu"] = "relu"
+    eps: float = 1e-3
+    smooth_d: float = 0.1
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """Options of :func:`nldpc.train`."""
+
+    epochs: int = 300
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    batch_size: int = 0
+    rollout: Literal["open_loop", "closed_loop"] = "open_loop"
+    rollout_steps: int = 0
+    lr_schedule: Literal["constant", "cosine"] = "constant"
+    grad_clip: float = 0.0
+    device: str = "cpu"
+    checkpoint_every: int = 50
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """Held-out evaluation: ``count`` states uniform in each box ``|x_i| <= b`` of ``boxes``."""
+
+    count: int = 1000
+    boxes: tuple[float, ...] = (1.0,)
+    steps: int = 50
+    seed: int = 12345
+    reach_tol: float = 0.01
+    ball: float = 0.01
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """A whole experiment: one TOML file."""
+
+    name: str = "experiment"
+    seed: int = 0
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    constraints: ConstraintsConfig = field(default_factory=ConstraintsConfig)
+    objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
+    initial_states: InitialStatesConfig = field(default_factory=InitialStatesConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    lyapunov: LyapunovConfig = field(default_factory=LyapunovConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+
+
+# Range checks beyond the type: (predicate, expectation) per "section.field".
+_POSITIVE_INT = (lambda v: v >= 1, "an integer >= 1")
+_NONNEG = (lambda v: v >= 0, "a number >= 0")
+_RULES: dict[str, tuple[typing.Callable, str]] = {
+    "objective.horizon": _POSITIVE_INT,
+    **{f"objective.{k}": _NONNEG for k in ("Q_V", "Q_h", "Q_g", "Q_terminal")},
+    "objective.decrease_rate": (lambda v: 0 <= v < 1, "a number in [0, 1)"),
+    "initial_states.n_train": _POSITIVE_INT,
+    "initial_states.n_dev": _POSITIVE_INT,
+    "initial_states.n_test": (lambda v: v >= 0, "an integer >= 0"),
+    "policy.layers": (lambda v: v >= 0, "an integer >= 0"),
+    "policy.width": _POSITIVE_INT,
+    "lyapunov.layers": _POSITIVE_INT,
+    "lyapunov.width": _POSITIVE_INT,
+    "lyapunov.eps": (lambda v: v > 0, "a number > 0"),
+    "lyapunov.smooth_d": (lambda v: v > 0, "a number > 0"),
+    "training.epochs": _POSITIVE_INT,
+    "training.lr": (lambda v: v > 0, "a number > 0"),
+    "training.weight_decay": _NONNEG,
+    "training.batch_size": (lambda v: v >= 0, "an integer >= 0 (0 = full batch)"),
+    "training.rollout_steps": (lambda v: v >= 0, "an integer >= 0 (0 = the horizon)"),
+    "training.grad_clip": (lambda v: v >= 0, "a number >= 0 (0 = off)"),
+    "training.checkpoint_every": _POSITIVE_INT,
+    "evaluation.count": _POSITIVE_INT,
+    "evaluation.steps": _POSITIVE_INT,
+    "evaluation.reach_tol": (lambda v: v > 0, "a number > 0"),
+    "evaluation.ball": _NONNEG,
+}
+
+
+def _describe(tp) -> str:
+    if tp is Vector:
+        return "a number or a list of numbers"
+    if tp is Matrix:
+        return "a list of lists of numbers (a matrix)"
+    origin = get_origin(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in get_args(tp))
+    if origin in (Union, types.UnionType):
+        return " or ".join(_describe(a) for a in get_args(tp) if a is not type(None))
+    if origin is tuple:
+        return "a list of numbers"
+    return {int: "an integer", float: "a number", bool: "true or false", str: "a string",
+            dict: "a table"}.get(tp, str(tp))
+
+
+def _number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _convert(tp, value, where: str):
+    """Check ``value`` against annotation ``tp``; return it normalised (lists -> tuples)."""
+    origin = get_origin(tp)
+    if tp is float:
+        if not _number(value):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        if math.isnan(value):
+            raise ConfigError(f"{where}: expected a number, got NaN")
+        return float(value)
+    if tp is int:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    if tp is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {value!r}")
+        return dict(value)
+    if origin is Literal:
+        if value not in get_args(tp):
+            near = difflib.get_close_matches(str(value), [str(a) for a in get_args(tp)], n=1)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            raise ConfigError(f"{where}: expected {_describe(tp)}, got {value!r}{hint}")
+        return value
+    if origin is tuple:
+        item = get_args(tp)[0]
+        if not isinstance(value, list | tuple) or not value:
+            raise ConfigError(f"{where}: expected {_describe(tp)}, got {value!r}")
+        return tuple(_convert(item, v, f"{where}[{i}]") for i, v in enumerate(value))
+    if origin in (Union, types.UnionType):
+        options = [a for a in get_args(tp) if a is not type(None)]
+        if value is None and len(options) < len(get_args(tp)):
+            return None
+        # The options accept disjoint values (number, flat list, list of lists): first fit wins.
+        for a in options:
+            try:
+                return _convert(a, value, where)
+            except ConfigError:
+                continue
+        raise ConfigError(f"{where}: expected {_describe(tp)}, got {value!r}")
+    raise ConfigError(f"{where}: unsupported annotation {tp}")  # pragma: no cover
+
+
+def _from_dict(cls, data: dict, where: str):
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in fields(cls)]
+    for key in data:
+        if key not in names:
+            near = difflib.get_close_matches(key, names, n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else f"; known keys: {', '.join(names)}"
+            raise ConfigError(f"{where}: unknown key {key!r}{hint}")
+    kwargs = {}
+    for f in fields(cls):
+        if f.name not in data:
+            if f.default is MISSING and f.default_factory is MISSING:  # pragma: no cover
+                raise ConfigError(f"{where}.{f.name}: missing")
+            continue
+        tp = hints[f.name]
+        sub = f"{where}.{f.name}" if where else f.name
+        if is_dataclass(tp):
+            kwargs[f.name] = _from_dict(tp, data[f.name], sub)
+        else:
+            value = _convert(tp, data[f.name], sub)
+            rule = _RULES.get(sub.split(": ")[-1])
+            if rule is not None and value is not None and not rule[0](value):
+                raise ConfigError(f"{sub}: expected {rule[1]}, got {value!r}")
+            kwargs[f.name] = value
+    return cls(**kwargs)
+
+
+def config_from_dict(data: dict, *, source: str = "config") -> ExperimentConfig:
+    """Build and validate an :class:`ExperimentConfig` from a nested dict.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``source``, the field, what was expected and what was given.
+    """
+    try:
+        cfg = _from_dict(ExperimentConfig, data, "")
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    return cfg
+
+
+def load_config(path: str | Path) -> ExperimentConfig:
+    """Read and validate a TOML experiment config."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    return config_from_dict(data, source=str(path))
+
+
+def default_config_path(name: str = "double_integrator") -> Path:
+    """Path of a config shipped inside the package (``nldpc/configs/NAME.toml``)."""
+    p = Path(__file__).parent / "configs" / f"{name}.toml"
+    if not p.is_file():
+        shipped = sorted(q.stem for q in p.parent.glob("*.toml"))
+        raise ConfigError(f"no shipped config {name!r}; shipped: {', '.join(shipped)}")
+    return p
+
+
+def with_overrides(cfg: ExperimentConfig, **sections: dict) -> ExperimentConfig:
+    """Copy of ``cfg`` with fields of sections replaced, e.g. ``training={"epochs": 5}``."""
+    data = asdict(cfg)
+    for sec, values in sections.items():
+        data[sec] = {**data[sec], **values}
+    return config_from_dict(_plain(data), source="overrides")
+
+
+def _plain(obj):
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items() if v is not None}
+    if isinstance(obj, tuple | list):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def config_to_toml(cfg: ExperimentConfig) -> str:
+    """Serialise a config to TOML text that :func:`load_config` reads back unchanged."""
+    data = _plain(asdict(cfg))
+    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    for sec, values in data.items():
+        if isinstance(values, dict):
+            lines += ["", f"[{sec}]"]
+            lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+    return "\n".join(lines) + "\n"
+
+
+def replace_section(cfg: ExperimentConfig, section: str, **values) -> ExperimentConfig:
+    """Copy of ``cfg`` with some fields of one section replaced (no re-validation)."""
+    return replace(cfg, **{section: replace(getattr(cfg, section), **values)})

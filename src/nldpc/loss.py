@@ -1,0 +1,119 @@
+"""The NLDPC loss (paper eq. DPC), term by term.
+
+For ``m`` initial states and a rollout of ``T`` steps::
+
+    L = 1/(mT) sum_i [ sum_k l(x_k, u_k) + x_T' P x_T ]          (objective)
+      + Q_V * mean_{i,k} ReLU(V(F(x_k)) - (1 - alpha) V(x_k))      (Lyapunov decrease)
+      + Q_h * mean_{i,k} ||ReLU(h(x_k))||_2,  k = 1..T             (state constraints)
+      + Q_g * mean_{i,k} ||ReLU(g(u_k))||_2,  k = 0..T-1           (input constraints)
+      + Q_f * mean_i ||ReLU(h_f(x_T))||_2                          (terminal set)
+
+The decrease penalty is always taken on the closed-loop map ``F(x) = f(x, [pi(x)]_0)``
+at the visited states: for a closed-loop rollout ``F(x_k) = x_{k+1}``; for the paper's
+open-loop rollout ``F`` is evaluated separately, since the certificate is about ``F``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+
+from .problem import ControlProblem
+from .rollout import Trajectory, closed_loop, open_loop
+
+__all__ = ["LossTerms", "nldpc_loss", "ROLLOUTS"]
+
+ROLLOUTS = ("closed_loop", "open_loop")
+
+
+@dataclass(frozen=True)
+class LossTerms:
+    """Every term of the loss as a 0-d tensor; ``total`` is their weighted sum."""
+
+    total: torch.Tensor
+    objective: torch.Tensor
+    lyapunov: torch.Tensor
+    state: torch.Tensor
+    input: torch.Tensor
+    terminal: torch.Tensor
+
+    def items(self) -> dict[str, float]:
+        """Plain floats by term name, for logs."""
+        return {f.name: float(getattr(self, f.name).detach()) for f in fields(self)}
+
+    def first_nonfinite(self) -> str | None:
+        """Name of the first non-finite term, or ``None``."""
+        for f in fields(self):
+            if not torch.isfinite(getattr(self, f.name)).all():
+                return f.name
+        return None
+
+
+def nldpc_loss(
+    problem: ControlProblem,
+    policy: torch.nn.Module,
+    lyapunov: torch.nn.Module,
+    x0: torch.Tensor,
+    *,
+    rollout: str = "open_loop",
+    steps: int | None = None,
+) -> tuple[LossTerms, Trajectory]:
+    """Evaluate the loss on a batch of initial states.
+
+    Parameters
+    ----------
+    problem : ControlProblem
+    policy : MLPPolicy
+    lyapunov : torch.nn.Module
+        ``V: (batch, nx) -> (batch,)``.
+    x0 : Tensor, shape (m, nx)
+    rollout : {"open_loop", "closed_loop"}, keyword-only
+    steps : int, optional, keyword-only
+        Closed-loop rollout length ``T``; defaults to the horizon. Open loop always uses ``N``.
+
+    Returns
+    -------
+    terms : LossTerms
+    trajectory : Trajectory
+    """
+    plant = problem.plant
+    nx = problem.nx
+    if rollout == "closed_loop":
+        traj = closed_loop(plant, policy, x0, steps or problem.horizon)
+        # F(x_k) = x_{k+1}: one evaluation of V on all visited states serves both sides.
+        v_all = lyapunov(traj.x.reshape(-1, nx)).reshape(traj.x.shape[:2])
+        v_now, v_next = v_all[:, :-1], v_all[:, 1:]
+    elif rollout == "open_loop":
+        traj = open_loop(plant, policy, x0)
+        flat = traj.x[:, :-1].reshape(-1, nx)
+        v_now = lyapunov(flat)
+        v_next = lyapunov(plant.step(flat, policy.first_action(flat)))
+    else:
+        raise ValueError(f"training.rollout: expected one of {ROLLOUTS}, got {rollout!r}")
+    T = traj.steps
+    m = x0.shape[0]
+
+    stage = problem.stage_cost(traj.x[:, :-1], traj.u).sum(1)
+    if problem.terminal_cost is not None:
+        xT = traj.x[:, -1]
+        stage = stage + ((xT @ problem.terminal_cost.to(xT)) * xT).sum(-1)
+    objective = stage.sum() / (m * T)
+
+    lyap = torch.relu(v_next - (1.0 - problem.decrease_rate) * v_now).mean()
+
+    state = problem.state_set.violation(traj.x[:, 1:]).mean()
+    inp = problem.input_set.violation(traj.u).mean()
+    if problem.terminal_set is not None:
+        terminal = problem.terminal_set.violation(traj.x[:, -1]).mean()
+    else:
+        terminal = torch.zeros((), dtype=x0.dtype, device=x0.device)
+
+    total = (
+        objective
+        + problem.Q_V * lyap
+        + problem.Q_h * state
+        + problem.Q_g * inp
+        + problem.Q_terminal * terminal
+    )
+    return LossTerms(total, objective, lyap, state, inp, terminal), traj

@@ -1,0 +1,133 @@
+"""Discrete-time plants ``x_{k+1} = f(x_k, u_k)``: batched and differentiable.
+
+A plant maps ``x: (batch, nx)`` and ``u: (batch, nu)`` to ``(batch, nx)`` with torch
+operations only, so gradients flow through rollouts. The learning problem has its
+equilibrium at the origin: ``f(0, 0) = 0`` is checked on construction of a problem.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+__all__ = ["Plant", "LinearPlant", "FunctionPlant"]
+
+
+class Plant(torch.nn.Module):
+    """Base class of discrete-time plants; subclasses define :meth:`step`."""
+
+    nx: int
+    nu: int
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Next state.
+
+        Parameters
+        ----------
+        x : Tensor, shape (batch, nx)
+        u : Tensor, shape (batch, nu)
+
+        Returns
+        -------
+        Tensor, shape (batch, nx)
+        """
+        raise NotImplementedError
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self.step(x, u)
+
+    def linearization(self) -> tuple[np.ndarray, np.ndarray]:
+        """Jacobians ``(A, B)`` of ``f`` at the origin, by automatic differentiation."""
+        x0 = torch.zeros(1, self.nx, dtype=torch.float64)
+        u0 = torch.zeros(1, self.nu, dtype=torch.float64)
+        plant64 = self.to(torch.float64)
+        try:
+            A, B = torch.autograd.functional.jacobian(lambda x, u: plant64.step(x, u), (x0, u0))
+        finally:
+            self.to(torch.get_default_dtype())
+        return A[0, :, 0, :].numpy(), B[0, :, 0, :].numpy()
+
+
+class LinearPlant(Plant):
+    """Linear plant ``x+ = A x + B u``.
+
+    Parameters
+    ----------
+    A : array_like, shape (nx, nx)
+    B : array_like, shape (nx, nu)
+    """
+
+    def __init__(self, A, B) -> None:
+        super().__init__()
+        A_t = torch.as_tensor(np.asarray(A, dtype=float), dtype=torch.get_default_dtype())
+        B_t = torch.as_tensor(np.asarray(B, dtype=float), dtype=torch.get_default_dtype())
+        if B_t.ndim == 1:
+            B_t = B_t[:, None]
+        if A_t.ndim != 2 or A_t.shape[0] != A_t.shape[1]:
+            raise ValueError(f"plant.A: expected a square matrix (nx, nx), got shape {tuple(A_t.shape)}")
+        if B_t.ndim != 2 or B_t.shape[0] != A_t.shape[0]:
+            raise ValueError(
+                f"plant.B: expected shape ({A_t.shape[0]}, nu) to match A, got {tuple(B_t.shape)}"
+            )
+        for name, M in (("A", A_t), ("B", B_t)):
+            if not torch.isfinite(M).all():
+                raise ValueError(f"plant.{name}: entries must be finite numbers")
+        self.register_buffer("A", A_t)
+        self.register_buffer("B", B_t)
+        self.nx = int(A_t.shape[0])
+        self.nu = int(B_t.shape[1])
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return x @ self.A.T + u @ self.B.T
+
+    def linearization(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.A.double().numpy().copy(), self.B.double().numpy().copy()
+
+
+class FunctionPlant(Plant):
+    """Plant from a user-supplied batched torch function ``f(x, u) -> x_next``.
+
+    Parameters
+    ----------
+    f : callable
+        ``f(x: (batch, nx), u: (batch, nu)) -> (batch, nx)``, differentiable torch code.
+    nx, nu : int
+        State and input dimensions.
+    """
+
+    def __init__(self, f: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], *, nx: int, nu: int) -> None:
+        super().__init__()
+        if not callable(f):
+            raise TypeError(f"FunctionPlant: f must be callable, got {type(f).__name__}")
+        self.f = f
+        self.nx = int(nx)
+        self.nu = int(nu)
+        self._probe()
+
+    def _probe(self) -> None:
+        """Check on a small batch that ``f`` is batched and differentiable."""
+        x = torch.zeros(3, self.nx, requires_grad=True)
+        u = torch.zeros(3, self.nu, requires_grad=True)
+        with torch.enable_grad():
+            try:
+                y = self.f(x + 0.01, u + 0.01)
+            except Exception as exc:  # noqa: BLE001 - re-raised with context
+                raise ValueError(
+                    f"plant function failed on a probe batch x: (3, {self.nx}), u: (3, {self.nu}): {exc}"
+                ) from exc
+            if not isinstance(y, torch.Tensor) or tuple(y.shape) != (3, self.nx):
+                shape = tuple(y.shape) if isinstance(y, torch.Tensor) else type(y).__name__
+                raise ValueError(
+                    f"plant function must be batched: for x of shape (3, {self.nx}) and u of shape "
+                    f"(3, {self.nu}) it must return a tensor of shape (3, {self.nx}); got {shape}"
+                )
+            if not y.requires_grad:
+                raise ValueError(
+                    "plant function is not differentiable: its output carries no gradient "
+                    "(use torch operations, not numpy or .item())"
+                )
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self.f(x, u)

@@ -1,0 +1,154 @@
+"""Explicit neural predictive policy ``pi(x0) -> (N, nu)`` (paper eq. dnn).
+
+Options beyond the paper, each off by default in the paper configs:
+
+* ``zero_at_origin`` subtracts the network's value at the origin, so ``pi(0) = 0`` and the
+  origin is an equilibrium of the closed loop by construction;
+* ``base_gain`` adds a linear predictive law ``u_k = K (A + B K)^k x0`` (e.g. LQR), so the
+  network learns a residual on it;
+* ``saturation`` maps the output into the input box (``"clamp"`` or a zero-preserving
+  ``"tanh"``), so box input constraints hold by construction.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .activations import activation
+
+__all__ = ["MLPPolicy", "SATURATIONS"]
+
+SATURATIONS = ("none", "clamp", "tanh")
+
+
+class MLPPolicy(torch.nn.Module):
+    """Multilayer perceptron from the state to an ``N``-step input sequence.
+
+    Parameters
+    ----------
+    nx, nu : int
+        State and input dimensions.
+    horizon : int
+        Number ``N`` of predicted inputs.
+    layers : int, keyword-only
+        Number of hidden layers.
+    width : int, keyword-only
+        Units per hidden layer.
+    activation_name : str, keyword-only
+        Hidden activation (see :mod:`nldpc.activations`).
+    bias : bool, keyword-only
+    saturation : {"none", "clamp", "tanh"}, keyword-only
+    u_lower, u_upper : array_like, shape (nu,), keyword-only
+        Input box used by ``saturation``; must contain 0 for ``"tanh"``.
+    zero_at_origin : bool, keyword-only
+    base_gains : array_like, shape (N, nu, nx), optional, keyword-only
+        Linear predictive law added to the network output.
+    input_scale : array_like, shape (nx,), optional, keyword-only
+        The network sees ``x / input_scale``.
+    """
+
+    def __init__(
+        self,
+        nx: int,
+        nu: int,
+        horizon: int,
+        *,
+        layers: int = 4,
+        width: int = 20,
+        activation_name: str = "relu",
+        bias: bool = True,
+        saturation: str = "none",
+        u_lower=None,
+        u_upper=None,
+        zero_at_origin: bool = False,
+        base_gains=None,
+        input_scale=None,
+    ) -> None:
+        super().__init__()
+        if saturation not in SATURATIONS:
+            raise ValueError(f"policy.saturation: expected one of {SATURATIONS}, got {saturation!r}")
+        self.nx, self.nu, self.horizon = int(nx), int(nu), int(horizon)
+        self.saturation = saturation
+        self.zero_at_origin = bool(zero_at_origin)
+        self.activation_name = activation_name
+        dims = [self.nx] + [int(width)] * int(layers)
+        mods: list[torch.nn.Module] = []
+        for a, b in zip(dims[:-1], dims[1:], strict=True):
+            mods += [torch.nn.Linear(a, b, bias=bias), activation(activation_name)]
+        mods.append(torch.nn.Linear(dims[-1], self.horizon * self.nu, bias=bias))
+        self.net = torch.nn.Sequential(*mods)
+        dtype = torch.get_default_dtype()
+        if saturation != "none":
+            lo = torch.as_tensor(np.asarray(u_lower, dtype=float), dtype=dtype).reshape(self.nu)
+            hi = torch.as_tensor(np.asarray(u_upper, dtype=float), dtype=dtype).reshape(self.nu)
+            if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()):
+                raise ValueError("policy.saturation needs finite input bounds u_min, u_max")
+            if saturation == "tanh" and not ((lo < 0).all() and (hi > 0).all()):
+                raise ValueError("policy.saturation = 'tanh' needs u_min < 0 < u_max in every input")
+            self.register_buffer("u_lower", lo)
+            self.register_buffer("u_upper", hi)
+        else:
+            self.u_lower = None
+            self.u_upper = None
+        if base_gains is not None:
+            G = torch.as_tensor(np.asarray(base_gains, dtype=float), dtype=dtype)
+            if tuple(G.shape) != (self.horizon, self.nu, self.nx):
+                raise ValueError(
+                    f"policy.base_gains: expected shape {(self.horizon, self.nu, self.nx)}, got {tuple(G.shape)}"
+                )
+            self.register_buffer("base_gains", G)
+        else:
+            self.base_gains = None
+        scale = torch.ones(self.nx) if input_scale is None else torch.as_tensor(np.asarray(input_scale, float))
+        if tuple(scale.shape) != (self.nx,) or not (scale > 0).all():
+            raise ValueError(f"policy.input_scale: expected {self.nx} positive numbers, got {scale.tolist()}")
+        self.register_buffer("input_scale", scale.to(dtype))
+
+    @staticmethod
+    def predictive_gains(A: np.ndarray, B: np.ndarray, K: np.ndarray, horizon: int) -> np.ndarray:
+        """Gains ``K (A + B K)^k`` for ``k = 0..N-1``, shape ``(N, nu, nx)``."""
+        Acl = A + B @ K
+        out, M = [], np.eye(A.shape[0])
+        for _ in range(horizon):
+            out.append(K @ M)
+            M = Acl @ M
+        return np.stack(out)
+
+    def raw(self, x: torch.Tensor) -> torch.Tensor:
+        """Unsaturated output, shape ``(batch, N, nu)``."""
+        v = self.net(x / self.input_scale)
+        if self.zero_at_origin:
+            v = v - self.net(torch.zeros_like(x[:1]))
+        v = v.reshape(x.shape[0], self.horizon, self.nu)
+        if self.base_gains is not None:
+            v = v + torch.einsum("kij,bj->bki", self.base_gains, x)
+        return v
+
+    def saturate(self, v: torch.Tensor) -> torch.Tensor:
+        """Map raw inputs into the input box (identity for ``saturation='none'``)."""
+        if self.saturation == "clamp":
+            return torch.maximum(torch.minimum(v, self.u_upper), self.u_lower)
+        if self.saturation == "tanh":
+            # Scaled separately on each side, so sat(0) = 0 and sat'(0) = 1 for asymmetric boxes.
+            return torch.where(
+                v >= 0, self.u_upper * torch.tanh(v / self.u_upper), self.u_lower * torch.tanh(v / self.u_lower)
+            )
+        return v
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Predicted input sequence.
+
+        Parameters
+        ----------
+        x : Tensor, shape (batch, nx)
+
+        Returns
+        -------
+        Tensor, shape (batch, N, nu)
+        """
+        return self.saturate(self.raw(x))
+
+    def first_action(self, x: torch.Tensor) -> torch.Tensor:
+        """Closed-loop input ``[pi(x)]_0``, shape ``(batch, nu)``."""
+        return self.forward(x)[:, 0]
