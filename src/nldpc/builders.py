@@ -130,7 +130,7 @@ def build_lyapunov(cfg: ExperimentConfig, problem: ControlProblem) -> torch.nn.M
     lc = cfg.lyapunov
     if lc.type == "icnn":
         return ICNNLyapunov(problem.nx, layers=lc.layers, width=lc.width, activation_name=lc.activation,
-                            eps=lc.eps, smooth_d=lc.smooth_d)
+                            eps=lc.eps, smooth_d=lc.smooth_d, offset=lc.offset)
     return QuadraticLyapunov(problem.nx, eps=lc.eps)
 
 

@@ -85,7 +85,27 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--quiet", action="store_true", help="no progress line")
     s = sub.add_parser("evaluate", help="closed-loop evaluation of a run folder")
     s.add_argument("run_dir")
+    for name in EXTENSIONS:
+        mod = _extension(name)
+        if mod is not None:
+            mod.add_arguments(sub.add_parser(name, help=mod.HELP))
     return p
+
+
+# Subcommands that live beside the features they drive: module ``nldpc.cli_<name>`` defines
+# ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``.
+EXTENSIONS = ("certify", "report", "export")
+
+
+def _extension(name: str):
+    import importlib
+
+    try:
+        return importlib.import_module(f"nldpc.cli_{name}")
+    except ModuleNotFoundError as exc:
+        if exc.name == f"nldpc.cli_{name}":
+            return None
+        raise
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -94,7 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     _threads(args.threads)
     handlers = {"train": _cmd_train, "evaluate": _cmd_evaluate, "run": _cmd_run}
     try:
-        return handlers[args.command](args)
+        if args.command in handlers:
+            return handlers[args.command](args)
+        return _extension(args.command).run(args)
     except (ConfigError, CorruptFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -111,6 +111,7 @@ class LyapunovConfig:
     activation: Literal["relu", "smooth_relu", "softplus", "leaky_relu"] = "relu"
     eps: float = 1e-3
     smooth_d: float = 0.1
+    offset: Literal["value", "tangent"] = "value"
 
 
 @dataclass(frozen=True)
