@@ -25,7 +25,7 @@ from .problem import ControlProblem, NormalStates, SampledStates, UniformStates
 from .rollout import Trajectory, closed_loop, open_loop
 from .sets import Box, InequalitySet
 from .storage import CorruptFileError
-from .training import TrainingDiverged, TrainingResult, train
+from .training import TrainingDiverged, TrainingResult, refine_lyapunov, train
 
 __all__ = [
     "__version__",
@@ -35,7 +35,7 @@ __all__ = [
     "MLPPolicy", "ICNNLyapunov", "QuadraticLyapunov",
     "Trajectory", "closed_loop", "open_loop",
     "LossTerms", "nldpc_loss",
-    "train", "TrainingResult", "TrainingDiverged",
+    "train", "refine_lyapunov", "TrainingResult", "TrainingDiverged",
     "evaluate", "EvaluationResult", "rollout_metrics", "uniform_box_states",
     "ExperimentConfig", "ConfigError", "load_config", "config_from_dict", "default_config_path",
     "build_plant", "build_problem", "build_policy", "build_lyapunov", "make_splits",

@@ -78,6 +78,7 @@ def build_problem(cfg: ExperimentConfig, plant: Plant | None = None) -> ControlP
             plant=plant, horizon=o.horizon, Q_x=_weight(o.Q_x), Q_u=_weight(o.Q_u),
             state_set=state_set, input_set=input_set, terminal_set=terminal, initial_states=dist,
             Q_V=o.Q_V, Q_h=o.Q_h, Q_g=o.Q_g, Q_terminal=o.Q_terminal, decrease_rate=o.decrease_rate,
+            decrease_penalty=o.decrease_penalty, decrease_ball=o.decrease_ball,
         )
     except ValueError as exc:
         raise ConfigError(str(exc)) from None

@@ -71,6 +71,8 @@ class ObjectiveConfig:
     Q_terminal: float = 0.0
     terminal_cost: Literal["none", "dare"] = "none"
     decrease_rate: float = 0.0
+    decrease_penalty: Literal["absolute", "relative"] = "absolute"
+    decrease_ball: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -116,7 +118,8 @@ class LyapunovConfig:
 
 @dataclass(frozen=True)
 class TrainingConfig:
-    """Options of :func:`nldpc.train`."""
+    """Options of :func:`nldpc.train`; ``lyapunov_*`` those of the optional second phase,
+    :func:`nldpc.refine_lyapunov` (``V`` alone, on the frozen policy's closed loop)."""
 
     epochs: int = 300
     lr: float = 1e-3
@@ -128,6 +131,9 @@ class TrainingConfig:
     grad_clip: float = 0.0
     device: str = "cpu"
     checkpoint_every: int = 50
+    lyapunov_epochs: int = 0
+    lyapunov_lr: float = 1e-3
+    lyapunov_steps: int = 50
 
 
 @dataclass(frozen=True)
@@ -165,6 +171,7 @@ _RULES: dict[str, tuple[typing.Callable, str]] = {
     "objective.horizon": _POSITIVE_INT,
     **{f"objective.{k}": _NONNEG for k in ("Q_V", "Q_h", "Q_g", "Q_terminal")},
     "objective.decrease_rate": (lambda v: 0 <= v < 1, "a number in [0, 1)"),
+    "objective.decrease_ball": _NONNEG,
     "initial_states.n_train": _POSITIVE_INT,
     "initial_states.n_dev": _POSITIVE_INT,
     "initial_states.n_test": (lambda v: v >= 0, "an integer >= 0"),
@@ -181,6 +188,9 @@ _RULES: dict[str, tuple[typing.Callable, str]] = {
     "training.rollout_steps": (lambda v: v >= 0, "an integer >= 0 (0 = the horizon)"),
     "training.grad_clip": (lambda v: v >= 0, "a number >= 0 (0 = off)"),
     "training.checkpoint_every": _POSITIVE_INT,
+    "training.lyapunov_epochs": (lambda v: v >= 0, "an integer >= 0 (0 = no refinement phase)"),
+    "training.lyapunov_lr": (lambda v: v > 0, "a number > 0"),
+    "training.lyapunov_steps": _POSITIVE_INT,
     "evaluation.count": _POSITIVE_INT,
     "evaluation.steps": _POSITIVE_INT,
     "evaluation.reach_tol": (lambda v: v > 0, "a number > 0"),
@@ -248,12 +258,18 @@ def _convert(tp, value, where: str):
         options = [a for a in get_args(tp) if a is not type(None)]
         if value is None and len(options) < len(get_args(tp)):
             return None
-        # The options accept disjoint values (number, flat list, list of lists): first fit wins.
+        # The options accept disjoint values (number, flat list, list of lists): first fit
+        # wins; otherwise report the error of the option of the same kind as the value.
+        errors = []
         for a in options:
             try:
                 return _convert(a, value, where)
-            except ConfigError:
-                continue
+            except ConfigError as exc:
+                errors.append((a, exc))
+        scalar = not isinstance(value, list | tuple)
+        for a, exc in errors:
+            if scalar == (get_origin(a) is not tuple and a is not Matrix) and "expected a number," in str(exc):
+                raise exc
         raise ConfigError(f"{where}: expected {_describe(tp)}, got {value!r}")
     raise ConfigError(f"{where}: unsupported annotation {tp}")  # pragma: no cover
 

@@ -18,7 +18,7 @@ from .config import ExperimentConfig
 from .evaluation import EvaluationResult, evaluate, uniform_box_states
 from .sets import Box
 from .storage import save_tensors
-from .training import EpochRecord, TrainingDiverged, train
+from .training import EpochRecord, TrainingDiverged, refine_lyapunov, train
 
 __all__ = ["train_run", "evaluate_run", "reference_costs"]
 
@@ -89,6 +89,12 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
         )
         summary = {"best_epoch": result.best_epoch, "best_dev_loss": result.best_dev_loss,
                    "train_seconds": result.seconds}
+        if t.lyapunov_epochs:
+            ref = refine_lyapunov(problem, policy, lyapunov, splits.train, splits.dev, epochs=t.lyapunov_epochs,
+                                  lr=t.lyapunov_lr, steps=t.lyapunov_steps, device=t.device, progress=progress)
+            summary.update({"lyapunov_best_epoch": ref.best_epoch, "lyapunov_dev_penalty": ref.best_dev_loss,
+                            "lyapunov_seconds": ref.seconds})
+            summary["train_seconds"] += ref.seconds
     except TrainingDiverged as exc:
         status, message = "diverged", str(exc)
         summary = {"diverged_epoch": exc.epoch, "diverged_term": exc.term}

@@ -4,6 +4,8 @@ For ``m`` initial states and a rollout of ``T`` steps::
 
     L = 1/(mT) sum_i [ sum_k l(x_k, u_k) + x_T' P x_T ]          (objective)
       + Q_V * mean_{i,k} ReLU(V(F(x_k)) - (1 - alpha) V(x_k))      (Lyapunov decrease)
+        [or, with decrease_penalty = "relative", that excess divided by V(x_k), for
+         ||x_k|| >= decrease_ball]
       + Q_h * mean_{i,k} ||ReLU(h(x_k))||_2,  k = 1..T             (state constraints)
       + Q_g * mean_{i,k} ||ReLU(g(u_k))||_2,  k = 0..T-1           (input constraints)
       + Q_f * mean_i ||ReLU(h_f(x_T))||_2                          (terminal set)
@@ -22,7 +24,7 @@ import torch
 from .problem import ControlProblem
 from .rollout import Trajectory, closed_loop, open_loop
 
-__all__ = ["LossTerms", "nldpc_loss", "ROLLOUTS"]
+__all__ = ["LossTerms", "nldpc_loss", "decrease_penalty", "ROLLOUTS"]
 
 ROLLOUTS = ("closed_loop", "open_loop")
 
@@ -48,6 +50,34 @@ class LossTerms:
             if not torch.isfinite(getattr(self, f.name)).all():
                 return f.name
         return None
+
+
+def decrease_penalty(
+    problem: ControlProblem, v_now: torch.Tensor, v_next: torch.Tensor, x_now: torch.Tensor
+) -> torch.Tensor:
+    """Mean Lyapunov decrease penalty over visited states.
+
+    Parameters
+    ----------
+    problem : ControlProblem
+        Supplies ``decrease_rate``, ``decrease_penalty`` and ``decrease_ball``.
+    v_now, v_next : Tensor, shape (...)
+        ``V(x_k)`` and ``V(F(x_k))``.
+    x_now : Tensor, shape (..., nx)
+        The states ``x_k``.
+
+    Returns
+    -------
+    Tensor, 0-d
+    """
+    excess = torch.relu(v_next - (1.0 - problem.decrease_rate) * v_now)
+    if problem.decrease_penalty == "absolute":
+        return excess.mean()
+    # Relative: scale-free, so it cannot be lowered by shrinking V, and small states count
+    # as much as large ones. States inside the ball are left out, as in the certificate.
+    outside = x_now.norm(dim=-1) >= problem.decrease_ball
+    ratio = excess / torch.where(outside, v_now, torch.ones_like(v_now))
+    return torch.where(outside, ratio, torch.zeros_like(ratio)).mean()
 
 
 def nldpc_loss(
@@ -100,7 +130,7 @@ def nldpc_loss(
         stage = stage + ((xT @ problem.terminal_cost.to(xT)) * xT).sum(-1)
     objective = stage.sum() / (m * T)
 
-    lyap = torch.relu(v_next - (1.0 - problem.decrease_rate) * v_now).mean()
+    lyap = decrease_penalty(problem, v_now, v_next, traj.x[:, :-1].reshape(*v_now.shape, nx))
 
     state = problem.state_set.violation(traj.x[:, 1:]).mean()
     inp = problem.input_set.violation(traj.u).mean()

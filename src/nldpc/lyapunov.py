@@ -39,7 +39,8 @@ class ICNNLyapunov(torch.nn.Module):
     width : int, keyword-only
         Units per hidden layer.
     activation_name : {"relu", "smooth_relu", "softplus", "leaky_relu"}, keyword-only
-        Hidden activation ``s`` (convex, non-decreasing); also used as ``s_out``.
+        Hidden activation ``s`` (convex, non-decreasing). The outer ``s_out`` is the smoothed
+        ReLU for ``"smooth_relu"`` and ReLU otherwise (it must vanish at 0 and be >= 0).
     eps : float, keyword-only
         Weight of the quadratic term; ``> 0``.
     smooth_d : float, keyword-only
@@ -82,6 +83,8 @@ class ICNNLyapunov(torch.nn.Module):
             raise ValueError(f"lyapunov: layers and width must be >= 1, got {layers}, {width}")
         self.nx, self.eps, self.activation_name = int(nx), float(eps), activation_name
         self.act = SmoothReLU(smooth_d) if activation_name == "smooth_relu" else activation(activation_name)
+        # The outer s_out must be >= 0 with s_out(0) = 0 (Kolter & Manek): ReHU or ReLU.
+        self.act_out = SmoothReLU(smooth_d) if activation_name == "smooth_relu" else torch.nn.ReLU()
         sizes = [int(width)] * int(layers) + [1]
         # W_i x + b_i for every layer, including the output layer.
         self.W = torch.nn.ModuleList([torch.nn.Linear(self.nx, s) for s in sizes])
@@ -120,7 +123,7 @@ class ICNNLyapunov(torch.nn.Module):
         -------
         Tensor, shape (batch,)
         """
-        return self.act(self.centered(x)) + self.eps * (x * x).sum(-1)
+        return self.act_out(self.centered(x)) + self.eps * (x * x).sum(-1)
 
     def centered(self, x: torch.Tensor) -> torch.Tensor:
         """``g(x) - g(0)`` (or minus the tangent plane too), shape ``(batch,)``."""

@@ -39,15 +39,35 @@ class Plant(torch.nn.Module):
         return self.step(x, u)
 
     def linearization(self) -> tuple[np.ndarray, np.ndarray]:
-        """Jacobians ``(A, B)`` of ``f`` at the origin, by automatic differentiation."""
-        x0 = torch.zeros(1, self.nx, dtype=torch.float64)
-        u0 = torch.zeros(1, self.nu, dtype=torch.float64)
-        plant64 = self.to(torch.float64)
+        """Jacobians ``(A, B)`` of ``f`` at the origin, by automatic differentiation.
+
+        Evaluated in float64 where the plant supports it, else in its own dtype.
+        """
+        dtype = plant_dtype(self)
         try:
-            A, B = torch.autograd.functional.jacobian(lambda x, u: plant64.step(x, u), (x0, u0))
+            self.to(torch.float64)
+            A, B = _jacobians(self, torch.float64)
+        except RuntimeError:
+            self.to(dtype)
+            A, B = _jacobians(self, dtype)
         finally:
-            self.to(torch.get_default_dtype())
-        return A[0, :, 0, :].numpy(), B[0, :, 0, :].numpy()
+            self.to(dtype)
+        return A, B
+
+
+def plant_dtype(plant: torch.nn.Module) -> torch.dtype:
+    """Floating dtype of a plant's tensors (the default dtype if it has none)."""
+    for t in (*plant.parameters(), *plant.buffers()):
+        if t.is_floating_point():
+            return t.dtype
+    return torch.get_default_dtype()
+
+
+def _jacobians(plant: Plant, dtype: torch.dtype) -> tuple[np.ndarray, np.ndarray]:
+    x0 = torch.zeros(1, plant.nx, dtype=dtype)
+    u0 = torch.zeros(1, plant.nu, dtype=dtype)
+    A, B = torch.autograd.functional.jacobian(lambda x, u: plant.step(x, u), (x0, u0))
+    return A[0, :, 0, :].double().numpy(), B[0, :, 0, :].double().numpy()
 
 
 class LinearPlant(Plant):

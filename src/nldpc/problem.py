@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .plants import Plant
+from .plants import Plant, plant_dtype
 from .sets import Box, ConstraintSet
 
 __all__ = ["ControlProblem", "NormalStates", "UniformStates", "SampledStates", "InitialStates"]
@@ -105,6 +105,10 @@ class ControlProblem:
         ``x_N' P x_N`` added to the objective (e.g. the DARE solution).
     decrease_rate : float
         ``alpha`` in the decrease penalty ``ReLU(V(F(x)) - (1 - alpha) V(x))``; ``0`` is the paper's.
+    decrease_penalty : {"absolute", "relative"}
+        ``"absolute"`` is the paper's penalty; ``"relative"`` divides it by ``V(x)``.
+    decrease_ball : float
+        With ``"relative"``, states with ``||x|| < decrease_ball`` are not penalised.
     initial_states : InitialStates
     """
 
@@ -122,6 +126,8 @@ class ControlProblem:
     terminal_set: ConstraintSet | None = None
     terminal_cost: torch.Tensor | None = None
     decrease_rate: float = 0.0
+    decrease_penalty: str = "absolute"
+    decrease_ball: float = 0.0
     extras: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -136,21 +142,28 @@ class ControlProblem:
             v = getattr(self, name)
             if not isinstance(v, int | float) or not np.isfinite(v) or v < 0:
                 raise ValueError(f"objective.{name}: expected a finite number >= 0, got {v!r}")
+        if self.decrease_penalty not in ("absolute", "relative"):
+            raise ValueError(
+                f"objective.decrease_penalty: expected 'absolute' or 'relative', got {self.decrease_penalty!r}"
+            )
+        if not (isinstance(self.decrease_ball, int | float) and self.decrease_ball >= 0):
+            raise ValueError(f"objective.decrease_ball: expected a number >= 0, got {self.decrease_ball!r}")
         if self.decrease_rate >= 1:
             raise ValueError(f"objective.decrease_rate: expected a number in [0, 1), got {self.decrease_rate}")
         for name, s, n in (("state", self.state_set, nx), ("input", self.input_set, nu),
                            ("terminal", self.terminal_set, nx)):
             if s is not None and s.dim != n:
                 raise ValueError(f"constraints: the {name} set has dimension {s.dim}, the plant has {n}")
+        dtype = plant_dtype(self.plant)
         with torch.no_grad():
-            f00 = self.plant.step(torch.zeros(1, nx), torch.zeros(1, nu))
+            f00 = self.plant.step(torch.zeros(1, nx, dtype=dtype), torch.zeros(1, nu, dtype=dtype))
         if not torch.allclose(f00, torch.zeros_like(f00), atol=1e-6):
             raise ValueError(
                 f"plant: f(0, 0) must be 0 (the origin must be an equilibrium), got {f00[0].tolist()}; "
                 "shift the model to its operating point"
             )
         for name, s, n in (("state", self.state_set, nx), ("input", self.input_set, nu)):
-            if not bool(s.contains(torch.zeros(1, n))[0]):
+            if not bool(s.contains(torch.zeros(1, n, dtype=dtype))[0]):
                 raise ValueError(f"constraints: the {name} set must contain the origin")
 
     @property

@@ -256,3 +256,84 @@ def train(
     policy.load_state_dict(best["policy"])
     lyapunov.load_state_dict(best["lyapunov"])
     return TrainingResult(best_epoch, best_dev, history, seconds)
+
+
+def refine_lyapunov(
+    problem: ControlProblem,
+    policy: torch.nn.Module,
+    lyapunov: torch.nn.Module,
+    train_states: torch.Tensor,
+    dev_states: torch.Tensor,
+    *,
+    epochs: int,
+    lr: float = 1e-3,
+    steps: int = 50,
+    device: str | torch.device = "cpu",
+    progress: bool = True,
+    progress_stream=None,
+) -> TrainingResult:
+    """Train ``V`` alone on the closed loop of a fixed policy (a second phase after :func:`train`).
+
+    The closed-loop trajectories of the frozen policy are rolled out once; ``V`` is then
+    fitted to decrease along them with the problem's decrease penalty. The policy, and
+    so the control performance, is untouched; the dev split selects the returned ``V``.
+
+    Parameters
+    ----------
+    problem, policy, lyapunov
+        ``lyapunov`` is trained in place.
+    train_states, dev_states : Tensor, shape (m, nx)
+    epochs : int, keyword-only
+    lr : float, keyword-only
+    steps : int, keyword-only
+        Rollout length; every visited state contributes a decrease condition.
+    device, progress, progress_stream
+        As in :func:`train`.
+
+    Returns
+    -------
+    TrainingResult
+        ``history`` holds the decrease penalty under ``"lyapunov"``.
+    """
+    from .loss import decrease_penalty
+    from .rollout import closed_loop
+
+    device = torch.device(device)
+    policy.to(device)
+    lyapunov.to(device)
+    problem.plant.to(device)
+    with torch.no_grad():
+        trajs = [closed_loop(problem.plant, policy, X.to(device), steps).x for X in (train_states, dev_states)]
+    nx = problem.nx
+
+    def penalty(x: torch.Tensor) -> torch.Tensor:
+        v = lyapunov(x.reshape(-1, nx)).reshape(x.shape[:2])
+        return decrease_penalty(problem, v[:, :-1], v[:, 1:], x[:, :-1])
+
+    opt = torch.optim.AdamW(lyapunov.parameters(), lr=lr, weight_decay=0.0)
+    bar = _Progress(epochs, progress_stream or sys.stderr) if progress else None
+    best = copy.deepcopy(lyapunov.state_dict())
+    with torch.no_grad():
+        best_dev = float(penalty(trajs[1]))
+    best_epoch, history, t0 = 0, [], time.perf_counter()
+    for epoch in range(1, epochs + 1):
+        te = time.perf_counter()
+        loss = penalty(trajs[0])
+        if not torch.isfinite(loss):
+            lyapunov.load_state_dict(best)
+            raise TrainingDiverged(epoch, "lyapunov")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            dev = float(penalty(trajs[1]))
+        if dev < best_dev:
+            best_dev, best_epoch, best = dev, epoch, copy.deepcopy(lyapunov.state_dict())
+        history.append(EpochRecord(epoch, {"lyapunov": float(loss)}, {"lyapunov": dev},
+                                   time.perf_counter() - te, lr))
+        if bar is not None:
+            bar.update(epoch, {"lyapunov": float(loss)}, dev, force=epoch == epochs)
+    if bar is not None:
+        bar.close()
+    lyapunov.load_state_dict(best)
+    return TrainingResult(best_epoch, best_dev, history, time.perf_counter() - t0)

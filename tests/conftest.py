@@ -1,0 +1,52 @@
+"""Shared fixtures: small seeded problems that train in seconds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import nldpc
+
+DI_A = [[1.2, 1.0], [0.0, 1.0]]
+DI_B = [[1.0], [0.5]]
+
+
+def tiny_config_dict(**sections) -> dict:
+    """A double-integrator config small enough to train in well under a second."""
+    base = {
+        "name": "tiny",
+        "seed": 3,
+        "plant": {"type": "linear", "A": DI_A, "B": DI_B},
+        "constraints": {"x_min": -10.0, "x_max": 10.0, "u_min": -1.0, "u_max": 1.0,
+                        "terminal_min": -0.1, "terminal_max": 0.1},
+        "objective": {"horizon": 3, "Q_x": 5.0, "Q_u": 0.5, "Q_V": 2.0, "Q_h": 10.0, "Q_g": 100.0,
+                      "Q_terminal": 1.0, "terminal_cost": "dare"},
+        "initial_states": {"distribution": "uniform", "low": -2.0, "high": 2.0,
+                           "n_train": 64, "n_dev": 32, "n_test": 32},
+        "policy": {"layers": 2, "width": 8, "saturation": "clamp", "zero_at_origin": True, "base": "lqr"},
+        "lyapunov": {"layers": 2, "width": 8},
+        "training": {"epochs": 5, "rollout": "closed_loop", "rollout_steps": 8, "checkpoint_every": 2},
+        "evaluation": {"count": 40, "boxes": [2.0], "steps": 30},
+    }
+    for sec, values in sections.items():
+        base[sec] = {**base.get(sec, {}), **values} if isinstance(values, dict) else values
+    return base
+
+
+@pytest.fixture
+def tiny_config():
+    return nldpc.config_from_dict(tiny_config_dict())
+
+
+@pytest.fixture
+def di_problem():
+    torch.manual_seed(0)
+    K, P = nldpc.lqr_gain(np.array(DI_A), np.array(DI_B), 5 * np.eye(2), 0.5 * np.eye(1))
+    return nldpc.ControlProblem(
+        plant=nldpc.LinearPlant(DI_A, DI_B), horizon=3, Q_x=5.0, Q_u=0.5,
+        state_set=nldpc.Box.symmetric(10.0, 2), input_set=nldpc.Box.symmetric(1.0, 1),
+        terminal_set=nldpc.Box.symmetric(0.1, 2),
+        initial_states=nldpc.UniformStates(torch.full((2,), -2.0), torch.full((2,), 2.0)),
+        Q_V=2.0, Q_h=10.0, Q_g=100.0, Q_terminal=1.0, terminal_cost=P,
+    )
