@@ -329,10 +329,10 @@ def refine_lyapunov(
             dev = float(penalty(trajs[1]))
         if dev < best_dev:
             best_dev, best_epoch, best = dev, epoch, copy.deepcopy(lyapunov.state_dict())
-        history.append(EpochRecord(epoch, {"lyapunov": float(loss)}, {"lyapunov": dev},
+        history.append(EpochRecord(epoch, {"lyapunov": float(loss.detach())}, {"lyapunov": dev},
                                    time.perf_counter() - te, lr))
         if bar is not None:
-            bar.update(epoch, {"lyapunov": float(loss)}, dev, force=epoch == epochs)
+            bar.update(epoch, {"lyapunov": float(loss.detach())}, dev, force=epoch == epochs)
     if bar is not None:
         bar.close()
     lyapunov.load_state_dict(best)
