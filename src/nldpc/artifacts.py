@@ -4,20 +4,26 @@ Layout of ``RUN_DIR``::
 
     config.toml            resolved experiment config (reloads to the same config)
     model.safetensors      policy and Lyapunov weights (no pickle)
-    model.json             sidecar: dimensions, bounds, versions, seed, hashes
+    model.json             sidecar: dimensions, bounds, versions, seeds, hashes, training status
     splits.safetensors     train/dev/test initial states
     train_log.jsonl        one JSON line per epoch, every loss term on train and dev
-    checkpoint.safetensors latest checkpoint during training (weights + optimizer)
+    checkpoint.safetensors latest checkpoint (current and best weights, optimizer state)
     metrics.json           closed-loop evaluation (after ``nldpc evaluate``)
 
-Every file is written atomically; ``model.json`` is written last and holds the SHA-256 of
-the weights, so a folder whose weights do not match is reported as corrupted.
+Every file is written atomically (temporary file, ``fsync``, rename). ``model.json`` is the
+commit point: it holds the SHA-256 of ``config.toml``, ``model.safetensors`` and
+``splits.safetensors``. :func:`save_model` stages changed files as ``NAME.pending``, writes
+``model.json``, then renames the staged files into place; :func:`load` finishes such a rename
+if a crash interrupted it. A crash therefore leaves either the previous complete model or
+the new one, and a folder whose files do not match ``model.json`` is reported as corrupted.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.metadata
 import json
+import os
 import platform
 import sys
 from dataclasses import dataclass, field
@@ -29,19 +35,42 @@ import torch
 from .builders import build_lyapunov, build_policy, build_problem
 from .config import ConfigError, ExperimentConfig, config_to_toml, load_config
 from .problem import ControlProblem
-from .storage import CorruptFileError, atomic_write_text, load_tensors, save_tensors
+from .storage import CorruptFileError, atomic_write_bytes, atomic_write_text, load_tensors, tensors_to_bytes
 
-__all__ = ["TrainedRun", "save_model", "load", "versions", "write_json", "read_json", "FORMAT_VERSION"]
+__all__ = ["TrainedRun", "save_model", "load", "versions", "write_json", "read_json", "model_tensors",
+           "file_sha256", "FORMAT_VERSION", "PENDING"]
 
 FORMAT_VERSION = 1
+PENDING = ".pending"
+_REQUIRED = ("config.toml", "model.safetensors")
+_OPTIONAL_PACKAGES = ("scipy", "clarabel", "osqp", "safetensors", "onnx", "onnxruntime", "matplotlib", "control")
 
 
 def versions() -> dict[str, str]:
-    """Versions of everything needed to repeat a run."""
+    """Versions of everything needed to repeat a run (optional packages where installed)."""
     from . import __version__
 
-    return {"nldpc": __version__, "torch": torch.__version__, "numpy": np.__version__,
-            "python": sys.version.split()[0], "platform": platform.platform()}
+    out = {"nldpc": __version__, "torch": torch.__version__, "numpy": np.__version__,
+           "python": sys.version.split()[0], "platform": platform.platform()}
+    for name in _OPTIONAL_PACKAGES:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def reproducibility(cfg: ExperimentConfig) -> dict:
+    """Seeds and numerical settings that, with :func:`versions`, repeat a run bit for bit on CPU."""
+    return {
+        "seed": cfg.seed,
+        "splits_seed": cfg.seed,
+        "evaluation_seed": cfg.evaluation.seed,
+        "torch_threads": torch.get_num_threads(),
+        "default_dtype": str(torch.get_default_dtype()).replace("torch.", ""),
+        "deterministic_algorithms": torch.are_deterministic_algorithms_enabled(),
+        "device": cfg.training.device,
+    }
 
 
 def write_json(path: Path, obj) -> None:
@@ -66,16 +95,29 @@ def _jsonable(obj):
 
 
 def read_json(path: Path) -> dict:
-    """Read a JSON file of a run folder, with a clear error when missing or corrupted."""
+    """Read a JSON object of a run folder, with a clear error when missing or corrupted.
+
+    Raises
+    ------
+    CorruptFileError
+        If the file is missing, unreadable, not JSON, or not a JSON object.
+    """
+    path = Path(path)
     try:
-        return json.loads(Path(path).read_text())
+        data = json.loads(path.read_bytes().decode("utf-8"))
     except FileNotFoundError:
         raise CorruptFileError(f"{path}: file is missing") from None
+    except OSError as exc:
+        raise CorruptFileError(f"{path}: cannot be read: {exc}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CorruptFileError(f"{path}: corrupted JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise CorruptFileError(f"{path}: corrupted: expected a JSON object, got {type(data).__name__}")
+    return data
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """SHA-256 hex digest of a file's bytes."""
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
@@ -117,18 +159,48 @@ def model_tensors(policy: torch.nn.Module, lyapunov: torch.nn.Module) -> dict[st
     return out
 
 
-def _split_tensors(tensors: dict[str, torch.Tensor]) -> tuple[dict, dict]:
-    pol = {k[len("policy."):]: v for k, v in tensors.items() if k.startswith("policy.")}
-    lyap = {k[len("lyapunov."):]: v for k, v in tensors.items() if k.startswith("lyapunov.")}
+def split_tensors(tensors: dict[str, torch.Tensor], prefix: str = "") -> tuple[dict, dict]:
+    """Inverse of :func:`model_tensors`: ``(policy_state, lyapunov_state)`` under ``prefix``."""
+    p, q = f"{prefix}policy.", f"{prefix}lyapunov."
+    pol = {k[len(p):]: v for k, v in tensors.items() if k.startswith(p)}
+    lyap = {k[len(q):]: v for k, v in tensors.items() if k.startswith(q)}
     return pol, lyap
+
+
+def load_weights(module: torch.nn.Module, state: dict[str, torch.Tensor], where: Path) -> None:
+    """``module.load_state_dict(state)`` with a :class:`CorruptFileError` naming ``where``."""
+    bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        raise CorruptFileError(f"{where}: non-finite (NaN or inf) values in {bad[0]!r}")
+    try:
+        module.load_state_dict(state)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()
+        raise CorruptFileError(f"{where}: weights do not fit the config: {' '.join(first[:3])}") from None
 
 
 def save_model(run_dir: Path, cfg: ExperimentConfig, problem: ControlProblem, policy: torch.nn.Module,
                lyapunov: torch.nn.Module, *, extra: dict | None = None) -> dict:
-    """Write ``config.toml``, ``model.safetensors`` and, last, the ``model.json`` sidecar."""
+    """Write ``config.toml`` and ``model.safetensors``, committed by ``model.json`` (see module doc).
+
+    Returns
+    -------
+    dict
+        The ``model.json`` sidecar.
+    """
     run_dir = Path(run_dir)
-    atomic_write_text(run_dir / "config.toml", config_to_toml(cfg))
-    save_tensors(run_dir / "model.safetensors", model_tensors(policy, lyapunov), {"format": "nldpc"})
+    contents = {"config.toml": config_to_toml(cfg).encode("utf-8"),
+                "model.safetensors": tensors_to_bytes(model_tensors(policy, lyapunov), {"format": "nldpc"})}
+    digests = {name: hashlib.sha256(data).hexdigest() for name, data in contents.items()}
+    if (run_dir / "splits.safetensors").is_file():
+        digests["splits.safetensors"] = file_sha256(run_dir / "splits.safetensors")
+    staged = []
+    for name, data in contents.items():
+        target = run_dir / name
+        if target.is_file() and target.read_bytes() == data:
+            continue
+        atomic_write_bytes(run_dir / (name + PENDING), data)
+        staged.append(name)
     info = {
         "format_version": FORMAT_VERSION,
         "name": cfg.name,
@@ -139,11 +211,52 @@ def save_model(run_dir: Path, cfg: ExperimentConfig, problem: ControlProblem, po
         "x_min": problem.state_set.lower, "x_max": problem.state_set.upper,
         "u_min": problem.input_set.lower, "u_max": problem.input_set.upper,
         "versions": versions(),
-        "sha256": {"model.safetensors": _sha256(run_dir / "model.safetensors"),
-                   "config.toml": _sha256(run_dir / "config.toml")},
+        "reproducibility": reproducibility(cfg),
+        "sha256": digests,
         **(extra or {}),
     }
-    write_json(run_dir / "model.json", info)
+    write_json(run_dir / "model.json", info)  # the commit point
+    for name in staged:
+        os.replace(run_dir / (name + PENDING), run_dir / name)
+    return info
+
+
+def _committed(run_dir: Path, name, digest) -> Path:
+    """The file holding the committed contents of ``name``, finishing an interrupted rename."""
+    sidecar = run_dir / "model.json"
+    if not isinstance(name, str) or not isinstance(digest, str) or Path(name).name != name or name.startswith("."):
+        raise CorruptFileError(f"{sidecar}: corrupted: bad entry in sha256: {name!r}")
+    path = run_dir / name
+    if path.is_file() and file_sha256(path) == digest:
+        return path
+    pending = run_dir / (name + PENDING)
+    if pending.is_file() and file_sha256(pending) == digest:
+        try:
+            os.replace(pending, path)
+        except OSError:  # a read-only folder: read the staged file where it is
+            return pending
+        return path
+    if not path.is_file():
+        raise CorruptFileError(f"{path}: file is missing")
+    raise CorruptFileError(f"{path}: contents do not match the hash recorded in model.json (corrupted?)")
+
+
+def read_sidecar(run_dir: Path) -> dict:
+    """``model.json`` of a run folder, checked for the fields :func:`load` relies on."""
+    run_dir = Path(run_dir)
+    sidecar = run_dir / "model.json"
+    if not sidecar.is_file() and (run_dir / "checkpoint.safetensors").is_file():
+        raise CorruptFileError(
+            f"{sidecar}: file is missing: training in {run_dir} has not finished "
+            f"(continue it with `nldpc train --resume {run_dir}`)"
+        )
+    info = read_json(sidecar)
+    if info.get("format_version") != FORMAT_VERSION:
+        raise CorruptFileError(f"{sidecar}: not an nldpc model sidecar (format_version "
+                               f"{info.get('format_version')!r}, expected {FORMAT_VERSION})")
+    hashes = info.get("sha256")
+    if not isinstance(hashes, dict) or any(name not in hashes for name in _REQUIRED):
+        raise CorruptFileError(f"{sidecar}: corrupted: the sha256 table must list {', '.join(_REQUIRED)}")
     return info
 
 
@@ -163,34 +276,31 @@ def load(run_dir: str | Path) -> TrainedRun:
     Raises
     ------
     CorruptFileError
-        If a file is missing, truncated, or does not match the hashes in ``model.json``.
+        If a file is missing, truncated, does not match the hashes in ``model.json``, or
+        holds weights that do not fit the config or are not finite.
+    ConfigError
+        If the saved config no longer builds here (e.g. a user plant that cannot be imported).
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise CorruptFileError(f"{run_dir}: no such run folder")
-    info = read_json(run_dir / "model.json")
-    if not isinstance(info, dict) or info.get("format_version") != FORMAT_VERSION:
-        raise CorruptFileError(f"{run_dir / 'model.json'}: not an nldpc model sidecar (format_version)")
-    for name, digest in (info.get("sha256") or {}).items():
-        p = run_dir / name
-        if not p.is_file():
-            raise CorruptFileError(f"{p}: file is missing")
-        if _sha256(p) != digest:
-            raise CorruptFileError(f"{p}: contents do not match the hash recorded in model.json (corrupted?)")
+    info = read_sidecar(run_dir)
+    paths = {name: _committed(run_dir, name, digest) for name, digest in info["sha256"].items()}
     try:
-        cfg = load_config(run_dir / "config.toml")
+        cfg = load_config(paths["config.toml"])
     except ConfigError as exc:
         raise CorruptFileError(f"{run_dir / 'config.toml'}: {exc}") from None
-    problem = build_problem(cfg)
-    policy = build_policy(cfg, problem)
-    lyapunov = build_lyapunov(cfg, problem)
-    tensors, _ = load_tensors(run_dir / "model.safetensors")
-    pol, lyap = _split_tensors(tensors)
     try:
-        policy.load_state_dict(pol)
-        lyapunov.load_state_dict(lyap)
-    except RuntimeError as exc:
-        raise CorruptFileError(f"{run_dir / 'model.safetensors'}: weights do not fit the config: {exc}") from None
+        problem = build_problem(cfg)
+        policy = build_policy(cfg, problem)
+        lyapunov = build_lyapunov(cfg, problem)
+    except ConfigError as exc:
+        raise ConfigError(f"{run_dir / 'config.toml'}: {exc}") from None
+    weights = paths["model.safetensors"]
+    tensors, _ = load_tensors(weights)
+    pol, lyap = split_tensors(tensors)
+    load_weights(policy, pol, run_dir / "model.safetensors")
+    load_weights(lyapunov, lyap, run_dir / "model.safetensors")
     policy.eval()
     lyapunov.eval()
     return TrainedRun(cfg, problem, policy, lyapunov, run_dir, info)

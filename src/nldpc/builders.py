@@ -10,7 +10,8 @@ import torch
 from .config import ConfigError, ExperimentConfig
 from .lqr import lqr_gain
 from .lyapunov import ICNNLyapunov, QuadraticLyapunov
-from .plants import LinearPlant, Plant
+from .plantbuild import plant_from_config, shift_constraints
+from .plants import Plant
 from .policy import MLPPolicy
 from .problem import ControlProblem, NormalStates, UniformStates
 from .sets import Box
@@ -28,18 +29,18 @@ def _vec(value, n: int, where: str) -> torch.Tensor:
 
 
 def build_plant(cfg: ExperimentConfig) -> Plant:
-    """The plant named by ``cfg.plant``."""
-    pc = cfg.plant
-    if pc.type == "linear":
-        if pc.A is None or pc.B is None:
-            raise ConfigError("plant: type = 'linear' needs both A and B")
-        try:
-            return LinearPlant(pc.A, pc.B)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
-    from .userplant import load_user_plant
+    """The plant named by ``cfg.plant``, in deviation coordinates, with its physical-unit metadata.
 
-    return load_user_plant(pc.factory, pc.kwargs)
+    Every plant carries an :class:`~nldpc.equilibrium.OperatingPoint` (``plant.x_e``,
+    ``plant.u_e``, ``plant.state_names`` ...); see :func:`nldpc.plantbuild.plant_from_config`
+    for what is checked before any training.
+
+    Raises
+    ------
+    ConfigError
+        Naming the field, the problem and the fix.
+    """
+    return plant_from_config(cfg.plant)
 
 
 def _box(lo, hi, n: int, name: str) -> Box:
@@ -66,12 +67,18 @@ def build_problem(cfg: ExperimentConfig, plant: Plant | None = None) -> ControlP
         raise ConfigError("constraints: give both terminal_min and terminal_max, or neither")
     if c.terminal_min is not None:
         terminal = _box(c.terminal_min, c.terminal_max, nx, "terminal")
+    state_set, input_set, terminal = shift_constraints(cfg.plant, plant, state_set, input_set, terminal)
+    for name, box in (("x", state_set), ("u", input_set), ("terminal", terminal)):
+        _check_contains_origin(box, name, cfg.plant.constraints_in)
     if s.distribution == "normal":
         dist = NormalStates(_vec(s.scale, nx, "initial_states.scale"))
     else:
         lo, hi = _vec(s.low, nx, "initial_states.low"), _vec(s.high, nx, "initial_states.high")
-        if (lo > hi).any():
-            raise ConfigError("initial_states: low must not exceed high")
+        bad = torch.nonzero(lo > hi).flatten().tolist()
+        if bad:
+            i = bad[0]
+            raise ConfigError(f"initial_states.low[{i}] = {lo[i].item()} is above initial_states.high[{i}] = "
+                              f"{hi[i].item()}; low must not exceed high")
         dist = UniformStates(lo, hi)
     try:
         problem = ControlProblem(
@@ -83,7 +90,7 @@ def build_problem(cfg: ExperimentConfig, plant: Plant | None = None) -> ControlP
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     if o.terminal_cost == "dare":
-        _, P = _lqr(problem)
+        _, P = _lqr(problem, "objective.terminal_cost = 'dare'")
         object.__setattr__(problem, "terminal_cost", torch.as_tensor(P, dtype=torch.get_default_dtype()))
     return problem
 
@@ -92,12 +99,38 @@ def _weight(q):
     return np.asarray(q, dtype=float)
 
 
-def _lqr(problem: ControlProblem) -> tuple[np.ndarray, np.ndarray]:
+def _lqr(problem: ControlProblem, option: str) -> tuple[np.ndarray, np.ndarray]:
+    """LQR gain and DARE solution of the linearization; ``option`` names the setting that needs it."""
     A, B = problem.plant.linearization()
+    R = problem.Q_u.double().numpy()
+    if np.linalg.eigvalsh(R).min() <= 0:
+        raise ConfigError(f"{option} needs an LQR, and so a positive definite objective.Q_u; "
+                          f"got eigenvalues {np.linalg.eigvalsh(R).tolist()}")
     try:
-        return lqr_gain(A, B, problem.Q_x.double().numpy(), problem.Q_u.double().numpy())
+        with np.errstate(over="ignore", invalid="ignore"):
+            K, P = lqr_gain(A, B, problem.Q_x.double().numpy(), R)
     except (ValueError, np.linalg.LinAlgError) as exc:
-        raise ConfigError(f"LQR of the linearized plant failed: {exc}") from None
+        raise ConfigError(f"{option}: the LQR of the linearized plant failed: {exc}") from None
+    # The Riccati iteration can stop on overflow; only a stabilizing solution is an LQR.
+    rho = np.abs(np.linalg.eigvals(A + B @ K)).max() if np.all(np.isfinite(K)) else np.inf
+    if not (np.all(np.isfinite(P)) and np.abs(P).max() < 1e100 and rho < 1):
+        raise ConfigError(f"{option}: the LQR of the linearized plant failed: (A, B) is not stabilizable "
+                          f"(closed-loop spectral radius {rho:.3g}, Riccati solution of size {np.abs(P).max():.3g})")
+    return K, P
+
+
+def _check_contains_origin(box: Box | None, name: str, units: str) -> None:
+    """The equilibrium must lie in every constraint box (in deviation coordinates)."""
+    if box is None:
+        return
+    bad = torch.nonzero((box.lower > 0) | (box.upper < 0)).flatten().tolist()
+    if bad:
+        i = bad[0]
+        shifted = " after the shift to deviation coordinates" if units == "physical" else ""
+        raise ConfigError(
+            f"constraints.{name}_min[{i}] / {name}_max[{i}]: the box [{box.lower[i].item()}, {box.upper[i].item()}]"
+            f"{shifted} must contain 0, the equilibrium"
+        )
 
 
 def build_policy(cfg: ExperimentConfig, problem: ControlProblem) -> MLPPolicy:
@@ -106,7 +139,7 @@ def build_policy(cfg: ExperimentConfig, problem: ControlProblem) -> MLPPolicy:
     gains = None
     if pc.base == "lqr":
         A, B = problem.plant.linearization()
-        K, _ = _lqr(problem)
+        K, _ = _lqr(problem, "policy.base = 'lqr'")
         gains = MLPPolicy.predictive_gains(A, B, K, problem.horizon)
     scale = None
     if pc.input_scale == "state_box":

@@ -1,6 +1,7 @@
 """Command-line interface: a thin layer over the library.
 
-``nldpc train [CONFIG] --out RUN_DIR``, ``nldpc evaluate RUN_DIR`` and
+``nldpc train [CONFIG] --out RUN_DIR`` (``nldpc train --resume RUN_DIR`` continues an
+interrupted run; Ctrl-C stops after the current epoch with a checkpoint), ``nldpc evaluate RUN_DIR`` and
 ``nldpc run [CONFIG] --out RUN_DIR`` (train then evaluate). With no CONFIG the
 double-integrator config shipped inside the package is used.
 """
@@ -8,7 +9,10 @@ double-integrator config shipped inside the package is used.
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import torch
@@ -30,7 +34,12 @@ def _config(path: str | None):
     return load_config(p), p
 
 
-def _print_metrics(results) -> None:
+def _print_metrics(results, comparisons=None) -> None:
+    if comparisons is not None:
+        from .comparison import comparison_table
+
+        print(comparison_table(comparisons))
+        return
     cols = ("region", "n", "stabilizable", "reach", "u-viol", "x-viol", "V-decr", "cost ratio")
     print("  ".join(f"{c:>12}" for c in cols))
     for r in results.values():
@@ -40,35 +49,135 @@ def _print_metrics(results) -> None:
         print("  ".join(f"{v!s:>12}" for v in vals))
 
 
+class _StopOnSignal:
+    """Ctrl-C (SIGINT) or SIGTERM once: stop after the current epoch; Ctrl-C twice: stop at once.
+
+    Installed only around training and only in the main thread; the previous handlers
+    are restored on exit. Calling the object tells whether a stop was requested.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.saved: dict = {}
+
+    def __enter__(self) -> _StopOnSignal:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.saved[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.requested = True
+        os.write(2, b"\nstopping after this epoch (a checkpoint will be written); Ctrl-C again stops at once\n")
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self.saved.items():
+            signal.signal(sig, handler)
+
+    def __call__(self) -> bool:
+        return self.requested
+
+
 def _cmd_train(args) -> int:
-    from .experiment import train_run
+    from .experiment import resume_run, train_run
 
-    cfg, path = _config(args.config)
-    if args.epochs:
-        from .config import with_overrides
+    resume = getattr(args, "resume", None)
+    if resume is not None:
+        if args.config or args.out or args.epochs:
+            raise ConfigError("train --resume RUN_DIR continues a run with its saved config and folder: "
+                              "give no CONFIG, --out or --epochs with it")
+        out = Path(resume)
+        print(f"resuming the run in {out}", file=sys.stderr)
+    else:
+        if not args.out:
+            raise ConfigError("train: give --out RUN_DIR (a new run) or --resume RUN_DIR (an interrupted one)")
+        cfg, path = _config(args.config)
+        if args.epochs:
+            from .config import with_overrides
 
-        cfg = with_overrides(cfg, training={"epochs": args.epochs})
-    print(f"training {cfg.name} from {path} into {args.out}", file=sys.stderr)
-    run = train_run(cfg, args.out, progress=not args.quiet)
+            cfg = with_overrides(cfg, training={"epochs": args.epochs})
+        out = Path(args.out)
+        print(f"training {cfg.name} from {path} into {out}", file=sys.stderr)
+    with _StopOnSignal() as stop:
+        if resume is not None:
+            run = resume_run(out, progress=not args.quiet, stop=stop)
+        else:
+            run = train_run(cfg, out, progress=not args.quiet, source=str(path), stop=stop)
     t = run.info["training"]
+    if t.get("status") == "interrupted":
+        print(f"{t['message']}; the best weights so far (epoch {t.get('best_epoch')}) are in "
+              f"{out / 'model.safetensors'}", file=sys.stderr)
+        raise KeyboardInterrupt
     print(f"done in {t['train_seconds']:.1f} s ({t['threads']} threads); best dev epoch {t['best_epoch']}; "
-          f"weights in {Path(args.out) / 'model.safetensors'}", file=sys.stderr)
+          f"weights in {out / 'model.safetensors'}", file=sys.stderr)
     return 0
 
 
 def _cmd_evaluate(args) -> int:
     from .experiment import evaluate_run
 
+    against = getattr(args, "against", None)
+    if against:
+        from .comparison import compare_run, parse_against
+
+        try:
+            baselines = parse_against(against)
+            comps = compare_run(args.run_dir, against=baselines, mpc_horizon=args.mpc_horizon,
+                                timed_states=args.timed_states)
+        except (ValueError, ImportError) as exc:
+            print(f"error: --against: {exc}", file=sys.stderr)
+            return 2
     results = evaluate_run(args.run_dir)
-    _print_metrics(results)
-    print(f"metrics written to {Path(args.run_dir) / 'metrics.json'}", file=sys.stderr)
+    _print_metrics(results, comps if against else None)
+    print(f"metrics written to {Path(args.run_dir) / 'metrics.json'}"
+          + (f" and {Path(args.run_dir) / 'comparison.json'}" if against else ""), file=sys.stderr)
     return 0
 
 
 def _cmd_run(args) -> int:
+    """The main job: train, evaluate, certify (where the certify module is installed), report."""
+    def step(k: int, text: str) -> None:
+        print(f"[{k}/4] {text}", file=sys.stderr, flush=True)
+
+    step(1, "training")
     _cmd_train(args)
     args.run_dir = args.out
-    return _cmd_evaluate(args)
+    step(2, "evaluating")
+    rc = _cmd_evaluate(args)
+    if rc:
+        return rc
+    notes: list[str] = []
+    step(3, "certifying")
+    try:
+        mod = None if args.no_certify else _extension("certify")
+    except ImportError as exc:
+        mod, why = None, f"nldpc.cli_certify cannot be imported: {exc}"
+    else:
+        why = "skipped (--no-certify)" if args.no_certify else "the certify module is not installed"
+    if mod is None:
+        print(f"  certificate: not available ({why})", file=sys.stderr)
+    else:
+        cp = argparse.ArgumentParser(prog="nldpc certify")
+        mod.add_arguments(cp)
+        try:
+            rc = mod.run(cp.parse_args([str(args.out)]))
+        except SystemExit as exc:  # its arguments need more than the run folder
+            rc, why = exc.code or 1, "nldpc certify needs more arguments than the run folder"
+        except Exception as exc:  # noqa: BLE001 - the report is still written, with the failure noted
+            rc, why = 1, f"{type(exc).__name__}: {exc}"
+        else:
+            why = f"exit status {rc}"
+        if rc:
+            notes.append(f"certification failed ({why})")
+            print(f"  warning: certification failed ({why}); the report goes on without it", file=sys.stderr)
+    step(4, "writing the report")
+    from .report import write_report
+
+    rep = write_report(args.out, notes=notes, progress=lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
+    print(f"report: {rep.markdown}" + (f" (and {rep.html})" if rep.html else ""))
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -77,14 +186,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     sub = p.add_subparsers(dest="command", required=True)
     for name, helptext in (("train", "train a config into a run folder"),
-                           ("run", "train, then evaluate (the main job)")):
+                           ("run", "train, evaluate, certify and report (the main job)")):
         s = sub.add_parser(name, help=helptext)
         s.add_argument("config", nargs="?", help="TOML config (default: the shipped double integrator)")
-        s.add_argument("--out", required=True, help="run folder to write")
+        s.add_argument("--out", required=name == "run", help="run folder to write")
+        if name == "train":
+            s.add_argument("--resume", metavar="RUN_DIR", default=None,
+                           help="continue an interrupted run from its last checkpoint")
         s.add_argument("--epochs", type=int, default=None, help="override training.epochs")
         s.add_argument("--quiet", action="store_true", help="no progress line")
+        if name == "run":
+            s.add_argument("--no-certify", action="store_true", help="skip the certificate step")
     s = sub.add_parser("evaluate", help="closed-loop evaluation of a run folder")
     s.add_argument("run_dir")
+    s.add_argument("--against", default=None, metavar="lqr,mpc",
+                   help="also evaluate these baselines on the same states (clipped LQR, implicit OSQP MPC)")
+    s.add_argument("--mpc-horizon", type=int, default=10, help="horizon N of the implicit MPC (default 10)")
+    s.add_argument("--timed-states", type=int, default=20,
+                   help="time the policy and the LQR per step along this many closed loops (default 20)")
     for name in EXTENSIONS:
         mod = _extension(name)
         if mod is not None:

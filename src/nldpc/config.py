@@ -36,14 +36,42 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class PlantConfig:
-    """``type = "linear"`` with ``A``, ``B``; or ``type = "python"`` with ``factory``
-    (``"path/to/file.py:make_plant"`` or ``"package.module:make_plant"``) and ``kwargs``."""
+    """The plant: which model, its discretization and its operating point.
 
-    type: Literal["linear", "python"] = "linear"
+    ``type``:
+
+    * ``"linear"``: discrete ``x+ = A x + B u`` (``dt`` optional, recorded as the sampling time);
+    * ``"continuous_linear"``: ``dx/dt = A x + B u`` sampled every ``dt`` s, ``discretization``
+      ``"zoh"`` (exact zero-order hold, default) or ``"euler"``;
+    * ``"pvtol"``: the PVTOL aircraft linearized at hover (``dt`` default 0.2 s, ``"zoh"`` default,
+      ``"euler"`` as in the paper's code); ``kwargs`` may override ``m, J, r, g, c``;
+    * ``"pvtol_nonlinear"``: the full PVTOL model, ``"rk4"`` (default) or ``"euler"`` with
+      ``substeps`` steps per interval (default 4);
+    * ``"python"``: ``factory = "path/to/file.py:make_plant"`` or ``"package.module:make_plant"``
+      called with ``kwargs`` (protocol in :mod:`nldpc.userplant`).
+
+    ``x_e``, ``u_e`` place the learning problem's origin in physical units: linear matrices act on
+    deviations from it; a ``"python"`` plant is a physical model that the library shifts there;
+    the PVTOL plants default to hover, ``u_e = (0, m g)``. ``constraints_in = "physical"`` reads
+    the bounds of ``[constraints]`` in physical units (shifted by ``x_e``, ``u_e``), the default
+    ``"deviation"`` as deviations. Names and units label states and inputs in reports.
+    """
+
+    type: Literal["linear", "continuous_linear", "pvtol", "pvtol_nonlinear", "python"] = "linear"
     A: Matrix | None = None
     B: Matrix | None = None
     factory: str | None = None
     kwargs: dict = field(default_factory=dict)
+    dt: float | None = None
+    discretization: Literal["zoh", "euler", "rk4"] | None = None
+    substeps: int | None = None
+    x_e: Vector | None = None
+    u_e: Vector | None = None
+    constraints_in: Literal["deviation", "physical"] = "deviation"
+    state_names: tuple[str, ...] | None = None
+    state_units: tuple[str, ...] | None = None
+    input_names: tuple[str, ...] | None = None
+    input_units: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -164,38 +192,75 @@ class ExperimentConfig:
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
 
 
-# Range checks beyond the type: (predicate, expectation) per "section.field".
-_POSITIVE_INT = (lambda v: v >= 1, "an integer >= 1")
-_NONNEG = (lambda v: v >= 0, "a number >= 0")
-_RULES: dict[str, tuple[typing.Callable, str]] = {
+# Range checks beyond the type, per "section.field": (predicate, expectation, finite). With
+# ``finite`` every number must also be finite (no inf); a list is checked entry by entry.
+_Rule = tuple[typing.Callable, str, bool]
+_POSITIVE_INT: _Rule = (lambda v: v >= 1, "an integer >= 1", True)
+_NONNEG_INT: _Rule = (lambda v: v >= 0, "an integer >= 0", True)
+_NONNEG: _Rule = (lambda v: v >= 0, "a number >= 0", True)
+_POSITIVE: _Rule = (lambda v: v > 0, "a number > 0", True)
+_ANY_FINITE: _Rule = (lambda v: True, "a finite number", True)
+_SEED: _Rule = (lambda v: 0 <= v < 2**63, "an integer in [0, 2**63)", True)
+
+
+def _is_device(v: str) -> bool:
+    import torch
+
+    try:
+        torch.device(v)
+    except (RuntimeError, ValueError):
+        return False
+    return True
+
+
+_RULES: dict[str, _Rule] = {
+    "seed": _SEED,
     "objective.horizon": _POSITIVE_INT,
     **{f"objective.{k}": _NONNEG for k in ("Q_V", "Q_h", "Q_g", "Q_terminal")},
-    "objective.decrease_rate": (lambda v: 0 <= v < 1, "a number in [0, 1)"),
+    "objective.decrease_rate": (lambda v: 0 <= v < 1, "a number in [0, 1)", True),
     "objective.decrease_ball": _NONNEG,
+    "initial_states.scale": _NONNEG,
+    "initial_states.low": _ANY_FINITE,
+    "initial_states.high": _ANY_FINITE,
     "initial_states.n_train": _POSITIVE_INT,
     "initial_states.n_dev": _POSITIVE_INT,
-    "initial_states.n_test": (lambda v: v >= 0, "an integer >= 0"),
-    "policy.layers": (lambda v: v >= 0, "an integer >= 0"),
+    "initial_states.n_test": _NONNEG_INT,
+    "policy.layers": _NONNEG_INT,
     "policy.width": _POSITIVE_INT,
     "lyapunov.layers": _POSITIVE_INT,
     "lyapunov.width": _POSITIVE_INT,
-    "lyapunov.eps": (lambda v: v > 0, "a number > 0"),
-    "lyapunov.smooth_d": (lambda v: v > 0, "a number > 0"),
+    "lyapunov.eps": _POSITIVE,
+    "lyapunov.smooth_d": _POSITIVE,
     "training.epochs": _POSITIVE_INT,
-    "training.lr": (lambda v: v > 0, "a number > 0"),
+    "training.lr": _POSITIVE,
     "training.weight_decay": _NONNEG,
-    "training.batch_size": (lambda v: v >= 0, "an integer >= 0 (0 = full batch)"),
-    "training.rollout_steps": (lambda v: v >= 0, "an integer >= 0 (0 = the horizon)"),
-    "training.grad_clip": (lambda v: v >= 0, "a number >= 0 (0 = off)"),
+    "training.batch_size": (lambda v: v >= 0, "an integer >= 0 (0 = full batch)", True),
+    "training.rollout_steps": (lambda v: v >= 0, "an integer >= 0 (0 = the horizon)", True),
+    "training.grad_clip": (lambda v: v >= 0, "a number >= 0 (0 = off)", True),
+    "training.device": (_is_device, "a torch device such as 'cpu', 'cuda' or 'cuda:0'", False),
     "training.checkpoint_every": _POSITIVE_INT,
-    "training.lyapunov_epochs": (lambda v: v >= 0, "an integer >= 0 (0 = no refinement phase)"),
-    "training.lyapunov_lr": (lambda v: v > 0, "a number > 0"),
+    "training.lyapunov_epochs": (lambda v: v >= 0, "an integer >= 0 (0 = no refinement phase)", True),
+    "training.lyapunov_lr": _POSITIVE,
     "training.lyapunov_steps": _POSITIVE_INT,
     "evaluation.count": _POSITIVE_INT,
+    "evaluation.boxes": _POSITIVE,
     "evaluation.steps": _POSITIVE_INT,
-    "evaluation.reach_tol": (lambda v: v > 0, "a number > 0"),
+    "evaluation.seed": _SEED,
+    "evaluation.reach_tol": _POSITIVE,
     "evaluation.ball": _NONNEG,
 }
+
+
+def _check_rule(rule: _Rule, value, where: str) -> None:
+    """Raise :class:`ConfigError` naming ``where`` if ``value`` (or an entry of it) breaks ``rule``."""
+    pred, text, finite = rule
+    items = list(enumerate(value)) if isinstance(value, tuple) else [(None, value)]
+    for i, v in items:
+        at = where if i is None else f"{where}[{i}]"
+        if finite and _number(v) and not math.isfinite(v):
+            raise ConfigError(f"{at}: expected a finite number, got {v!r}")
+        if not pred(v):
+            raise ConfigError(f"{at}: expected {text}, got {v!r}")
 
 
 def _describe(tp) -> str:
@@ -245,7 +310,9 @@ def _convert(tp, value, where: str):
         return dict(value)
     if origin is Literal:
         if value not in get_args(tp):
-            near = difflib.get_close_matches(str(value), [str(a) for a in get_args(tp)], n=1)
+            options = [str(a) for a in get_args(tp)]
+            same_case = [a for a in options if a.lower() == str(value).lower()]
+            near = same_case or difflib.get_close_matches(str(value), options, n=1)
             hint = f" (did you mean {near[0]!r}?)" if near else ""
             raise ConfigError(f"{where}: expected {_describe(tp)}, got {value!r}{hint}")
         return value
@@ -253,7 +320,11 @@ def _convert(tp, value, where: str):
         item = get_args(tp)[0]
         if not isinstance(value, list | tuple) or not value:
             raise ConfigError(f"{where}: expected {_describe(tp)}, got {value!r}")
-        return tuple(_convert(item, v, f"{where}[{i}]") for i, v in enumerate(value))
+        out = tuple(_convert(item, v, f"{where}[{i}]") for i, v in enumerate(value))
+        if tp is Matrix and len({len(row) for row in out}) > 1:
+            raise ConfigError(f"{where}: expected a matrix with rows of equal length, got row lengths "
+                              f"{[len(row) for row in out]}")
+        return out
     if origin in (Union, types.UnionType):
         options = [a for a in get_args(tp) if a is not type(None)]
         if value is None and len(options) < len(get_args(tp)):
@@ -267,6 +338,9 @@ def _convert(tp, value, where: str):
             except ConfigError as exc:
                 errors.append((a, exc))
         scalar = not isinstance(value, list | tuple)
+        for a, exc in errors:
+            if a is Matrix and "rows of equal length" in str(exc):
+                raise exc
         for a, exc in errors:
             if scalar == (get_origin(a) is not tuple and a is not Matrix) and "expected a number," in str(exc):
                 raise exc
@@ -283,7 +357,7 @@ def _from_dict(cls, data: dict, where: str):
         if key not in names:
             near = difflib.get_close_matches(key, names, n=1)
             hint = f"; did you mean {near[0]!r}?" if near else f"; known keys: {', '.join(names)}"
-            raise ConfigError(f"{where}: unknown key {key!r}{hint}")
+            raise ConfigError(f"{where or 'top level'}: unknown key {key!r}{hint}")
     kwargs = {}
     for f in fields(cls):
         if f.name not in data:
@@ -296,9 +370,9 @@ def _from_dict(cls, data: dict, where: str):
             kwargs[f.name] = _from_dict(tp, data[f.name], sub)
         else:
             value = _convert(tp, data[f.name], sub)
-            rule = _RULES.get(sub.split(": ")[-1])
-            if rule is not None and value is not None and not rule[0](value):
-                raise ConfigError(f"{sub}: expected {rule[1]}, got {value!r}")
+            rule = _RULES.get(sub)
+            if rule is not None and value is not None:
+                _check_rule(rule, value, sub)
             kwargs[f.name] = value
     return cls(**kwargs)
 
@@ -324,7 +398,11 @@ def load_config(path: str | Path) -> ExperimentConfig:
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot be read: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     return config_from_dict(data, source=str(path))

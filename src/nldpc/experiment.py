@@ -1,60 +1,80 @@
-"""The main job as library functions: train a config into a run folder, then evaluate it.
+"""The main job as library functions: train a config into a run folder, resume it, evaluate it.
 
-The CLI is a thin layer over :func:`train_run` and :func:`evaluate_run`.
+The CLI is a thin layer over :func:`train_run`, :func:`resume_run` and :func:`evaluate_run`.
+
+A run folder is written so that nothing is lost and nothing is half-written: the config and
+the splits first, then a log line per epoch and a checkpoint every ``training.checkpoint_every``
+epochs (and at the end), then the model, committed by ``model.json`` (see
+:mod:`nldpc.artifacts`). A run killed at any moment resumes from its last checkpoint
+(:func:`resume_run`) and ends with the weights of an uninterrupted run; a run stopped through
+``stop`` or Ctrl-C leaves a loadable model (the best dev weights so far, ``"status":
+"interrupted"``) and a checkpoint to resume from.
 """
 
 from __future__ import annotations
 
-import json
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from .artifacts import TrainedRun, load, model_tensors, save_model, write_json
-from .builders import build_lyapunov, build_policy, build_problem, make_splits
-from .config import ExperimentConfig
+from .artifacts import TrainedRun, file_sha256, load, load_weights, read_json, save_model, write_json
+from .builders import Splits, build_lyapunov, build_policy, build_problem, make_splits
+from .checkpoint import CHECKPOINT, LOG, Checkpoint, RunLog, load_checkpoint, optimizer_state_dict, truncate_log
+from .config import ConfigError, ExperimentConfig, config_to_toml, load_config
 from .evaluation import EvaluationResult, evaluate, uniform_box_states
+from .problem import ControlProblem
 from .sets import Box
-from .storage import save_tensors
-from .training import EpochRecord, TrainingDiverged, refine_lyapunov, train
+from .storage import CorruptFileError, atomic_write_text, load_tensors, save_tensors
+from .training import BestSoFar, TrainingDiverged, refine_lyapunov, train
 
-__all__ = ["train_run", "evaluate_run", "reference_costs"]
+__all__ = ["train_run", "resume_run", "evaluate_run", "reference_costs"]
 
-
-class _RunLog:
-    """Appends one JSON line per epoch and writes checkpoints every ``every`` epochs."""
-
-    def __init__(self, run_dir: Path, every: int, total: int) -> None:
-        self.run_dir, self.every, self.total = run_dir, every, total
-        self.fh = open(run_dir / "train_log.jsonl", "w", buffering=1)  # noqa: SIM115 - closed in close()
-
-    def __call__(self, record: EpochRecord, state: dict) -> None:
-        self.fh.write(json.dumps({"epoch": record.epoch, "train": record.train, "dev": record.dev,
-                                  "seconds": record.seconds, "lr": record.lr}) + "\n")
-        if record.epoch % self.every == 0 or record.epoch == self.total:
-            self.checkpoint(state)
-
-    def checkpoint(self, state: dict) -> None:
-        tensors = model_tensors(state["policy"], state["lyapunov"])
-        best = state["best"]
-        tensors.update({f"best.policy.{k}": v for k, v in best["policy"].items()})
-        tensors.update({f"best.lyapunov.{k}": v for k, v in best["lyapunov"].items()})
-        meta = {"epoch": str(state["epoch"]), "best_epoch": str(state["best_epoch"]),
-                "best_dev_loss": repr(state["best_dev_loss"])}
-        save_tensors(self.run_dir / "checkpoint.safetensors", tensors, meta)
-
-    def close(self) -> None:
-        self.fh.close()
+# Files of a run that a fresh run in the same folder replaces; model.json first (the commit point).
+_STALE = ("model.json", "model.safetensors", "metrics.json", CHECKPOINT, "model.safetensors.pending",
+          "config.toml.pending")
 
 
-def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = True) -> TrainedRun:
+@dataclass(frozen=True, eq=False)
+class _Built:
+    problem: ControlProblem
+    policy: torch.nn.Module
+    lyapunov: torch.nn.Module
+
+
+def _build(cfg: ExperimentConfig, source: str | None) -> _Built:
+    """Problem and freshly initialised networks (seeded), every cross-field check done."""
+    try:
+        torch.manual_seed(cfg.seed)
+        problem = build_problem(cfg)
+        built = _Built(problem, build_policy(cfg, problem), build_lyapunov(cfg, problem))
+        device = torch.device(cfg.training.device)
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise ConfigError(f"training.device: {cfg.training.device!r}, but CUDA is not available here")
+        if device.type == "mps" and not torch.backends.mps.is_available():
+            raise ConfigError(f"training.device: {cfg.training.device!r}, but MPS is not available here")
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
+    return built
+
+
+def _status(run_dir: Path) -> str | None:
+    """``training.status`` of the run's ``model.json``, ``None`` without one."""
+    if not (run_dir / "model.json").is_file():
+        return None
+    return str((read_json(run_dir / "model.json").get("training") or {}).get("status"))
+
+
+def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = True, source: str | None = None,
+              stop: Callable[[], bool] | None = None) -> TrainedRun:
     """Train the experiment of ``cfg`` into ``run_dir``.
 
-    Everything is built and validated before training starts. On divergence the last
-    good weights are saved with ``"status": "diverged"`` in ``model.json`` and
-    :class:`~nldpc.training.TrainingDiverged` is re-raised.
+    Everything is built and validated before anything is written. A folder that holds a
+    complete run is replaced; one that holds an unfinished run (a checkpoint without a
+    complete model) is refused, so that a night of training is not overwritten by mistake.
 
     Parameters
     ----------
@@ -63,21 +83,130 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
         Created if missing.
     progress : bool, keyword-only
         Show the progress line.
+    source : str, optional, keyword-only
+        Where ``cfg`` came from (e.g. its file), named in configuration errors.
+    stop : callable, optional, keyword-only
+        Checked after every epoch; when it returns true a checkpoint is written, the best
+        weights so far are saved with ``"status": "interrupted"``, and the run is returned.
 
     Returns
     -------
     TrainedRun
+        ``run.info["training"]["status"]`` is ``"complete"`` or ``"interrupted"``.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``source`` and the field, before anything is written.
+    TrainingDiverged
+        After the best weights before the divergence were saved with ``"status": "diverged"``
+        (the last good checkpoint is kept).
+    KeyboardInterrupt
+        After the best weights so far were saved with ``"status": "interrupted"``.
     """
     run_dir = Path(run_dir)
-    torch.manual_seed(cfg.seed)
-    problem = build_problem(cfg)
-    policy = build_policy(cfg, problem)
-    lyapunov = build_lyapunov(cfg, problem)
-    splits = make_splits(cfg, problem)
+    built = _build(cfg, source)
+    try:
+        splits = make_splits(cfg, built.problem)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
+    if (run_dir / CHECKPOINT).is_file() and _status(run_dir) in (None, "interrupted"):
+        raise ConfigError(f"{run_dir} holds an unfinished run: continue it with `nldpc train --resume {run_dir}` "
+                          "(nldpc.experiment.resume_run), or remove the folder or choose another one to start afresh")
     run_dir.mkdir(parents=True, exist_ok=True)
+    for name in _STALE:
+        (run_dir / name).unlink(missing_ok=True)
+    atomic_write_text(run_dir / "config.toml", config_to_toml(cfg))
     save_tensors(run_dir / "splits.safetensors", {"train": splits.train, "dev": splits.dev, "test": splits.test})
+    return _session(cfg, run_dir, built, splits, None, progress=progress, stop=stop)
+
+
+def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[], bool] | None = None) -> TrainedRun:
+    """Continue an interrupted run from its last checkpoint, to the weights of an uninterrupted run.
+
+    The config, splits and checkpoint are read from ``run_dir`` and checked against each
+    other; the optimizer state, the best dev weights and the shuffling sequence are restored
+    and the log is cut back to the checkpoint's epoch. A run without a checkpoint yet starts
+    over on its saved splits; a complete run is returned as it is.
+
+    Parameters
+    ----------
+    run_dir : str or Path
+    progress, stop
+        As in :func:`train_run`.
+
+    Returns
+    -------
+    TrainedRun
+
+    Raises
+    ------
+    CorruptFileError
+        If a file of the folder is missing, damaged, or does not belong with the others.
+    ConfigError
+        If the saved config no longer builds, or the run diverged (resuming would repeat it).
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise CorruptFileError(f"{run_dir}: no such run folder")
+    cfg_path = run_dir / "config.toml"
+    cfg = load_config(cfg_path)
+    status = _status(run_dir)
+    ckpt = load_checkpoint(run_dir / CHECKPOINT) if (run_dir / CHECKPOINT).is_file() else None
+    if status == "complete" and (ckpt is None or ckpt.epoch >= cfg.training.epochs):
+        return load(run_dir)
+    if status == "diverged":
+        msg = (read_json(run_dir / "model.json").get("training") or {}).get("message", "")
+        raise ConfigError(f"{run_dir}: {msg or 'training diverged'}; resuming would repeat it: "
+                          "change the config and train afresh")
+    built = _build(cfg, str(cfg_path))
+    splits = _saved_splits(run_dir, cfg, built.problem.nx)
+    if ckpt is not None:
+        for name, digest, saved in (("config.toml", file_sha256(cfg_path), ckpt.config_sha256),
+                                    ("splits.safetensors", file_sha256(run_dir / "splits.safetensors"),
+                                     ckpt.splits_sha256)):
+            if digest != saved:
+                raise CorruptFileError(f"{run_dir / name}: does not match {run_dir / CHECKPOINT} (changed or "
+                                       "damaged since the checkpoint was written)")
+        if ckpt.epoch > cfg.training.epochs:
+            raise CorruptFileError(f"{run_dir / CHECKPOINT}: epoch {ckpt.epoch} is beyond training.epochs")
+    truncate_log(run_dir / LOG, ckpt.epoch if ckpt else 0)
+    return _session(cfg, run_dir, built, splits, ckpt, progress=progress, stop=stop)
+
+
+def _saved_splits(run_dir: Path, cfg: ExperimentConfig, nx: int) -> Splits:
+    path = run_dir / "splits.safetensors"
+    tensors, _ = load_tensors(path)
+    s = cfg.initial_states
+    for name, n in (("train", s.n_train), ("dev", s.n_dev), ("test", s.n_test)):
+        t = tensors.get(name)
+        if t is None or tuple(t.shape) != (n, nx) or not torch.isfinite(t).all():
+            got = "missing" if t is None else f"shape {tuple(t.shape)}"
+            raise CorruptFileError(f"{path}: the {name} split must be finite of shape ({n}, {nx}), got {got}")
+    return Splits(tensors["train"], tensors["dev"], tensors["test"])
+
+
+def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits, ckpt: Checkpoint | None, *,
+             progress: bool, stop: Callable[[], bool] | None) -> TrainedRun:
+    """One training session of a run folder, from scratch or from ``ckpt``, ending in :func:`save_model`."""
     t = cfg.training
-    log = _RunLog(run_dir, t.checkpoint_every, t.epochs)
+    problem, policy, lyapunov = built.problem, built.policy, built.lyapunov
+    opt_state, best = None, None
+    if ckpt is not None:
+        where = run_dir / CHECKPOINT
+        for module, current, best_w in ((policy, ckpt.policy, ckpt.best.weights["policy"]),
+                                        (lyapunov, ckpt.lyapunov, ckpt.best.weights["lyapunov"])):
+            load_weights(module, best_w, where)
+            load_weights(module, current, where)
+        template = torch.optim.AdamW([*policy.parameters(), *lyapunov.parameters()], lr=t.lr,
+                                     weight_decay=t.weight_decay)
+        opt_state, best = optimizer_state_dict(template, ckpt.optimizer, where), ckpt.best
+    log = RunLog(run_dir, every=t.checkpoint_every, total=t.epochs,
+                 config_sha256=file_sha256(run_dir / "config.toml"),
+                 splits_sha256=file_sha256(run_dir / "splits.safetensors"),
+                 seconds_before=ckpt.train_seconds if ckpt else 0.0, stop_requested=stop, append=ckpt is not None)
+    start = ckpt.epoch if ckpt else 0
+    summary: dict = {"resumed_from_epoch": start} if ckpt else {}
     status, message = "complete", ""
     t0 = time.perf_counter()
     try:
@@ -86,10 +215,16 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
             epochs=t.epochs, lr=t.lr, weight_decay=t.weight_decay, batch_size=t.batch_size or None,
             rollout=t.rollout, rollout_steps=t.rollout_steps or None, lr_schedule=t.lr_schedule,
             grad_clip=t.grad_clip or None, seed=cfg.seed, device=t.device, progress=progress, on_epoch=log,
+            start_epoch=start, optimizer_state=opt_state, best=best, stop=lambda: log.stopped,
         )
-        summary = {"best_epoch": result.best_epoch, "best_dev_loss": result.best_dev_loss,
-                   "train_seconds": result.seconds}
-        if t.lyapunov_epochs:
+        summary.update({"best_epoch": result.best_epoch, "best_dev_loss": result.best_dev_loss,
+                        "train_seconds": (ckpt.train_seconds if ckpt else 0.0) + result.seconds})
+        if result.stopped_at is not None:
+            status = "interrupted"
+            message = (f"stopped after epoch {result.stopped_at} of {t.epochs}; continue with "
+                       f"`nldpc train --resume {run_dir}`")
+            summary["stopped_at_epoch"] = result.stopped_at
+        elif t.lyapunov_epochs:
             ref = refine_lyapunov(problem, policy, lyapunov, splits.train, splits.dev, epochs=t.lyapunov_epochs,
                                   lr=t.lyapunov_lr, steps=t.lyapunov_steps, device=t.device, progress=progress)
             summary.update({"lyapunov_best_epoch": ref.best_epoch, "lyapunov_dev_penalty": ref.best_dev_loss,
@@ -97,19 +232,41 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
             summary["train_seconds"] += ref.seconds
     except TrainingDiverged as exc:
         status, message = "diverged", str(exc)
-        summary = {"diverged_epoch": exc.epoch, "diverged_term": exc.term}
+        summary.update({"diverged_epoch": exc.epoch, "diverged_term": exc.term})
+        _restore_best(policy, lyapunov, log.best or best, summary)
+    except KeyboardInterrupt:
+        log.close()
+        if _restore_best(policy, lyapunov, log.best or best, summary):
+            summary.update({"status": "interrupted", "message": f"interrupted during epoch {log.epoch + 1}; "
+                            f"continue with `nldpc train --resume {run_dir}`"})
+            _save(cfg, run_dir, problem, policy, lyapunov, summary, t0)
+        raise
     finally:
         log.close()
-    policy.cpu().eval()
-    lyapunov.cpu().eval()
-    problem.plant.cpu()
-    summary.update({"status": status, "message": message, "wall_seconds": time.perf_counter() - t0,
-                    "threads": torch.get_num_threads()})
-    info = save_model(run_dir, cfg, problem, policy, lyapunov, extra={"training": summary})
-    run = TrainedRun(cfg, problem, policy, lyapunov, run_dir, info)
+    summary.update({"status": status, "message": message})
+    run = _save(cfg, run_dir, problem, policy, lyapunov, summary, t0)
     if status == "diverged":
         raise TrainingDiverged(summary["diverged_epoch"], summary["diverged_term"])
     return run
+
+
+def _restore_best(policy, lyapunov, best: BestSoFar | None, summary: dict) -> bool:
+    """Load the best dev weights of the completed epochs, if there are any."""
+    if best is None or not best.weights:
+        return False
+    policy.load_state_dict(best.weights["policy"])
+    lyapunov.load_state_dict(best.weights["lyapunov"])
+    summary.update({"best_epoch": best.epoch, "best_dev_loss": best.dev_loss})
+    return True
+
+
+def _save(cfg, run_dir: Path, problem, policy, lyapunov, summary: dict, t0: float) -> TrainedRun:
+    policy.cpu().eval()
+    lyapunov.cpu().eval()
+    problem.plant.cpu()
+    summary.update({"wall_seconds": time.perf_counter() - t0, "threads": torch.get_num_threads()})
+    info = save_model(run_dir, cfg, problem, policy, lyapunov, extra={"training": summary})
+    return TrainedRun(cfg, problem, policy, lyapunov, run_dir, info)
 
 
 def reference_costs(problem, x0: torch.Tensor, steps: int):

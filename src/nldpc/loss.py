@@ -45,8 +45,8 @@ class LossTerms:
         return {f.name: float(getattr(self, f.name).detach()) for f in fields(self)}
 
     def first_nonfinite(self) -> str | None:
-        """Name of the first non-finite term, or ``None``."""
-        for f in fields(self):
+        """Name of the first non-finite term, or ``None`` (components before ``total``)."""
+        for f in (*fields(self)[1:], fields(self)[0]):
             if not torch.isfinite(getattr(self, f.name)).all():
                 return f.name
         return None

@@ -60,7 +60,9 @@ def solve_dare(
         H_next = Hk + Ak.T @ Hk @ Wi_A
         G_next = Gk + Ak @ Wi_G @ Ak.T
         A_next = Ak @ Wi_A
-        if not np.all(np.isfinite(H_next)):
+        if not (np.all(np.isfinite(H_next)) and np.all(np.isfinite(G_next)) and np.all(np.isfinite(A_next))):
+            break
+        if np.linalg.norm(H_next) > 1e100:  # diverging: (A, B) is not stabilizable
             break
         done = np.linalg.norm(H_next - Hk) <= tol * max(1.0, np.linalg.norm(H_next))
         Ak, Gk, Hk = A_next, G_next, H_next

@@ -4,11 +4,19 @@ The safetensors layout is small enough to write here without a dependency: an 8-
 little-endian header length, a JSON header mapping names to dtype, shape and byte
 offsets, then the raw little-endian bytes. Files written here load with the
 ``safetensors`` package and vice versa (tested).
+
+Files written here also carry a SHA-256 of their tensors in the header metadata
+(``nldpc.sha256``), so a flipped byte anywhere in the data is reported as corruption
+rather than loaded as wrong numbers. Files without it (written by other tools) load
+unchecked. Loading never unpickles and never trusts sizes from the header: every
+offset, shape and dtype is checked against the file before any tensor is built.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import os
 import struct
 import tempfile
@@ -17,7 +25,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "save_tensors", "load_tensors", "CorruptFileError"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "save_tensors", "load_tensors", "tensors_to_bytes",
+           "append_line", "CorruptFileError", "CHECKSUM_KEY"]
+
+CHECKSUM_KEY = "nldpc.sha256"
 
 _DTYPES = {
     torch.float64: ("F64", np.float64),
@@ -32,6 +43,20 @@ _BY_CODE = {code: (tdt, ndt) for tdt, (code, ndt) in _DTYPES.items()}
 
 class CorruptFileError(ValueError):
     """A run-folder file is missing, truncated or not in the expected format."""
+
+
+def _fsync_dir(path: Path) -> None:
+    """Make a rename in ``path`` durable (best effort: not every platform opens directories)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
@@ -52,6 +77,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    _fsync_dir(path.parent)
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
@@ -59,8 +85,27 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def save_tensors(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> None:
-    """Write tensors as a safetensors file, atomically."""
+def append_line(fd: int, text: str) -> None:
+    """Append one line to a file opened with ``os.O_APPEND`` in a single ``write`` call.
+
+    A process killed at any moment leaves the line either whole or (at worst, on a
+    full disk) cut at its end, never interleaved with another; readers drop a last
+    line without its newline.
+    """
+    data = (text.rstrip("\n") + "\n").encode("utf-8")
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def _digest(entries: dict, metadata: dict, body: bytes | memoryview) -> str:
+    h = hashlib.sha256(json.dumps([entries, metadata], sort_keys=True, separators=(",", ":")).encode())
+    h.update(body)
+    return h.hexdigest()
+
+
+def tensors_to_bytes(tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> bytes:
+    """The safetensors bytes of ``tensors`` (with the ``nldpc.sha256`` checksum), not written."""
     header: dict = {}
     chunks, offset = [], 0
     for name in sorted(tensors):
@@ -72,11 +117,34 @@ def save_tensors(path: str | Path, tensors: dict[str, torch.Tensor], metadata: d
         header[name] = {"dtype": code, "shape": list(t.shape), "data_offsets": [offset, offset + len(raw)]}
         chunks.append(raw)
         offset += len(raw)
-    if metadata:
-        header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
+    meta = {str(k): str(v) for k, v in (metadata or {}).items()}
+    meta.pop(CHECKSUM_KEY, None)
+    body = b"".join(chunks)
+    meta[CHECKSUM_KEY] = _digest(header, meta, body)
+    header["__metadata__"] = meta
     hbytes = json.dumps(header, separators=(",", ":")).encode()
     hbytes += b" " * (-len(hbytes) % 8)  # align the data section to 8 bytes
-    atomic_write_bytes(path, struct.pack("<Q", len(hbytes)) + hbytes + b"".join(chunks))
+    return struct.pack("<Q", len(hbytes)) + hbytes + body
+
+
+def save_tensors(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> None:
+    """Write tensors as a safetensors file, atomically."""
+    atomic_write_bytes(path, tensors_to_bytes(tensors, metadata))
+
+
+def _entry(path: Path, name: str, info, body_len: int) -> tuple[np.dtype, tuple[int, ...], int, int]:
+    """Check one header entry against the file; return its numpy dtype, shape and byte range."""
+    try:
+        _, ndt = _BY_CODE[info["dtype"]]
+        start, end = (int(v) for v in info["data_offsets"])
+        shape = tuple(int(s) for s in info["shape"])
+    except (KeyError, TypeError, ValueError):
+        raise CorruptFileError(f"{path}: corrupted entry for {name!r} in the header") from None
+    if any(s < 0 for s in shape) or not (0 <= start <= end <= body_len):
+        raise CorruptFileError(f"{path}: truncated or corrupted data for {name!r}")
+    if end - start != math.prod(shape) * np.dtype(ndt).itemsize:
+        raise CorruptFileError(f"{path}: truncated or corrupted data for {name!r} (size does not match its shape)")
+    return np.dtype(ndt), shape, start, end
 
 
 def load_tensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
@@ -86,17 +154,20 @@ def load_tensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, s
     -------
     tensors : dict of str to Tensor
     metadata : dict of str to str
+        Without the checksum entry.
 
     Raises
     ------
     CorruptFileError
-        If the file is missing, truncated or malformed.
+        If the file is missing, truncated, malformed, or its checksum does not match.
     """
     path = Path(path)
     try:
         data = path.read_bytes()
     except FileNotFoundError:
         raise CorruptFileError(f"{path}: file is missing") from None
+    except OSError as exc:
+        raise CorruptFileError(f"{path}: cannot be read: {exc}") from None
     if len(data) < 8:
         raise CorruptFileError(f"{path}: truncated ({len(data)} bytes), not a safetensors file")
     (n,) = struct.unpack("<Q", data[:8])
@@ -107,20 +178,18 @@ def load_tensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, s
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise CorruptFileError(f"{path}: corrupted header: {exc}") from None
     if not isinstance(header, dict):
-        raise CorruptFileError(f"{path}: corrupted header")
-    metadata = header.pop("__metadata__", {}) or {}
+        raise CorruptFileError(f"{path}: corrupted header (not a JSON object)")
+    metadata = header.pop("__metadata__", None) or {}
+    if not isinstance(metadata, dict) or not all(isinstance(v, str) for v in metadata.values()):
+        raise CorruptFileError(f"{path}: corrupted header metadata")
     body = memoryview(data)[8 + n:]
+    entries = {name: _entry(path, name, info, len(body)) for name, info in header.items()}
+    metadata = dict(metadata)
+    digest = metadata.pop(CHECKSUM_KEY, None)
+    if digest is not None and digest != _digest(header, metadata, body):
+        raise CorruptFileError(f"{path}: checksum mismatch: the file was modified or damaged")
     out = {}
-    for name, info in header.items():
-        try:
-            tdt, ndt = _BY_CODE[info["dtype"]]
-            start, end = info["data_offsets"]
-            shape = tuple(int(s) for s in info["shape"])
-        except (KeyError, TypeError, ValueError):
-            raise CorruptFileError(f"{path}: corrupted entry for {name!r}") from None
-        count = int(np.prod(shape)) if shape else 1
-        if not (0 <= start <= end <= len(body)) or end - start != count * np.dtype(ndt).itemsize:
-            raise CorruptFileError(f"{path}: truncated or corrupted data for {name!r}")
-        arr = np.frombuffer(body[start:end], dtype=np.dtype(ndt).newbyteorder("<")).reshape(shape)
+    for name, (ndt, shape, start, end) in entries.items():
+        arr = np.frombuffer(body[start:end], dtype=ndt.newbyteorder("<")).reshape(shape)
         out[name] = torch.from_numpy(arr.astype(ndt, copy=True))
     return out, metadata

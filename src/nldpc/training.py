@@ -20,7 +20,7 @@ import torch
 from .loss import ROLLOUTS, LossTerms, nldpc_loss
 from .problem import ControlProblem
 
-__all__ = ["train", "TrainingResult", "TrainingDiverged", "EpochRecord"]
+__all__ = ["train", "TrainingResult", "TrainingDiverged", "EpochRecord", "BestSoFar"]
 
 
 class TrainingDiverged(RuntimeError):
@@ -54,6 +54,24 @@ class EpochRecord:
 
 
 @dataclass(frozen=True)
+class BestSoFar:
+    """The best dev epoch of a run so far, to resume a run where it stopped.
+
+    Attributes
+    ----------
+    epoch : int
+    dev_loss : float
+        ``inf`` before the first epoch.
+    weights : dict
+        ``{"policy": state_dict, "lyapunov": state_dict}``.
+    """
+
+    epoch: int
+    dev_loss: float
+    weights: dict = field(repr=False)
+
+
+@dataclass(frozen=True)
 class TrainingResult:
     """Outcome of :func:`train`.
 
@@ -65,12 +83,15 @@ class TrainingResult:
     history : list of EpochRecord
     seconds : float
         Wall time of the training loop.
+    stopped_at : int or None
+        Last epoch done when ``stop()`` ended training early; ``None`` if all epochs ran.
     """
 
     best_epoch: int
     best_dev_loss: float
     history: list[EpochRecord] = field(repr=False)
     seconds: float
+    stopped_at: int | None = None
 
 
 class _Progress:
@@ -127,6 +148,8 @@ def train(
     on_epoch: Callable[[EpochRecord, dict], None] | None = None,
     start_epoch: int = 0,
     optimizer_state: dict | None = None,
+    best: BestSoFar | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> TrainingResult:
     """Train policy and Lyapunov function jointly with AdamW (paper Algorithm 1).
 
@@ -162,6 +185,12 @@ def train(
         Epochs already done (resuming); training runs from ``start_epoch + 1`` to ``epochs``.
     optimizer_state : dict, optional, keyword-only
         AdamW state to resume from.
+    best : BestSoFar, optional, keyword-only
+        Best dev epoch of the epochs already done (resuming), so that model selection
+        continues as in an uninterrupted run.
+    stop : callable, optional, keyword-only
+        Checked after every epoch (after ``on_epoch``); when it returns true, training ends
+        there with the best weights restored and ``stopped_at`` set (clean interruption).
 
     Returns
     -------
@@ -180,6 +209,8 @@ def train(
         raise ValueError(f"training.epochs: expected an integer >= 1, got {epochs!r}")
     if not (lr > 0 and math.isfinite(lr)):
         raise ValueError(f"training.lr: expected a finite number > 0, got {lr!r}")
+    if not (isinstance(start_epoch, int) and 0 <= start_epoch <= epochs):
+        raise ValueError(f"start_epoch: expected an integer in [0, epochs = {epochs}], got {start_epoch!r}")
     device = torch.device(device)
     policy.to(device)
     lyapunov.to(device)
@@ -201,9 +232,11 @@ def train(
         with torch.no_grad():
             return nldpc_loss(problem, policy, lyapunov, Xdev, **loss_kw)[0]
 
-    best_dev = float("inf")
-    best_epoch = start_epoch
-    best = _state(policy, lyapunov)
+    if best is None:
+        best_dev, best_epoch, best_weights = float("inf"), start_epoch, _state(policy, lyapunov)
+    else:
+        best_dev, best_epoch, best_weights = best.dev_loss, best.epoch, copy.deepcopy(best.weights)
+    stopped_at = None
     history: list[EpochRecord] = []
     t0 = time.perf_counter()
     for epoch in range(start_epoch + 1, epochs + 1):
@@ -242,20 +275,23 @@ def train(
             raise TrainingDiverged(epoch, f"dev {dev.first_nonfinite()}")
         if dev_items["total"] < best_dev:
             best_dev, best_epoch = dev_items["total"], epoch
-            best = _state(policy, lyapunov)
+            best_weights = _state(policy, lyapunov)
         record = EpochRecord(epoch, sums, dev_items, time.perf_counter() - te, opt.param_groups[0]["lr"])
         history.append(record)
         if on_epoch is not None:
             on_epoch(record, {"epoch": epoch, "policy": policy, "lyapunov": lyapunov, "optimizer": opt,
-                              "best_epoch": best_epoch, "best_dev_loss": best_dev, "best": best})
+                              "best_epoch": best_epoch, "best_dev_loss": best_dev, "best": best_weights})
         if bar is not None:
             bar.update(epoch, sums, dev_items["total"], force=epoch == epochs)
+        if stop is not None and epoch < epochs and stop():
+            stopped_at = epoch
+            break
     if bar is not None:
         bar.close()
     seconds = time.perf_counter() - t0
-    policy.load_state_dict(best["policy"])
-    lyapunov.load_state_dict(best["lyapunov"])
-    return TrainingResult(best_epoch, best_dev, history, seconds)
+    policy.load_state_dict(best_weights["policy"])
+    lyapunov.load_state_dict(best_weights["lyapunov"])
+    return TrainingResult(best_epoch, best_dev, history, seconds, stopped_at)
 
 
 def refine_lyapunov(
@@ -337,3 +373,4 @@ def refine_lyapunov(
         bar.close()
     lyapunov.load_state_dict(best)
     return TrainingResult(best_epoch, best_dev, history, time.perf_counter() - t0)
+

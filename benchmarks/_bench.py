@@ -1,0 +1,105 @@
+"""Helpers shared by the benchmark scripts: machine and version lines, timing, Markdown output.
+
+Not part of the library; each benchmark script imports it from its own folder.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.metadata
+import os
+import platform
+import shlex
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
+
+SHARED_NOTE = ("The machine was shared with other work while this ran (2 cores); timings are "
+               "best of several interleaved repetitions, both sides with one thread.")
+
+
+def machine() -> str:
+    """CPU model, cores available to this process, OS."""
+    cpu = "unknown CPU"
+    with contextlib.suppress(OSError, StopIteration):
+        cpu = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                   if ln.startswith("model name"))
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return f"{platform.machine()} {cpu}, {n} core(s) available, {platform.platform()}"
+
+
+def versions(*extra: str) -> str:
+    """Versions of Python, nldpc, torch, numpy and the named distributions that are installed."""
+    parts = [f"Python {platform.python_version()}"]
+    for dist in ("nldpc", "torch", "numpy", *extra):
+        with contextlib.suppress(importlib.metadata.PackageNotFoundError):
+            parts.append(f"{dist} {importlib.metadata.version(dist)}")
+    return ", ".join(parts)
+
+
+def command(argv: Sequence[str] | None = None) -> str:
+    """The command line that is running, relative to the repository root where possible."""
+    exe = Path(sys.executable)
+    with contextlib.suppress(ValueError):
+        exe = exe.relative_to(ROOT)
+    script = Path(sys.argv[0]).resolve()
+    with contextlib.suppress(ValueError):
+        script = script.relative_to(ROOT)
+    args = list(sys.argv[1:] if argv is None else argv)
+    return " ".join(shlex.quote(str(a)) for a in (exe, script, *args))
+
+
+def header(title: str, argv: Sequence[str] | None, *, extra_versions: Sequence[str] = (), notes: str = "") -> str:
+    """Markdown section header: title, command, machine, versions, and the shared-machine note."""
+    lines = [f"## {title}", "", f"Command: `{command(argv)}`", "", f"Machine: {machine()}", "",
+             f"Versions: {versions(*extra_versions)}", "", f"Date: {time.strftime('%Y-%m-%d %H:%M %Z')}. "
+             f"{SHARED_NOTE}"]
+    if notes:
+        lines += ["", notes]
+    return "\n".join(lines) + "\n"
+
+
+def write(path: str | Path | None, text: str) -> None:
+    """Print ``text``; also write it to ``path`` (folders created) when given."""
+    print(text)
+    if path:
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(text)
+
+
+def time_calls(fn: Callable, inputs: Sequence, *, warmup: int = 20) -> np.ndarray:
+    """Wall time of each call ``fn(x)`` for ``x`` in ``inputs``, in seconds, after ``warmup`` untimed calls."""
+    for x in inputs[:warmup]:
+        fn(x)
+    out = np.empty(len(inputs))
+    clock = time.perf_counter_ns
+    for i, x in enumerate(inputs):
+        t0 = clock()
+        fn(x)
+        out[i] = clock() - t0
+    return out * 1e-9
+
+
+def stats(times: np.ndarray) -> tuple[float, float]:
+    """Median and 99th percentile of ``times``."""
+    t = np.asarray(times, dtype=float)
+    return float(np.median(t)), float(np.percentile(t, 99))
+
+
+def us(seconds: float) -> str:
+    """Seconds as microseconds with 3 significant digits."""
+    return "n/a" if seconds is None or not np.isfinite(seconds) else f"{seconds * 1e6:.3g}"
+
+
+def table(header_row: Sequence[str], rows: Sequence[Sequence]) -> str:
+    """A Markdown table (``|`` inside cells escaped)."""
+    out = ["| " + " | ".join(header_row) + " |", "|" + "---|" * len(header_row)]
+    out += ["| " + " | ".join(str(v).replace("|", "\\|") for v in row) + " |" for row in rows]
+    return "\n".join(out) + "\n"

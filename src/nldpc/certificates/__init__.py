@@ -1,0 +1,20 @@
+"""Stability certificates: the paper's statistical guarantee and a formally verified region of attraction.
+
+* :func:`statistical_certificate` -- Theorem 1 of the paper on fresh i.i.d. initial states,
+  with Hoeffding's and the exact Clopper-Pearson lower bounds (:func:`samples_needed` sizes it).
+* :func:`verify_region` -- the largest sublevel set ``{V <= c}`` proven (by sound bound
+  propagation with branch and bound, never by sampling) to be inside the state constraints,
+  to satisfy the input constraints and to have ``V`` decrease along the closed loop outside a
+  small box, with the box closed by the local linearization where the loop is piecewise linear.
+* :func:`certify_run` -- both for a trained run folder, written to ``certificate.json``.
+"""
+
+from .local import LocalStability, local_stability
+from .networks import UnsupportedModelError, closed_loop_model, lyapunov_model
+from .search import Counterexample, OpenBox
+from .verify import RegionCertificate, region_statement, verify_level, verify_region
+
+__all__ = [
+    "RegionCertificate", "verify_region", "verify_level", "region_statement", "Counterexample", "OpenBox",
+    "LocalStability", "local_stability", "UnsupportedModelError", "closed_loop_model", "lyapunov_model",
+]

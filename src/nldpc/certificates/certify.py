@@ -1,0 +1,171 @@
+"""Both certificates for a trained run, and the comparison of the learned ``V`` with quadratic ones.
+
+:func:`certify_run` loads a run folder, computes the statistical certificate and the formally
+verified region of attraction, compares the learned ``V`` with ``x' P x`` for the LQR/DARE
+``P``, the closed-loop Lyapunov ``P`` of the policy's linearization and the identity (same
+verifier, same policy, same ball and margin), and writes ``certificate.json``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..artifacts import TrainedRun, load, versions, write_json
+from ..lqr import solve_dare
+from .statistical import StatisticalCertificate, samples_needed, statistical_certificate
+from .verify import RegionCertificate, verify_region
+
+__all__ = ["CertificateReport", "certify_run", "comparison_matrices"]
+
+
+@dataclass(frozen=True)
+class CertificateReport:
+    """Everything :func:`certify_run` computed; ``to_dict`` is the ``certificate.json`` content."""
+
+    parameters: dict
+    statistical: StatisticalCertificate | None
+    region: RegionCertificate | None
+    comparison: tuple[RegionCertificate, ...]
+
+    def table(self) -> list[dict]:
+        """One row per ``V``: level, estimated volume fraction, status and time."""
+        rows = []
+        for c in ((self.region,) if self.region else ()) + self.comparison:
+            rows.append({"V": c.lyapunov, "verified": c.verified, "level": c.level,
+                         "volume_fraction": c.volume_fraction, "volume_stderr": c.volume_stderr,
+                         "status": c.status, "asymptotically_stable": c.asymptotically_stable,
+                         "seconds": c.seconds, "cells": c.cells})
+        return rows
+
+    def statement(self) -> str:
+        parts = []
+        if self.region is not None:
+            parts.append(self.region.statement())
+        if self.statistical is not None:
+            parts.append(self.statistical.statement())
+        return "\n\n".join(parts)
+
+    def to_dict(self) -> dict:
+        return {
+            "parameters": self.parameters,
+            "statement": self.statement(),
+            "statistical": None if self.statistical is None else self.statistical.to_dict(),
+            "formal": None if self.region is None else {
+                "learned": self.region.to_dict(),
+                "comparison": [c.to_dict() for c in self.comparison],
+                "table": self.table(),
+            },
+        }
+
+
+def _policy_jacobian(problem, policy) -> np.ndarray:
+    """Closed-loop Jacobian ``A + B d[pi(x)]_0/dx`` at the origin (float64 autograd)."""
+    import copy
+
+    A, B = problem.plant.linearization()
+    pol = copy.deepcopy(policy).double().eval()
+    J = torch.autograd.functional.jacobian(lambda x: pol.first_action(x)[0], torch.zeros(1, problem.nx,
+                                                                                     dtype=torch.float64))
+    return A + B @ J.reshape(problem.nu, problem.nx).numpy()
+
+
+def comparison_matrices(problem, policy) -> dict[str, np.ndarray]:
+    """Quadratic candidates: LQR/DARE ``P``, closed-loop Lyapunov ``P`` (``Q = Q_x``), identity."""
+    A, B = problem.plant.linearization()
+    Qx, Qu = problem.Q_x.double().numpy(), problem.Q_u.double().numpy()
+    out = {}
+    with contextlib.suppress(ValueError):
+        out["quadratic (LQR / DARE)"] = solve_dare(A, B, Qx, Qu)
+    M = _policy_jacobian(problem, policy)
+    if np.abs(np.linalg.eigvals(M)).max() < 1:
+        out["quadratic (closed-loop Lyapunov, Q = Q_x)"] = _lyap(M, Qx)
+    out["quadratic (identity, x'x)"] = np.eye(problem.nx)
+    return out
+
+
+def _lyap(M: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    n = M.shape[0]
+    P = np.linalg.solve(np.eye(n * n) - np.kron(M.T, M.T), Q.reshape(-1)).reshape(n, n)
+    return 0.5 * (P + P.T)
+
+
+def certify_run(
+    run: TrainedRun | str | Path,
+    *,
+    m: int = 100_000,
+    delta: float = 1e-6,
+    steps: int | None = None,
+    distribution: str = "box",
+    seed: int = 20240617,
+    ball: float | None = None,
+    margin: float = 1e-6,
+    time_limit: float = 90.0,
+    compare_time_limit: float = 30.0,
+    rtol: float = 1e-3,
+    statistical: bool = True,
+    formal: bool = True,
+    compare: bool = True,
+    write: bool = True,
+    progress=None,
+) -> CertificateReport:
+    """Compute both certificates of a run folder and write ``RUN_DIR/certificate.json``.
+
+    Parameters
+    ----------
+    run : TrainedRun or path
+    m, delta : keyword-only
+        Samples and confidence parameter of the statistical certificate.
+    steps : int, optional, keyword-only
+        Rollout length (default: the run's ``evaluation.steps``).
+    distribution : {"box", "training", "sublevel"}, keyword-only
+        ``"sublevel"`` samples ``{V <= c}`` with the verified ``c`` (needs ``formal``).
+    ball, margin, time_limit, rtol : keyword-only
+        See :func:`~nldpc.certificates.verify_region`; the quadratic comparisons get
+        ``compare_time_limit`` each.
+    progress : callable, optional, keyword-only
+        Called with a status string before each phase.
+    """
+    if not isinstance(run, TrainedRun):
+        run = load(run)
+    samples_needed(0.5, delta)  # validates delta before any work
+    if not isinstance(m, int) or m < 1:
+        raise ValueError(f"m: expected an integer number of samples >= 1, got {m!r}")
+    say = progress or (lambda s: None)
+    problem, policy, V = run.problem, run.policy, run.lyapunov
+    steps = int(steps or run.config.evaluation.steps)
+    params = {"m": m, "delta": delta, "steps": steps, "distribution": distribution, "seed": seed,
+              "ball": ball, "margin": margin, "time_limit": time_limit, "compare_time_limit": compare_time_limit,
+              "rtol": rtol, "ball_norm": "inf", "run_dir": str(run.run_dir) if run.run_dir else None,
+              "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+              "versions": versions(), "threads": torch.get_num_threads()}
+    region, comp = None, []
+    if formal:
+        say(f"formal: largest verified sublevel set of the learned V (time limit {time_limit:g} s)")
+        region = verify_region(problem, policy, V, name=f"learned {type(V).__name__}", ball=ball, margin=margin,
+                               time_limit=time_limit, rtol=rtol, seed=seed)
+        params["ball"] = region.ball
+        if compare:
+            for name, P in comparison_matrices(problem, policy).items():
+                say(f"formal: {name} (time limit {compare_time_limit:g} s)")
+                comp.append(verify_region(problem, policy, P, name=name, ball=region.ball, margin=margin,
+                                          time_limit=compare_time_limit, rtol=rtol, seed=seed, close_ball=False))
+    stat = None
+    if statistical:
+        level = region.level if (region is not None and region.verified) else None
+        if distribution == "sublevel" and level is None:
+            raise ValueError("distribution 'sublevel' needs a verified level: run the formal certificate too")
+        say(f"statistical: {m} rollouts of {steps} steps")
+        stat = statistical_certificate(problem, policy, V, m=m, delta=delta, steps=steps,
+                                       distribution=distribution, level=level, seed=seed,
+                                       ball=params["ball"])
+        params["ball"] = stat.ball
+    report = CertificateReport(params, stat, region, tuple(comp))
+    if write and run.run_dir is not None:
+        write_json(Path(run.run_dir) / "certificate.json", report.to_dict())
+    return report

@@ -1,0 +1,314 @@
+"""Branch and bound over input boxes for the largest verified sublevel set of ``V``.
+
+Every leaf cell ``C`` of the partition of the search box ``R`` carries a *key*: the cell
+raises no objection to any level ``c < key``. With ``V_lo <= V`` on ``C`` (sound):
+
+* a cell inside the exempt box ``B_r = {|x|_inf <= r}`` has key ``inf`` (it is checked
+  separately: ``V(F(x)) <= inner_level`` on it, condition (d));
+* otherwise the key is ``inf`` if ``V(F(x)) - V(x) < -margin`` and the input bounds hold
+  on all of ``C``, else ``V_lo``: no point of ``C`` with ``V(x) <= c < V_lo`` exists;
+* a cell touching the boundary of ``R`` has key at most ``V_lo`` (then ``V > c`` on
+  ``dR``, which for convex ``V`` gives ``{V <= c}`` inside ``R``).
+
+The proven level is just below the smallest key. Cells are refined lowest key first;
+counterexamples (checked with rigorous point enclosures) give the smallest refuted level,
+and the search stops when the two meet within ``rtol``, at the time limit, or at the cell
+limit. A stop for time never turns into a claim: the level proven so far is returned with
+the open boxes that block a higher one.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+
+from .bounds import LinBounds, down, up
+
+__all__ = ["SearchResult", "Counterexample", "OpenBox", "search_level"]
+
+F64 = torch.float64
+INF = float("inf")
+
+
+@dataclass(frozen=True)
+class Counterexample:
+    """A state that refutes every level ``c >= level`` (checked with rigorous enclosures).
+
+    ``kind`` is ``"decrease"`` (``V(F(x)) - V(x) >= -margin``), ``"input"`` (the input leaves
+    its box) or ``"state_box"`` (``x`` outside the state box with ``V(x) <= level``).
+    """
+
+    x: tuple[float, ...]
+    kind: str
+    level: float
+    value: float
+    message: str
+
+
+@dataclass(frozen=True)
+class OpenBox:
+    """A cell still blocking a higher level: ``lower <= x <= upper``, no objection below ``key``."""
+
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+    key: float
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """Raw outcome of :func:`search_level` (see :class:`~nldpc.certificates.RegionCertificate`)."""
+
+    bound: float
+    refuted: float
+    inner_level: float
+    status: str
+    counterexamples: tuple[Counterexample, ...]
+    open_boxes: tuple[OpenBox, ...]
+    cells: int
+    seconds: float
+
+
+class _Search:
+    def __init__(self, cl, V, lo, hi, *, exempt, margin, input_box, state_box):
+        self.cl, self.V = cl, V
+        self.lo, self.hi = lo, hi
+        self.r = float(exempt)
+        self.margin = float(margin)
+        self.input_box = input_box
+        self.state_box = state_box
+        self.scale = (hi - lo).clamp(min=1e-300)
+        self.cells = 0
+
+    def evaluate(self, lo: torch.Tensor, hi: torch.Tensor, *, points: bool = False) -> dict[str, torch.Tensor]:
+        """Sound bounds on the cells ``lo <= x <= hi`` (or at the points ``lo`` when ``points``)."""
+        if points:
+            centre, rad = lo, torch.zeros_like(lo)
+        else:
+            centre = 0.5 * (lo + hi)
+            rad = up(torch.maximum(hi - centre, centre - lo))
+            self.cells += lo.shape[0]
+        xb = LinBounds.cells(centre, rad)
+        _, u, fx = self.cl.step(xb)
+        if points:
+            vx, vf = self.V.bounds(xb), self.V.bounds(fx)
+            dlo, dhi = vf.sub(vx).concretize()
+            dlo, dhi = dlo[0], dhi[0]
+        else:
+            vx, vf, dhi = self.V.pair(xb, fx)
+            dlo = torch.full_like(dhi, -INF)
+        vlo, vhi = vx.concretize()
+        _, vfhi = vf.concretize()
+        ulo, uhi = u.concretize()
+        return {"V_lo": vlo[0], "V_hi": vhi[0], "dV_lo": dlo, "dV_hi": dhi, "VF_hi": vfhi[0],
+                "u_lo": ulo.T, "u_hi": uhi.T}
+
+    def keys(self, lo, hi, ev) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(key, inner)`` of each cell (see the module docstring)."""
+        r = self.r
+        inner = ((lo >= -r) & (hi <= r)).all(1)
+        ok = ev["dV_hi"] < -self.margin
+        if self.input_box is not None:
+            ok &= ((ev["u_lo"] >= self.input_box[0]) & (ev["u_hi"] <= self.input_box[1])).all(1)
+        key = torch.where(ok, torch.full_like(ev["V_lo"], INF), ev["V_lo"])
+        boundary = ((lo <= self.lo) | (hi >= self.hi)).any(1)
+        key = torch.where(boundary, torch.minimum(key, ev["V_lo"]), key)
+        return torch.where(inner, torch.full_like(key, INF), key), inner
+
+    def violations(self, x: torch.Tensor, *, keep: int = 5) -> list[Counterexample]:
+        """Rigorously confirmed violations among the states ``x (m, n)``: the ``keep`` lowest of each kind."""
+        if x.shape[0] == 0:
+            return []
+        ev = self.evaluate(x, x, points=True)
+        vhi = ev["V_hi"]
+        kinds = {"decrease": (x.abs() >= self.r).any(1) & (ev["dV_lo"] >= -self.margin)}
+        if self.input_box is not None:
+            blo, bhi = self.input_box
+            kinds["input"] = ((ev["u_lo"] > bhi) | (ev["u_hi"] < blo)).any(1)
+        if self.state_box is not None:
+            kinds["state_box"] = ((x < self.state_box[0]) | (x > self.state_box[1])).any(1)
+        out = []
+        for kind, bad in kinds.items():
+            idx = torch.nonzero(bad).flatten()
+            idx = idx[torch.argsort(vhi[idx])[:keep]]
+            for i in idx.tolist():
+                out.append(self._counterexample(kind, x[i], ev, i))
+        return out
+
+    def _counterexample(self, kind: str, x: torch.Tensor, ev: dict, i: int) -> Counterexample:
+        v = float(ev["V_hi"][i])
+        if kind == "decrease":
+            d = float(ev["dV_lo"][i])
+            msg = f"V(F(x)) - V(x) >= {d:.6g} >= -margin = {-self.margin:.3g} at V(x) <= {v:.6g}"
+        elif kind == "input":
+            d = float(ev["u_hi"][i].max())
+            msg = (f"input in [{ev['u_lo'][i].tolist()}, {ev['u_hi'][i].tolist()}] leaves the box "
+                   f"[{self.input_box[0].tolist()}, {self.input_box[1].tolist()}] at V(x) <= {v:.6g}")
+        else:
+            d = v
+            msg = f"x lies outside the state box with V(x) <= {v:.6g}"
+        return Counterexample(tuple(x.tolist()), kind, v, d, msg)
+
+    def face_points(self, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        """Points just outside the state box next to boundary cells (refute condition (a))."""
+        if self.state_box is None or lo.shape[0] == 0:
+            return torch.zeros(0, lo.shape[1], dtype=F64)
+        slo, shi = self.state_box
+        x = 0.5 * (lo + hi)
+        at_lo, at_hi = lo <= self.lo, hi >= self.hi
+        x = torch.where(at_lo, down(slo).expand_as(x), x)
+        x = torch.where(at_hi & ~at_lo, up(shi).expand_as(x), x)
+        return x[(at_lo | at_hi).any(1)]
+
+    def split(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Two children per cell; at the exempt box's faces where a cell straddles them."""
+        r = self.r
+        width = (hi - lo) / self.scale
+        dim = width.argmax(1)
+        point = 0.5 * (lo + hi)
+        cross_lo = (lo < -r) & (hi > -r)
+        cross_hi = (lo < r) & (hi > r)
+        straddle = ~((lo >= -r) & (hi <= r)).all(1) & ~((lo >= r) | (hi <= -r)).any(1)
+        cross = (cross_lo | cross_hi) & straddle[:, None]
+        wc = torch.where(cross, width, torch.full_like(width, -1.0))
+        has = cross.any(1)
+        dim = torch.where(has, wc.argmax(1), dim)
+        rows = torch.arange(lo.shape[0])
+        lo_d, hi_d, mid = lo[rows, dim], hi[rows, dim], point[rows, dim]
+        at = torch.where(cross_lo[rows, dim], torch.full_like(mid, -r), torch.full_like(mid, r))
+        cut = torch.where(has, at, mid)
+        splittable = (cut > lo_d) & (cut < hi_d)
+        lo1, hi1, lo2, hi2 = lo.clone(), hi.clone(), lo.clone(), hi.clone()
+        hi1[rows, dim] = cut
+        lo2[rows, dim] = cut
+        return torch.cat([lo1, lo2]), torch.cat([hi1, hi2]), splittable
+
+
+def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None, state_box=None,
+                 target: float | None = None, rtol: float = 1e-3, time_limit: float = 60.0,
+                 max_cells: int = 20_000_000, batch: int = 4096, probes: int = 4096, seed: int = 0,
+                 check_inner: bool = True) -> SearchResult:
+    """Branch and bound for the largest level (or for ``target``); see the module docstring.
+
+    Parameters
+    ----------
+    cl : ClosedLoopModel
+    V : ICNNModel or QuadraticModel
+    lo, hi : Tensor, shape (n,)
+        The search box ``R``.
+    exempt : float
+        Half-width ``r`` of the box ``B_r`` where the decrease is not required.
+    margin : float
+        Required decrease: ``V(F(x)) - V(x) < -margin``.
+    input_box : (Tensor, Tensor), optional
+        Input bounds to verify (``None`` when they hold by construction).
+    state_box : (Tensor, Tensor), optional
+        The state constraints, for counterexamples to condition (a).
+    target : float, optional
+        Stop as soon as every level up to ``target`` is proven, or one below it refuted.
+    """
+    t0 = time.perf_counter()
+    lo, hi = lo.to(F64), hi.to(F64)
+    S = _Search(cl, V, lo, hi, exempt=exempt, margin=margin, input_box=input_box, state_box=state_box)
+    n = lo.numel()
+    cexs: list[Counterexample] = []
+    c_hi = INF
+    gen = torch.Generator().manual_seed(seed)
+    if probes:
+        x = lo + (hi - lo) * torch.rand(probes, n, generator=gen, dtype=F64)
+        face = lo + (hi - lo) * torch.rand(probes, n, generator=gen, dtype=F64)
+        which = torch.randint(n, (probes,), generator=gen)
+        side = torch.rand(probes, generator=gen) < 0.5
+        face[torch.arange(probes), which] = torch.where(side, lo[which], hi[which])
+        cexs += S.violations(torch.cat([x, S.face_points(face, face)]))
+    c_hi = min([c.level for c in cexs], default=INF)
+
+    act_lo, act_hi = lo[None].clone(), hi[None].clone()
+    ev = S.evaluate(act_lo, act_hi)
+    key, inner = S.keys(act_lo, act_hi, ev)
+    inner_lo, inner_hi, inner_vf = [], [], []
+    stuck_key = torch.zeros(0, dtype=F64)
+    stuck_lo = torch.zeros(0, n, dtype=F64)
+    stuck_hi = torch.zeros(0, n, dtype=F64)
+    status = "converged"
+    dropped = INF  # smallest key of the cells dropped as irrelevant (key >= goal at the time)
+    while True:
+        c_lo = min(float(key.min()) if key.numel() else INF, float(stuck_key.min()) if stuck_key.numel() else INF)
+        if target is not None:
+            if c_lo > target:
+                status = "target_verified"
+                break
+            if c_hi <= target:
+                status = "target_refuted"
+                break
+        goal = c_hi * (1.0 - rtol) if c_hi < INF else INF
+        if target is not None:
+            goal = min(goal, target * (1.0 + 1e-12) + 1e-300)
+        if c_lo >= goal or key.numel() == 0:
+            break
+        if time.perf_counter() - t0 > time_limit:
+            status = "time_limit"
+            break
+        if S.cells >= max_cells:
+            status = "cell_limit"
+            break
+        live = key < goal
+        if not bool(live.all()):
+            dropped = min(dropped, float(key[~live].min()))
+            act_lo, act_hi, key = act_lo[live], act_hi[live], key[live]
+        k = min(batch, key.numel())
+        sel = torch.topk(key, k, largest=False).indices
+        keep = torch.ones(key.numel(), dtype=torch.bool)
+        keep[sel] = False
+        plo, phi = act_lo[sel], act_hi[sel]
+        act_lo, act_hi, key = act_lo[keep], act_hi[keep], key[keep]
+        clo, chi, ok = S.split(plo, phi)
+        if not bool(ok.all()):
+            stuck = ~ok
+            stuck_lo = torch.cat([stuck_lo, plo[stuck]])
+            stuck_hi = torch.cat([stuck_hi, phi[stuck]])
+            ev_s = S.evaluate(plo[stuck], phi[stuck])
+            stuck_key = torch.cat([stuck_key, S.keys(plo[stuck], phi[stuck], ev_s)[0]])
+            okk = torch.cat([ok, ok])
+            clo, chi = clo[okk], chi[okk]
+        ev = S.evaluate(clo, chi)
+        ck, cin = S.keys(clo, chi, ev)
+        if check_inner and bool(cin.any()):
+            inner_lo.append(clo[cin])
+            inner_hi.append(chi[cin])
+            inner_vf.append(ev["VF_hi"][cin])
+        # Counterexample candidates: centres of the failing children with the lowest keys.
+        fail = torch.isfinite(ck)
+        if bool(fail.any()):
+            idx = torch.nonzero(fail).flatten()
+            idx = idx[torch.topk(ck[idx], min(256, idx.numel()), largest=False).indices]
+            pts = torch.cat([0.5 * (clo[idx] + chi[idx]), S.face_points(clo[idx], chi[idx])])
+            new = S.violations(pts)
+            if new:
+                cexs += new
+                c_hi = min(c_hi, min(c.level for c in new))
+        keepc = torch.isfinite(ck) & (ck < c_hi)
+        gone = torch.isfinite(ck) & ~keepc
+        if bool(gone.any()):
+            dropped = min(dropped, float(ck[gone].min()))
+        act_lo = torch.cat([act_lo, clo[keepc]])
+        act_hi = torch.cat([act_hi, chi[keepc]])
+        key = torch.cat([key, ck[keepc]])
+
+    c_lo = min(float(key.min()) if key.numel() else INF, float(stuck_key.min()) if stuck_key.numel() else INF,
+               dropped)
+    if c_lo > c_hi * (1 + 1e-9) + 1e-300:
+        raise RuntimeError(f"verifier inconsistency: proven level {c_lo} above a refuted level {c_hi}; please report")
+    inner_level = 0.0
+    if check_inner and inner_vf:
+        inner_level = float(torch.cat(inner_vf).max())
+    allk = torch.cat([key, stuck_key])
+    alllo, allhi = torch.cat([act_lo, stuck_lo]), torch.cat([act_hi, stuck_hi])
+    order = torch.argsort(allk)[:20]
+    boxes = tuple(OpenBox(tuple(alllo[i].tolist()), tuple(allhi[i].tolist()), float(allk[i])) for i in order.tolist()
+                  if allk[i] < INF)
+    cexs.sort(key=lambda c: c.level)
+    return SearchResult(bound=c_lo, refuted=c_hi, inner_level=inner_level, status=status,
+                        counterexamples=tuple(cexs[:10]), open_boxes=boxes, cells=S.cells,
+                        seconds=time.perf_counter() - t0)

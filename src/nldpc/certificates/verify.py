@@ -1,0 +1,342 @@
+"""Formally verified region of attraction: the largest sublevel set of ``V`` that is proven safe.
+
+:func:`verify_region` finds the largest level ``c`` for which, with ``Omega_c = {V <= c}``
+and ``F`` the closed-loop map, branch and bound with sound bounds proves
+
+(a) ``Omega_c`` lies inside the state box;
+(b) the input constraints hold on ``Omega_c`` (by construction of a clamp/tanh saturation
+    whose box lies inside the input box, or verified);
+(c) ``V(F(x)) - V(x) < -margin`` for every ``x`` in ``Omega_c`` with ``|x|_inf >= r``;
+(d) ``V(F(x)) <= c`` for every ``x`` with ``|x|_inf <= r``.
+
+and, optionally, closes the ball ``B_r`` with the local linearization
+(:func:`~nldpc.certificates.local.local_stability`). Nothing here is sampled except the
+volume estimate, which is labelled as such.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from ..problem import ControlProblem
+from ..sets import Box
+from .bounds import up
+from .local import LocalStability, local_stability
+from .networks import ClosedLoopModel, QuadraticModel, UnsupportedModelError, _point, closed_loop_model, lyapunov_model
+from .search import Counterexample, OpenBox, search_level
+
+__all__ = ["RegionCertificate", "verify_region", "verify_level", "region_statement"]
+
+F64 = torch.float64
+
+
+@dataclass(frozen=True)
+class RegionCertificate:
+    """A verified sublevel set ``Omega_c = {V <= c}`` and everything needed to restate it.
+
+    Attributes
+    ----------
+    lyapunov : str
+        Which ``V`` (e.g. ``"learned ICNN"``, ``"quadratic (DARE)"``).
+    level : float
+        The level ``c`` of the certificate: the largest proven level, or the requested one
+        (:func:`verify_level`); ``0.0`` when nothing could be proven.
+    verified : bool
+        Conditions (a)-(d) are proven for ``level``. Never true for a requested level the
+        search did not reach (time or cell limit).
+    proven_level : float
+        The largest level proven when the search stopped (``0.0``: none); always sound.
+    status : str
+        ``"converged"`` (``level`` within ``rtol`` of ``refuted_level``), ``"time_limit"``,
+        ``"cell_limit"``, ``"target_verified"`` / ``"target_refuted"`` (:func:`verify_level`), or
+        ``"ball_image_failed"`` (condition (d) fails at the proven level).
+    refuted_level : float
+        Smallest level refuted by a counterexample (``inf``: none found).
+    ball, margin : float
+        ``r`` (half-width of the exempt box ``|x|_inf <= r``) and the required decrease.
+    ball_level : float
+        Sound upper bound of ``max V`` over ``B_r``.
+    ball_image_level : float
+        Sound upper bound of ``sup V(F(x))`` over ``B_r``; (d) needs ``c >= ball_image_level``.
+    inputs : str
+        ``"by saturation"`` or ``"verified"``.
+    state_lower, state_upper : tuple of float
+    volume_fraction : float
+        Monte Carlo **estimate** of ``vol(Omega_c) / vol(state box)`` (not part of the proof).
+    volume_stderr : float
+    counterexamples : tuple of Counterexample
+    open_boxes : tuple of OpenBox
+        Cells blocking a higher level when the search stopped.
+    local : LocalStability or None
+        The closure of the ball, when attempted.
+    cells : int
+    seconds : float
+    plant_rtol : float
+        Relative radius of the plant matrices covered by the proof.
+    """
+
+    lyapunov: str
+    level: float
+    verified: bool
+    proven_level: float
+    status: str
+    refuted_level: float
+    ball: float
+    margin: float
+    ball_level: float
+    ball_image_level: float
+    inputs: str
+    state_lower: tuple[float, ...]
+    state_upper: tuple[float, ...]
+    volume_fraction: float
+    volume_stderr: float
+    counterexamples: tuple[Counterexample, ...]
+    open_boxes: tuple[OpenBox, ...]
+    local: LocalStability | None
+    cells: int
+    seconds: float
+    plant_rtol: float
+    rtol: float
+
+    @property
+    def ultimate_level(self) -> float:
+        """``max(ball_level, ball_image_level)``: that sublevel set is invariant and attracts ``Omega_c``."""
+        return max(self.ball_level, self.ball_image_level)
+
+    @property
+    def asymptotically_stable(self) -> bool:
+        """``Omega_c`` lies in the region of attraction of the origin (ball closed locally)."""
+        return self.verified and self.local is not None and self.local.verified
+
+    def statement(self) -> str:
+        """What is proven, in plain language."""
+        return region_statement(self)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["statement"] = self.statement()
+        d["ultimate_level"] = self.ultimate_level
+        d["asymptotically_stable"] = self.asymptotically_stable
+        return d
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.6g}"
+
+
+def region_statement(c: RegionCertificate) -> str:
+    """The plain-language statement of a :class:`RegionCertificate`."""
+    box = ", ".join(f"[{_fmt(a)}, {_fmt(b)}]" for a, b in zip(c.state_lower, c.state_upper, strict=True))
+    if not c.verified:
+        why = {"ball_image_failed": (f"condition (d) needs c >= {_fmt(c.ball_image_level)} (the bound of V(F(x)) "
+                                     f"on |x|_inf <= {_fmt(c.ball)}), above every level at which (a)-(c) were "
+                                     "proven; a smaller ball may help"),
+               "target_refuted": f"the level {_fmt(c.level)} is refuted by a counterexample",
+               "time_limit": f"the time limit was reached before the level {_fmt(c.level)} was proven",
+               "cell_limit": f"the cell limit was reached before the level {_fmt(c.level)} was proven",
+               }.get(c.status, "no level above 0 could be proven")
+        return (f"NOT VERIFIED ({c.lyapunov}): {why}. Largest level proven so far: {_fmt(c.proven_level)}; "
+                f"smallest refuted level {_fmt(c.refuted_level)}; status {c.status}; "
+                f"{len(c.open_boxes)} open boxes reported.")
+    steps = f" after at most {math.ceil(c.level / c.margin):.3g} steps" if c.margin > 0 else " in finitely many steps"
+    s = (f"VERIFIED by sound bound propagation (float64, outward rounding; not sampled) for V = {c.lyapunov}: "
+         f"with Omega = {{x : V(x) <= {_fmt(c.level)}}}, (a) Omega lies inside the state box {box}; "
+         f"(b) the input constraints hold on Omega ({c.inputs}); (c) V(F(x)) - V(x) < -{_fmt(c.margin)} for every x "
+         f"in Omega with |x|_inf >= {_fmt(c.ball)}; (d) V(F(x)) <= {_fmt(c.ball_image_level)} <= c for every x with "
+         f"|x|_inf <= {_fmt(c.ball)}. Hence every closed-loop trajectory that starts in Omega stays in Omega, "
+         f"satisfies the state and input constraints at every step, enters the box |x|_inf <= {_fmt(c.ball)}"
+         f"{steps}, and from then on stays in {{V <= {_fmt(c.ultimate_level)}}}.")
+    if c.local is not None and c.local.verified:
+        s += (f" Closing the ball: on |x|_inf <= {_fmt(c.local.rho)} the closed loop is exactly linear with a Schur "
+              f"matrix (spectral radius {_fmt(c.local.spectral_radius)}), and S = {{x' P x <= {_fmt(c.local.beta)}}},"
+              f" which contains that box, is forward invariant with x' P x strictly decreasing on S minus the origin."
+              f" Therefore every trajectory from Omega converges to the origin, which is locally exponentially "
+              f"stable: Omega lies in its region of attraction.")
+    elif c.local is not None:
+        s += f" The ball was not closed ({c.local.reason}): convergence to the origin itself is not claimed."
+    s += (f" The proof concerns the exact real-arithmetic closed loop with the stored weights and every plant "
+          f"(A, B) within a relative {_fmt(c.plant_rtol)} of the stored matrices; rounding in a deployed "
+          f"float32 evaluation is not covered. Search status: {c.status} (refuted above {_fmt(c.refuted_level)}).")
+    return s
+
+
+def _as_model(P_or_module):
+    if isinstance(P_or_module, np.ndarray | list | tuple) or (
+            isinstance(P_or_module, torch.Tensor) and P_or_module.ndim == 2):
+        P = torch.as_tensor(np.asarray(P_or_module, dtype=float), dtype=F64)
+        return QuadraticModel.from_matrix(P), (lambda x: ((x @ P) * x).sum(-1))
+    mod = copy.deepcopy(P_or_module).double().eval()
+    return lyapunov_model(P_or_module), (lambda x: mod(x))
+
+
+def _boxes(problem: ControlProblem):
+    if not isinstance(problem.state_set, Box) or not isinstance(problem.input_set, Box):
+        raise UnsupportedModelError("the verifier needs box state and input constraints")
+    xlo, xhi = problem.state_set.lower.to(F64), problem.state_set.upper.to(F64)
+    if not bool(torch.isfinite(xlo).all() and torch.isfinite(xhi).all()):
+        raise UnsupportedModelError("the verifier needs a finite state box (it searches inside it)")
+    return xlo, xhi, problem.input_set.lower.to(F64), problem.input_set.upper.to(F64)
+
+
+def _input_mode(cl: ClosedLoopModel, ulo: torch.Tensor, uhi: torch.Tensor):
+    box = cl.policy.sat_box
+    if box is not None and bool((box[0] >= ulo).all() and (box[1] <= uhi).all()):
+        return None, "by construction of the policy's saturation"
+    return (ulo, uhi), "verified"
+
+
+def _setup(problem, policy, lyapunov, ball, plant_rtol):
+    xlo, xhi, ulo, uhi = _boxes(problem)
+    cl = closed_loop_model(problem.plant, policy, plant_rtol=plant_rtol)
+    Vm, Vfun = _as_model(lyapunov)
+    r = 0.01 * float((0.5 * (xhi - xlo)).min()) if ball is None else float(ball)
+    if not r > 0 or not bool((-r > xlo).all() and (r < xhi).all()):
+        raise ValueError(f"ball: expected 0 < r inside the state box, got {ball!r}")
+    rt = plant_rtol if plant_rtol is not None else float(torch.finfo(problem.plant.A.dtype).eps)
+    return xlo, xhi, ulo, uhi, cl, Vm, Vfun, r, rt
+
+
+def _ball_level(Vm, r: float, n: int) -> float:
+    corners = torch.tensor(np.array(np.meshgrid(*[[-r, r]] * n, indexing="ij")).reshape(n, -1).T, dtype=F64)
+    _, hi = Vm.bounds(_point(corners)).concretize()
+    return float(hi.max())
+
+
+def _direct_check(cex: Counterexample, problem, policy, Vfun) -> Counterexample:
+    pol = copy.deepcopy(policy).double().eval()
+    plant = copy.deepcopy(problem.plant).double()
+    x = torch.tensor([cex.x], dtype=F64)
+    with torch.no_grad():
+        u = pol.first_action(x)
+        xn = plant.step(x, u)
+        v, vn = float(Vfun(x)[0]), float(Vfun(xn)[0])
+    msg = (f"{cex.message}; direct float64 evaluation: V(x) = {v:.9g}, V(F(x)) = {vn:.9g}, "
+           f"V(F(x)) - V(x) = {vn - v:.3g}, u = {u[0].tolist()}")
+    return Counterexample(cex.x, cex.kind, cex.level, cex.value, msg)
+
+
+def _volume(Vfun, level: float, xlo, xhi, samples: int, seed: int) -> tuple[float, float]:
+    if samples <= 0 or not level > 0:
+        return 0.0, 0.0
+    g = torch.Generator().manual_seed(seed + 7)
+    hits = 0
+    done = 0
+    while done < samples:
+        m = min(65536, samples - done)
+        x = xlo + (xhi - xlo) * torch.rand(m, xlo.numel(), generator=g, dtype=F64)
+        with torch.no_grad():
+            hits += int((Vfun(x) <= level).sum())
+        done += m
+    p = hits / samples
+    return p, math.sqrt(max(p * (1 - p), 1e-300) / samples)
+
+
+def verify_region(
+    problem: ControlProblem,
+    policy: torch.nn.Module,
+    lyapunov,
+    *,
+    name: str = "learned",
+    ball: float | None = None,
+    margin: float = 1e-6,
+    time_limit: float = 60.0,
+    rtol: float = 1e-3,
+    close_ball: bool = True,
+    volume_samples: int = 200_000,
+    plant_rtol: float | None = None,
+    seed: int = 0,
+    target: float | None = None,
+    probes: int = 4096,
+) -> RegionCertificate:
+    """Largest verified sublevel set of ``V`` for the closed loop of ``problem`` and ``policy``.
+
+    Parameters
+    ----------
+    problem : ControlProblem
+        Linear plant, box state and input constraints.
+    policy : MLPPolicy
+    lyapunov : ICNNLyapunov, QuadraticLyapunov or array_like of shape (nx, nx)
+        The candidate ``V`` (a matrix ``P`` means ``V(x) = x' P x``).
+    name : str, keyword-only
+        Label of ``V`` in the result.
+    ball : float, optional, keyword-only
+        Half-width ``r`` of the exempt box ``|x|_inf <= r``; default 1 % of the smallest
+        half-width of the state box.
+    margin : float, keyword-only
+        Required decrease ``V(F(x)) - V(x) < -margin`` outside the ball.
+    time_limit : float, keyword-only
+        Seconds for the main search (the ball closure has its own 30 s).
+    rtol : float, keyword-only
+        Stop when the proven level is within ``rtol`` of a refuted one.
+    close_ball : bool, keyword-only
+        Attempt the local-linearization closure of the ball.
+    volume_samples : int, keyword-only
+        Uniform samples for the volume **estimate**.
+    plant_rtol : float, optional, keyword-only
+        Relative radius of the plant matrices (default: one ulp of their stored dtype).
+    target : float, optional, keyword-only
+        Prove (or refute) this level only (see :func:`verify_level`).
+    probes : int, keyword-only
+        Random states checked first for counterexamples (they only speed the search up).
+
+    Returns
+    -------
+    RegionCertificate
+
+    Raises
+    ------
+    UnsupportedModelError
+        When the plant, policy or ``V`` lack the structure the verifier needs.
+    """
+    if not margin >= 0:
+        raise ValueError(f"margin: expected a number >= 0, got {margin!r}")
+    if not time_limit > 0:
+        raise ValueError(f"time_limit: expected seconds > 0, got {time_limit!r}")
+    t0 = time.perf_counter()
+    xlo, xhi, ulo, uhi, cl, Vm, Vfun, r, rt = _setup(problem, policy, lyapunov, ball, plant_rtol)
+    in_box, in_mode = _input_mode(cl, ulo, uhi)
+    res = search_level(cl, Vm, xlo, xhi, exempt=r, margin=margin, input_box=in_box, state_box=(xlo, xhi),
+                       target=target, rtol=rtol, time_limit=time_limit, seed=seed, probes=probes)
+    proven = float(torch.nextafter(torch.tensor(res.bound, dtype=F64), torch.tensor(0.0, dtype=F64)))
+    proven = min(proven, res.refuted)
+    status = res.status
+    ball_img = res.inner_level
+    if not (proven > 0 and math.isfinite(proven)):
+        proven = 0.0
+    elif ball_img > proven:
+        proven, status = 0.0, "ball_image_failed"
+    if target is None:
+        level, verified = proven, proven > 0
+    else:
+        level = float(target)
+        verified = status == "target_verified" and proven >= level and ball_img <= level
+    local = None
+    if close_ball and verified:
+        local = local_stability(cl, ball=r, seed=seed)
+    vol, err = _volume(Vfun, level if verified else proven, xlo, xhi, volume_samples, seed)
+    cexs = tuple(_direct_check(c, problem, policy, Vfun) for c in res.counterexamples[:5])
+    return RegionCertificate(
+        lyapunov=name, level=level if verified or target is not None else 0.0, verified=verified,
+        proven_level=proven, status=status, refuted_level=res.refuted, ball=r,
+        margin=float(margin), ball_level=_ball_level(Vm, r, problem.nx), ball_image_level=ball_img, inputs=in_mode,
+        state_lower=tuple(xlo.tolist()), state_upper=tuple(xhi.tolist()), volume_fraction=vol, volume_stderr=err,
+        counterexamples=cexs, open_boxes=res.open_boxes, local=local, cells=res.cells,
+        seconds=time.perf_counter() - t0, plant_rtol=float(up(torch.tensor(rt))), rtol=float(rtol))
+
+
+def verify_level(problem: ControlProblem, policy: torch.nn.Module, lyapunov, level: float, **kwargs
+                 ) -> RegionCertificate:
+    """Prove or refute one level ``c`` (conditions (a)-(d) of :func:`verify_region`).
+
+    ``verified`` is true only when the level is proven; on a time limit the result reports
+    the largest level proven so far (``status = "time_limit"``, ``verified = False``).
+    """
+    if not level > 0:
+        raise ValueError(f"level: expected a number > 0, got {level!r}")
+    return verify_region(problem, policy, lyapunov, target=float(level), **kwargs)

@@ -1,0 +1,249 @@
+"""Training checkpoints and the per-epoch log of a run folder, for resuming interrupted runs.
+
+``checkpoint.safetensors`` (pickle-free) holds everything an uninterrupted run would have in
+memory at the end of an epoch: the current weights (``policy.*``, ``lyapunov.*``), the best
+dev weights so far (``best.policy.*``, ``best.lyapunov.*``), the AdamW moments and step
+counts (``optimizer.<param>.<name>``), and in its metadata the epoch, the best epoch and dev
+loss, the learning rates, and the SHA-256 of the config and splits it belongs to. Together
+with the fast-forwarded shuffling generator in :func:`nldpc.train` this makes a resumed run
+reproduce the uninterrupted one.
+
+``train_log.jsonl`` gets one line per epoch, appended in a single ``write`` call; a line cut
+by a crash is dropped when the log is read back, and on resume the log is cut back to the
+checkpoint's epoch so that no epoch appears twice.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from .artifacts import model_tensors, split_tensors
+from .storage import CorruptFileError, append_line, atomic_write_bytes, load_tensors, save_tensors
+from .training import BestSoFar, EpochRecord
+
+__all__ = ["Checkpoint", "RunLog", "load_checkpoint", "read_log", "truncate_log", "optimizer_state_dict",
+           "CHECKPOINT", "LOG"]
+
+CHECKPOINT = "checkpoint.safetensors"
+LOG = "train_log.jsonl"
+_FORMAT = "nldpc-checkpoint-1"
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """The state of a run at the end of epoch ``epoch``.
+
+    Attributes
+    ----------
+    epoch : int
+        Epochs completed.
+    policy, lyapunov : dict of str to Tensor
+        Current weights (state dicts).
+    best : BestSoFar
+        Best dev epoch so far and its weights.
+    optimizer : dict
+        ``{"state": {param_index: {name: tensor}}, "lr": [lr of each param group]}``.
+    train_seconds : float
+        Training time spent up to this epoch, over all sessions.
+    config_sha256, splits_sha256 : str
+        Hashes of the ``config.toml`` and ``splits.safetensors`` the run started from.
+    """
+
+    epoch: int
+    policy: dict
+    lyapunov: dict
+    best: BestSoFar
+    optimizer: dict
+    train_seconds: float
+    config_sha256: str
+    splits_sha256: str
+
+
+def save_checkpoint(path: Path, state: dict, *, seconds: float, config_sha256: str, splits_sha256: str) -> None:
+    """Write the checkpoint of ``state`` (the ``on_epoch`` state of :func:`nldpc.train`) atomically."""
+    tensors = model_tensors(state["policy"], state["lyapunov"])
+    best = state["best"]
+    tensors.update({f"best.policy.{k}": v for k, v in best["policy"].items()})
+    tensors.update({f"best.lyapunov.{k}": v for k, v in best["lyapunov"].items()})
+    opt = state["optimizer"].state_dict()
+    for pid, entries in opt["state"].items():
+        for name, value in entries.items():
+            t = value if isinstance(value, torch.Tensor) else torch.tensor(float(value), dtype=torch.float64)
+            tensors[f"optimizer.{pid}.{name}"] = t
+    meta = {"format": _FORMAT, "epoch": str(state["epoch"]), "best_epoch": str(state["best_epoch"]),
+            "best_dev_loss": repr(float(state["best_dev_loss"])), "train_seconds": repr(float(seconds)),
+            "lr": json.dumps([g["lr"] for g in opt["param_groups"]]),
+            "config_sha256": config_sha256, "splits_sha256": splits_sha256}
+    save_tensors(path, tensors, meta)
+
+
+def load_checkpoint(path: Path) -> Checkpoint:
+    """Read a checkpoint written during training.
+
+    Raises
+    ------
+    CorruptFileError
+        If the file is missing, truncated, damaged, or not an nldpc checkpoint.
+    """
+    tensors, meta = load_tensors(path)
+    if meta.get("format") != _FORMAT:
+        raise CorruptFileError(f"{path}: not an nldpc training checkpoint (format {meta.get('format')!r})")
+    try:
+        epoch, best_epoch = int(meta["epoch"]), int(meta["best_epoch"])
+        best_dev, seconds = float(meta["best_dev_loss"]), float(meta["train_seconds"])
+        lrs = [float(v) for v in json.loads(meta["lr"])]
+        config_sha, splits_sha = meta["config_sha256"], meta["splits_sha256"]
+    except (KeyError, ValueError, TypeError) as exc:
+        raise CorruptFileError(f"{path}: corrupted checkpoint metadata ({exc})") from None
+    if not (0 <= best_epoch <= epoch) or math.isnan(best_dev) or not lrs:
+        raise CorruptFileError(f"{path}: corrupted checkpoint metadata (epochs {epoch}, {best_epoch})")
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        if key.startswith("optimizer."):
+            try:
+                _, pid, name = key.split(".", 2)
+                state.setdefault(int(pid), {})[name] = value
+            except ValueError:
+                raise CorruptFileError(f"{path}: corrupted optimizer entry {key!r}") from None
+    policy, lyapunov = split_tensors(tensors)
+    best_policy, best_lyapunov = split_tensors(tensors, "best.")
+    if not policy or not lyapunov or not best_policy or not best_lyapunov:
+        raise CorruptFileError(f"{path}: corrupted checkpoint: weights are missing")
+    return Checkpoint(epoch, policy, lyapunov, BestSoFar(best_epoch, best_dev, {"policy": best_policy,
+                      "lyapunov": best_lyapunov}), {"state": state, "lr": lrs}, seconds, config_sha, splits_sha)
+
+
+def optimizer_state_dict(template: torch.optim.Optimizer, saved: dict, where: Path) -> dict:
+    """A full ``state_dict`` for ``template`` (a fresh optimizer of the same parameters) from ``saved``.
+
+    Raises
+    ------
+    CorruptFileError
+        If the saved state does not fit the parameters (count, shapes) or is not finite.
+    """
+    sd = template.state_dict()
+    params = [p for g in template.param_groups for p in g["params"]]
+    if len(saved["lr"]) != len(sd["param_groups"]):
+        raise CorruptFileError(f"{where}: the optimizer state does not fit the networks of the config")
+    for pid, entries in saved["state"].items():
+        if not 0 <= pid < len(params):
+            raise CorruptFileError(f"{where}: the optimizer state does not fit the networks of the config")
+        for name, value in entries.items():
+            if not torch.isfinite(value).all():
+                raise CorruptFileError(f"{where}: non-finite optimizer state {name!r} of parameter {pid}")
+            if value.ndim and value.shape != params[pid].shape:
+                raise CorruptFileError(f"{where}: optimizer state {name!r} of parameter {pid} has shape "
+                                       f"{tuple(value.shape)}, the parameter {tuple(params[pid].shape)}")
+    for group, lr in zip(sd["param_groups"], saved["lr"], strict=True):
+        group["lr"] = lr
+    sd["state"] = saved["state"]
+    return sd
+
+
+def read_log(path: Path, *, upto: int | None = None) -> list[dict]:
+    """The records of ``train_log.jsonl``, checked: epochs ``1, 2, ...`` in order.
+
+    A last line without its newline (a write cut by a crash) is dropped.
+
+    Parameters
+    ----------
+    path : Path
+    upto : int, optional
+        Keep epochs ``<= upto`` only; the log must reach ``upto``.
+
+    Raises
+    ------
+    CorruptFileError
+        Naming the file and the line.
+    """
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        if not upto:
+            return []
+        raise CorruptFileError(f"{path}: file is missing") from None
+    lines = data.split(b"\n")
+    lines = lines[:-1]  # the text after the last newline is empty, or a line cut by a crash
+    records: list[dict] = []
+    for i, raw in enumerate(lines, start=1):
+        if upto is not None and len(records) >= upto:
+            break
+        try:
+            rec = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            raise CorruptFileError(f"{path}: line {i} is not valid JSON (corrupted log)") from None
+        if not isinstance(rec, dict) or rec.get("epoch") != len(records) + 1:
+            raise CorruptFileError(f"{path}: line {i}: expected the record of epoch {len(records) + 1}")
+        records.append(rec)
+    if upto is not None and len(records) < upto:
+        raise CorruptFileError(f"{path}: truncated: the log ends at epoch {len(records)} but the checkpoint "
+                               f"is at epoch {upto}")
+    return records
+
+
+def truncate_log(path: Path, epoch: int) -> None:
+    """Cut ``train_log.jsonl`` back to epochs ``1..epoch`` (atomically)."""
+    records = read_log(path, upto=epoch)
+    atomic_write_bytes(path, b"".join((json.dumps(r) + "\n").encode("utf-8") for r in records))
+
+
+class RunLog:
+    """The ``on_epoch`` hook of a run: a log line per epoch, checkpoints every ``every`` epochs.
+
+    A checkpoint is also written at the last epoch and at the end of the epoch in which
+    ``stop_requested()`` first returns true; :attr:`stopped` then tells :func:`nldpc.train`
+    to stop. :attr:`best` follows the best dev weights of completed epochs.
+
+    Parameters
+    ----------
+    run_dir : Path
+    every, total : int
+        Checkpoint interval and number of epochs.
+    config_sha256, splits_sha256 : str
+        Recorded in each checkpoint.
+    seconds_before : float
+        Training seconds of earlier sessions (resuming).
+    stop_requested : callable, optional
+    append : bool
+        Continue an existing log (resuming) instead of starting a new one.
+    """
+
+    def __init__(self, run_dir: Path, *, every: int, total: int, config_sha256: str, splits_sha256: str,
+                 seconds_before: float = 0.0, stop_requested: Callable[[], bool] | None = None,
+                 append: bool = False) -> None:
+        self.run_dir, self.every, self.total = run_dir, every, total
+        self.hashes = (config_sha256, splits_sha256)
+        self.seconds_before, self.t0 = seconds_before, time.perf_counter()
+        self.stop_requested = stop_requested
+        self.stopped = False
+        self.best: BestSoFar | None = None
+        self.epoch = 0
+        flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | (0 if append else os.O_TRUNC)
+        self.fd = os.open(run_dir / LOG, flags, 0o644)
+
+    def __call__(self, record: EpochRecord, state: dict) -> None:
+        append_line(self.fd, json.dumps({"epoch": record.epoch, "train": record.train, "dev": record.dev,
+                                         "seconds": record.seconds, "lr": record.lr}))
+        self.epoch = record.epoch
+        self.best = BestSoFar(state["best_epoch"], state["best_dev_loss"], state["best"])
+        stop = self.stop_requested is not None and self.stop_requested()
+        if record.epoch % self.every == 0 or record.epoch == self.total or stop:
+            os.fsync(self.fd)  # the log reaches at least the checkpoint's epoch
+            save_checkpoint(self.run_dir / CHECKPOINT, state,
+                            seconds=self.seconds_before + time.perf_counter() - self.t0,
+                            config_sha256=self.hashes[0], splits_sha256=self.hashes[1])
+        self.stopped = stop
+
+    def close(self) -> None:
+        """Close the log (idempotent)."""
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1

@@ -1,0 +1,77 @@
+"""``nldpc certify RUN_DIR``: statistical and formally verified stability certificates.
+
+Writes ``RUN_DIR/certificate.json`` with both certificates, every parameter and a
+plain-language statement of what holds, and prints the statement and the comparison table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+HELP = "stability certificates of a trained run (statistical and formally verified)"
+
+
+def _unit_interval(text: str) -> float:
+    v = float(text)
+    if not 0 < v < 1:
+        raise argparse.ArgumentTypeError(f"expected a number in the open interval (0, 1), got {text}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
+    return v
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``nldpc certify``."""
+    parser.add_argument("run_dir", help="run folder written by 'nldpc train'")
+    parser.add_argument("--m", type=_positive_int, default=100_000, help="i.i.d. samples (default 100000)")
+    parser.add_argument("--delta", type=_unit_interval, default=1e-6, help="confidence parameter (default 1e-6)")
+    parser.add_argument("--steps", type=_positive_int, default=None, help="rollout length (default: evaluation.steps)")
+    parser.add_argument("--distribution", choices=("box", "training", "sublevel"), default="box",
+                        help="initial states: uniform on the state box, the training distribution, or {V <= c}")
+    parser.add_argument("--seed", type=int, default=20240617, help="seed of the fresh samples")
+    parser.add_argument("--ball", type=float, default=None,
+                        help="half-width r of the exempt box |x|_inf <= r (default 1%% of the state box)")
+    parser.add_argument("--margin", type=float, default=1e-6, help="required decrease V(F(x)) - V(x) < -margin")
+    parser.add_argument("--time-limit", type=float, default=90.0, help="seconds for the learned V's verification")
+    parser.add_argument("--compare-time-limit", type=float, default=30.0, help="seconds per quadratic V")
+    parser.add_argument("--no-compare", action="store_true", help="skip the quadratic comparison")
+    parser.add_argument("--no-formal", action="store_true", help="skip the formal verification")
+    parser.add_argument("--no-statistical", action="store_true", help="skip the statistical certificate")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``nldpc certify``; returns the exit status (2 for bad input)."""
+    from pathlib import Path
+
+    from .certificates.certify import certify_run
+
+    try:
+        report = certify_run(
+            args.run_dir, m=args.m, delta=args.delta, steps=args.steps, distribution=args.distribution,
+            seed=args.seed, ball=args.ball, margin=args.margin, time_limit=args.time_limit,
+            compare_time_limit=args.compare_time_limit, statistical=not args.no_statistical,
+            formal=not args.no_formal, compare=not args.no_compare,
+            progress=lambda s: print(s, file=sys.stderr))
+    except ValueError as exc:  # includes CorruptFileError and UnsupportedModelError
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(report.statement())
+    rows = report.table()
+    if rows:
+        print()
+        print(f"{'V':<46} {'verified':>8} {'level c':>12} {'vol. fraction':>14} {'status':>16} {'seconds':>8}")
+        for r in rows:
+            print(f"{r['V']:<46} {r['verified']!s:>8} {r['level']:>12.6g} {r['volume_fraction']:>14.4f} "
+                  f"{r['status']:>16} {r['seconds']:>8.1f}")
+    if report.region is not None and report.region.counterexamples:
+        print("\ncounterexamples (levels at or above these fail):")
+        for c in report.region.counterexamples[:3]:
+            print(f"  x = {list(c.x)}: {c.message}")
+    print(f"\ncertificate written to {Path(args.run_dir) / 'certificate.json'}", file=sys.stderr)
+    return 0

@@ -1,0 +1,211 @@
+"""The planar vertical take-off and landing (PVTOL) aircraft, Astrom & Murray, *Feedback Systems*, Ex. 3.12.
+
+States ``(x, y, theta, xdot, ydot, thetadot)`` (m, m, rad, m/s, m/s, rad/s), inputs the
+thruster forces ``(F1, F2)`` (N): ``F1`` sideways in the body frame at distance ``r``
+below the centre of mass, ``F2`` along the body's vertical axis::
+
+    m xddot     = F1 cos(theta) - F2 sin(theta) - c xdot
+    m yddot     = F1 sin(theta) + F2 cos(theta) - m g - c ydot
+    J thetaddot = r F1
+
+The operating point is hover: ``theta = 0``, zero velocities, ``F1 = 0``, ``F2 = m g``
+(the position is arbitrary). The learning problem's inputs are the deviations from hover
+thrust, ``u = (F1, F2 - m g)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .continuous import ContinuousLinearPlant, ContinuousPlant
+from .equilibrium import OperatingPoint
+
+__all__ = [
+    "PVTOLParameters", "pvtol_dynamics", "pvtol_linearization", "pvtol_operating_point",
+    "pvtol_linear_plant", "pvtol_nonlinear_plant", "PVTOL_STATE_NAMES", "PVTOL_STATE_UNITS",
+    "PVTOL_INPUT_NAMES", "PVTOL_INPUT_UNITS",
+]
+
+PVTOL_STATE_NAMES = ("x", "y", "theta", "xdot", "ydot", "thetadot")
+PVTOL_STATE_UNITS = ("m", "m", "rad", "m/s", "m/s", "rad/s")
+PVTOL_INPUT_NAMES = ("F1", "F2")
+PVTOL_INPUT_UNITS = ("N", "N")
+
+
+@dataclass(frozen=True)
+class PVTOLParameters:
+    """Physical constants of the aircraft (defaults: Astrom & Murray, Example 3.12).
+
+    Attributes
+    ----------
+    m : float
+        Mass, kg.
+    J : float
+        Moment of inertia about the pitch axis, kg m^2.
+    r : float
+        Distance from the centre of mass to the point where the forces act, m.
+    g : float
+        Gravitational acceleration, m/s^2.
+    c : float
+        Viscous damping coefficient, N s/m.
+    """
+
+    m: float = 4.0
+    J: float = 0.0475
+    r: float = 0.25
+    g: float = 9.8
+    c: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ("m", "J", "r", "g"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"plant.kwargs.{name}: expected a finite number > 0, got {v!r}")
+        if not (isinstance(self.c, int | float) and math.isfinite(self.c) and self.c >= 0):
+            raise ValueError(f"plant.kwargs.c: expected a finite number >= 0, got {self.c!r}")
+
+    @property
+    def hover_thrust(self) -> float:
+        """``m g``, the thrust ``F2`` that holds the aircraft level, N."""
+        return self.m * self.g
+
+
+def pvtol_dynamics(X: torch.Tensor, U: torch.Tensor, params: PVTOLParameters = PVTOLParameters()) -> torch.Tensor:
+    """Physical-coordinate dynamics ``dX/dt = f_c(X, U)``.
+
+    Parameters
+    ----------
+    X : Tensor, shape (batch, 6)
+        ``(x, y, theta, xdot, ydot, thetadot)``.
+    U : Tensor, shape (batch, 2)
+        Thrusts ``(F1, F2)`` in newtons.
+    params : PVTOLParameters
+
+    Returns
+    -------
+    Tensor, shape (batch, 6)
+    """
+    p = params
+    th, xd, yd, thd = X[:, 2], X[:, 3], X[:, 4], X[:, 5]
+    F1, F2 = U[:, 0], U[:, 1]
+    s, co = torch.sin(th), torch.cos(th)
+    xdd = (F1 * co - F2 * s - p.c * xd) / p.m
+    ydd = (F1 * s + F2 * co - p.m * p.g - p.c * yd) / p.m
+    thdd = p.r * F1 / p.J
+    return torch.stack([xd, yd, thd, xdd, ydd, thdd], dim=-1)
+
+
+def _hover_deviation_dynamics(params: PVTOLParameters):
+    """``dx/dt`` in deviations from hover, with ``u = (F1, F2 - m g)``, free of the ``m g`` cancellation."""
+    p = params
+
+    def f(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        th, xd, yd, thd = x[:, 2], x[:, 3], x[:, 4], x[:, 5]
+        u1, u2 = u[:, 0], u[:, 1]
+        s, co = torch.sin(th), torch.cos(th)
+        half = torch.sin(0.5 * th)
+        xdd = (u1 * co - u2 * s - p.c * xd) / p.m - p.g * s
+        # F2 cos(th) - m g = u2 cos(th) + m g (cos(th) - 1), and cos(th) - 1 = -2 sin^2(th / 2).
+        ydd = (u1 * s + u2 * co - p.c * yd) / p.m - 2.0 * p.g * half * half
+        thdd = (p.r / p.J) * u1
+        return torch.stack([xd, yd, thd, xdd, ydd, thdd], dim=-1)
+
+    return f
+
+
+def pvtol_linearization(params: PVTOLParameters = PVTOLParameters()) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians ``(A_c, B_c)`` of :func:`pvtol_dynamics` at hover.
+
+    Returns
+    -------
+    A_c : ndarray, shape (6, 6)
+    B_c : ndarray, shape (6, 2)
+    """
+    p = params
+    A = np.zeros((6, 6))
+    A[0, 3] = A[1, 4] = A[2, 5] = 1.0
+    A[3, 2] = -p.g
+    A[3, 3] = A[4, 4] = -p.c / p.m
+    B = np.zeros((6, 2))
+    B[3, 0] = B[4, 1] = 1.0 / p.m
+    B[5, 0] = p.r / p.J
+    return A, B
+
+
+def pvtol_operating_point(params: PVTOLParameters = PVTOLParameters(), *, x_e=None, u_e=None) -> OperatingPoint:
+    """Hover (or the given ``x_e``, ``u_e``) with the aircraft's state and input names and units."""
+    return OperatingPoint.create(
+        6, 2, x_e=x_e, u_e=(0.0, params.hover_thrust) if u_e is None else u_e,
+        state_names=PVTOL_STATE_NAMES, state_units=PVTOL_STATE_UNITS,
+        input_names=PVTOL_INPUT_NAMES, input_units=PVTOL_INPUT_UNITS,
+    )
+
+
+def pvtol_linear_plant(*, dt: float = 0.2, discretization: str = "zoh", x_e=None,
+                       params: PVTOLParameters = PVTOLParameters()) -> ContinuousLinearPlant:
+    """The linearization at hover, sampled every ``dt`` seconds.
+
+    Parameters
+    ----------
+    dt : float, keyword-only
+        Sampling time, s (the paper's 0.2).
+    discretization : {"zoh", "euler"}, keyword-only
+        Exact zero-order hold (default) or forward Euler (what the paper's authors' code used).
+    x_e : array_like, shape (6,), optional, keyword-only
+        Hover point in physical units (position only; angle and velocities must be 0).
+    params : PVTOLParameters, keyword-only
+
+    Returns
+    -------
+    ContinuousLinearPlant
+        In deviations from hover; ``plant.u_e = (0, m g)``.
+    """
+    op = pvtol_operating_point(params, x_e=x_e)
+    _require_hover_state(op.x_e)
+    A_c, B_c = pvtol_linearization(params)
+    return ContinuousLinearPlant(A_c, B_c, dt=dt, method=discretization, operating_point=op)
+
+
+def pvtol_nonlinear_plant(*, dt: float = 0.2, substeps: int = 4, discretization: str = "rk4", x_e=None, u_e=None,
+                          params: PVTOLParameters = PVTOLParameters()) -> ContinuousPlant:
+    """The full nonlinear model, integrated with RK4 over each interval of ``dt`` seconds.
+
+    Parameters
+    ----------
+    dt : float, keyword-only
+    substeps : int, keyword-only
+        RK4 steps per control interval.
+    discretization : {"rk4", "euler"}, keyword-only
+    x_e, u_e : array_like, optional, keyword-only
+        Operating point in physical units (default hover at the origin, ``u_e = (0, m g)``);
+        a point that is not an equilibrium is rejected.
+    params : PVTOLParameters, keyword-only
+
+    Returns
+    -------
+    ContinuousPlant
+        In deviations from the operating point.
+    """
+    op = pvtol_operating_point(params, x_e=x_e, u_e=u_e)
+    hover = np.allclose(op.x_e[2:], 0.0) and np.allclose(op.u_e, (0.0, params.hover_thrust), rtol=0, atol=1e-9)
+    if hover:
+        return ContinuousPlant(_hover_deviation_dynamics(params), nx=6, nu=2, dt=dt, substeps=substeps,
+                               method=discretization, operating_point=op, coordinates="deviation")
+
+    def f(X: torch.Tensor, U: torch.Tensor) -> torch.Tensor:
+        return pvtol_dynamics(X, U, params)
+
+    return ContinuousPlant(f, nx=6, nu=2, dt=dt, substeps=substeps, method=discretization,
+                           operating_point=op, coordinates="physical")
+
+
+def _require_hover_state(x_e: np.ndarray) -> None:
+    if not np.allclose(x_e[2:], 0.0):
+        raise ValueError(
+            f"plant.x_e: the PVTOL linearization is at hover, with theta and the velocities 0; got x_e = "
+            f"{x_e.tolist()} (only the position x, y may be non-zero)"
+        )

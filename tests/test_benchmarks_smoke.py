@@ -1,0 +1,124 @@
+"""Every benchmark script runs end to end on a tiny size (no timing is asserted).
+
+NeuroMANCER itself runs only where its benchmark venv exists (``.bench-venvs/neuromancer``,
+created by ``benchmarks/training_vs_neuromancer.py``; its import alone takes 30-60 s); the
+parts of that benchmark that do not need it (our side, scoring an exported NeuroMANCER
+policy, the quality floors) are tested here with a stand-in.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("scipy")
+pytest.importorskip("clarabel")
+pytest.importorskip("osqp")
+
+ROOT = Path(__file__).resolve().parent.parent
+BENCH = ROOT / "benchmarks"
+NM_VENV = ROOT / ".bench-venvs" / "neuromancer" / "bin" / "python"
+
+
+def _run(script: str, *args: str, tmp_path: Path) -> str:
+    out = tmp_path / f"{Path(script).stem}.md"
+    proc = subprocess.run([sys.executable, str(BENCH / script), "--tiny", "--out", str(out), *args],
+                          capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    text = out.read_text()
+    assert text.startswith("## ") and "Command: `" in text and "Machine: " in text and "| " in text
+    return text
+
+
+def _module(name: str):
+    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_control_step(tmp_path):
+    text = _run("control_step.py", tmp_path=tmp_path)
+    for row in ("torch eager", "torch inference_mode", "numpy", "OSQP MPC N = 10", "OSQP MPC N = 30"):
+        assert row in text
+    assert "| PVTOL |" in text and "| double integrator |" in text
+
+
+def test_training_scaling(tmp_path):
+    text = _run("training_scaling.py", tmp_path=tmp_path)
+    assert "| nx | 4 |" in text and "| N | 3 |" in text and "| m | 100 |" in text
+    assert "backward" in text  # the profile
+    if importlib.util.find_spec("matplotlib") is not None:
+        assert (tmp_path / "training_scaling.png").is_file()
+
+
+def test_statistical_throughput(tmp_path):
+    text = _run("statistical_throughput.py", tmp_path=tmp_path)
+    assert "closed_loop + rollout_metrics" in text and "| PVTOL |" in text
+
+
+def test_training_vs_neuromancer_our_side(tmp_path):
+    text = _run("training_vs_neuromancer.py", "--skip-neuromancer", tmp_path=tmp_path)
+    assert "nldpc, paper config" in text and "quality floors" in text
+
+
+@pytest.mark.skipif(not NM_VENV.is_file(), reason="NeuroMANCER's benchmark venv is not there")
+def test_training_vs_neuromancer_with_neuromancer(tmp_path):
+    text = _run("training_vs_neuromancer.py", "--no-install", tmp_path=tmp_path)
+    assert "NeuroMANCER 2 epochs" in text and "torch + neuromancer" in text
+
+
+def test_neuromancer_policy_scoring_with_a_stand_in():
+    """What the NeuroMANCER script writes (weights, checks, closed loop, V) is scored with our metrics."""
+    import nldpc
+    from nldpc.config import with_overrides
+
+    bench = _module("training_vs_neuromancer")
+    cfg = with_overrides(nldpc.load_config(bench.PAPER), evaluation={"count": 8, "steps": 10})
+    h = bench.held_out(cfg)
+    torch.manual_seed(0)
+    stand_in = nldpc.MLPPolicy(2, 1, 1, layers=4, width=20)
+    lins = [m for m in stand_in.net if isinstance(m, torch.nn.Linear)]
+    arrays = {f"W{i}": lin.weight.detach().double().numpy() for i, lin in enumerate(lins)}
+    arrays.update({f"b{i}": lin.bias.detach().double().numpy() for i, lin in enumerate(lins)})
+    x0 = torch.cat(list(h.x0.values()))
+    with torch.no_grad():
+        arrays["x_check"] = x0.double().numpy()
+        arrays["u_check"] = stand_in.first_action(x0).double().numpy()
+        X = nldpc.closed_loop(h.problem.plant, stand_in, x0, h.steps).x
+    arrays["x_cl"] = X.double().numpy()
+    arrays["V_cl"] = (X ** 2).sum(-1).double().numpy()  # V = ||x||^2
+    res = bench.score_neuromancer(h, arrays)
+    direct = bench.score(h, stand_in, nldpc.QuadraticLyapunov(2, P=np.eye(2)))
+    for region in h.x0:
+        assert res[region].reach_rate == direct[region].reach_rate
+        assert res[region].cost_ratio == pytest.approx(direct[region].cost_ratio)
+        assert res[region].decrease_rate == pytest.approx(direct[region].decrease_rate)
+    ok, why = bench.floors(res)
+    assert not ok and why.startswith("fails:")
+    arrays["u_check"] = arrays["u_check"] + 1.0
+    with pytest.raises(RuntimeError, match="disagrees"):
+        bench.neuromancer_policy(arrays)
+
+
+def test_quality_floors():
+    import dataclasses
+
+    import nldpc
+
+    bench = _module("training_vs_neuromancer")
+    good = nldpc.EvaluationResult(
+        n_states=10, n_stabilizable=10, steps=50, reach_tol=0.01, ball=0.01, reach_rate=1.0, reach_rate_all=1.0,
+        input_violations=0, state_violations=0, input_violations_all=0, state_violations_all=0, decrease_rate=1.0,
+        mean_cost=1.0, mean_optimal_cost=1.0, cost_ratio=1.05, median_cost_ratio=1.0)
+    assert bench.floors({"|x_i| <= 4": good, "|x_i| <= 2": good}) == (True, "all met")
+    bad = dataclasses.replace(good, cost_ratio=1.2, state_violations=1)
+    ok, why = bench.floors({"|x_i| <= 4": bad, "|x_i| <= 2": good})
+    assert not ok and "cost <= 1.10x" in why and "no violations" in why

@@ -1,0 +1,196 @@
+"""The statistical certificate, the sample-size helper, certify_run, the CLI and bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import nldpc
+from conftest import tiny_config_dict
+from nldpc.certificates import verify_region
+from nldpc.certificates.certify import certify_run, comparison_matrices
+from nldpc.certificates.statistical import (clopper_pearson_lower, hoeffding_lower, samples_needed,
+                                            statistical_certificate)
+from nldpc.cli import main
+
+DI_A = np.array([[1.2, 1.0], [0.0, 1.0]])
+DI_B = np.array([[1.0], [0.5]])
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def di_problem(**kw) -> nldpc.ControlProblem:
+    return nldpc.ControlProblem(
+        plant=nldpc.LinearPlant(DI_A, DI_B), horizon=1, Q_x=5.0, Q_u=0.5,
+        state_set=nldpc.Box.symmetric(10.0, 2), input_set=nldpc.Box.symmetric(1.0, 1),
+        initial_states=nldpc.UniformStates(torch.full((2,), -2.0), torch.full((2,), 2.0)), **kw)
+
+
+def clipped(K) -> nldpc.MLPPolicy:
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=4, saturation="clamp", u_lower=[-1.0], u_upper=[1.0],
+                          zero_at_origin=True, base_gains=np.asarray(K, float).reshape(1, 1, 2))
+    with torch.no_grad():
+        pol.net[-1].weight.zero_()
+        pol.net[-1].bias.zero_()
+    return pol.eval()
+
+
+# ----------------------------------------------------------------------------- bounds and sample sizes
+
+def test_samples_needed_matches_the_closed_forms():
+    s = samples_needed(0.99, 1e-6)
+    assert (s.clopper_pearson, s.hoeffding) == (1375, 72544)
+    assert s.clopper_pearson == math.ceil(math.log(1e6) / math.log(1 / 0.99))
+    with_failures = samples_needed(0.99, 1e-6, failures=3)
+    assert with_failures.clopper_pearson > 1375 and with_failures.hoeffding > 72544
+    m = with_failures.clopper_pearson
+    assert clopper_pearson_lower(m - 3, m, 1e-6) >= 0.99 > clopper_pearson_lower(m - 4, m - 1, 1e-6)
+
+
+def test_clopper_pearson_is_exact_and_conservative():
+    stats = pytest.importorskip("scipy.stats")
+    for k, m in [(9_990, 10_000), (10_000, 10_000), (5, 10), (1, 1000), (5_000, 10_000), (0, 7)]:
+        ours = clopper_pearson_lower(k, m, 1e-6)
+        exact = 0.0 if k == 0 else stats.beta.ppf(1e-6, k, m - k + 1)
+        assert ours <= exact + 1e-300
+        assert ours >= exact * (1 - 1e-9)
+    assert clopper_pearson_lower(100, 100, 0.05) == pytest.approx(0.05 ** (1 / 100), rel=1e-12)
+
+
+def test_hoeffding_is_the_papers_formula():
+    assert hoeffding_lower(990, 1000, 1e-3) == pytest.approx(0.99 - math.sqrt(math.log(2e3) / 2000))
+
+
+@pytest.mark.parametrize("delta", [0, 1, -0.1, 1.5, float("nan")])
+def test_bad_delta_is_rejected(delta):
+    with pytest.raises(ValueError, match="delta"):
+        hoeffding_lower(1, 10, delta)
+    with pytest.raises(ValueError, match="delta"):
+        samples_needed(0.9, delta)
+
+
+@pytest.mark.parametrize("m", [0, -3, 2.5])
+def test_bad_m_is_rejected(m):
+    with pytest.raises(ValueError, match="m: expected"):
+        clopper_pearson_lower(0, m, 0.1)
+
+
+# ----------------------------------------------------------------------------- the statistical certificate
+
+def test_statistical_certificate_agrees_with_the_formal_one_on_the_verified_set():
+    K, P = nldpc.lqr_gain(DI_A, DI_B, 5 * np.eye(2), 0.5 * np.eye(1))
+    problem, pol = di_problem(), clipped(K)
+    formal = verify_region(problem, pol, P, time_limit=20, volume_samples=0, close_ball=False, probes=256)
+    assert formal.verified
+    V = nldpc.QuadraticLyapunov(2, P=P).double()
+    problem.plant.double()
+    pol.double()
+    stat = statistical_certificate(problem, pol, V, m=4000, delta=1e-3, steps=60, distribution="sublevel",
+                                   level=formal.level, ball=formal.ball, terminal=None)
+    assert stat.failures["state"] == stat.failures["input"] == stat.failures["decrease"] == 0
+    assert stat.sigma_tilde == 1.0 and stat.successes == 4000
+    assert stat.clopper_pearson_lower == pytest.approx(1e-3 ** (1 / 4000), rel=1e-9)
+    assert stat.hoeffding_lower == pytest.approx(1 - math.sqrt(math.log(2e3) / 8000))
+    assert "(m = 4000" not in stat.statement() and "m = 4000" in stat.statement() and "1e-03" not in stat.statement()
+    assert stat.steps_per_second > 0
+
+
+def test_statistical_failures_are_broken_down_by_cause():
+    problem = di_problem(terminal_set=nldpc.Box.symmetric(0.1, 2))
+    pol = clipped([[0.3, 0.3]])  # destabilising
+    V = nldpc.QuadraticLyapunov(2, P=np.eye(2))
+    stat = statistical_certificate(problem, pol, V, m=500, delta=0.01, steps=20, seed=5)
+    f = stat.failures
+    assert f["any"] == 500 - stat.successes and f["decrease"] > 0 and f["state"] > 0 and f["terminal"] > 0
+    assert f["input"] == 0  # the clamp keeps the inputs in the box
+    assert len(stat.failing_states) == 5 and all(causes for _, causes in stat.failing_states)
+    assert stat.hoeffding_lower < stat.clopper_pearson_lower <= stat.sigma_tilde
+    with pytest.raises(ValueError, match="delta"):
+        statistical_certificate(problem, pol, V, m=10, delta=1.0)
+    with pytest.raises(ValueError, match="m: expected"):
+        statistical_certificate(problem, pol, V, m=0, delta=0.1)
+    with pytest.raises(ValueError, match="sublevel"):
+        statistical_certificate(problem, pol, V, m=10, delta=0.1, distribution="sublevel")
+
+
+def test_comparison_matrices_are_positive_definite():
+    K, _ = nldpc.lqr_gain(DI_A, DI_B, 5 * np.eye(2), 0.5 * np.eye(1))
+    mats = comparison_matrices(di_problem(), clipped(K))
+    assert len(mats) == 3
+    for P in mats.values():
+        assert np.linalg.eigvalsh(P).min() > 0
+
+
+# ----------------------------------------------------------------------------- run folders and the CLI
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    torch.set_num_threads(1)
+    run_dir = tmp_path_factory.mktemp("cert") / "run"
+    nldpc.train_run(nldpc.config_from_dict(tiny_config_dict()), run_dir, progress=False)
+    return run_dir
+
+
+def test_certify_cli_writes_both_certificates(tiny_run, capsys):
+    code = main(["--threads", "1", "certify", str(tiny_run), "--m", "2000", "--delta", "1e-6", "--steps", "20",
+                 "--time-limit", "4", "--compare-time-limit", "2"])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "STATISTICAL" in out and "vol. fraction" in out
+    cert = json.loads((tiny_run / "certificate.json").read_text())
+    p = cert["parameters"]
+    for key in ("m", "delta", "ball", "margin", "steps", "seed", "time_limit", "rtol", "versions"):
+        assert key in p
+    assert p["m"] == 2000 and p["delta"] == 1e-6
+    stat = cert["statistical"]
+    assert stat["m"] == 2000 and stat["delta"] == 1e-6 and 0 <= stat["clopper_pearson_lower"] <= 1
+    formal = cert["formal"]
+    learned = formal["learned"]
+    for key in ("level", "verified", "ball", "margin", "seconds", "statement", "status", "counterexamples"):
+        assert key in learned
+    assert len(formal["table"]) == 1 + len(formal["comparison"]) >= 2
+    assert cert["statement"].startswith(("VERIFIED", "NOT VERIFIED"))
+
+
+def test_certify_run_sublevel_distribution_needs_a_verified_level(tiny_run):
+    rep = certify_run(tiny_run, m=500, delta=1e-3, steps=20, time_limit=4, compare=False, write=False,
+                      statistical=False)
+    if rep.region.verified:
+        rep = certify_run(tiny_run, m=500, delta=1e-3, steps=20, time_limit=4, compare=False, write=False,
+                          distribution="sublevel")
+        assert "V <=" in rep.statistical.distribution and rep.statistical.failures["state"] == 0
+    else:
+        assert "NOT VERIFIED" in rep.statement()
+        with pytest.raises(ValueError, match="sublevel"):
+            certify_run(tiny_run, m=500, delta=1e-3, time_limit=4, compare=False, write=False,
+                        distribution="sublevel")
+
+
+def test_certify_bad_input_gives_clear_errors(tiny_run, tmp_path, capsys):
+    assert main(["certify", str(tmp_path / "nowhere")]) == 2
+    assert "no such run folder" in capsys.readouterr().err
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    for f in tiny_run.iterdir():
+        if f.name != "model.safetensors" and f.is_file():
+            (broken / f.name).write_bytes(f.read_bytes())
+    assert main(["certify", str(broken)]) == 2
+    assert "model.safetensors" in capsys.readouterr().err
+    for bad in (["--delta", "0"], ["--delta", "1"], ["--m", "0"]):
+        with pytest.raises(SystemExit) as exc:
+            main(["certify", str(tiny_run), *bad])
+        assert exc.value.code == 2
+    with pytest.raises(ValueError, match="delta"):
+        certify_run(tiny_run, delta=2.0, write=False)
+    with pytest.raises(ValueError, match="m: expected"):
+        certify_run(tiny_run, m=0, write=False)

@@ -1,0 +1,239 @@
+"""Interrupted runs: SIGKILL then ``nldpc train --resume``, Ctrl-C, divergence, crash-safe commits.
+
+The killed and interrupted runs must end with the weights of an uninterrupted run (same
+config, seed and thread count), with one log line per epoch.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+import nldpc
+from conftest import tiny_config_dict
+from nldpc.checkpoint import load_checkpoint, read_log
+from nldpc.cli import main
+from nldpc.config import config_to_toml
+from nldpc.experiment import resume_run
+
+EPOCHS = 24
+CONFIG = tiny_config_dict(training={"epochs": EPOCHS, "checkpoint_every": 3, "batch_size": 32},
+                          initial_states={"n_train": 64, "n_dev": 16, "n_test": 8})
+
+
+@pytest.fixture
+def one_thread():
+    """The subprocesses train on one thread; in-process runs must use the same count."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted run: its weights and its log."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        out = tmp_path_factory.mktemp("reference")
+        run = nldpc.train_run(nldpc.config_from_dict(CONFIG), out / "run", progress=False)
+    finally:
+        torch.set_num_threads(before)
+    return run, read_log(out / "run" / "train_log.jsonl")
+
+
+def _config_file(tmp_path: Path) -> Path:
+    p = tmp_path / "tiny.toml"
+    p.write_text(config_to_toml(nldpc.config_from_dict(CONFIG)))
+    return p
+
+
+def _start_training(tmp_path: Path) -> tuple[subprocess.Popen, Path]:
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "nldpc.cli", "--threads", "1", "train", str(_config_file(tmp_path)),
+           "--out", str(run), "--quiet"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env), run
+
+
+def _wait_for_epochs(proc: subprocess.Popen, run: Path, n: int, timeout: float = 120.0) -> None:
+    """Wait until the log holds ``n`` epochs and a checkpoint exists, the process still running."""
+    log, deadline = run / "train_log.jsonl", time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            pytest.fail(f"training ended before it could be interrupted: {proc.communicate()[1].decode()}")
+        if (run / "checkpoint.safetensors").is_file() and log.is_file() and log.read_bytes().count(b"\n") >= n:
+            return
+        time.sleep(0.005)
+    proc.kill()
+    pytest.fail("training did not reach the epoch to interrupt at")
+
+
+def _same_weights(a: nldpc.TrainedRun, b: nldpc.TrainedRun) -> None:
+    for x, y in ((a.policy, b.policy), (a.lyapunov, b.lyapunov)):
+        sa, sb = x.state_dict(), y.state_dict()
+        assert sa.keys() == sb.keys()
+        for k in sa:
+            torch.testing.assert_close(sa[k], sb[k], rtol=1e-6, atol=1e-7, msg=k)
+
+
+def _same_log(log: list[dict], ref: list[dict]) -> None:
+    assert [r["epoch"] for r in log] == list(range(1, EPOCHS + 1))  # no epoch lost or repeated
+    for r, q in zip(log, ref, strict=True):
+        assert r["train"] == pytest.approx(q["train"], rel=1e-6) and r["dev"] == pytest.approx(q["dev"], rel=1e-6)
+
+
+def test_sigkill_then_resume_matches_an_uninterrupted_run(tmp_path, reference, one_thread, capsys):
+    proc, run = _start_training(tmp_path)
+    _wait_for_epochs(proc, run, 5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    # Killed mid-run: a resumable folder, not a loadable model, and it says so.
+    ckpt = load_checkpoint(run / "checkpoint.safetensors")
+    done = len(read_log(run / "train_log.jsonl"))
+    assert 3 <= ckpt.epoch <= done < EPOCHS and done - ckpt.epoch < 3  # at most K = 3 epochs lost
+    with pytest.raises(nldpc.CorruptFileError, match="--resume"):
+        nldpc.load(run)
+    with pytest.raises(nldpc.ConfigError, match="unfinished run"):  # a fresh run will not overwrite it
+        nldpc.train_run(nldpc.config_from_dict(CONFIG), run, progress=False)
+
+    assert main(["--threads", "1", "train", "--resume", str(run), "--quiet"]) == 0
+    resumed = nldpc.load(run)
+    assert resumed.info["training"]["status"] == "complete"
+    assert resumed.info["training"]["resumed_from_epoch"] == ckpt.epoch
+    _same_weights(resumed, reference[0])
+    _same_log(read_log(run / "train_log.jsonl"), reference[1])
+    # Resuming a complete run does nothing.
+    assert main(["train", "--resume", str(run), "--quiet"]) == 0
+    assert "--resume RUN_DIR" not in capsys.readouterr().err
+
+
+def test_ctrl_c_stops_cleanly_with_a_loadable_best_model(tmp_path, reference, one_thread):
+    proc, run = _start_training(tmp_path)
+    _wait_for_epochs(proc, run, 4)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err.decode()
+    assert b"Traceback" not in err and b"--resume" in err
+    stopped = nldpc.load(run)  # the best weights so far, loadable
+    info = stopped.info["training"]
+    assert info["status"] == "interrupted" and 1 <= info["best_epoch"] <= info["stopped_at_epoch"] < EPOCHS
+    # Stopped at an epoch boundary, with a checkpoint of exactly that epoch: nothing lost.
+    assert load_checkpoint(run / "checkpoint.safetensors").epoch == info["stopped_at_epoch"]
+    assert len(read_log(run / "train_log.jsonl")) == info["stopped_at_epoch"]
+
+    resumed = resume_run(run, progress=False)
+    _same_weights(resumed, reference[0])
+    _same_log(read_log(run / "train_log.jsonl"), reference[1])
+
+
+def test_keyboard_interrupt_inside_the_library_saves_the_best_weights(tmp_path, reference, one_thread):
+    calls = {"n": 0}
+
+    def interrupt() -> bool:  # Ctrl-C arriving during epoch 8 (the stop hook runs after each epoch)
+        calls["n"] += 1
+        if calls["n"] == 7:
+            raise KeyboardInterrupt
+        return False
+
+    with pytest.raises(KeyboardInterrupt):
+        nldpc.train_run(nldpc.config_from_dict(CONFIG), tmp_path / "run", progress=False, stop=interrupt)
+    info = nldpc.load(tmp_path / "run").info["training"]
+    assert info["status"] == "interrupted" and info["best_epoch"] <= 7
+    assert load_checkpoint(tmp_path / "run" / "checkpoint.safetensors").epoch == 6
+    _same_weights(resume_run(tmp_path / "run", progress=False), reference[0])
+
+
+def test_divergence_names_epoch_and_term_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch, capsys):
+    import nldpc.training as training
+
+    real, calls = training.nldpc_loss, {"n": 0}
+
+    def poisoned(*args, **kwargs):  # the Lyapunov term turns NaN in the training batch of epoch 6
+        terms, traj = real(*args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == 11:  # full batch: one training and one dev call per epoch
+            nan = terms.lyapunov * float("nan")
+            terms = type(terms)(terms.total + nan, terms.objective, nan, terms.state, terms.input, terms.terminal)
+        return terms, traj
+
+    monkeypatch.setattr(training, "nldpc_loss", poisoned)
+    cfg = tiny_config_dict(training={"epochs": 10, "checkpoint_every": 2})
+    p = tmp_path / "c.toml"
+    p.write_text(config_to_toml(nldpc.config_from_dict(cfg)))
+    assert main(["train", str(p), "--out", str(tmp_path / "run"), "--quiet"]) == 3
+    err = capsys.readouterr().err
+    assert "diverged at epoch 6" in err and "non-finite" in err and "Traceback" not in err
+    assert any(f"'{term}' term" in err for term in ("lyapunov", "total"))
+    run = nldpc.load(tmp_path / "run")
+    info = run.info["training"]
+    assert info["status"] == "diverged" and info["diverged_epoch"] == 6 and info["best_epoch"] <= 5
+    assert all(torch.isfinite(v).all() for v in run.policy.state_dict().values())
+    ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.safetensors")
+    assert ckpt.epoch == 4  # the last good checkpoint, not overwritten
+    with pytest.raises(nldpc.ConfigError, match="resuming would repeat it"):
+        resume_run(tmp_path / "run", progress=False)
+
+
+def test_a_crash_during_the_final_commit_leaves_the_old_or_the_new_model(tmp_path, monkeypatch):
+    import nldpc.artifacts as artifacts
+
+    cfg = nldpc.config_from_dict(tiny_config_dict(training={"epochs": 2}))
+    run = nldpc.train_run(cfg, tmp_path / "run", progress=False)
+    old = {k: v.clone() for k, v in run.policy.state_dict().items()}
+    new_policy = nldpc.build_policy(cfg, run.problem)
+    new = new_policy.state_dict()
+
+    # Crash before model.json is written: the previous model is intact.
+    def crash(*args, **kwargs):
+        raise OSError("power cut")
+
+    monkeypatch.setattr(artifacts, "write_json", crash)
+    with pytest.raises(OSError, match="power cut"):
+        artifacts.save_model(run.run_dir, cfg, run.problem, new_policy, run.lyapunov)
+    monkeypatch.undo()
+    loaded = nldpc.load(run.run_dir)
+    assert all(torch.equal(loaded.policy.state_dict()[k], old[k]) for k in old)
+
+    # Crash after model.json, before the staged weights are renamed: load finishes the commit.
+    real_replace = os.replace
+
+    def crash_on_pending(src, dst):
+        if str(src).endswith(".pending"):
+            raise OSError("power cut")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(artifacts.os, "replace", crash_on_pending)
+    with pytest.raises(OSError, match="power cut"):
+        artifacts.save_model(run.run_dir, cfg, run.problem, new_policy, run.lyapunov)
+    monkeypatch.undo()
+    assert (run.run_dir / "model.safetensors.pending").is_file()
+    loaded = nldpc.load(run.run_dir)
+    assert all(torch.equal(loaded.policy.state_dict()[k], new[k]) for k in new)
+    assert not (run.run_dir / "model.safetensors.pending").exists()
+    assert json.loads((run.run_dir / "model.json").read_text())["format_version"] == 1
+
+
+def test_a_cut_last_log_line_is_dropped_on_resume(tmp_path, one_thread, reference):
+    calls = {"n": 0}
+
+    def stop() -> bool:
+        calls["n"] += 1
+        return calls["n"] >= 5
+
+    run_dir = tmp_path / "run"
+    nldpc.train_run(nldpc.config_from_dict(CONFIG), run_dir, progress=False, stop=stop)
+    with open(run_dir / "train_log.jsonl", "ab") as fh:  # a line cut by a kill
+        fh.write(b'{"epoch": 6, "train": {"tot')
+    _same_weights(resume_run(run_dir, progress=False), reference[0])
+    _same_log(read_log(run_dir / "train_log.jsonl"), reference[1])
