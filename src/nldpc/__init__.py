@@ -15,7 +15,7 @@ from .artifacts import TrainedRun, load
 from .builders import build_lyapunov, build_plant, build_policy, build_problem, make_splits
 from .config import ConfigError, ExperimentConfig, config_from_dict, default_config_path, load_config
 from .evaluation import EvaluationResult, evaluate, rollout_metrics, uniform_box_states
-from .experiment import evaluate_run, train_run
+from .experiment import evaluate_run, resume_run, train_run
 from .loss import LossTerms, nldpc_loss
 from .lqr import lqr_gain, solve_dare
 from .lyapunov import ICNNLyapunov, QuadraticLyapunov
@@ -39,6 +39,6 @@ __all__ = [
     "evaluate", "EvaluationResult", "rollout_metrics", "uniform_box_states",
     "ExperimentConfig", "ConfigError", "load_config", "config_from_dict", "default_config_path",
     "build_plant", "build_problem", "build_policy", "build_lyapunov", "make_splits",
-    "train_run", "evaluate_run", "load", "TrainedRun", "CorruptFileError",
+    "train_run", "resume_run", "evaluate_run", "load", "TrainedRun", "CorruptFileError",
     "solve_dare", "lqr_gain",
 ]

@@ -1,9 +1,10 @@
 """Command-line interface: a thin layer over the library.
 
 ``nldpc train [CONFIG] --out RUN_DIR`` (``nldpc train --resume RUN_DIR`` continues an
-interrupted run; Ctrl-C stops after the current epoch with a checkpoint), ``nldpc evaluate RUN_DIR`` and
-``nldpc run [CONFIG] --out RUN_DIR`` (train then evaluate). With no CONFIG the
-double-integrator config shipped inside the package is used.
+interrupted run; Ctrl-C stops after the current epoch with a checkpoint),
+``nldpc evaluate RUN_DIR [--against lqr,mpc]``, ``nldpc certify``, ``nldpc report``,
+``nldpc export`` and ``nldpc run [CONFIG] --out RUN_DIR`` (train, evaluate, certify, report:
+the main job). With no CONFIG the double-integrator config shipped inside the package is used.
 """
 
 from __future__ import annotations
