@@ -117,8 +117,9 @@ def nldpc_loss(
     elif rollout == "open_loop":
         traj = open_loop(plant, policy, x0)
         flat = traj.x[:, :-1].reshape(-1, nx)
-        v_now = lyapunov(flat)
-        v_next = lyapunov(plant.step(flat, policy.first_action(flat)))
+        # V(x_k) and V(F(x_k)) in one batch: half the calls through the network.
+        v_both = lyapunov(torch.cat([flat, plant.step(flat, policy.first_action(flat))]))
+        v_now, v_next = v_both[: flat.shape[0]], v_both[flat.shape[0]:]
     else:
         raise ValueError(f"training.rollout: expected one of {ROLLOUTS}, got {rollout!r}")
     T = traj.steps

@@ -129,7 +129,9 @@ class ICNNLyapunov(torch.nn.Module):
         """``g(x) - g(0)`` (or minus the tangent plane too), shape ``(batch,)``."""
         zero = torch.zeros_like(x[:1])
         if self.offset == "value":
-            return self.g(x) - self.g(zero)
+            # g(0) rides along in the same batch: one pass through the network, not two.
+            both = self.g(torch.cat([x, zero]))
+            return both[:-1] - both[-1]
         outer = torch.is_grad_enabled()
         with torch.enable_grad():
             zero.requires_grad_(True)

@@ -119,7 +119,9 @@ class _Progress:
 
 
 def _state(policy: torch.nn.Module, lyapunov: torch.nn.Module) -> dict:
-    return {"policy": copy.deepcopy(policy.state_dict()), "lyapunov": copy.deepcopy(lyapunov.state_dict())}
+    # Tensor clones, not copy.deepcopy: this runs every epoch and deepcopy's overhead showed in profiles.
+    return {"policy": {k: v.detach().clone() for k, v in policy.state_dict().items()},
+            "lyapunov": {k: v.detach().clone() for k, v in lyapunov.state_dict().items()}}
 
 
 def _finite(*modules: torch.nn.Module) -> bool:
