@@ -117,13 +117,16 @@ class MLPPolicy(torch.nn.Module):
 
     def raw(self, x: torch.Tensor) -> torch.Tensor:
         """Unsaturated output, shape ``(batch, N, nu)``."""
-        v = self.net(x / self.input_scale)
+        z = x / self.input_scale
         if self.zero_at_origin:
-            v = v - self.net(torch.zeros_like(x[:1]))
-        v = v.reshape(x.shape[0], self.horizon, self.nu)
+            # net(0) rides along in the same batch: one pass through the network, not two.
+            both = self.net(torch.cat([z, torch.zeros_like(z[:1])]))
+            v = both[:-1] - both[-1]
+        else:
+            v = self.net(z)
         if self.base_gains is not None:
-            v = v + torch.einsum("kij,bj->bki", self.base_gains, x)
-        return v
+            v = v + x @ self.base_gains.reshape(-1, self.nx).T
+        return v.reshape(x.shape[0], self.horizon, self.nu)
 
     def saturate(self, v: torch.Tensor) -> torch.Tensor:
         """Map raw inputs into the input box (identity for ``saturation='none'``)."""
