@@ -76,7 +76,10 @@ class PlantConfig:
 
 @dataclass(frozen=True)
 class ConstraintsConfig:
-    """Boxes on states, inputs and the terminal state; scalars broadcast to every coordinate."""
+    """Boxes on states, inputs and the terminal state; scalars broadcast to every coordinate.
+
+    ``training_margin`` shrinks the state box by that much on every side during training
+    only (evaluation and certificates use the real box)."""
 
     x_min: Vector = -math.inf
     x_max: Vector = math.inf
@@ -84,6 +87,7 @@ class ConstraintsConfig:
     u_max: Vector = math.inf
     terminal_min: Vector | None = None
     terminal_max: Vector | None = None
+    training_margin: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -219,6 +223,7 @@ _RULES: dict[str, _Rule] = {
     **{f"objective.{k}": _NONNEG for k in ("Q_V", "Q_h", "Q_g", "Q_terminal")},
     "objective.decrease_rate": (lambda v: 0 <= v < 1, "a number in [0, 1)", True),
     "objective.decrease_ball": _NONNEG,
+    "constraints.training_margin": _NONNEG,
     "initial_states.scale": _NONNEG,
     "initial_states.low": _ANY_FINITE,
     "initial_states.high": _ANY_FINITE,

@@ -13,6 +13,8 @@ epochs (and at the end), then the model, committed by ``model.json`` (see
 
 from __future__ import annotations
 
+import dataclasses
+
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -51,6 +53,7 @@ def _build(cfg: ExperimentConfig, source: str | None) -> _Built:
         torch.manual_seed(cfg.seed)
         problem = build_problem(cfg)
         built = _Built(problem, build_policy(cfg, problem), build_lyapunov(cfg, problem))
+        training_problem(problem, cfg.constraints.training_margin)  # validate the margin now
         device = torch.device(cfg.training.device)
         if device.type == "cuda" and not torch.cuda.is_available():
             raise ConfigError(f"training.device: {cfg.training.device!r}, but CUDA is not available here")
@@ -191,6 +194,7 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
     """One training session of a run folder, from scratch or from ``ckpt``, ending in :func:`save_model`."""
     t = cfg.training
     problem, policy, lyapunov = built.problem, built.policy, built.lyapunov
+    fit_problem = training_problem(problem, cfg.constraints.training_margin)
     opt_state, best = None, None
     if ckpt is not None:
         where = run_dir / CHECKPOINT
@@ -211,7 +215,7 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
     t0 = time.perf_counter()
     try:
         result = train(
-            problem, policy, lyapunov, splits.train, splits.dev,
+            fit_problem, policy, lyapunov, splits.train, splits.dev,
             epochs=t.epochs, lr=t.lr, weight_decay=t.weight_decay, batch_size=t.batch_size or None,
             rollout=t.rollout, rollout_steps=t.rollout_steps or None, lr_schedule=t.lr_schedule,
             grad_clip=t.grad_clip or None, seed=cfg.seed, device=t.device, progress=progress, on_epoch=log,
@@ -225,7 +229,7 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
                        f"`nldpc train --resume {run_dir}`")
             summary["stopped_at_epoch"] = result.stopped_at
         elif t.lyapunov_epochs:
-            ref = refine_lyapunov(problem, policy, lyapunov, splits.train, splits.dev, epochs=t.lyapunov_epochs,
+            ref = refine_lyapunov(fit_problem, policy, lyapunov, splits.train, splits.dev, epochs=t.lyapunov_epochs,
                                   lr=t.lyapunov_lr, steps=t.lyapunov_steps, device=t.device, progress=progress)
             summary.update({"lyapunov_best_epoch": ref.best_epoch, "lyapunov_dev_penalty": ref.best_dev_loss,
                             "lyapunov_seconds": ref.seconds})
@@ -258,6 +262,24 @@ def _restore_best(policy, lyapunov, best: BestSoFar | None, summary: dict) -> bo
     lyapunov.load_state_dict(best.weights["lyapunov"])
     summary.update({"best_epoch": best.epoch, "best_dev_loss": best.dev_loss})
     return True
+
+
+def training_problem(problem: ControlProblem, margin: float) -> ControlProblem:
+    """The problem trained on: the state box shrunk by ``margin`` on every finite side.
+
+    Training on a slightly tighter box leaves room for the small overshoots of unseen states;
+    evaluation and certificates always use the real box.
+    """
+    if not margin:
+        return problem
+    box = problem.state_set
+    if not isinstance(box, Box):
+        raise ConfigError("constraints.training_margin needs a box state constraint")
+    lo = torch.where(torch.isfinite(box.lower), box.lower + margin, box.lower)
+    hi = torch.where(torch.isfinite(box.upper), box.upper - margin, box.upper)
+    if not ((lo < 0) & (hi > 0)).all():
+        raise ConfigError(f"constraints.training_margin = {margin} leaves no box around the origin")
+    return dataclasses.replace(problem, state_set=Box(lo, hi))
 
 
 def _save(cfg, run_dir: Path, problem, policy, lyapunov, summary: dict, t0: float) -> TrainedRun:
