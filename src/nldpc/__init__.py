@@ -14,14 +14,18 @@ __version__ = "0.1.0"
 from .artifacts import TrainedRun, load
 from .builders import build_lyapunov, build_plant, build_policy, build_problem, make_splits
 from .config import ConfigError, ExperimentConfig, config_from_dict, default_config_path, load_config
+from .continuous import ContinuousLinearPlant, ContinuousPlant, discretize_linear, integrate
+from .equilibrium import OperatingPoint, ShiftedPlant, attach_operating_point, operating_point_of
 from .evaluation import EvaluationResult, evaluate, rollout_metrics, uniform_box_states
 from .experiment import evaluate_run, resume_run, train_run
+from .interop import plant_from_statespace, statespace_from_plant
 from .loss import LossTerms, nldpc_loss
 from .lqr import lqr_gain, solve_dare
 from .lyapunov import ICNNLyapunov, QuadraticLyapunov
 from .plants import FunctionPlant, LinearPlant, Plant
 from .policy import MLPPolicy
 from .problem import ControlProblem, NormalStates, SampledStates, UniformStates
+from .pvtol import PVTOLParameters, pvtol_dynamics, pvtol_linear_plant, pvtol_linearization, pvtol_nonlinear_plant
 from .rollout import Trajectory, closed_loop, open_loop
 from .sets import Box, InequalitySet
 from .storage import CorruptFileError
@@ -30,7 +34,10 @@ from .training import TrainingDiverged, TrainingResult, refine_lyapunov, train
 __all__ = [
     "__version__",
     "Box", "InequalitySet",
-    "Plant", "LinearPlant", "FunctionPlant",
+    "Plant", "LinearPlant", "FunctionPlant", "ContinuousLinearPlant", "ContinuousPlant",
+    "discretize_linear", "integrate", "OperatingPoint", "ShiftedPlant", "attach_operating_point",
+    "operating_point_of", "plant_from_statespace", "statespace_from_plant",
+    "PVTOLParameters", "pvtol_dynamics", "pvtol_linearization", "pvtol_linear_plant", "pvtol_nonlinear_plant",
     "ControlProblem", "NormalStates", "UniformStates", "SampledStates",
     "MLPPolicy", "ICNNLyapunov", "QuadraticLyapunov",
     "Trajectory", "closed_loop", "open_loop",
