@@ -20,8 +20,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
 
-SHARED_NOTE = ("The machine was shared with other work while this ran (2 cores); timings are "
-               "best of several interleaved repetitions, both sides with one thread.")
+SHARED_NOTE = "The machine was shared with other work while this ran (2 cores); one thread per process."
 
 
 def machine() -> str:
@@ -43,6 +42,20 @@ def versions(*extra: str) -> str:
     return ", ".join(parts)
 
 
+def code_version() -> str:
+    """``git`` commit of the repository and whether the work tree had uncommitted changes."""
+    import subprocess
+
+    try:
+        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "not a git checkout"
+    return f"commit {head}" + (" with uncommitted changes" if dirty else "")
+
+
 def command(argv: Sequence[str] | None = None) -> str:
     """The command line that is running, relative to the repository root where possible."""
     exe = Path(sys.executable)
@@ -58,8 +71,8 @@ def command(argv: Sequence[str] | None = None) -> str:
 def header(title: str, argv: Sequence[str] | None, *, extra_versions: Sequence[str] = (), notes: str = "") -> str:
     """Markdown section header: title, command, machine, versions, and the shared-machine note."""
     lines = [f"## {title}", "", f"Command: `{command(argv)}`", "", f"Machine: {machine()}", "",
-             f"Versions: {versions(*extra_versions)}", "", f"Date: {time.strftime('%Y-%m-%d %H:%M %Z')}. "
-             f"{SHARED_NOTE}"]
+             f"Versions: {versions(*extra_versions)}; code: {code_version()}", "",
+             f"Date: {time.strftime('%Y-%m-%d %H:%M %Z')}. {SHARED_NOTE}"]
     if notes:
         lines += ["", notes]
     return "\n".join(lines) + "\n"

@@ -1,9 +1,9 @@
 """Train one config with :func:`nldpc.train_run` in a fresh process and report its times as JSON.
 
 Used by ``benchmarks/training_vs_neuromancer.py``: ``python _nldpc_train.py CONFIG RUN_DIR``
-prints ``{"import_s", "train_s", "train_cpu_s", "wall_s"}`` on its last line. ``train_s`` is
+prints ``{"import_s", "train_s", "train_cpu_s", "refine_s", "wall_s"}`` on its last line. ``train_s`` is
 the training loops' wall time as recorded in ``model.json`` (``train_seconds``: joint
-training plus the optional ``V`` refinement); ``train_cpu_s`` is the CPU time of the same
+training plus the optional ``V`` refinement, whose share is ``refine_s``); ``train_cpu_s`` is the CPU time of the same
 loops (``time.process_time`` around :func:`nldpc.train` and :func:`nldpc.refine_lyapunov`),
 which other load on a shared machine disturbs much less than wall time (one-time set-up
 of the process, such as torch's first optimizer, is paid before either clock starts).
@@ -45,7 +45,9 @@ def main(argv: list[str]) -> int:
     experiment.refine_lyapunov = timed(experiment.refine_lyapunov)
     t1 = time.perf_counter()
     run = experiment.train_run(nldpc.load_config(config), run_dir, progress=False)
-    print(json.dumps({"import_s": import_s, "train_s": run.info["training"]["train_seconds"], "train_cpu_s": cpu[0],
+    info = run.info["training"]
+    print(json.dumps({"import_s": import_s, "train_s": info["train_seconds"], "train_cpu_s": cpu[0],
+                      "refine_s": info.get("lyapunov_seconds", 0.0),
                       "wall_s": time.perf_counter() - t1, "threads": torch.get_num_threads()}))
     return 0
 

@@ -17,7 +17,11 @@ Run::
     .venv/bin/python benchmarks/evaluate_pvtol.py [--configs pvtol pvtol_nonlinear] [--threads 1 2]
         [--out runs/bench_pvtol] [--reuse]
 
-``--reuse`` evaluates existing run folders instead of training (no timing then).
+``--reuse`` evaluates existing run folders instead of training. ``--time-epochs K`` only times:
+each config is trained for ``K`` epochs of the first phase (the second, ``V``-only phase in
+full) with each thread count, and the full first phase is extrapolated linearly in epochs
+(on a machine whose cores are shared, a full run with more threads than free cores can take
+many times longer than one thread, which says nothing about the code).
 """
 
 from __future__ import annotations
@@ -62,17 +66,37 @@ def machine() -> str:
             f"torch {torch.__version__}; load average at start {load[0]:.2f}")
 
 
-def train(config: Path, out: Path, threads: int) -> dict:
+def train(config: Path, out: Path, threads: int, epochs: int | None = None) -> dict:
     """Train in a fresh process; wall time of the process and of the training loop."""
     exe = Path(sys.executable).with_name("nldpc")
     cmd = [str(exe), "--threads", str(threads), "train", str(config), "--out", str(out), "--quiet"]
+    if epochs:
+        cmd += ["--epochs", str(epochs)]
     load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True)
     wall = time.perf_counter() - t0
     info = read_json(out / "model.json")["training"]
-    return {"threads": threads, "process_s": wall, "train_s": info["train_seconds"],
-            "load": (load0 + os.getloadavg()[0]) / 2, "command": shlex.join(cmd)}
+    phase2 = info.get("lyapunov_seconds", 0.0)
+    return {"threads": threads, "process_s": wall, "train_s": info["train_seconds"], "phase2_s": phase2,
+            "load": (load0 + os.getloadavg()[0]) / 2, "command": shlex.join(cmd), "epochs": epochs}
+
+
+def timing_table(names: list[str], threads: list[int], epochs: int, out: Path) -> list[str]:
+    """Per-epoch time of the first phase with each thread count, and the extrapolated full run."""
+    lines = ["| config | threads | epochs timed | phase 1 s/epoch | phase 2 (V) s | extrapolated training s | "
+             "process s | load |", "|---|---|---|---|---|---|---|---|"]
+    for name in names:
+        config = default_config_path(name)
+        full = nldpc.load_config(config).training.epochs
+        for n in threads:
+            t = train(config, out / f"{name}_time_t{n}", n, epochs)
+            per = (t["train_s"] - t["phase2_s"]) / epochs
+            total = per * full + t["phase2_s"]
+            lines.append(f"| {name} | {n} | {epochs} | {per:.2f} | {t['phase2_s']:.0f} | {total:.0f} "
+                         f"| {t['process_s']:.0f} | {t['load']:.1f} |")
+            print(f"timed {name} with {n} threads", file=sys.stderr)
+    return lines
 
 
 def clipped_lqr(problem: nldpc.ControlProblem):
@@ -107,6 +131,7 @@ def evaluate_lqr(run) -> dict:
 def row(config: str, policy: str, region: str, r, times: str) -> str:
     stab = "?" if r.n_stabilizable is None else str(r.n_stabilizable)
     ratio = "n/a" if not np.isfinite(r.cost_ratio) else f"{r.cost_ratio:.4f}"
+    region = region.replace("|", "\\|")
     return (f"| {config} | {policy} | {region} | {r.n_states} | {stab} | {100 * r.reach_rate:.2f} % | "
             f"{r.input_violations} | {r.state_violations} | {100 * r.decrease_rate:.2f} % | {ratio} | {times} |")
 
@@ -134,11 +159,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", nargs="+", type=int, default=[1, 2])
     p.add_argument("--out", default="runs/bench_pvtol")
     p.add_argument("--reuse", action="store_true", help="evaluate existing runs, do not train")
+    p.add_argument("--time-epochs", type=int, default=0, help="only time K epochs per thread count")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
+    if args.time_epochs:
+        lines = timing_table(args.configs, args.threads, args.time_epochs, Path(args.out))
+        print(f"Command: `{shlex.join([Path(sys.executable).name, *sys.argv])}`\n\nMachine: {machine()}\n")
+        print("\n".join(lines))
+        return 0
     header = [f"Command: `{shlex.join([Path(sys.executable).name, *sys.argv])}`", "", f"Machine: {machine()}", "",
-              "| config | policy | region | states | stabilizable | reach ||x_50|| < 0.01 | u-viol | x-viol | "
-              "V decreasing | cost / optimal | training wall time |",
+              "| config | policy | region | states | stabilizable | reach \\|\\|x_50\\|\\| < 0.01 | u-viol | x-viol | "
+              "V decreasing (learned V) | cost / optimal | training wall time |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
     lines, accept, commands = [], [], []
     for name in args.configs:

@@ -128,9 +128,11 @@ def profile(base, *, horizon: int, samples: int, epochs: int) -> str:
     st = pstats.Stats(prof).stats  # type: ignore[attr-defined]
     parts = {"train (whole loop)": ("training.py", "train"),
              "loss forward, all (train + dev)": ("loss.py", "nldpc_loss"),
-             "  dev loss (no grad)": ("training.py", "dev_loss"),
-             "  closed-loop rollout": ("rollout.py", "closed_loop"), "  open-loop rollout": ("rollout.py", "open_loop"),
-             "  V (ICNN) forward": ("lyapunov.py", "forward"), "  policy forward": ("policy.py", "forward"),
+             "- of which dev loss (no grad)": ("training.py", "dev_loss"),
+             "- of which closed-loop rollout": ("rollout.py", "closed_loop"),
+             "- of which open-loop rollout": ("rollout.py", "open_loop"),
+             "- of which V (ICNN) forward": ("lyapunov.py", "forward"),
+             "- of which policy forward (also inside the rollout)": ("policy.py", "forward"),
              "backward": ("_tensor.py", "backward"), "optimizer step": ("optimizer.py", "wrapper"),
              "weight copies (_state)": ("training.py", "_state"), "finite checks": ("training.py", "_finite")}
     found = {}
@@ -141,7 +143,8 @@ def profile(base, *, horizon: int, samples: int, epochs: int) -> str:
     total = found.get("train (whole loop)", float("nan"))
     rows = [(k, f"{found[k]:.3f}", f"{100 * found[k] / total:.1f}%") for k in parts if k in found]
     return (f"Profile (cProfile, cumulative seconds) of {epochs} epochs of the double integrator, N = {horizon}, "
-            f"{samples} samples, rollout `{cfg.training.rollout}`:\n\n"
+            f"{samples} samples, rollout `{cfg.training.rollout}`. Times are cumulative and nest (the loss "
+            f"holds the rollout, the rollout the policy), so the shares do not add up to 100 %:\n\n"
             + _bench.table(("part", "seconds", "share of the loop"), rows))
 
 
@@ -151,6 +154,7 @@ def plot(points: list[Point], path: Path) -> bool:
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        import matplotlib.ticker
     except ImportError:
         return False
     sweeps = [("nx", "state dimension nx"), ("N", "horizon N"), ("m", "samples m")]
@@ -164,6 +168,8 @@ def plot(points: list[Point], path: Path) -> bool:
         ax.loglog(x, y, "o-", label="wall s / epoch (median)")
         ax.loglog(x, [p.epoch_cpu_s for p in pts], "s-", label="CPU s / epoch (mean)")
         ax.loglog(x, y[0] * x / x[0], "k--", lw=0.8, label="linear from the first point")
+        ax.set_xticks(x, [f"{v:g}" for v in x])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel(label)
         ax.set_ylabel("s / epoch")
         ax.grid(True, which="both", alpha=0.3)

@@ -143,9 +143,17 @@ def held_out(cfg: nldpc.ExperimentConfig) -> HeldOut:
     return HeldOut(problem, x0, feas, cost, ec.steps, ec.reach_tol, ec.ball)
 
 
-def score(h: HeldOut, policy: torch.nn.Module, lyapunov: torch.nn.Module) -> dict[str, nldpc.EvaluationResult]:
-    return {r: nldpc.evaluate(h.problem, policy, lyapunov, x, steps=h.steps, reach_tol=h.reach_tol, ball=h.ball,
+def score(h: HeldOut, policy: torch.nn.Module, lyapunov: torch.nn.Module, *,
+          reach_tol: float | None = None) -> dict[str, nldpc.EvaluationResult]:
+    """:func:`nldpc.evaluate` on every region (``reach_tol`` defaults to the config's)."""
+    tol = h.reach_tol if reach_tol is None else reach_tol
+    return {r: nldpc.evaluate(h.problem, policy, lyapunov, x, steps=h.steps, reach_tol=tol, ball=h.ball,
                               stabilizable=h.feasible[r], optimal_cost=h.cost[r], region=r) for r, x in h.x0.items()}
+
+
+def loose_reach(h: HeldOut, policy: torch.nn.Module) -> dict[str, float]:
+    """Reach rate with ``||x_T|| < 0.1`` (the tolerance of the design notes' NeuroMANCER figures)."""
+    return {r: e.reach_rate for r, e in score(h, policy, nldpc.QuadraticLyapunov(h.problem.nx), reach_tol=0.1).items()}
 
 
 def neuromancer_policy(arrays: dict) -> nldpc.MLPPolicy:
@@ -240,8 +248,10 @@ def main(argv: list[str] | None = None) -> int:
     epochs = paper.training.epochs
     times: dict[str, list[float]] = {}
     cpu: dict[str, list[float]] = {}
+    refine: dict[str, list[float]] = {}
     imports: dict[str, list[float]] = {}
     results: dict[str, dict] = {}
+    loose: dict[str, dict[str, float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp_p = Path(tmp)
         data = tmp_p / "data.npz"
@@ -258,28 +268,39 @@ def main(argv: list[str] | None = None) -> int:
                     float(nm["import_neuromancer_s"] + nm["import_torch_s"]))
                 imports.setdefault("neuromancer alone (torch already imported)", []).append(
                     float(nm["import_neuromancer_s"]))
-                results.setdefault(key, score_neuromancer(h, nm))
+                if key not in results:
+                    results[key] = score_neuromancer(h, nm)
+                    loose[key] = loose_reach(h, neuromancer_policy(nm))
             for k, path in cfg_files.items():
                 run_dir = tmp_p / f"run_{r}_{len(times)}"
                 ours = run_ours(path, run_dir)
                 times.setdefault(k, []).append(ours["train_s"])
                 cpu.setdefault(k, []).append(ours["train_cpu_s"])
+                refine.setdefault(k, []).append(ours["refine_s"])
                 imports.setdefault("torch + nldpc", []).append(ours["import_s"])
                 if k not in results:
                     run = nldpc.load(run_dir)
                     results[k] = score(h, run.policy, run.lyapunov)
+                    loose[k] = loose_reach(h, run.policy)
         if nm_py is not None and args.nm_long_epochs:
             nm = run_neuromancer(nm_py, data, tmp_p / "nm_long.npz", epochs=args.nm_long_epochs, steps=h.steps)
             key = f"NeuroMANCER {args.nm_long_epochs} epochs"
             times[key] = [float(nm["train_s"])]
             cpu[key] = [float(nm["train_cpu_s"])]
             results[key] = score_neuromancer(h, nm)
-    text = report(argv, args, configs, rec_path, times, cpu, imports, results, install_s, nm_versions, splits)
+            loose[key] = loose_reach(h, neuromancer_policy(nm))
+    text = report(argv, args, configs, rec_path, times, cpu, imports, results, loose, install_s, nm_versions,
+                  splits)
+    refined = {k: v for k, v in refine.items() if any(v)}
+    if refined:
+        text += ("\nOf our wall times, the `V` refinement phase (`training.lyapunov_epochs`) took: "
+                 + "; ".join(f"{k}: {', '.join(f'{t:.2f}' for t in v)} s" for k, v in refined.items()) + ".\n")
     _bench.write(args.out, text)
     return 0
 
 
-def report(argv, args, configs, rec_path, times, cpu, imports, results, install_s, nm_versions, splits) -> str:
+def report(argv, args, configs, rec_path, times, cpu, imports, results, loose, install_s, nm_versions,
+           splits) -> str:
     nm_key = next((k for k in times if k.startswith("NeuroMANCER")), None)
     nm_best = min(times[nm_key]) if nm_key else None
     nm_cpu = min(cpu[nm_key]) if nm_key else None
@@ -312,13 +333,14 @@ def report(argv, args, configs, rec_path, times, cpu, imports, results, install_
         ok, why = floors(res)
         for region, e in res.items():
             qrows.append((k, region, f"{e.n_stabilizable}/{e.n_states}", f"{100 * e.reach_rate:.1f}%",
+                          f"{100 * loose[k][region]:.1f}%",
                           e.input_violations, e.state_violations, f"{100 * e.decrease_rate:.1f}%",
                           f"{e.cost_ratio:.3f}", why if region == "|x_i| <= 4" else ""))
     text += ("\nQuality with nldpc's metrics on the same held-out states (rates and violations on the "
              "stabilizable states, 50 steps, reach = ||x_50|| < 0.01, cost ratio = mean closed-loop cost / mean "
              "optimal constrained cost):\n\n")
-    text += _bench.table(("trainer", "region", "stabilizable", "reach", "u-viol", "x-viol", "V-decr",
-                          "cost ratio", "quality floors"), qrows)
+    text += _bench.table(("trainer", "region", "stabilizable", "reach", "reach (< 0.1)", "u-viol", "x-viol",
+                          "V-decr", "cost ratio", "quality floors"), qrows)
     return text
 
 

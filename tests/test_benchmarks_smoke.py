@@ -1,5 +1,8 @@
 """Every benchmark script runs end to end on a tiny size (no timing is asserted).
 
+``benchmarks/evaluate_pvtol.py`` (trains the PVTOL configs) and ``benchmarks/verify_roa.py``
+(needs trained runs) have no tiny size and are left out.
+
 NeuroMANCER itself runs only where its benchmark venv exists (``.bench-venvs/neuromancer``,
 created by ``benchmarks/training_vs_neuromancer.py``; its import alone takes 30-60 s); the
 parts of that benchmark that do not need it (our side, scoring an exported NeuroMANCER
@@ -9,6 +12,7 @@ policy, the quality floors) are tested here with a stand-in.
 from __future__ import annotations
 
 import importlib.util
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -26,12 +30,14 @@ BENCH = ROOT / "benchmarks"
 NM_VENV = ROOT / ".bench-venvs" / "neuromancer" / "bin" / "python"
 
 
-def _run(script: str, *args: str, tmp_path: Path) -> str:
+def _run(script: str, *args: str, tmp_path: Path, tiny: bool = True) -> str:
+    """Run a benchmark script (``--tiny --out FILE`` unless ``tiny=False``); its Markdown."""
     out = tmp_path / f"{Path(script).stem}.md"
-    proc = subprocess.run([sys.executable, str(BENCH / script), "--tiny", "--out", str(out), *args],
+    extra = ["--tiny", "--out", str(out)] if tiny else []
+    proc = subprocess.run([sys.executable, str(BENCH / script), *extra, *args],
                           capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    text = out.read_text()
+    text = out.read_text() if tiny else proc.stdout
     assert text.startswith("## ") and "Command: `" in text and "Machine: " in text and "| " in text
     return text
 
@@ -59,9 +65,17 @@ def test_training_scaling(tmp_path):
         assert (tmp_path / "training_scaling.png").is_file()
 
 
-def test_statistical_throughput(tmp_path):
-    text = _run("statistical_throughput.py", tmp_path=tmp_path)
-    assert "closed_loop + rollout_metrics" in text and "| PVTOL |" in text
+def test_certificate_throughput(tmp_path):
+    pytest.importorskip("nldpc.certificates.statistical")
+    text = _run("certificate_throughput.py", "--m", "50", "--steps", "3", "--repeats", "1", tmp_path=tmp_path,
+                tiny=False)
+    assert "steps/s" in text
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="no C compiler")
+def test_export_latency(tmp_path):
+    text = _run("export_latency.py", "--calls", "500", "--reps", "1", tmp_path=tmp_path, tiny=False)
+    assert "| PVTOL |" in text
 
 
 def test_training_vs_neuromancer_our_side(tmp_path):

@@ -13,8 +13,12 @@ import nldpc
 from conftest import tiny_config_dict
 from nldpc.certificates import verify_region
 from nldpc.certificates.certify import certify_run, comparison_matrices
-from nldpc.certificates.statistical import (clopper_pearson_lower, hoeffding_lower, samples_needed,
-                                            statistical_certificate)
+from nldpc.certificates.statistical import (
+    clopper_pearson_lower,
+    hoeffding_lower,
+    samples_needed,
+    statistical_certificate,
+)
 from nldpc.cli import main
 
 DI_A = np.array([[1.2, 1.0], [0.0, 1.0]])
@@ -194,3 +198,19 @@ def test_certify_bad_input_gives_clear_errors(tiny_run, tmp_path, capsys):
         certify_run(tiny_run, delta=2.0, write=False)
     with pytest.raises(ValueError, match="m: expected"):
         certify_run(tiny_run, m=0, write=False)
+
+
+def test_ball_is_chosen_by_sampling_and_stated():
+    from nldpc.certificates import suggest_ball
+
+    K, P = nldpc.lqr_gain(DI_A, DI_B, 5 * np.eye(2), 0.5 * np.eye(1))
+    problem, pol = di_problem(), clipped(K)
+    choice = suggest_ball(problem, pol, P, samples=4000)
+    assert choice.ball in choice.candidates and len(choice.estimates) == len(choice.candidates)
+    cert = verify_region(problem, pol, P, time_limit=10, volume_samples=0, close_ball=False, probes=256)
+    assert cert.ball_source.startswith("auto") and cert.ball in choice.candidates
+    for bad in (-1.0, 0.0, 20.0, "big"):
+        with pytest.raises(ValueError, match="ball"):
+            verify_region(problem, pol, P, ball=bad, time_limit=1)
+    with pytest.raises(ValueError, match="margin"):
+        verify_region(problem, pol, P, margin=-1.0)

@@ -126,8 +126,9 @@ def test_rk4_matches_solve_ivp_to_stated_error(float64):
 
 def test_gradients_flow_through_rk4(float64):
     plant = pvtol_nonlinear_plant(substeps=2)
-    x = (0.3 * torch.randn(3, 6, dtype=torch.float64)).requires_grad_(True)
-    u = torch.randn(3, 2, dtype=torch.float64).requires_grad_(True)
+    gen = torch.Generator().manual_seed(2)
+    x = (0.3 * torch.randn(3, 6, dtype=torch.float64, generator=gen)).requires_grad_(True)
+    u = torch.randn(3, 2, dtype=torch.float64, generator=gen).requires_grad_(True)
     assert torch.autograd.gradcheck(plant.step, (x, u))
 
     def pendulum(x, u):
@@ -171,7 +172,8 @@ def test_hover_is_the_origin_and_deviation_model_matches_physical_model(float64)
     assert torch.equal(zero, torch.zeros(4, 6))
     assert plant.u_e.tolist() == [0.0, P.hover_thrust] and plant.state_units[2] == "rad"
     # The deviation form (free of the m g cancellation) agrees with the physical equations.
-    x, u = 0.5 * torch.randn(16, 6), 3 * torch.randn(16, 2)
+    gen = torch.Generator().manual_seed(1)
+    x, u = 0.5 * torch.randn(16, 6, generator=gen), 3 * torch.randn(16, 2, generator=gen)
     op = operating_point_of(plant)
     phys = pvtol_dynamics(op.state_to_physical(x), op.input_to_physical(u), P)
     assert torch.allclose(plant.derivative(x, u), phys, atol=1e-12)
@@ -204,9 +206,12 @@ def test_shifted_plant_has_its_equilibrium_at_the_origin_and_round_trips_units()
                                state_units=["m", "m/s"], input_names=["T"], input_units=["N"])
     plant = ShiftedPlant(nldpc.FunctionPlant(f, nx=2, nu=1), op)
     assert torch.equal(plant.step(torch.zeros(1, 2), torch.zeros(1, 1)), torch.zeros(1, 2))
-    x, u = torch.randn(5, 2), torch.randn(5, 1)
+    gen = torch.Generator().manual_seed(0)
+    x, u = torch.randn(5, 2, generator=gen), torch.randn(5, 1, generator=gen)
     X, U = op.state_to_physical(x), op.input_to_physical(u)
-    assert torch.allclose(op.state_to_deviation(X), x) and torch.allclose(op.input_to_deviation(U), u)
+    # float32 round trip through offsets of 10 m and 19.6 N: exact to the offsets' round-off.
+    assert torch.allclose(op.state_to_deviation(X), x, atol=1e-5)
+    assert torch.allclose(op.input_to_deviation(U), u, atol=1e-5)
     assert torch.allclose(op.state_to_physical(plant.step(x, u)), f(X, U), atol=1e-5)
     assert np.allclose(op.state_to_physical(np.zeros((3, 2))), [[10.0, 0.0]] * 3)
     traj = nldpc.closed_loop(plant, _Zero(1), x, 4)

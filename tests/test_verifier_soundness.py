@@ -16,8 +16,7 @@ import nldpc
 from nldpc.certificates import UnsupportedModelError, verify_level, verify_region
 from nldpc.certificates.bounds import LinBounds
 from nldpc.certificates.networks import QuadraticModel, closed_loop_model, lyapunov_model
-from nldpc.certificates.relax import (Clamp, LeakyReLU, ReLU, SmoothReLU, Tanh, TanhSaturation, relax,
-                                      square_lines)
+from nldpc.certificates.relax import Clamp, LeakyReLU, ReLU, SmoothReLU, Tanh, TanhSaturation, relax, square_lines
 
 F64 = torch.float64
 
@@ -254,8 +253,11 @@ def test_unsupported_structures_are_named():
 
 # ----------------------------------------------------------------------------- random networks, sampled
 
-@pytest.mark.parametrize(("seed", "act", "vact", "sat"), [(0, "relu", "relu", "clamp"), (1, "relu", "smooth_relu", "clamp"),
-                                                          (2, "tanh", "relu", "tanh"), (3, "relu", "relu", "none")])
+RANDOM_CASES = [(0, "relu", "relu", "clamp"), (1, "relu", "smooth_relu", "clamp"), (2, "tanh", "relu", "tanh"),
+                (3, "relu", "relu", "none")]
+
+
+@pytest.mark.parametrize(("seed", "act", "vact", "sat"), RANDOM_CASES)
 def test_verified_regions_of_random_networks_show_no_violation_among_1e5_samples(seed, act, vact, sat):
     K, _ = lqr()
     prob = problem(DI_A, DI_B)
@@ -288,3 +290,43 @@ def test_verified_regions_of_random_networks_show_no_violation_among_1e5_samples
                      + [torch.stack([torch.linspace(-10, 10, 2000), torch.full((2000,), s)], 1) for s in (-10, 10)])
     with torch.no_grad():
         assert torch.all(Vd(edge.to(F64)) > c)
+
+
+def test_ball_closure_reports_why_it_cannot_close():
+    from nldpc.certificates import local_stability
+
+    K, _ = lqr()
+    plant = nldpc.LinearPlant(DI_A, DI_B)
+    smooth = linear_policy(DI_A, DI_B, K, layers=1, width=4, residual=1.0, act="tanh")
+    assert "not piecewise linear" in local_stability(closed_loop_model(plant, smooth), ball=0.1).reason
+    unstable = linear_policy(DI_A, DI_B, [[0.3, 0.3]], residual=0.0)
+    res = local_stability(closed_loop_model(plant, unstable), ball=0.1)
+    assert not res.verified and "not Schur" in res.reason and res.spectral_radius > 1
+    good = local_stability(closed_loop_model(plant, linear_policy(DI_A, DI_B, K, residual=0.0)), ball=0.1)
+    assert good.verified and good.mu > 0 and good.spectral_radius < 1
+    M = np.array(good.M)
+    np.testing.assert_allclose(M, DI_A + DI_B @ np.asarray(K), atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["quadratic", "icnn"])
+def test_decrease_bounds_contain_sampled_differences(kind):
+    K, P = lqr()
+    pol = linear_policy(DI_A, DI_B, K, saturation="clamp", layers=2, width=8, residual=1.0).double()
+    plant = nldpc.LinearPlant(DI_A, DI_B).double()
+    cl = closed_loop_model(plant, pol)
+    torch.manual_seed(7)
+    if kind == "quadratic":
+        V = nldpc.QuadraticLyapunov(2, P=P).double()
+    else:
+        V = nldpc.ICNNLyapunov(2, layers=2, width=8, offset="tangent", eps=0.05).double().eval()
+    m = lyapunov_model(V)
+    c, r, pts = _cells(seed=8)
+    xb = LinBounds.cells(c, r)
+    _, _, fb = cl.step(xb)
+    vx, vf, dhi = m.pair(xb, fb)
+    flat = pts.reshape(-1, 2)
+    with torch.no_grad():
+        d = (V(plant.step(flat, pol.first_action(flat))) - V(flat)).reshape(pts.shape[:2])
+        v = V(flat).reshape(pts.shape[:2])
+    assert torch.all(d.max(1).values <= dhi + 1e-10)
+    assert torch.all(v.min(1).values >= m.lower(xb, vx) - 1e-10)

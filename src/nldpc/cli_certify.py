@@ -26,6 +26,15 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _ball(text: str):
+    if text == "auto":
+        return text
+    v = float(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0 or 'auto', got {text}")
+    return v
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nldpc certify``."""
     parser.add_argument("run_dir", help="run folder written by 'nldpc train'")
@@ -35,9 +44,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--distribution", choices=("box", "training", "sublevel"), default="box",
                         help="initial states: uniform on the state box, the training distribution, or {V <= c}")
     parser.add_argument("--seed", type=int, default=20240617, help="seed of the fresh samples")
-    parser.add_argument("--ball", type=float, default=None,
-                        help="half-width r of the exempt box |x|_inf <= r (default 1%% of the state box)")
-    parser.add_argument("--margin", type=float, default=1e-6, help="required decrease V(F(x)) - V(x) < -margin")
+    parser.add_argument("--ball", type=_ball, default="auto",
+                        help="half-width r of the exempt box |x|_inf <= r, or 'auto' (default: chosen by sampling)")
+    parser.add_argument("--margin", type=float, default=0.0,
+                        help="required decrease V(F(x)) - V(x) < -margin (default 0: strict decrease)")
     parser.add_argument("--time-limit", type=float, default=90.0, help="seconds for the learned V's verification")
     parser.add_argument("--compare-time-limit", type=float, default=30.0, help="seconds per quadratic V")
     parser.add_argument("--no-compare", action="store_true", help="skip the quadratic comparison")

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from .evaluation import TrajectoryChecks, rollout_metrics, uniform_box_states
+from .plants import plant_dtype
 from .problem import ControlProblem
 from .rollout import Trajectory, closed_loop
 from .sets import Box
@@ -182,8 +183,7 @@ def _summary(name: str, label: str, c: TrajectoryChecks, mask: np.ndarray, optim
 def _plant_step(problem: ControlProblem) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """``f(x, u)`` on numpy arrays ``(batch, nx)``, ``(batch, nu)``, through the problem's torch plant."""
     plant = problem.plant
-    p = next(iter([*plant.parameters(), *plant.buffers()]), None)
-    dtype = p.dtype if p is not None and p.is_floating_point() else torch.get_default_dtype()
+    dtype = plant_dtype(plant)
 
     def step(x: np.ndarray, u: np.ndarray) -> np.ndarray:
         with torch.no_grad():
@@ -419,16 +419,16 @@ def comparison_table(results: dict[str, Comparison] | Comparison, *, markdown: b
     """
     comps = [results] if isinstance(results, Comparison) else list(results.values())
     cols = ("region", "controller", "stabilizable", "reach", "u-viol", "x-viol", "V-decr", "cost ratio",
-            "step median", "step p99")
+            "median ratio", "step median", "step p99")
     rows = []
     for c in comps:
         stab = "?" if c.n_stabilizable is None else f"{c.n_stabilizable}/{c.n_states}"
         for r in c.controllers:
-            ratio = "n/a" if not np.isfinite(r.cost_ratio) else f"{r.cost_ratio:.4f}"
+            ratio, mratio = ("n/a" if not np.isfinite(v) else f"{v:.4f}" for v in (r.cost_ratio, r.median_cost_ratio))
             name = f"mpc N={r.horizon}" if r.controller == "mpc" else r.controller
             rows.append((c.region, name,
                          stab, _pct(r.reach_rate), r.input_violations, r.state_violations, _pct(r.decrease_rate),
-                         ratio, _fmt_time(r.step_median_s), _fmt_time(r.step_p99_s)))
+                         ratio, mratio, _fmt_time(r.step_median_s), _fmt_time(r.step_p99_s)))
     if markdown:
         lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         lines += ["| " + " | ".join(str(v).replace("|", "\\|") for v in row) + " |" for row in rows]

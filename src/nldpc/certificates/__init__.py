@@ -5,16 +5,31 @@
 * :func:`verify_region` -- the largest sublevel set ``{V <= c}`` proven (by sound bound
   propagation with branch and bound, never by sampling) to be inside the state constraints,
   to satisfy the input constraints and to have ``V`` decrease along the closed loop outside a
-  small box, with the box closed by the local linearization where the loop is piecewise linear.
+  small box, with the box closed by the local linearization where the loop is piecewise linear;
+  :func:`verify_level` proves or refutes one level.
 * :func:`certify_run` -- both for a trained run folder, written to ``certificate.json``.
 """
 
+from .ball import BallChoice, suggest_ball
+from .certify import CertificateReport, certify_run, comparison_matrices
 from .local import LocalStability, local_stability
 from .networks import UnsupportedModelError, closed_loop_model, lyapunov_model
 from .search import Counterexample, OpenBox
+from .statistical import (
+    SampleSize,
+    StatisticalCertificate,
+    clopper_pearson_lower,
+    hoeffding_lower,
+    samples_needed,
+    statistical_certificate,
+)
 from .verify import RegionCertificate, region_statement, verify_level, verify_region
 
 __all__ = [
-    "RegionCertificate", "verify_region", "verify_level", "region_statement", "Counterexample", "OpenBox",
-    "LocalStability", "local_stability", "UnsupportedModelError", "closed_loop_model", "lyapunov_model",
+    "statistical_certificate", "StatisticalCertificate", "samples_needed", "SampleSize",
+    "hoeffding_lower", "clopper_pearson_lower",
+    "verify_region", "verify_level", "RegionCertificate", "region_statement", "Counterexample", "OpenBox",
+    "LocalStability", "local_stability", "BallChoice", "suggest_ball",
+    "certify_run", "CertificateReport", "comparison_matrices",
+    "UnsupportedModelError", "closed_loop_model", "lyapunov_model",
 ]

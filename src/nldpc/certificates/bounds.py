@@ -255,8 +255,8 @@ def quad_diff_upper(P: torch.Tensor, xb: LinBounds, yb: LinBounds) -> torch.Tens
     g = gamma(2 * n + 6)
     aGy, aGx, ahy, ahx = Gy.abs(), Gx.abs(), hy.abs(), hx.abs()
     eH = g * (aGy.transpose(1, 2) @ (Pa @ aGy) + aGx.transpose(1, 2) @ (Pa @ aGx))
-    lam = torch.linalg.eigvalsh(H)[:, -1]
-    lam_up = lam + torch.linalg.matrix_norm(eH) + 8 * n * ROUND * torch.linalg.matrix_norm(H)
+    lam_up = torch.linalg.eigvalsh(H)[:, -1] + 8 * n * ROUND * torch.linalg.matrix_norm(H)
+    lam_p = lam_up.clamp(min=0.0)
     e_lin = g * 2.0 * (((ahy @ Pa)[:, None, :] @ aGy)[:, 0] + ((ahx @ Pa)[:, None, :] @ aGx)[:, 0]).sum(1)
     e_c0 = g * (((ahy @ Pa) * ahy).sum(1) + ((ahx @ Pa) * ahx).sum(1))
 
@@ -265,6 +265,22 @@ def quad_diff_upper(P: torch.Tensor, xb: LinBounds, yb: LinBounds) -> torch.Tens
         z = (P @ G).abs().sum(2) + (h @ P).abs()
         return 2.0 * (d * z).sum(1) + ((d @ Pa) * d).sum(1)
 
-    extra = dev(Gy, hy, dy) + dev(Gx, hx, dx)
-    total = c0 + lin.abs().sum(1) + n * lam_up.clamp(min=0.0) + extra + e_lin + e_c0
-    return up(total * (1.0 + gamma(n + 8)) + gamma(n + 8) * (c0.abs() + extra))
+    extra = dev(Gy, hy, dy) + dev(Gx, hx, dx) + n * torch.linalg.matrix_norm(eH) + e_lin + e_c0 + n * lam_p
+    # q(s) = s' (H - lam_p I) s + lin' s + c0 is concave: below its tangent plane at any s0. The plane
+    # at s0 = 0 gives c0 + sum |lin|; a few projected gradient steps move s0 towards the maximiser.
+    Hm = H - lam_p[:, None, None] * torch.eye(n, dtype=H.dtype)
+    step = 0.5 / torch.linalg.matrix_norm(Hm).clamp(min=1e-300)
+    s0 = torch.zeros_like(lin)
+    for _ in range(12):
+        grad = 2.0 * (Hm @ s0[:, :, None])[:, :, 0] + lin
+        s0 = (s0 + step[:, None] * grad).clamp(-1.0, 1.0)
+    grad = 2.0 * (Hm @ s0[:, :, None])[:, :, 0] + lin
+    q0 = (s0 * (Hm @ s0[:, :, None])[:, :, 0]).sum(1) + (lin * s0).sum(1) + c0
+    plane = q0 + torch.maximum(grad * (1.0 - s0), grad * (-1.0 - s0)).sum(1)
+    # Rounding of q0, of the gradient (|grad_i error| <= gamma (2 sum_j |Hm_ij| + |lin_i|), times |1 -+ s0_i| <= 2)
+    # and of Hm = H - lam_p I itself: all below gamma * mag.
+    mag = 6.0 * Hm.abs().sum((1, 2)) + 3.0 * lin.abs().sum(1) + c0.abs() + grad.abs().sum(1)
+    at_zero = c0 + lin.abs().sum(1)
+    best = torch.minimum(at_zero + gamma(n + 4) * (c0.abs() + lin.abs().sum(1)), plane + gamma(2 * n + 8) * mag)
+    total = best + extra
+    return up(total + gamma(n + 8) * (total.abs() + extra))

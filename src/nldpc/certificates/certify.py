@@ -103,8 +103,8 @@ def certify_run(
     steps: int | None = None,
     distribution: str = "box",
     seed: int = 20240617,
-    ball: float | None = None,
-    margin: float = 1e-6,
+    ball: float | str | None = "auto",
+    margin: float = 0.0,
     time_limit: float = 90.0,
     compare_time_limit: float = 30.0,
     rtol: float = 1e-3,
@@ -137,6 +137,10 @@ def certify_run(
     if not isinstance(m, int) or m < 1:
         raise ValueError(f"m: expected an integer number of samples >= 1, got {m!r}")
     say = progress or (lambda s: None)
+
+    def tick(sec, proven, refuted, open_cells, cells):
+        say(f"  {sec:6.0f} s: proven level {proven:.6g}, refuted above {refuted:.6g}, "
+            f"{open_cells} open cells, {cells} cells evaluated")
     problem, policy, V = run.problem, run.policy, run.lyapunov
     steps = int(steps or run.config.evaluation.steps)
     params = {"m": m, "delta": delta, "steps": steps, "distribution": distribution, "seed": seed,
@@ -148,13 +152,15 @@ def certify_run(
     if formal:
         say(f"formal: largest verified sublevel set of the learned V (time limit {time_limit:g} s)")
         region = verify_region(problem, policy, V, name=f"learned {type(V).__name__}", ball=ball, margin=margin,
-                               time_limit=time_limit, rtol=rtol, seed=seed)
+                               time_limit=time_limit, rtol=rtol, seed=seed, progress=tick if progress else None)
         params["ball"] = region.ball
         if compare:
+            params["ball_source"] = region.ball_source
             for name, P in comparison_matrices(problem, policy).items():
                 say(f"formal: {name} (time limit {compare_time_limit:g} s)")
                 comp.append(verify_region(problem, policy, P, name=name, ball=region.ball, margin=margin,
-                                          time_limit=compare_time_limit, rtol=rtol, seed=seed, close_ball=False))
+                                          time_limit=compare_time_limit, rtol=rtol, seed=seed, close_ball=False,
+                                          progress=tick if progress else None))
     stat = None
     if statistical:
         level = region.level if (region is not None and region.verified) else None

@@ -246,15 +246,23 @@ class ICNNModel:
         """``V(y)``, ``(1, M)``."""
         return self.learned(yb).add(self.quadratic(yb))
 
+    def lower(self, yb: LinBounds, vb: LinBounds) -> torch.Tensor:
+        """``inf V`` over each cell, ``(M,)``: the better of the linear bound ``vb`` and
+        ``eps sum_i min y_i^2`` (the learned part is ``>= 0``)."""
+        lo, hi = yb.concretize()
+        sqmin = torch.where((lo <= 0) & (hi >= 0), torch.zeros_like(lo), torch.minimum(lo * lo, hi * hi))
+        floor = down(self.eps * sqmin.sum(0) * (1 - gamma(self.nx + 4)))
+        return torch.maximum(vb.concretize()[0][0], floor)
+
     def pair(self, xb: LinBounds, fb: LinBounds) -> tuple[LinBounds, LinBounds, torch.Tensor]:
         """``(V(x), V(F(x)), sup (V(F(x)) - V(x)))`` over each cell; the last of shape ``(M,)``."""
         lx, lf = self.learned(xb), self.learned(fb)
         qx, qf = self.quadratic(xb), self.quadratic(fb)
         vx, vf = lx.add(qx), lf.add(qf)
-        plain = vf.sub(vx).concretize()[1][0]
+        diff = vf.sub(vx)
         eps_I = torch.eye(self.nx, dtype=F64) * self.eps
         split = up(lf.sub(lx).concretize()[1][0] + quad_diff_upper(eps_I, xb, fb))
-        return vx, vf, torch.minimum(plain, split)
+        return vx, vf, torch.minimum(diff.concretize()[1][0], split)
 
 
 @dataclass(frozen=True, eq=False)
@@ -300,11 +308,22 @@ class QuadraticModel:
         r2 = torch.maximum(ylo * ylo, yhi * yhi).sum(0, keepdim=True)
         return v.widen(up(self.err * r2 * (1 + gamma(self.nx + 2))))
 
+    def lower(self, yb: LinBounds, vb: LinBounds) -> torch.Tensor:
+        """``inf V`` over each cell, ``(M,)``: the better of the linear bound ``vb`` and the
+        interval bound ``sum_k lam_k min (q_k' y)^2`` minus the remainder."""
+        w = yb.affine(self.Q.T.contiguous())
+        lo, hi = w.concretize()
+        sqmin = torch.where((lo <= 0) & (hi >= 0), torch.zeros_like(lo), torch.minimum(lo * lo, hi * hi))
+        ylo, yhi = yb.concretize()
+        r2 = torch.maximum(ylo * ylo, yhi * yhi).sum(0)
+        floor = down((self.lam @ sqmin) * (1 - gamma(self.nx + 4)) - up(self.err * r2 * (1 + gamma(self.nx + 2))))
+        return torch.maximum(vb.concretize()[0][0], floor)
+
     def pair(self, xb: LinBounds, fb: LinBounds) -> tuple[LinBounds, LinBounds, torch.Tensor]:
         """``(V(x), V(F(x)), sup (V(F(x)) - V(x)))`` over each cell; the last of shape ``(M,)``."""
         vx, vf = self.bounds(xb), self.bounds(fb)
-        plain = vf.sub(vx).concretize()[1][0]
-        return vx, vf, torch.minimum(plain, quad_diff_upper(self.P, xb, fb))
+        diff = vf.sub(vx)
+        return vx, vf, torch.minimum(diff.concretize()[1][0], quad_diff_upper(self.P, xb, fb))
 
 
 def lyapunov_model(V: torch.nn.Module) -> ICNNModel | QuadraticModel:

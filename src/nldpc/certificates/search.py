@@ -3,8 +3,9 @@
 Every leaf cell ``C`` of the partition of the search box ``R`` carries a *key*: the cell
 raises no objection to any level ``c < key``. With ``V_lo <= V`` on ``C`` (sound):
 
-* a cell inside the exempt box ``B_r = {|x|_inf <= r}`` has key ``inf`` (it is checked
-  separately: ``V(F(x)) <= inner_level`` on it, condition (d));
+* a cell inside the exempt box ``B_r = {|x|_inf <= r}`` has key ``inf``; the largest bound of
+  ``V(F(x))`` over such cells is ``inner_level`` (condition (d) needs ``c >= inner_level``: every
+  cell of the final partition that meets ``{V <= c}`` is either such a cell or proven decreasing);
 * otherwise the key is ``inf`` if ``V(F(x)) - V(x) < -margin`` and the input bounds hold
   on all of ``C``, else ``V_lo``: no point of ``C`` with ``V(x) <= c < V_lo`` exists;
 * a cell touching the boundary of ``R`` has key at most ``V_lo`` (then ``V > c`` on
@@ -30,6 +31,7 @@ __all__ = ["SearchResult", "Counterexample", "OpenBox", "search_level"]
 
 F64 = torch.float64
 INF = float("inf")
+_CHUNK = 1024  # cells bounded together: small enough for the intermediate bounds to stay in cache
 
 
 @dataclass(frozen=True)
@@ -63,6 +65,7 @@ class SearchResult:
     bound: float
     refuted: float
     inner_level: float
+    worst_decrease: float
     status: str
     counterexamples: tuple[Counterexample, ...]
     open_boxes: tuple[OpenBox, ...]
@@ -80,9 +83,18 @@ class _Search:
         self.state_box = state_box
         self.scale = (hi - lo).clamp(min=1e-300)
         self.cells = 0
+        self.settled_V: list[torch.Tensor] = []  # V_lo and sup dV of the cells settled as decreasing
+        self.settled_dV: list[torch.Tensor] = []
 
     def evaluate(self, lo: torch.Tensor, hi: torch.Tensor, *, points: bool = False) -> dict[str, torch.Tensor]:
         """Sound bounds on the cells ``lo <= x <= hi`` (or at the points ``lo`` when ``points``)."""
+        if lo.shape[0] <= _CHUNK:
+            return self._evaluate(lo, hi, points=points)
+        parts = [self._evaluate(lo[i:i + _CHUNK], hi[i:i + _CHUNK], points=points)
+                 for i in range(0, lo.shape[0], _CHUNK)]
+        return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+
+    def _evaluate(self, lo: torch.Tensor, hi: torch.Tensor, *, points: bool) -> dict[str, torch.Tensor]:
         if points:
             centre, rad = lo, torch.zeros_like(lo)
         else:
@@ -99,22 +111,36 @@ class _Search:
             vx, vf, dhi = self.V.pair(xb, fx)
             dlo = torch.full_like(dhi, -INF)
         vlo, vhi = vx.concretize()
+        vlo = self.V.lower(xb, vx) if not points else vlo[0]
         _, vfhi = vf.concretize()
         ulo, uhi = u.concretize()
-        return {"V_lo": vlo[0], "V_hi": vhi[0], "dV_lo": dlo, "dV_hi": dhi, "VF_hi": vfhi[0],
+        return {"V_lo": vlo, "V_hi": vhi[0], "dV_lo": dlo, "dV_hi": dhi, "VF_hi": vfhi[0],
                 "u_lo": ulo.T, "u_hi": uhi.T}
 
-    def keys(self, lo, hi, ev) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(key, inner)`` of each cell (see the module docstring)."""
+    def keys(self, lo, hi, ev, floor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(key, inner)`` of each cell (see the module docstring).
+
+        ``floor`` is a lower bound of ``V`` on each cell known from its parent.
+        """
         r = self.r
+        if floor is not None:
+            ev["V_lo"] = torch.maximum(ev["V_lo"], floor)
         inner = ((lo >= -r) & (hi <= r)).all(1)
         ok = ev["dV_hi"] < -self.margin
+        inputs_ok = torch.ones_like(ok)
         if self.input_box is not None:
-            ok &= ((ev["u_lo"] >= self.input_box[0]) & (ev["u_hi"] <= self.input_box[1])).all(1)
+            inputs_ok = ((ev["u_lo"] >= self.input_box[0]) & (ev["u_hi"] <= self.input_box[1])).all(1)
+        ok &= inputs_ok
         key = torch.where(ok, torch.full_like(ev["V_lo"], INF), ev["V_lo"])
         boundary = ((lo <= self.lo) | (hi >= self.hi)).any(1)
         key = torch.where(boundary, torch.minimum(key, ev["V_lo"]), key)
-        return torch.where(inner, torch.full_like(key, INF), key), inner
+        settled = ok & ~boundary & ~inner
+        if bool(settled.any()):
+            self.settled_V.append(ev["V_lo"][settled])
+            self.settled_dV.append(ev["dV_hi"][settled])
+        # Inside the ball only the inputs (condition (b)) are required of the cell itself.
+        inner_key = torch.where(inputs_ok, torch.full_like(key, INF), ev["V_lo"])
+        return torch.where(inner, inner_key, key), inner
 
     def violations(self, x: torch.Tensor, *, keep: int = 5) -> list[Counterexample]:
         """Rigorously confirmed violations among the states ``x (m, n)``: the ``keep`` lowest of each kind."""
@@ -162,7 +188,8 @@ class _Search:
         return x[(at_lo | at_hi).any(1)]
 
     def split(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Two children per cell; at the exempt box's faces where a cell straddles them."""
+        """Two children per cell: at the exempt box's faces where a cell straddles them, else at the
+        midpoint of the widest coordinate (relative to the search box)."""
         r = self.r
         width = (hi - lo) / self.scale
         dim = width.argmax(1)
@@ -188,7 +215,7 @@ class _Search:
 def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None, state_box=None,
                  target: float | None = None, rtol: float = 1e-3, time_limit: float = 60.0,
                  max_cells: int = 20_000_000, batch: int = 4096, probes: int = 4096, seed: int = 0,
-                 check_inner: bool = True) -> SearchResult:
+                 check_inner: bool = True, progress=None) -> SearchResult:
     """Branch and bound for the largest level (or for ``target``); see the module docstring.
 
     Parameters
@@ -207,6 +234,8 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         The state constraints, for counterexamples to condition (a).
     target : float, optional
         Stop as soon as every level up to ``target`` is proven, or one below it refuted.
+    progress : callable, optional
+        Called about every 10 s as ``progress(seconds, proven, refuted, open_cells, cells)``.
     """
     t0 = time.perf_counter()
     lo, hi = lo.to(F64), hi.to(F64)
@@ -226,15 +255,20 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
 
     act_lo, act_hi = lo[None].clone(), hi[None].clone()
     ev = S.evaluate(act_lo, act_hi)
-    key, inner = S.keys(act_lo, act_hi, ev)
-    inner_lo, inner_hi, inner_vf = [], [], []
+    key, _ = S.keys(act_lo, act_hi, ev)
+    inner_vf = []
     stuck_key = torch.zeros(0, dtype=F64)
     stuck_lo = torch.zeros(0, n, dtype=F64)
     stuck_hi = torch.zeros(0, n, dtype=F64)
     status = "converged"
     dropped = INF  # smallest key of the cells dropped as irrelevant (key >= goal at the time)
+    last_report = t0
     while True:
-        c_lo = min(float(key.min()) if key.numel() else INF, float(stuck_key.min()) if stuck_key.numel() else INF)
+        c_lo = min(float(key.min()) if key.numel() else INF, float(stuck_key.min()) if stuck_key.numel() else INF,
+                   dropped)
+        if progress is not None and time.perf_counter() - last_report > 10.0:
+            last_report = time.perf_counter()
+            progress(last_report - t0, c_lo, c_hi, int(key.numel()), S.cells)
         if target is not None:
             if c_lo > target:
                 status = "target_verified"
@@ -261,23 +295,21 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         sel = torch.topk(key, k, largest=False).indices
         keep = torch.ones(key.numel(), dtype=torch.bool)
         keep[sel] = False
-        plo, phi = act_lo[sel], act_hi[sel]
+        plo, phi, pkey = act_lo[sel], act_hi[sel], key[sel]
         act_lo, act_hi, key = act_lo[keep], act_hi[keep], key[keep]
         clo, chi, ok = S.split(plo, phi)
-        if not bool(ok.all()):
-            stuck = ~ok
-            stuck_lo = torch.cat([stuck_lo, plo[stuck]])
-            stuck_hi = torch.cat([stuck_hi, phi[stuck]])
-            ev_s = S.evaluate(plo[stuck], phi[stuck])
-            stuck_key = torch.cat([stuck_key, S.keys(plo[stuck], phi[stuck], ev_s)[0]])
+        floor = torch.cat([pkey, pkey])
+        if not bool(ok.all()):  # too small to split in float64: they stay open for good
+            stuck_lo = torch.cat([stuck_lo, plo[~ok]])
+            stuck_hi = torch.cat([stuck_hi, phi[~ok]])
+            stuck_key = torch.cat([stuck_key, pkey[~ok]])
             okk = torch.cat([ok, ok])
-            clo, chi = clo[okk], chi[okk]
+            clo, chi, floor = clo[okk], chi[okk], floor[okk]
         ev = S.evaluate(clo, chi)
-        ck, cin = S.keys(clo, chi, ev)
-        if check_inner and bool(cin.any()):
-            inner_lo.append(clo[cin])
-            inner_hi.append(chi[cin])
-            inner_vf.append(ev["VF_hi"][cin])
+        ck, cin = S.keys(clo, chi, ev, floor)
+        settled_inner = cin & torch.isinf(ck)
+        if check_inner and bool(settled_inner.any()):
+            inner_vf.append(ev["VF_hi"][settled_inner])
         # Counterexample candidates: centres of the failing children with the lowest keys.
         fail = torch.isfinite(ck)
         if bool(fail.any()):
@@ -309,6 +341,13 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
     boxes = tuple(OpenBox(tuple(alllo[i].tolist()), tuple(allhi[i].tolist()), float(allk[i])) for i in order.tolist()
                   if allk[i] < INF)
     cexs.sort(key=lambda c: c.level)
-    return SearchResult(bound=c_lo, refuted=c_hi, inner_level=inner_level, status=status,
+    worst = -INF  # sup dV over the settled cells that can meet {V <= c} for c below the proven bound
+    if S.settled_V:
+        sv, sd = torch.cat(S.settled_V), torch.cat(S.settled_dV)
+        meet = sv < c_lo
+        if bool(meet.any()):
+            worst = float(sd[meet].max())
+    return SearchResult(bound=c_lo, refuted=c_hi, inner_level=inner_level, worst_decrease=worst,
+                        status=status,
                         counterexamples=tuple(cexs[:10]), open_boxes=boxes, cells=S.cells,
                         seconds=time.perf_counter() - t0)

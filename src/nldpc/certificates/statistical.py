@@ -28,6 +28,7 @@ __all__ = ["StatisticalCertificate", "SampleSize", "statistical_certificate", "h
            "clopper_pearson_lower", "samples_needed"]
 
 CAUSES = ("state", "input", "decrease", "terminal")
+_V_CHUNK = 8192
 
 
 def _check(m: int, delta: float) -> None:
@@ -232,7 +233,7 @@ def statistical_certificate(
     seed: int = 20240617,
     ball: float | None = None,
     terminal: Box | str | None = "problem",
-    batch_size: int = 25_000,
+    batch_size: int = 8192,
     failing_examples: int = 5,
 ) -> StatisticalCertificate:
     """Theorem 1 of the paper on ``m`` fresh closed-loop rollouts.
@@ -289,7 +290,8 @@ def statistical_certificate(
         while done < m:
             b = min(batch_size, m - done)
             if dist is None:
-                x0 = _sublevel_sample(box if box is not None else problem.state_set, lyapunov, float(level), b, gen, dtype)
+                region = box if box is not None else problem.state_set
+                x0 = _sublevel_sample(region, lyapunov, float(level), b, gen, dtype)
             else:
                 x0 = dist.sample(b, generator=gen)
             x0 = x0.to(dtype)
@@ -303,7 +305,10 @@ def statistical_certificate(
             X = torch.stack(xs, 1)
             U = torch.stack(us, 1)
             nx = X.shape[-1]
-            Vk = lyapunov(X.reshape(-1, nx)).reshape(b, steps + 1)
+            flat = X.reshape(-1, nx)
+            # Chunks that stay in cache: several times faster than one pass over all the states.
+            Vk = torch.cat([lyapunov(flat[i:i + _V_CHUNK]) for i in range(0, flat.shape[0], _V_CHUNK)])
+            Vk = Vk.reshape(b, steps + 1)
             bad = {
                 "state": ~problem.state_set.contains(X).all(1),
                 "input": ~problem.input_set.contains(U).all(1),

@@ -7,7 +7,7 @@ and ``F`` the closed-loop map, branch and bound with sound bounds proves
 (b) the input constraints hold on ``Omega_c`` (by construction of a clamp/tanh saturation
     whose box lies inside the input box, or verified);
 (c) ``V(F(x)) - V(x) < -margin`` for every ``x`` in ``Omega_c`` with ``|x|_inf >= r``;
-(d) ``V(F(x)) <= c`` for every ``x`` with ``|x|_inf <= r``.
+(d) ``V(F(x)) <= c`` for every ``x`` in ``Omega_c`` with ``|x|_inf <= r``.
 
 and, optionally, closes the ball ``B_r`` with the local linearization
 (:func:`~nldpc.certificates.local.local_stability`). Nothing here is sampled except the
@@ -26,6 +26,7 @@ import torch
 
 from ..problem import ControlProblem
 from ..sets import Box
+from .ball import suggest_ball
 from .bounds import up
 from .local import LocalStability, local_stability
 from .networks import ClosedLoopModel, QuadraticModel, UnsupportedModelError, _point, closed_loop_model, lyapunov_model
@@ -63,12 +64,14 @@ class RegionCertificate:
     ball_level : float
         Sound upper bound of ``max V`` over ``B_r``.
     ball_image_level : float
-        Sound upper bound of ``sup V(F(x))`` over ``B_r``; (d) needs ``c >= ball_image_level``.
+        Sound upper bound of ``sup V(F(x))`` over the cells of ``B_r`` that meet ``Omega_c`` and are
+        not proven decreasing; (d) needs ``c >= ball_image_level``.
     inputs : str
         ``"by saturation"`` or ``"verified"``.
     state_lower, state_upper : tuple of float
     volume_fraction : float
-        Monte Carlo **estimate** of ``vol(Omega_c) / vol(state box)`` (not part of the proof).
+        ``vol(Omega_c) / vol(state box)``: exact for a quadratic ``V``, else a Monte Carlo
+        **estimate** (not part of the proof); see ``volume_method``.
     volume_stderr : float
     counterexamples : tuple of Counterexample
     open_boxes : tuple of OpenBox
@@ -79,6 +82,13 @@ class RegionCertificate:
     seconds : float
     plant_rtol : float
         Relative radius of the plant matrices covered by the proof.
+    rtol : float
+    ball_source : str
+        How ``ball`` was chosen (given, the 1 % default, or the sampled ``"auto"`` heuristic).
+    volume_method : str
+    proven_decrease : float
+        ``gamma > 0`` with ``V(F(x)) - V(x) <= -gamma`` proven on all of ``Omega`` outside the ball
+        (the worst bound over the cells settled as decreasing; at least ``margin``).
     """
 
     lyapunov: str
@@ -103,6 +113,9 @@ class RegionCertificate:
     seconds: float
     plant_rtol: float
     rtol: float
+    ball_source: str = "given"
+    proven_decrease: float = 0.0
+    volume_method: str = ""
 
     @property
     def ultimate_level(self) -> float:
@@ -144,18 +157,25 @@ def region_statement(c: RegionCertificate) -> str:
         return (f"NOT VERIFIED ({c.lyapunov}): {why}. Largest level proven so far: {_fmt(c.proven_level)}; "
                 f"smallest refuted level {_fmt(c.refuted_level)}; status {c.status}; "
                 f"{len(c.open_boxes)} open boxes reported.")
-    steps = f" after at most {math.ceil(c.level / c.margin):.3g} steps" if c.margin > 0 else " in finitely many steps"
+    gam = c.proven_decrease
+    steps = f" after at most {math.ceil(c.level / gam):.3g} steps" if gam > 0 else " in finitely many steps"
     s = (f"VERIFIED by sound bound propagation (float64, outward rounding; not sampled) for V = {c.lyapunov}: "
          f"with Omega = {{x : V(x) <= {_fmt(c.level)}}}, (a) Omega lies inside the state box {box}; "
-         f"(b) the input constraints hold on Omega ({c.inputs}); (c) V(F(x)) - V(x) < -{_fmt(c.margin)} for every x "
-         f"in Omega with |x|_inf >= {_fmt(c.ball)}; (d) V(F(x)) <= {_fmt(c.ball_image_level)} <= c for every x with "
+         f"(b) the input constraints hold on Omega ({c.inputs}); (c) V(F(x)) - V(x) <= -{_fmt(gam)} < 0 for every x "
+         f"in Omega with |x|_inf >= r = {_fmt(c.ball)} (r: {c.ball_source.split(' (')[0]}); "
+         f"(d) V(F(x)) <= {_fmt(c.ball_image_level)} <= c for every x in Omega with "
          f"|x|_inf <= {_fmt(c.ball)}. Hence every closed-loop trajectory that starts in Omega stays in Omega, "
-         f"satisfies the state and input constraints at every step, enters the box |x|_inf <= {_fmt(c.ball)}"
-         f"{steps}, and from then on stays in {{V <= {_fmt(c.ultimate_level)}}}.")
+         f"satisfies the state and input constraints at every step and enters the box |x|_inf <= {_fmt(c.ball)}"
+         f"{steps}")
+    if c.ultimate_level <= c.level:
+        s += f"; from then on it stays in {{V <= {_fmt(c.ultimate_level)}}}, which contains that box."
+    else:
+        s += "."
     if c.local is not None and c.local.verified:
         s += (f" Closing the ball: on |x|_inf <= {_fmt(c.local.rho)} the closed loop is exactly linear with a Schur "
               f"matrix (spectral radius {_fmt(c.local.spectral_radius)}), and S = {{x' P x <= {_fmt(c.local.beta)}}},"
-              f" which contains that box, is forward invariant with x' P x strictly decreasing on S minus the origin."
+              f" which contains the ball |x|_inf <= {_fmt(c.ball)}, is forward invariant with x' P x strictly"
+              f" decreasing on S minus the origin."
               f" Therefore every trajectory from Omega converges to the origin, which is locally exponentially "
               f"stable: Omega lies in its region of attraction.")
     elif c.local is not None:
@@ -191,15 +211,25 @@ def _input_mode(cl: ClosedLoopModel, ulo: torch.Tensor, uhi: torch.Tensor):
     return (ulo, uhi), "verified"
 
 
-def _setup(problem, policy, lyapunov, ball, plant_rtol):
+def _setup(problem, policy, lyapunov, ball, plant_rtol, seed, margin):
     xlo, xhi, ulo, uhi = _boxes(problem)
     cl = closed_loop_model(problem.plant, policy, plant_rtol=plant_rtol)
     Vm, Vfun = _as_model(lyapunov)
-    r = 0.01 * float((0.5 * (xhi - xlo)).min()) if ball is None else float(ball)
+    if ball == "auto":
+        choice = suggest_ball(problem, policy, lyapunov, seed=seed, margin=margin)
+        r = choice.ball
+        est = ", ".join(f"r = {c:.4g}: {e:.4g}" for c, e in zip(choice.candidates, choice.estimates, strict=True))
+        source = f"auto (sampled heuristic, {choice.samples} states; estimated largest levels {est})"
+    elif ball is None:
+        r, source = 0.01 * float((0.5 * (xhi - xlo)).min()), "default: 1 % of the smallest state half-width"
+    elif isinstance(ball, int | float) and not isinstance(ball, bool):
+        r, source = float(ball), "given"
+    else:
+        raise ValueError(f"ball: expected a number, 'auto' or None, got {ball!r}")
     if not r > 0 or not bool((-r > xlo).all() and (r < xhi).all()):
         raise ValueError(f"ball: expected 0 < r inside the state box, got {ball!r}")
     rt = plant_rtol if plant_rtol is not None else float(torch.finfo(problem.plant.A.dtype).eps)
-    return xlo, xhi, ulo, uhi, cl, Vm, Vfun, r, rt
+    return xlo, xhi, ulo, uhi, cl, Vm, Vfun, r, rt, source
 
 
 def _ball_level(Vm, r: float, n: int) -> float:
@@ -221,9 +251,18 @@ def _direct_check(cex: Counterexample, problem, policy, Vfun) -> Counterexample:
     return Counterexample(cex.x, cex.kind, cex.level, cex.value, msg)
 
 
-def _volume(Vfun, level: float, xlo, xhi, samples: int, seed: int) -> tuple[float, float]:
-    if samples <= 0 or not level > 0:
-        return 0.0, 0.0
+def _volume(Vm, Vfun, level: float, xlo, xhi, samples: int, seed: int) -> tuple[float, float, str]:
+    """``vol({V <= level}) / vol(box)``: exact for a quadratic ``V`` (the set is inside the box when
+    verified), else a Monte Carlo estimate with its standard error."""
+    if not level > 0:
+        return 0.0, 0.0, "none"
+    if isinstance(Vm, QuadraticModel):
+        n = Vm.nx
+        logv = (n / 2) * math.log(math.pi) - math.lgamma(n / 2 + 1) + (n / 2) * math.log(level) \
+            - 0.5 * float(torch.log(Vm.lam).sum()) - float(torch.log(xhi - xlo).sum())
+        return math.exp(logv), 0.0, "exact (ellipsoid volume)"
+    if samples <= 0:
+        return 0.0, 0.0, "none"
     g = torch.Generator().manual_seed(seed + 7)
     hits = 0
     done = 0
@@ -234,7 +273,7 @@ def _volume(Vfun, level: float, xlo, xhi, samples: int, seed: int) -> tuple[floa
             hits += int((Vfun(x) <= level).sum())
         done += m
     p = hits / samples
-    return p, math.sqrt(max(p * (1 - p), 1e-300) / samples)
+    return p, math.sqrt(max(p * (1 - p), 1e-300) / samples), f"Monte Carlo estimate ({samples} uniform samples)"
 
 
 def verify_region(
@@ -243,8 +282,8 @@ def verify_region(
     lyapunov,
     *,
     name: str = "learned",
-    ball: float | None = None,
-    margin: float = 1e-6,
+    ball: float | str | None = "auto",
+    margin: float = 0.0,
     time_limit: float = 60.0,
     rtol: float = 1e-3,
     close_ball: bool = True,
@@ -253,6 +292,7 @@ def verify_region(
     seed: int = 0,
     target: float | None = None,
     probes: int = 4096,
+    progress=None,
 ) -> RegionCertificate:
     """Largest verified sublevel set of ``V`` for the closed loop of ``problem`` and ``policy``.
 
@@ -265,11 +305,13 @@ def verify_region(
         The candidate ``V`` (a matrix ``P`` means ``V(x) = x' P x``).
     name : str, keyword-only
         Label of ``V`` in the result.
-    ball : float, optional, keyword-only
-        Half-width ``r`` of the exempt box ``|x|_inf <= r``; default 1 % of the smallest
-        half-width of the state box.
+    ball : float, "auto" or None, keyword-only
+        Half-width ``r`` of the exempt box ``|x|_inf <= r``. ``"auto"`` (default) picks it with
+        the sampled heuristic :func:`~nldpc.certificates.ball.suggest_ball`; ``None`` means 1 % of
+        the smallest half-width of the state box. The proof holds for the ``r`` reported.
     margin : float, keyword-only
-        Required decrease ``V(F(x)) - V(x) < -margin`` outside the ball.
+        Required decrease ``V(F(x)) - V(x) < -margin`` outside the ball (default 0: strict
+        decrease; the uniform decrease actually proven is reported as ``proven_decrease``).
     time_limit : float, keyword-only
         Seconds for the main search (the ball closure has its own 30 s).
     rtol : float, keyword-only
@@ -284,6 +326,8 @@ def verify_region(
         Prove (or refute) this level only (see :func:`verify_level`).
     probes : int, keyword-only
         Random states checked first for counterexamples (they only speed the search up).
+    progress : callable, optional, keyword-only
+        ``progress(seconds, proven_level, refuted_level, open_cells, cells)`` about every 10 s.
 
     Returns
     -------
@@ -299,10 +343,12 @@ def verify_region(
     if not time_limit > 0:
         raise ValueError(f"time_limit: expected seconds > 0, got {time_limit!r}")
     t0 = time.perf_counter()
-    xlo, xhi, ulo, uhi, cl, Vm, Vfun, r, rt = _setup(problem, policy, lyapunov, ball, plant_rtol)
+    xlo, xhi, ulo, uhi, cl, Vm, Vfun, r, rt, source = _setup(problem, policy, lyapunov, ball, plant_rtol, seed,
+                                                              margin)
     in_box, in_mode = _input_mode(cl, ulo, uhi)
     res = search_level(cl, Vm, xlo, xhi, exempt=r, margin=margin, input_box=in_box, state_box=(xlo, xhi),
-                       target=target, rtol=rtol, time_limit=time_limit, seed=seed, probes=probes)
+                       target=target, rtol=rtol, time_limit=time_limit, seed=seed, probes=probes,
+                       progress=progress)
     proven = float(torch.nextafter(torch.tensor(res.bound, dtype=F64), torch.tensor(0.0, dtype=F64)))
     proven = min(proven, res.refuted)
     status = res.status
@@ -319,15 +365,21 @@ def verify_region(
     local = None
     if close_ball and verified:
         local = local_stability(cl, ball=r, seed=seed)
-    vol, err = _volume(Vfun, level if verified else proven, xlo, xhi, volume_samples, seed)
-    cexs = tuple(_direct_check(c, problem, policy, Vfun) for c in res.counterexamples[:5])
+    vol, err, vol_method = _volume(Vm, Vfun, level if verified else proven, xlo, xhi, volume_samples, seed)
+    seen, unique = set(), []
+    for c in res.counterexamples:
+        if (c.x, c.kind) not in seen:
+            seen.add((c.x, c.kind))
+            unique.append(c)
+    cexs = tuple(_direct_check(c, problem, policy, Vfun) for c in unique[:5])
     return RegionCertificate(
         lyapunov=name, level=level if verified or target is not None else 0.0, verified=verified,
         proven_level=proven, status=status, refuted_level=res.refuted, ball=r,
         margin=float(margin), ball_level=_ball_level(Vm, r, problem.nx), ball_image_level=ball_img, inputs=in_mode,
         state_lower=tuple(xlo.tolist()), state_upper=tuple(xhi.tolist()), volume_fraction=vol, volume_stderr=err,
         counterexamples=cexs, open_boxes=res.open_boxes, local=local, cells=res.cells,
-        seconds=time.perf_counter() - t0, plant_rtol=float(up(torch.tensor(rt))), rtol=float(rtol))
+        seconds=time.perf_counter() - t0, plant_rtol=float(up(torch.tensor(rt))), rtol=float(rtol), ball_source=source,
+        volume_method=vol_method, proven_decrease=max(float(margin), -res.worst_decrease) if math.isfinite(res.worst_decrease) else float(margin))
 
 
 def verify_level(problem: ControlProblem, policy: torch.nn.Module, lyapunov, level: float, **kwargs
