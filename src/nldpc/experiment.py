@@ -14,7 +14,6 @@ epochs (and at the end), then the model, committed by ``model.json`` (see
 from __future__ import annotations
 
 import dataclasses
-
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
