@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from ..problem import ControlProblem, InitialStates, UniformStates
+from ..rollout import closed_loop
 from ..sets import Box
 
 __all__ = ["StatisticalCertificate", "SampleSize", "statistical_certificate", "hoeffding_lower",
@@ -295,15 +296,8 @@ def statistical_certificate(
             else:
                 x0 = dist.sample(b, generator=gen)
             x0 = x0.to(dtype)
-            xs, us = [x0], []
-            x = x0
-            for _ in range(steps):
-                u = policy.first_action(x)
-                x = plant.step(x, u)
-                xs.append(x)
-                us.append(u)
-            X = torch.stack(xs, 1)
-            U = torch.stack(us, 1)
+            traj = closed_loop(plant, policy, x0, steps)
+            X, U = traj.x, traj.u
             nx = X.shape[-1]
             flat = X.reshape(-1, nx)
             # Chunks that stay in cache: several times faster than one pass over all the states.
