@@ -61,6 +61,8 @@ def fractions(cert, V, x: np.ndarray, feasible: np.ndarray | None) -> tuple[str,
             v = np.einsum("ki,ij,kj->k", x, P, x)
     inside = v <= cert.level
     box = f"{inside.mean():.4f}"
+    if cert.volume_method.startswith("exact"):
+        box = f"{cert.volume_fraction:.4g} (exact)"
     if feasible is None or not feasible.any():
         return box, "n/a", "-"
     return box, f"{(inside & feasible).sum() / feasible.sum():.4f}", str(int((inside & ~feasible).sum()))
@@ -75,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rtol", type=float, default=1e-3)
     ap.add_argument("--samples", type=int, default=6000, help="uniform samples for the area estimates")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--close-quadratic", action="store_true", help="also close the ball for the quadratic V")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -89,13 +92,15 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         wall0, cpu0 = time.perf_counter(), time.process_time()
         learned = verify_region(problem, policy, V, name=f"learned {type(V).__name__}", ball=ball,
-                                time_limit=args.time_limit, rtol=args.rtol, volume_samples=0)
+                                time_limit=args.time_limit, rtol=args.rtol, volume_samples=0,
+                                progress=lambda *a: print(f"  {a[0]:.0f} s: proven {a[1]:.6g}, refuted {a[2]:.6g}",
+                                                          file=sys.stderr))
         wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
         certs = [(learned, V, wall, cpu)]
         for name, P in comparison_matrices(problem, policy).items():
             w0, c0 = time.perf_counter(), time.process_time()
             c = verify_region(problem, policy, P, name=name, ball=learned.ball, time_limit=args.compare_time_limit,
-                              rtol=args.rtol, volume_samples=0, close_ball=False)
+                              rtol=args.rtol, volume_samples=0, close_ball=args.close_quadratic)
             certs.append((c, P, time.perf_counter() - w0, time.process_time() - c0))
         for c, Vc, w, cp in certs:
             box, stab, odd = fractions(c, Vc, x, feasible)

@@ -178,6 +178,8 @@ def test_stable_linear_system_level_is_the_analytic_box_limit():
     assert cert.refuted_level >= exact * (1 - 1e-9)
     assert all(c.kind == "state_box" for c in cert.counterexamples)
     assert cert.local is not None and cert.local.verified
+    assert cert.volume_method.startswith("exact")
+    assert cert.volume_fraction == pytest.approx(math.pi * cert.level / math.sqrt(np.linalg.det(P)) / 36, rel=1e-9)
 
 
 def test_one_dimensional_saturated_loop_level_is_analytic():
@@ -283,7 +285,7 @@ def test_verified_regions_of_random_networks_show_no_violation_among_1e5_samples
     assert int(inside.sum()) > 0
     assert torch.all(vn[inside & outside_ball] - v[inside & outside_ball] < -cert.margin + 1e-9)
     assert torch.all(u[inside].abs() <= 1.0 + 1e-12)
-    ball = x.abs().amax(1) <= r
+    ball = (x.abs().amax(1) <= r) & inside
     assert torch.all(vn[ball] <= c)
     # (a): the boundary of the state box is outside Omega_c
     edge = torch.cat([torch.stack([torch.full((2000,), s), torch.linspace(-10, 10, 2000)], 1) for s in (-10, 10)]

@@ -83,5 +83,9 @@ def run(args: argparse.Namespace) -> int:
         print("\ncounterexamples (levels at or above these fail):")
         for c in report.region.counterexamples[:3]:
             print(f"  x = {list(c.x)}: {c.message}")
+    if report.statistical is not None and report.statistical.failing_states:
+        print("\nfailing initial states (statistical certificate):")
+        for x0, causes in report.statistical.failing_states[:5]:
+            print(f"  x0 = {[round(v, 6) for v in x0]}: {', '.join(causes)}")
     print(f"\ncertificate written to {Path(args.run_dir) / 'certificate.json'}", file=sys.stderr)
     return 0

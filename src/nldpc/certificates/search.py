@@ -3,9 +3,10 @@
 Every leaf cell ``C`` of the partition of the search box ``R`` carries a *key*: the cell
 raises no objection to any level ``c < key``. With ``V_lo <= V`` on ``C`` (sound):
 
-* a cell inside the exempt box ``B_r = {|x|_inf <= r}`` has key ``inf``; the largest bound of
-  ``V(F(x))`` over such cells is ``inner_level`` (condition (d) needs ``c >= inner_level``: every
-  cell of the final partition that meets ``{V <= c}`` is either such a cell or proven decreasing);
+* a cell inside the exempt box ``B_r = {|x|_inf <= r}`` has key ``inf`` (when its inputs are
+  proven in their box); the largest bound of ``V(F(x))`` over such cells that can meet
+  ``{V <= c}`` is ``inner_level``: condition (d) needs ``c >= inner_level``, since every cell of
+  the final partition that meets ``{V <= c}`` is either such a cell or proven decreasing;
 * otherwise the key is ``inf`` if ``V(F(x)) - V(x) < -margin`` and the input bounds hold
   on all of ``C``, else ``V_lo``: no point of ``C`` with ``V(x) <= c < V_lo`` exists;
 * a cell touching the boundary of ``R`` has key at most ``V_lo`` (then ``V > c`` on
@@ -256,7 +257,7 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
     act_lo, act_hi = lo[None].clone(), hi[None].clone()
     ev = S.evaluate(act_lo, act_hi)
     key, _ = S.keys(act_lo, act_hi, ev)
-    inner_vf = []
+    inner_v, inner_vf = [], []  # V_lo and the bound of V(F(x)) of the settled cells inside the ball
     stuck_key = torch.zeros(0, dtype=F64)
     stuck_lo = torch.zeros(0, n, dtype=F64)
     stuck_hi = torch.zeros(0, n, dtype=F64)
@@ -309,6 +310,7 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         ck, cin = S.keys(clo, chi, ev, floor)
         settled_inner = cin & torch.isinf(ck)
         if check_inner and bool(settled_inner.any()):
+            inner_v.append(ev["V_lo"][settled_inner])
             inner_vf.append(ev["VF_hi"][settled_inner])
         # Counterexample candidates: centres of the failing children with the lowest keys.
         fail = torch.isfinite(ck)
@@ -334,7 +336,9 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         raise RuntimeError(f"verifier inconsistency: proven level {c_lo} above a refuted level {c_hi}; please report")
     inner_level = 0.0
     if check_inner and inner_vf:
-        inner_level = float(torch.cat(inner_vf).max())
+        meet = torch.cat(inner_v) < c_lo  # only cells that can meet {V <= c} for c below the bound matter
+        vf = torch.cat(inner_vf)[meet]
+        inner_level = float(vf.max()) if vf.numel() else 0.0
     allk = torch.cat([key, stuck_key])
     alllo, allhi = torch.cat([act_lo, stuck_lo]), torch.cat([act_hi, stuck_hi])
     order = torch.argsort(allk)[:20]

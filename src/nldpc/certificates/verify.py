@@ -372,6 +372,7 @@ def verify_region(
             seen.add((c.x, c.kind))
             unique.append(c)
     cexs = tuple(_direct_check(c, problem, policy, Vfun) for c in unique[:5])
+    gam = max(float(margin), -res.worst_decrease) if math.isfinite(res.worst_decrease) else float(margin)
     return RegionCertificate(
         lyapunov=name, level=level if verified or target is not None else 0.0, verified=verified,
         proven_level=proven, status=status, refuted_level=res.refuted, ball=r,
@@ -379,7 +380,7 @@ def verify_region(
         state_lower=tuple(xlo.tolist()), state_upper=tuple(xhi.tolist()), volume_fraction=vol, volume_stderr=err,
         counterexamples=cexs, open_boxes=res.open_boxes, local=local, cells=res.cells,
         seconds=time.perf_counter() - t0, plant_rtol=float(up(torch.tensor(rt))), rtol=float(rtol), ball_source=source,
-        volume_method=vol_method, proven_decrease=max(float(margin), -res.worst_decrease) if math.isfinite(res.worst_decrease) else float(margin))
+        volume_method=vol_method, proven_decrease=gam)
 
 
 def verify_level(problem: ControlProblem, policy: torch.nn.Module, lyapunov, level: float, **kwargs
