@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         print()
         print(f"{'V':<46} {'verified':>8} {'level c':>12} {'vol. fraction':>14} {'status':>16} {'seconds':>8}")
         for r in rows:
-            print(f"{r['V']:<46} {r['verified']!s:>8} {r['level']:>12.6g} {r['volume_fraction']:>14.4f} "
+            print(f"{r['V']:<46} {r['verified']!s:>8} {r['level']:>12.6g} {r['volume_fraction']:>14.4g} "
                   f"{r['status']:>16} {r['seconds']:>8.1f}")
     if report.region is not None and report.region.counterexamples:
         print("\ncounterexamples (levels at or above these fail):")

@@ -149,7 +149,8 @@ def region_statement(c: RegionCertificate) -> str:
     if not c.verified:
         why = {"ball_image_failed": (f"condition (d) needs c >= {_fmt(c.ball_image_level)} (the bound of V(F(x)) "
                                      f"on |x|_inf <= {_fmt(c.ball)}), above every level at which (a)-(c) were "
-                                     "proven; a smaller ball may help"),
+                                     "proven; a smaller ball helps only if V decreases arbitrarily close to "
+                                     "the origin"),
                "target_refuted": f"the level {_fmt(c.level)} is refuted by a counterexample",
                "time_limit": f"the time limit was reached before the level {_fmt(c.level)} was proven",
                "cell_limit": f"the cell limit was reached before the level {_fmt(c.level)} was proven",
