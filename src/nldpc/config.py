@@ -151,7 +151,13 @@ class LyapunovConfig:
 @dataclass(frozen=True)
 class TrainingConfig:
     """Options of :func:`nldpc.train`; ``lyapunov_*`` those of the optional second phase,
-    :func:`nldpc.refine_lyapunov` (``V`` alone, on the frozen policy's closed loop)."""
+    :func:`nldpc.refine_lyapunov` (``V`` alone, on the frozen policy's closed loop).
+
+    ``lyapunov_region > 0`` adds to that phase ``lyapunov_samples`` states drawn uniform in
+    ``|x_i| <= lyapunov_region``, of which those the trained policy brings to the origin
+    inside the state constraints are kept (half train, half dev): ``V`` then learns to
+    decrease on the policy's region of attraction beyond the training distribution.
+    """
 
     epochs: int = 300
     lr: float = 1e-3
@@ -166,6 +172,16 @@ class TrainingConfig:
     lyapunov_epochs: int = 0
     lyapunov_lr: float = 1e-3
     lyapunov_steps: int = 50
+    lyapunov_region: float = 0.0
+    lyapunov_samples: int = 0
+
+    def __post_init__(self) -> None:
+        if self.lyapunov_region > 0 and self.lyapunov_samples < 2:
+            raise ConfigError("training.lyapunov_samples: expected an integer >= 2 when "
+                              f"training.lyapunov_region > 0, got {self.lyapunov_samples!r}")
+        if self.lyapunov_region > 0 and not self.lyapunov_epochs:
+            raise ConfigError("training.lyapunov_region: has no effect without the V-only phase; "
+                              "set training.lyapunov_epochs >= 1 or remove lyapunov_region")
 
 
 @dataclass(frozen=True)
@@ -247,6 +263,8 @@ _RULES: dict[str, _Rule] = {
     "training.lyapunov_epochs": (lambda v: v >= 0, "an integer >= 0 (0 = no refinement phase)", True),
     "training.lyapunov_lr": _POSITIVE,
     "training.lyapunov_steps": _POSITIVE_INT,
+    "training.lyapunov_region": (lambda v: v >= 0, "a number >= 0 (0 = only the train/dev splits)", True),
+    "training.lyapunov_samples": _NONNEG_INT,
     "evaluation.count": _POSITIVE_INT,
     "evaluation.boxes": _POSITIVE,
     "evaluation.steps": _POSITIVE_INT,

@@ -27,6 +27,7 @@ from .builders import Splits, build_lyapunov, build_policy, build_problem, make_
 from .checkpoint import CHECKPOINT, LOG, Checkpoint, RunLog, load_checkpoint, optimizer_state_dict, truncate_log
 from .config import ConfigError, ExperimentConfig, config_to_toml, load_config
 from .evaluation import EvaluationResult, evaluate, uniform_box_states
+from .lyapunov_states import converging_states
 from .problem import ControlProblem
 from .sets import Box
 from .storage import CorruptFileError, atomic_write_text, load_tensors, save_tensors
@@ -228,10 +229,11 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
                        f"`nldpc train --resume {run_dir}`")
             summary["stopped_at_epoch"] = result.stopped_at
         elif t.lyapunov_epochs:
-            ref = refine_lyapunov(fit_problem, policy, lyapunov, splits.train, splits.dev, epochs=t.lyapunov_epochs,
+            tr, dv, extra = _refinement_states(cfg, problem, policy, splits)
+            ref = refine_lyapunov(fit_problem, policy, lyapunov, tr, dv, epochs=t.lyapunov_epochs,
                                   lr=t.lyapunov_lr, steps=t.lyapunov_steps, device=t.device, progress=progress)
             summary.update({"lyapunov_best_epoch": ref.best_epoch, "lyapunov_dev_penalty": ref.best_dev_loss,
-                            "lyapunov_seconds": ref.seconds})
+                            "lyapunov_seconds": ref.seconds, **extra})
             summary["train_seconds"] += ref.seconds
     except TrainingDiverged as exc:
         status, message = "diverged", str(exc)
@@ -251,6 +253,19 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
     if status == "diverged":
         raise TrainingDiverged(summary["diverged_epoch"], summary["diverged_term"])
     return run
+
+
+def _refinement_states(cfg: ExperimentConfig, problem: ControlProblem, policy, splits: Splits):
+    """Train and dev states of the ``V``-only phase: the splits, plus converging states of a wider box."""
+    t = cfg.training
+    if not t.lyapunov_region:
+        return splits.train, splits.dev, {}
+    wide = converging_states(problem, policy, region=t.lyapunov_region, count=t.lyapunov_samples,
+                             steps=t.lyapunov_steps, seed=cfg.seed + 7919, tol=cfg.evaluation.reach_tol)
+    half = wide.shape[0] // 2
+    train_x = torch.cat([splits.train, wide[:half].to(splits.train)])
+    dev_x = torch.cat([splits.dev, wide[half:].to(splits.dev)])
+    return train_x, dev_x, {"lyapunov_extra_states": int(wide.shape[0])}
 
 
 def _restore_best(policy, lyapunov, best: BestSoFar | None, summary: dict) -> bool:

@@ -1,0 +1,60 @@
+"""States for the V-only phase beyond the training distribution: drawn, filtered, validated."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from conftest import DI_A, DI_B, tiny_config_dict
+
+import nldpc
+from nldpc.lyapunov_states import converging_states
+
+
+def _lqr_policy(problem):
+    A, B = np.array(DI_A), np.array(DI_B)
+    K, _ = nldpc.lqr_gain(A, B, 5 * np.eye(2), 0.5 * np.eye(1))
+    torch.manual_seed(0)
+    pol = nldpc.MLPPolicy(2, 1, 3, layers=1, width=4, saturation="clamp", u_lower=[-1.0], u_upper=[1.0],
+                          zero_at_origin=True, base_gains=nldpc.MLPPolicy.predictive_gains(A, B, K, 3))
+    with torch.no_grad():
+        for p in pol.parameters():
+            p.zero_()  # residual 0: the clipped LQR law
+    return pol
+
+
+def test_converging_states_are_exactly_those_the_closed_loop_brings_home(di_problem):
+    pol = _lqr_policy(di_problem)
+    kept = converging_states(di_problem, pol, region=10.0, count=2000, steps=60, seed=1)
+    # Only part of |x_i| <= 10 is stabilizable with |u| <= 1 (about a quarter): some kept, many not.
+    assert 50 < kept.shape[0] < 1500 and kept.shape[1] == 2
+    traj = nldpc.closed_loop(di_problem.plant, pol, kept, 60)
+    assert (traj.x.abs() <= 10).all() and (traj.x[:, -1].norm(dim=-1) < 0.01).all()
+    # Deterministic in the seed, and inside the sampling box.
+    again = converging_states(di_problem, pol, region=10.0, count=2000, steps=60, seed=1)
+    assert torch.equal(kept, again)
+    small = converging_states(di_problem, pol, region=0.5, count=200, steps=60, seed=2)
+    assert small.shape[0] == 200 and (small.abs() <= 0.5).all()  # near the origin every state converges
+
+
+def test_converging_states_rejects_bad_arguments(di_problem):
+    pol = _lqr_policy(di_problem)
+    with pytest.raises(ValueError, match="region > 0"):
+        converging_states(di_problem, pol, region=0.0, count=10, steps=5, seed=0)
+
+
+def test_refinement_region_is_validated_before_training():
+    with pytest.raises(nldpc.ConfigError, match="training.lyapunov_samples"):
+        nldpc.config_from_dict(tiny_config_dict(training={"lyapunov_epochs": 5, "lyapunov_region": 4.0}))
+    with pytest.raises(nldpc.ConfigError, match="training.lyapunov_region: has no effect"):
+        nldpc.config_from_dict(tiny_config_dict(training={"lyapunov_region": 4.0, "lyapunov_samples": 10}))
+    with pytest.raises(nldpc.ConfigError, match="training.lyapunov_region: expected a number >= 0"):
+        nldpc.config_from_dict(tiny_config_dict(training={"lyapunov_region": -1.0}))
+
+
+def test_run_with_a_refinement_region_records_the_extra_states(tmp_path):
+    cfg = nldpc.config_from_dict(tiny_config_dict(training={
+        "lyapunov_epochs": 3, "lyapunov_steps": 20, "lyapunov_region": 6.0, "lyapunov_samples": 200}))
+    run = nldpc.train_run(cfg, tmp_path / "run", progress=False)
+    extra = run.info["training"]["lyapunov_extra_states"]
+    assert 0 < extra <= 200
