@@ -214,3 +214,21 @@ def test_ball_is_chosen_by_sampling_and_stated():
             verify_region(problem, pol, P, ball=bad, time_limit=1)
     with pytest.raises(ValueError, match="margin"):
         verify_region(problem, pol, P, margin=-1.0)
+
+
+def test_auto_ball_retries_a_smaller_ball_when_the_sampled_choice_fails(monkeypatch):
+    import nldpc.certificates.verify as verify
+    from nldpc.certificates import BallChoice
+
+    K, _ = nldpc.lqr_gain(DI_A, DI_B, 5 * np.eye(2), 0.5 * np.eye(1))
+    problem, pol, P = di_problem(), clipped(K), np.eye(2)
+    # x'x with r = 1: the ball's image (12.5) lies above the largest provable level (2.42), so a
+    # sampled choice of r = 1 fails; "auto" must go on to smaller candidates and prove one.
+    bad = BallChoice(1.0, (0.25, 0.5, 1.0), (2.4, 2.4, 2.4), 0)
+    monkeypatch.setattr(verify, "suggest_ball", lambda *a, **k: bad)
+    direct = verify_region(problem, pol, P, ball=1.0, time_limit=10, volume_samples=0, close_ball=False, probes=256)
+    assert direct.status == "ball_image_failed" and not direct.verified
+    cert = verify_region(problem, pol, P, time_limit=20, volume_samples=0, close_ball=False, probes=256)
+    assert cert.verified and cert.ball == 0.5
+    assert cert.level == pytest.approx(2.42, rel=2e-3)
+    assert "ball image failed for r = 1" in cert.ball_source

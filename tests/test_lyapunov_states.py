@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import DI_A, DI_B, tiny_config_dict
 
 import nldpc
+from conftest import DI_A, DI_B, tiny_config_dict
 from nldpc.lyapunov_states import converging_states
 
 
@@ -46,8 +46,8 @@ def test_converging_states_rejects_bad_arguments(di_problem):
 def test_refinement_region_is_validated_before_training():
     with pytest.raises(nldpc.ConfigError, match="training.lyapunov_samples"):
         nldpc.config_from_dict(tiny_config_dict(training={"lyapunov_epochs": 5, "lyapunov_region": 4.0}))
-    with pytest.raises(nldpc.ConfigError, match="training.lyapunov_region: has no effect"):
-        nldpc.config_from_dict(tiny_config_dict(training={"lyapunov_region": 4.0, "lyapunov_samples": 10}))
+    # Unused without the V-only phase (e.g. a config whose phase is switched off by an override).
+    nldpc.config_from_dict(tiny_config_dict(training={"lyapunov_region": 4.0}))
     with pytest.raises(nldpc.ConfigError, match="training.lyapunov_region: expected a number >= 0"):
         nldpc.config_from_dict(tiny_config_dict(training={"lyapunov_region": -1.0}))
 

@@ -176,12 +176,10 @@ class TrainingConfig:
     lyapunov_samples: int = 0
 
     def __post_init__(self) -> None:
-        if self.lyapunov_region > 0 and self.lyapunov_samples < 2:
+        # Without the V-only phase (lyapunov_epochs = 0) the region is unused, so not checked.
+        if self.lyapunov_epochs and self.lyapunov_region > 0 and self.lyapunov_samples < 2:
             raise ConfigError("training.lyapunov_samples: expected an integer >= 2 when "
                               f"training.lyapunov_region > 0, got {self.lyapunov_samples!r}")
-        if self.lyapunov_region > 0 and not self.lyapunov_epochs:
-            raise ConfigError("training.lyapunov_region: has no effect without the V-only phase; "
-                              "set training.lyapunov_epochs >= 1 or remove lyapunov_region")
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from ..sets import Box
 
 __all__ = ["BallChoice", "suggest_ball", "BALL_FRACTIONS"]
 
-BALL_FRACTIONS = (0.005, 0.01, 0.02, 0.05, 0.1)
+BALL_FRACTIONS = (0.005, 0.01, 0.02, 0.03, 0.04, 0.05, 0.1)
 F64 = torch.float64
 
 

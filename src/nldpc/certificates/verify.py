@@ -17,6 +17,7 @@ volume estimate, which is labelled as such.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -216,7 +217,9 @@ def _setup(problem, policy, lyapunov, ball, plant_rtol, seed, margin):
     xlo, xhi, ulo, uhi = _boxes(problem)
     cl = closed_loop_model(problem.plant, policy, plant_rtol=plant_rtol)
     Vm, Vfun = _as_model(lyapunov)
-    if ball == "auto":
+    if isinstance(ball, tuple):  # one candidate of the "auto" choice: (r, how it was chosen)
+        r, source = ball
+    elif ball == "auto":
         choice = suggest_ball(problem, policy, lyapunov, seed=seed, margin=margin)
         r = choice.ball
         est = ", ".join(f"r = {c:.4g}: {e:.4g}" for c, e in zip(choice.candidates, choice.estimates, strict=True))
@@ -344,6 +347,10 @@ def verify_region(
     if not time_limit > 0:
         raise ValueError(f"time_limit: expected seconds > 0, got {time_limit!r}")
     t0 = time.perf_counter()
+    if isinstance(ball, str) and ball == "auto" and target is None:
+        return _verify_auto(problem, policy, lyapunov, t0=t0, name=name, margin=margin, time_limit=time_limit,
+                            rtol=rtol, close_ball=close_ball, volume_samples=volume_samples,
+                            plant_rtol=plant_rtol, seed=seed, probes=probes, progress=progress)
     xlo, xhi, ulo, uhi, cl, Vm, Vfun, r, rt, source = _setup(problem, policy, lyapunov, ball, plant_rtol, seed,
                                                               margin)
     in_box, in_mode = _input_mode(cl, ulo, uhi)
@@ -382,6 +389,43 @@ def verify_region(
         counterexamples=cexs, open_boxes=res.open_boxes, local=local, cells=res.cells,
         seconds=time.perf_counter() - t0, plant_rtol=float(up(torch.tensor(rt))), rtol=float(rtol), ball_source=source,
         volume_method=vol_method, proven_decrease=gam)
+
+
+def _verify_auto(problem, policy, lyapunov, *, t0: float, time_limit: float, seed: int, margin: float,
+                 **kwargs) -> RegionCertificate:
+    """``ball = "auto"``: the sampled choice first; if its ball image fails, neighbouring candidates.
+
+    A ball whose image ``V(F(B_r))`` exceeds every proven level needs a larger ``r`` when ``V``
+    fails just outside the ball (refuted at a level the ball reaches), else a smaller one.
+    Each attempt is a complete proof for its own ``r``; the first one whose ball image does
+    not fail is returned (later attempts get the time left), else the first attempt.
+    """
+    _boxes(problem)  # the structure checks of _setup, before any sampling
+    closed_loop_model(problem.plant, policy, plant_rtol=kwargs.get("plant_rtol"))
+    _as_model(lyapunov)
+    choice = suggest_ball(problem, policy, lyapunov, seed=seed, margin=margin)
+    est = ", ".join(f"r = {c:.4g}: {e:.4g}" for c, e in zip(choice.candidates, choice.estimates, strict=True))
+    source = f"auto (sampled heuristic, {choice.samples} states; estimated largest levels {est})"
+    cands = list(choice.candidates)
+    i, tried, cert, failed, first = cands.index(choice.ball), set(), None, [], None
+    while 0 <= i < len(cands) and i not in tried:
+        left = time_limit - (time.perf_counter() - t0)
+        if cert is not None and left < 1.0:
+            break
+        tried.add(i)
+        note = source if not failed else f"{source}; ball image failed for r = {', '.join(failed)}"
+        cert = verify_region(problem, policy, lyapunov, ball=(cands[i], note), margin=margin,
+                             time_limit=max(left, 1.0), seed=seed, **kwargs)
+        if cert.status != "ball_image_failed":
+            break
+        first = first or cert
+        failed.append(f"{cands[i]:.4g}")
+        # V fails at levels the ball itself reaches (just outside it): grow r; else the level
+        # is limited away from the ball, below the ball's image: shrink r.
+        i = i + 1 if cert.refuted_level <= cert.ball_level else i - 1
+    if cert.status == "ball_image_failed":  # no candidate helped: report the sampled choice
+        cert = dataclasses.replace(first, ball_source=f"{source}; ball image failed for r = {', '.join(failed)}")
+    return dataclasses.replace(cert, seconds=time.perf_counter() - t0)
 
 
 def verify_level(problem: ControlProblem, policy: torch.nn.Module, lyapunov, level: float, **kwargs
