@@ -157,6 +157,8 @@ class TrainingConfig:
     ``|x_i| <= lyapunov_region``, of which those the trained policy brings to the origin
     inside the state constraints are kept (half train, half dev): ``V`` then learns to
     decrease on the policy's region of attraction beyond the training distribution.
+    ``lyapunov_local_decrease`` (quadratic ``V``) then makes ``V`` decrease on the closed
+    loop's linearization at the origin as well (:func:`nldpc.local_decrease.repair_local_decrease`).
     """
 
     epochs: int = 300
@@ -174,6 +176,7 @@ class TrainingConfig:
     lyapunov_steps: int = 50
     lyapunov_region: float = 0.0
     lyapunov_samples: int = 0
+    lyapunov_local_decrease: bool = False
 
     def __post_init__(self) -> None:
         # Without the V-only phase (lyapunov_epochs = 0) the region is unused, so not checked.
@@ -208,6 +211,11 @@ class ExperimentConfig:
     lyapunov: LyapunovConfig = field(default_factory=LyapunovConfig)
     training: TrainingConfig = field(default_factory=TrainingConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+
+    def __post_init__(self) -> None:
+        if self.training.lyapunov_local_decrease and self.lyapunov.type != "quadratic":
+            raise ConfigError("training.lyapunov_local_decrease: needs lyapunov.type = 'quadratic', "
+                              f"got {self.lyapunov.type!r}")
 
 
 # Range checks beyond the type, per "section.field": (predicate, expectation, finite). With

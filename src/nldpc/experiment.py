@@ -27,6 +27,7 @@ from .builders import Splits, build_lyapunov, build_policy, build_problem, make_
 from .checkpoint import CHECKPOINT, LOG, Checkpoint, RunLog, load_checkpoint, optimizer_state_dict, truncate_log
 from .config import ConfigError, ExperimentConfig, config_to_toml, load_config
 from .evaluation import EvaluationResult, evaluate, uniform_box_states
+from .local_decrease import repair_local_decrease
 from .lyapunov_states import converging_states
 from .problem import ControlProblem
 from .sets import Box
@@ -234,6 +235,12 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
                                   lr=t.lyapunov_lr, steps=t.lyapunov_steps, device=t.device, progress=progress)
             summary.update({"lyapunov_best_epoch": ref.best_epoch, "lyapunov_dev_penalty": ref.best_dev_loss,
                             "lyapunov_seconds": ref.seconds, **extra})
+            if t.lyapunov_local_decrease:
+                try:
+                    summary["lyapunov_local_mu"] = repair_local_decrease(
+                        problem, policy.cpu(), lyapunov.cpu(), rate=problem.decrease_rate)
+                except ValueError as exc:  # not Schur: V stays as trained, the run is kept
+                    summary["lyapunov_local_error"] = str(exc)
             summary["train_seconds"] += ref.seconds
     except TrainingDiverged as exc:
         status, message = "diverged", str(exc)

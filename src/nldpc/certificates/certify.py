@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ..artifacts import TrainedRun, load, versions, write_json
+from ..local_decrease import closed_loop_jacobian, discrete_lyapunov
 from ..lqr import solve_dare
 from .statistical import StatisticalCertificate, samples_needed, statistical_certificate
 from .verify import RegionCertificate, verify_region
@@ -64,17 +65,6 @@ class CertificateReport:
         }
 
 
-def _policy_jacobian(problem, policy) -> np.ndarray:
-    """Closed-loop Jacobian ``A + B d[pi(x)]_0/dx`` at the origin (float64 autograd)."""
-    import copy
-
-    A, B = problem.plant.linearization()
-    pol = copy.deepcopy(policy).double().eval()
-    J = torch.autograd.functional.jacobian(lambda x: pol.first_action(x)[0], torch.zeros(1, problem.nx,
-                                                                                     dtype=torch.float64))
-    return A + B @ J.reshape(problem.nu, problem.nx).numpy()
-
-
 def comparison_matrices(problem, policy) -> dict[str, np.ndarray]:
     """Quadratic candidates: LQR/DARE ``P``, closed-loop Lyapunov ``P`` (``Q = Q_x``), identity."""
     A, B = problem.plant.linearization()
@@ -82,17 +72,11 @@ def comparison_matrices(problem, policy) -> dict[str, np.ndarray]:
     out = {}
     with contextlib.suppress(ValueError):
         out["quadratic (LQR / DARE)"] = solve_dare(A, B, Qx, Qu)
-    M = _policy_jacobian(problem, policy)
+    M = closed_loop_jacobian(problem, policy)
     if np.abs(np.linalg.eigvals(M)).max() < 1:
-        out["quadratic (closed-loop Lyapunov, Q = Q_x)"] = _lyap(M, Qx)
+        out["quadratic (closed-loop Lyapunov, Q = Q_x)"] = discrete_lyapunov(M, Qx)
     out["quadratic (identity, x'x)"] = np.eye(problem.nx)
     return out
-
-
-def _lyap(M: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    n = M.shape[0]
-    P = np.linalg.solve(np.eye(n * n) - np.kron(M.T, M.T), Q.reshape(-1)).reshape(n, n)
-    return 0.5 * (P + P.T)
 
 
 def certify_run(

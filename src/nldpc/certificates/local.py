@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..local_decrease import discrete_lyapunov
 from .bounds import ROUND, LinBounds, gamma, imatmul, up
 from .networks import ClosedLoopModel, QuadraticModel, _point
 from .relax import Clamp, LeakyReLU, ReLU, relax
@@ -108,14 +109,6 @@ def _closed_loop_matrix(cl: ClosedLoopModel, masks: list[torch.Tensor]) -> tuple
     return Mc, Mr
 
 
-def _discrete_lyapunov(M: np.ndarray) -> np.ndarray:
-    """``P`` with ``M' P M - P = -I`` (Kronecker form; ``n`` is small)."""
-    n = M.shape[0]
-    lhs = np.eye(n * n) - np.kron(M.T, M.T)
-    P = np.linalg.solve(lhs, np.eye(n).reshape(-1)).reshape(n, n)
-    return 0.5 * (P + P.T)
-
-
 def _robust_decrease(Mc: torch.Tensor, Mr: torch.Tensor, P: torch.Tensor) -> float:
     """A lower bound on ``mu`` with ``M' P M - P <= -mu I`` for every ``M`` in the enclosure."""
     n = P.shape[0]
@@ -167,7 +160,7 @@ def local_stability(cl: ClosedLoopModel, *, ball: float, time_limit: float = 30.
     if srad >= 1:
         return LocalStability(False, f"the local closed-loop matrix is not Schur (spectral radius {srad:.6g})",
                               seconds=time.perf_counter() - t0, **base)
-    P = torch.as_tensor(_discrete_lyapunov(Mn), dtype=F64)
+    P = torch.as_tensor(discrete_lyapunov(Mn, np.eye(Mn.shape[0])), dtype=F64)
     mu = _robust_decrease(Mc, Mr, P)
     base.update(P=tuple(map(tuple, P.tolist())), mu=mu)
     if not mu > 0:
