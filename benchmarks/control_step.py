@@ -4,6 +4,9 @@ For the double integrator and PVTOL (linearized at hover, ZOH at 0.2 s), one sta
 time and one thread, the wall time of one call of:
 
 * the policy in torch, eager under ``torch.no_grad()`` and under ``torch.inference_mode()``;
+* the folded deployed controller (:func:`nldpc.export.torchscript_export.policy_module`: first
+  input only, constants folded) in eager torch and as frozen TorchScript (what
+  ``nldpc export --format torchscript`` writes);
 * the same policy in plain numpy (the folded :class:`nldpc.export.PolicyGraph`);
 * the exported forms: onnxruntime (one thread), and the generated C (float64, ``gcc -O2``)
   called through ctypes (which adds ctypes' overhead) and called from a C harness that times
@@ -45,7 +48,7 @@ import _bench  # noqa: E402
 
 import nldpc  # noqa: E402
 from nldpc.baselines import LinearMPC  # noqa: E402
-from nldpc.export import PolicyGraph, policy_graph  # noqa: E402
+from nldpc.export import PolicyGraph, policy_graph, torchscript_export  # noqa: E402
 
 CONFIGS = {"double integrator": ("double_integrator", "double_integrator_paper", 2.0),
            "PVTOL": ("pvtol", None, 1.0)}
@@ -244,7 +247,20 @@ def run_case(label: str, run: str | None, *, n_states: int, steps: int, rounds: 
         with torch.inference_mode():
             return policy.first_action(x)
 
+    folded = torchscript_export.policy_module(g)
+    frozen = torchscript_export.scripted(folded)
+
+    def folded_eager(x):
+        with torch.inference_mode():
+            return folded(x)
+
+    def torchscript(x):
+        with torch.inference_mode():
+            return frozen(x)
+
     forms = {"torch eager (no_grad)": (eager, xs32), "torch inference_mode": (inference, xs32),
+             "torch, folded (export.policy_module)": (folded_eager, xs32),
+             "TorchScript, frozen (nldpc export --format torchscript)": (torchscript, xs32),
              "numpy": (numpy_policy(g), xs)}
     ort_fn = onnx_policy(g)
     if ort_fn is not None:
@@ -254,7 +270,7 @@ def run_case(label: str, run: str | None, *, n_states: int, steps: int, rounds: 
         forms["C via ctypes"] = (c[0], xs)
     ref = eager(xs32[:8].reshape(8, -1)).double().numpy()
     for name, (fn, inp) in forms.items():
-        if name.startswith("torch"):
+        if name.startswith("torch eager") or name.startswith("torch inference"):
             continue
         got = np.stack([np.array(fn(x), dtype=float).reshape(-1) for x in inp[:8]])
         assert np.allclose(got, ref, atol=1e-4), f"{name} disagrees with torch: {got} vs {ref}"

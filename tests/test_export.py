@@ -19,7 +19,7 @@ import nldpc
 from nldpc import export
 from nldpc.activations import SmoothReLU
 from nldpc.cli import main as cli_main
-from nldpc.export import c_export, onnx_export
+from nldpc.export import c_export, onnx_export, torchscript_export
 
 GCC = shutil.which("gcc")
 needs_gcc = pytest.mark.skipif(GCC is None, reason="gcc not found")
@@ -208,6 +208,13 @@ def test_every_activation_and_saturation(case, tmp_path):
     with torch.no_grad():
         ref_v = copy.deepcopy(lyap).double()(torch.as_tensor(x)).numpy()
     x_phys = x + x_e
+    if graph.activation.name == "smooth_relu":
+        with pytest.raises(export.UnsupportedActivationError, match="smooth_relu"):
+            torchscript_export.policy_module(graph)
+    else:
+        module = torchscript_export.scripted(torchscript_export.policy_module(graph, dtype=torch.float64))
+        with torch.no_grad():
+            assert rel_err(module(torch.as_tensor(x_phys)).numpy(), ref_u) <= 1e-9
     if GCC is not None:
         c = CPolicy(c_export.c_sources(graph, name="case", dtype="float64", lyapunov=vgraph), tmp_path,
                     dtype="float64", lyapunov=True)
@@ -278,7 +285,13 @@ def test_cli_exports_everything(run, tmp_path):
     stem = "di_export_test"
     names = {p.name for p in out.iterdir()}
     assert names == {f"{stem}.onnx", f"{stem}.onnx.json", f"{stem}_policy.h", f"{stem}_policy.c",
-                     f"{stem}_policy.json"}
+                     f"{stem}_policy.json", f"{stem}_policy.pt", f"{stem}_policy.pt.json"}
+    scripted = torch.jit.load(str(out / f"{stem}_policy.pt"))
+    x = torch.as_tensor(box_states(run, 500), dtype=torch.float32)
+    with torch.no_grad():
+        got = scripted(x).double().numpy()
+    assert rel_err(got, torch_policy(run.policy, x.double().numpy(), torch.float32)) <= 1e-5
+    assert json.loads((out / f"{stem}_policy.pt.json").read_text())["check"]["max_abs_error"] < 1e-5
     meta = json.loads((out / f"{stem}_policy.json").read_text())
     assert (meta["nx"], meta["nu"], meta["horizon"], meta["dtype"]) == (2, 1, 10, "float32")
     assert meta["state"]["lower"] == [-4.0, -4.0] and meta["input"]["upper"] == [1.0]

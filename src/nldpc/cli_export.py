@@ -17,7 +17,8 @@ HELP = "export a trained policy to ONNX and/or dependency-free C"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nldpc export``."""
     parser.add_argument("run_dir", help="run folder written by `nldpc train`")
-    parser.add_argument("--format", choices=("onnx", "c", "all"), default="all", help="what to write (default: all)")
+    parser.add_argument("--format", choices=("onnx", "c", "torchscript", "all"), default="all",
+                        help="what to write (default: all)")
     parser.add_argument("--out", required=True, help="folder to write the export into")
     parser.add_argument("--name", default=None, help="file and symbol prefix (default: the run's name)")
     parser.add_argument("--dtype", choices=("float32", "float64"), default="float32",
@@ -30,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     """Run ``nldpc export``; returns the exit status (2 on a clear user error)."""
     from .export import UnsupportedActivationError, export_run
 
-    formats = ("onnx", "c") if args.format == "all" else (args.format,)
+    formats = ("onnx", "c", "torchscript") if args.format == "all" else (args.format,)
     try:
         results = export_run(args.run_dir, args.out, formats=formats, name=args.name, dtype=args.dtype,
                              sequence=args.sequence, lyapunov=args.lyapunov)
@@ -39,6 +40,6 @@ def run(args: argparse.Namespace) -> int:
         return 2
     for res in results.values():
         err = (res.metadata.get("check") or {}).get("max_abs_error")
-        note = "" if err is None else f" (onnxruntime vs torch: max |error| {err:.2g})"
+        note = "" if err is None else f" ({res.format} vs the torch policy: max |error| {err:.2g})"
         print(f"{res.format}: " + ", ".join(str(f) for f in res.files) + note, file=sys.stderr)
     return 0

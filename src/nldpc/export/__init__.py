@@ -13,7 +13,9 @@ is the origin, see :func:`operating_point`).
 * :func:`export_onnx`: ``x -> u`` (and optionally the whole sequence and ``V``), float32;
   needs the optional dependency ``onnx`` (``pip install 'nldpc[export]'``).
 * :func:`export_c`: one ``.h`` and one ``.c`` file, C99, ``<math.h>`` only, float32 or float64.
-* :func:`export_run`: both, as ``nldpc export`` does.
+* :func:`export_torchscript`: ``NAME_policy.pt``, the folded controller as frozen TorchScript
+  (``torch.jit.load`` in Python or C++; no nldpc needed), float32.
+* :func:`export_run`: any of them, as ``nldpc export`` does.
 
 Each export writes a metadata JSON file beside it (dimensions, bounds, operating point,
 units, versions).
@@ -30,16 +32,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import c_export, onnx_export
+from . import c_export, onnx_export, torchscript_export
 
 __all__ = [
     "Activation", "PolicyGraph", "LyapunovGraph", "ExportCoordinates", "ExportResult",
     "UnsupportedActivationError", "SUPPORTED_ACTIVATIONS", "FORMATS", "EXPORT_FORMAT_VERSION",
-    "policy_graph", "lyapunov_graph", "operating_point", "export_onnx", "export_c", "export_run",
+    "policy_graph", "lyapunov_graph", "operating_point", "export_onnx", "export_c", "export_torchscript",
+    "export_run",
 ]
 
 EXPORT_FORMAT_VERSION = 1
-FORMATS = ("onnx", "c")
+FORMATS = ("onnx", "c", "torchscript")
 SUPPORTED_ACTIVATIONS = ("relu", "tanh", "elu", "gelu", "gelu_tanh", "softplus", "leaky_relu", "smooth_relu")
 
 
@@ -330,7 +333,7 @@ class ExportResult:
 
     Attributes
     ----------
-    format : {"onnx", "c"}
+    format : {"onnx", "c", "torchscript"}
     files : tuple of Path
         The export proper, then its metadata JSON.
     metadata : dict
@@ -494,9 +497,56 @@ def export_c(run, out_dir: str | Path, *, name: str | None = None, dtype: str = 
     return ExportResult("c", tuple(files), meta)
 
 
+def export_torchscript(run, out_dir: str | Path, *, name: str | None = None, physical_coordinates: bool = True,
+                       check: bool = True) -> ExportResult:
+    """Write ``NAME_policy.pt`` (frozen TorchScript, float32 ``x (batch, nx) -> u (batch, nu)``) and its JSON.
+
+    Parameters
+    ----------
+    run : TrainedRun or str or Path
+    out_dir : str or Path
+    name : str, optional, keyword-only
+        File stem prefix; default: the run's name.
+    physical_coordinates : bool, keyword-only
+        See :func:`export_onnx`.
+    check : bool, keyword-only
+        Compare the scripted module with the torch policy on 1000 states of the state box; the
+        largest difference goes into the metadata.
+
+    Returns
+    -------
+    ExportResult
+    """
+    run = _load(run)
+    graph, _, op = _graphs(run, lyapunov=False, physical=physical_coordinates)
+    stem = _c_name(name or run.config.name)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files = [out / f"{stem}_policy.pt", out / f"{stem}_policy.pt.json"]
+    module = torchscript_export.scripted(torchscript_export.policy_module(graph))
+    meta = _metadata(run, graph, None, op, fmt="torchscript", name=stem, dtype="float32",
+                     files=[f.name for f in files], physical=physical_coordinates,
+                     inputs={"x": ["batch", graph.nx]}, outputs=["u"], torch_version=torch.__version__)
+    if check:
+        box = run.problem.state_set
+        g = torch.Generator().manual_seed(0)
+        x = box.lower + (box.upper - box.lower) * torch.rand(1000, graph.nx, generator=g)
+        with torch.no_grad():
+            want = run.policy.first_action(x).double() + torch.as_tensor(graph.u_e)
+            got = module(x + torch.as_tensor(graph.x_e, dtype=torch.float32)).double()
+        meta["check"] = {"states": 1000, "max_abs_error": float((got - want).abs().max())}
+    tmp = files[0].with_name(files[0].name + ".tmp")
+    torch.jit.save(module, str(tmp))
+    tmp.replace(files[0])  # atomic: a reader sees the old file or the whole new one
+    from ..artifacts import write_json
+
+    write_json(files[1], meta)
+    return ExportResult("torchscript", tuple(files), meta)
+
+
 def export_run(run, out_dir: str | Path, *, formats: Sequence[str] = FORMATS, name: str | None = None,
                dtype: str = "float32", sequence: bool = False, lyapunov: bool = False) -> dict[str, ExportResult]:
-    """Export a run in each of ``formats`` (``"onnx"``, ``"c"``) into ``out_dir``.
+    """Export a run in each of ``formats`` (``"onnx"``, ``"c"``, ``"torchscript"``) into ``out_dir``.
 
     ONNX is checked for first, so a missing optional dependency fails before anything is written.
 
@@ -515,4 +565,6 @@ def export_run(run, out_dir: str | Path, *, formats: Sequence[str] = FORMATS, na
         out["onnx"] = export_onnx(run, out_dir, name=name, sequence=sequence, lyapunov=lyapunov)
     if "c" in formats:
         out["c"] = export_c(run, out_dir, name=name, dtype=dtype, lyapunov=lyapunov)
+    if "torchscript" in formats:
+        out["torchscript"] = export_torchscript(run, out_dir, name=name)
     return out
