@@ -105,11 +105,15 @@ class ICNNLyapunov(torch.nn.Module):
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
         """Convex scalar function ``g(x)``, shape ``(batch,)``."""
-        z = self.act(self.W[0](x))
-        for i in range(1, len(self.W)):
-            # addmm fuses the passthrough W_i x + b_i with U_i z_i: the hot path of training.
-            pre = torch.addmm(self.W[i](x), z, self.U(i - 1).T)
-            z = pre if i == len(self.W) - 1 else self.act(pre)
+        relu = self.activation_name == "relu"
+        z = self.W[0](x)
+        z = z.relu_() if relu else self.act(z)
+        last = len(self.W) - 1
+        for i in range(1, last + 1):
+            # W_i x + b_i, then U_i z_i added in place: no copy of the (batch, width) passthrough
+            # (autograd keeps the inputs of both products, not their outputs). The hot path of training.
+            pre = self.W[i](x).addmm_(z, self.U(i - 1).T)
+            z = pre if i == last else (pre.relu_() if relu else self.act(pre))
         return z[..., 0]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
