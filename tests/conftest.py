@@ -35,6 +35,15 @@ def tiny_config_dict(**sections) -> dict:
 
 
 @pytest.fixture
+def one_thread():
+    """One torch thread for the test: the verifier's small products gain nothing from more."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture
 def tiny_config():
     return nldpc.config_from_dict(tiny_config_dict())
 

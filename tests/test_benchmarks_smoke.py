@@ -52,9 +52,16 @@ def _module(name: str):
 
 def test_control_step(tmp_path):
     text = _run("control_step.py", tmp_path=tmp_path)
-    for row in ("torch eager", "torch inference_mode", "numpy", "OSQP MPC N = 10", "OSQP MPC N = 30"):
+    for row in ("torch eager", "torch inference_mode", "TorchScript, frozen", "numpy", "OSQP MPC N = 10",
+                "OSQP MPC N = 30"):
         assert row in text
     assert "| PVTOL |" in text and "| double integrator |" in text
+
+
+def test_training_floor(tmp_path):
+    text = _run("training_floor.py", tmp_path=tmp_path)
+    for row in ("| nldpc.train |", "| bare loop (loss, backward, step, dev loss) |", "| bare loop without"):
+        assert row in text
 
 
 def test_training_scaling(tmp_path):

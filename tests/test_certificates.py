@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+import conftest
 import nldpc
 from conftest import tiny_config_dict
 from nldpc.certificates import verify_region
@@ -21,16 +22,8 @@ from nldpc.certificates.statistical import (
 )
 from nldpc.cli import main
 
-DI_A = np.array([[1.2, 1.0], [0.0, 1.0]])
-DI_B = np.array([[1.0], [0.5]])
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+DI_A, DI_B = np.array(conftest.DI_A), np.array(conftest.DI_B)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def di_problem(**kw) -> nldpc.ControlProblem:
@@ -143,6 +136,12 @@ def tiny_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("cert") / "run"
     nldpc.train_run(nldpc.config_from_dict(tiny_config_dict()), run_dir, progress=False)
     return run_dir
+
+
+def test_statistical_alone_chooses_the_ball_by_sampling(tiny_run):
+    report = certify_run(tiny_run, m=500, steps=20, formal=False, write=False)
+    assert report.region is None and report.statistical is not None
+    assert isinstance(report.statistical.ball, float) and report.statistical.ball > 0
 
 
 def test_certify_cli_writes_both_certificates(tiny_run, capsys):

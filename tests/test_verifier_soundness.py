@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+import conftest
 import nldpc
 from nldpc.certificates import UnsupportedModelError, verify_level, verify_region
 from nldpc.certificates.bounds import LinBounds
@@ -21,17 +22,8 @@ from nldpc.certificates.relax import Clamp, LeakyReLU, ReLU, SmoothReLU, Tanh, T
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One thread: the verifier's small matrix products gain nothing from more, and the machine is shared."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-DI_A = np.array([[1.2, 1.0], [0.0, 1.0]])
-DI_B = np.array([[1.0], [0.5]])
+DI_A, DI_B = np.array(conftest.DI_A), np.array(conftest.DI_B)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def problem(A, B, *, xbox=10.0, ubox=1.0) -> nldpc.ControlProblem:

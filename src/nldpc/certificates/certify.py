@@ -19,6 +19,7 @@ import torch
 from ..artifacts import TrainedRun, load, versions, write_json
 from ..local_decrease import closed_loop_jacobian, discrete_lyapunov
 from ..lqr import solve_dare
+from .ball import suggest_ball
 from .statistical import StatisticalCertificate, samples_needed, statistical_certificate
 from .verify import RegionCertificate, verify_region
 
@@ -146,6 +147,8 @@ def certify_run(
                                           time_limit=compare_time_limit, rtol=rtol, seed=seed, close_ball=False,
                                           progress=tick if progress else None))
     stat = None
+    if statistical and params["ball"] == "auto":  # no formal part chose it: the same sampled heuristic
+        params["ball"] = suggest_ball(problem, policy, V, seed=seed, margin=margin).ball
     if statistical:
         level = region.level if (region is not None and region.verified) else None
         if distribution == "sublevel" and level is None:
