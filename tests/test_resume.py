@@ -29,15 +29,6 @@ CONFIG = tiny_config_dict(training={"epochs": EPOCHS, "checkpoint_every": 3, "ba
                           initial_states={"n_train": 64, "n_dev": 16, "n_test": 8})
 
 
-@pytest.fixture
-def one_thread():
-    """The subprocesses train on one thread; in-process runs must use the same count."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """The uninterrupted run: its weights and its log."""

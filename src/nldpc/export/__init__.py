@@ -396,6 +396,15 @@ def _graphs(run, *, lyapunov: bool, physical: bool):
     return graph, lyap, op
 
 
+def _prepare(run, out_dir, name: str | None, *, lyapunov: bool, physical: bool):
+    """Shared start of every export: the loaded run, its folded graphs, the file stem and the folder."""
+    run = _load(run)
+    graph, lyap, op = _graphs(run, lyapunov=lyapunov, physical=physical)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    return run, graph, lyap, op, _c_name(name or run.config.name), out
+
+
 def export_onnx(run, out_dir: str | Path, *, name: str | None = None, sequence: bool = False,
                 lyapunov: bool = False, physical_coordinates: bool = True, check: bool = True) -> ExportResult:
     """Write ``NAME.onnx`` (float32 ``x -> u``) and ``NAME.onnx.json``.
@@ -429,11 +438,7 @@ def export_onnx(run, out_dir: str | Path, *, name: str | None = None, sequence: 
     UnsupportedActivationError
     """
     onnx_export.require_onnx()
-    run = _load(run)
-    graph, lyap, op = _graphs(run, lyapunov=lyapunov, physical=physical_coordinates)
-    stem = _c_name(name or run.config.name)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    run, graph, lyap, op, stem, out = _prepare(run, out_dir, name, lyapunov=lyapunov, physical=physical_coordinates)
     files = [out / f"{stem}.onnx", out / f"{stem}.onnx.json"]
     outputs = ["u"] + (["u_sequence"] if sequence else []) + (["V"] if lyapunov else [])
     meta = _metadata(run, graph, lyap, op, fmt="onnx", name=stem, dtype="float32", files=[f.name for f in files],
@@ -474,11 +479,7 @@ def export_c(run, out_dir: str | Path, *, name: str | None = None, dtype: str = 
     """
     if dtype not in c_export.C_TYPES:
         raise ValueError(f"C export dtype: expected one of {tuple(c_export.C_TYPES)}, got {dtype!r}")
-    run = _load(run)
-    graph, lyap, op = _graphs(run, lyapunov=lyapunov, physical=physical_coordinates)
-    stem = _c_name(name or run.config.name)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    run, graph, lyap, op, stem, out = _prepare(run, out_dir, name, lyapunov=lyapunov, physical=physical_coordinates)
     files = [out / f"{stem}_policy.h", out / f"{stem}_policy.c", out / f"{stem}_policy.json"]
     T, M = c_export.C_TYPES[dtype][0], stem.upper()
     functions = [f"void {stem}_policy(const {T} x[{M}_NX], {T} u[{M}_NU])"]
@@ -517,11 +518,7 @@ def export_torchscript(run, out_dir: str | Path, *, name: str | None = None, phy
     -------
     ExportResult
     """
-    run = _load(run)
-    graph, _, op = _graphs(run, lyapunov=False, physical=physical_coordinates)
-    stem = _c_name(name or run.config.name)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    run, graph, _, op, stem, out = _prepare(run, out_dir, name, lyapunov=False, physical=physical_coordinates)
     files = [out / f"{stem}_policy.pt", out / f"{stem}_policy.pt.json"]
     module = torchscript_export.scripted(torchscript_export.policy_module(graph))
     meta = _metadata(run, graph, None, op, fmt="torchscript", name=stem, dtype="float32",
