@@ -65,6 +65,9 @@ class FoldedPolicy(torch.nn.Module):
         self.register_buffer("GT", torch.as_tensor(np.ascontiguousarray(gain.T), dtype=dtype))
         self.register_buffer("x_e", torch.as_tensor(graph.x_e, dtype=dtype))
         self.register_buffer("u_e", torch.as_tensor(graph.u_e, dtype=dtype))
+        # Zero shifts are skipped: every dispatched op costs ~1.5 us at one state per call.
+        self.shift_in = bool(np.any(graph.x_e != 0))
+        self.shift_out = bool(np.any(graph.u_e != 0))
         self.saturation = graph.saturation
         lo = graph.u_lower if graph.u_lower is not None else np.full(nu, -np.inf)
         hi = graph.u_upper if graph.u_upper is not None else np.full(nu, np.inf)
@@ -87,16 +90,16 @@ class FoldedPolicy(torch.nn.Module):
         return torch.nn.functional.gelu(z, approximate="tanh")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = x - self.x_e
+        y = x - self.x_e if self.shift_in else x
         h = y
         for layer in self.hidden:
             h = self._act(layer(h))
         v = torch.addmm(self.out(h), y, self.GT)
         if self.saturation == "clamp":
-            v = torch.minimum(torch.maximum(v, self.lo), self.hi)
+            v = torch.clamp(v, self.lo, self.hi)
         elif self.saturation == "tanh":
             v = torch.where(v >= 0, self.hi * torch.tanh(v / self.hi), self.lo * torch.tanh(v / self.lo))
-        return v + self.u_e
+        return v + self.u_e if self.shift_out else v
 
 
 def policy_module(graph, *, dtype: torch.dtype = torch.float32) -> FoldedPolicy:
