@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from . import Activation, LyapunovGraph, PolicyGraph
+    from .graph import Activation, LyapunovGraph, PolicyGraph
 
 __all__ = ["CSources", "c_sources", "comment_lines", "C_TYPES"]
 

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 if TYPE_CHECKING:
-    from . import Activation, LyapunovGraph, PolicyGraph
+    from .graph import Activation, LyapunovGraph, PolicyGraph
 
 __all__ = ["OPSET", "IR_VERSION", "require_onnx", "onnx_model", "save", "check_against_torch"]
 

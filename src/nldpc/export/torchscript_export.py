@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from .graph import UnsupportedActivationError
+
 __all__ = ["FoldedPolicy", "policy_module", "scripted"]
 
 _ACTS = ("relu", "tanh", "elu", "gelu", "gelu_tanh", "softplus", "leaky_relu")
@@ -47,8 +49,6 @@ class FoldedPolicy(torch.nn.Module):
         super().__init__()
         act = graph.activation
         if act.name not in _ACTS:
-            from . import UnsupportedActivationError
-
             raise UnsupportedActivationError(
                 f"TorchScript export: activation {act.name!r} not supported; supported: {', '.join(_ACTS)}")
         params = dict(act.params)
