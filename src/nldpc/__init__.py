@@ -19,9 +19,11 @@ from .equilibrium import OperatingPoint, ShiftedPlant, attach_operating_point, o
 from .evaluation import EvaluationResult, evaluate, rollout_metrics, uniform_box_states
 from .experiment import evaluate_run, resume_run, train_run
 from .interop import plant_from_statespace, statespace_from_plant
+from .local_decrease import closed_loop_jacobian, repair_local_decrease
 from .loss import LossTerms, nldpc_loss
 from .lqr import lqr_gain, solve_dare
 from .lyapunov import ICNNLyapunov, QuadraticLyapunov
+from .lyapunov_states import converging_states
 from .plants import FunctionPlant, LinearPlant, Plant
 from .policy import MLPPolicy
 from .problem import ControlProblem, NormalStates, SampledStates, UniformStates
@@ -43,6 +45,7 @@ __all__ = [
     "Trajectory", "closed_loop", "open_loop",
     "LossTerms", "nldpc_loss",
     "train", "refine_lyapunov", "TrainingResult", "TrainingDiverged",
+    "converging_states", "repair_local_decrease", "closed_loop_jacobian",
     "evaluate", "EvaluationResult", "rollout_metrics", "uniform_box_states",
     "ExperimentConfig", "ConfigError", "load_config", "config_from_dict", "default_config_path",
     "build_plant", "build_problem", "build_policy", "build_lyapunov", "make_splits",
