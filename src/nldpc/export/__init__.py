@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..equilibrium import OperatingPoint
 from . import c_export, onnx_export, torchscript_export
 from .graph import (
     SUPPORTED_ACTIVATIONS,
@@ -53,26 +54,8 @@ __all__ = [
 
 EXPORT_FORMAT_VERSION = 1
 FORMATS = ("onnx", "c", "torchscript")
-@dataclass(frozen=True)
-class ExportCoordinates:
-    """Operating point ``(x_e, u_e)`` about which the learning problem is centred, names and units.
-
-    Attributes
-    ----------
-    x_e : ndarray, shape (nx,)
-    u_e : ndarray, shape (nu,)
-    state_names, input_names : tuple of str
-        ``x1..`` / ``u1..`` where the run does not say.
-    state_units, input_units : tuple of str
-        ``"unknown"`` where the run does not say.
-    """
-
-    x_e: np.ndarray
-    u_e: np.ndarray
-    state_names: tuple[str, ...]
-    state_units: tuple[str, ...]
-    input_names: tuple[str, ...]
-    input_units: tuple[str, ...]
+# The operating point of an export is the plant's own record type (names, units, x_e, u_e).
+ExportCoordinates = OperatingPoint
 
 
 def _lookup(sources: Sequence, keys: Sequence[str]):
@@ -96,7 +79,7 @@ def _plain(value):
     return value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else value
 
 
-def operating_point(run) -> ExportCoordinates:
+def operating_point(run) -> OperatingPoint:
     """Operating point, names and units of a run, read defensively.
 
     Looks for ``x_e``/``u_e``, ``state_names``/``input_names`` and ``state_units``/``input_units``
@@ -109,7 +92,7 @@ def operating_point(run) -> ExportCoordinates:
     plant = run.problem.plant
     tables = [plant, info] + [info[k] for k in ("operating_point", "equilibrium", "units")
                               if isinstance(info.get(k), dict)]
-    return ExportCoordinates(
+    return OperatingPoint(
         x_e=_vector(_plain(_lookup(tables, ("x_e", "x_eq"))), nx, "operating point x_e"),
         u_e=_vector(_plain(_lookup(tables, ("u_e", "u_eq"))), nu, "operating point u_e"),
         state_names=_strings(_lookup(tables, ("state_names",)), nx, [f"x{i + 1}" for i in range(nx)]),
@@ -152,7 +135,7 @@ def _box(box, shift: np.ndarray) -> tuple[list[float], list[float]]:
     return (list(_np(box.lower, ()) + shift), list(_np(box.upper, ()) + shift))
 
 
-def _metadata(run, graph: PolicyGraph, lyap: LyapunovGraph | None, op: ExportCoordinates, *, fmt: str,
+def _metadata(run, graph: PolicyGraph, lyap: LyapunovGraph | None, op: OperatingPoint, *, fmt: str,
               name: str, dtype: str, files: list[str], physical: bool, **extra) -> dict:
     from .. import __version__
 
