@@ -1,6 +1,6 @@
 """Train one config with :func:`nldpc.train_run` in a fresh process and report its times as JSON.
 
-Used by ``benchmarks/training_vs_neuromancer.py``: ``python _nldpc_train.py CONFIG RUN_DIR``
+Used by ``benchmarks/training_vs_neuromancer.py``: ``python _nldpc_train.py CONFIG RUN_DIR [THREADS]``
 prints ``{"import_s", "train_s", "train_cpu_s", "refine_s", "wall_s"}`` on its last line. ``train_s`` is
 the training loops' wall time as recorded in ``model.json`` (``train_seconds``: joint
 training plus the optional ``V`` refinement, whose share is ``refine_s``); ``train_cpu_s`` is the CPU time of the same
@@ -17,7 +17,8 @@ import time
 
 
 def main(argv: list[str]) -> int:
-    config, run_dir = argv
+    config, run_dir = argv[:2]
+    threads = int(argv[2]) if len(argv) > 2 else 1
     t0 = time.perf_counter()
     import torch
 
@@ -25,7 +26,7 @@ def main(argv: list[str]) -> int:
     import nldpc.experiment as experiment
 
     import_s = time.perf_counter() - t0
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     # The first AdamW of a process costs seconds of one-time set-up (NeuroMANCER's side builds
     # its optimizer before its clock starts): pay it here, outside the CPU clock of train().
     torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))])

@@ -97,10 +97,16 @@ def neuromancer_version(py: Path) -> str:
     return subprocess.run([str(py), "-c", code], capture_output=True, text=True, check=True).stdout.strip()
 
 
-def run_neuromancer(py: Path, data: Path, out: Path, *, epochs: int, steps: int) -> dict:
+def _env(threads: int) -> dict:
+    """The environment of a timed subprocess: ``threads`` for torch's OpenMP and BLAS pools."""
+    return {**os.environ, **{v: str(threads) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}}
+
+
+def run_neuromancer(py: Path, data: Path, out: Path, *, epochs: int, steps: int, threads: int = 1) -> dict:
     """Train NeuroMANCER in its venv; the timings and arrays it wrote."""
     subprocess.run([str(py), str(NM_SCRIPT), "--data", str(data), "--out", str(out), "--epochs", str(epochs),
-                    "--threads", "1", "--steps", str(steps)], check=True, stdout=subprocess.DEVNULL)
+                    "--threads", str(threads), "--steps", str(steps)], check=True, stdout=subprocess.DEVNULL,
+                   env=_env(threads))
     with np.load(out) as z:
         return {k: z[k] for k in z.files}
 
@@ -108,10 +114,10 @@ def run_neuromancer(py: Path, data: Path, out: Path, *, epochs: int, steps: int)
 # --------------------------------------------------------------------------- our side
 
 
-def run_ours(config: Path, run_dir: Path) -> dict:
+def run_ours(config: Path, run_dir: Path, *, threads: int = 1) -> dict:
     """:func:`nldpc.train_run` of ``config`` in a fresh process (``_nldpc_train.py``): its times."""
-    out = subprocess.run([sys.executable, str(OURS_SCRIPT), str(config), str(run_dir)], check=True,
-                         capture_output=True, text=True).stdout
+    out = subprocess.run([sys.executable, str(OURS_SCRIPT), str(config), str(run_dir), str(threads)], check=True,
+                         capture_output=True, text=True, env=_env(threads)).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -222,6 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--venv", default=str(VENV), help="NeuroMANCER's virtual environment")
     p.add_argument("--no-install", action="store_true", help="fail instead of creating the venv")
     p.add_argument("--skip-neuromancer", action="store_true", help="our side only")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of both trainers (default 1)")
+    p.add_argument("--paper-only", action="store_true", help="leave out our recommended config")
     p.add_argument("--tiny", action="store_true", help="2 epochs on 64 states, 20 held-out states (smoke test)")
     p.add_argument("--out", default=None, help="also write the Markdown here")
     args = p.parse_args(argv)
@@ -229,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     paper = nldpc.load_config(PAPER)
     rec_path = Path(args.recommended) if args.recommended else RECOMMENDED
     configs = {"nldpc, paper config": (paper, PAPER)}
-    if rec_path.is_file():
+    if rec_path.is_file() and not args.paper_only:
         configs["nldpc, recommended config"] = (nldpc.load_config(rec_path), rec_path)
     if args.tiny:
         args.rounds, args.nm_long_epochs = 1, 0
@@ -260,7 +268,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg_files = {k: _write_config(c, tmp_p / f"cfg{i}.toml") for i, (k, (c, _)) in enumerate(configs.items())}
         for r in range(args.rounds):
             if nm_py is not None:
-                nm = run_neuromancer(nm_py, data, tmp_p / f"nm{r}.npz", epochs=epochs, steps=h.steps)
+                nm = run_neuromancer(nm_py, data, tmp_p / f"nm{r}.npz", epochs=epochs, steps=h.steps,
+                                     threads=args.threads)
                 key = f"NeuroMANCER {epochs} epochs"
                 times.setdefault(key, []).append(float(nm["train_s"]))
                 cpu.setdefault(key, []).append(float(nm["train_cpu_s"]))
@@ -273,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
                     loose[key] = loose_reach(h, neuromancer_policy(nm))
             for k, path in cfg_files.items():
                 run_dir = tmp_p / f"run_{r}_{len(times)}"
-                ours = run_ours(path, run_dir)
+                ours = run_ours(path, run_dir, threads=args.threads)
                 times.setdefault(k, []).append(ours["train_s"])
                 cpu.setdefault(k, []).append(ours["train_cpu_s"])
                 refine.setdefault(k, []).append(ours["refine_s"])
@@ -283,7 +292,8 @@ def main(argv: list[str] | None = None) -> int:
                     results[k] = score(h, run.policy, run.lyapunov)
                     loose[k] = loose_reach(h, run.policy)
         if nm_py is not None and args.nm_long_epochs:
-            nm = run_neuromancer(nm_py, data, tmp_p / "nm_long.npz", epochs=args.nm_long_epochs, steps=h.steps)
+            nm = run_neuromancer(nm_py, data, tmp_p / "nm_long.npz", epochs=args.nm_long_epochs, steps=h.steps,
+                                 threads=args.threads)
             key = f"NeuroMANCER {args.nm_long_epochs} epochs"
             times[key] = [float(nm["train_s"])]
             cpu[key] = [float(nm["train_cpu_s"])]
@@ -311,7 +321,8 @@ def report(argv, args, configs, rec_path, times, cpu, imports, results, loose, i
              + (f", created by this run in {install_s:.0f} s" if install_s else "") + "). "
              f"Training states: {splits.train.shape[0]} train / {splits.dev.shape[0]} dev from the paper config "
              f"(N(0, 3^2), seed {configs['nldpc, paper config'][0].seed}), the same for both libraries. "
-             f"{args.rounds} round(s), interleaved; torch.set_num_threads(1) and OMP_NUM_THREADS=1 on both sides.")
+             f"{args.rounds} round(s), interleaved; torch.set_num_threads({args.threads}) and "
+             f"OMP_NUM_THREADS={args.threads} on both sides.")
     text = _bench.header("Training against NeuroMANCER 1.5.6 (paper's double integrator)", argv,
                          notes=notes)
     rows = []
