@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import shlex
 import subprocess
 import sys
@@ -38,12 +37,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import nldpc
-from nldpc.artifacts import read_json
-from nldpc.config import default_config_path
-from nldpc.evaluation import VIOLATION_TOL, uniform_box_states
-from nldpc.experiment import reference_costs
-from nldpc.sets import Box
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _bench  # noqa: E402
+
+import nldpc  # noqa: E402
+from nldpc.artifacts import read_json  # noqa: E402
+from nldpc.config import default_config_path  # noqa: E402
+from nldpc.evaluation import VIOLATION_TOL, uniform_box_states  # noqa: E402
+from nldpc.experiment import reference_costs  # noqa: E402
+from nldpc.sets import Box  # noqa: E402
 
 # Acceptance of issue 3, per config and region: (reach, decrease, cost ratio) lower/upper bounds.
 ACCEPT = {
@@ -53,17 +55,9 @@ ACCEPT = {
 
 
 def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    """The shared machine line plus the load at start (the two-thread timings depend on it)."""
     load = os.getloadavg() if hasattr(os, "getloadavg") else ("?",)
-    return (f"{cpu}, {os.cpu_count()} logical cores, {platform.platform()}, Python {platform.python_version()}, "
-            f"torch {torch.__version__}; load average at start {load[0]:.2f}")
+    return f"{_bench.machine()}; torch {torch.__version__}; load average at start {load[0]:.2f}"
 
 
 def train(config: Path, out: Path, threads: int, epochs: int | None = None) -> dict:

@@ -18,7 +18,6 @@ Run (pin to one core where the machine is shared)::
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import platform
 import shutil
@@ -31,8 +30,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import nldpc
-from nldpc.export import c_export, policy_graph
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _bench  # noqa: E402
+
+import nldpc  # noqa: E402
+from nldpc.export import c_export, policy_graph  # noqa: E402
 
 HARNESS = r"""
 #define _POSIX_C_SOURCE 199309L
@@ -144,15 +146,6 @@ def time_mpc(states: np.ndarray) -> float | None:
     return float(np.median(times) * 1e9)
 
 
-def machine() -> str:
-    cpu = "unknown CPU"
-    with contextlib.suppress(OSError, StopIteration):
-        cpu = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                   if ln.startswith("model name"))
-    affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return f"{platform.machine()} {cpu}, {affinity} core(s) available to the process, {platform.platform()}"
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", action="append", default=[], metavar="NAME=RUN_DIR",
@@ -193,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     exe = os.path.relpath(sys.executable) if not os.path.relpath(sys.executable).startswith("..") else sys.executable
     print(f"Command: `{' '.join([exe, *sys.argv])}`"
           f"{' (pinned: taskset)' if hasattr(os, 'sched_getaffinity') and len(os.sched_getaffinity(0)) == 1 else ''}")
-    print(f"Machine: {machine()}")
+    print(f"Machine: {_bench.machine()}")
     print(f"Compiler: {cc_version}, `-std=c99 -O2`; Python {platform.python_version()}, torch {torch.__version__}, "
           f"nldpc {nldpc.__version__}\n")
     print("| policy | nx | nu | N | net | weights | C float32 (us) | C float64 (us) | onnxruntime (us) "
