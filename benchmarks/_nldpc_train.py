@@ -29,7 +29,9 @@ def main(argv: list[str]) -> int:
     torch.set_num_threads(threads)
     # The first AdamW of a process costs seconds of one-time set-up (NeuroMANCER's side builds
     # its optimizer before its clock starts): pay it here, outside the CPU clock of train().
-    torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))])
+    from nldpc.training import adamw
+
+    adamw([torch.nn.Parameter(torch.zeros(1))], lr=1e-3, weight_decay=0.0)
     cpu = [0.0]
 
     def timed(fn):

@@ -31,6 +31,7 @@ import _bench  # noqa: E402
 import nldpc  # noqa: E402
 from nldpc.config import default_config_path, with_overrides  # noqa: E402
 from nldpc.loss import nldpc_loss  # noqa: E402
+from nldpc.training import adamw  # noqa: E402
 
 
 def _models(cfg):
@@ -54,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     t = cfg.training
     problem, _, _ = _models(cfg)
     splits = nldpc.make_splits(cfg, problem)
-    torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))])  # one-time optimizer set-up, untimed
+    adamw([torch.nn.Parameter(torch.zeros(1))], lr=1e-3, weight_decay=0.0)  # one-time optimizer set-up, untimed
 
     def library() -> None:
         problem, pol, V = _models(cfg)
@@ -63,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def bare(dev: bool) -> None:
         problem, pol, V = _models(cfg)
-        opt = torch.optim.AdamW([*pol.parameters(), *V.parameters()], lr=t.lr, weight_decay=t.weight_decay)
+        opt = adamw([*pol.parameters(), *V.parameters()], lr=t.lr, weight_decay=t.weight_decay)
         for _ in range(args.epochs):
             terms, _ = nldpc_loss(problem, pol, V, splits.train, rollout=t.rollout)
             opt.zero_grad(set_to_none=True)

@@ -162,11 +162,19 @@ def loose_reach(h: HeldOut, policy: torch.nn.Module) -> dict[str, float]:
     return {r: e.reach_rate for r, e in score(h, policy, nldpc.QuadraticLyapunov(h.problem.nx), reach_tol=0.1).items()}
 
 
+class _LayerByLayerPolicy(nldpc.MLPPolicy):
+    """Evaluated layer by layer as NeuroMANCER does (not fused): the same rounding, which its closed
+    loops (unstable plant, no saturation) amplify over 50 steps beyond the check below otherwise."""
+
+    def network(self, z: torch.Tensor) -> torch.Tensor:
+        return self.net(z)
+
+
 def neuromancer_policy(arrays: dict) -> nldpc.MLPPolicy:
     """NeuroMANCER's 4 x 20 relu policy (N = 1, no saturation) as an MLPPolicy, checked on its own outputs."""
     n_layers = sum(1 for k in arrays if k.startswith("W"))
     nx, width, nu = arrays["W0"].shape[1], arrays["W0"].shape[0], arrays[f"W{n_layers - 1}"].shape[0]
-    pol = nldpc.MLPPolicy(nx, nu, 1, layers=n_layers - 1, width=width, activation_name="relu")
+    pol = _LayerByLayerPolicy(nx, nu, 1, layers=n_layers - 1, width=width, activation_name="relu")
     lins = [m for m in pol.net if isinstance(m, torch.nn.Linear)]
     with torch.no_grad():
         for i, lin in enumerate(lins):
@@ -191,7 +199,8 @@ def score_neuromancer(h: HeldOut, arrays: dict) -> dict[str, nldpc.EvaluationRes
         with torch.no_grad():
             ours = nldpc.closed_loop(h.problem.plant, policy, x0, h.steps).x.double().numpy()
         if not np.allclose(ours, x, rtol=1e-4, atol=1e-3):
-            raise RuntimeError("NeuroMANCER's closed loop differs from nldpc's rollout of its policy")
+            raise RuntimeError(f"NeuroMANCER's closed loop differs from nldpc's rollout of its policy "
+                               f"by up to {np.abs(ours - x).max():g}")
         outside = np.linalg.norm(x[:, :-1], axis=-1) >= h.ball
         ok = ((v[:, 1:] < v[:, :-1]) | ~outside).all(1)
         out[region] = dataclasses.replace(out[region], decrease_rate=float(ok[mask].mean()) if mask.any() else np.nan)

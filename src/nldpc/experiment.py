@@ -32,7 +32,7 @@ from .lyapunov_states import converging_states
 from .problem import ControlProblem
 from .sets import Box
 from .storage import CorruptFileError, atomic_write_text, load_tensors, save_tensors
-from .training import BestSoFar, TrainingDiverged, refine_lyapunov, train
+from .training import BestSoFar, TrainingDiverged, adamw, refine_lyapunov, train
 
 __all__ = ["train_run", "resume_run", "evaluate_run", "reference_costs"]
 
@@ -203,8 +203,7 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
                                         (lyapunov, ckpt.lyapunov, ckpt.best.weights["lyapunov"])):
             load_weights(module, best_w, where)
             load_weights(module, current, where)
-        template = torch.optim.AdamW([*policy.parameters(), *lyapunov.parameters()], lr=t.lr,
-                                     weight_decay=t.weight_decay)
+        template = adamw([*policy.parameters(), *lyapunov.parameters()], lr=t.lr, weight_decay=t.weight_decay)
         opt_state, best = optimizer_state_dict(template, ckpt.optimizer, where), ckpt.best
     log = RunLog(run_dir, every=t.checkpoint_every, total=t.epochs,
                  config_sha256=file_sha256(run_dir / "config.toml"),

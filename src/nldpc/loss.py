@@ -109,6 +109,7 @@ def nldpc_loss(
     """
     plant = problem.plant
     nx = problem.nx
+    m = x0.shape[0]
     if rollout == "closed_loop":
         traj = closed_loop(plant, policy, x0, steps or problem.horizon)
         # F(x_k) = x_{k+1}: one evaluation of V on all visited states serves both sides.
@@ -117,13 +118,20 @@ def nldpc_loss(
     elif rollout == "open_loop":
         traj = open_loop(plant, policy, x0)
         flat = traj.x[:, :-1].reshape(-1, nx)
+        # F(x_0) = f(x_0, [pi(x_0)]_0) is x_1 of the rollout already; only x_1 .. x_{N-1} need
+        # the policy again (none for N = 1, the paper's setting).
+        f_flat = traj.x[:, 1:2]
+        if traj.steps > 1:
+            inner = traj.x[:, 1:-1].reshape(-1, nx)
+            f_inner = plant.step(inner, policy.first_action(inner)).reshape(m, -1, nx)
+            f_flat = torch.cat([f_flat, f_inner], 1)
+        f_flat = f_flat.reshape(-1, nx)
         # V(x_k) and V(F(x_k)) in one batch: half the calls through the network.
-        v_both = lyapunov(torch.cat([flat, plant.step(flat, policy.first_action(flat))]))
+        v_both = lyapunov(torch.cat([flat, f_flat]))
         v_now, v_next = v_both[: flat.shape[0]], v_both[flat.shape[0]:]
     else:
         raise ValueError(f"training.rollout: expected one of {ROLLOUTS}, got {rollout!r}")
     T = traj.steps
-    m = x0.shape[0]
 
     stage = problem.stage_cost(traj.x[:, :-1], traj.u).sum(1)
     if problem.terminal_cost is not None:

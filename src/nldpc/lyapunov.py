@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from .activations import CONVEX_MONOTONE, SmoothReLU, activation
+from .fused_relu import relu_network, stack_layers
 
 __all__ = ["ICNNLyapunov", "QuadraticLyapunov"]
 
@@ -105,15 +106,21 @@ class ICNNLyapunov(torch.nn.Module):
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
         """Convex scalar function ``g(x)``, shape ``(batch,)``."""
-        relu = self.activation_name == "relu"
-        z = self.W[0](x)
-        z = z.relu_() if relu else self.act(z)
-        last = len(self.W) - 1
-        for i in range(1, last + 1):
-            # W_i x + b_i, then U_i z_i added in place: no copy of the (batch, width) passthrough
-            # (autograd keeps the inputs of both products, not their outputs). The hot path of training.
-            pre = self.W[i](x).addmm_(z, self.U(i - 1).T)
-            z = pre if i == last else (pre.relu_() if relu else self.act(pre))
+        if self.activation_name == "relu":
+            # The training hot path: one fused product per layer (same function and gradients).
+            W = [lin.weight for lin in self.W]
+            b = [lin.bias for lin in self.W]
+            U = [self.U(i) for i in range(len(self.U_raw))]
+            flat = x.reshape(-1, self.nx)
+            return relu_network(flat, stack_layers(W, b, U), input_convex=True)[:, 0].reshape(x.shape[:-1])
+        return self.g_layers(x)
+
+    def g_layers(self, x: torch.Tensor) -> torch.Tensor:
+        """``g(x)`` layer by layer with autograd ops, for any activation; shape ``(batch,)``."""
+        z = self.act(self.W[0](x))
+        for i in range(1, len(self.W)):
+            pre = self.W[i](x) + z @ self.U(i - 1).T
+            z = pre if i == len(self.W) - 1 else self.act(pre)
         return z[..., 0]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from .activations import activation
+from .fused_relu import relu_network, stack_layers
 
 __all__ = ["MLPPolicy", "SATURATIONS"]
 
@@ -120,13 +121,24 @@ class MLPPolicy(torch.nn.Module):
         z = x / self.input_scale
         if self.zero_at_origin:
             # net(0) rides along in the same batch: one pass through the network, not two.
-            both = self.net(torch.cat([z, torch.zeros_like(z[:1])]))
+            both = self.network(torch.cat([z, torch.zeros_like(z[:1])]))
             v = both[:-1] - both[-1]
         else:
-            v = self.net(z)
+            v = self.network(z)
         if self.base_gains is not None:
             v = v + x @ self.base_gains.reshape(-1, self.nx).T
         return v.reshape(x.shape[0], self.horizon, self.nu)
+
+    def network(self, z: torch.Tensor) -> torch.Tensor:
+        """``net(z)`` for ``z: (batch, nx)``; shape ``(batch, N * nu)``.
+
+        A ReLU network runs as one fused product per layer (:mod:`nldpc.fused_relu`), the same
+        function and gradients as ``self.net``; other activations run ``self.net`` itself.
+        """
+        if self.activation_name != "relu":
+            return self.net(z)
+        linears = self.net[::2]
+        return relu_network(z, stack_layers([m.weight for m in linears], [m.bias for m in linears]))
 
     def saturate(self, v: torch.Tensor) -> torch.Tensor:
         """Map raw inputs into the input box (identity for ``saturation='none'``)."""
