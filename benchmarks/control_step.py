@@ -6,7 +6,9 @@ time and one thread, the wall time of one call of:
 * the policy in torch, eager under ``torch.no_grad()`` and under ``torch.inference_mode()``;
 * the folded deployed controller (:func:`nldpc.export.torchscript_export.policy_module`: first
   input only, constants folded) in eager torch and as frozen TorchScript (what
-  ``nldpc export --format torchscript`` writes);
+  ``nldpc export --format torchscript`` writes), and compiled ahead of time by PyTorch's
+  AOTInductor (``nldpc export --format aoti``: ``torch.export`` + generated C++ kernels, one
+  state per call);
 * the same policy in plain numpy (the folded :class:`nldpc.export.PolicyGraph`);
 * the exported forms: onnxruntime (one thread), and the generated C (float64, ``gcc -O2``)
   called through ctypes (which adds ctypes' overhead) and called from a C harness that times
@@ -48,7 +50,7 @@ import _bench  # noqa: E402
 
 import nldpc  # noqa: E402
 from nldpc.baselines import LinearMPC  # noqa: E402
-from nldpc.export import PolicyGraph, policy_graph, torchscript_export  # noqa: E402
+from nldpc.export import PolicyGraph, aoti_export, policy_graph, torchscript_export  # noqa: E402
 
 CONFIGS = {"double integrator": ("double_integrator", "double_integrator_paper", 2.0),
            "PVTOL": ("pvtol", None, 1.0)}
@@ -231,7 +233,7 @@ def mpc_times(problem, horizon: int, x0: np.ndarray, steps: int) -> tuple[np.nda
 
 
 def run_case(label: str, run: str | None, *, n_states: int, steps: int, rounds: int, horizons: list[int],
-             workdir: Path, cc: str | None) -> tuple[list[tuple], str, dict]:
+             workdir: Path, cc: str | None, aoti: bool = True) -> tuple[list[tuple], str, dict]:
     problem, policy, source, box = load_case(label, run)
     rng = np.random.default_rng(0)
     x0 = rng.uniform(-box, box, size=(n_states, problem.nx))
@@ -262,6 +264,15 @@ def run_case(label: str, run: str | None, *, n_states: int, steps: int, rounds: 
              "torch, folded (export.policy_module)": (folded_eager, xs32),
              "TorchScript, frozen (nldpc export --format torchscript)": (torchscript, xs32),
              "numpy": (numpy_policy(g), xs)}
+    if aoti:
+        pkg = aoti_export.compile_package(folded, problem.nx, workdir / f"{label.replace(' ', '_')}.pt2")
+        compiled = aoti_export.load_package(pkg)
+
+        def aot_inductor(x):
+            with torch.inference_mode():
+                return compiled(x)
+
+        forms["torch AOTInductor package (nldpc export --format aoti)"] = (aot_inductor, xs32)
     ort_fn = onnx_policy(g)
     if ort_fn is not None:
         forms["onnxruntime"] = (ort_fn, xs)
@@ -311,11 +322,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--horizons", default="10,30", help="MPC horizons; the first is the reference of the speed-ups")
     p.add_argument("--cases", default="double integrator,PVTOL")
     p.add_argument("--cc", default="gcc")
-    p.add_argument("--tiny", action="store_true", help="a few states and steps, one round (smoke test)")
+    p.add_argument("--no-aoti", action="store_true", help="leave out the AOTInductor package (compiles ~30 s)")
+    p.add_argument("--tiny", action="store_true", help="a few states and steps, one round, no AOTInductor (smoke test)")
     p.add_argument("--out", default=None, help="also write the Markdown here")
     args = p.parse_args(argv)
     if args.tiny:
-        args.states, args.steps, args.rounds = 2, 5, 1
+        args.states, args.steps, args.rounds, args.no_aoti = 2, 5, 1, True
     torch.set_num_threads(1)
     runs = {{"di": "double integrator", "pvtol": "PVTOL"}.get(k, k): v
             for k, _, v in (item.partition("=") for item in args.run)}
@@ -325,7 +337,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for label in [c.strip() for c in args.cases.split(",")]:
             r, source, _ = run_case(label, runs.get(label), n_states=args.states, steps=args.steps,
-                                    rounds=args.rounds, horizons=horizons, workdir=Path(tmp), cc=cc)
+                                    rounds=args.rounds, horizons=horizons, workdir=Path(tmp), cc=cc,
+                                    aoti=not args.no_aoti)
             rows += r
             sources.append(f"{label}: {source}")
     text = _bench.header("Online cost per control step", argv, extra_versions=("osqp", "onnxruntime"),

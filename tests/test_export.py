@@ -20,6 +20,7 @@ from nldpc import export
 from nldpc.activations import SmoothReLU
 from nldpc.cli import main as cli_main
 from nldpc.export import c_export, onnx_export, torchscript_export
+from nldpc.export.aoti_export import CompileError, compile_package, load_package
 
 GCC = shutil.which("gcc")
 needs_gcc = pytest.mark.skipif(GCC is None, reason="gcc not found")
@@ -285,13 +286,24 @@ def test_cli_exports_everything(run, tmp_path):
     stem = "di_export_test"
     names = {p.name for p in out.iterdir()}
     assert names == {f"{stem}.onnx", f"{stem}.onnx.json", f"{stem}_policy.h", f"{stem}_policy.c",
-                     f"{stem}_policy.json", f"{stem}_policy.pt", f"{stem}_policy.pt.json"}
+                     f"{stem}_policy.json", f"{stem}_policy.pt", f"{stem}_policy.pt.json",
+                     f"{stem}_policy.pt2", f"{stem}_policy.pt2.json"}
     scripted = torch.jit.load(str(out / f"{stem}_policy.pt"))
     x = torch.as_tensor(box_states(run, 500), dtype=torch.float32)
     with torch.no_grad():
         got = scripted(x).double().numpy()
-    assert rel_err(got, torch_policy(run.policy, x.double().numpy(), torch.float32)) <= 1e-5
+    want = torch_policy(run.policy, x.double().numpy(), torch.float32)
+    assert rel_err(got, want) <= 1e-5
     assert json.loads((out / f"{stem}_policy.pt.json").read_text())["check"]["max_abs_error"] < 1e-5
+    # The AOTInductor package, one state per call, through nldpc's loader and torch's own.
+    compiled = load_package(out / f"{stem}_policy.pt2")
+    with torch.inference_mode():
+        got = torch.cat([compiled(row[None]) for row in x]).double().numpy()
+        by_torch = torch._inductor.aoti_load_package(str(out / f"{stem}_policy.pt2"))(x[:1])
+    assert rel_err(got, want) <= 1e-5
+    assert torch.allclose(by_torch, compiled(x[:1]))
+    aoti_meta = json.loads((out / f"{stem}_policy.pt2.json").read_text())
+    assert aoti_meta["check"]["max_abs_error"] < 1e-5 and aoti_meta["inputs"] == {"x": [1, 2]}
     meta = json.loads((out / f"{stem}_policy.json").read_text())
     assert (meta["nx"], meta["nu"], meta["horizon"], meta["dtype"]) == (2, 1, 10, "float32")
     assert meta["state"]["lower"] == [-4.0, -4.0] and meta["input"]["upper"] == [1.0]
@@ -310,3 +322,13 @@ def test_cli_exports_everything(run, tmp_path):
                            "--name", "di", "--out", str(tmp_path / "c64")]) == 0
     assert "double di_" not in (tmp_path / "c64" / "di_policy.h").read_text()
     assert "void di_policy(const double x[DI_NX], double u[DI_NU]);" in (tmp_path / "c64" / "di_policy.h").read_text()
+
+
+def test_aoti_compile_failure_is_a_clear_error(tmp_path):
+    class Unexportable(torch.nn.Module):
+        def forward(self, x):
+            return torch.as_tensor(x.numpy())  # leaves the graph: torch.export refuses it
+
+    with pytest.raises(CompileError, match="AOTInductor export failed"):
+        compile_package(Unexportable(), 2, tmp_path / "bad.pt2")
+    assert not (tmp_path / "bad.pt2").exists()

@@ -1,4 +1,4 @@
-"""``nldpc export RUN_DIR --format onnx|c|all --out DIR``: the policy out of Python.
+"""``nldpc export RUN_DIR --format onnx|c|torchscript|aoti|all --out DIR``: the policy out of Python.
 
 A thin layer over :func:`nldpc.export.export_run`; each export writes its metadata JSON
 beside it.
@@ -11,14 +11,14 @@ import sys
 
 __all__ = ["HELP", "add_arguments", "run"]
 
-HELP = "export a trained policy to ONNX and/or dependency-free C"
+HELP = "export a trained policy to ONNX, dependency-free C, TorchScript or an AOTInductor package"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nldpc export``."""
     parser.add_argument("run_dir", help="run folder written by `nldpc train`")
-    parser.add_argument("--format", choices=("onnx", "c", "torchscript", "all"), default="all",
-                        help="what to write (default: all)")
+    parser.add_argument("--format", choices=("onnx", "c", "torchscript", "aoti", "all"), default="all",
+                        help="what to write (default: all; aoti compiles C++, about half a minute)")
     parser.add_argument("--out", required=True, help="folder to write the export into")
     parser.add_argument("--name", default=None, help="file and symbol prefix (default: the run's name)")
     parser.add_argument("--dtype", choices=("float32", "float64"), default="float32",
@@ -29,13 +29,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``nldpc export``; returns the exit status (2 on a clear user error)."""
-    from .export import UnsupportedActivationError, export_run
+    from .export import FORMATS, UnsupportedActivationError, export_run
+    from .export.aoti_export import CompileError
 
-    formats = ("onnx", "c", "torchscript") if args.format == "all" else (args.format,)
+    formats = FORMATS if args.format == "all" else (args.format,)
     try:
         results = export_run(args.run_dir, args.out, formats=formats, name=args.name, dtype=args.dtype,
                              sequence=args.sequence, lyapunov=args.lyapunov)
-    except (ImportError, UnsupportedActivationError) as exc:
+    except (ImportError, UnsupportedActivationError, CompileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     for res in results.values():

@@ -15,6 +15,8 @@ is the origin, see :func:`operating_point`).
 * :func:`export_c`: one ``.h`` and one ``.c`` file, C99, ``<math.h>`` only, float32 or float64.
 * :func:`export_torchscript`: ``NAME_policy.pt``, the folded controller as frozen TorchScript
   (``torch.jit.load`` in Python or C++; no nldpc needed), float32.
+* :func:`export_aoti`: ``NAME_policy.pt2``, the folded controller compiled by PyTorch's
+  AOTInductor (TorchScript's upstream successor; one state per call), float32.
 * :func:`export_run`: any of them, as ``nldpc export`` does.
 
 Each export writes a metadata JSON file beside it (dimensions, bounds, operating point,
@@ -32,7 +34,7 @@ import numpy as np
 import torch
 
 from ..equilibrium import OperatingPoint
-from . import c_export, onnx_export, torchscript_export
+from . import aoti_export, c_export, onnx_export, torchscript_export
 from .graph import (
     SUPPORTED_ACTIVATIONS,
     Activation,
@@ -49,11 +51,11 @@ __all__ = [
     "Activation", "PolicyGraph", "LyapunovGraph", "ExportCoordinates", "ExportResult",
     "UnsupportedActivationError", "SUPPORTED_ACTIVATIONS", "FORMATS", "EXPORT_FORMAT_VERSION",
     "policy_graph", "lyapunov_graph", "operating_point", "export_onnx", "export_c", "export_torchscript",
-    "export_run",
+    "export_aoti", "export_run",
 ]
 
 EXPORT_FORMAT_VERSION = 1
-FORMATS = ("onnx", "c", "torchscript")
+FORMATS = ("onnx", "c", "torchscript", "aoti")
 # The operating point of an export is the plant's own record type (names, units, x_e, u_e).
 ExportCoordinates = OperatingPoint
 
@@ -273,6 +275,35 @@ def export_c(run, out_dir: str | Path, *, name: str | None = None, dtype: str = 
     return ExportResult("c", tuple(files), meta)
 
 
+def _export_folded(run, out_dir, name, physical: bool, check: bool, *, fmt: str, suffix: str,
+                   build, call) -> ExportResult:
+    """Shared body of the torch forms: ``build(module, graph, tmp_path)`` writes the file atomically."""
+    run, graph, _, op, stem, out = _prepare(run, out_dir, name, lyapunov=False, physical=physical)
+    files = [out / f"{stem}_policy{suffix}", out / f"{stem}_policy{suffix}.json"]
+    meta = _metadata(run, graph, None, op, fmt=fmt, name=stem, dtype="float32",
+                     files=[f.name for f in files], physical=physical,
+                     inputs={"x": ["batch" if fmt == "torchscript" else 1, graph.nx]}, outputs=["u"],
+                     torch_version=torch.__version__)
+    tmp = files[0].with_name(f".{stem}_policy.tmp{suffix}")  # torch wants the suffix (.pt2) kept
+    try:
+        loaded = build(torchscript_export.policy_module(graph), graph, tmp)
+        if check:
+            box = run.problem.state_set
+            g = torch.Generator().manual_seed(0)
+            x = box.lower + (box.upper - box.lower) * torch.rand(1000, graph.nx, generator=g)
+            with torch.no_grad():
+                want = run.policy.first_action(x).double() + torch.as_tensor(graph.u_e)
+                got = call(loaded, x + torch.as_tensor(graph.x_e, dtype=torch.float32)).double()
+            meta["check"] = {"states": 1000, "max_abs_error": float((got - want).abs().max())}
+        tmp.replace(files[0])  # atomic: a reader sees the old file or the whole new one
+    finally:
+        tmp.unlink(missing_ok=True)
+    from ..artifacts import write_json
+
+    write_json(files[1], meta)
+    return ExportResult(fmt, tuple(files), meta)
+
+
 def export_torchscript(run, out_dir: str | Path, *, name: str | None = None, physical_coordinates: bool = True,
                        check: bool = True) -> ExportResult:
     """Write ``NAME_policy.pt`` (frozen TorchScript, float32 ``x (batch, nx) -> u (batch, nu)``) and its JSON.
@@ -293,32 +324,42 @@ def export_torchscript(run, out_dir: str | Path, *, name: str | None = None, phy
     -------
     ExportResult
     """
-    run, graph, _, op, stem, out = _prepare(run, out_dir, name, lyapunov=False, physical=physical_coordinates)
-    files = [out / f"{stem}_policy.pt", out / f"{stem}_policy.pt.json"]
-    module = torchscript_export.scripted(torchscript_export.policy_module(graph))
-    meta = _metadata(run, graph, None, op, fmt="torchscript", name=stem, dtype="float32",
-                     files=[f.name for f in files], physical=physical_coordinates,
-                     inputs={"x": ["batch", graph.nx]}, outputs=["u"], torch_version=torch.__version__)
-    if check:
-        box = run.problem.state_set
-        g = torch.Generator().manual_seed(0)
-        x = box.lower + (box.upper - box.lower) * torch.rand(1000, graph.nx, generator=g)
-        with torch.no_grad():
-            want = run.policy.first_action(x).double() + torch.as_tensor(graph.u_e)
-            got = module(x + torch.as_tensor(graph.x_e, dtype=torch.float32)).double()
-        meta["check"] = {"states": 1000, "max_abs_error": float((got - want).abs().max())}
-    tmp = files[0].with_name(files[0].name + ".tmp")
-    torch.jit.save(module, str(tmp))
-    tmp.replace(files[0])  # atomic: a reader sees the old file or the whole new one
-    from ..artifacts import write_json
+    def build(module, graph, tmp):
+        scripted = torchscript_export.scripted(module)
+        torch.jit.save(scripted, str(tmp))
+        return scripted
 
-    write_json(files[1], meta)
-    return ExportResult("torchscript", tuple(files), meta)
+    return _export_folded(run, out_dir, name, physical_coordinates, check, fmt="torchscript", suffix=".pt",
+                          build=build, call=lambda m, x: m(x))
+
+
+def export_aoti(run, out_dir: str | Path, *, name: str | None = None, physical_coordinates: bool = True,
+                check: bool = True) -> ExportResult:
+    """Write ``NAME_policy.pt2`` (AOTInductor package, float32 ``x (1, nx) -> u (1, nu)``) and its JSON.
+
+    The folded controller compiled ahead of time by PyTorch (see :mod:`nldpc.export.aoti_export`;
+    needs a C++ compiler, about half a minute). Load it with
+    :func:`nldpc.export.aoti_export.load_package` or ``torch._inductor.aoti_load_package``.
+    Parameters and checks as for :func:`export_torchscript` (the check calls the package once per state).
+
+    Returns
+    -------
+    ExportResult
+    """
+    def build(module, graph, tmp):
+        aoti_export.compile_package(module, graph.nx, tmp)
+        return aoti_export.load_package(tmp)
+
+    def call(policy, x):
+        return torch.cat([policy(row[None]) for row in x])
+
+    return _export_folded(run, out_dir, name, physical_coordinates, check, fmt="aoti", suffix=".pt2",
+                          build=build, call=call)
 
 
 def export_run(run, out_dir: str | Path, *, formats: Sequence[str] = FORMATS, name: str | None = None,
                dtype: str = "float32", sequence: bool = False, lyapunov: bool = False) -> dict[str, ExportResult]:
-    """Export a run in each of ``formats`` (``"onnx"``, ``"c"``, ``"torchscript"``) into ``out_dir``.
+    """Export a run in each of ``formats`` (``"onnx"``, ``"c"``, ``"torchscript"``, ``"aoti"``) into ``out_dir``.
 
     ONNX is checked for first, so a missing optional dependency fails before anything is written.
 
@@ -339,4 +380,6 @@ def export_run(run, out_dir: str | Path, *, formats: Sequence[str] = FORMATS, na
         out["c"] = export_c(run, out_dir, name=name, dtype=dtype, lyapunov=lyapunov)
     if "torchscript" in formats:
         out["torchscript"] = export_torchscript(run, out_dir, name=name)
+    if "aoti" in formats:
+        out["aoti"] = export_aoti(run, out_dir, name=name)
     return out
