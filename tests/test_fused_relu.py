@@ -5,9 +5,21 @@ from __future__ import annotations
 import pytest
 import torch
 
-from nldpc.fused_relu import relu_network, stack_layers
+from nldpc.fused_relu import MIN_BATCH, relu_network, stack_layers
 from nldpc.lyapunov import ICNNLyapunov
 from nldpc.policy import MLPPolicy
+
+N = MIN_BATCH + 3  # enough rows for the fused path
+
+
+def _fused(t: torch.Tensor) -> bool:
+    """Whether the fused network is among the last few nodes of ``t``'s graph."""
+    nodes = [t.grad_fn]
+    for _ in range(4):
+        if any(type(n).__name__.startswith("_ReLUNetwork") for n in nodes):
+            return True
+        nodes = [m for n in nodes if n is not None for m, _ in n.next_functions if m is not None]
+    return False
 
 
 def _icnn(nx: int = 3, layers: int = 3, width: int = 5) -> ICNNLyapunov:
@@ -25,7 +37,8 @@ def _policy(*, bias: bool = True, zero_at_origin: bool = False) -> MLPPolicy:
 def test_icnn_matches_layer_graph_and_gradchecks(offset):
     V = _icnn()
     V.offset = offset
-    x = torch.randn(9, 3, dtype=torch.float64, requires_grad=True)
+    x = torch.randn(N, 3, dtype=torch.float64, requires_grad=True)
+    assert _fused(V.g(x)) and _fused(V.g(x[:1]))
     assert torch.allclose(V.g(x), V.g_layers(x), atol=1e-13, rtol=0)
     params = tuple(V.parameters())
     assert torch.autograd.gradcheck(lambda x, *p: V(x), (x, *params))
@@ -45,8 +58,8 @@ def test_icnn_gradients_equal_layer_graph_gradients():
 
 def test_icnn_leading_dimensions_and_no_input_gradient():
     V = _icnn()
-    x = torch.randn(4, 5, 3, dtype=torch.float64)
-    assert V.g(x).shape == (4, 5)
+    x = torch.randn(4, N, 3, dtype=torch.float64)
+    assert V.g(x).shape == (4, N)
     assert torch.allclose(V.g(x), V.g_layers(x), atol=1e-13, rtol=0)
     # Parameters only (the states are data): no gradient for x is asked or returned.
     (V(x.reshape(-1, 3)).sum()).backward()
@@ -57,7 +70,8 @@ def test_icnn_leading_dimensions_and_no_input_gradient():
 @pytest.mark.parametrize("zero_at_origin", [False, True])
 def test_policy_matches_layer_graph_and_gradchecks(bias, zero_at_origin):
     pol = _policy(bias=bias, zero_at_origin=zero_at_origin)
-    x = torch.randn(7, 3, dtype=torch.float64, requires_grad=True)
+    x = torch.randn(N, 3, dtype=torch.float64, requires_grad=True)
+    assert _fused(pol.network(x)) and not _fused(pol.network(x[:3]))
     assert torch.allclose(pol.network(x), pol.net(x), atol=1e-13, rtol=0)
     params = tuple(pol.parameters())
     assert torch.autograd.gradcheck(lambda x, *p: pol(x), (x, *params))
@@ -78,7 +92,7 @@ def test_no_grad_path_equals_autograd_path():
 def test_other_activations_keep_the_layer_graph():
     torch.manual_seed(0)
     pol = MLPPolicy(2, 1, 1, layers=2, width=4, activation_name="tanh").double()
-    x = torch.randn(5, 2, dtype=torch.float64)
+    x = torch.randn(N, 2, dtype=torch.float64)
     assert torch.equal(pol.network(x), pol.net(x))
     V = ICNNLyapunov(2, layers=2, width=4, activation_name="softplus").double()
     assert torch.equal(V.g(x), V.g_layers(x))

@@ -23,7 +23,12 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["relu_network", "stack_layers"]
+__all__ = ["relu_network", "stack_layers", "MIN_BATCH"]
+
+# Below this many rows the policy runs layer by layer, which is faster there: stacking the matrices
+# costs more than it saves (one state per call: 70 us layer by layer, 110 us fused, PVTOL policy).
+# V always runs fused (its g(0) is a batch of one inside training, whose rounding must not change).
+MIN_BATCH = 32
 
 _mask_ = torch.ops.aten.threshold_backward.grad_input
 

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from .activations import activation
-from .fused_relu import relu_network, stack_layers
+from .fused_relu import MIN_BATCH, relu_network, stack_layers
 
 __all__ = ["MLPPolicy", "SATURATIONS"]
 
@@ -132,10 +132,11 @@ class MLPPolicy(torch.nn.Module):
     def network(self, z: torch.Tensor) -> torch.Tensor:
         """``net(z)`` for ``z: (batch, nx)``; shape ``(batch, N * nu)``.
 
-        A ReLU network runs as one fused product per layer (:mod:`nldpc.fused_relu`), the same
-        function and gradients as ``self.net``; other activations run ``self.net`` itself.
+        A ReLU network on a batch of at least ``MIN_BATCH`` states runs as one fused product per
+        layer (:mod:`nldpc.fused_relu`), the same function and gradients as ``self.net``; other
+        activations and small batches run ``self.net`` itself.
         """
-        if self.activation_name != "relu":
+        if self.activation_name != "relu" or z.shape[0] < MIN_BATCH:
             return self.net(z)
         linears = self.net[::2]
         return relu_network(z, stack_layers([m.weight for m in linears], [m.bias for m in linears]))
