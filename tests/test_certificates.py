@@ -216,13 +216,20 @@ def test_ball_is_chosen_by_sampling_and_stated():
 
 
 def test_auto_ball_retries_a_smaller_ball_when_the_sampled_choice_fails(monkeypatch):
+    import functools
+
     import nldpc.certificates.verify as verify
     from nldpc.certificates import BallChoice
 
     K, _ = nldpc.lqr_gain(DI_A, DI_B, 5 * np.eye(2), 0.5 * np.eye(1))
     problem, pol, P = di_problem(), clipped(K), np.eye(2)
-    # x'x with r = 1: the ball's image (12.5) lies above the largest provable level (2.42), so a
-    # sampled choice of r = 1 fails; "auto" must go on to smaller candidates and prove one.
+    # With the ball's cells refined after the search, x'x with r = 1 verifies ...
+    tight = verify_region(problem, pol, P, ball=1.0, time_limit=10, volume_samples=0, close_ball=False, probes=256)
+    assert tight.verified and tight.ball_image_level <= tight.level
+    # ... without that refinement the coarse bound of the ball's image (12.5) lies above the largest
+    # provable level (2.42), so a sampled choice of r = 1 fails; "auto" must go on to smaller
+    # candidates and prove one.
+    monkeypatch.setattr(verify, "search_level", functools.partial(verify.search_level, inner_time=0.0))
     bad = BallChoice(1.0, (0.25, 0.5, 1.0), (2.4, 2.4, 2.4), 0)
     monkeypatch.setattr(verify, "suggest_ball", lambda *a, **k: bad)
     direct = verify_region(problem, pol, P, ball=1.0, time_limit=10, volume_samples=0, close_ball=False, probes=256)

@@ -324,3 +324,28 @@ def test_decrease_bounds_contain_sampled_differences(kind):
         v = V(flat).reshape(pts.shape[:2])
     assert torch.all(d.max(1).values <= dhi + 1e-10)
     assert torch.all(v.min(1).values >= m.lower(xb, vx) - 1e-10)
+
+
+def test_tightened_ball_image_bound_is_sound_and_tighter():
+    """The bound of V(F(x)) on the ball (condition (d)) after refining the ball's cells still contains
+    every sampled V(F(x)) there, and is no looser than the unrefined one."""
+    from nldpc.certificates.search import search_level
+
+    K, _ = lqr()
+    prob, pol = problem(DI_A, DI_B), linear_policy(DI_A, DI_B, K)
+    cl = closed_loop_model(prob.plant, pol)
+    Vm = QuadraticModel.from_matrix(torch.eye(2, dtype=F64))
+    lo, hi = torch.full((2,), -10.0, dtype=F64), torch.full((2,), 10.0, dtype=F64)
+    kw = dict(exempt=1.0, margin=0.0, state_box=(lo, hi), time_limit=10, probes=256)
+    coarse = search_level(cl, Vm, lo, hi, inner_time=0.0, **kw)
+    fine = search_level(cl, Vm, lo, hi, inner_time=10.0, **kw)
+    assert fine.bound == coarse.bound
+    assert fine.inner_level <= coarse.inner_level
+    x = torch.rand(200_000, 2, generator=torch.Generator().manual_seed(0), dtype=F64) * 2 - 1  # the ball
+    with torch.no_grad():
+        u = pol.double().first_action(x)  # the stored weights, evaluated in float64
+        fx = x @ torch.as_tensor(DI_A).T + u @ torch.as_tensor(DI_B).T
+    inside = (x * x).sum(1) < fine.bound
+    sampled = float((fx * fx).sum(1)[inside].max())
+    assert sampled <= fine.inner_level * (1 + 1e-6)
+    assert fine.inner_level <= 1.2 * sampled  # refined close to the truth

@@ -12,6 +12,10 @@ raises no objection to any level ``c < key``. With ``V_lo <= V`` on ``C`` (sound
 * a cell touching the boundary of ``R`` has key at most ``V_lo`` (then ``V > c`` on
   ``dR``, which for convex ``V`` gives ``{V <= c}`` inside ``R``).
 
+The cells inside the ball are not refined by the search itself (their key is ``inf``); after it,
+those that can meet ``{V <= c}`` and whose bound of ``V(F(x))`` exceeds the proven level are split
+until the bound fits or a time budget runs out, which tightens ``inner_level``.
+
 The proven level is just below the smallest key. Cells are refined lowest key first;
 counterexamples (checked with rigorous point enclosures) give the smallest refuted level,
 and the search stops when the two meet within ``rtol``, at the time limit, or at the cell
@@ -213,10 +217,46 @@ class _Search:
         return torch.cat([lo1, lo2]), torch.cat([hi1, hi2]), splittable
 
 
+def _tighten_inner(S: _Search, v: torch.Tensor, vf: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
+                   level: float, *, deadline: float, batch: int):
+    """Split the ball's cells whose bound of ``V(F(x))`` exceeds ``level`` (condition (d)).
+
+    The cells that can meet ``{V <= level}`` and whose bound of ``V(F(x))`` is above ``level`` are
+    split and bounded again, highest bound first, until every such bound is at most ``level``, the
+    time is up or they cannot be split. The children partition their parents and each child's bound
+    is sound on it, so the maximum over the returned cells that meet ``{V <= c}`` still bounds
+    ``V(F(x))`` on the ball's part of ``{V <= c}``. Children of a cell whose inputs were proven keep
+    that proof (they are subsets). Returns ``(V_lo, VF_hi, lo, hi)`` of the new partition.
+    """
+    if not level < INF:
+        return v, vf, lo, hi
+    while time.perf_counter() < deadline:
+        bad = (v < level) & (vf > level)
+        if not bool(bad.any()):
+            break
+        idx = torch.nonzero(bad).flatten()
+        idx = idx[torch.topk(vf[idx], min(batch, idx.numel())).indices]
+        clo, chi, ok = S.split(lo[idx], hi[idx])
+        if not bool(ok.any()):
+            break
+        okk = torch.cat([ok, ok])
+        parents = idx[ok]
+        clo, chi = clo[okk], chi[okk]
+        ev = S.evaluate(clo, chi)
+        # A parent's bounds hold on each child too: keep the tighter of the two.
+        cv = torch.maximum(ev["V_lo"], torch.cat([v[parents], v[parents]]))
+        cvf = torch.minimum(ev["VF_hi"], torch.cat([vf[parents], vf[parents]]))
+        keep = torch.ones(v.numel(), dtype=torch.bool)
+        keep[parents] = False
+        v, vf = torch.cat([v[keep], cv]), torch.cat([vf[keep], cvf])
+        lo, hi = torch.cat([lo[keep], clo]), torch.cat([hi[keep], chi])
+    return v, vf, lo, hi
+
+
 def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None, state_box=None,
                  target: float | None = None, rtol: float = 1e-3, time_limit: float = 60.0,
                  max_cells: int = 20_000_000, batch: int = 4096, probes: int = 4096, seed: int = 0,
-                 check_inner: bool = True, progress=None) -> SearchResult:
+                 check_inner: bool = True, inner_time: float | None = None, progress=None) -> SearchResult:
     """Branch and bound for the largest level (or for ``target``); see the module docstring.
 
     Parameters
@@ -235,9 +275,14 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         The state constraints, for counterexamples to condition (a).
     target : float, optional
         Stop as soon as every level up to ``target`` is proven, or one below it refuted.
+    inner_time : float, optional
+        Seconds for tightening the bound of ``V(F(x))`` on the ball after the search (default: a
+        quarter of ``time_limit``, at most 30 s).
     progress : callable, optional
         Called about every 10 s as ``progress(seconds, proven, refuted, open_cells, cells)``.
     """
+    if inner_time is None:
+        inner_time = min(30.0, 0.25 * time_limit)
     t0 = time.perf_counter()
     lo, hi = lo.to(F64), hi.to(F64)
     S = _Search(cl, V, lo, hi, exempt=exempt, margin=margin, input_box=input_box, state_box=state_box)
@@ -258,6 +303,7 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
     ev = S.evaluate(act_lo, act_hi)
     key, _ = S.keys(act_lo, act_hi, ev)
     inner_v, inner_vf = [], []  # V_lo and the bound of V(F(x)) of the settled cells inside the ball
+    inner_lo, inner_hi = [], []  # ... and their boxes, to tighten that bound afterwards
     stuck_key = torch.zeros(0, dtype=F64)
     stuck_lo = torch.zeros(0, n, dtype=F64)
     stuck_hi = torch.zeros(0, n, dtype=F64)
@@ -312,6 +358,8 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         if check_inner and bool(settled_inner.any()):
             inner_v.append(ev["V_lo"][settled_inner])
             inner_vf.append(ev["VF_hi"][settled_inner])
+            inner_lo.append(clo[settled_inner])
+            inner_hi.append(chi[settled_inner])
         # Counterexample candidates: centres of the failing children with the lowest keys.
         fail = torch.isfinite(ck)
         if bool(fail.any()):
@@ -336,9 +384,11 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         raise RuntimeError(f"verifier inconsistency: proven level {c_lo} above a refuted level {c_hi}; please report")
     inner_level = 0.0
     if check_inner and inner_vf:
-        meet = torch.cat(inner_v) < c_lo  # only cells that can meet {V <= c} for c below the bound matter
-        vf = torch.cat(inner_vf)[meet]
-        inner_level = float(vf.max()) if vf.numel() else 0.0
+        deadline = time.perf_counter() + inner_time
+        v, vf, blo, bhi = _tighten_inner(S, torch.cat(inner_v), torch.cat(inner_vf), torch.cat(inner_lo),
+                                         torch.cat(inner_hi), c_lo, deadline=deadline, batch=batch)
+        meet = v < c_lo  # only cells that can meet {V <= c} for c below the bound matter
+        inner_level = float(vf[meet].max()) if bool(meet.any()) else 0.0
     allk = torch.cat([key, stuck_key])
     alllo, allhi = torch.cat([act_lo, stuck_lo]), torch.cat([act_hi, stuck_hi])
     order = torch.argsort(allk)[:20]
