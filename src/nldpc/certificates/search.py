@@ -117,9 +117,9 @@ class _Search:
             dlo = torch.full_like(dhi, -INF)
         vlo, vhi = vx.concretize()
         vlo = self.V.lower(xb, vx) if not points else vlo[0]
-        _, vfhi = vf.concretize()
+        vflo, vfhi = vf.concretize()
         ulo, uhi = u.concretize()
-        return {"V_lo": vlo, "V_hi": vhi[0], "dV_lo": dlo, "dV_hi": dhi, "VF_hi": vfhi[0],
+        return {"V_lo": vlo, "V_hi": vhi[0], "dV_lo": dlo, "dV_hi": dhi, "VF_lo": vflo[0], "VF_hi": vfhi[0],
                 "u_lo": ulo.T, "u_hi": uhi.T}
 
     def keys(self, lo, hi, ev, floor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -236,6 +236,11 @@ def _tighten_inner(S: _Search, v: torch.Tensor, vf: torch.Tensor, lo: torch.Tens
             break
         idx = torch.nonzero(bad).flatten()
         idx = idx[torch.topk(vf[idx], min(batch, idx.numel())).indices]
+        # Hopeless if some centre has V(x) < level and V(F(x)) > level for certain: no partition helps.
+        centre = 0.5 * (lo[idx] + hi[idx])
+        pt = S.evaluate(centre, centre, points=True)
+        if bool(((pt["V_hi"] < level) & (pt["VF_lo"] > level)).any()):
+            break
         clo, chi, ok = S.split(lo[idx], hi[idx])
         if not bool(ok.any()):
             break
@@ -277,12 +282,12 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         Stop as soon as every level up to ``target`` is proven, or one below it refuted.
     inner_time : float, optional
         Seconds for tightening the bound of ``V(F(x))`` on the ball after the search (default: a
-        quarter of ``time_limit``, at most 30 s).
+        fifth of ``time_limit``, at most 20 s; it stops early once a state shows it cannot succeed).
     progress : callable, optional
         Called about every 10 s as ``progress(seconds, proven, refuted, open_cells, cells)``.
     """
     if inner_time is None:
-        inner_time = min(30.0, 0.25 * time_limit)
+        inner_time = min(20.0, 0.2 * time_limit)
     t0 = time.perf_counter()
     lo, hi = lo.to(F64), hi.to(F64)
     S = _Search(cl, V, lo, hi, exempt=exempt, margin=margin, input_box=input_box, state_box=state_box)
