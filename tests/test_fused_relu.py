@@ -96,3 +96,11 @@ def test_other_activations_keep_the_layer_graph():
     assert torch.equal(pol.network(x), pol.net(x))
     V = ICNNLyapunov(2, layers=2, width=4, activation_name="softplus").double()
     assert torch.equal(V.g(x), V.g_layers(x))
+
+
+def test_policy_with_a_replaced_activation_module_keeps_the_layer_graph():
+    pol = _policy()
+    pol.net[1] = torch.nn.Tanh()  # activation_name still says "relu": the modules decide
+    x = torch.randn(N, 3, dtype=torch.float64, requires_grad=True)
+    assert not _fused(pol.network(x))
+    assert torch.equal(pol.network(x), pol.net(x))

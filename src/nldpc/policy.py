@@ -132,11 +132,12 @@ class MLPPolicy(torch.nn.Module):
     def network(self, z: torch.Tensor) -> torch.Tensor:
         """``net(z)`` for ``z: (batch, nx)``; shape ``(batch, N * nu)``.
 
-        A ReLU network on a batch of at least ``MIN_BATCH`` states runs as one fused product per
-        layer (:mod:`nldpc.fused_relu`), the same function and gradients as ``self.net``; other
-        activations and small batches run ``self.net`` itself.
+        A ReLU network (every activation module of ``self.net`` a ``torch.nn.ReLU``) on a batch of
+        at least ``MIN_BATCH`` states runs as one fused product per layer (:mod:`nldpc.fused_relu`),
+        the same function and gradients as ``self.net``; anything else runs ``self.net`` itself.
         """
-        if self.activation_name != "relu" or z.shape[0] < MIN_BATCH:
+        acts = self.net[1::2]
+        if z.shape[0] < MIN_BATCH or not all(type(a) is torch.nn.ReLU for a in acts):
             return self.net(z)
         linears = self.net[::2]
         return relu_network(z, stack_layers([m.weight for m in linears], [m.bias for m in linears]))

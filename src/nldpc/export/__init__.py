@@ -275,14 +275,14 @@ def export_c(run, out_dir: str | Path, *, name: str | None = None, dtype: str = 
     return ExportResult("c", tuple(files), meta)
 
 
-def _export_folded(run, out_dir, name, physical: bool, check: bool, *, fmt: str, suffix: str,
+def _export_folded(run, out_dir, name, physical: bool, check: bool, *, fmt: str, suffix: str, batch,
                    build, call) -> ExportResult:
     """Shared body of the torch forms: ``build(module, graph, tmp_path)`` writes the file atomically."""
     run, graph, _, op, stem, out = _prepare(run, out_dir, name, lyapunov=False, physical=physical)
     files = [out / f"{stem}_policy{suffix}", out / f"{stem}_policy{suffix}.json"]
     meta = _metadata(run, graph, None, op, fmt=fmt, name=stem, dtype="float32",
                      files=[f.name for f in files], physical=physical,
-                     inputs={"x": ["batch" if fmt == "torchscript" else 1, graph.nx]}, outputs=["u"],
+                     inputs={"x": [batch, graph.nx]}, outputs=["u"],
                      torch_version=torch.__version__)
     tmp = files[0].with_name(f".{stem}_policy.tmp{suffix}")  # torch wants the suffix (.pt2) kept
     try:
@@ -330,7 +330,7 @@ def export_torchscript(run, out_dir: str | Path, *, name: str | None = None, phy
         return scripted
 
     return _export_folded(run, out_dir, name, physical_coordinates, check, fmt="torchscript", suffix=".pt",
-                          build=build, call=lambda m, x: m(x))
+                          batch="batch", build=build, call=lambda m, x: m(x))
 
 
 def export_aoti(run, out_dir: str | Path, *, name: str | None = None, physical_coordinates: bool = True,
@@ -354,7 +354,7 @@ def export_aoti(run, out_dir: str | Path, *, name: str | None = None, physical_c
         return torch.cat([policy(row[None]) for row in x])
 
     return _export_folded(run, out_dir, name, physical_coordinates, check, fmt="aoti", suffix=".pt2",
-                          build=build, call=call)
+                          batch=1, build=build, call=call)
 
 
 def export_run(run, out_dir: str | Path, *, formats: Sequence[str] = FORMATS, name: str | None = None,

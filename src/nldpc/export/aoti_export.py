@@ -23,6 +23,7 @@ __all__ = ["compile_package", "load_package", "CompiledPolicy", "CompileError", 
 class CompileError(RuntimeError):
     """torch could not export or compile the controller (old torch, no C++ compiler, ...)."""
 
+
 # Generated GEMM kernels (CPP) with the library (ATEN) as fallback; weights folded as constants.
 INDUCTOR_CONFIGS = {"freezing": True, "max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN"}
 
