@@ -18,7 +18,7 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	touch $@
 
 run: $(VENV)/.installed
-	$(VENV)/bin/nldpc --threads 1 run --out $(RUN_DIR)
+	$(VENV)/bin/nldpc --threads 1 run --out $(RUN_DIR) --overwrite
 
 test: $(VENV)/.installed
 	$(PY) -m pytest

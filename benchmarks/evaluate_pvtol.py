@@ -63,7 +63,7 @@ def machine() -> str:
 def train(config: Path, out: Path, threads: int, epochs: int | None = None) -> dict:
     """Train in a fresh process; wall time of the process and of the training loop."""
     exe = Path(sys.executable).with_name("nldpc")
-    cmd = [str(exe), "--threads", str(threads), "train", str(config), "--out", str(out), "--quiet"]
+    cmd = [str(exe), "--threads", str(threads), "train", str(config), "--out", str(out), "--quiet", "--overwrite"]
     if epochs:
         cmd += ["--epochs", str(epochs)]
     load0 = os.getloadavg()[0]

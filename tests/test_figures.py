@@ -17,6 +17,7 @@ from matplotlib.figure import Figure  # noqa: E402
 
 import nldpc  # noqa: E402
 from nldpc import figures  # noqa: E402
+from nldpc.artifacts import made_from  # noqa: E402
 from nldpc.figures import FIGURES  # noqa: E402
 from nldpc.report import write_report  # noqa: E402
 
@@ -91,12 +92,13 @@ def test_report_renders_and_links_every_figure(run):
 def test_certificate_level_is_drawn_and_reported(run):
     V = figures._common.batched(run.lyapunov, np.array([[0.5, 0.0], [0.0, 0.5]]))
     c = float(V.max())
-    cert = {"formal": {"verified": True, "level": c, "statement": "V decreases on Omega_c."},
+    cert = {"made_from": made_from(run.info),
+            "formal": {"verified": True, "level": c, "statement": "V decreases on Omega_c."},
             "statistical": {"m": 1000, "delta": 0.05, "hoeffding_lower_bound": 0.9}}
     path = run.run_dir / "certificate.json"
     path.write_text(json.dumps(cert))
     try:
-        assert figures.certificate_level(figures.read_certificate(run.run_dir)) == pytest.approx(c)
+        assert figures.certificate_level(figures.read_certificate(run)) == pytest.approx(c)
         assert "omega" in figures.phase_portrait(run, starts=3).artists
         plot = figures.stability_regions(run, resolution=RES, stabilizable=False)
         assert "omega" in plot.artists

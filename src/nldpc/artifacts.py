@@ -26,7 +26,7 @@ import json
 import os
 import platform
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -36,13 +36,18 @@ from .builders import build_lyapunov, build_policy, build_problem
 from .config import ConfigError, ExperimentConfig, config_to_toml, load_config
 from .problem import ControlProblem
 from .storage import CorruptFileError, atomic_write_bytes, atomic_write_text, load_tensors, tensors_to_bytes
+from .userplant import code_digest
 
 __all__ = ["TrainedRun", "save_model", "load", "versions", "write_json", "read_json", "model_tensors",
-           "file_sha256", "FORMAT_VERSION", "PENDING"]
+           "file_sha256", "FORMAT_VERSION", "PENDING", "made_from", "DerivedFile", "read_derived", "DERIVED",
+           "PLANT_DIR", "UntrustedCodeError", "pin_plant_code", "folder_config", "trusted_config"]
 
 FORMAT_VERSION = 1
 PENDING = ".pending"
 _REQUIRED = ("config.toml", "model.safetensors")
+#: What evaluation, certification, comparison and the report write into a run folder: each names the
+#: weights and config it was made from (``made_from``) and is removed when the folder is retrained.
+DERIVED = ("metrics.json", "comparison.json", "certificate.json", "report.md", "report.html", "figures")
 _OPTIONAL_PACKAGES = ("scipy", "clarabel", "osqp", "safetensors", "onnx", "onnxruntime", "matplotlib", "control")
 
 
@@ -119,6 +124,161 @@ def read_json(path: Path) -> dict:
 def file_sha256(path: Path) -> str:
     """SHA-256 hex digest of a file's bytes."""
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+#: Folder of a run that holds the copy of a user plant file (``plant.factory = "plant/NAME.py:fn"``).
+PLANT_DIR = "plant"
+
+
+class UntrustedCodeError(ConfigError):
+    """Loading a run would import code named in its folder, and the caller did not allow it."""
+
+
+def pin_plant_code(cfg: ExperimentConfig) -> ExperimentConfig:
+    """``cfg`` with a user plant file pinned by the SHA-256 of its bytes now (``plant.factory_sha256``).
+
+    Building from the pinned config imports exactly these bytes; other plants are returned as
+    they are (a ``package.module`` factory is pinned by :func:`folder_config` once imported).
+
+    Raises
+    ------
+    ConfigError
+        If the file cannot be read or does not match a pin the config already gives.
+    """
+    pc = cfg.plant
+    if pc.type != "python" or not pc.factory or ":" not in pc.factory:
+        return cfg
+    target = pc.factory.rpartition(":")[0]
+    if not target.endswith(".py") or not Path(target).is_file():
+        return cfg  # building reports the missing file with its own message
+    digest = hashlib.sha256(Path(target).read_bytes()).hexdigest()
+    if pc.factory_sha256 not in (None, digest):
+        raise ConfigError(f"plant.factory_sha256: {target} has sha256 {digest}, but the config pins "
+                          f"{pc.factory_sha256}: the plant code changed since it was pinned")
+    return replace(cfg, plant=replace(pc, factory_sha256=digest))
+
+
+def folder_config(cfg: ExperimentConfig, run_dir: Path) -> ExperimentConfig:
+    """The config a run folder stores, with its plant code made part of the folder.
+
+    A user plant file (pinned by :func:`pin_plant_code`) is copied to ``RUN_DIR/plant/NAME.py``
+    and the config names that copy, relative to the run folder, with its SHA-256: the folder is
+    self-contained (it loads from any working directory) and the code that runs when it is
+    loaded is the code it was trained with, byte for byte. A ``package.module`` factory (already
+    imported by training) is pinned by the SHA-256 of its source file.
+    """
+    pc = cfg.plant
+    if pc.type != "python":
+        return cfg
+    spec = str(pc.factory)
+    target, _, attr = spec.rpartition(":")
+    if not target.endswith(".py"):
+        _, digest = code_digest(spec)
+        return replace(cfg, plant=replace(pc, factory_sha256=pc.factory_sha256 or digest))
+    data = Path(target).read_bytes()
+    digest = hashlib.sha256(data).hexdigest()
+    if pc.factory_sha256 not in (None, digest):
+        raise ConfigError(f"plant.factory: {target} changed while training started (sha256 {digest}, was "
+                          f"{pc.factory_sha256}); train again")
+    name = Path(target).name
+    atomic_write_bytes(Path(run_dir) / PLANT_DIR / name, data)
+    return replace(cfg, plant=replace(pc, factory=f"{PLANT_DIR}/{name}:{attr}", factory_sha256=digest))
+
+
+def trusted_config(cfg: ExperimentConfig, run_dir: Path, *, trust_code: bool) -> ExperimentConfig:
+    """The config to build a run folder's objects from, after the check that loading may run its code.
+
+    Building a ``type = "python"`` plant imports and calls user code. That happens only with
+    ``trust_code=True``; then a relative plant file is taken inside the run folder (where
+    :func:`folder_config` put the copy), and the pinned SHA-256 is checked before it is imported.
+
+    Raises
+    ------
+    UntrustedCodeError
+        Naming the factory that would run, its file and hash, and how to allow it.
+    """
+    pc = cfg.plant
+    if pc.type != "python":
+        return cfg
+    spec = str(pc.factory)
+    target, _, attr = spec.rpartition(":")
+    where = target
+    if target.endswith(".py") and not Path(target).is_absolute():
+        where = str(Path(run_dir) / target)
+    if not trust_code:
+        kind = f"the file {where}" if target.endswith(".py") else f"the Python module {target!r}"
+        raise UntrustedCodeError(
+            f"{Path(run_dir) / 'config.toml'}: the plant is user code: loading this run would import and run "
+            f"{kind} (factory {spec!r}, sha256 {pc.factory_sha256 or 'not recorded'}, kwargs {dict(pc.kwargs)}). "
+            "Nothing was run. If you trust this run folder, allow it with nldpc.load(run_dir, trust_code=True) "
+            "or the CLI option --trust-plant-code")
+    if target.endswith(".py"):
+        return replace(cfg, plant=replace(pc, factory=f"{where}:{attr}"))
+    return cfg
+
+
+def made_from(info: dict) -> dict[str, str | None]:
+    """The stamp of a derived artefact: SHA-256 of the weights and config of ``model.json`` ``info``."""
+    hashes = info.get("sha256") if isinstance(info, dict) else None
+    hashes = hashes if isinstance(hashes, dict) else {}
+    return {"model_sha256": hashes.get("model.safetensors"), "config_sha256": hashes.get("config.toml")}
+
+
+@dataclass(frozen=True)
+class DerivedFile:
+    """A derived JSON file of a run folder, read and checked against the run's weights.
+
+    Attributes
+    ----------
+    name : str
+        File name in the run folder, e.g. ``"certificate.json"``.
+    status : {"current", "missing", "corrupt", "stale"}
+        ``"stale"``: made from other weights or config than the run's, or carries no record of
+        what it was made from (written before such records existed); ``data`` is then ``None``.
+    data : dict or None
+        The contents, only when ``status == "current"``.
+    reason : str
+        Why the file is not current (empty when it is).
+    """
+
+    name: str
+    status: str
+    data: dict | None = None
+    reason: str = ""
+
+    @property
+    def current(self) -> bool:
+        return self.status == "current"
+
+    def describe(self) -> str:
+        """One line for a report or a message, e.g. ``"certificate.json: stale (made from ...)"``."""
+        return f"{self.name}: {self.status}" + (f" ({self.reason})" if self.reason else "")
+
+
+def read_derived(run: TrainedRun, name: str) -> DerivedFile:
+    """Read ``RUN_DIR/name`` and check that it was made from ``run``'s weights and config.
+
+    Never raises for a missing, corrupt or stale file: the status says which, so that a reader
+    can refuse it, mark it, or recompute it, but never present it as the run's.
+    """
+    if run.run_dir is None:
+        return DerivedFile(name, "missing", reason="the run has no folder")
+    path = Path(run.run_dir) / name
+    if not path.exists():
+        return DerivedFile(name, "missing", reason=f"no {name}")
+    try:
+        data = read_json(path)
+    except CorruptFileError as exc:
+        return DerivedFile(name, "corrupt", reason=str(exc))
+    stamp, want = data.get("made_from"), made_from(run.info)
+    if not isinstance(stamp, dict):
+        return DerivedFile(name, "stale", reason="it records no weights it was made from (written by an older "
+                                                 "nldpc, or not by nldpc); recompute it")
+    for key, label in (("model_sha256", "weights"), ("config_sha256", "config")):
+        if stamp.get(key) != want[key]:
+            return DerivedFile(name, "stale", reason=f"made from other {label} (sha256 {str(stamp.get(key))[:12]}, "
+                                                     f"the run's is {str(want[key])[:12]}); recompute it")
+    return DerivedFile(name, "current", data)
 
 
 @dataclass(frozen=True, eq=False)
@@ -260,12 +420,19 @@ def read_sidecar(run_dir: Path) -> dict:
     return info
 
 
-def load(run_dir: str | Path) -> TrainedRun:
+def load(run_dir: str | Path, *, trust_code: bool = False) -> TrainedRun:
     """Load a run folder written by ``nldpc train``.
+
+    Loading reads JSON, TOML and safetensors only; it never unpickles. A run whose plant is user
+    code (``plant.type = "python"``) is built only with ``trust_code=True`` (see
+    :func:`trusted_config`).
 
     Parameters
     ----------
     run_dir : str or Path
+    trust_code : bool, keyword-only
+        Allow importing and running the plant code the run's config names (its copy in the run
+        folder, checked against the SHA-256 recorded at training time).
 
     Returns
     -------
@@ -278,8 +445,11 @@ def load(run_dir: str | Path) -> TrainedRun:
     CorruptFileError
         If a file is missing, truncated, does not match the hashes in ``model.json``, or
         holds weights that do not fit the config or are not finite.
+    UntrustedCodeError
+        If the run's plant is user code and ``trust_code`` is false (nothing is imported).
     ConfigError
-        If the saved config no longer builds here (e.g. a user plant that cannot be imported).
+        If the saved config no longer builds here (e.g. a user plant that cannot be imported or
+        whose file does not match its recorded hash).
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -290,8 +460,9 @@ def load(run_dir: str | Path) -> TrainedRun:
         cfg = load_config(paths["config.toml"])
     except ConfigError as exc:
         raise CorruptFileError(f"{run_dir / 'config.toml'}: {exc}") from None
+    build_cfg = trusted_config(cfg, run_dir, trust_code=trust_code)
     try:
-        problem = build_problem(cfg)
+        problem = build_problem(build_cfg)
         policy = build_policy(cfg, problem)
         lyapunov = build_lyapunov(cfg, problem)
     except ConfigError as exc:

@@ -26,8 +26,33 @@ __all__ = ["main"]
 
 
 def _threads(n: int | None) -> None:
-    if n:
+    if n is not None:
         torch.set_num_threads(n)
+
+
+def positive_int(text: str) -> int:
+    """``argparse`` type: an integer >= 1, with a message naming what was given."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
+    return v
+
+
+def add_trust_argument(parser: argparse.ArgumentParser) -> None:
+    """``--trust-plant-code``: allow a run whose plant is user code to import and run it."""
+    parser.add_argument("--trust-plant-code", action="store_true",
+                        help="allow loading a run whose plant is Python code (its copy in the run folder, checked "
+                             "against the hash recorded at training); without it such a run is refused, nothing run")
+
+
+def load_run(args):
+    """``nldpc.load(args.run_dir)`` with the trust the command line gave."""
+    from .artifacts import load
+
+    return load(args.run_dir, trust_code=bool(getattr(args, "trust_plant_code", False)))
 
 
 def _config(path: str | None):
@@ -86,16 +111,16 @@ def _cmd_train(args) -> int:
 
     resume = getattr(args, "resume", None)
     if resume is not None:
-        if args.config or args.out or args.epochs:
+        if args.config or args.out or args.epochs is not None or args.overwrite:
             raise ConfigError("train --resume RUN_DIR continues a run with its saved config and folder: "
-                              "give no CONFIG, --out or --epochs with it")
+                              "give no CONFIG, --out, --epochs or --overwrite with it")
         out = Path(resume)
         print(f"resuming the run in {out}", file=sys.stderr)
     else:
         if not args.out:
             raise ConfigError("train: give --out RUN_DIR (a new run) or --resume RUN_DIR (an interrupted one)")
         cfg, path = _config(args.config)
-        if args.epochs:
+        if args.epochs is not None:
             from .config import with_overrides
 
             cfg = with_overrides(cfg, training={"epochs": args.epochs})
@@ -103,9 +128,10 @@ def _cmd_train(args) -> int:
         print(f"training {cfg.name} from {path} into {out}", file=sys.stderr)
     with _StopOnSignal() as stop:
         if resume is not None:
-            run = resume_run(out, progress=not args.quiet, stop=stop)
+            run = resume_run(out, progress=not args.quiet, stop=stop, trust_code=args.trust_plant_code)
         else:
-            run = train_run(cfg, out, progress=not args.quiet, source=str(path), stop=stop)
+            run = train_run(cfg, out, progress=not args.quiet, source=str(path), stop=stop,
+                            overwrite=args.overwrite)
     t = run.info["training"]
     if t.get("status") == "interrupted":
         print(f"{t['message']}; the best weights so far (epoch {t.get('best_epoch')}) are in "
@@ -119,18 +145,19 @@ def _cmd_train(args) -> int:
 def _cmd_evaluate(args) -> int:
     from .experiment import evaluate_run
 
+    run = load_run(args)
     against = getattr(args, "against", None)
     if against:
         from .comparison import compare_run, parse_against
 
         try:
             baselines = parse_against(against)
-            comps = compare_run(args.run_dir, against=baselines, mpc_horizon=args.mpc_horizon,
+            comps = compare_run(run, against=baselines, mpc_horizon=args.mpc_horizon,
                                 timed_states=args.timed_states)
         except (ValueError, ImportError) as exc:
             print(f"error: --against: {exc}", file=sys.stderr)
             return 2
-    results = evaluate_run(args.run_dir)
+    results = evaluate_run(run)
     _print_metrics(results, comps if against else None)
     print(f"metrics written to {Path(args.run_dir) / 'metrics.json'}"
           + (f" and {Path(args.run_dir) / 'comparison.json'}" if against else ""), file=sys.stderr)
@@ -145,6 +172,7 @@ def _cmd_run(args) -> int:
     step(1, "training")
     _cmd_train(args)
     args.run_dir = args.out
+    args.trust_plant_code = True  # the code this command just trained, from the config the user gave
     step(2, "evaluating")
     rc = _cmd_evaluate(args)
     if rc:
@@ -163,7 +191,7 @@ def _cmd_run(args) -> int:
         cp = argparse.ArgumentParser(prog="nldpc certify")
         mod.add_arguments(cp)
         try:
-            rc = mod.run(cp.parse_args([str(args.out)]))
+            rc = mod.run(cp.parse_args([str(args.out), "--trust-plant-code"]))
         except SystemExit as exc:  # its arguments need more than the run folder
             rc, why = exc.code or 1, "nldpc certify needs more arguments than the run folder"
         except Exception as exc:  # noqa: BLE001 - the report is still written, with the failure noted
@@ -176,7 +204,7 @@ def _cmd_run(args) -> int:
     step(4, "writing the report")
     from .report import write_report
 
-    rep = write_report(args.out, notes=notes, progress=lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
+    rep = write_report(load_run(args), notes=notes, progress=lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
     print(f"report: {rep.markdown}" + (f" (and {rep.html})" if rep.html else ""))
     return 0
 
@@ -184,7 +212,7 @@ def _cmd_run(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``nldpc`` console script."""
     p = argparse.ArgumentParser(prog="nldpc", description="Neural Lyapunov differentiable predictive control")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (an integer >= 1)")
     sub = p.add_subparsers(dest="command", required=True)
     for name, helptext in (("train", "train a config into a run folder"),
                            ("run", "train, evaluate, certify and report (the main job)")):
@@ -194,7 +222,11 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "train":
             s.add_argument("--resume", metavar="RUN_DIR", default=None,
                            help="continue an interrupted run from its last checkpoint")
-        s.add_argument("--epochs", type=int, default=None, help="override training.epochs")
+            add_trust_argument(s)
+        s.add_argument("--overwrite", action="store_true",
+                       help="replace the run in a non-empty --out folder (its model, metrics, certificate, report "
+                            "and figures are removed first)")
+        s.add_argument("--epochs", type=positive_int, default=None, help="override training.epochs (>= 1)")
         s.add_argument("--quiet", action="store_true", help="no progress line")
         if name == "run":
             s.add_argument("--no-certify", action="store_true", help="skip the certificate step")
@@ -202,7 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("run_dir")
     s.add_argument("--against", default=None, metavar="lqr,mpc",
                    help="also evaluate these baselines on the same states (clipped LQR, implicit OSQP MPC)")
-    s.add_argument("--mpc-horizon", type=int, default=10, help="horizon N of the implicit MPC (default 10)")
+    add_trust_argument(s)
+    s.add_argument("--mpc-horizon", type=positive_int, default=10, help="horizon N of the implicit MPC (default 10)")
     s.add_argument("--timed-states", type=int, default=20,
                    help="time the policy and the LQR per step along this many closed loops (default 20)")
     for name in EXTENSIONS:

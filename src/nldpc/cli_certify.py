@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .cli import add_trust_argument, load_run
+
 HELP = "stability certificates of a trained run (statistical and formally verified)"
 
 
@@ -53,6 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-compare", action="store_true", help="skip the quadratic comparison")
     parser.add_argument("--no-formal", action="store_true", help="skip the formal verification")
     parser.add_argument("--no-statistical", action="store_true", help="skip the statistical certificate")
+    add_trust_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -63,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         report = certify_run(
-            args.run_dir, m=args.m, delta=args.delta, steps=args.steps, distribution=args.distribution,
+            load_run(args), m=args.m, delta=args.delta, steps=args.steps, distribution=args.distribution,
             seed=args.seed, ball=args.ball, margin=args.margin, time_limit=args.time_limit,
             compare_time_limit=args.compare_time_limit, statistical=not args.no_statistical,
             formal=not args.no_formal, compare=not args.no_compare,

@@ -8,10 +8,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
+
+from .cli import add_trust_argument, load_run
 
 __all__ = ["HELP", "add_arguments", "run"]
 
 HELP = "export a trained policy to ONNX, dependency-free C, TorchScript or an AOTInductor package"
+
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,6 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="C arithmetic (default float32; the ONNX model is always float32)")
     parser.add_argument("--lyapunov", action="store_true", help="also export the Lyapunov function V")
     parser.add_argument("--sequence", action="store_true", help="ONNX: also output the whole N-step sequence")
+    add_trust_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -33,8 +38,13 @@ def run(args: argparse.Namespace) -> int:
     from .export.aoti_export import CompileError
 
     formats = FORMATS if args.format == "all" else (args.format,)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        print(f"error: --out {out}: is a file, not a folder; choose a folder for the export", file=sys.stderr)
+        return 2
+    run = load_run(args)
     try:
-        results = export_run(args.run_dir, args.out, formats=formats, name=args.name, dtype=args.dtype,
+        results = export_run(run, out, formats=formats, name=args.name, dtype=args.dtype,
                              sequence=args.sequence, lyapunov=args.lyapunov)
     except (ImportError, UnsupportedActivationError, CompileError) as exc:
         print(f"error: {exc}", file=sys.stderr)

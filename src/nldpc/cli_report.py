@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .cli import add_trust_argument, load_run, positive_int
+
 __all__ = ["HELP", "add_arguments", "run"]
 
 HELP = "write report.md and report.html (figures, metrics, certificate, config) for a run folder"
@@ -24,6 +26,7 @@ def _dims(text: str) -> tuple[int, int]:
     return a - 1, b - 1
 
 
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``nldpc report``."""
     parser.add_argument("run_dir", help="run folder written by nldpc train / nldpc run")
@@ -33,8 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plane", type=_dims, default=None, metavar="I,J",
                         help="state coordinates of the phase-plane figures, counted from 1 as in the labels "
                              "x_1..x_n (default: x_1,x_2; for PVTOL the velocities)")
-    parser.add_argument("--resolution", type=int, default=61,
+    parser.add_argument("--resolution", type=positive_int, default=61,
                         help="grid points per axis of the stability-region map (default 61)")
+    add_trust_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {msg}", file=sys.stderr, flush=True)
 
     print(f"report of {args.run_dir}", file=sys.stderr)
-    rep = write_report(args.run_dir, formats=("png", "svg") if args.svg else ("png",), html=not args.no_html,
+    rep = write_report(load_run(args), formats=("png", "svg") if args.svg else ("png",), html=not args.no_html,
                        figures=not args.no_figures, dims=args.plane, resolution=args.resolution, progress=say)
     for note in rep.notes:
         print(f"note: {note}", file=sys.stderr)

@@ -368,7 +368,7 @@ def compare_run(
     dict of str to Comparison
         Keyed by region, e.g. ``"|x_i| <= 4"``.
     """
-    from .artifacts import TrainedRun, load, write_json
+    from .artifacts import TrainedRun, load, made_from, write_json
     from .experiment import reference_costs
 
     if not isinstance(run, TrainedRun):
@@ -387,6 +387,7 @@ def compare_run(
         )
     if write and run.run_dir is not None:
         write_json(Path(run.run_dir) / "comparison.json", {
+            "made_from": made_from(run.info),
             "comparison": {k: v.to_dict() for k, v in out.items()},
             "against": list(parse_against(against)), "mpc_horizon": int(mpc_horizon),
             "timed_states": int(timed_states), "threads": torch.get_num_threads(),

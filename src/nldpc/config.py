@@ -48,7 +48,8 @@ class PlantConfig:
     * ``"pvtol_nonlinear"``: the full PVTOL model, ``"rk4"`` (default) or ``"euler"`` with
       ``substeps`` steps per interval (default 4);
     * ``"python"``: ``factory = "path/to/file.py:make_plant"`` or ``"package.module:make_plant"``
-      called with ``kwargs`` (protocol in :mod:`nldpc.userplant`).
+      called with ``kwargs`` (protocol in :mod:`nldpc.userplant`); ``factory_sha256`` pins the
+      SHA-256 of its file (a run folder's config always pins the copy of the plant file it holds).
 
     ``x_e``, ``u_e`` place the learning problem's origin in physical units: linear matrices act on
     deviations from it; a ``"python"`` plant is a physical model that the library shifts there;
@@ -61,6 +62,7 @@ class PlantConfig:
     A: Matrix | None = None
     B: Matrix | None = None
     factory: str | None = None
+    factory_sha256: str | None = None
     kwargs: dict = field(default_factory=dict)
     dt: float | None = None
     discretization: Literal["zoh", "euler", "rk4"] | None = None

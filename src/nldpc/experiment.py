@@ -14,6 +14,7 @@ epochs (and at the end), then the model, committed by ``model.json`` (see
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -22,7 +23,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .artifacts import TrainedRun, file_sha256, load, load_weights, read_json, save_model, write_json
+from .artifacts import (
+    DERIVED,
+    PLANT_DIR,
+    TrainedRun,
+    file_sha256,
+    folder_config,
+    load,
+    load_weights,
+    made_from,
+    pin_plant_code,
+    read_json,
+    save_model,
+    trusted_config,
+    write_json,
+)
 from .builders import Splits, build_lyapunov, build_policy, build_problem, make_splits
 from .checkpoint import CHECKPOINT, LOG, Checkpoint, RunLog, load_checkpoint, optimizer_state_dict, truncate_log
 from .config import ConfigError, ExperimentConfig, config_to_toml, load_config
@@ -36,9 +51,20 @@ from .training import BestSoFar, TrainingDiverged, adamw, refine_lyapunov, train
 
 __all__ = ["train_run", "resume_run", "evaluate_run", "reference_costs"]
 
-# Files of a run that a fresh run in the same folder replaces; model.json first (the commit point).
-_STALE = ("model.json", "model.safetensors", "metrics.json", CHECKPOINT, "model.safetensors.pending",
-          "config.toml.pending")
+# Files of a run that a fresh run in the same folder replaces; model.json first (the commit point), so
+# that no moment leaves a complete model beside artefacts of another one.
+_STALE = ("model.json", "model.safetensors", *DERIVED, CHECKPOINT, LOG, "splits.safetensors", "config.toml",
+          PLANT_DIR, "model.safetensors.pending", "config.toml.pending")
+
+
+def _clear_run(run_dir: Path) -> None:
+    """Remove a previous run's files from ``run_dir`` (``model.json`` first), keeping anything else."""
+    for name in _STALE:
+        path = run_dir / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,12 +99,16 @@ def _status(run_dir: Path) -> str | None:
 
 
 def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = True, source: str | None = None,
-              stop: Callable[[], bool] | None = None) -> TrainedRun:
+              stop: Callable[[], bool] | None = None, overwrite: bool = False) -> TrainedRun:
     """Train the experiment of ``cfg`` into ``run_dir``.
 
-    Everything is built and validated before anything is written. A folder that holds a
-    complete run is replaced; one that holds an unfinished run (a checkpoint without a
-    complete model) is refused, so that a night of training is not overwritten by mistake.
+    Everything is built and validated before anything is written. A folder that is not empty
+    is refused unless ``overwrite`` is given: then the previous run's files (``model.json``
+    first, then every derived artefact: metrics, comparison, certificate, report, figures, then
+    the weights, log, checkpoint and splits) are removed before anything new is written, so no
+    certificate or report of the old weights can be read as the new ones'. A folder holding an
+    unfinished run (a checkpoint without a complete model) is refused even with ``overwrite``,
+    so that a night of training is not lost by mistake.
 
     Parameters
     ----------
@@ -92,6 +122,8 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
     stop : callable, optional, keyword-only
         Checked after every epoch; when it returns true a checkpoint is written, the best
         weights so far are saved with ``"status": "interrupted"``, and the run is returned.
+    overwrite : bool, keyword-only
+        Replace the run in a non-empty ``run_dir`` (see above).
 
     Returns
     -------
@@ -101,7 +133,8 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
     Raises
     ------
     ConfigError
-        Naming ``source`` and the field, before anything is written.
+        Naming ``source`` and the field, before anything is written; or ``run_dir`` is not empty
+        and ``overwrite`` was not given, or is a file.
     TrainingDiverged
         After the best weights before the divergence were saved with ``"status": "diverged"``
         (the last good checkpoint is kept).
@@ -109,23 +142,43 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
         After the best weights so far were saved with ``"status": "interrupted"``.
     """
     run_dir = Path(run_dir)
+    _check_target(run_dir, overwrite)
+    try:
+        cfg = pin_plant_code(cfg)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
     built = _build(cfg, source)
     try:
         splits = make_splits(cfg, built.problem)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
-    if (run_dir / CHECKPOINT).is_file() and _status(run_dir) in (None, "interrupted"):
-        raise ConfigError(f"{run_dir} holds an unfinished run: continue it with `nldpc train --resume {run_dir}` "
-                          "(nldpc.experiment.resume_run), or remove the folder or choose another one to start afresh")
     run_dir.mkdir(parents=True, exist_ok=True)
-    for name in _STALE:
-        (run_dir / name).unlink(missing_ok=True)
+    _clear_run(run_dir)
+    cfg = folder_config(cfg, run_dir)
     atomic_write_text(run_dir / "config.toml", config_to_toml(cfg))
     save_tensors(run_dir / "splits.safetensors", {"train": splits.train, "dev": splits.dev, "test": splits.test})
     return _session(cfg, run_dir, built, splits, None, progress=progress, stop=stop)
 
 
-def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[], bool] | None = None) -> TrainedRun:
+def _check_target(run_dir: Path, overwrite: bool) -> None:
+    """Refuse a run folder that is a file, holds an unfinished run, or is not empty without ``overwrite``."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ConfigError(f"--out {run_dir}: is a file, not a folder; choose a folder for the run")
+    if not run_dir.is_dir():
+        return
+    if (run_dir / CHECKPOINT).is_file() and _status(run_dir) in (None, "interrupted"):
+        raise ConfigError(f"{run_dir} holds an unfinished run: continue it with `nldpc train --resume {run_dir}` "
+                          "(nldpc.experiment.resume_run), or remove the folder or choose another one to start afresh")
+    entries = sorted(p.name for p in run_dir.iterdir())
+    if entries and not overwrite:
+        shown = ", ".join(entries[:6]) + (", ..." if len(entries) > 6 else "")
+        raise ConfigError(f"{run_dir} is not empty (it holds {shown}): give --overwrite (overwrite=True) to replace "
+                          "the run in it, removing its model, metrics, certificate, report and figures first, or "
+                          "--resume to continue an interrupted run, or choose a new folder")
+
+
+def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[], bool] | None = None,
+               trust_code: bool = False) -> TrainedRun:
     """Continue an interrupted run from its last checkpoint, to the weights of an uninterrupted run.
 
     The config, splits and checkpoint are read from ``run_dir`` and checked against each
@@ -138,6 +191,8 @@ def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[],
     run_dir : str or Path
     progress, stop
         As in :func:`train_run`.
+    trust_code : bool, keyword-only
+        Allow running the run's plant code (see :func:`nldpc.load`).
 
     Returns
     -------
@@ -145,6 +200,8 @@ def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[],
 
     Raises
     ------
+    UntrustedCodeError
+        If the run's plant is user code and ``trust_code`` is false.
     CorruptFileError
         If a file of the folder is missing, damaged, or does not belong with the others.
     ConfigError
@@ -158,12 +215,12 @@ def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[],
     status = _status(run_dir)
     ckpt = load_checkpoint(run_dir / CHECKPOINT) if (run_dir / CHECKPOINT).is_file() else None
     if status == "complete" and (ckpt is None or ckpt.epoch >= cfg.training.epochs):
-        return load(run_dir)
+        return load(run_dir, trust_code=trust_code)
     if status == "diverged":
         msg = (read_json(run_dir / "model.json").get("training") or {}).get("message", "")
         raise ConfigError(f"{run_dir}: {msg or 'training diverged'}; resuming would repeat it: "
                           "change the config and train afresh")
-    built = _build(cfg, str(cfg_path))
+    built = _build(trusted_config(cfg, run_dir, trust_code=trust_code), str(cfg_path))
     splits = _saved_splits(run_dir, cfg, built.problem.nx)
     if ckpt is not None:
         for name, digest, saved in (("config.toml", file_sha256(cfg_path), ckpt.config_sha256),
@@ -363,6 +420,7 @@ def evaluate_run(run: TrainedRun | str | Path, *, write: bool = True) -> dict[st
         )
     if write and run.run_dir is not None:
         write_json(run.run_dir / "metrics.json", {
+            "made_from": made_from(run.info),
             "evaluation": {k: v.to_dict() for k, v in out.items()},
             "config": {"count": ec.count, "steps": ec.steps, "seed": ec.seed, "boxes": list(ec.boxes)},
             "stabilizable_known": bool(np.all([v.n_stabilizable is not None for v in out.values()])),

@@ -57,9 +57,9 @@ _APPLIES = {
     "continuous_linear": {"A", "B", "dt", "discretization", "x_e", "u_e"},
     "pvtol": {"kwargs", "dt", "discretization", "x_e"},
     "pvtol_nonlinear": {"kwargs", "dt", "discretization", "substeps", "x_e", "u_e"},
-    "python": {"factory", "kwargs", "dt", "discretization", "x_e", "u_e"},
+    "python": {"factory", "factory_sha256", "kwargs", "dt", "discretization", "x_e", "u_e"},
 }
-_OPTIONAL = ("A", "B", "factory", "dt", "discretization", "substeps")
+_OPTIONAL = ("A", "B", "factory", "factory_sha256", "dt", "discretization", "substeps")
 _DISCRETIZATIONS = {"continuous_linear": ("zoh", "euler"), "pvtol": ("zoh", "euler"),
                     "pvtol_nonlinear": ("rk4", "euler"), "python": ("zoh", "euler")}
 
@@ -75,6 +75,9 @@ def _check_fields(pc) -> None:
             )
     if pc.dt is not None and not (math.isfinite(pc.dt) and pc.dt > 0):
         raise ConfigError(f"plant.dt: expected the sampling time in seconds, a number > 0, got {pc.dt!r}")
+    sha = pc.factory_sha256
+    if sha is not None and not (len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
+        raise ConfigError(f"plant.factory_sha256: expected 64 lowercase hex digits (a SHA-256), got {sha!r}")
     if pc.substeps is not None and pc.substeps < 1:
         raise ConfigError(f"plant.substeps: expected an integer >= 1, got {pc.substeps!r}")
     allowed = _DISCRETIZATIONS.get(pc.type)
@@ -134,7 +137,8 @@ def _make_plant(pc) -> Plant:
         return attach_operating_point(plant, _operating_point(pc, 6, 2, plant.operating_point))
     from .userplant import load_user_plant, probe_step
 
-    plant = load_user_plant(pc.factory, pc.kwargs, dt=pc.dt, discretization=pc.discretization)
+    plant = load_user_plant(pc.factory, pc.kwargs, dt=pc.dt, discretization=pc.discretization,
+                            sha256=pc.factory_sha256)
     _check_sampling(pc, plant)
     shift = pc.x_e is not None or pc.u_e is not None
     default = getattr(plant, "operating_point", None)

@@ -46,8 +46,22 @@ __all__ = ["load_user_plant", "resolve_callable", "probe_step"]
 _NUMPY_HINTS = ("numpy", "requires grad", "item()", "detach")
 
 
-def _import_file(path: Path, field: str):
+def _import_file(path: Path, field: str, sha256: str | None = None):
+    """Import ``path`` as a module of its own; with ``sha256``, only if its bytes have that digest.
+
+    The bytes are read once and the hash is checked on the same bytes that are executed, so the
+    file cannot change between the check and the import.
+    """
     resolved = path.resolve()
+    try:
+        source = resolved.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{field}: {str(path)!r} cannot be read: {exc}") from None
+    digest = hashlib.sha256(source).hexdigest()
+    if sha256 is not None and digest != sha256:
+        raise ConfigError(
+            f"{field}: {path} has sha256 {digest}, but plant.factory_sha256 pins {sha256}: the plant code changed "
+            "since it was recorded (the weights were not trained on this code); refusing to import it")
     name = f"nldpc_user_{path.stem}_{hashlib.sha1(str(resolved).encode()).hexdigest()[:10]}"
     mod_spec = importlib.util.spec_from_file_location(name, resolved)
     if mod_spec is None or mod_spec.loader is None:
@@ -55,21 +69,51 @@ def _import_file(path: Path, field: str):
     module = importlib.util.module_from_spec(mod_spec)
     sys.modules[name] = module  # dataclasses and pickling look the module up here
     try:
-        mod_spec.loader.exec_module(module)
+        exec(compile(source, str(resolved), "exec"), module.__dict__)  # noqa: S102 - the user's own plant code
     except Exception as exc:  # noqa: BLE001 - user code, reported with context
         sys.modules.pop(name, None)
         raise ConfigError(f"{field}: importing {path} failed: {type(exc).__name__}: {exc}") from exc
     return module
 
 
-def resolve_callable(spec: str | None, *, field: str = "plant.factory") -> Callable:
+def code_digest(spec: str) -> tuple[str | None, str | None]:
+    """``(file, sha256)`` of the code a factory spec runs: the ``.py`` file, or an imported module's file.
+
+    For ``"package.module:fn"`` the module must already be imported (``(None, None)`` otherwise, or
+    for a module without a source file).
+    """
+    target = spec.rpartition(":")[0]
+    if target.endswith(".py"):
+        path = Path(target).resolve()
+    else:
+        module = sys.modules.get(target)
+        origin = getattr(module, "__file__", None)
+        if not origin:
+            return None, None
+        path = Path(origin).resolve()
+    try:
+        return str(path), hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None, None
+
+
+def resolve_callable(spec: str | None, *, field: str = "plant.factory", sha256: str | None = None) -> Callable:
     """The callable named by ``"file.py:name"`` or ``"package.module:name"``.
+
+    Parameters
+    ----------
+    spec : str
+    field : str, keyword-only
+        How to name the spec in messages.
+    sha256 : str, optional, keyword-only
+        Pin: the file (or the module's source file) must have this SHA-256. A file is checked
+        before it is imported; a module after (importing is what locates its file).
 
     Raises
     ------
     ConfigError
-        If the spec is malformed, the file or module does not exist or fails to import,
-        or the attribute is missing or not callable (listing what the module has).
+        If the spec is malformed, the file or module does not exist or fails to import, does not
+        match ``sha256``, or the attribute is missing or not callable (listing what the module has).
     """
     if not spec or ":" not in spec:
         raise ConfigError(f"{field}: expected 'path/to/file.py:function' or 'package.module:function', got {spec!r}")
@@ -83,7 +127,7 @@ def resolve_callable(spec: str | None, *, field: str = "plant.factory") -> Calla
                 f"{field}: file {str(path)!r} does not exist (relative paths start at the working directory "
                 f"{Path.cwd()}); fix the path or run from the folder it is relative to"
             )
-        module = _import_file(path, field)
+        module = _import_file(path, field, sha256)
     else:
         try:
             module = importlib.import_module(target)
@@ -92,6 +136,12 @@ def resolve_callable(spec: str | None, *, field: str = "plant.factory") -> Calla
                 f"{field}: cannot import module {target!r}: {exc}; install the package, or name a file "
                 "as 'path/to/file.py:function'"
             ) from None
+        if sha256 is not None:
+            where, digest = code_digest(spec)
+            if digest != sha256:
+                raise ConfigError(
+                    f"{field}: module {target!r} ({where}) has sha256 {digest}, but plant.factory_sha256 pins "
+                    f"{sha256}: the plant code changed since it was recorded; refusing to use it")
     fn = getattr(module, attr, None)
     if fn is None or not callable(fn):
         names = [n for n in dir(module) if not n.startswith("_") and callable(getattr(module, n))]
@@ -172,7 +222,7 @@ def probe_step(fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], nx: int
 
 
 def load_user_plant(spec: str | None, kwargs: dict | None = None, *, dt: float | None = None,
-                    discretization: str | None = None) -> Plant:
+                    discretization: str | None = None, sha256: str | None = None) -> Plant:
     """Call the user's factory, convert a ``control.StateSpace``, and probe the plant.
 
     Parameters
@@ -184,6 +234,8 @@ def load_user_plant(spec: str | None, kwargs: dict | None = None, *, dt: float |
     dt : float, optional, keyword-only
         Sampling time for a continuous-time StateSpace.
     discretization : {"zoh", "euler"}, optional, keyword-only
+    sha256 : str, optional, keyword-only
+        Pin of the factory's code (see :func:`resolve_callable`).
 
     Returns
     -------
@@ -195,15 +247,15 @@ def load_user_plant(spec: str | None, kwargs: dict | None = None, *, dt: float |
         If the factory cannot be found or called, returns something else than a Plant or
         StateSpace, or the plant fails the probe of :func:`probe_step`.
     """
-    fn = resolve_callable(spec)
+    fn = resolve_callable(spec, sha256=sha256)
     try:
         plant = fn(**(kwargs or {}))
     except TypeError as exc:
         raise ConfigError(
             f"plant.kwargs: calling {spec} failed: {exc}; check plant.kwargs against its signature"
         ) from None
-    except ValueError as exc:
-        raise ConfigError(f"plant.factory: {spec} raised: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - the user's factory: named with its exception, never a traceback
+        raise ConfigError(f"plant.factory: {spec} raised {type(exc).__name__}: {exc}") from None
     from .interop import is_statespace, plant_from_statespace
 
     if is_statespace(plant):

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..artifacts import TrainedRun, load, versions, write_json
+from ..artifacts import TrainedRun, load, made_from, versions, write_json
 from ..local_decrease import closed_loop_jacobian, discrete_lyapunov
 from ..lqr import solve_dare
 from .ball import suggest_ball
@@ -160,5 +160,5 @@ def certify_run(
         params["ball"] = stat.ball
     report = CertificateReport(params, stat, region, tuple(comp))
     if write and run.run_dir is not None:
-        write_json(Path(run.run_dir) / "certificate.json", report.to_dict())
+        write_json(Path(run.run_dir) / "certificate.json", {"made_from": made_from(run.info), **report.to_dict()})
     return report

@@ -143,12 +143,15 @@ def _metadata(run, graph: PolicyGraph, lyap: LyapunovGraph | None, op: Operating
 
     x_lo, x_hi = _box(run.problem.state_set, graph.x_e)
     u_lo, u_hi = _box(run.problem.input_set, graph.u_e)
-    sha = (run.info.get("sha256") or {}).get("model.safetensors") if isinstance(run.info, dict) else None
+    from ..artifacts import made_from
+
+    stamp = made_from(run.info)
     return {
         "format": "nldpc-export", "format_version": EXPORT_FORMAT_VERSION, "export": fmt, "name": name,
         "files": files, "dtype": dtype,
         "run": {"name": run.config.name, "seed": run.config.seed,
-                "run_dir": None if run.run_dir is None else str(run.run_dir), "model_sha256": sha},
+                "run_dir": None if run.run_dir is None else str(run.run_dir), **stamp},
+        "made_from": stamp,
         "nx": graph.nx, "nu": graph.nu, "horizon": graph.horizon,
         "coordinates": ("physical: u = u_e + pi(x - x_e); bounds shifted likewise" if physical
                         else "deviation from the operating point: u - u_e = pi(x - x_e)"),

@@ -6,7 +6,6 @@ so the library never changes global plotting state and never opens a window.
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -267,15 +266,20 @@ def closed_loop_map(run) -> Callable[[torch.Tensor], torch.Tensor]:
 
 # ----------------------------------------------------------------------------- certificates
 
-def read_certificate(run_dir: str | Path | None) -> dict | None:
-    """``RUN_DIR/certificate.json`` as a dict, or ``None`` when absent or unreadable."""
-    if run_dir is None:
-        return None
-    try:
-        data = json.loads((Path(run_dir) / "certificate.json").read_text())
-    except (OSError, ValueError):
-        return None
-    return data if isinstance(data, dict) else None
+def read_certificate(run) -> dict | None:
+    """The run's ``certificate.json`` as a dict, or ``None`` when absent, corrupt or stale.
+
+    Parameters
+    ----------
+    run : TrainedRun
+        Only a certificate made from this run's weights and config is returned
+        (:func:`nldpc.artifacts.read_derived`); a stale one is never drawn as the run's.
+    """
+    from ..artifacts import TrainedRun, read_derived
+
+    if not isinstance(run, TrainedRun):
+        raise TypeError(f"read_certificate: expected a TrainedRun (nldpc.load(run_dir)), got {type(run).__name__}")
+    return read_derived(run, "certificate.json").data
 
 
 _LEVEL_KEYS = ("verified_level", "level_c", "level", "c")

@@ -35,7 +35,7 @@ def _title(ax, text: str, plane: PlaneSlice, names: list[str]) -> None:
 def _level(run, omega_level: float | None) -> float | None:
     if omega_level is not None:
         return float(omega_level)
-    return certificate_level(read_certificate(run.run_dir))
+    return certificate_level(read_certificate(run))
 
 
 def _closed_levels(V: np.ndarray, count: int) -> np.ndarray:

@@ -24,8 +24,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..artifacts import TrainedRun, load, read_json, versions
-from ..storage import CorruptFileError, atomic_write_text
+from ..artifacts import TrainedRun, load, made_from, read_derived, versions
+from ..storage import atomic_write_text
 from ._doc import Document
 
 __all__ = ["Report", "write_report", "git_revision", "package_versions"]
@@ -124,14 +124,13 @@ def _pct(v) -> str:
 
 
 def _metrics(run: TrainedRun, notes: list[str]) -> dict | None:
-    p = run.run_dir / "metrics.json"
-    if p.is_file():
-        try:
-            return read_json(p)
-        except CorruptFileError as exc:
-            notes.append(f"metrics.json unreadable ({exc}); evaluated for this report")
-    else:
+    found = read_derived(run, "metrics.json")
+    if found.current:
+        return found.data
+    if found.status == "missing":
         notes.append("metrics.json missing: the run was evaluated for this report (not saved)")
+    else:
+        notes.append(f"{found.describe()}: the run was evaluated for this report (not saved)")
     from ..experiment import evaluate_run
 
     res = evaluate_run(run, write=False)
@@ -174,13 +173,16 @@ def _flatten(d, prefix: str = "") -> list[tuple[str, str]]:
     return rows
 
 
-def _certificate(doc: Document, cert: dict | None, level: float | None) -> None:
+def _certificate(doc: Document, found, level: float | None) -> None:
     from ..figures._common import certificate_statements
 
     doc.heading("Certificate")
-    if cert is None:
-        doc.para("certificate: not available (no `certificate.json`; run `nldpc certify RUN_DIR`).")
+    if not found.current:
+        why = {"missing": "no `certificate.json`", "corrupt": f"`certificate.json` is corrupt: {found.reason}",
+               "stale": f"`certificate.json` is stale and not shown: {found.reason}"}[found.status]
+        doc.para(f"certificate: not available ({why}; run `nldpc certify RUN_DIR`).")
         return
+    cert = found.data
     statements = certificate_statements(cert)
     if statements:
         doc.items(statements)
@@ -196,7 +198,10 @@ def _reproduce(doc: Document, run: TrainedRun) -> None:
     doc.heading("Reproduce")
     ec = cfg.evaluation
     doc.items([
-        f"command: `nldpc run {run.run_dir / 'config.toml'} --out NEW_RUN_DIR` (the resolved config below)",
+        (f"command: `cd {run.run_dir} && nldpc run config.toml --out ../NEW_RUN_DIR` (the resolved config below; "
+         "its plant file is the copy under `plant/`, relative to the run folder)"
+         if cfg.plant.type == "python" else
+         f"command: `nldpc run {run.run_dir / 'config.toml'} --out NEW_RUN_DIR` (the resolved config below)"),
         f"seeds: training `seed = {cfg.seed}` (initialization, splits, mini-batches); evaluation "
         f"`evaluation.seed = {ec.seed}`",
         f"git revision of nldpc: `{git_revision()}`",
@@ -239,7 +244,7 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
     -------
     Report
     """
-    from ..figures._common import certificate_level, read_certificate
+    from ..figures._common import certificate_level
 
     if not isinstance(run, TrainedRun):
         run = load(run)
@@ -248,7 +253,8 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
     say = progress or (lambda msg: None)
     rd = Path(run.run_dir)
     notes = list(notes)
-    cert = read_certificate(rd)
+    found = read_derived(run, "certificate.json")
+    cert = found.data
     level = certificate_level(cert)
     figs: dict = {}
     if not figures:
@@ -271,6 +277,9 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
     t = info.get("training") or {}
     doc = Document(f"nldpc run report: {cfg.name}")
     doc.para(f"Run folder `{rd}`; report written {_dt.datetime.now().astimezone().isoformat(timespec='seconds')}.")
+    stamp = made_from(run.info)
+    doc.para(f"Made from `model.safetensors` sha256 `{stamp['model_sha256']}` and `config.toml` sha256 "
+             f"`{stamp['config_sha256']}`; every number and figure below is of these weights.")
     doc.heading("Summary")
     p = run.problem
     doc.items([
@@ -278,7 +287,7 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
         f"Lyapunov candidate `{type(run.lyapunov).__name__}`",
         f"training: {t.get('status', '-')}, best dev epoch {t.get('best_epoch', '-')} of {cfg.training.epochs}, "
         f"{_fmt(t.get('train_seconds'))} s",
-        "certificate: " + ("see below" if cert is not None else "not available"),
+        "certificate: " + ("see below" if cert is not None else f"not available ({found.describe()})"),
         *notes,
     ])
     doc.heading("Figures")
@@ -292,7 +301,7 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
             caption = f"**not drawn**: {rf.error}"
         doc.figure(name, png, caption, [f for f in rf.files if f.suffix != ".png"])
     _evaluation(doc, metrics)
-    _certificate(doc, cert, level)
+    _certificate(doc, found, level)
     doc.heading("Training")
     doc.table(["quantity", "value"], [[k, _fmt(v)] for k, v in t.items() if v not in ("", None)])
     _reproduce(doc, run)
