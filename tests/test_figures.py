@@ -175,10 +175,12 @@ class _FakeCertify:
     @staticmethod
     def add_arguments(parser) -> None:
         parser.add_argument("run_dir")
+        parser.add_argument("--trust-plant-code", action="store_true")
 
     @staticmethod
     def run(args) -> int:
-        cert = {"formal": {"verified": True, "level": 1e-3, "statement": "fake certificate for the test"}}
+        cert = {"made_from": made_from(nldpc.load(args.run_dir).info),
+                "formal": {"verified": True, "level": 1e-3, "statement": "fake certificate for the test"}}
         (Path(args.run_dir) / "certificate.json").write_text(json.dumps(cert))
         return 0
 
