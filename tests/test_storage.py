@@ -55,3 +55,41 @@ def test_atomic_write_leaves_old_file_on_failure(tmp_path, monkeypatch):
         atomic_write_text(p, "new")
     assert p.read_text() == "old"
     assert [q.name for q in tmp_path.iterdir()] == ["f.txt"]
+
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_atomic_write_honours_the_umask(tmp_path, umask, mode):
+    import os
+    import stat
+
+    old = os.umask(umask)
+    try:
+        p = tmp_path / "f.txt"
+        atomic_write_text(p, "new")
+        assert stat.S_IMODE(p.stat().st_mode) == mode  # as open(path, "w") would create it
+        atomic_write_text(p, "again")  # replacing an existing file: the mode still comes from the umask
+        assert stat.S_IMODE(p.stat().st_mode) == mode and p.read_text() == "again"
+        save_tensors(tmp_path / "w.safetensors", {"a": torch.zeros(2)})
+        assert stat.S_IMODE((tmp_path / "w.safetensors").stat().st_mode) == mode
+        assert os.umask(umask) == umask  # the process umask was not changed
+    finally:
+        os.umask(old)
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["f.txt", "w.safetensors"]  # no temporary file left
+
+
+def test_atomic_write_removes_its_temporary_file_when_the_write_fails(tmp_path, monkeypatch):
+    import os
+
+    p = tmp_path / "f.txt"
+    atomic_write_text(p, "old")
+    real_fsync = os.fsync
+
+    def boom(fd):
+        raise OSError("I/O error")
+
+    monkeypatch.setattr("nldpc.storage.os.fsync", boom)
+    with pytest.raises(OSError, match="I/O error"):
+        atomic_write_text(p, "new")
+    monkeypatch.setattr("nldpc.storage.os.fsync", real_fsync)
+    assert p.read_text() == "old"
+    assert [q.name for q in tmp_path.iterdir()] == ["f.txt"]
