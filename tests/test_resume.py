@@ -228,3 +228,156 @@ def test_a_cut_last_log_line_is_dropped_on_resume(tmp_path, one_thread, referenc
         fh.write(b'{"epoch": 6, "train": {"tot')
     _same_weights(resume_run(run_dir, progress=False), reference[0])
     _same_log(read_log(run_dir / "train_log.jsonl"), reference[1])
+
+
+# The V-only phase (refine_lyapunov) after the joint one, checkpointed too: interrupted in it,
+# a run resumes inside it and ends with the weights of an uninterrupted run.
+JOINT, V_EPOCHS = 6, 8
+CONFIG_V = tiny_config_dict(training={"epochs": JOINT, "checkpoint_every": 3, "batch_size": 32,
+                                      "lyapunov_epochs": V_EPOCHS, "lyapunov_steps": 10, "lyapunov_region": 4.0,
+                                      "lyapunov_samples": 40},
+                            initial_states={"n_train": 64, "n_dev": 16, "n_test": 8})
+
+
+class _Killed(Exception):
+    """Stands for a SIGKILL: the session ends at once, with no model written."""
+
+
+@pytest.fixture(scope="module")
+def v_reference(tmp_path_factory):
+    """The uninterrupted two-phase run: its weights and both logs."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        out = tmp_path_factory.mktemp("v_reference") / "run"
+        run = nldpc.train_run(nldpc.config_from_dict(CONFIG_V), out, progress=False)
+    finally:
+        torch.set_num_threads(before)
+    return run, read_log(out / "train_log.jsonl"), read_log(out / "lyapunov_log.jsonl")
+
+
+def _at_call(n: int, action):
+    """A ``stop`` hook (called once per epoch of either phase) that does ``action()`` at call ``n``."""
+    calls = {"n": 0}
+
+    def hook() -> bool:
+        calls["n"] += 1
+        return action() if calls["n"] == n else False
+
+    return hook
+
+
+def _counting():
+    calls = {"n": 0}
+
+    def hook() -> bool:
+        calls["n"] += 1
+        return False
+
+    return hook, calls
+
+
+def _kill():
+    raise _Killed
+
+
+def _identical(a: nldpc.TrainedRun, b: nldpc.TrainedRun) -> None:
+    for x, y in ((a.policy, b.policy), (a.lyapunov, b.lyapunov)):
+        sa, sb = x.state_dict(), y.state_dict()
+        assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa), "not bit-identical"
+
+
+def _same_logs(run_dir: Path, ref) -> None:
+    for name, want, n in (("train_log.jsonl", ref[1], JOINT), ("lyapunov_log.jsonl", ref[2], V_EPOCHS)):
+        log = read_log(run_dir / name)
+        assert [r["epoch"] for r in log] == list(range(1, n + 1)), name  # no epoch lost or repeated
+        assert [(r["train"], r["dev"]) for r in log] == [(r["train"], r["dev"]) for r in want], name
+    assert all(r["phase"] == "lyapunov" for r in read_log(run_dir / "lyapunov_log.jsonl"))
+
+
+def test_a_kill_in_the_v_phase_resumes_inside_it_bit_identical(tmp_path, v_reference, one_thread):
+    run_dir = tmp_path / "run"
+    with pytest.raises(_Killed):  # killed after V epoch 5: the checkpoint is of V epoch 3
+        nldpc.train_run(nldpc.config_from_dict(CONFIG_V), run_dir, progress=False, stop=_at_call(JOINT + 5, _kill))
+    ckpt = load_checkpoint(run_dir / "checkpoint.safetensors")
+    assert (ckpt.phase, ckpt.epoch) == ("lyapunov", 3)
+    assert ckpt.joint["best_epoch"] == v_reference[0].info["training"]["best_epoch"]
+    assert len(read_log(run_dir / "lyapunov_log.jsonl")) == 5
+    kept = read_log(run_dir / "lyapunov_log.jsonl")[:3]
+    with pytest.raises(nldpc.CorruptFileError, match="--resume"):
+        nldpc.load(run_dir)
+
+    hook, calls = _counting()
+    resumed = resume_run(run_dir, progress=False, stop=hook)
+    assert calls["n"] == V_EPOCHS - 3  # V epochs 4..8 only: no joint epoch, the V phase not restarted
+    info = resumed.info["training"]
+    assert info["status"] == "complete" and info["resumed_from_lyapunov_epoch"] == 3
+    assert info["resumed_from_epoch"] == JOINT
+    ref = v_reference[0].info["training"]
+    for key in ("best_epoch", "best_dev_loss", "lyapunov_best_epoch", "lyapunov_dev_penalty",
+                "lyapunov_extra_states"):
+        assert info[key] == ref[key], key
+    _identical(resumed, v_reference[0])
+    _identical(nldpc.load(run_dir), v_reference[0])
+    assert read_log(run_dir / "lyapunov_log.jsonl")[:3] == kept  # the epochs before the checkpoint are kept
+    _same_logs(run_dir, v_reference)
+    # Resuming the complete run does nothing.
+    hook, calls = _counting()
+    resume_run(run_dir, progress=False, stop=hook)
+    assert calls["n"] == 0
+
+
+def test_a_stop_in_the_v_phase_leaves_a_loadable_model_and_a_checkpoint(tmp_path, v_reference, one_thread):
+    run_dir = tmp_path / "run"
+    stopped = nldpc.train_run(nldpc.config_from_dict(CONFIG_V), run_dir, progress=False,
+                              stop=_at_call(JOINT + 5, lambda: True))
+    info = nldpc.load(run_dir).info["training"]
+    assert info["status"] == "interrupted" and info["stopped_at_lyapunov_epoch"] == 5
+    assert "V-only phase" in info["message"] and "--resume" in info["message"]
+    assert 0 <= info["lyapunov_best_epoch"] <= 5
+    # The frozen policy is the joint phase's result; V the best of its phase so far.
+    assert all(torch.equal(v, v_reference[0].policy.state_dict()[k]) for k, v in stopped.policy.state_dict().items())
+    ckpt = load_checkpoint(run_dir / "checkpoint.safetensors")
+    assert (ckpt.phase, ckpt.epoch) == ("lyapunov", 5)  # nothing lost
+    assert all(torch.equal(v, ckpt.best.weights["lyapunov"][k]) for k, v in stopped.lyapunov.state_dict().items())
+    assert len(read_log(run_dir / "lyapunov_log.jsonl")) == 5
+    with pytest.raises(nldpc.ConfigError, match="unfinished run"):
+        nldpc.train_run(nldpc.config_from_dict(CONFIG_V), run_dir, progress=False)
+
+    hook, calls = _counting()
+    resumed = resume_run(run_dir, progress=False, stop=hook)
+    assert calls["n"] == V_EPOCHS - 5
+    assert resumed.info["training"]["resumed_from_lyapunov_epoch"] == 5
+    _identical(resumed, v_reference[0])
+    _same_logs(run_dir, v_reference)
+
+
+def test_ctrl_c_in_the_v_phase_saves_the_best_weights_and_resumes(tmp_path, v_reference, one_thread):
+    def ctrl_c():
+        raise KeyboardInterrupt
+
+    run_dir = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):  # at the end of V epoch 5 (the hook runs after each epoch)
+        nldpc.train_run(nldpc.config_from_dict(CONFIG_V), run_dir, progress=False, stop=_at_call(JOINT + 5, ctrl_c))
+    info = nldpc.load(run_dir).info["training"]
+    assert info["status"] == "interrupted" and "V-only phase" in info["message"]
+    assert info["best_epoch"] == v_reference[0].info["training"]["best_epoch"] and info["lyapunov_best_epoch"] <= 5
+    assert load_checkpoint(run_dir / "checkpoint.safetensors").epoch == 3
+    _identical(resume_run(run_dir, progress=False), v_reference[0])
+    _same_logs(run_dir, v_reference)
+
+
+def test_a_joint_checkpoint_without_a_phase_resumes_both_phases(tmp_path, v_reference, one_thread):
+    from nldpc.storage import load_tensors, save_tensors
+
+    run_dir = tmp_path / "run"
+    with pytest.raises(_Killed):  # killed at joint epoch 4: checkpoint of epoch 3
+        nldpc.train_run(nldpc.config_from_dict(CONFIG_V), run_dir, progress=False, stop=_at_call(4, _kill))
+    path = run_dir / "checkpoint.safetensors"
+    tensors, meta = load_tensors(path)
+    assert meta.pop("phase") == "joint"
+    save_tensors(path, tensors, meta)  # as written before checkpoints had a phase
+    assert (load_checkpoint(path).phase, load_checkpoint(path).epoch) == ("joint", 3)
+    (run_dir / "lyapunov_log.jsonl").write_text('{"epoch": 1}\n')  # stale: the V phase starts afresh
+    _identical(resume_run(run_dir, progress=False), v_reference[0])
+    _same_logs(run_dir, v_reference)

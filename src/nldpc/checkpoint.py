@@ -8,9 +8,17 @@ loss, the learning rates, and the SHA-256 of the config and splits it belongs to
 with the fast-forwarded shuffling generator in :func:`nldpc.train` this makes a resumed run
 reproduce the uninterrupted one.
 
-``train_log.jsonl`` gets one line per epoch, appended in a single ``write`` call; a line cut
-by a crash is dropped when the log is read back, and on resume the log is cut back to the
-checkpoint's epoch so that no epoch appears twice.
+The optional second phase, ``V`` alone on the frozen policy (:func:`nldpc.refine_lyapunov`),
+is checkpointed the same way into the same file, with ``phase = "lyapunov"`` in the metadata:
+``epoch`` and the best epoch then count epochs of that phase, ``policy.*`` is the frozen
+policy (the joint phase's result), the optimizer state is that of ``V``'s parameters, and
+``joint`` (JSON) keeps the joint phase's best epoch, dev loss and training seconds. A
+checkpoint without ``phase`` (written before there was one) is of the joint phase.
+
+``train_log.jsonl`` gets one line per epoch of the joint phase, ``lyapunov_log.jsonl`` one per
+epoch of the ``V`` phase (with ``"phase": "lyapunov"``), each appended in a single ``write``
+call; a line cut by a crash is dropped when a log is read back, and on resume the logs are
+cut back to the checkpoint's epoch so that no epoch appears twice.
 """
 
 from __future__ import annotations
@@ -30,10 +38,12 @@ from .storage import CorruptFileError, append_line, atomic_write_bytes, load_ten
 from .training import BestSoFar, EpochRecord
 
 __all__ = ["Checkpoint", "RunLog", "load_checkpoint", "read_log", "truncate_log", "optimizer_state_dict",
-           "CHECKPOINT", "LOG"]
+           "CHECKPOINT", "LOG", "LYAPUNOV_LOG", "PHASES"]
 
 CHECKPOINT = "checkpoint.safetensors"
 LOG = "train_log.jsonl"
+LYAPUNOV_LOG = "lyapunov_log.jsonl"
+PHASES = ("joint", "lyapunov")
 _FORMAT = "nldpc-checkpoint-1"
 
 
@@ -44,17 +54,24 @@ class Checkpoint:
     Attributes
     ----------
     epoch : int
-        Epochs completed.
+        Epochs completed (of ``phase``).
     policy, lyapunov : dict of str to Tensor
-        Current weights (state dicts).
+        Current weights (state dicts); in the ``"lyapunov"`` phase ``policy`` is the frozen policy.
     best : BestSoFar
-        Best dev epoch so far and its weights.
+        Best dev epoch so far (of ``phase``) and its weights; in the ``"lyapunov"`` phase
+        ``dev_loss`` is the dev decrease penalty.
     optimizer : dict
-        ``{"state": {param_index: {name: tensor}}, "lr": [lr of each param group]}``.
+        ``{"state": {param_index: {name: tensor}}, "lr": [lr of each param group]}``, of both
+        networks' parameters (joint phase) or of ``V``'s (``"lyapunov"`` phase).
     train_seconds : float
-        Training time spent up to this epoch, over all sessions.
+        Training time spent up to this epoch, over all sessions and both phases.
     config_sha256, splits_sha256 : str
         Hashes of the ``config.toml`` and ``splits.safetensors`` the run started from.
+    phase : {"joint", "lyapunov"}
+        The training phase (:func:`nldpc.train` or :func:`nldpc.refine_lyapunov`).
+    joint : dict or None
+        In the ``"lyapunov"`` phase, the completed joint phase's ``best_epoch``,
+        ``best_dev_loss`` and ``train_seconds``; ``None`` in the joint phase.
     """
 
     epoch: int
@@ -65,13 +82,26 @@ class Checkpoint:
     train_seconds: float
     config_sha256: str
     splits_sha256: str
+    phase: str = "joint"
+    joint: dict | None = None
 
 
-def save_checkpoint(path: Path, state: dict, *, seconds: float, config_sha256: str, splits_sha256: str) -> None:
-    """Write the checkpoint of ``state`` (the ``on_epoch`` state of :func:`nldpc.train`) atomically."""
+def save_checkpoint(path: Path, state: dict, *, seconds: float, config_sha256: str, splits_sha256: str,
+                    phase: str = "joint", joint: dict | None = None) -> None:
+    """Write the checkpoint of ``state`` atomically.
+
+    ``state`` is the ``on_epoch`` state of :func:`nldpc.train` (``phase = "joint"``) or of
+    :func:`nldpc.refine_lyapunov` (``phase = "lyapunov"``, with ``joint`` the joint phase's
+    summary, see :class:`Checkpoint`); a best without policy weights gets the current policy's.
+    """
+    if phase not in PHASES:
+        raise ValueError(f"phase: expected one of {PHASES}, got {phase!r}")
     tensors = model_tensors(state["policy"], state["lyapunov"])
     best = state["best"]
-    tensors.update({f"best.policy.{k}": v for k, v in best["policy"].items()})
+    best_policy = best.get("policy")
+    if best_policy is None:
+        best_policy = state["policy"].state_dict()
+    tensors.update({f"best.policy.{k}": v for k, v in best_policy.items()})
     tensors.update({f"best.lyapunov.{k}": v for k, v in best["lyapunov"].items()})
     opt = state["optimizer"].state_dict()
     for pid, entries in opt["state"].items():
@@ -81,7 +111,11 @@ def save_checkpoint(path: Path, state: dict, *, seconds: float, config_sha256: s
     meta = {"format": _FORMAT, "epoch": str(state["epoch"]), "best_epoch": str(state["best_epoch"]),
             "best_dev_loss": repr(float(state["best_dev_loss"])), "train_seconds": repr(float(seconds)),
             "lr": json.dumps([g["lr"] for g in opt["param_groups"]]),
-            "config_sha256": config_sha256, "splits_sha256": splits_sha256}
+            "config_sha256": config_sha256, "splits_sha256": splits_sha256, "phase": phase}
+    if phase == "lyapunov":
+        meta["joint"] = json.dumps({"best_epoch": int(joint["best_epoch"]),
+                                    "best_dev_loss": float(joint["best_dev_loss"]),
+                                    "train_seconds": float(joint["train_seconds"])})
     save_tensors(path, tensors, meta)
 
 
@@ -101,8 +135,18 @@ def load_checkpoint(path: Path) -> Checkpoint:
         best_dev, seconds = float(meta["best_dev_loss"]), float(meta["train_seconds"])
         lrs = [float(v) for v in json.loads(meta["lr"])]
         config_sha, splits_sha = meta["config_sha256"], meta["splits_sha256"]
+        phase = meta.get("phase", "joint")  # checkpoints written before the V phase had any are joint
+        joint = None
+        if phase == "lyapunov":
+            raw = json.loads(meta["joint"])
+            joint = {"best_epoch": int(raw["best_epoch"]), "best_dev_loss": float(raw["best_dev_loss"]),
+                     "train_seconds": float(raw["train_seconds"])}
     except (KeyError, ValueError, TypeError) as exc:
         raise CorruptFileError(f"{path}: corrupted checkpoint metadata ({exc})") from None
+    if phase not in PHASES:
+        raise CorruptFileError(f"{path}: corrupted checkpoint metadata (unknown phase {phase!r})")
+    if joint is not None and (joint["best_epoch"] < 0 or math.isnan(joint["best_dev_loss"])):
+        raise CorruptFileError(f"{path}: corrupted checkpoint metadata (joint phase {joint})")
     if not (0 <= best_epoch <= epoch) or math.isnan(best_dev) or not lrs:
         raise CorruptFileError(f"{path}: corrupted checkpoint metadata (epochs {epoch}, {best_epoch})")
     state: dict[int, dict[str, torch.Tensor]] = {}
@@ -118,7 +162,8 @@ def load_checkpoint(path: Path) -> Checkpoint:
     if not policy or not lyapunov or not best_policy or not best_lyapunov:
         raise CorruptFileError(f"{path}: corrupted checkpoint: weights are missing")
     return Checkpoint(epoch, policy, lyapunov, BestSoFar(best_epoch, best_dev, {"policy": best_policy,
-                      "lyapunov": best_lyapunov}), {"state": state, "lr": lrs}, seconds, config_sha, splits_sha)
+                      "lyapunov": best_lyapunov}), {"state": state, "lr": lrs}, seconds, config_sha, splits_sha,
+                      phase, joint)
 
 
 def optimizer_state_dict(template: torch.optim.Optimizer, saved: dict, where: Path) -> dict:
@@ -196,7 +241,7 @@ def truncate_log(path: Path, epoch: int) -> None:
 
 
 class RunLog:
-    """The ``on_epoch`` hook of a run: a log line per epoch, checkpoints every ``every`` epochs.
+    """The ``on_epoch`` hook of a training phase: a log line per epoch, checkpoints every ``every`` epochs.
 
     A checkpoint is also written at the last epoch and at the end of the epoch in which
     ``stop_requested()`` first returns true; :attr:`stopped` then tells :func:`nldpc.train`
@@ -214,12 +259,22 @@ class RunLog:
     stop_requested : callable, optional
     append : bool
         Continue an existing log (resuming) instead of starting a new one.
+    phase : {"joint", "lyapunov"}
+        The phase logged: ``"lyapunov"`` writes ``lyapunov_log.jsonl``, lines marked
+        ``"phase": "lyapunov"``, and checkpoints of that phase (see :class:`Checkpoint`).
+    joint : dict, optional
+        The joint phase's summary, recorded in the checkpoints of the ``"lyapunov"`` phase.
     """
 
     def __init__(self, run_dir: Path, *, every: int, total: int, config_sha256: str, splits_sha256: str,
                  seconds_before: float = 0.0, stop_requested: Callable[[], bool] | None = None,
-                 append: bool = False) -> None:
+                 append: bool = False, phase: str = "joint", joint: dict | None = None) -> None:
+        if phase not in PHASES:
+            raise ValueError(f"phase: expected one of {PHASES}, got {phase!r}")
+        if phase == "lyapunov" and joint is None:
+            raise ValueError("RunLog: the 'lyapunov' phase needs the joint phase's summary (joint=...)")
         self.run_dir, self.every, self.total = run_dir, every, total
+        self.phase, self.joint = phase, joint
         self.hashes = (config_sha256, splits_sha256)
         self.seconds_before, self.t0 = seconds_before, time.perf_counter()
         self.stop_requested = stop_requested
@@ -227,11 +282,14 @@ class RunLog:
         self.best: BestSoFar | None = None
         self.epoch = 0
         flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | (0 if append else os.O_TRUNC)
-        self.fd = os.open(run_dir / LOG, flags, 0o644)
+        self.fd = os.open(run_dir / (LOG if phase == "joint" else LYAPUNOV_LOG), flags, 0o644)
 
     def __call__(self, record: EpochRecord, state: dict) -> None:
-        append_line(self.fd, json.dumps({"epoch": record.epoch, "train": record.train, "dev": record.dev,
-                                         "seconds": record.seconds, "lr": record.lr}))
+        line = {"epoch": record.epoch, "train": record.train, "dev": record.dev, "seconds": record.seconds,
+                "lr": record.lr}
+        if self.phase != "joint":
+            line["phase"] = self.phase
+        append_line(self.fd, json.dumps(line))
         self.epoch = record.epoch
         self.best = BestSoFar(state["best_epoch"], state["best_dev_loss"], state["best"])
         stop = self.stop_requested is not None and self.stop_requested()
@@ -239,7 +297,8 @@ class RunLog:
             os.fsync(self.fd)  # the log reaches at least the checkpoint's epoch
             save_checkpoint(self.run_dir / CHECKPOINT, state,
                             seconds=self.seconds_before + time.perf_counter() - self.t0,
-                            config_sha256=self.hashes[0], splits_sha256=self.hashes[1])
+                            config_sha256=self.hashes[0], splits_sha256=self.hashes[1],
+                            phase=self.phase, joint=self.joint)
         self.stopped = stop
 
     def close(self) -> None:

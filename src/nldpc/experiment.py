@@ -24,7 +24,16 @@ import torch
 
 from .artifacts import TrainedRun, file_sha256, load, load_weights, read_json, save_model, write_json
 from .builders import Splits, build_lyapunov, build_policy, build_problem, make_splits
-from .checkpoint import CHECKPOINT, LOG, Checkpoint, RunLog, load_checkpoint, optimizer_state_dict, truncate_log
+from .checkpoint import (
+    CHECKPOINT,
+    LOG,
+    LYAPUNOV_LOG,
+    Checkpoint,
+    RunLog,
+    load_checkpoint,
+    optimizer_state_dict,
+    truncate_log,
+)
 from .config import ConfigError, ExperimentConfig, config_to_toml, load_config
 from .evaluation import EvaluationResult, evaluate, uniform_box_states
 from .local_decrease import repair_local_decrease
@@ -157,7 +166,7 @@ def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[],
     cfg = load_config(cfg_path)
     status = _status(run_dir)
     ckpt = load_checkpoint(run_dir / CHECKPOINT) if (run_dir / CHECKPOINT).is_file() else None
-    if status == "complete" and (ckpt is None or ckpt.epoch >= cfg.training.epochs):
+    if status == "complete" and _finished(ckpt, cfg):
         return load(run_dir)
     if status == "diverged":
         msg = (read_json(run_dir / "model.json").get("training") or {}).get("message", "")
@@ -172,9 +181,7 @@ def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[],
             if digest != saved:
                 raise CorruptFileError(f"{run_dir / name}: does not match {run_dir / CHECKPOINT} (changed or "
                                        "damaged since the checkpoint was written)")
-        if ckpt.epoch > cfg.training.epochs:
-            raise CorruptFileError(f"{run_dir / CHECKPOINT}: epoch {ckpt.epoch} is beyond training.epochs")
-    truncate_log(run_dir / LOG, ckpt.epoch if ckpt else 0)
+    _cut_logs(run_dir, cfg, ckpt)
     return _session(cfg, run_dir, built, splits, ckpt, progress=progress, stop=stop)
 
 
@@ -190,75 +197,162 @@ def _saved_splits(run_dir: Path, cfg: ExperimentConfig, nx: int) -> Splits:
     return Splits(tensors["train"], tensors["dev"], tensors["test"])
 
 
+def _finished(ckpt: Checkpoint | None, cfg: ExperimentConfig) -> bool:
+    """Whether ``ckpt`` is the last checkpoint of a run (or there is none): nothing left to resume."""
+    if ckpt is None:
+        return True
+    t = cfg.training
+    return ckpt.epoch >= (t.lyapunov_epochs if ckpt.phase == "lyapunov" else t.epochs)
+
+
+def _cut_logs(run_dir: Path, cfg: ExperimentConfig, ckpt: Checkpoint | None) -> None:
+    """Check the checkpoint's epoch against the config; cut the logs back to it (resuming)."""
+    t = cfg.training
+    if ckpt is not None and ckpt.phase == "lyapunov":
+        if ckpt.epoch > t.lyapunov_epochs:
+            raise CorruptFileError(f"{run_dir / CHECKPOINT}: epoch {ckpt.epoch} of the V-only phase is beyond "
+                                   "training.lyapunov_epochs")
+        truncate_log(run_dir / LOG, t.epochs)  # the joint phase is complete
+        truncate_log(run_dir / LYAPUNOV_LOG, ckpt.epoch)
+        return
+    if ckpt is not None and ckpt.epoch > t.epochs:
+        raise CorruptFileError(f"{run_dir / CHECKPOINT}: epoch {ckpt.epoch} is beyond training.epochs")
+    truncate_log(run_dir / LOG, ckpt.epoch if ckpt else 0)
+
+
 def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits, ckpt: Checkpoint | None, *,
              progress: bool, stop: Callable[[], bool] | None) -> TrainedRun:
-    """One training session of a run folder, from scratch or from ``ckpt``, ending in :func:`save_model`."""
+    """One training session of a run folder, from scratch or from ``ckpt``, ending in :func:`save_model`.
+
+    ``ckpt`` may be of the joint phase (:func:`train`, then the ``V``-only phase from its
+    start) or of the ``V``-only phase (:func:`refine_lyapunov`: the policy is the frozen
+    result of the joint phase, and the ``V`` phase continues from the checkpoint's epoch).
+    """
     t = cfg.training
     problem, policy, lyapunov = built.problem, built.policy, built.lyapunov
     fit_problem = training_problem(problem, cfg.constraints.training_margin)
-    opt_state, best = None, None
-    if ckpt is not None:
-        where = run_dir / CHECKPOINT
+    where = run_dir / CHECKPOINT
+    hashes = {"config_sha256": file_sha256(run_dir / "config.toml"),
+              "splits_sha256": file_sha256(run_dir / "splits.safetensors")}
+    in_v = ckpt is not None and ckpt.phase == "lyapunov"  # resuming inside the V-only phase
+    opt_state, best, v_opt_state, v_best, joint = None, None, None, None, None
+    if in_v:
+        for module, current, best_w in ((policy, ckpt.policy, ckpt.best.weights["policy"]),
+                                        (lyapunov, ckpt.lyapunov, ckpt.best.weights["lyapunov"])):
+            load_weights(module, best_w, where)
+            load_weights(module, current, where)
+        template = adamw(lyapunov.parameters(), lr=t.lyapunov_lr, weight_decay=0.0)
+        v_opt_state = optimizer_state_dict(template, ckpt.optimizer, where)
+        v_best = BestSoFar(ckpt.best.epoch, ckpt.best.dev_loss, {"lyapunov": ckpt.best.weights["lyapunov"]})
+        joint = dict(ckpt.joint)
+    else:
+        (run_dir / LYAPUNOV_LOG).unlink(missing_ok=True)  # a V-only phase of this run starts afresh
+    if ckpt is not None and not in_v:
         for module, current, best_w in ((policy, ckpt.policy, ckpt.best.weights["policy"]),
                                         (lyapunov, ckpt.lyapunov, ckpt.best.weights["lyapunov"])):
             load_weights(module, best_w, where)
             load_weights(module, current, where)
         template = adamw([*policy.parameters(), *lyapunov.parameters()], lr=t.lr, weight_decay=t.weight_decay)
         opt_state, best = optimizer_state_dict(template, ckpt.optimizer, where), ckpt.best
-    log = RunLog(run_dir, every=t.checkpoint_every, total=t.epochs,
-                 config_sha256=file_sha256(run_dir / "config.toml"),
-                 splits_sha256=file_sha256(run_dir / "splits.safetensors"),
-                 seconds_before=ckpt.train_seconds if ckpt else 0.0, stop_requested=stop, append=ckpt is not None)
+    log = None if in_v else RunLog(run_dir, every=t.checkpoint_every, total=t.epochs, **hashes,
+                                   seconds_before=ckpt.train_seconds if ckpt else 0.0, stop_requested=stop,
+                                   append=ckpt is not None)
+    vlog: RunLog | None = None
     start = ckpt.epoch if ckpt else 0
-    summary: dict = {"resumed_from_epoch": start} if ckpt else {}
+    v_start = start if in_v else 0
+    if in_v:
+        summary: dict = {"resumed_from_epoch": t.epochs, "resumed_from_lyapunov_epoch": v_start, **joint}
+    else:
+        summary = {"resumed_from_epoch": start} if ckpt else {}
+    phase = "lyapunov" if in_v else "joint"
     status, message = "complete", ""
     t0 = time.perf_counter()
     try:
-        result = train(
-            fit_problem, policy, lyapunov, splits.train, splits.dev,
-            epochs=t.epochs, lr=t.lr, weight_decay=t.weight_decay, batch_size=t.batch_size or None,
-            rollout=t.rollout, rollout_steps=t.rollout_steps or None, lr_schedule=t.lr_schedule,
-            grad_clip=t.grad_clip or None, seed=cfg.seed, device=t.device, progress=progress, on_epoch=log,
-            start_epoch=start, optimizer_state=opt_state, best=best, stop=lambda: log.stopped,
-        )
-        summary.update({"best_epoch": result.best_epoch, "best_dev_loss": result.best_dev_loss,
-                        "train_seconds": (ckpt.train_seconds if ckpt else 0.0) + result.seconds})
-        if result.stopped_at is not None:
-            status = "interrupted"
-            message = (f"stopped after epoch {result.stopped_at} of {t.epochs}; continue with "
-                       f"`nldpc train --resume {run_dir}`")
-            summary["stopped_at_epoch"] = result.stopped_at
-        elif t.lyapunov_epochs:
+        if not in_v:
+            result = train(
+                fit_problem, policy, lyapunov, splits.train, splits.dev,
+                epochs=t.epochs, lr=t.lr, weight_decay=t.weight_decay, batch_size=t.batch_size or None,
+                rollout=t.rollout, rollout_steps=t.rollout_steps or None, lr_schedule=t.lr_schedule,
+                grad_clip=t.grad_clip or None, seed=cfg.seed, device=t.device, progress=progress, on_epoch=log,
+                start_epoch=start, optimizer_state=opt_state, best=best, stop=lambda: log.stopped,
+            )
+            joint = {"best_epoch": result.best_epoch, "best_dev_loss": result.best_dev_loss,
+                     "train_seconds": (ckpt.train_seconds if ckpt else 0.0) + result.seconds}
+            summary.update(joint)
+            if result.stopped_at is not None:
+                status = "interrupted"
+                message = (f"stopped after epoch {result.stopped_at} of {t.epochs}; continue with "
+                           f"`nldpc train --resume {run_dir}`")
+                summary["stopped_at_epoch"] = result.stopped_at
+        if status == "complete" and t.lyapunov_epochs:
+            phase = "lyapunov"
+            # Seeded, and a function of the frozen policy only: a resumed phase gets the same states.
             tr, dv, extra = _refinement_states(cfg, problem, policy, splits)
+            v_before = ckpt.train_seconds - joint["train_seconds"] if in_v else 0.0  # V seconds of earlier sessions
+            vlog = RunLog(run_dir, every=t.checkpoint_every, total=t.lyapunov_epochs, **hashes,
+                          seconds_before=joint["train_seconds"] + v_before, stop_requested=stop, append=in_v,
+                          phase="lyapunov", joint=joint)
             ref = refine_lyapunov(fit_problem, policy, lyapunov, tr, dv, epochs=t.lyapunov_epochs,
-                                  lr=t.lyapunov_lr, steps=t.lyapunov_steps, device=t.device, progress=progress)
+                                  lr=t.lyapunov_lr, steps=t.lyapunov_steps, device=t.device, progress=progress,
+                                  on_epoch=vlog, start_epoch=v_start, optimizer_state=v_opt_state, best=v_best,
+                                  stop=lambda: vlog.stopped)
             summary.update({"lyapunov_best_epoch": ref.best_epoch, "lyapunov_dev_penalty": ref.best_dev_loss,
-                            "lyapunov_seconds": ref.seconds, **extra})
-            if t.lyapunov_local_decrease:
+                            "lyapunov_seconds": v_before + ref.seconds, **extra})
+            summary["train_seconds"] = joint["train_seconds"] + v_before + ref.seconds
+            if ref.stopped_at is not None:
+                status = "interrupted"
+                message = (f"stopped after epoch {ref.stopped_at} of {t.lyapunov_epochs} of the V-only phase "
+                           f"(training.lyapunov_epochs); continue with `nldpc train --resume {run_dir}`")
+                summary["stopped_at_lyapunov_epoch"] = ref.stopped_at
+            elif t.lyapunov_local_decrease:
                 try:
                     summary["lyapunov_local_mu"] = repair_local_decrease(
                         problem, policy.cpu(), lyapunov.cpu(), rate=problem.decrease_rate)
                 except ValueError as exc:  # not Schur: V stays as trained, the run is kept
                     summary["lyapunov_local_error"] = str(exc)
-            summary["train_seconds"] += ref.seconds
     except TrainingDiverged as exc:
         status, message = "diverged", str(exc)
         summary.update({"diverged_epoch": exc.epoch, "diverged_term": exc.term})
-        _restore_best(policy, lyapunov, log.best or best, summary)
+        if phase == "lyapunov":  # the policy is the joint phase's; V the best of its phase so far
+            summary["diverged_phase"] = "lyapunov"
+            _restore_best_lyapunov(lyapunov, (vlog.best if vlog else None) or v_best, summary)
+        else:
+            _restore_best(policy, lyapunov, log.best or best, summary)
     except KeyboardInterrupt:
-        log.close()
-        if _restore_best(policy, lyapunov, log.best or best, summary):
-            summary.update({"status": "interrupted", "message": f"interrupted during epoch {log.epoch + 1}; "
+        for lg in (log, vlog):
+            if lg is not None:
+                lg.close()
+        if phase == "lyapunov":
+            done = vlog.epoch if vlog is not None and vlog.epoch else v_start
+            restored = (_restore_best_lyapunov(lyapunov, (vlog.best if vlog else None) or v_best, summary)
+                        or _restore_best(policy, lyapunov, (log.best if log else None) or best, summary))
+            when = f"epoch {done + 1} of the V-only phase (training.lyapunov_epochs)"
+        else:
+            restored = _restore_best(policy, lyapunov, log.best or best, summary)
+            when = f"epoch {log.epoch + 1}"
+        if restored:
+            summary.update({"status": "interrupted", "message": f"interrupted during {when}; "
                             f"continue with `nldpc train --resume {run_dir}`"})
             _save(cfg, run_dir, problem, policy, lyapunov, summary, t0)
         raise
     finally:
-        log.close()
+        for lg in (log, vlog):
+            if lg is not None:
+                lg.close()
     summary.update({"status": status, "message": message})
     run = _save(cfg, run_dir, problem, policy, lyapunov, summary, t0)
     if status == "diverged":
         raise TrainingDiverged(summary["diverged_epoch"], summary["diverged_term"])
     return run
+
+
+def _restore_best_lyapunov(lyapunov, best: BestSoFar | None, summary: dict) -> bool:
+    """Load the best ``V`` of the completed epochs of the ``V``-only phase, if there are any."""
+    if best is None or not best.weights.get("lyapunov"):
+        return False
+    lyapunov.load_state_dict(best.weights["lyapunov"])
+    summary.update({"lyapunov_best_epoch": best.epoch, "lyapunov_dev_penalty": best.dev_loss})
+    return True
 
 
 def _refinement_states(cfg: ExperimentConfig, problem: ControlProblem, policy, splits: Splits):

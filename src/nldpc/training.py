@@ -322,6 +322,11 @@ def refine_lyapunov(
     device: str | torch.device = "cpu",
     progress: bool = True,
     progress_stream=None,
+    on_epoch: Callable[[EpochRecord, dict], None] | None = None,
+    start_epoch: int = 0,
+    optimizer_state: dict | None = None,
+    best: BestSoFar | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> TrainingResult:
     """Train ``V`` alone on the closed loop of a fixed policy (a second phase after :func:`train`).
 
@@ -340,6 +345,21 @@ def refine_lyapunov(
         Rollout length; every visited state contributes a decrease condition.
     device, progress, progress_stream
         As in :func:`train`.
+    on_epoch : callable, optional, keyword-only
+        ``on_epoch(record, state)`` after every epoch, as in :func:`train`; ``state`` holds
+        ``epoch, policy, lyapunov, optimizer, best_epoch, best_dev_loss`` and ``best``
+        (``{"lyapunov": state_dict}``: the policy is not trained here).
+    start_epoch : int, keyword-only
+        Epochs of this phase already done (resuming); ``lyapunov`` then holds the weights
+        at the end of epoch ``start_epoch``. The rollouts depend only on the policy and the
+        states, so a resumed phase reproduces the uninterrupted one.
+    optimizer_state : dict, optional, keyword-only
+        AdamW state (of ``lyapunov``'s parameters) to resume from.
+    best : BestSoFar, optional, keyword-only
+        Best dev epoch of the epochs already done (resuming), ``weights = {"lyapunov": ...}``;
+        without it the weights ``lyapunov`` starts from are the best of epoch ``start_epoch``.
+    stop : callable, optional, keyword-only
+        As in :func:`train`: checked after every epoch but the last (after ``on_epoch``).
 
     Returns
     -------
@@ -349,6 +369,8 @@ def refine_lyapunov(
     from .loss import decrease_penalty
     from .rollout import closed_loop
 
+    if not (isinstance(start_epoch, int) and 0 <= start_epoch <= epochs):
+        raise ValueError(f"start_epoch: expected an integer in [0, epochs = {epochs}], got {start_epoch!r}")
     device = torch.device(device)
     policy.to(device)
     lyapunov.to(device)
@@ -362,16 +384,22 @@ def refine_lyapunov(
         return decrease_penalty(problem, v[:, :-1], v[:, 1:], x[:, :-1])
 
     opt = adamw(lyapunov.parameters(), lr=lr, weight_decay=0.0)
+    if optimizer_state is not None:
+        opt.load_state_dict(optimizer_state)
     bar = _Progress(epochs, progress_stream or sys.stderr) if progress else None
-    best = copy.deepcopy(lyapunov.state_dict())
-    with torch.no_grad():
-        best_dev = float(penalty(trajs[1]))
-    best_epoch, history, t0 = 0, [], time.perf_counter()
-    for epoch in range(1, epochs + 1):
+    if best is None:
+        best_weights = copy.deepcopy(lyapunov.state_dict())
+        with torch.no_grad():
+            best_dev = float(penalty(trajs[1]))
+        best_epoch = start_epoch
+    else:
+        best_epoch, best_dev, best_weights = best.epoch, best.dev_loss, copy.deepcopy(best.weights["lyapunov"])
+    stopped_at, history, t0 = None, [], time.perf_counter()
+    for epoch in range(start_epoch + 1, epochs + 1):
         te = time.perf_counter()
         loss = penalty(trajs[0])
         if not torch.isfinite(loss):
-            lyapunov.load_state_dict(best)
+            lyapunov.load_state_dict(best_weights)
             raise TrainingDiverged(epoch, "lyapunov")
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -379,13 +407,21 @@ def refine_lyapunov(
         with torch.no_grad():
             dev = float(penalty(trajs[1]))
         if dev < best_dev:
-            best_dev, best_epoch, best = dev, epoch, copy.deepcopy(lyapunov.state_dict())
-        history.append(EpochRecord(epoch, {"lyapunov": float(loss.detach())}, {"lyapunov": dev},
-                                   time.perf_counter() - te, lr))
+            best_dev, best_epoch, best_weights = dev, epoch, copy.deepcopy(lyapunov.state_dict())
+        record = EpochRecord(epoch, {"lyapunov": float(loss.detach())}, {"lyapunov": dev},
+                             time.perf_counter() - te, opt.param_groups[0]["lr"])
+        history.append(record)
+        if on_epoch is not None:
+            on_epoch(record, {"epoch": epoch, "policy": policy, "lyapunov": lyapunov, "optimizer": opt,
+                              "best_epoch": best_epoch, "best_dev_loss": best_dev,
+                              "best": {"lyapunov": best_weights}})
         if bar is not None:
-            bar.update(epoch, {"lyapunov": float(loss.detach())}, dev, force=epoch == epochs)
+            bar.update(epoch, record.train, dev, force=epoch == epochs)
+        if stop is not None and epoch < epochs and stop():
+            stopped_at = epoch
+            break
     if bar is not None:
         bar.close()
-    lyapunov.load_state_dict(best)
-    return TrainingResult(best_epoch, best_dev, history, time.perf_counter() - t0)
+    lyapunov.load_state_dict(best_weights)
+    return TrainingResult(best_epoch, best_dev, history, time.perf_counter() - t0, stopped_at)
 
