@@ -75,3 +75,39 @@ def test_bad_training_options_fail_before_training(di_problem):
         nldpc.train(di_problem, pol, V, X, X, rollout="sideways", progress=False)
     with pytest.raises(ValueError, match="training.lr"):
         nldpc.train(di_problem, pol, V, X, X, lr=-1.0, progress=False)
+
+
+def test_refine_lyapunov_resumes_from_an_epoch_bit_identical_and_stops_on_request(di_problem):
+    import copy
+
+    from nldpc.training import BestSoFar
+
+    gen = torch.Generator().manual_seed(0)
+    X = di_problem.initial_states.sample(32, generator=gen)
+    Xdev = di_problem.initial_states.sample(16, generator=gen)
+    pol, V0 = _models(seed=4)
+    kw = {"epochs": 6, "lr": 1e-2, "steps": 10, "progress": False}
+    full = copy.deepcopy(V0)
+    ref = nldpc.refine_lyapunov(di_problem, pol, full, X, Xdev, **kw)
+
+    saved = {}
+
+    def keep(record, state):
+        saved.update(epoch=state["epoch"], weights=copy.deepcopy(state["lyapunov"].state_dict()),
+                     optimizer=copy.deepcopy(state["optimizer"].state_dict()),
+                     best=BestSoFar(state["best_epoch"], state["best_dev_loss"],
+                                    copy.deepcopy(state["best"])))
+
+    first = copy.deepcopy(V0)
+    stopped = nldpc.refine_lyapunov(di_problem, pol, first, X, Xdev, **kw, on_epoch=keep,
+                                    stop=lambda: saved["epoch"] == 3)
+    assert stopped.stopped_at == 3 and [r.epoch for r in stopped.history] == [1, 2, 3]
+    assert stopped.best_epoch <= 3
+    second = copy.deepcopy(V0)
+    second.load_state_dict(saved["weights"])
+    rest = nldpc.refine_lyapunov(di_problem, pol, second, X, Xdev, **kw, start_epoch=3,
+                                 optimizer_state=saved["optimizer"], best=saved["best"])
+    assert [r.epoch for r in rest.history] == [4, 5, 6] and rest.stopped_at is None
+    assert [r.train for r in rest.history] == [r.train for r in ref.history[3:]]
+    assert (rest.best_epoch, rest.best_dev_loss) == (ref.best_epoch, ref.best_dev_loss)
+    assert all(torch.equal(a, b) for a, b in zip(second.parameters(), full.parameters(), strict=True))
