@@ -381,3 +381,27 @@ def test_a_joint_checkpoint_without_a_phase_resumes_both_phases(tmp_path, v_refe
     (run_dir / "lyapunov_log.jsonl").write_text('{"epoch": 1}\n')  # stale: the V phase starts afresh
     _identical(resume_run(run_dir, progress=False), v_reference[0])
     _same_logs(run_dir, v_reference)
+
+
+def test_a_damaged_v_phase_checkpoint_or_log_is_refused_naming_the_file(tmp_path, one_thread):
+    import shutil
+
+    from nldpc.storage import load_tensors, save_tensors
+
+    good = tmp_path / "good"
+    nldpc.train_run(nldpc.config_from_dict(CONFIG_V), good, progress=False, stop=_at_call(JOINT + 4, lambda: True))
+    tensors, meta = load_tensors(good / "checkpoint.safetensors")
+    assert meta["phase"] == "lyapunov"
+    for i, edit in enumerate(({"phase": "refine"}, {"joint": "{}"}, {"joint": None})):
+        run_dir = tmp_path / str(i)
+        shutil.copytree(good, run_dir)
+        damaged = {k: v for k, v in {**meta, **edit}.items() if v is not None}
+        save_tensors(run_dir / "checkpoint.safetensors", tensors, damaged)
+        with pytest.raises(nldpc.CorruptFileError, match="checkpoint.safetensors"):
+            resume_run(run_dir, progress=False)
+    run_dir = tmp_path / "log"
+    shutil.copytree(good, run_dir)
+    lines = (run_dir / "lyapunov_log.jsonl").read_text().splitlines(keepends=True)
+    (run_dir / "lyapunov_log.jsonl").write_text("".join(lines[:2]))  # ends before the checkpoint's epoch 4
+    with pytest.raises(nldpc.CorruptFileError, match="lyapunov_log.jsonl"):
+        resume_run(run_dir, progress=False)

@@ -140,7 +140,9 @@ def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[],
     The config, splits and checkpoint are read from ``run_dir`` and checked against each
     other; the optimizer state, the best dev weights and the shuffling sequence are restored
     and the log is cut back to the checkpoint's epoch. A run without a checkpoint yet starts
-    over on its saved splits; a complete run is returned as it is.
+    over on its saved splits; a complete run is returned as it is. A checkpoint of the
+    ``V``-only phase continues that phase on the frozen policy it holds (the joint phase is
+    not repeated).
 
     Parameters
     ----------
@@ -286,6 +288,9 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
                 summary["stopped_at_epoch"] = result.stopped_at
         if status == "complete" and t.lyapunov_epochs:
             phase = "lyapunov"
+            if in_v:  # where train() leaves them in an uninterrupted run: the states below depend on it
+                for m in (policy, lyapunov, problem.plant):
+                    m.to(t.device)
             # Seeded, and a function of the frozen policy only: a resumed phase gets the same states.
             tr, dv, extra = _refinement_states(cfg, problem, policy, splits)
             v_before = ckpt.train_seconds - joint["train_seconds"] if in_v else 0.0  # V seconds of earlier sessions
