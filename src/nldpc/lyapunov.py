@@ -106,8 +106,9 @@ class ICNNLyapunov(torch.nn.Module):
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
         """Convex scalar function ``g(x)``, shape ``(batch,)``."""
-        if self.activation_name == "relu":
-            # The training hot path: one fused product per layer (same function and gradients).
+        if type(self.act) is torch.nn.ReLU:
+            # The training hot path: one fused product per layer (same function and gradients). Decided
+            # by the module, not the name: a replaced ``self.act`` runs layer by layer, as the verifier reads it.
             W = [lin.weight for lin in self.W]
             b = [lin.bias for lin in self.W]
             U = [self.U(i) for i in range(len(self.U_raw))]

@@ -23,7 +23,8 @@ from .bounds import ROUND, LinBounds, down, gamma, imatmul, interval_mul, quad_d
 from .relax import Clamp, Monotone, ReLU, SmoothReLU, TanhSaturation, relax, scalar_function, square_lines
 
 __all__ = ["PolicyModel", "ICNNModel", "QuadraticModel", "ClosedLoopModel", "lyapunov_model",
-           "closed_loop_model", "UnsupportedModelError"]
+           "closed_loop_model", "UnsupportedModelError", "check_linear_plant", "cross_check",
+           "probe_states"]
 
 F64 = torch.float64
 
@@ -43,18 +44,103 @@ def _activate(z: LinBounds, fn: Monotone) -> LinBounds:
     return z.lines(*relax(fn, lo, hi))
 
 
-def _act_name(module: torch.nn.Module) -> str:
+def _hook_free(module: torch.nn.Module, what: str) -> None:
+    """Refuse ``module`` if a forward hook or pre-hook (its own, a submodule's or a global one)
+    could change what ``module(x)`` computes."""
+    from torch.nn.modules import module as _m
+
+    for attr in ("_global_forward_hooks", "_global_forward_pre_hooks"):
+        if getattr(_m, attr, None):
+            raise UnsupportedModelError(
+                f"{what}: a global forward hook is registered (torch.nn.modules.module.{attr}); hooks change what "
+                "a module computes, and the verifier models the modules without them")
+    for name, sub in module.named_modules():
+        for attr in ("_forward_hooks", "_forward_pre_hooks"):
+            if getattr(sub, attr, None):
+                where = f"{what}.{name}" if name else what
+                raise UnsupportedModelError(
+                    f"{where} ({type(sub).__name__}) has a registered {attr.strip('_').replace('_', ' ')}; hooks "
+                    "change what the module computes, and the verifier models the module without them")
+
+
+def _stock_methods(obj: object, base: type, methods: tuple[str, ...], what: str) -> None:
+    """Refuse ``obj`` unless it is a ``base`` whose methods in ``methods`` are ``base``'s own,
+    neither overridden by a subclass nor replaced on the instance."""
+    import inspect
+
+    cls = type(obj)
+    if not isinstance(obj, base):
+        raise UnsupportedModelError(f"{what}: the verifier needs an nldpc.{base.__name__}, got {cls.__name__}")
+    for name in methods:
+        if inspect.getattr_static(cls, name, None) is not inspect.getattr_static(base, name, None):
+            raise UnsupportedModelError(
+                f"{what}: {cls.__name__} overrides {base.__name__}.{name}, which takes part in the forward "
+                f"computation; the verifier models the stock nldpc.{base.__name__} only (expected {name} of "
+                f"{base.__name__}, found {cls.__name__}'s)")
+        if name in vars(obj):
+            raise UnsupportedModelError(
+                f"{what}: the instance attribute {name!r} replaces {base.__name__}.{name}, which takes part in the "
+                f"forward computation; the verifier models the stock nldpc.{base.__name__} only")
+
+
+# The methods that take part in computing ``module(x)`` (or the closed loop's step).
+_MODULE_CALL = ("__call__", "_call_impl", "_wrapped_call_impl", "__getattr__")
+_POLICY_METHODS = (*_MODULE_CALL, "forward", "raw", "network", "saturate", "first_action")
+_ICNN_METHODS = (*_MODULE_CALL, "forward", "g", "g_layers", "centered", "U")
+_QUADRATIC_METHODS = (*_MODULE_CALL, "forward", "P")
+_PLANT_METHODS = (*_MODULE_CALL, "step", "forward")
+
+
+def _activation(module: torch.nn.Module, what: str, *, allowed: tuple[str, ...]) -> tuple[str, Monotone]:
+    """``(name, relaxation)`` of an activation module, every parameter read from the module itself.
+
+    Exact types only (a subclass may compute anything); parameters that do not change the
+    function (``inplace``) are ignored.
+    """
     from ..activations import SmoothReLU as TorchSmoothReLU
 
-    if isinstance(module, torch.nn.ReLU):
-        return "relu"
-    if isinstance(module, torch.nn.LeakyReLU):
-        return "leaky_relu"
-    if isinstance(module, TorchSmoothReLU):
-        return "smooth_relu"
-    if isinstance(module, torch.nn.Tanh):
-        return "tanh"
-    return type(module).__name__.lower()
+    t = type(module)
+    if t is torch.nn.ReLU:
+        name, fn = "relu", ReLU()
+    elif t is torch.nn.LeakyReLU:
+        slope = float(module.negative_slope)
+        name = "leaky_relu"
+        try:
+            fn = scalar_function(name, leaky_slope=slope)
+        except ValueError as exc:
+            raise UnsupportedModelError(f"{what}: {exc}") from None
+    elif t is TorchSmoothReLU:
+        name, fn = "smooth_relu", SmoothReLU(float(module.d))
+    elif t is torch.nn.Tanh:
+        name, fn = "tanh", scalar_function("tanh")
+    else:
+        kinds = {"relu": "torch.nn.ReLU", "leaky_relu": "torch.nn.LeakyReLU", "smooth_relu": "nldpc SmoothReLU",
+                 "tanh": "torch.nn.Tanh"}
+        extra = (" (torch's softplus has a threshold that breaks exact convexity)"
+                 if isinstance(module, torch.nn.Softplus) else "")
+        raise UnsupportedModelError(
+            f"{what}: the verifier does not model the activation module {t.__module__}.{t.__qualname__} "
+            f"({t.__name__.lower()}){extra}; "
+            f"expected exactly one of {', '.join(kinds[a] for a in allowed)} (subclasses are refused: they may "
+            "compute anything)")
+    if name not in allowed:
+        raise UnsupportedModelError(f"{what}: activation {name!r} is not supported here (supported: "
+                                    f"{', '.join(allowed)})")
+    return name, fn
+
+
+def _linear(module: torch.nn.Module, what: str) -> torch.nn.Linear:
+    if type(module) is not torch.nn.Linear:
+        raise UnsupportedModelError(f"{what}: expected exactly a torch.nn.Linear, found {type(module).__qualname__}")
+    for pname in ("weight", "bias"):
+        p = getattr(module, pname)
+        if p is not None and type(p) not in (torch.Tensor, torch.nn.Parameter):
+            raise UnsupportedModelError(f"{what}.{pname}: expected a plain tensor, found {type(p).__qualname__}")
+    return module
+
+
+def _act_params(fn: Monotone) -> tuple:
+    return (type(fn).__name__, getattr(fn, "a", None), getattr(fn, "d", None))
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,19 +159,26 @@ class PolicyModel:
 
     @classmethod
     def from_module(cls, policy: MLPPolicy) -> PolicyModel:
-        if not isinstance(policy, MLPPolicy):
-            raise UnsupportedModelError(f"the verifier needs an nldpc.MLPPolicy, got {type(policy).__name__}")
+        _stock_methods(policy, MLPPolicy, _POLICY_METHODS, "policy")
+        _hook_free(policy, "policy")
+        if type(policy.net) is not torch.nn.Sequential:
+            raise UnsupportedModelError(
+                f"policy.net: expected exactly a torch.nn.Sequential, found {type(policy.net).__qualname__}")
         mods = list(policy.net)
-        lins = [m for m in mods if isinstance(m, torch.nn.Linear)]
-        acts = {_act_name(m) for m in mods if not isinstance(m, torch.nn.Linear)}
-        if len(acts) > 1:
-            raise UnsupportedModelError(f"policy: mixed hidden activations {sorted(acts)}")
-        name = acts.pop() if acts else "relu"
-        try:
-            act = scalar_function(name, leaky_slope=next(
-                (m.negative_slope for m in mods if isinstance(m, torch.nn.LeakyReLU)), 0.01))
-        except ValueError as exc:
-            raise UnsupportedModelError(f"policy hidden activation: {exc}") from None
+        if len(mods) % 2 != 1:
+            raise UnsupportedModelError(
+                f"policy.net: expected Linear, activation, ..., Linear (an odd number of modules), found "
+                f"{[type(m).__name__ for m in mods]}")
+        lins = [_linear(m, f"policy.net[{2 * i}]") for i, m in enumerate(mods[::2])]
+        fns = [_activation(m, f"policy.net[{2 * i + 1}]", allowed=("relu", "leaky_relu", "smooth_relu", "tanh"))
+               for i, m in enumerate(mods[1::2])]
+        if len({_act_params(fn) for _, fn in fns}) > 1:
+            raise UnsupportedModelError(
+                f"policy: mixed hidden activations {[repr(m) for m in mods[1::2]]} (the verifier needs one)")
+        act = fns[0][1] if fns else ReLU()
+        if policy.saturation not in ("none", "clamp", "tanh"):
+            raise UnsupportedModelError(
+                f"policy.saturation: expected 'none', 'clamp' or 'tanh', found {policy.saturation!r}")
         nu = policy.nu
         layers = []
         for i, lin in enumerate(lins):
@@ -152,17 +245,19 @@ class ICNNModel:
 
     @classmethod
     def from_module(cls, V: ICNNLyapunov) -> ICNNModel:
-        name = V.activation_name
-        if name not in ("relu", "smooth_relu", "leaky_relu"):
+        _stock_methods(V, ICNNLyapunov, _ICNN_METHODS, "lyapunov")
+        _hook_free(V, "lyapunov")
+        _, act = _activation(V.act, "lyapunov.act", allowed=("relu", "smooth_relu", "leaky_relu"))
+        _, act_out = _activation(V.act_out, "lyapunov.act_out (the outer s_out, >= 0 with s_out(0) = 0)",
+                                 allowed=("relu", "smooth_relu"))
+        if type(V.W) is not torch.nn.ModuleList or type(V.U_raw) is not torch.nn.ParameterList:
             raise UnsupportedModelError(
-                f"ICNN activation {name!r} is not supported by the verifier (supported: relu, smooth_relu, "
-                "leaky_relu; torch's softplus has a threshold that breaks exact convexity)")
-        act = SmoothReLU(V.act.d) if name == "smooth_relu" else scalar_function(name)
-        out = getattr(V, "act_out", V.act)
-        out_name = _act_name(out)
-        if out_name not in ("relu", "smooth_relu"):
-            raise UnsupportedModelError(f"ICNN output activation {out_name!r} is not supported (relu, smooth_relu)")
-        act_out = SmoothReLU(out.d) if out_name == "smooth_relu" else ReLU()
+                f"lyapunov: expected W a torch.nn.ModuleList and U_raw a torch.nn.ParameterList, found "
+                f"{type(V.W).__qualname__} and {type(V.U_raw).__qualname__}")
+        for i, lin in enumerate(V.W):
+            _linear(lin, f"lyapunov.W[{i}]")
+        if V.offset not in ("value", "tangent"):
+            raise UnsupportedModelError(f"lyapunov.offset: expected 'value' or 'tangent', found {V.offset!r}")
         Ws = tuple((lin.weight.detach().to(F64), lin.bias.detach().to(F64)) for lin in V.W)
         Us = []
         for raw in V.U_raw:
@@ -292,6 +387,8 @@ class QuadraticModel:
 
     @classmethod
     def from_module(cls, V: QuadraticLyapunov) -> QuadraticModel:
+        _stock_methods(V, QuadraticLyapunov, _QUADRATIC_METHODS, "lyapunov")
+        _hook_free(V, "lyapunov")
         if V.P_fixed is not None:
             return cls.from_matrix(V.P_fixed.detach().to(F64))
         L = V.L.detach().to(F64)
@@ -371,12 +468,130 @@ def closed_loop_model(plant: Plant, policy: MLPPolicy, *, plant_rtol: float | No
         Relative radius of the plant matrices. Default: the rounding of the stored dtype
         (``2^-24`` for float32), so a plant given in decimals and stored in float32 is covered.
     """
-    if not isinstance(plant, LinearPlant):
-        raise UnsupportedModelError(
-            f"the formal verifier supports linear plants only (nldpc.LinearPlant); got {type(plant).__name__}. "
-            "Nonlinear plants need sound bounds of their step function, which this version does not provide")
+    check_linear_plant(plant)
     A32, B32 = plant.A.detach(), plant.B.detach()
     if plant_rtol is None:
         plant_rtol = float(torch.finfo(A32.dtype).eps)  # = 2 u of that dtype, i.e. one ulp
     A, B = A32.to(F64), B32.to(F64)
     return ClosedLoopModel(A, B, up(plant_rtol * A.abs()), up(plant_rtol * B.abs()), PolicyModel.from_module(policy))
+
+
+def check_linear_plant(plant: Plant) -> None:
+    """Refuse a plant unless the step the closed loop runs is the stock ``A x + B u``.
+
+    The class alone proves nothing: a :class:`~nldpc.LinearPlant` subclass (or instance) with
+    its own ``step`` may add any term. Accepted: a ``LinearPlant`` (or a subclass such as
+    :class:`~nldpc.continuous.ContinuousLinearPlant`) whose ``step``/``forward`` are the stock ones,
+    with plain tensors ``A`` and ``B`` and no forward hooks.
+    """
+    if not isinstance(plant, LinearPlant):
+        raise UnsupportedModelError(
+            f"the formal verifier supports linear plants only (nldpc.LinearPlant); got {type(plant).__name__}. "
+            "Nonlinear plants need sound bounds of their step function, which this version does not provide")
+    cls = type(plant)
+    try:
+        _stock_methods(plant, LinearPlant, _PLANT_METHODS, "plant")
+    except UnsupportedModelError as exc:
+        raise UnsupportedModelError(
+            f"plant: the step of {cls.__module__}.{cls.__qualname__} is not the stock linear step "
+            f"x+ = A x + B u of nldpc.LinearPlant ({exc}); nonlinear plants are not yet supported by the formal "
+            "verifier") from None
+    _hook_free(plant, "plant")
+    for name in ("A", "B"):
+        M = getattr(plant, name, None)
+        if type(M) not in (torch.Tensor, torch.nn.Parameter):
+            raise UnsupportedModelError(
+                f"plant.{name}: expected a plain torch.Tensor, found {type(M).__qualname__} in "
+                f"{cls.__qualname__}; the verifier reads the matrices of x+ = A x + B u from it")
+
+
+# ----------------------------------------------------------------------------- cross-check by direct evaluation
+
+#: Tolerance of the cross-check, relative to ``1 + |value|``, in units of the module dtype's machine
+#: epsilon. A forward pass of these small networks rounds each output by at most a few hundred units
+#: of roundoff times the magnitude of the terms it sums (depth x width products of float32 numbers of
+#: order one); 1000 eps (1.2e-4 for float32, 2.2e-13 for float64) leaves room for that while any
+#: modelling error that matters for a proof (a wrong slope, a factor, a missing term) is far larger.
+CROSS_CHECK_EPS = 1000.0
+
+
+def _dtype_device(module: torch.nn.Module) -> tuple[torch.dtype, torch.device]:
+    for t in (*module.parameters(), *module.buffers()):
+        if t.is_floating_point():
+            return t.dtype, t.device
+    return torch.get_default_dtype(), torch.device("cpu")
+
+
+def probe_states(lower: torch.Tensor, upper: torch.Tensor, *, count: int = 32, seed: int = 0) -> torch.Tensor:
+    """Probe states for :func:`cross_check`, ``(M, nx)`` float64 with float32-representable entries:
+    the origin, ``count`` uniform states of the box and ``count / 2`` states at 1e-3, 1e-2 and 1e-1
+    of the origin's distance to the box boundary."""
+    lower, upper = lower.to(F64), upper.to(F64)
+    n = lower.numel()
+    g = torch.Generator().manual_seed(int(seed) + 7919)
+    box = lower + (upper - lower) * torch.rand(count, n, generator=g, dtype=F64)
+    h = torch.minimum(-lower, upper).clamp(min=0.0)
+    h = torch.where(h > 0, h, 0.5 * (upper - lower))
+    k = max(count // 2, 3)
+    scales = torch.tensor([1e-3, 1e-2, 1e-1], dtype=F64).repeat(k // 3 + 1)[:k, None]
+    near = (2 * torch.rand(k, n, generator=g, dtype=F64) - 1) * h * scales
+    x = torch.cat([torch.zeros(1, n, dtype=F64), near, box])
+    return x.to(torch.float32).to(F64)
+
+
+def _inside(what: str, quantity: str, x: torch.Tensor, real: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
+            dtype: torch.dtype) -> None:
+    """Raise unless ``lo - tol <= real <= hi + tol`` (all ``(M, k)`` float64)."""
+    rel = CROSS_CHECK_EPS * float(torch.finfo(dtype).eps)
+    tol = rel * (1 + real.abs())
+    bad = ~torch.isfinite(real) | (real < lo - tol) | (real > hi + tol)
+    if bool(bad.any()):
+        i, j = (int(v) for v in torch.nonzero(bad)[0])
+        raise UnsupportedModelError(
+            f"the verifier's model of {what} disagrees with {what} itself at x = {x[i].tolist()}: {quantity}[{j}] "
+            f"= {float(real[i, j]):.9g} by direct evaluation of the module ({dtype}), while the verifier's model "
+            f"gives [{float(lo[i, j]):.9g}, {float(hi[i, j]):.9g}] (tolerance {float(tol[i, j]):.3g} for "
+            f"{dtype} rounding); refusing to verify a function it does not model")
+
+
+def cross_check(cl: ClosedLoopModel | None, Vm, *, plant: Plant | None = None, policy: torch.nn.Module | None = None,
+                lyapunov: torch.nn.Module | None = None, states: torch.Tensor) -> int:
+    """Defence in depth: the real modules must lie in the verifier's own enclosures at ``states``.
+
+    At every probe state (zero-radius cells, so the enclosures are tight) the policy's first
+    action ``policy.first_action(x)``, the plant's ``plant.step(x, u)`` and ``V(x)``, evaluated by
+    the modules themselves in their own dtype, must lie in the verifier's enclosure widened by
+    ``CROSS_CHECK_EPS`` machine epsilons of that dtype times ``1 + |value|``. The policy is
+    evaluated on the whole batch and on single states (the two code paths a rollout takes).
+
+    Returns the number of probe states; raises :class:`UnsupportedModelError` naming the module,
+    the state and both values on a mismatch.
+    """
+    x = states.to(F64)
+    checked = 0
+    with torch.no_grad():
+        if cl is not None and policy is not None:
+            dtype, dev = _dtype_device(policy)
+            _, ub = cl.policy.bounds(_point(x))
+            lo, hi = (t.T for t in ub.concretize())
+            u_real = policy.first_action(x.to(dtype=dtype, device=dev)).to(F64).cpu()
+            _inside("the policy", "first action u", x, u_real, lo, hi, dtype)
+            for i in range(min(4, x.shape[0])):
+                one = policy.first_action(x[i:i + 1].to(dtype=dtype, device=dev)).to(F64).cpu()
+                _inside("the policy", "first action u", x[i:i + 1], one, lo[i:i + 1], hi[i:i + 1], dtype)
+            if plant is not None:
+                pdtype, pdev = _dtype_device(plant)
+                xn = plant.step(x.to(dtype=pdtype, device=pdev), u_real.to(dtype=pdtype, device=pdev))
+                xn = xn.to(F64).cpu()
+                mid = x @ cl.A.T + u_real @ cl.B.T
+                mag = x.abs() @ cl.A.abs().T + u_real.abs() @ cl.B.abs().T
+                rad = up(x.abs() @ cl.A_rad.T + u_real.abs() @ cl.B_rad.T + gamma(cl.nx + cl.policy.nu + 2) * mag)
+                _inside("the plant", "next state x+", x, xn, down(mid - rad), up(mid + rad), pdtype)
+            checked = x.shape[0]
+        if Vm is not None and lyapunov is not None:
+            dtype, dev = _dtype_device(lyapunov)
+            lo, hi = (t.T for t in Vm.bounds(_point(x)).concretize())
+            v = lyapunov(x.to(dtype=dtype, device=dev)).to(F64).cpu().reshape(-1, 1)
+            _inside("the Lyapunov function", "V", x, v, lo, hi, dtype)
+            checked = x.shape[0]
+    return checked

@@ -16,6 +16,7 @@ volume estimate, which is labelled as such.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import math
@@ -30,7 +31,16 @@ from ..sets import Box
 from .ball import suggest_ball
 from .bounds import up
 from .local import LocalStability, local_stability
-from .networks import ClosedLoopModel, QuadraticModel, UnsupportedModelError, _point, closed_loop_model, lyapunov_model
+from .networks import (
+    ClosedLoopModel,
+    QuadraticModel,
+    UnsupportedModelError,
+    _point,
+    closed_loop_model,
+    cross_check,
+    lyapunov_model,
+    probe_states,
+)
 from .search import Counterexample, OpenBox, search_level
 
 __all__ = ["RegionCertificate", "verify_region", "verify_level", "region_statement"]
@@ -51,7 +61,15 @@ class RegionCertificate:
         (:func:`verify_level`); ``0.0`` when nothing could be proven.
     verified : bool
         Conditions (a)-(d) are proven for ``level``. Never true for a requested level the
-        search did not reach (time or cell limit).
+        search did not reach (time or cell limit). Without a requested level, a search stopped
+        by the time or cell limit is still ``verified`` for the level proven so far, which is then
+        only a lower bound of the largest verifiable level: see ``is_lower_bound``.
+    is_lower_bound : bool
+        ``verified`` and ``level`` is only a sound **lower bound** of the largest verifiable level:
+        :func:`verify_region` without a target stopped at the time or cell limit before the proven
+        and refuted levels met within ``rtol`` (``status`` ``"time_limit"`` or ``"cell_limit"``). The
+        conditions hold for ``level``; a higher level may hold too. ``False`` when the search
+        converged, for :func:`verify_level` and when nothing is verified.
     proven_level : float
         The largest level proven when the search stopped (``0.0``: none); always sound.
     status : str
@@ -87,6 +105,11 @@ class RegionCertificate:
     ball_source : str
         How ``ball`` was chosen (given, the 1 % default, or the sampled ``"auto"`` heuristic).
     volume_method : str
+    threads : int
+        Torch threads the verification ran with (see ``threads`` of :func:`verify_region`).
+    probes_checked : int
+        States at which the real modules were checked against the verifier's own model
+        (:func:`~nldpc.certificates.networks.cross_check`) before the search.
     proven_decrease : float
         ``gamma > 0`` with ``V(F(x)) - V(x) <= -gamma`` proven on all of ``Omega`` outside the ball
         (the worst bound over the cells settled as decreasing; at least ``margin``).
@@ -117,6 +140,9 @@ class RegionCertificate:
     ball_source: str = "given"
     proven_decrease: float = 0.0
     volume_method: str = ""
+    is_lower_bound: bool = False
+    threads: int = 0
+    probes_checked: int = 0
 
     @property
     def ultimate_level(self) -> float:
@@ -161,7 +187,12 @@ def region_statement(c: RegionCertificate) -> str:
                 f"{len(c.open_boxes)} open boxes reported.")
     gam = c.proven_decrease
     steps = f" after at most {math.ceil(c.level / gam):.3g} steps" if gam > 0 else " in finitely many steps"
-    s = (f"VERIFIED by sound bound propagation (float64, outward rounding; not sampled) for V = {c.lyapunov}: "
+    head = "VERIFIED"
+    if c.is_lower_bound:
+        why = "the time limit" if c.status == "time_limit" else "the cell limit"
+        head = (f"VERIFIED (lower bound: the search stopped at {why}; the largest verifiable level may be "
+                f"higher than c = {_fmt(c.level)})")
+    s = (f"{head} by sound bound propagation (float64, outward rounding; not sampled) for V = {c.lyapunov}: "
          f"with Omega = {{x : V(x) <= {_fmt(c.level)}}}, (a) Omega lies inside the state box {box}; "
          f"(b) the input constraints hold on Omega ({c.inputs}); (c) V(F(x)) - V(x) <= -{_fmt(gam)} < 0 for every x "
          f"in Omega with |x|_inf >= r = {_fmt(c.ball)} (r: {c.ball_source.split(' (')[0]}); "
@@ -213,10 +244,37 @@ def _input_mode(cl: ClosedLoopModel, ulo: torch.Tensor, uhi: torch.Tensor):
     return (ulo, uhi), "verified"
 
 
-def _setup(problem, policy, lyapunov, ball, plant_rtol, seed, margin):
+def _models(problem, policy, lyapunov, plant_rtol, seed):
+    """The verifier's models, built by the structure checks and then cross-checked against the
+    real modules at probe states (:func:`~nldpc.certificates.networks.cross_check`)."""
     xlo, xhi, ulo, uhi = _boxes(problem)
     cl = closed_loop_model(problem.plant, policy, plant_rtol=plant_rtol)
     Vm, Vfun = _as_model(lyapunov)
+    V_module = lyapunov if isinstance(lyapunov, torch.nn.Module) else None
+    n = cross_check(cl, Vm, plant=problem.plant, policy=policy, lyapunov=V_module,
+                    states=probe_states(xlo, xhi, seed=seed))
+    return xlo, xhi, ulo, uhi, cl, Vm, Vfun, n
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int | None):
+    """Run the block with ``torch.set_num_threads(threads)``; the previous count is restored
+    afterwards, also on an exception. ``None`` leaves the count as it is."""
+    if threads is None:
+        yield torch.get_num_threads()
+        return
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads: expected an integer >= 1 or None, got {threads!r}")
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield threads
+    finally:
+        torch.set_num_threads(before)
+
+
+def _setup(problem, policy, lyapunov, ball, plant_rtol, seed, margin):
+    xlo, xhi, ulo, uhi, cl, Vm, Vfun, probes = _models(problem, policy, lyapunov, plant_rtol, seed)
     if isinstance(ball, tuple):  # one candidate of the "auto" choice: (r, how it was chosen)
         r, source = ball
     elif ball == "auto":
@@ -233,7 +291,7 @@ def _setup(problem, policy, lyapunov, ball, plant_rtol, seed, margin):
     if not r > 0 or not bool((-r > xlo).all() and (r < xhi).all()):
         raise ValueError(f"ball: expected 0 < r inside the state box, got {ball!r}")
     rt = plant_rtol if plant_rtol is not None else float(torch.finfo(problem.plant.A.dtype).eps)
-    return xlo, xhi, ulo, uhi, cl, Vm, Vfun, r, rt, source
+    return xlo, xhi, ulo, uhi, cl, Vm, Vfun, r, rt, source, probes
 
 
 def _ball_level(Vm, r: float, n: int) -> float:
@@ -297,6 +355,7 @@ def verify_region(
     target: float | None = None,
     probes: int = 4096,
     progress=None,
+    threads: int | None = 1,
 ) -> RegionCertificate:
     """Largest verified sublevel set of ``V`` for the closed loop of ``problem`` and ``policy``.
 
@@ -332,6 +391,14 @@ def verify_region(
         Random states checked first for counterexamples (they only speed the search up).
     progress : callable, optional, keyword-only
         ``progress(seconds, proven_level, refuted_level, open_cells, cells)`` about every 10 s.
+    threads : int or None, keyword-only
+        Torch threads to run with (default 1: the verifier's small products gain nothing from
+        more, and on a loaded machine several threads oversubscribe the cores); the previous
+        count is restored afterwards. ``None`` leaves the count as it is. Recorded in the result.
+
+    Before the search, the verifier's models are cross-checked against the real modules at a
+    few dozen probe states (:func:`~nldpc.certificates.networks.cross_check`): a module the
+    verifier does not model exactly is refused, never approximated.
 
     Returns
     -------
@@ -346,13 +413,22 @@ def verify_region(
         raise ValueError(f"margin: expected a number >= 0, got {margin!r}")
     if not time_limit > 0:
         raise ValueError(f"time_limit: expected seconds > 0, got {time_limit!r}")
+    with torch_threads(threads):
+        return _verify_region(problem, policy, lyapunov, name=name, ball=ball, margin=margin,
+                              time_limit=time_limit, rtol=rtol, close_ball=close_ball,
+                              volume_samples=volume_samples, plant_rtol=plant_rtol, seed=seed, target=target,
+                              probes=probes, progress=progress)
+
+
+def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit, rtol, close_ball, volume_samples,
+                   plant_rtol, seed, target, probes, progress) -> RegionCertificate:
     t0 = time.perf_counter()
     if isinstance(ball, str) and ball == "auto" and target is None:
         return _verify_auto(problem, policy, lyapunov, t0=t0, name=name, margin=margin, time_limit=time_limit,
                             rtol=rtol, close_ball=close_ball, volume_samples=volume_samples,
                             plant_rtol=plant_rtol, seed=seed, probes=probes, progress=progress)
-    xlo, xhi, ulo, uhi, cl, Vm, Vfun, r, rt, source = _setup(problem, policy, lyapunov, ball, plant_rtol, seed,
-                                                              margin)
+    xlo, xhi, ulo, uhi, cl, Vm, Vfun, r, rt, source, n_probes = _setup(problem, policy, lyapunov, ball, plant_rtol,
+                                                                        seed, margin)
     in_box, in_mode = _input_mode(cl, ulo, uhi)
     res = search_level(cl, Vm, xlo, xhi, exempt=r, margin=margin, input_box=in_box, state_box=(xlo, xhi),
                        target=target, rtol=rtol, time_limit=time_limit, seed=seed, probes=probes,
@@ -388,7 +464,9 @@ def verify_region(
         state_lower=tuple(xlo.tolist()), state_upper=tuple(xhi.tolist()), volume_fraction=vol, volume_stderr=err,
         counterexamples=cexs, open_boxes=res.open_boxes, local=local, cells=res.cells,
         seconds=time.perf_counter() - t0, plant_rtol=float(up(torch.tensor(rt))), rtol=float(rtol), ball_source=source,
-        volume_method=vol_method, proven_decrease=gam)
+        volume_method=vol_method, proven_decrease=gam,
+        is_lower_bound=bool(verified and target is None and status in ("time_limit", "cell_limit")),
+        threads=torch.get_num_threads(), probes_checked=n_probes)
 
 
 def _verify_auto(problem, policy, lyapunov, *, t0: float, time_limit: float, seed: int, margin: float,
@@ -400,9 +478,7 @@ def _verify_auto(problem, policy, lyapunov, *, t0: float, time_limit: float, see
     Each attempt is a complete proof for its own ``r``; the first one whose ball image does
     not fail is returned (later attempts get the time left), else the first attempt.
     """
-    _boxes(problem)  # the structure checks of _setup, before any sampling
-    closed_loop_model(problem.plant, policy, plant_rtol=kwargs.get("plant_rtol"))
-    _as_model(lyapunov)
+    _models(problem, policy, lyapunov, kwargs.get("plant_rtol"), seed)  # the checks of _setup, before any sampling
     choice = suggest_ball(problem, policy, lyapunov, seed=seed, margin=margin)
     est = ", ".join(f"r = {c:.4g}: {e:.4g}" for c, e in zip(choice.candidates, choice.estimates, strict=True))
     source = f"auto (sampled heuristic, {choice.samples} states; estimated largest levels {est})"
@@ -414,8 +490,8 @@ def _verify_auto(problem, policy, lyapunov, *, t0: float, time_limit: float, see
             break
         tried.add(i)
         note = source if not failed else f"{source}; ball image failed for r = {', '.join(failed)}"
-        cert = verify_region(problem, policy, lyapunov, ball=(cands[i], note), margin=margin,
-                             time_limit=max(left, 1.0), seed=seed, **kwargs)
+        cert = _verify_region(problem, policy, lyapunov, ball=(cands[i], note), margin=margin,
+                              time_limit=max(left, 1.0), seed=seed, target=None, **kwargs)
         if cert.status != "ball_image_failed":
             break
         first = first or cert
@@ -433,7 +509,8 @@ def verify_level(problem: ControlProblem, policy: torch.nn.Module, lyapunov, lev
     """Prove or refute one level ``c`` (conditions (a)-(d) of :func:`verify_region`).
 
     ``verified`` is true only when the level is proven; on a time limit the result reports
-    the largest level proven so far (``status = "time_limit"``, ``verified = False``).
+    the largest level proven so far (``status = "time_limit"``, ``verified = False``). Runs with
+    one torch thread unless ``threads`` says otherwise (see :func:`verify_region`).
     """
     if not level > 0:
         raise ValueError(f"level: expected a number > 0, got {level!r}")
