@@ -17,6 +17,7 @@ broken only far from the origin to :func:`verify_level` at a level that contains
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -165,3 +166,205 @@ def test_broken_pair_is_never_verified_and_its_counterexamples_truly_violate(cas
         assert bool(_violations(case, x, cex.level, result.ball)[0]), (
             f"counterexample {cex} does not violate anything when re-evaluated")
 
+
+
+# ----------------------------------------------------------------------------- the function, not the class
+#
+# Each case below is a module whose *class* looks like something the verifier models but whose
+# function is different. The verifier must refuse it (or model its real parameters), never
+# verify the stock function in its place.
+
+from nldpc.certificates import UnsupportedModelError  # noqa: E402
+from nldpc.certificates.networks import (  # noqa: E402
+    closed_loop_model,
+    cross_check,
+    lyapunov_model,
+    probe_states,
+)
+
+
+class _CubicPlant(nldpc.LinearPlant):
+    """A LinearPlant whose step adds a destabilizing cubic term: not ``A x + B u``."""
+
+    def step(self, x, u):
+        return super().step(x, u) + 0.5 * x ** 3
+
+
+class _TripleReLU(torch.nn.ReLU):
+    def forward(self, x):
+        return 3 * torch.relu(x)
+
+
+def _lqr_problem(plant=None) -> nldpc.ControlProblem:
+    return nldpc.ControlProblem(
+        plant=plant if plant is not None else nldpc.LinearPlant(A, B), horizon=1, Q_x=5.0, Q_u=0.5,
+        state_set=nldpc.Box.symmetric(4.0, 2), input_set=nldpc.Box.symmetric(1.0, 1),
+        initial_states=nldpc.UniformStates(torch.full((2,), -1.0), torch.full((2,), 1.0)))
+
+
+def _random_icnn(act: str = "relu", seed: int = 0) -> nldpc.ICNNLyapunov:
+    torch.manual_seed(seed)
+    return nldpc.ICNNLyapunov(2, layers=2, width=8, activation_name=act, offset="tangent", eps=0.05).eval()
+
+
+def test_linear_plant_subclass_with_a_nonlinear_step_is_refused():
+    plant = _CubicPlant(A, B)
+    # The pair is really broken: x = (2, 0) is inside Omega of the DARE level and V grows.
+    x = torch.tensor([[2.0, 0.0]])
+    pol = _policy(K, saturation="clamp")
+    with torch.no_grad():
+        xn = plant.step(x, pol.first_action(x))
+    P = torch.as_tensor(P_DARE, dtype=torch.float32)
+    assert float(xn @ P @ xn.T) > float(x @ P @ x.T)
+    with pytest.raises(UnsupportedModelError, match="_CubicPlant.*not the stock linear step"):
+        cert.verify_region(_lqr_problem(plant), pol, P_DARE, ball=0.1, time_limit=5, volume_samples=0,
+                           close_ball=False)
+
+
+def test_instance_patched_plant_step_is_refused():
+    plant = nldpc.LinearPlant(A, B)
+    stock = plant.step
+    plant.step = lambda x, u: stock(x, u) + 0.5 * x ** 3
+    with pytest.raises(UnsupportedModelError, match="not the stock linear step"):
+        closed_loop_model(plant, _policy(K))
+
+
+def test_stock_linear_plant_subclasses_are_accepted():
+    from nldpc.continuous import ContinuousLinearPlant
+
+    plant = ContinuousLinearPlant([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]], dt=0.1)
+    cl = closed_loop_model(plant, _policy(K))
+    assert torch.equal(cl.A, plant.A.double())
+
+
+def test_icnn_leaky_relu_slope_is_read_from_the_module():
+    V = _random_icnn("leaky_relu")
+    V.act = torch.nn.LeakyReLU(0.2)
+    model = lyapunov_model(V)
+    assert model.act.a == pytest.approx(0.2)
+    x = probe_states(torch.full((2,), -4.0), torch.full((2,), 4.0), count=200)
+    lo, hi = model.bounds(cert.networks._point(x)).concretize()
+    with torch.no_grad():
+        v = copy.deepcopy(V).double()(x)
+    assert bool(((v >= lo[0] - 1e-9) & (v <= hi[0] + 1e-9)).all())
+
+
+def test_icnn_forward_follows_a_replaced_activation_module():
+    """``V.act`` is what the forward runs (the verifier reads it), not ``activation_name``."""
+    V = _random_icnn("relu")
+    x = probe_states(torch.full((2,), -4.0), torch.full((2,), 4.0), count=64).float()
+    with torch.no_grad():
+        before = V(x)
+        V.act = torch.nn.LeakyReLU(0.2)
+        after = V(x)
+        V.act = torch.nn.ReLU()
+        again = V(x)
+    assert not torch.allclose(before, after)
+    assert torch.equal(before, again)  # the stock module: the fused path, bit for bit
+
+
+def test_relu_subclass_in_the_policy_is_refused():
+    pol = _policy(K, bump=1.0)
+    pol.net[1] = _TripleReLU()
+    with pytest.raises(UnsupportedModelError, match="_TripleReLU"):
+        closed_loop_model(nldpc.LinearPlant(A, B), pol)
+
+
+@pytest.mark.parametrize("where", ["act", "act_out"])
+def test_relu_subclass_in_the_icnn_is_refused(where):
+    V = _random_icnn("relu")
+    setattr(V, where, _TripleReLU())
+    with pytest.raises(UnsupportedModelError, match=f"lyapunov.{where}.*_TripleReLU"):
+        lyapunov_model(V)
+
+
+def test_subclass_overriding_the_forward_computation_is_refused():
+    class Doubled(nldpc.MLPPolicy):
+        def first_action(self, x):
+            return 2 * super().first_action(x)
+
+    pol = Doubled(2, 1, 1, layers=1, width=2)
+    with pytest.raises(UnsupportedModelError, match="Doubled overrides MLPPolicy.first_action"):
+        closed_loop_model(nldpc.LinearPlant(A, B), pol)
+
+    class Shifted(nldpc.ICNNLyapunov):
+        def g(self, x):
+            return super().g(x) + x[..., 0]
+
+    with pytest.raises(UnsupportedModelError, match="Shifted overrides ICNNLyapunov.g"):
+        lyapunov_model(Shifted(2, layers=1, width=4))
+
+
+@pytest.mark.parametrize("target", ["policy", "lyapunov", "plant"])
+def test_forward_hooks_are_refused(target):
+    pol, V, plant = _policy(K), _random_icnn(), nldpc.LinearPlant(A, B)
+    if target == "policy":
+        pol.net[0].register_forward_hook(lambda m, i, o: 2 * o)
+    elif target == "lyapunov":
+        V.W[1].register_forward_pre_hook(lambda m, i: (2 * i[0],))
+    else:
+        plant.register_forward_hook(lambda m, i, o: 2 * o)
+    with pytest.raises(UnsupportedModelError, match="hook"):
+        cert.verify_region(_lqr_problem(plant), pol, V, ball=0.1, time_limit=5, volume_samples=0,
+                           close_ball=False)
+
+
+def test_cross_check_refuses_a_model_of_another_function():
+    """Called directly: the enclosure of one policy (and V) does not contain another's outputs."""
+    plant = nldpc.LinearPlant(A, B)
+    x = probe_states(torch.full((2,), -4.0), torch.full((2,), 4.0))
+    cl = closed_loop_model(plant, _policy(K))
+    assert cross_check(cl, None, plant=plant, policy=_policy(K), states=x) == x.shape[0]
+    with pytest.raises(UnsupportedModelError, match=r"model of the policy disagrees with the policy itself at "
+                                                    r"x = \[.*first action u\[0\] = .* the verifier's model gives \["):
+        cross_check(cl, None, plant=plant, policy=_policy(K, bias=1e-3), states=x)
+    V, W = _random_icnn(seed=0), _random_icnn(seed=1)
+    with pytest.raises(UnsupportedModelError, match="model of the Lyapunov function disagrees"):
+        cross_check(None, lyapunov_model(V), lyapunov=W, states=x)
+
+
+def test_cross_check_catches_what_the_structure_checks_cannot_see(monkeypatch):
+    """``torch.nn.Sequential.forward`` altered: every module has its stock type and no hook, but
+    the policy computes something else. Only the comparison with direct evaluation sees it."""
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=4, activation_name="tanh").eval()
+    stock = torch.nn.Sequential.forward
+    monkeypatch.setattr(torch.nn.Sequential, "forward", lambda self, z: 1.5 * stock(self, z))
+    closed_loop_model(nldpc.LinearPlant(A, B), pol)  # the structure checks pass
+    with pytest.raises(UnsupportedModelError, match="disagrees with the policy itself"):
+        cert.verify_region(_lqr_problem(), pol, P_DARE, ball=0.1, time_limit=5, volume_samples=0,
+                           close_ball=False)
+
+
+def test_verify_region_runs_on_one_thread_and_restores_the_count():
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        kw = {"ball": 0.1, "time_limit": 5, "volume_samples": 0, "close_ball": False}
+        c = cert.verify_region(_lqr_problem(), _policy(K, saturation="clamp"), P_DARE, **kw)
+        assert c.threads == 1 and torch.get_num_threads() == 2
+        c = cert.verify_level(_lqr_problem(), _policy(K, saturation="clamp"), P_DARE, 1.0, threads=None, **kw)
+        assert c.threads == 2 and torch.get_num_threads() == 2
+        with pytest.raises(UnsupportedModelError):  # restored on an exception too
+            cert.verify_region(_lqr_problem(_CubicPlant(A, B)), _policy(K), P_DARE, **kw)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_time_limit_without_target_is_a_stated_lower_bound(monkeypatch):
+    """A search stopped by the time limit proves its level, and says it is only a lower bound."""
+    from nldpc.certificates import verify as verify_mod
+
+    real = verify_mod.search_level
+    monkeypatch.setattr(verify_mod, "search_level",
+                        lambda *a, **k: dataclasses.replace(real(*a, **k), status="time_limit"))
+    c = cert.verify_region(_lqr_problem(), _policy(K, saturation="clamp"), P_DARE, ball=0.1, time_limit=10,
+                           volume_samples=0, close_ball=False)
+    assert c.verified and c.level > 0 and c.status == "time_limit"
+    assert c.is_lower_bound and c.to_dict()["is_lower_bound"] is True
+    assert c.statement().startswith("VERIFIED (lower bound: the search stopped at the time limit; the largest "
+                                    "verifiable level may be higher")
+    monkeypatch.setattr(verify_mod, "search_level", real)
+    c = cert.verify_region(_lqr_problem(), _policy(K, saturation="clamp"), P_DARE, ball=0.1, time_limit=10,
+                           volume_samples=0, close_ball=False)
+    assert c.status == "converged" and not c.is_lower_bound and "lower bound" not in c.statement()

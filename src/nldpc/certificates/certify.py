@@ -20,6 +20,7 @@ from ..artifacts import TrainedRun, load, versions, write_json
 from ..local_decrease import closed_loop_jacobian, discrete_lyapunov
 from ..lqr import solve_dare
 from .ball import suggest_ball
+from .networks import UnsupportedModelError
 from .statistical import StatisticalCertificate, samples_needed, statistical_certificate
 from .verify import RegionCertificate, verify_region
 
@@ -28,12 +29,18 @@ __all__ = ["CertificateReport", "certify_run", "comparison_matrices"]
 
 @dataclass(frozen=True)
 class CertificateReport:
-    """Everything :func:`certify_run` computed; ``to_dict`` is the ``certificate.json`` content."""
+    """Everything :func:`certify_run` computed; ``to_dict`` is the ``certificate.json`` content.
+
+    ``formal_unavailable`` is the reason the formal part could not run (e.g. a plant the verifier
+    does not support), ``None`` when it ran or was not requested; ``certificate.json`` then records
+    ``"formal": {"available": false, "reason": ...}`` and the statement says so.
+    """
 
     parameters: dict
     statistical: StatisticalCertificate | None
     region: RegionCertificate | None
     comparison: tuple[RegionCertificate, ...]
+    formal_unavailable: str | None = None
 
     def table(self) -> list[dict]:
         """One row per ``V``: level, estimated volume fraction, status and time."""
@@ -49,6 +56,8 @@ class CertificateReport:
         parts = []
         if self.region is not None:
             parts.append(self.region.statement())
+        elif self.formal_unavailable is not None:
+            parts.append(f"formal certificate: not available: {self.formal_unavailable}")
         if self.statistical is not None:
             parts.append(self.statistical.statement())
         return "\n\n".join(parts)
@@ -58,12 +67,16 @@ class CertificateReport:
             "parameters": self.parameters,
             "statement": self.statement(),
             "statistical": None if self.statistical is None else self.statistical.to_dict(),
-            "formal": None if self.region is None else {
-                "learned": self.region.to_dict(),
-                "comparison": [c.to_dict() for c in self.comparison],
-                "table": self.table(),
-            },
+            "formal": self._formal_dict(),
         }
+
+    def _formal_dict(self) -> dict | None:
+        if self.region is None:
+            return None if self.formal_unavailable is None else {
+                "available": False, "reason": self.formal_unavailable}
+        return {"available": True, "learned": self.region.to_dict(),
+                "comparison": [c.to_dict() for c in self.comparison],
+                "table": self.table()}
 
 
 def comparison_matrices(problem, policy) -> dict[str, np.ndarray]:
@@ -98,6 +111,7 @@ def certify_run(
     compare: bool = True,
     write: bool = True,
     progress=None,
+    threads: int | None = 1,
 ) -> CertificateReport:
     """Compute both certificates of a run folder and write ``RUN_DIR/certificate.json``.
 
@@ -115,6 +129,12 @@ def certify_run(
         ``compare_time_limit`` each.
     progress : callable, optional, keyword-only
         Called with a status string before each phase.
+    threads : int or None, keyword-only
+        Torch threads of the formal verification (see :func:`~nldpc.certificates.verify_region`).
+
+    When the formal part cannot run (:class:`~nldpc.certificates.UnsupportedModelError`, e.g. a
+    nonlinear plant), the statistical part is still computed and written, and the formal part is
+    recorded as not available with the reason.
     """
     if not isinstance(run, TrainedRun):
         run = load(run)
@@ -133,11 +153,18 @@ def certify_run(
               "rtol": rtol, "ball_norm": "inf", "run_dir": str(run.run_dir) if run.run_dir else None,
               "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
               "versions": versions(), "threads": torch.get_num_threads()}
-    region, comp = None, []
+    region, comp, unavailable = None, [], None
     if formal:
         say(f"formal: largest verified sublevel set of the learned V (time limit {time_limit:g} s)")
-        region = verify_region(problem, policy, V, name=f"learned {type(V).__name__}", ball=ball, margin=margin,
-                               time_limit=time_limit, rtol=rtol, seed=seed, progress=tick if progress else None)
+        try:
+            region = verify_region(problem, policy, V, name=f"learned {type(V).__name__}", ball=ball,
+                                   margin=margin, time_limit=time_limit, rtol=rtol, seed=seed,
+                                   progress=tick if progress else None, threads=threads)
+        except UnsupportedModelError as exc:
+            unavailable = str(exc)
+            say(f"formal: not available: {unavailable}")
+    if region is not None:
+        params["verifier_threads"] = region.threads
         params["ball"] = region.ball
         if compare:
             params["ball_source"] = region.ball_source
@@ -145,20 +172,21 @@ def certify_run(
                 say(f"formal: {name} (time limit {compare_time_limit:g} s)")
                 comp.append(verify_region(problem, policy, P, name=name, ball=region.ball, margin=margin,
                                           time_limit=compare_time_limit, rtol=rtol, seed=seed, close_ball=False,
-                                          progress=tick if progress else None))
+                                          progress=tick if progress else None, threads=threads))
     stat = None
     if statistical and params["ball"] == "auto":  # no formal part chose it: the same sampled heuristic
         params["ball"] = suggest_ball(problem, policy, V, seed=seed, margin=margin).ball
     if statistical:
         level = region.level if (region is not None and region.verified) else None
         if distribution == "sublevel" and level is None:
-            raise ValueError("distribution 'sublevel' needs a verified level: run the formal certificate too")
+            why = f" (formal certificate not available: {unavailable})" if unavailable else ""
+            raise ValueError(f"distribution 'sublevel' needs a verified level: run the formal certificate too{why}")
         say(f"statistical: {m} rollouts of {steps} steps")
         stat = statistical_certificate(problem, policy, V, m=m, delta=delta, steps=steps,
                                        distribution=distribution, level=level, seed=seed,
                                        ball=params["ball"])
         params["ball"] = stat.ball
-    report = CertificateReport(params, stat, region, tuple(comp))
+    report = CertificateReport(params, stat, region, tuple(comp), unavailable)
     if write and run.run_dir is not None:
         write_json(Path(run.run_dir) / "certificate.json", report.to_dict())
     return report
