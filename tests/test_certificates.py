@@ -238,3 +238,61 @@ def test_auto_ball_retries_a_smaller_ball_when_the_sampled_choice_fails(monkeypa
     assert cert.verified and cert.ball == 0.5
     assert cert.level == pytest.approx(2.42, rel=2e-3)
     assert "ball image failed for r = 1" in cert.ball_source
+
+
+class _BentPlant(nldpc.LinearPlant):
+    """A plant the formal verifier does not support: its step is not ``A x + B u``."""
+
+    def step(self, x, u):
+        return super().step(x, u) + 0.01 * x ** 3
+
+
+def _unsupported_copy(tiny_run, tmp_path, function_plant: bool = False):
+    """A copy of the tiny run folder, and the run loaded with its plant replaced by ``_BentPlant``
+    (or an equivalent nonlinear :class:`nldpc.FunctionPlant`)."""
+    import dataclasses
+    import shutil
+
+    from nldpc.artifacts import load
+
+    run_dir = tmp_path / "bent"
+    shutil.copytree(tiny_run, run_dir)
+    (run_dir / "certificate.json").unlink(missing_ok=True)
+    run = load(run_dir)
+    plant = _BentPlant(run.problem.plant.A.numpy(), run.problem.plant.B.numpy())
+    if function_plant:
+        plant = nldpc.FunctionPlant(plant.step, nx=plant.nx, nu=plant.nu)
+    return run_dir, dataclasses.replace(run, problem=dataclasses.replace(run.problem, plant=plant))
+
+
+def test_certify_run_without_a_formal_part_still_writes_the_statistical_one(tiny_run, tmp_path):
+    run_dir, run = _unsupported_copy(tiny_run, tmp_path)
+    report = certify_run(run, m=300, delta=1e-3, steps=10, time_limit=4, compare_time_limit=2)
+    assert report.region is None and report.statistical is not None
+    assert "not the stock linear step" in report.formal_unavailable
+    cert = json.loads((run_dir / "certificate.json").read_text())
+    assert cert["formal"]["available"] is False and "_BentPlant" in cert["formal"]["reason"]
+    assert cert["statistical"]["m"] == 300
+    assert "formal certificate: not available: " in cert["statement"] and "STATISTICAL" in cert["statement"]
+    from nldpc.figures._common import certificate_level, certificate_statements, read_certificate
+
+    assert certificate_level(read_certificate(run_dir)) is None
+    assert any("formal certificate: not available: " in s for s in certificate_statements(cert))
+    from nldpc.report import write_report
+
+    write_report(run_dir, figures=False, html=False)
+    assert "formal certificate: not available: plant:" in (run_dir / "report.md").read_text()
+
+
+def test_certify_cli_exits_0_and_prints_why_the_formal_part_is_missing(tiny_run, tmp_path, monkeypatch, capsys):
+    from nldpc.certificates import certify as certify_mod
+
+    run_dir, run = _unsupported_copy(tiny_run, tmp_path, function_plant=True)
+    monkeypatch.setattr(certify_mod, "load", lambda path: run)
+    code = main(["--threads", "1", "certify", str(run_dir), "--m", "300", "--delta", "1e-3", "--steps", "10",
+                 "--time-limit", "4", "--compare-time-limit", "2"])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "formal certificate: not available: the formal verifier supports linear plants only" in out
+    assert "STATISTICAL" in out
+    assert json.loads((run_dir / "certificate.json").read_text())["formal"]["available"] is False
