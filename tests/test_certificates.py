@@ -261,7 +261,9 @@ def _unsupported_copy(tiny_run, tmp_path, function_plant: bool = False):
     run = load(run_dir)
     plant = _BentPlant(run.problem.plant.A.numpy(), run.problem.plant.B.numpy())
     if function_plant:
-        plant = nldpc.FunctionPlant(plant.step, nx=plant.nx, nu=plant.nu)
+        A, B = plant.A.clone(), plant.B.clone()
+        plant = nldpc.FunctionPlant(lambda x, u: x @ A.to(x.dtype).T + u @ B.to(x.dtype).T + 0.01 * x ** 3,
+                                    nx=plant.nx, nu=plant.nu)
     return run_dir, dataclasses.replace(run, problem=dataclasses.replace(run.problem, plant=plant))
 
 
