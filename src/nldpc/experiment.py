@@ -62,8 +62,8 @@ __all__ = ["train_run", "resume_run", "evaluate_run", "reference_costs"]
 
 # Files of a run that a fresh run in the same folder replaces; model.json first (the commit point), so
 # that no moment leaves a complete model beside artefacts of another one.
-_STALE = ("model.json", "model.safetensors", *DERIVED, CHECKPOINT, LOG, LYAPUNOV_LOG, "splits.safetensors", "config.toml",
-          PLANT_DIR, "model.safetensors.pending", "config.toml.pending")
+_STALE = ("model.json", "model.safetensors", *DERIVED, CHECKPOINT, LOG, LYAPUNOV_LOG, "splits.safetensors",
+          "config.toml", PLANT_DIR, "model.safetensors.pending", "config.toml.pending")
 
 
 def _clear_run(run_dir: Path) -> None:
