@@ -278,7 +278,7 @@ def test_certify_run_without_a_formal_part_still_writes_the_statistical_one(tiny
     assert "formal certificate: not available: " in cert["statement"] and "STATISTICAL" in cert["statement"]
     from nldpc.figures._common import certificate_level, certificate_statements, read_certificate
 
-    assert certificate_level(read_certificate(run_dir)) is None
+    assert certificate_level(read_certificate(run)) is None
     assert any("formal certificate: not available: " in s for s in certificate_statements(cert))
     from nldpc.report import write_report
 
@@ -287,10 +287,12 @@ def test_certify_run_without_a_formal_part_still_writes_the_statistical_one(tiny
 
 
 def test_certify_cli_exits_0_and_prints_why_the_formal_part_is_missing(tiny_run, tmp_path, monkeypatch, capsys):
+    from nldpc import cli_certify
     from nldpc.certificates import certify as certify_mod
 
     run_dir, run = _unsupported_copy(tiny_run, tmp_path, function_plant=True)
     monkeypatch.setattr(certify_mod, "load", lambda path: run)
+    monkeypatch.setattr(cli_certify, "load_run", lambda args: run)
     code = main(["--threads", "1", "certify", str(run_dir), "--m", "300", "--delta", "1e-3", "--steps", "10",
                  "--time-limit", "4", "--compare-time-limit", "2"])
     assert code == 0

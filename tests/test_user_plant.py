@@ -133,11 +133,11 @@ def test_user_plant_from_a_file_trains_from_a_config_end_to_end(plant_file, tmp_
     assert run.problem.state_set.lower.tolist() == [-10.0, -5.0]
     assert run.problem.input_set.lower.tolist() == pytest.approx([-2.0 * 9.81])
     assert run.info["training"]["status"] == "complete"
-    results = nldpc.evaluate_run(tmp_path / "run")
+    results = nldpc.evaluate_run(nldpc.load(tmp_path / "run", trust_code=True))
     res = results["|x_i| <= 1"]
     assert res.reach_rate == 1.0 and res.state_violations == 0 and res.input_violations == 0
     # Reloaded from the run folder, the policy holds the mass at 10 m in physical units.
-    loaded = nldpc.load(tmp_path / "run")
+    loaded = nldpc.load(tmp_path / "run", trust_code=True)
     x0 = torch.tensor([[0.8, -0.5]])
     traj = loaded.problem.plant.operating_point.trajectory_to_physical(
         nldpc.closed_loop(loaded.problem.plant, loaded.policy, x0, 60))

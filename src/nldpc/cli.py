@@ -113,7 +113,7 @@ def _cmd_train(args) -> int:
     if resume is not None:
         if args.config or args.out or args.epochs is not None or args.overwrite:
             raise ConfigError("train --resume RUN_DIR continues a run with its saved config and folder: "
-                              "give no CONFIG, --out, --epochs or --overwrite with it")
+                              "give no CONFIG, --out or --epochs (nor --overwrite) with it")
         out = Path(resume)
         print(f"resuming the run in {out}", file=sys.stderr)
     else:
