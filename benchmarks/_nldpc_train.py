@@ -23,13 +23,13 @@ def main(argv: list[str]) -> int:
     import torch
 
     import nldpc
-    import nldpc.experiment as experiment
+    import nldpc.run.experiment as experiment
 
     import_s = time.perf_counter() - t0
     torch.set_num_threads(threads)
     # The first AdamW of a process costs seconds of one-time set-up (NeuroMANCER's side builds
     # its optimizer before its clock starts): pay it here, outside the CPU clock of train().
-    from nldpc.training import adamw
+    from nldpc.training.loop import adamw
 
     adamw([torch.nn.Parameter(torch.zeros(1))], lr=1e-3, weight_decay=0.0)
     cpu = [0.0]

@@ -41,10 +41,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench  # noqa: E402
 
 import nldpc  # noqa: E402
-from nldpc.artifacts import read_json  # noqa: E402
-from nldpc.config import default_config_path  # noqa: E402
 from nldpc.evaluation import VIOLATION_TOL, uniform_box_states  # noqa: E402
-from nldpc.experiment import reference_costs  # noqa: E402
+from nldpc.run.config import default_config_path  # noqa: E402
+from nldpc.run.evaluate import reference_costs  # noqa: E402
+from nldpc.run.folder import read_json  # noqa: E402
 from nldpc.sets import Box  # noqa: E402
 
 # Acceptance of issue 3, per config and region: (reach, decrease, cost ratio) lower/upper bounds.

@@ -29,9 +29,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench  # noqa: E402
 
 import nldpc  # noqa: E402
-from nldpc.config import default_config_path, with_overrides  # noqa: E402
-from nldpc.loss import nldpc_loss  # noqa: E402
-from nldpc.training import adamw  # noqa: E402
+from nldpc.run.config import default_config_path, with_overrides  # noqa: E402
+from nldpc.training.loop import adamw  # noqa: E402
+from nldpc.training.loss import nldpc_loss  # noqa: E402
 
 
 def _models(cfg):

@@ -43,7 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench  # noqa: E402
 
 import nldpc  # noqa: E402
-from nldpc.config import with_overrides  # noqa: E402
+from nldpc.run.config import with_overrides  # noqa: E402
 
 
 def random_plant(nx: int, nu: int, *, seed: int, radius: float = 1.1) -> tuple[np.ndarray, np.ndarray]:
@@ -126,15 +126,15 @@ def profile(base, *, horizon: int, samples: int, epochs: int) -> str:
     train_point(cfg)
     prof.disable()
     st = pstats.Stats(prof).stats  # type: ignore[attr-defined]
-    parts = {"train (whole loop)": ("training.py", "train"),
-             "loss forward, all (train + dev)": ("loss.py", "nldpc_loss"),
-             "- of which dev loss (no grad)": ("training.py", "dev_loss"),
+    parts = {"train (whole loop)": ("training/loop.py", "train"),
+             "loss forward, all (train + dev)": ("training/loss.py", "nldpc_loss"),
+             "- of which dev loss (no grad)": ("training/loop.py", "dev_loss"),
              "- of which closed-loop rollout": ("rollout.py", "closed_loop"),
              "- of which open-loop rollout": ("rollout.py", "open_loop"),
-             "- of which V (ICNN) forward": ("lyapunov.py", "forward"),
-             "- of which policy forward (also inside the rollout)": ("policy.py", "forward"),
+             "- of which V (ICNN) forward": ("nn/lyapunov.py", "forward"),
+             "- of which policy forward (also inside the rollout)": ("nn/policy.py", "forward"),
              "backward": ("_tensor.py", "backward"), "optimizer step": ("optimizer.py", "wrapper"),
-             "weight copies (_state)": ("training.py", "_state"), "finite checks": ("training.py", "_finite")}
+             "weight copies (_state)": ("training/loop.py", "_state"), "finite checks": ("training/loop.py", "_finite")}
     found = {}
     for (fname, _, func), (_, _, _, cum, _) in st.items():
         for label, (f, fn) in parts.items():

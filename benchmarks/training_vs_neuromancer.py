@@ -48,8 +48,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench  # noqa: E402
 
 import nldpc  # noqa: E402
-from nldpc.config import config_to_toml, with_overrides  # noqa: E402
-from nldpc.experiment import reference_costs  # noqa: E402
+from nldpc.run.config import config_to_toml, with_overrides  # noqa: E402
+from nldpc.run.evaluate import reference_costs  # noqa: E402
 
 NEUROMANCER = "neuromancer==1.5.6"
 VENV = _bench.ROOT / ".bench-venvs" / "neuromancer"

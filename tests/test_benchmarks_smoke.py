@@ -99,7 +99,7 @@ def test_training_vs_neuromancer_with_neuromancer(tmp_path):
 def test_neuromancer_policy_scoring_with_a_stand_in():
     """What the NeuroMANCER script writes (weights, checks, closed loop, V) is scored with our metrics."""
     import nldpc
-    from nldpc.config import with_overrides
+    from nldpc.run.config import with_overrides
 
     bench = _module("training_vs_neuromancer")
     cfg = with_overrides(nldpc.load_config(bench.PAPER), evaluation={"count": 8, "steps": 10})

@@ -253,7 +253,7 @@ def _unsupported_copy(tiny_run, tmp_path, function_plant: bool = False):
     import dataclasses
     import shutil
 
-    from nldpc.artifacts import load
+    from nldpc.run.folder import load
 
     run_dir = tmp_path / "bent"
     shutil.copytree(tiny_run, run_dir)
@@ -287,8 +287,8 @@ def test_certify_run_without_a_formal_part_still_writes_the_statistical_one(tiny
 
 
 def test_certify_cli_exits_0_and_prints_why_the_formal_part_is_missing(tiny_run, tmp_path, monkeypatch, capsys):
-    from nldpc import cli_certify
     from nldpc.certificates import certify as certify_mod
+    from nldpc.cli import certify as cli_certify
 
     run_dir, run = _unsupported_copy(tiny_run, tmp_path, function_plant=True)
     monkeypatch.setattr(certify_mod, "load", lambda path: run)

@@ -10,7 +10,7 @@ import torch
 import nldpc
 from conftest import tiny_config_dict
 from nldpc.cli import main
-from nldpc.config import config_to_toml
+from nldpc.run.config import config_to_toml
 
 
 def _write_config(tmp_path, **sections):

@@ -17,7 +17,7 @@ from conftest import DI_A, DI_B, tiny_config_dict  # noqa: E402
 from nldpc.baselines import optimal_costs  # noqa: E402
 from nldpc.cli import main  # noqa: E402
 from nldpc.comparison import Comparison, compare, comparison_table, parse_against  # noqa: E402
-from nldpc.config import config_to_toml  # noqa: E402
+from nldpc.run.config import config_to_toml  # noqa: E402
 
 STEPS = 30
 

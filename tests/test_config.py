@@ -6,7 +6,7 @@ import pytest
 
 import nldpc
 from conftest import tiny_config_dict
-from nldpc.config import ConfigError, config_to_toml, load_config
+from nldpc.run.config import ConfigError, config_to_toml, load_config
 
 SHIPPED = ["double_integrator_paper", "double_integrator"]
 

@@ -8,7 +8,7 @@ import torch
 
 import nldpc
 from conftest import DI_A, DI_B
-from nldpc.policy import MLPPolicy
+from nldpc.nn.policy import MLPPolicy
 
 
 def test_box_violation_and_contains():

@@ -16,12 +16,12 @@ import torch
 
 import nldpc
 from conftest import tiny_config_dict
-from nldpc.artifacts import read_json
-from nldpc.checkpoint import read_log
 from nldpc.cli import main
-from nldpc.config import ConfigError
-from nldpc.experiment import resume_run
-from nldpc.storage import CorruptFileError, load_tensors, save_tensors
+from nldpc.run.checkpoint import read_log
+from nldpc.run.config import ConfigError
+from nldpc.run.experiment import resume_run
+from nldpc.run.folder import read_json
+from nldpc.run.storage import CorruptFileError, load_tensors, save_tensors
 
 CONFIG = tiny_config_dict(training={"epochs": 4, "checkpoint_every": 2},
                           initial_states={"n_train": 32, "n_dev": 16, "n_test": 8},

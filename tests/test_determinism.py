@@ -9,8 +9,8 @@ import torch
 
 import nldpc
 from conftest import tiny_config_dict
-from nldpc.checkpoint import read_log
-from nldpc.storage import load_tensors
+from nldpc.run.checkpoint import read_log
+from nldpc.run.storage import load_tensors
 
 # Mini-batches, so that the seeded shuffling is exercised too.
 CONFIG = tiny_config_dict(training={"epochs": 6, "batch_size": 16, "checkpoint_every": 4},

@@ -272,7 +272,7 @@ def _exact_rayleigh(M: np.ndarray, P: np.ndarray, v: np.ndarray) -> Fr:
 
 
 def test_robust_decrease_holds_for_every_matrix_in_the_enclosure():
-    from nldpc.local_decrease import discrete_lyapunov
+    from nldpc.training.local_decrease import discrete_lyapunov
 
     Mc = torch.tensor([[0.9, 0.5], [-0.1, 0.8]], dtype=F64)
     Mr = torch.full((2, 2), 0.02, dtype=F64)

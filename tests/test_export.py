@@ -17,10 +17,10 @@ import torch
 
 import nldpc
 from nldpc import export
-from nldpc.activations import SmoothReLU
 from nldpc.cli import main as cli_main
 from nldpc.export import c_export, onnx_export, torchscript_export
 from nldpc.export.aoti_export import CompileError, compile_package, load_package
+from nldpc.nn.activations import SmoothReLU
 
 GCC = shutil.which("gcc")
 needs_gcc = pytest.mark.skipif(GCC is None, reason="gcc not found")

@@ -17,9 +17,9 @@ from matplotlib.figure import Figure  # noqa: E402
 
 import nldpc  # noqa: E402
 from nldpc import figures  # noqa: E402
-from nldpc.artifacts import made_from  # noqa: E402
 from nldpc.figures import FIGURES  # noqa: E402
 from nldpc.report import write_report  # noqa: E402
+from nldpc.run.folder import made_from  # noqa: E402
 
 TINY = {
     "name": "tiny_di",
@@ -168,7 +168,7 @@ def test_missing_matplotlib_names_the_extra(monkeypatch):
 
 
 class _FakeCertify:
-    """Stands in for ``nldpc.cli_certify`` (written elsewhere): writes a certificate.json."""
+    """Stands in for ``nldpc.cli.certify`` (written elsewhere): writes a certificate.json."""
 
     HELP = "fake certify"
 
@@ -194,7 +194,7 @@ def test_cli_report_and_main_job(run, tmp_path, monkeypatch, capsys):
     assert cli.main(["report", str(run.run_dir), "--no-html", "--no-figures", "--plane", "2,1"]) == 0
     assert f"report: {run.run_dir / 'report.md'}" in capsys.readouterr().out
     cfg = tmp_path / "tiny.toml"
-    cfg.write_text(nldpc.config.config_to_toml(nldpc.config_from_dict(TINY)))
+    cfg.write_text(nldpc.run.config.config_to_toml(nldpc.config_from_dict(TINY)))
     out = tmp_path / "main_job"
     assert cli.main(["run", str(cfg), "--out", str(out), "--quiet"]) == 0
     captured = capsys.readouterr()

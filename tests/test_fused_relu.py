@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from nldpc.fused_relu import MIN_BATCH, relu_network, stack_layers
-from nldpc.lyapunov import ICNNLyapunov
-from nldpc.policy import MLPPolicy
+from nldpc.nn.fused_relu import MIN_BATCH, relu_network, stack_layers
+from nldpc.nn.lyapunov import ICNNLyapunov
+from nldpc.nn.policy import MLPPolicy
 
 N = MIN_BATCH + 3  # enough rows for the fused path
 

@@ -8,7 +8,7 @@ import torch
 
 import nldpc
 from conftest import DI_A, DI_B, tiny_config_dict
-from nldpc.local_decrease import closed_loop_jacobian, discrete_lyapunov, repair_local_decrease
+from nldpc.training.local_decrease import closed_loop_jacobian, discrete_lyapunov, repair_local_decrease
 
 
 def _lqr_policy():

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import nldpc
-from nldpc.activations import SmoothReLU
+from nldpc.nn.activations import SmoothReLU
 
 CASES = [("relu", "value"), ("relu", "tangent"), ("smooth_relu", "value"), ("smooth_relu", "tangent"),
          ("softplus", "value")]

@@ -8,7 +8,7 @@ import torch
 
 import nldpc
 from conftest import DI_A, DI_B, tiny_config_dict
-from nldpc.lyapunov_states import converging_states
+from nldpc.training.lyapunov_states import converging_states
 
 
 def _lqr_policy(problem):

@@ -21,9 +21,9 @@ import torch
 
 import nldpc
 from conftest import tiny_config_dict
-from nldpc.config import ConfigError
-from nldpc.experiment import training_problem
-from nldpc.loss import decrease_penalty, nldpc_loss
+from nldpc.run.config import ConfigError
+from nldpc.run.experiment import training_problem
+from nldpc.training.loss import decrease_penalty, nldpc_loss
 
 F64 = torch.float64
 A = [[1.1, 0.2], [0.0, 0.9]]

@@ -7,16 +7,16 @@ import pytest
 import torch
 
 import nldpc
-from nldpc.config import ConfigError, config_from_dict, config_to_toml, default_config_path, load_config
-from nldpc.continuous import ContinuousLinearPlant, ContinuousPlant, discretize_linear, integrate
-from nldpc.equilibrium import OperatingPoint, ShiftedPlant, operating_point_of
-from nldpc.pvtol import (
+from nldpc.plants.continuous import ContinuousLinearPlant, ContinuousPlant, discretize_linear, integrate
+from nldpc.plants.operating_point import OperatingPoint, ShiftedPlant, operating_point_of
+from nldpc.plants.pvtol import (
     PVTOLParameters,
     pvtol_dynamics,
     pvtol_linear_plant,
     pvtol_linearization,
     pvtol_nonlinear_plant,
 )
+from nldpc.run.config import ConfigError, config_from_dict, config_to_toml, default_config_path, load_config
 
 P = PVTOLParameters()
 BOX5 = {"x_min": -5.0, "x_max": 5.0, "u_min": -5.0, "u_max": 5.0}
@@ -332,7 +332,7 @@ def test_continuous_linear_config_matches_pvtol_plant():
 
 def test_plant_from_control_statespace():
     control = pytest.importorskip("control")
-    from nldpc.interop import plant_from_statespace, statespace_from_plant
+    from nldpc.plants.statespace import plant_from_statespace, statespace_from_plant
 
     A_c, B_c = pvtol_linearization(P)
     sys_c = control.ss(A_c, B_c, np.eye(6), np.zeros((6, 2)), states=list("abcdef"), inputs=["F1", "F2"])

@@ -19,10 +19,10 @@ import torch
 
 import nldpc
 from conftest import tiny_config_dict
-from nldpc.checkpoint import load_checkpoint, read_log
 from nldpc.cli import main
-from nldpc.config import config_to_toml
-from nldpc.experiment import resume_run
+from nldpc.run.checkpoint import load_checkpoint, read_log
+from nldpc.run.config import config_to_toml
+from nldpc.run.experiment import resume_run
 
 EPOCHS = 24
 CONFIG = tiny_config_dict(training={"epochs": EPOCHS, "checkpoint_every": 3, "batch_size": 32},
@@ -146,7 +146,7 @@ def test_keyboard_interrupt_inside_the_library_saves_the_best_weights(tmp_path, 
 
 
 def test_divergence_names_epoch_and_term_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch, capsys):
-    import nldpc.training as training
+    import nldpc.training.loop as training
 
     real, calls = training.nldpc_loss, {"n": 0}
 
@@ -177,7 +177,7 @@ def test_divergence_names_epoch_and_term_and_keeps_the_last_good_checkpoint(tmp_
 
 
 def test_a_crash_during_the_final_commit_leaves_the_old_or_the_new_model(tmp_path, monkeypatch):
-    import nldpc.artifacts as artifacts
+    import nldpc.run.folder as artifacts
 
     cfg = nldpc.config_from_dict(tiny_config_dict(training={"epochs": 2}))
     run = nldpc.train_run(cfg, tmp_path / "run", progress=False)
@@ -368,7 +368,7 @@ def test_ctrl_c_in_the_v_phase_saves_the_best_weights_and_resumes(tmp_path, v_re
 
 
 def test_a_joint_checkpoint_without_a_phase_resumes_both_phases(tmp_path, v_reference, one_thread):
-    from nldpc.storage import load_tensors, save_tensors
+    from nldpc.run.storage import load_tensors, save_tensors
 
     run_dir = tmp_path / "run"
     with pytest.raises(_Killed):  # killed at joint epoch 4: checkpoint of epoch 3
@@ -386,7 +386,7 @@ def test_a_joint_checkpoint_without_a_phase_resumes_both_phases(tmp_path, v_refe
 def test_a_damaged_v_phase_checkpoint_or_log_is_refused_naming_the_file(tmp_path, one_thread):
     import shutil
 
-    from nldpc.storage import load_tensors, save_tensors
+    from nldpc.run.storage import load_tensors, save_tensors
 
     good = tmp_path / "good"
     nldpc.train_run(nldpc.config_from_dict(CONFIG_V), good, progress=False, stop=_at_call(JOINT + 4, lambda: True))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from nldpc.storage import CorruptFileError, atomic_write_text, load_tensors, save_tensors
+from nldpc.run.storage import CorruptFileError, atomic_write_text, load_tensors, save_tensors
 
 
 def test_roundtrip_and_compatibility_with_safetensors(tmp_path):
@@ -50,7 +50,7 @@ def test_atomic_write_leaves_old_file_on_failure(tmp_path, monkeypatch):
     def boom(*args):
         raise OSError("disk full")
 
-    monkeypatch.setattr("nldpc.storage.os.replace", boom)
+    monkeypatch.setattr("nldpc.run.storage.os.replace", boom)
     with pytest.raises(OSError, match="disk full"):
         atomic_write_text(p, "new")
     assert p.read_text() == "old"
@@ -87,9 +87,9 @@ def test_atomic_write_removes_its_temporary_file_when_the_write_fails(tmp_path, 
     def boom(fd):
         raise OSError("I/O error")
 
-    monkeypatch.setattr("nldpc.storage.os.fsync", boom)
+    monkeypatch.setattr("nldpc.run.storage.os.fsync", boom)
     with pytest.raises(OSError, match="I/O error"):
         atomic_write_text(p, "new")
-    monkeypatch.setattr("nldpc.storage.os.fsync", real_fsync)
+    monkeypatch.setattr("nldpc.run.storage.os.fsync", real_fsync)
     assert p.read_text() == "old"
     assert [q.name for q in tmp_path.iterdir()] == ["f.txt"]

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import nldpc
-from nldpc.policy import MLPPolicy
+from nldpc.nn.policy import MLPPolicy
 
 
 def _models(seed=0):
@@ -80,7 +80,7 @@ def test_bad_training_options_fail_before_training(di_problem):
 def test_refine_lyapunov_resumes_from_an_epoch_bit_identical_and_stops_on_request(di_problem):
     import copy
 
-    from nldpc.training import BestSoFar
+    from nldpc.training.loop import BestSoFar
 
     gen = torch.Generator().manual_seed(0)
     X = di_problem.initial_states.sample(32, generator=gen)

@@ -16,9 +16,9 @@ import torch
 
 import nldpc
 from conftest import tiny_config_dict
-from nldpc.artifacts import UntrustedCodeError, made_from, read_derived
 from nldpc.cli import main
-from nldpc.config import config_to_toml
+from nldpc.run.config import config_to_toml
+from nldpc.run.folder import UntrustedCodeError, made_from, read_derived
 
 
 def _write_config(path, **sections):

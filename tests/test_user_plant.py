@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import nldpc
-from nldpc.config import ConfigError, config_from_dict
+from nldpc.run.config import ConfigError, config_from_dict
 
 # A hovering mass in physical units: height h (m), vertical speed v (m/s), thrust T (N).
 # The model is written the way a user would, with a dataclass for its parameters; its
@@ -147,7 +147,7 @@ def test_user_plant_from_a_file_trains_from_a_config_end_to_end(plant_file, tmp_
 
 
 def test_user_plant_from_an_installed_module():
-    cfg = config_from_dict({"plant": {"type": "python", "factory": "nldpc.pvtol:pvtol_linear_plant",
+    cfg = config_from_dict({"plant": {"type": "python", "factory": "nldpc.plants.pvtol:pvtol_linear_plant",
                                       "kwargs": {"dt": 0.1, "discretization": "euler"}}})
     plant = nldpc.build_plant(cfg)
     assert plant.dt == 0.1 and plant.method == "euler" and plant.state_names[2] == "theta"

@@ -230,7 +230,7 @@ def test_instance_patched_plant_step_is_refused():
 
 
 def test_stock_linear_plant_subclasses_are_accepted():
-    from nldpc.continuous import ContinuousLinearPlant
+    from nldpc.plants.continuous import ContinuousLinearPlant
 
     plant = ContinuousLinearPlant([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]], dt=0.1)
     cl = closed_loop_model(plant, _policy(K))

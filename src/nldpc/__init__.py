@@ -11,27 +11,34 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from .artifacts import TrainedRun, load
-from .builders import build_lyapunov, build_plant, build_policy, build_problem, make_splits
-from .config import ConfigError, ExperimentConfig, config_from_dict, default_config_path, load_config
-from .continuous import ContinuousLinearPlant, ContinuousPlant, discretize_linear, integrate
-from .equilibrium import OperatingPoint, ShiftedPlant, attach_operating_point, operating_point_of
 from .evaluation import EvaluationResult, evaluate, rollout_metrics, uniform_box_states
-from .experiment import evaluate_run, resume_run, train_run
-from .interop import plant_from_statespace, statespace_from_plant
-from .local_decrease import closed_loop_jacobian, repair_local_decrease
-from .loss import LossTerms, nldpc_loss
 from .lqr import lqr_gain, solve_dare
-from .lyapunov import ICNNLyapunov, QuadraticLyapunov
-from .lyapunov_states import converging_states
-from .plants import FunctionPlant, LinearPlant, Plant
-from .policy import MLPPolicy
+from .nn.lyapunov import ICNNLyapunov, QuadraticLyapunov
+from .nn.policy import MLPPolicy
+from .plants.base import FunctionPlant, LinearPlant, Plant
+from .plants.continuous import ContinuousLinearPlant, ContinuousPlant, discretize_linear, integrate
+from .plants.operating_point import OperatingPoint, ShiftedPlant, attach_operating_point, operating_point_of
+from .plants.pvtol import (
+    PVTOLParameters,
+    pvtol_dynamics,
+    pvtol_linear_plant,
+    pvtol_linearization,
+    pvtol_nonlinear_plant,
+)
+from .plants.statespace import plant_from_statespace, statespace_from_plant
 from .problem import ControlProblem, NormalStates, SampledStates, UniformStates
-from .pvtol import PVTOLParameters, pvtol_dynamics, pvtol_linear_plant, pvtol_linearization, pvtol_nonlinear_plant
-from .rollout import Trajectory, closed_loop, open_loop
+from .rollout import Trajectory, closed_loop, closed_loop_jacobian, open_loop
+from .run.build import build_lyapunov, build_plant, build_policy, build_problem, make_splits
+from .run.config import ConfigError, ExperimentConfig, config_from_dict, default_config_path, load_config
+from .run.evaluate import evaluate_run
+from .run.experiment import resume_run, train_run
+from .run.folder import TrainedRun, load
+from .run.storage import CorruptFileError
 from .sets import Box, InequalitySet
-from .storage import CorruptFileError
-from .training import TrainingDiverged, TrainingResult, refine_lyapunov, train
+from .training.local_decrease import repair_local_decrease
+from .training.loop import TrainingDiverged, TrainingResult, refine_lyapunov, train
+from .training.loss import LossTerms, nldpc_loss
+from .training.lyapunov_states import converging_states
 
 __all__ = [
     "__version__",

@@ -4,7 +4,7 @@
 problem's own plant and scores them with the same checks (:func:`nldpc.rollout_metrics`):
 reach rate, constraint violations, closed-loop cost and its ratio to the optimal
 constrained cost, and the wall time of one control step (median and 99th percentile).
-:func:`compare_run` does it for a run folder on the held-out states of
+:func:`nldpc.run.evaluate.compare_run` does it for a run folder on the held-out states of
 :func:`nldpc.evaluate_run`.
 
 The baselines are built from the linearization at the origin with the problem's weights and
@@ -13,7 +13,8 @@ extra). On a nonlinear plant they are still simulated on the nonlinear model.
 
 Example
 -------
->>> from nldpc.comparison import compare_run, comparison_table   # doctest: +SKIP
+>>> from nldpc.comparison import comparison_table                # doctest: +SKIP
+>>> from nldpc.run.evaluate import compare_run                   # doctest: +SKIP
 >>> print(comparison_table(compare_run("runs/di", against=("lqr", "mpc"))))  # doctest: +SKIP
 """
 
@@ -22,18 +23,16 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from .evaluation import TrajectoryChecks, rollout_metrics, uniform_box_states
-from .plants import plant_dtype
+from .evaluation import TrajectoryChecks, rollout_metrics
+from .plants.base import plant_dtype
 from .problem import ControlProblem
 from .rollout import Trajectory, closed_loop
-from .sets import Box
 
-__all__ = ["BASELINES", "ControllerMetrics", "Comparison", "compare", "compare_run", "comparison_table",
+__all__ = ["BASELINES", "ControllerMetrics", "Comparison", "compare", "comparison_table",
            "parse_against"]
 
 BASELINES = ("lqr", "mpc")
@@ -341,59 +340,6 @@ def compare(
     return Comparison(region=region, n_states=m, n_stabilizable=None if stabilizable is None else n_s,
                       steps=int(steps), reach_tol=float(reach_tol), ball=float(ball), mean_optimal_cost=mean_opt,
                       controllers=tuple(rows))
-
-
-def compare_run(
-    run,
-    *,
-    against: Sequence[str] = BASELINES,
-    mpc_horizon: int = 10,
-    mpc_options: dict | None = None,
-    timed_states: int = 20,
-    write: bool = True,
-) -> dict[str, Comparison]:
-    """:func:`compare` on the held-out states of :func:`nldpc.evaluate_run`, one set per evaluation box.
-
-    Parameters
-    ----------
-    run : TrainedRun, str or Path
-        A trained run or its folder.
-    against, mpc_horizon, mpc_options, timed_states
-        As in :func:`compare`.
-    write : bool, keyword-only
-        Write ``comparison.json`` into the run folder.
-
-    Returns
-    -------
-    dict of str to Comparison
-        Keyed by region, e.g. ``"|x_i| <= 4"``.
-    """
-    from .artifacts import TrainedRun, load, made_from, write_json
-    from .experiment import reference_costs
-
-    if not isinstance(run, TrainedRun):
-        run = load(run)
-    ec, problem = run.config.evaluation, run.problem
-    out: dict[str, Comparison] = {}
-    for i, b in enumerate(ec.boxes):
-        region = f"|x_i| <= {b:g}"
-        x0 = uniform_box_states(Box.symmetric(b, problem.nx), ec.count, seed=ec.seed + i)
-        ref = reference_costs(problem, x0, ec.steps)
-        out[region] = compare(
-            problem, run.policy, run.lyapunov, x0, against=against, steps=ec.steps, reach_tol=ec.reach_tol,
-            ball=ec.ball, stabilizable=None if ref is None else ref.feasible,
-            optimal_cost=None if ref is None else ref.cost, mpc_horizon=mpc_horizon, mpc_options=mpc_options,
-            timed_states=timed_states, region=region,
-        )
-    if write and run.run_dir is not None:
-        write_json(Path(run.run_dir) / "comparison.json", {
-            "made_from": made_from(run.info),
-            "comparison": {k: v.to_dict() for k, v in out.items()},
-            "against": list(parse_against(against)), "mpc_horizon": int(mpc_horizon),
-            "timed_states": int(timed_states), "threads": torch.get_num_threads(),
-            "config": {"count": ec.count, "steps": ec.steps, "seed": ec.seed, "boxes": list(ec.boxes)},
-        })
-    return out
 
 
 def _fmt_time(s: float) -> str:

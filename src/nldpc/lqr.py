@@ -1,4 +1,4 @@
-"""Discrete-time LQR: the algebraic Riccati equation and the optimal linear gain.
+"""Discrete-time LQR: the algebraic Riccati equation, the optimal linear gain, the Lyapunov equation.
 
 Written in numpy so that the core needs no scipy; the tests check it against
 ``scipy.linalg.solve_discrete_are``.
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["solve_dare", "lqr_gain"]
+__all__ = ["solve_dare", "lqr_gain", "discrete_lyapunov"]
 
 
 def solve_dare(
@@ -94,3 +94,10 @@ def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tupl
     B = np.asarray(B, dtype=float)
     K = -np.linalg.solve(np.asarray(R, dtype=float) + B.T @ P @ B, B.T @ P @ np.asarray(A, dtype=float))
     return K, P
+
+
+def discrete_lyapunov(M: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """``P`` with ``M' P M - P = -Q`` (``M`` Schur), symmetrised; shape ``(nx, nx)``."""
+    n = M.shape[0]
+    P = np.linalg.solve(np.eye(n * n) - np.kron(M.T, M.T), Q.reshape(-1)).reshape(n, n)
+    return 0.5 * (P + P.T)

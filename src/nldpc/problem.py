@@ -7,12 +7,12 @@ training starts, with errors that name the offending field.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from .plants import Plant, plant_dtype
+from .plants.base import Plant, plant_dtype
 from .sets import Box, ConstraintSet
 
 __all__ = ["ControlProblem", "NormalStates", "UniformStates", "SampledStates", "InitialStates"]
@@ -128,7 +128,6 @@ class ControlProblem:
     decrease_rate: float = 0.0
     decrease_penalty: str = "absolute"
     decrease_ball: float = 0.0
-    extras: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         nx, nu = self.plant.nx, self.plant.nu

@@ -6,14 +6,16 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
-from .plants import Plant
-from .policy import MLPPolicy
+from .nn.policy import MLPPolicy
+from .plants.base import Plant
 
-__all__ = ["Trajectory", "closed_loop", "open_loop"]
+__all__ = ["Trajectory", "closed_loop", "open_loop", "closed_loop_jacobian"]
 
 
 @dataclass(frozen=True)
@@ -59,3 +61,12 @@ def open_loop(plant: Plant, policy: MLPPolicy, x0: torch.Tensor) -> Trajectory:
         x = plant.step(x, U[:, k])
         xs.append(x)
     return Trajectory(torch.stack(xs, 1), U)
+
+
+def closed_loop_jacobian(problem, policy: torch.nn.Module) -> np.ndarray:
+    """``M = A + B d[pi(x)]_0/dx`` at the origin (float64 autograd), shape ``(nx, nx)``."""
+    A, B = problem.plant.linearization()
+    pol = copy.deepcopy(policy).double().eval()
+    J = torch.autograd.functional.jacobian(lambda x: pol.first_action(x)[0],
+                                           torch.zeros(1, problem.nx, dtype=torch.float64))
+    return A + B @ J.reshape(problem.nu, problem.nx).numpy()

@@ -90,9 +90,6 @@ class LinBounds:
         """``sum_j |C_ij| + |D_ij|`` (intercepts included), shape ``(k, M)``: scale of rounding errors."""
         return self.C.abs().sum(1) + self.D.abs().sum(1)
 
-    def _mass(self) -> torch.Tensor:
-        return self.mass
-
     @staticmethod
     def _fresh(C: torch.Tensor, D: torch.Tensor, slack: torch.Tensor) -> LinBounds:
         """Bounds ``(C, D)`` with ``slack`` added to ``D``'s intercept in place (``D`` must be new)."""

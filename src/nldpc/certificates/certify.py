@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..artifacts import TrainedRun, load, made_from, versions, write_json
-from ..local_decrease import closed_loop_jacobian, discrete_lyapunov
-from ..lqr import solve_dare
+from ..lqr import discrete_lyapunov, solve_dare
+from ..rollout import closed_loop_jacobian
+from ..run.folder import TrainedRun, load, made_from, versions, write_json
 from .ball import suggest_ball
 from .networks import UnsupportedModelError
 from .statistical import StatisticalCertificate, samples_needed, statistical_certificate

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..local_decrease import discrete_lyapunov
+from ..lqr import discrete_lyapunov
 from .bounds import ROUND, LinBounds, gamma, imatmul, up
 from .networks import ClosedLoopModel, QuadraticModel, _point
 from .relax import Clamp, LeakyReLU, ReLU, relax

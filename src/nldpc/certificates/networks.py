@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from ..lyapunov import ICNNLyapunov, QuadraticLyapunov
-from ..plants import LinearPlant, Plant
-from ..policy import MLPPolicy
+from ..nn.lyapunov import ICNNLyapunov, QuadraticLyapunov
+from ..nn.policy import MLPPolicy
+from ..plants.base import LinearPlant, Plant
 from .bounds import ROUND, LinBounds, down, gamma, imatmul, interval_mul, quad_diff_upper, to_centre_radius, up
 from .relax import Clamp, Monotone, ReLU, SmoothReLU, TanhSaturation, relax, scalar_function, square_lines
 
@@ -97,7 +97,7 @@ def _activation(module: torch.nn.Module, what: str, *, allowed: tuple[str, ...])
     Exact types only (a subclass may compute anything); parameters that do not change the
     function (``inplace``) are ignored.
     """
-    from ..activations import SmoothReLU as TorchSmoothReLU
+    from ..nn.activations import SmoothReLU as TorchSmoothReLU
 
     t = type(module)
     if t is torch.nn.ReLU:
@@ -481,7 +481,7 @@ def check_linear_plant(plant: Plant) -> None:
 
     The class alone proves nothing: a :class:`~nldpc.LinearPlant` subclass (or instance) with
     its own ``step`` may add any term. Accepted: a ``LinearPlant`` (or a subclass such as
-    :class:`~nldpc.continuous.ContinuousLinearPlant`) whose ``step``/``forward`` are the stock ones,
+    :class:`~nldpc.plants.continuous.ContinuousLinearPlant`) whose ``step``/``forward`` are the stock ones,
     with plain tensors ``A`` and ``B`` and no forward hooks.
     """
     if not isinstance(plant, LinearPlant):

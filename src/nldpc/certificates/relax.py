@@ -276,7 +276,7 @@ def square_lines(lo: torch.Tensor, hi: torch.Tensor):
 
 
 def scalar_function(name: str, *, smooth_d: float = 0.1, leaky_slope: float = 0.01) -> Monotone:
-    """The relaxation of an activation by its :mod:`nldpc.activations` name.
+    """The relaxation of an activation by its :mod:`nldpc.nn.activations` name.
 
     Raises
     ------

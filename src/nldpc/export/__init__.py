@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..equilibrium import OperatingPoint
+from ..plants.operating_point import OperatingPoint
 from . import aoti_export, c_export, onnx_export, torchscript_export
 from .graph import (
     SUPPORTED_ACTIVATIONS,
@@ -48,7 +48,7 @@ from .graph import (
 )
 
 __all__ = [
-    "Activation", "PolicyGraph", "LyapunovGraph", "ExportCoordinates", "ExportResult",
+    "Activation", "PolicyGraph", "LyapunovGraph", "ExportResult",
     "UnsupportedActivationError", "SUPPORTED_ACTIVATIONS", "FORMATS", "EXPORT_FORMAT_VERSION",
     "policy_graph", "lyapunov_graph", "operating_point", "export_onnx", "export_c", "export_torchscript",
     "export_aoti", "export_run",
@@ -56,8 +56,6 @@ __all__ = [
 
 EXPORT_FORMAT_VERSION = 1
 FORMATS = ("onnx", "c", "torchscript", "aoti")
-# The operating point of an export is the plant's own record type (names, units, x_e, u_e).
-ExportCoordinates = OperatingPoint
 
 
 def _lookup(sources: Sequence, keys: Sequence[str]):
@@ -85,7 +83,7 @@ def operating_point(run) -> OperatingPoint:
     """Operating point, names and units of a run, read defensively.
 
     Looks for ``x_e``/``u_e``, ``state_names``/``input_names`` and ``state_units``/``input_units``
-    on the plant (where :mod:`nldpc.equilibrium` attaches them), then in ``model.json`` and its
+    on the plant (where :mod:`nldpc.plants.operating_point` attaches them), then in ``model.json`` and its
     ``operating_point``/``equilibrium``/``units`` tables; zeros, ``x1..``/``u1..`` and
     ``"unknown"`` where absent.
     """
@@ -128,7 +126,7 @@ def _c_name(name: str) -> str:
 
 
 def _load(run):
-    from ..artifacts import TrainedRun, load
+    from ..run.folder import TrainedRun, load
 
     return run if isinstance(run, TrainedRun) else load(run)
 
@@ -143,7 +141,7 @@ def _metadata(run, graph: PolicyGraph, lyap: LyapunovGraph | None, op: Operating
 
     x_lo, x_hi = _box(run.problem.state_set, graph.x_e)
     u_lo, u_hi = _box(run.problem.input_set, graph.u_e)
-    from ..artifacts import made_from
+    from ..run.folder import made_from
 
     stamp = made_from(run.info)
     return {
@@ -228,7 +226,7 @@ def export_onnx(run, out_dir: str | Path, *, name: str | None = None, sequence: 
     if check:
         meta["check"] = onnx_export.check_against_torch(model, run, graph)
     onnx_export.save(model, files[0], metadata=meta)
-    from ..artifacts import write_json
+    from ..run.folder import write_json
 
     write_json(files[1], meta)
     return ExportResult("onnx", tuple(files), meta)
@@ -268,11 +266,11 @@ def export_c(run, out_dir: str | Path, *, name: str | None = None, dtype: str = 
     meta = _metadata(run, graph, lyap, op, fmt="c", name=stem, dtype=dtype, files=[f.name for f in files],
                      physical=physical_coordinates, functions=functions)
     src = c_export.c_sources(graph, name=stem, dtype=dtype, lyapunov=lyap, comment=c_export.comment_lines(meta))
-    from ..storage import atomic_write_text
+    from ..run.storage import atomic_write_text
 
     atomic_write_text(files[0], src.header)
     atomic_write_text(files[1], src.source)
-    from ..artifacts import write_json
+    from ..run.folder import write_json
 
     write_json(files[2], meta)
     return ExportResult("c", tuple(files), meta)
@@ -301,7 +299,7 @@ def _export_folded(run, out_dir, name, physical: bool, check: bool, *, fmt: str,
         tmp.replace(files[0])  # atomic: a reader sees the old file or the whole new one
     finally:
         tmp.unlink(missing_ok=True)
-    from ..artifacts import write_json
+    from ..run.folder import write_json
 
     write_json(files[1], meta)
     return ExportResult(fmt, tuple(files), meta)

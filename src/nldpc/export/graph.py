@@ -43,7 +43,7 @@ class Activation:
 
 
 def _activation(module: torch.nn.Module, *, label: str | None, where: str) -> Activation:
-    from ..activations import SmoothReLU
+    from ..nn.activations import SmoothReLU
 
     # Exact types: a subclass may compute something else under the same name.
     kind = type(module)
@@ -206,7 +206,7 @@ def lyapunov_graph(lyapunov: torch.nn.Module, *, x_e=None) -> LyapunovGraph:
     The offset ``g(0)`` (and the gradient ``grad g(0)`` for ``offset = "tangent"``) is computed
     once, in float64, and folded into the output layer.
     """
-    from ..lyapunov import ICNNLyapunov, QuadraticLyapunov
+    from ..nn.lyapunov import ICNNLyapunov, QuadraticLyapunov
 
     nx = lyapunov.nx
     shift = _vector(x_e, nx, "x_e")

@@ -193,7 +193,7 @@ def save(model, path: str | Path, *, metadata: dict | None = None) -> None:
     if metadata is not None:
         del model.metadata_props[:]
         onnx.helper.set_model_props(model, {"nldpc": json.dumps(metadata, default=float)})
-    from ..storage import atomic_write_bytes
+    from ..run.storage import atomic_write_bytes
 
     atomic_write_bytes(path, model.SerializeToString())
 

@@ -273,9 +273,9 @@ def read_certificate(run) -> dict | None:
     ----------
     run : TrainedRun
         Only a certificate made from this run's weights and config is returned
-        (:func:`nldpc.artifacts.read_derived`); a stale one is never drawn as the run's.
+        (:func:`nldpc.run.folder.read_derived`); a stale one is never drawn as the run's.
     """
-    from ..artifacts import TrainedRun, read_derived
+    from ..run.folder import TrainedRun, read_derived
 
     if not isinstance(run, TrainedRun):
         raise TypeError(f"read_certificate: expected a TrainedRun (nldpc.load(run_dir)), got {type(run).__name__}")

@@ -202,7 +202,7 @@ def stabilizable_mask(run, X: np.ndarray, *, steps: int | None = None) -> tuple[
     note : str
         Why it is missing (empty when computed).
     """
-    from ..plants import LinearPlant
+    from ..plants.base import LinearPlant
 
     if not isinstance(run.problem.plant, LinearPlant):
         return None, "stabilizable set: not drawn (the plant is not linear)"

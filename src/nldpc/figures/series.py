@@ -60,7 +60,7 @@ def mpc_rollout(run, x0: np.ndarray, steps: int) -> tuple[np.ndarray | None, np.
     note : str
         Why MPC is missing (empty when it ran).
     """
-    from ..plants import LinearPlant
+    from ..plants.base import LinearPlant
 
     if not isinstance(run.problem.plant, LinearPlant):
         return None, None, "MPC: not shown (the plant is not linear)"

@@ -24,8 +24,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..artifacts import TrainedRun, load, made_from, read_derived, versions
-from ..storage import atomic_write_text
+from ..run.folder import TrainedRun, load, made_from, read_derived, versions
+from ..run.storage import atomic_write_text
 from ._doc import Document
 
 __all__ = ["Report", "write_report", "git_revision", "package_versions"]
@@ -131,7 +131,7 @@ def _metrics(run: TrainedRun, notes: list[str]) -> dict | None:
         notes.append("metrics.json missing: the run was evaluated for this report (not saved)")
     else:
         notes.append(f"{found.describe()}: the run was evaluated for this report (not saved)")
-    from ..experiment import evaluate_run
+    from ..run.evaluate import evaluate_run
 
     res = evaluate_run(run, write=False)
     return {"evaluation": {k: v.to_dict() for k, v in res.items()}}

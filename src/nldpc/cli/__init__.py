@@ -18,9 +18,9 @@ from pathlib import Path
 
 import torch
 
-from .config import ConfigError, default_config_path, load_config
-from .storage import CorruptFileError
-from .training import TrainingDiverged
+from ..run.config import ConfigError, default_config_path, load_config
+from ..run.storage import CorruptFileError
+from ..training.loop import TrainingDiverged
 
 __all__ = ["main"]
 
@@ -50,7 +50,7 @@ def add_trust_argument(parser: argparse.ArgumentParser) -> None:
 
 def load_run(args):
     """``nldpc.load(args.run_dir)`` with the trust the command line gave."""
-    from .artifacts import load
+    from ..run.folder import load
 
     return load(args.run_dir, trust_code=bool(getattr(args, "trust_plant_code", False)))
 
@@ -62,7 +62,7 @@ def _config(path: str | None):
 
 def _print_metrics(results, comparisons=None) -> None:
     if comparisons is not None:
-        from .comparison import comparison_table
+        from ..comparison import comparison_table
 
         print(comparison_table(comparisons))
         return
@@ -107,7 +107,7 @@ class _StopOnSignal:
 
 
 def _cmd_train(args) -> int:
-    from .experiment import resume_run, train_run
+    from ..run.experiment import resume_run, train_run
 
     resume = getattr(args, "resume", None)
     if resume is not None:
@@ -121,7 +121,7 @@ def _cmd_train(args) -> int:
             raise ConfigError("train: give --out RUN_DIR (a new run) or --resume RUN_DIR (an interrupted one)")
         cfg, path = _config(args.config)
         if args.epochs is not None:
-            from .config import with_overrides
+            from ..run.config import with_overrides
 
             cfg = with_overrides(cfg, training={"epochs": args.epochs})
         out = Path(args.out)
@@ -143,12 +143,13 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
-    from .experiment import evaluate_run
+    from ..run.evaluate import evaluate_run
 
     run = load_run(args)
     against = getattr(args, "against", None)
     if against:
-        from .comparison import compare_run, parse_against
+        from ..comparison import parse_against
+        from ..run.evaluate import compare_run
 
         try:
             baselines = parse_against(against)
@@ -182,7 +183,7 @@ def _cmd_run(args) -> int:
     try:
         mod = None if args.no_certify else _extension("certify")
     except ImportError as exc:
-        mod, why = None, f"nldpc.cli_certify cannot be imported: {exc}"
+        mod, why = None, f"nldpc.cli.certify cannot be imported: {exc}"
     else:
         why = "skipped (--no-certify)" if args.no_certify else "the certify module is not installed"
     if mod is None:
@@ -202,7 +203,7 @@ def _cmd_run(args) -> int:
             notes.append(f"certification failed ({why})")
             print(f"  warning: certification failed ({why}); the report goes on without it", file=sys.stderr)
     step(4, "writing the report")
-    from .report import write_report
+    from ..report import write_report
 
     rep = write_report(load_run(args), notes=notes, progress=lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
     print(f"report: {rep.markdown}" + (f" (and {rep.html})" if rep.html else ""))
@@ -245,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-# Subcommands that live beside the features they drive: module ``nldpc.cli_<name>`` defines
+# Subcommands that live beside the features they drive: module ``nldpc.cli.<name>`` defines
 # ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``.
 EXTENSIONS = ("certify", "report", "export")
 
@@ -254,9 +255,9 @@ def _extension(name: str):
     import importlib
 
     try:
-        return importlib.import_module(f"nldpc.cli_{name}")
+        return importlib.import_module(f"nldpc.cli.{name}")
     except ModuleNotFoundError as exc:
-        if exc.name == f"nldpc.cli_{name}":
+        if exc.name == f"nldpc.cli.{name}":
             return None
         raise
 
@@ -279,7 +280,3 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from .base import LinearPlant, Plant
 from .continuous import ContinuousLinearPlant
-from .equilibrium import OperatingPoint, attach_operating_point
-from .plants import LinearPlant, Plant
+from .operating_point import OperatingPoint, attach_operating_point
 
 __all__ = ["plant_from_statespace", "statespace_from_plant", "is_statespace"]
 
@@ -53,7 +53,7 @@ def plant_from_statespace(sys, *, dt: float | None = None, method: str = "zoh", 
     Returns
     -------
     LinearPlant
-        A :class:`~nldpc.continuous.ContinuousLinearPlant` for a continuous system; ``plant.dt``
+        A :class:`~nldpc.plants.continuous.ContinuousLinearPlant` for a continuous system; ``plant.dt``
         is the sampling time (``None`` for a discrete system with unspecified ``dt = True``).
 
     Raises

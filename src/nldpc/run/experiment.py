@@ -1,11 +1,12 @@
-"""The main job as library functions: train a config into a run folder, resume it, evaluate it.
+"""The main job as library functions: train a config into a run folder, and resume it.
 
-The CLI is a thin layer over :func:`train_run`, :func:`resume_run` and :func:`evaluate_run`.
+The CLI is a thin layer over :func:`train_run`, :func:`resume_run` and, for evaluation,
+:mod:`nldpc.run.evaluate`.
 
 A run folder is written so that nothing is lost and nothing is half-written: the config and
 the splits first, then a log line per epoch and a checkpoint every ``training.checkpoint_every``
 epochs (and at the end), then the model, committed by ``model.json`` (see
-:mod:`nldpc.artifacts`). A run killed at any moment resumes from its last checkpoint
+:mod:`nldpc.run.folder`). A run killed at any moment resumes from its last checkpoint
 (:func:`resume_run`) and ends with the weights of an uninterrupted run; a run stopped through
 ``stop`` or Ctrl-C leaves a loadable model (the best dev weights so far, ``"status":
 "interrupted"``) and a checkpoint to resume from.
@@ -20,25 +21,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 
-from .artifacts import (
-    DERIVED,
-    PLANT_DIR,
-    TrainedRun,
-    file_sha256,
-    folder_config,
-    load,
-    load_weights,
-    made_from,
-    pin_plant_code,
-    read_json,
-    save_model,
-    trusted_config,
-    write_json,
-)
-from .builders import Splits, build_lyapunov, build_policy, build_problem, make_splits
+from ..problem import ControlProblem
+from ..sets import Box
+from ..training.local_decrease import repair_local_decrease
+from ..training.loop import BestSoFar, TrainingDiverged, adamw, refine_lyapunov, train
+from ..training.lyapunov_states import converging_states
+from .build import Splits, build_lyapunov, build_policy, build_problem, make_splits
 from .checkpoint import (
     CHECKPOINT,
     LOG,
@@ -50,15 +40,19 @@ from .checkpoint import (
     truncate_log,
 )
 from .config import ConfigError, ExperimentConfig, config_to_toml, load_config
-from .evaluation import EvaluationResult, evaluate, uniform_box_states
-from .local_decrease import repair_local_decrease
-from .lyapunov_states import converging_states
-from .problem import ControlProblem
-from .sets import Box
+from .folder import (
+    DERIVED,
+    TrainedRun,
+    file_sha256,
+    load,
+    load_weights,
+    read_json,
+    save_model,
+)
+from .plant_code import PLANT_DIR, folder_config, pin_plant_code, trusted_config
 from .storage import CorruptFileError, atomic_write_text, load_tensors, save_tensors
-from .training import BestSoFar, TrainingDiverged, adamw, refine_lyapunov, train
 
-__all__ = ["train_run", "resume_run", "evaluate_run", "reference_costs"]
+__all__ = ["train_run", "resume_run", "training_problem"]
 
 # Files of a run that a fresh run in the same folder replaces; model.json first (the commit point), so
 # that no moment leaves a complete model beside artefacts of another one.
@@ -177,7 +171,7 @@ def _check_target(run_dir: Path, overwrite: bool) -> None:
         return
     if (run_dir / CHECKPOINT).is_file() and _status(run_dir) in (None, "interrupted"):
         raise ConfigError(f"{run_dir} holds an unfinished run: continue it with `nldpc train --resume {run_dir}` "
-                          "(nldpc.experiment.resume_run), or remove the folder or choose another one to start afresh")
+                          "(nldpc.resume_run), or remove the folder or choose another one to start afresh")
     entries = sorted(p.name for p in run_dir.iterdir())
     if entries and not overwrite:
         shown = ", ".join(entries[:6]) + (", ..." if len(entries) > 6 else "")
@@ -465,63 +459,3 @@ def _save(cfg, run_dir: Path, problem, policy, lyapunov, summary: dict, t0: floa
     summary.update({"wall_seconds": time.perf_counter() - t0, "threads": torch.get_num_threads()})
     info = save_model(run_dir, cfg, problem, policy, lyapunov, extra={"training": summary})
     return TrainedRun(cfg, problem, policy, lyapunov, run_dir, info)
-
-
-def reference_costs(problem, x0: torch.Tensor, steps: int):
-    """Stabilizability and optimal constrained cost of each state by QP, or ``None``.
-
-    ``None`` when the problem is not linear with box constraints, or when the optional
-    QP solver is not installed (then stabilizability is unknown).
-    """
-    try:
-        data = problem.linear_box_data()
-    except ValueError:
-        return None
-    from .plants import LinearPlant
-
-    if not isinstance(problem.plant, LinearPlant):
-        return None
-    try:
-        from .baselines import optimal_costs
-
-        return optimal_costs(data["A"], data["B"], x0.double().numpy(), steps=steps,
-                             **{k: data[k] for k in ("Q_x", "Q_u", "x_lb", "x_ub", "u_lb", "u_ub")})
-    except ImportError:
-        return None
-
-
-def evaluate_run(run: TrainedRun | str | Path, *, write: bool = True) -> dict[str, EvaluationResult]:
-    """Evaluate a trained run on held-out states uniform in each box of ``evaluation.boxes``.
-
-    The states come from ``evaluation.seed``, independent of the training seed. Where the
-    problem is linear with box constraints (and a QP solver is installed) rates are on the
-    stabilizable states and the cost is compared with the optimal constrained cost.
-
-    Returns
-    -------
-    dict of str to EvaluationResult
-        Keyed by region, e.g. ``"|x_i| <= 4"``; also written to ``metrics.json``.
-    """
-    if not isinstance(run, TrainedRun):
-        run = load(run)
-    ec = run.config.evaluation
-    problem = run.problem
-    out: dict[str, EvaluationResult] = {}
-    for i, b in enumerate(ec.boxes):
-        region = f"|x_i| <= {b:g}"
-        box = Box.symmetric(b, problem.nx)
-        x0 = uniform_box_states(box, ec.count, seed=ec.seed + i)
-        ref = reference_costs(problem, x0, ec.steps)
-        out[region] = evaluate(
-            problem, run.policy, run.lyapunov, x0, steps=ec.steps, reach_tol=ec.reach_tol, ball=ec.ball,
-            stabilizable=None if ref is None else ref.feasible,
-            optimal_cost=None if ref is None else ref.cost, region=region,
-        )
-    if write and run.run_dir is not None:
-        write_json(run.run_dir / "metrics.json", {
-            "made_from": made_from(run.info),
-            "evaluation": {k: v.to_dict() for k, v in out.items()},
-            "config": {"count": ec.count, "steps": ec.steps, "seed": ec.seed, "boxes": list(ec.boxes)},
-            "stabilizable_known": bool(np.all([v.n_stabilizable is not None for v in out.values()])),
-        })
-    return out

@@ -37,7 +37,7 @@ class MLPPolicy(torch.nn.Module):
     width : int, keyword-only
         Units per hidden layer.
     activation_name : str, keyword-only
-        Hidden activation (see :mod:`nldpc.activations`).
+        Hidden activation (see :mod:`nldpc.nn.activations`).
     bias : bool, keyword-only
     saturation : {"none", "clamp", "tanh"}, keyword-only
     u_lower, u_upper : array_like, shape (nu,), keyword-only
@@ -133,7 +133,7 @@ class MLPPolicy(torch.nn.Module):
         """``net(z)`` for ``z: (batch, nx)``; shape ``(batch, N * nu)``.
 
         A ReLU network (every activation module of ``self.net`` a ``torch.nn.ReLU``) on a batch of
-        at least ``MIN_BATCH`` states runs as one fused product per layer (:mod:`nldpc.fused_relu`),
+        at least ``MIN_BATCH`` states runs as one fused product per layer (:mod:`nldpc.nn.fused_relu`),
         the same function and gradients as ``self.net``; anything else runs ``self.net`` itself.
         """
         acts = self.net[1::2]

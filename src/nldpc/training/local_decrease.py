@@ -11,30 +11,14 @@ Lyapunov candidates, decreasing wherever both do and locally because of ``P_cl``
 
 from __future__ import annotations
 
-import copy
-
 import numpy as np
 import torch
 
-from .lyapunov import QuadraticLyapunov
+from ..lqr import discrete_lyapunov
+from ..nn.lyapunov import QuadraticLyapunov
+from ..rollout import closed_loop_jacobian
 
-__all__ = ["closed_loop_jacobian", "discrete_lyapunov", "repair_local_decrease"]
-
-
-def closed_loop_jacobian(problem, policy: torch.nn.Module) -> np.ndarray:
-    """``M = A + B d[pi(x)]_0/dx`` at the origin (float64 autograd), shape ``(nx, nx)``."""
-    A, B = problem.plant.linearization()
-    pol = copy.deepcopy(policy).double().eval()
-    J = torch.autograd.functional.jacobian(lambda x: pol.first_action(x)[0],
-                                           torch.zeros(1, problem.nx, dtype=torch.float64))
-    return A + B @ J.reshape(problem.nu, problem.nx).numpy()
-
-
-def discrete_lyapunov(M: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """``P`` with ``M' P M - P = -Q`` (``M`` Schur), symmetrised; shape ``(nx, nx)``."""
-    n = M.shape[0]
-    P = np.linalg.solve(np.eye(n * n) - np.kron(M.T, M.T), Q.reshape(-1)).reshape(n, n)
-    return 0.5 * (P + P.T)
+__all__ = ["repair_local_decrease"]
 
 
 def _worst(M: np.ndarray, P: np.ndarray, rate: float) -> float:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from .continuous import ContinuousLinearPlant, ContinuousPlant
-from .equilibrium import OperatingPoint
+from .operating_point import OperatingPoint
 
 __all__ = [
     "PVTOLParameters", "pvtol_dynamics", "pvtol_linearization", "pvtol_operating_point",

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .cli import add_trust_argument, load_run
+from . import add_trust_argument, load_run
 
 HELP = "stability certificates of a trained run (statistical and formally verified)"
 
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     """Run ``nldpc certify``; returns the exit status (2 for bad input)."""
     from pathlib import Path
 
-    from .certificates.certify import certify_run
+    from ..certificates.certify import certify_run
 
     try:
         report = certify_run(

@@ -19,8 +19,8 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from .equilibrium import OperatingPoint, attach_operating_point, equilibrium_tolerance
-from .plants import LinearPlant, Plant
+from .base import LinearPlant, Plant
+from .operating_point import OperatingPoint, attach_operating_point, equilibrium_tolerance
 
 __all__ = [
     "discretize_linear", "integrate", "ContinuousLinearPlant", "ContinuousPlant",
@@ -176,7 +176,7 @@ class ContinuousPlant(Plant):
     coordinates : {"physical", "deviation"}, keyword-only
         ``"physical"``: ``f`` takes physical ``(X, U)`` and the plant integrates
         ``f(x + x_e, u + u_e) - f(x_e, u_e)`` (the last term is round-off, checked to be
-        below :func:`~nldpc.equilibrium.equilibrium_tolerance`). ``"deviation"``: ``f``
+        below :func:`~nldpc.plants.operating_point.equilibrium_tolerance`). ``"deviation"``: ``f``
         already has its equilibrium at the origin; the operating point is metadata only.
 
     Raises
@@ -188,7 +188,7 @@ class ContinuousPlant(Plant):
     def __init__(self, f: Dynamics, *, nx: int, nu: int, dt: float, substeps: int = 1, method: str = "rk4",
                  operating_point: OperatingPoint | None = None, coordinates: str = "physical") -> None:
         super().__init__()
-        from .userplant import probe_step
+        from .base import probe_step
 
         if not callable(f):
             raise TypeError(f"ContinuousPlant: f must be callable, got {type(f).__name__}")

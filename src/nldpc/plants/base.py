@@ -12,7 +12,9 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-__all__ = ["Plant", "LinearPlant", "FunctionPlant"]
+__all__ = ["Plant", "LinearPlant", "FunctionPlant", "plant_dtype", "probe_step"]
+
+_NUMPY_HINTS = ("numpy", "requires grad", "item()", "detach")
 
 
 class Plant(torch.nn.Module):
@@ -151,3 +153,68 @@ class FunctionPlant(Plant):
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return self.f(x, u)
+
+
+def probe_step(fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], nx: int, nu: int, *,
+               what: str = "the plant's step(x, u)", x_offset=None, u_offset=None) -> None:
+    """Check on a probe batch that ``fn(x, u)`` is batched, differentiable and row-wise.
+
+    Parameters
+    ----------
+    fn : callable
+        ``fn(x: (batch, nx), u: (batch, nu)) -> (batch, nx)``.
+    nx, nu : int
+    what : str, keyword-only
+        How to name ``fn`` in messages.
+    x_offset, u_offset : array_like, optional, keyword-only
+        Centre of the probe batch (the operating point for physical-coordinate models).
+
+    Raises
+    ------
+    ValueError
+        Naming what failed (exception, output shape, no gradient to ``x`` or ``u``,
+        rows that depend on other rows, non-finite values) and how to fix it.
+    """
+    gen = torch.Generator().manual_seed(1234)
+    dtype = torch.get_default_dtype()
+    x0 = 0.05 * torch.randn(3, nx, generator=gen, dtype=dtype)
+    u0 = 0.05 * torch.randn(3, nu, generator=gen, dtype=dtype)
+    if x_offset is not None:
+        x0 = x0 + torch.as_tensor(np.asarray(x_offset, float), dtype=dtype)
+    if u_offset is not None:
+        u0 = u0 + torch.as_tensor(np.asarray(u_offset, float), dtype=dtype)
+    x, u = x0.clone().requires_grad_(True), u0.clone().requires_grad_(True)
+    fix = "write it with torch operations on whole batches (no numpy, .item(), .detach() or Python loops over rows)"
+    with torch.enable_grad():
+        try:
+            y = fn(x, u)
+        except Exception as exc:  # noqa: BLE001 - re-raised with context
+            hint = ("; it looks non-differentiable: " + fix) if any(h in str(exc) for h in _NUMPY_HINTS) else (
+                f"; it must accept x of shape (batch, {nx}) and u of shape (batch, {nu})")
+            raise ValueError(
+                f"{what} failed on a probe batch x: (3, {nx}), u: (3, {nu}): {type(exc).__name__}: {exc}{hint}"
+            ) from exc
+        if not isinstance(y, torch.Tensor) or tuple(y.shape) != (3, nx):
+            got = tuple(y.shape) if isinstance(y, torch.Tensor) else type(y).__name__
+            raise ValueError(
+                f"{what} is not batched: for x of shape (3, {nx}) and u of shape (3, {nu}) it must return a "
+                f"tensor of shape (3, {nx}), got {got}; {fix}"
+            )
+        if not torch.isfinite(y).all():
+            raise ValueError(f"{what} returned non-finite values on a probe batch near the operating point")
+        if not y.requires_grad:
+            raise ValueError(f"{what} is not differentiable: its output carries no gradient; {fix}")
+        gx, gu = torch.autograd.grad(y.sum(), (x, u), allow_unused=True)
+    for name, g in (("x", gx), ("u", gu)):
+        if g is None:
+            raise ValueError(
+                f"{what} is not differentiable in {name}: no gradient flows from its output to {name} "
+                f"(a plant must depend on {name} through torch operations); {fix}"
+            )
+    with torch.no_grad():
+        rows = torch.cat([fn(x0[i:i + 1], u0[i:i + 1]) for i in range(3)])
+    if not torch.allclose(rows, y.detach(), rtol=1e-4, atol=1e-5):
+        raise ValueError(
+            f"{what} mixes samples of a batch: row i of its output must depend only on row i of x and u, "
+            f"but a batch of 3 and the 3 rows one at a time give different results; {fix}"
+        )

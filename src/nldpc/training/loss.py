@@ -21,8 +21,8 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from .problem import ControlProblem
-from .rollout import Trajectory, closed_loop, open_loop
+from ..problem import ControlProblem
+from ..rollout import Trajectory, closed_loop, open_loop
 
 __all__ = ["LossTerms", "nldpc_loss", "decrease_penalty", "ROLLOUTS"]
 

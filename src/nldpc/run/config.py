@@ -11,7 +11,7 @@ import difflib
 import math
 import types
 import typing
-from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, replace
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Literal, Union, get_args, get_origin
 
@@ -48,7 +48,7 @@ class PlantConfig:
     * ``"pvtol_nonlinear"``: the full PVTOL model, ``"rk4"`` (default) or ``"euler"`` with
       ``substeps`` steps per interval (default 4);
     * ``"python"``: ``factory = "path/to/file.py:make_plant"`` or ``"package.module:make_plant"``
-      called with ``kwargs`` (protocol in :mod:`nldpc.userplant`); ``factory_sha256`` pins the
+      called with ``kwargs`` (protocol in :mod:`nldpc.plants.user`); ``factory_sha256`` pins the
       SHA-256 of its file (a run folder's config always pins the copy of the plant file it holds).
 
     ``x_e``, ``u_e`` place the learning problem's origin in physical units: linear matrices act on
@@ -160,7 +160,7 @@ class TrainingConfig:
     inside the state constraints are kept (half train, half dev): ``V`` then learns to
     decrease on the policy's region of attraction beyond the training distribution.
     ``lyapunov_local_decrease`` (quadratic ``V``) then makes ``V`` decrease on the closed
-    loop's linearization at the origin as well (:func:`nldpc.local_decrease.repair_local_decrease`).
+    loop's linearization at the origin as well (:func:`nldpc.training.local_decrease.repair_local_decrease`).
     """
 
     epochs: int = 300
@@ -441,7 +441,7 @@ def load_config(path: str | Path) -> ExperimentConfig:
 
 def default_config_path(name: str = "double_integrator") -> Path:
     """Path of a config shipped inside the package (``nldpc/configs/NAME.toml``)."""
-    p = Path(__file__).parent / "configs" / f"{name}.toml"
+    p = Path(__file__).resolve().parent.parent / "configs" / f"{name}.toml"
     if not p.is_file():
         shipped = sorted(q.stem for q in p.parent.glob("*.toml"))
         raise ConfigError(f"no shipped config {name!r}; shipped: {', '.join(shipped)}")
@@ -491,8 +491,3 @@ def config_to_toml(cfg: ExperimentConfig) -> str:
             lines += ["", f"[{sec}]"]
             lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
     return "\n".join(lines) + "\n"
-
-
-def replace_section(cfg: ExperimentConfig, section: str, **values) -> ExperimentConfig:
-    """Copy of ``cfg`` with some fields of one section replaced (no re-validation)."""
-    return replace(cfg, **{section: replace(getattr(cfg, section), **values)})

@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .cli import add_trust_argument, load_run
+from . import add_trust_argument, load_run
 
 __all__ = ["HELP", "add_arguments", "run"]
 
@@ -34,8 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``nldpc export``; returns the exit status (2 on a clear user error)."""
-    from .export import FORMATS, UnsupportedActivationError, export_run
-    from .export.aoti_export import CompileError
+    from ..export import FORMATS, UnsupportedActivationError, export_run
+    from ..export.aoti_export import CompileError
 
     formats = FORMATS if args.format == "all" else (args.format,)
     out = Path(args.out)

@@ -1,4 +1,4 @@
-"""From a :class:`~nldpc.config.PlantConfig` to a plant in deviation coordinates.
+"""From a :class:`~nldpc.run.config.PlantConfig` to a plant in deviation coordinates.
 
 :func:`plant_from_config` builds every plant type of the config with its operating point
 and physical-unit metadata, and checks, before any training: the fields that apply to
@@ -13,12 +13,12 @@ import math
 
 import torch
 
+from ..plants.base import LinearPlant, Plant
+from ..plants.continuous import ContinuousLinearPlant
+from ..plants.operating_point import OperatingPoint, ShiftedPlant, attach_operating_point, operating_point_of
+from ..plants.pvtol import PVTOLParameters, pvtol_linear_plant, pvtol_nonlinear_plant
+from ..sets import Box
 from .config import ConfigError, PlantConfig
-from .continuous import ContinuousLinearPlant
-from .equilibrium import OperatingPoint, ShiftedPlant, attach_operating_point, operating_point_of
-from .plants import LinearPlant, Plant
-from .pvtol import PVTOLParameters, pvtol_linear_plant, pvtol_nonlinear_plant
-from .sets import Box
 
 __all__ = ["plant_from_config", "shift_constraints"]
 
@@ -34,7 +34,7 @@ def plant_from_config(pc: PlantConfig) -> Plant:
     -------
     Plant
         ``step(x: (batch, nx), u: (batch, nu)) -> (batch, nx)`` in deviation coordinates,
-        with ``f(0, 0) = 0`` and an attached :class:`~nldpc.equilibrium.OperatingPoint`.
+        with ``f(0, 0) = 0`` and an attached :class:`~nldpc.plants.operating_point.OperatingPoint`.
 
     Raises
     ------
@@ -135,7 +135,8 @@ def _make_plant(pc) -> Plant:
             plant = pvtol_nonlinear_plant(dt=dt, substeps=pc.substeps or 4, discretization=pc.discretization or "rk4",
                                           x_e=pc.x_e, u_e=pc.u_e, params=params)
         return attach_operating_point(plant, _operating_point(pc, 6, 2, plant.operating_point))
-    from .userplant import load_user_plant, probe_step
+    from ..plants.base import probe_step
+    from ..plants.user import load_user_plant
 
     plant = load_user_plant(pc.factory, pc.kwargs, dt=pc.dt, discretization=pc.discretization,
                             sha256=pc.factory_sha256)

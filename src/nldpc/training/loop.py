@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .loss import ROLLOUTS, LossTerms, nldpc_loss
-from .problem import ControlProblem
+from ..problem import ControlProblem
+from .loss import ROLLOUTS, nldpc_loss
 
 __all__ = ["train", "TrainingResult", "TrainingDiverged", "EpochRecord", "BestSoFar"]
 
@@ -216,16 +216,7 @@ def train(
     TrainingDiverged
         If a loss term or a parameter becomes non-finite.
     """
-    if rollout not in ROLLOUTS:
-        raise ValueError(f"training.rollout: expected one of {ROLLOUTS}, got {rollout!r}")
-    if lr_schedule not in ("constant", "cosine"):
-        raise ValueError(f"training.lr_schedule: expected 'constant' or 'cosine', got {lr_schedule!r}")
-    if not (isinstance(epochs, int) and epochs >= 1):
-        raise ValueError(f"training.epochs: expected an integer >= 1, got {epochs!r}")
-    if not (lr > 0 and math.isfinite(lr)):
-        raise ValueError(f"training.lr: expected a finite number > 0, got {lr!r}")
-    if not (isinstance(start_epoch, int) and 0 <= start_epoch <= epochs):
-        raise ValueError(f"start_epoch: expected an integer in [0, epochs = {epochs}], got {start_epoch!r}")
+    _check_options(rollout=rollout, lr_schedule=lr_schedule, epochs=epochs, lr=lr, start_epoch=start_epoch)
     device = torch.device(device)
     policy.to(device)
     lyapunov.to(device)
@@ -239,63 +230,27 @@ def train(
     gen = torch.Generator().manual_seed(int(seed))
     for _ in range(start_epoch):  # keep the shuffling sequence of an uninterrupted run
         torch.randperm(X.shape[0], generator=gen)
-    bs = X.shape[0] if not batch_size else min(int(batch_size), X.shape[0])
-    loss_kw = {"rollout": rollout, "steps": rollout_steps}
+    step = _EpochStep(problem, policy, lyapunov, opt, params, grad_clip=grad_clip,
+                      batch_size=X.shape[0] if not batch_size else min(int(batch_size), X.shape[0]),
+                      loss_kw={"rollout": rollout, "steps": rollout_steps})
+    select = _Selection.start(policy, lyapunov, start_epoch, best)
     bar = _Progress(epochs, progress_stream or sys.stderr) if progress else None
-
-    def dev_loss() -> LossTerms:
-        with torch.no_grad():
-            return nldpc_loss(problem, policy, lyapunov, Xdev, **loss_kw)[0]
-
-    if best is None:
-        best_dev, best_epoch, best_weights = float("inf"), start_epoch, _state(policy, lyapunov)
-    else:
-        best_dev, best_epoch, best_weights = best.dev_loss, best.epoch, copy.deepcopy(best.weights)
     stopped_at = None
     history: list[EpochRecord] = []
     t0 = time.perf_counter()
     for epoch in range(start_epoch + 1, epochs + 1):
         te = time.perf_counter()
-        if lr_schedule == "cosine":
-            for group in opt.param_groups:
-                group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * (epoch - 1) / epochs))
-        good = _state(policy, lyapunov)
+        _schedule(opt, lr, lr_schedule, epoch, epochs)
+        good = _state(policy, lyapunov)  # the divergence guard restores these
         perm = torch.randperm(X.shape[0], generator=gen).to(device)
-        sums: dict[str, float] = {}
-        for start in range(0, X.shape[0], bs):
-            batch = X[perm[start:start + bs]] if bs < X.shape[0] else X
-            terms, _ = nldpc_loss(problem, policy, lyapunov, batch, **loss_kw)
-            bad = terms.first_nonfinite()
-            if bad is not None:
-                policy.load_state_dict(good["policy"])
-                lyapunov.load_state_dict(good["lyapunov"])
-                raise TrainingDiverged(epoch, bad)
-            opt.zero_grad(set_to_none=True)
-            terms.total.backward()
-            if grad_clip:
-                torch.nn.utils.clip_grad_norm_(params, grad_clip)
-            opt.step()
-            if not _finite(policy, lyapunov):
-                policy.load_state_dict(good["policy"])
-                lyapunov.load_state_dict(good["lyapunov"])
-                raise TrainingDiverged(epoch, "parameters")
-            w = batch.shape[0] / X.shape[0]
-            for k, v in terms.items().items():
-                sums[k] = sums.get(k, 0.0) + w * v
-        dev = dev_loss()
-        dev_items = dev.items()
-        if not math.isfinite(dev_items["total"]):
-            policy.load_state_dict(good["policy"])
-            lyapunov.load_state_dict(good["lyapunov"])
-            raise TrainingDiverged(epoch, f"dev {dev.first_nonfinite()}")
-        if dev_items["total"] < best_dev:
-            best_dev, best_epoch = dev_items["total"], epoch
-            best_weights = _state(policy, lyapunov)
+        sums = step.run(X, perm, epoch, good)
+        dev_items = step.dev(Xdev, epoch, good)
+        select.update(dev_items["total"], epoch, policy, lyapunov)
         record = EpochRecord(epoch, sums, dev_items, time.perf_counter() - te, opt.param_groups[0]["lr"])
         history.append(record)
         if on_epoch is not None:
             on_epoch(record, {"epoch": epoch, "policy": policy, "lyapunov": lyapunov, "optimizer": opt,
-                              "best_epoch": best_epoch, "best_dev_loss": best_dev, "best": best_weights})
+                              "best_epoch": select.epoch, "best_dev_loss": select.dev_loss, "best": select.weights})
         if bar is not None:
             bar.update(epoch, sums, dev_items["total"], force=epoch == epochs)
         if stop is not None and epoch < epochs and stop():
@@ -304,9 +259,105 @@ def train(
     if bar is not None:
         bar.close()
     seconds = time.perf_counter() - t0
-    policy.load_state_dict(best_weights["policy"])
-    lyapunov.load_state_dict(best_weights["lyapunov"])
-    return TrainingResult(best_epoch, best_dev, history, seconds, stopped_at)
+    _restore(policy, lyapunov, select.weights)
+    return TrainingResult(select.epoch, select.dev_loss, history, seconds, stopped_at)
+
+
+def _check_options(*, rollout: str, lr_schedule: str, epochs, lr, start_epoch) -> None:
+    if rollout not in ROLLOUTS:
+        raise ValueError(f"training.rollout: expected one of {ROLLOUTS}, got {rollout!r}")
+    if lr_schedule not in ("constant", "cosine"):
+        raise ValueError(f"training.lr_schedule: expected 'constant' or 'cosine', got {lr_schedule!r}")
+    if not (isinstance(epochs, int) and epochs >= 1):
+        raise ValueError(f"training.epochs: expected an integer >= 1, got {epochs!r}")
+    if not (lr > 0 and math.isfinite(lr)):
+        raise ValueError(f"training.lr: expected a finite number > 0, got {lr!r}")
+    if not (isinstance(start_epoch, int) and 0 <= start_epoch <= epochs):
+        raise ValueError(f"start_epoch: expected an integer in [0, epochs = {epochs}], got {start_epoch!r}")
+
+
+def _schedule(opt: torch.optim.Optimizer, lr: float, schedule: str, epoch: int, epochs: int) -> None:
+    """The learning rate of ``epoch`` (cosine decay from ``lr``; constant leaves it)."""
+    if schedule == "cosine":
+        for group in opt.param_groups:
+            group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * (epoch - 1) / epochs))
+
+
+def _restore(policy: torch.nn.Module, lyapunov: torch.nn.Module, weights: dict) -> None:
+    policy.load_state_dict(weights["policy"])
+    lyapunov.load_state_dict(weights["lyapunov"])
+
+
+@dataclass(eq=False)
+class _EpochStep:
+    """One epoch of mini-batch AdamW on the NLDPC loss, and the dev loss, each with the divergence guard.
+
+    The guard restores the weights at the start of the epoch (``good``) and raises
+    :class:`TrainingDiverged` naming the first non-finite loss term, or ``"parameters"``.
+    """
+
+    problem: ControlProblem
+    policy: torch.nn.Module
+    lyapunov: torch.nn.Module
+    opt: torch.optim.Optimizer
+    params: list
+    grad_clip: float | None
+    batch_size: int
+    loss_kw: dict
+
+    def _diverged(self, good: dict, epoch: int, term: str) -> TrainingDiverged:
+        _restore(self.policy, self.lyapunov, good)
+        return TrainingDiverged(epoch, term)
+
+    def run(self, X: torch.Tensor, perm: torch.Tensor, epoch: int, good: dict) -> dict[str, float]:
+        """Train on ``X`` in the order ``perm``; the epoch's loss terms, weighted by batch size."""
+        bs, sums = self.batch_size, {}
+        for start in range(0, X.shape[0], bs):
+            batch = X[perm[start:start + bs]] if bs < X.shape[0] else X
+            terms, _ = nldpc_loss(self.problem, self.policy, self.lyapunov, batch, **self.loss_kw)
+            bad = terms.first_nonfinite()
+            if bad is not None:
+                raise self._diverged(good, epoch, bad)
+            self.opt.zero_grad(set_to_none=True)
+            terms.total.backward()
+            if self.grad_clip:
+                torch.nn.utils.clip_grad_norm_(self.params, self.grad_clip)
+            self.opt.step()
+            if not _finite(self.policy, self.lyapunov):
+                raise self._diverged(good, epoch, "parameters")
+            w = batch.shape[0] / X.shape[0]
+            for k, v in terms.items().items():
+                sums[k] = sums.get(k, 0.0) + w * v
+        return sums
+
+    def dev(self, Xdev: torch.Tensor, epoch: int, good: dict) -> dict[str, float]:
+        """Every loss term on the dev split (no gradient)."""
+        with torch.no_grad():
+            dev = nldpc_loss(self.problem, self.policy, self.lyapunov, Xdev, **self.loss_kw)[0]
+        items = dev.items()
+        if not math.isfinite(items["total"]):
+            raise self._diverged(good, epoch, f"dev {dev.first_nonfinite()}")
+        return items
+
+
+@dataclass(eq=False)
+class _Selection:
+    """Model selection: the weights of the epoch with the lowest dev loss so far."""
+
+    dev_loss: float
+    epoch: int
+    weights: dict
+
+    @classmethod
+    def start(cls, policy, lyapunov, start_epoch: int, best: BestSoFar | None) -> _Selection:
+        if best is None:
+            return cls(float("inf"), start_epoch, _state(policy, lyapunov))
+        return cls(best.dev_loss, best.epoch, copy.deepcopy(best.weights))
+
+    def update(self, dev_total: float, epoch: int, policy, lyapunov) -> None:
+        if dev_total < self.dev_loss:
+            self.dev_loss, self.epoch = dev_total, epoch
+            self.weights = _state(policy, lyapunov)
 
 
 def refine_lyapunov(
@@ -366,8 +417,8 @@ def refine_lyapunov(
     TrainingResult
         ``history`` holds the decrease penalty under ``"lyapunov"``.
     """
+    from ..rollout import closed_loop
     from .loss import decrease_penalty
-    from .rollout import closed_loop
 
     if not (isinstance(start_epoch, int) and 0 <= start_epoch <= epochs):
         raise ValueError(f"start_epoch: expected an integer in [0, epochs = {epochs}], got {start_epoch!r}")

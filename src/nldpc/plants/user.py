@@ -35,15 +35,17 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-import torch
+from .base import Plant
 
-from .config import ConfigError
-from .plants import Plant
+__all__ = ["load_user_plant", "resolve_callable", "code_digest", "PlantCodeError"]
 
-__all__ = ["load_user_plant", "resolve_callable", "probe_step"]
 
-_NUMPY_HINTS = ("numpy", "requires grad", "item()", "detach")
+
+class PlantCodeError(ValueError):
+    """The user's plant code cannot be found, imported, pinned or called as the protocol asks.
+
+    The run layer reports it as a :class:`~nldpc.run.config.ConfigError` naming the config field.
+    """
 
 
 def _import_file(path: Path, field: str, sha256: str | None = None):
@@ -56,23 +58,23 @@ def _import_file(path: Path, field: str, sha256: str | None = None):
     try:
         source = resolved.read_bytes()
     except OSError as exc:
-        raise ConfigError(f"{field}: {str(path)!r} cannot be read: {exc}") from None
+        raise PlantCodeError(f"{field}: {str(path)!r} cannot be read: {exc}") from None
     digest = hashlib.sha256(source).hexdigest()
     if sha256 is not None and digest != sha256:
-        raise ConfigError(
+        raise PlantCodeError(
             f"{field}: {path} has sha256 {digest}, but plant.factory_sha256 pins {sha256}: the plant code changed "
             "since it was recorded (the weights were not trained on this code); refusing to import it")
     name = f"nldpc_user_{path.stem}_{hashlib.sha1(str(resolved).encode()).hexdigest()[:10]}"
     mod_spec = importlib.util.spec_from_file_location(name, resolved)
     if mod_spec is None or mod_spec.loader is None:
-        raise ConfigError(f"{field}: {str(path)!r} cannot be imported as a Python module")
+        raise PlantCodeError(f"{field}: {str(path)!r} cannot be imported as a Python module")
     module = importlib.util.module_from_spec(mod_spec)
     sys.modules[name] = module  # dataclasses and pickling look the module up here
     try:
         exec(compile(source, str(resolved), "exec"), module.__dict__)  # noqa: S102 - the user's own plant code
     except Exception as exc:  # noqa: BLE001 - user code, reported with context
         sys.modules.pop(name, None)
-        raise ConfigError(f"{field}: importing {path} failed: {type(exc).__name__}: {exc}") from exc
+        raise PlantCodeError(f"{field}: importing {path} failed: {type(exc).__name__}: {exc}") from exc
     return module
 
 
@@ -111,19 +113,19 @@ def resolve_callable(spec: str | None, *, field: str = "plant.factory", sha256: 
 
     Raises
     ------
-    ConfigError
+    PlantCodeError
         If the spec is malformed, the file or module does not exist or fails to import, does not
         match ``sha256``, or the attribute is missing or not callable (listing what the module has).
     """
     if not spec or ":" not in spec:
-        raise ConfigError(f"{field}: expected 'path/to/file.py:function' or 'package.module:function', got {spec!r}")
+        raise PlantCodeError(f"{field}: expected 'path/to/file.py:function' or 'package.module:function', got {spec!r}")
     target, _, attr = spec.rpartition(":")
     if not attr:
-        raise ConfigError(f"{field}: {spec!r} names no function after the ':'")
+        raise PlantCodeError(f"{field}: {spec!r} names no function after the ':'")
     if target.endswith(".py"):
         path = Path(target)
         if not path.is_file():
-            raise ConfigError(
+            raise PlantCodeError(
                 f"{field}: file {str(path)!r} does not exist (relative paths start at the working directory "
                 f"{Path.cwd()}); fix the path or run from the folder it is relative to"
             )
@@ -132,14 +134,14 @@ def resolve_callable(spec: str | None, *, field: str = "plant.factory", sha256: 
         try:
             module = importlib.import_module(target)
         except ImportError as exc:
-            raise ConfigError(
+            raise PlantCodeError(
                 f"{field}: cannot import module {target!r}: {exc}; install the package, or name a file "
                 "as 'path/to/file.py:function'"
             ) from None
         if sha256 is not None:
             where, digest = code_digest(spec)
             if digest != sha256:
-                raise ConfigError(
+                raise PlantCodeError(
                     f"{field}: module {target!r} ({where}) has sha256 {digest}, but plant.factory_sha256 pins "
                     f"{sha256}: the plant code changed since it was recorded; refusing to use it")
     fn = getattr(module, attr, None)
@@ -148,77 +150,12 @@ def resolve_callable(spec: str | None, *, field: str = "plant.factory", sha256: 
         lower = {n.lower(): n for n in names}
         near = [lower[n] for n in difflib.get_close_matches(attr.lower(), list(lower), n=1)]
         what = "no attribute" if fn is None else "an attribute that is not callable:"
-        raise ConfigError(
+        raise PlantCodeError(
             f"{field}: {target!r} has {what} {attr!r}"
             + (f" (did you mean {near[0]!r}?)" if near else "")
             + f"; its callables: {', '.join(names) or 'none'}"
         )
     return fn
-
-
-def probe_step(fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], nx: int, nu: int, *,
-               what: str = "the plant's step(x, u)", x_offset=None, u_offset=None) -> None:
-    """Check on a probe batch that ``fn(x, u)`` is batched, differentiable and row-wise.
-
-    Parameters
-    ----------
-    fn : callable
-        ``fn(x: (batch, nx), u: (batch, nu)) -> (batch, nx)``.
-    nx, nu : int
-    what : str, keyword-only
-        How to name ``fn`` in messages.
-    x_offset, u_offset : array_like, optional, keyword-only
-        Centre of the probe batch (the operating point for physical-coordinate models).
-
-    Raises
-    ------
-    ValueError
-        Naming what failed (exception, output shape, no gradient to ``x`` or ``u``,
-        rows that depend on other rows, non-finite values) and how to fix it.
-    """
-    gen = torch.Generator().manual_seed(1234)
-    dtype = torch.get_default_dtype()
-    x0 = 0.05 * torch.randn(3, nx, generator=gen, dtype=dtype)
-    u0 = 0.05 * torch.randn(3, nu, generator=gen, dtype=dtype)
-    if x_offset is not None:
-        x0 = x0 + torch.as_tensor(np.asarray(x_offset, float), dtype=dtype)
-    if u_offset is not None:
-        u0 = u0 + torch.as_tensor(np.asarray(u_offset, float), dtype=dtype)
-    x, u = x0.clone().requires_grad_(True), u0.clone().requires_grad_(True)
-    fix = "write it with torch operations on whole batches (no numpy, .item(), .detach() or Python loops over rows)"
-    with torch.enable_grad():
-        try:
-            y = fn(x, u)
-        except Exception as exc:  # noqa: BLE001 - re-raised with context
-            hint = ("; it looks non-differentiable: " + fix) if any(h in str(exc) for h in _NUMPY_HINTS) else (
-                f"; it must accept x of shape (batch, {nx}) and u of shape (batch, {nu})")
-            raise ValueError(
-                f"{what} failed on a probe batch x: (3, {nx}), u: (3, {nu}): {type(exc).__name__}: {exc}{hint}"
-            ) from exc
-        if not isinstance(y, torch.Tensor) or tuple(y.shape) != (3, nx):
-            got = tuple(y.shape) if isinstance(y, torch.Tensor) else type(y).__name__
-            raise ValueError(
-                f"{what} is not batched: for x of shape (3, {nx}) and u of shape (3, {nu}) it must return a "
-                f"tensor of shape (3, {nx}), got {got}; {fix}"
-            )
-        if not torch.isfinite(y).all():
-            raise ValueError(f"{what} returned non-finite values on a probe batch near the operating point")
-        if not y.requires_grad:
-            raise ValueError(f"{what} is not differentiable: its output carries no gradient; {fix}")
-        gx, gu = torch.autograd.grad(y.sum(), (x, u), allow_unused=True)
-    for name, g in (("x", gx), ("u", gu)):
-        if g is None:
-            raise ValueError(
-                f"{what} is not differentiable in {name}: no gradient flows from its output to {name} "
-                f"(a plant must depend on {name} through torch operations); {fix}"
-            )
-    with torch.no_grad():
-        rows = torch.cat([fn(x0[i:i + 1], u0[i:i + 1]) for i in range(3)])
-    if not torch.allclose(rows, y.detach(), rtol=1e-4, atol=1e-5):
-        raise ValueError(
-            f"{what} mixes samples of a batch: row i of its output must depend only on row i of x and u, "
-            f"but a batch of 3 and the 3 rows one at a time give different results; {fix}"
-        )
 
 
 def load_user_plant(spec: str | None, kwargs: dict | None = None, *, dt: float | None = None,
@@ -243,7 +180,7 @@ def load_user_plant(spec: str | None, kwargs: dict | None = None, *, dt: float |
 
     Raises
     ------
-    ConfigError
+    PlantCodeError
         If the factory cannot be found or called, returns something else than a Plant or
         StateSpace, or the plant fails the probe of :func:`probe_step`.
     """
@@ -251,24 +188,24 @@ def load_user_plant(spec: str | None, kwargs: dict | None = None, *, dt: float |
     try:
         plant = fn(**(kwargs or {}))
     except TypeError as exc:
-        raise ConfigError(
+        raise PlantCodeError(
             f"plant.kwargs: calling {spec} failed: {exc}; check plant.kwargs against its signature"
         ) from None
     except Exception as exc:  # noqa: BLE001 - the user's factory: named with its exception, never a traceback
-        raise ConfigError(f"plant.factory: {spec} raised {type(exc).__name__}: {exc}") from None
-    from .interop import is_statespace, plant_from_statespace
+        raise PlantCodeError(f"plant.factory: {spec} raised {type(exc).__name__}: {exc}") from None
+    from .statespace import is_statespace, plant_from_statespace
 
     if is_statespace(plant):
         try:
             plant = plant_from_statespace(plant, dt=dt, method=discretization or "zoh")
         except ValueError as exc:
-            raise ConfigError(f"plant.factory: {spec} returned a StateSpace: {exc} (set plant.dt)") from None
+            raise PlantCodeError(f"plant.factory: {spec} returned a StateSpace: {exc} (set plant.dt)") from None
     if not isinstance(plant, Plant):
-        raise ConfigError(
+        raise PlantCodeError(
             f"plant.factory: {spec} returned {type(plant).__name__}, expected an nldpc.Plant or a "
             "control.StateSpace (wrap a function f(x, u) with nldpc.FunctionPlant(f, nx=..., nu=...))"
         )
     for attr in ("nx", "nu"):
         if not isinstance(getattr(plant, attr, None), int) or getattr(plant, attr) < 1:
-            raise ConfigError(f"plant.factory: the plant from {spec} must set an integer {attr} >= 1")
+            raise PlantCodeError(f"plant.factory: the plant from {spec} must set an integer {attr} >= 1")
     return plant

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import torch
 
-from .problem import ControlProblem
-from .rollout import closed_loop
-from .sets import Box
+from ..problem import ControlProblem
+from ..rollout import closed_loop
+from ..sets import Box
 
 __all__ = ["converging_states"]
 

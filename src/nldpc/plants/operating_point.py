@@ -13,14 +13,15 @@ it back with :func:`operating_point_of`, or the plain attributes ``plant.x_e``,
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from .plants import Plant
-from .sets import Box
+from ..sets import Box
+from .base import Plant
 
 __all__ = [
     "OperatingPoint", "attach_operating_point", "operating_point_of", "ShiftedPlant",
@@ -136,9 +137,7 @@ class OperatingPoint:
 
     def trajectory_to_physical(self, traj):
         """A :class:`~nldpc.rollout.Trajectory` (``x: (m, T+1, nx)``, ``u: (m, T, nu)``) in physical units."""
-        from .rollout import Trajectory
-
-        return Trajectory(self.state_to_physical(traj.x), self.input_to_physical(traj.u))
+        return dataclasses.replace(traj, x=self.state_to_physical(traj.x), u=self.input_to_physical(traj.u))
 
     def box_to_deviation(self, box: Box, *, kind: str) -> Box:
         """A box given in physical units (``kind`` ``"state"`` or ``"input"``) in deviation coordinates.

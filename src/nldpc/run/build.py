@@ -1,4 +1,4 @@
-"""From a validated :class:`~nldpc.config.ExperimentConfig` to problem, models and data."""
+"""From a validated :class:`~nldpc.run.config.ExperimentConfig` to problem, models and data."""
 
 from __future__ import annotations
 
@@ -7,14 +7,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..lqr import lqr_gain
+from ..nn.lyapunov import ICNNLyapunov, QuadraticLyapunov
+from ..nn.policy import MLPPolicy
+from ..plants.base import Plant
+from ..problem import ControlProblem, NormalStates, UniformStates
+from ..sets import Box
+from .build_plant import plant_from_config, shift_constraints
 from .config import ConfigError, ExperimentConfig
-from .lqr import lqr_gain
-from .lyapunov import ICNNLyapunov, QuadraticLyapunov
-from .plantbuild import plant_from_config, shift_constraints
-from .plants import Plant
-from .policy import MLPPolicy
-from .problem import ControlProblem, NormalStates, UniformStates
-from .sets import Box
 
 __all__ = ["build_plant", "build_problem", "build_policy", "build_lyapunov", "make_splits", "Splits"]
 
@@ -31,8 +31,8 @@ def _vec(value, n: int, where: str) -> torch.Tensor:
 def build_plant(cfg: ExperimentConfig) -> Plant:
     """The plant named by ``cfg.plant``, in deviation coordinates, with its physical-unit metadata.
 
-    Every plant carries an :class:`~nldpc.equilibrium.OperatingPoint` (``plant.x_e``,
-    ``plant.u_e``, ``plant.state_names`` ...); see :func:`nldpc.plantbuild.plant_from_config`
+    Every plant carries an :class:`~nldpc.plants.operating_point.OperatingPoint` (``plant.x_e``,
+    ``plant.u_e``, ``plant.state_names`` ...); see :func:`nldpc.run.build_plant.plant_from_config`
     for what is checked before any training.
 
     Raises
@@ -190,7 +190,7 @@ def make_splits(cfg: ExperimentConfig, problem: ControlProblem) -> Splits:
     if not s.stabilizable_only:
         X = problem.initial_states.sample(n, generator=gen)
     else:
-        from .baselines import optimal_costs
+        from ..baselines import optimal_costs
 
         try:
             data = problem.linear_box_data()

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .cli import add_trust_argument, load_run, positive_int
+from . import add_trust_argument, load_run, positive_int
 
 __all__ = ["HELP", "add_arguments", "run"]
 
@@ -43,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Write the report; returns the exit status."""
-    from .report import write_report
+    from ..report import write_report
 
     def say(msg: str) -> None:
         print(f"  {msg}", file=sys.stderr, flush=True)

@@ -33,9 +33,9 @@ from pathlib import Path
 
 import torch
 
-from .artifacts import model_tensors, split_tensors
+from ..training.loop import BestSoFar, EpochRecord
+from .folder import model_tensors, split_tensors
 from .storage import CorruptFileError, append_line, atomic_write_bytes, load_tensors, save_tensors
-from .training import BestSoFar, EpochRecord
 
 __all__ = ["Checkpoint", "RunLog", "load_checkpoint", "read_log", "truncate_log", "optimizer_state_dict",
            "CHECKPOINT", "LOG", "LYAPUNOV_LOG", "PHASES"]
