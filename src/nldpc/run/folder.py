@@ -8,7 +8,10 @@ Layout of ``RUN_DIR``::
     splits.safetensors     train/dev/test initial states
     train_log.jsonl        one JSON line per epoch, every loss term on train and dev
     checkpoint.safetensors latest checkpoint (current and best weights, optimizer state)
-    metrics.json           closed-loop evaluation (after ``nldpc evaluate``)
+    lyapunov_log.jsonl     one JSON line per epoch of the V-only phase (where it runs)
+    plant/NAME.py          pinned copy of a user plant file (``plant.type = "python"``)
+    metrics.json, comparison.json, certificate.json, report.md, report.html, figures/
+                           derived artefacts (see :data:`DERIVED`), each stamped ``made_from``
 
 Every file is written atomically (temporary file, ``fsync``, rename). ``model.json`` is the
 commit point: it holds the SHA-256 of ``config.toml``, ``model.safetensors`` and
