@@ -13,8 +13,9 @@ __version__ = "0.1.0"
 
 from .evaluation import EvaluationResult, evaluate, rollout_metrics, uniform_box_states
 from .lqr import lqr_gain, solve_dare
-from .nn.lyapunov import ICNNLyapunov, QuadraticLyapunov
-from .nn.policy import MLPPolicy
+from .nn.describe import UndescribableModuleError
+from .nn.lyapunov import ICNNDescription, ICNNLyapunov, QuadraticDescription, QuadraticLyapunov, describe_lyapunov
+from .nn.policy import MLPPolicy, PolicyDescription, describe_policy
 from .plants.base import FunctionPlant, LinearPlant, Plant
 from .plants.continuous import ContinuousLinearPlant, ContinuousPlant, discretize_linear, integrate
 from .plants.operating_point import OperatingPoint, ShiftedPlant, attach_operating_point, operating_point_of
@@ -49,6 +50,8 @@ __all__ = [
     "PVTOLParameters", "pvtol_dynamics", "pvtol_linearization", "pvtol_linear_plant", "pvtol_nonlinear_plant",
     "ControlProblem", "NormalStates", "UniformStates", "SampledStates",
     "MLPPolicy", "ICNNLyapunov", "QuadraticLyapunov",
+    "describe_policy", "describe_lyapunov", "PolicyDescription", "ICNNDescription", "QuadraticDescription",
+    "UndescribableModuleError",
     "Trajectory", "closed_loop", "open_loop",
     "LossTerms", "nldpc_loss",
     "train", "refine_lyapunov", "TrainingResult", "TrainingDiverged",

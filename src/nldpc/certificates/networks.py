@@ -7,6 +7,10 @@ the Lyapunov function. Constants the modules compute at run time (``net(0)`` for
 with ``zero_at_origin``, ``g(0)`` and ``grad g(0)`` of an ICNN, ``softplus(U_raw)``) are
 enclosed in intervals, so the bounds hold whatever their exact values. Rounding of the
 policy's own float32 evaluation on a device is not covered.
+
+The modules are read only through their exact descriptions (:func:`~nldpc.nn.policy.describe_policy`,
+:func:`~nldpc.nn.lyapunov.describe_lyapunov`), the same ones the exporters and the fused training
+kernels read; whatever a description refuses is refused here with :class:`UnsupportedModelError`.
 """
 
 from __future__ import annotations
@@ -16,8 +20,9 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from ..nn.lyapunov import ICNNLyapunov, QuadraticLyapunov
-from ..nn.policy import MLPPolicy
+from ..nn.describe import MODULE_CALL, Activation, UndescribableModuleError, check_hook_free, check_stock_methods
+from ..nn.lyapunov import ICNNDescription, ICNNLyapunov, QuadraticDescription, QuadraticLyapunov, describe_lyapunov
+from ..nn.policy import MLPPolicy, describe_policy
 from ..plants.base import LinearPlant, Plant
 from .bounds import ROUND, LinBounds, down, gamma, imatmul, interval_mul, quad_diff_upper, to_centre_radius, up
 from .relax import Clamp, Monotone, ReLU, SmoothReLU, TanhSaturation, relax, scalar_function, square_lines
@@ -44,103 +49,49 @@ def _activate(z: LinBounds, fn: Monotone) -> LinBounds:
     return z.lines(*relax(fn, lo, hi))
 
 
-def _hook_free(module: torch.nn.Module, what: str) -> None:
-    """Refuse ``module`` if a forward hook or pre-hook (its own, a submodule's or a global one)
-    could change what ``module(x)`` computes."""
-    from torch.nn.modules import module as _m
+def _refused(exc: UndescribableModuleError) -> UnsupportedModelError:
+    return UnsupportedModelError(str(exc))
 
-    for attr in ("_global_forward_hooks", "_global_forward_pre_hooks"):
-        if getattr(_m, attr, None):
-            raise UnsupportedModelError(
-                f"{what}: a global forward hook is registered (torch.nn.modules.module.{attr}); hooks change what "
-                "a module computes, and the verifier models the modules without them")
-    for name, sub in module.named_modules():
-        for attr in ("_forward_hooks", "_forward_pre_hooks"):
-            if getattr(sub, attr, None):
-                where = f"{what}.{name}" if name else what
-                raise UnsupportedModelError(
-                    f"{where} ({type(sub).__name__}) has a registered {attr.strip('_').replace('_', ' ')}; hooks "
-                    "change what the module computes, and the verifier models the module without them")
+
+def _hook_free(module: torch.nn.Module, what: str) -> None:
+    """:func:`~nldpc.nn.describe.check_hook_free`, refusing with :class:`UnsupportedModelError`."""
+    try:
+        check_hook_free(module, what)
+    except UndescribableModuleError as exc:
+        raise _refused(exc) from None
 
 
 def _stock_methods(obj: object, base: type, methods: tuple[str, ...], what: str) -> None:
-    """Refuse ``obj`` unless it is a ``base`` whose methods in ``methods`` are ``base``'s own,
-    neither overridden by a subclass nor replaced on the instance."""
-    import inspect
-
-    cls = type(obj)
-    if not isinstance(obj, base):
-        raise UnsupportedModelError(f"{what}: the verifier needs an nldpc.{base.__name__}, got {cls.__name__}")
-    for name in methods:
-        if inspect.getattr_static(cls, name, None) is not inspect.getattr_static(base, name, None):
-            raise UnsupportedModelError(
-                f"{what}: {cls.__name__} overrides {base.__name__}.{name}, which takes part in the forward "
-                f"computation; the verifier models the stock nldpc.{base.__name__} only (expected {name} of "
-                f"{base.__name__}, found {cls.__name__}'s)")
-        if name in vars(obj):
-            raise UnsupportedModelError(
-                f"{what}: the instance attribute {name!r} replaces {base.__name__}.{name}, which takes part in the "
-                f"forward computation; the verifier models the stock nldpc.{base.__name__} only")
+    """:func:`~nldpc.nn.describe.check_stock_methods`, refusing with :class:`UnsupportedModelError`."""
+    try:
+        check_stock_methods(obj, base, methods, what)
+    except UndescribableModuleError as exc:
+        raise _refused(exc) from None
 
 
-# The methods that take part in computing ``module(x)`` (or the closed loop's step).
-_MODULE_CALL = ("__call__", "_call_impl", "_wrapped_call_impl", "__getattr__")
-_POLICY_METHODS = (*_MODULE_CALL, "forward", "raw", "network", "saturate", "first_action")
-_ICNN_METHODS = (*_MODULE_CALL, "forward", "g", "g_layers", "centered", "U")
-_QUADRATIC_METHODS = (*_MODULE_CALL, "forward", "P")
-_PLANT_METHODS = (*_MODULE_CALL, "step", "forward")
+# The methods that take part in computing the closed loop's step.
+_PLANT_METHODS = (*MODULE_CALL, "step", "forward")
+
+_VERIFIED_ACTIVATIONS = {"relu": "torch.nn.ReLU", "leaky_relu": "torch.nn.LeakyReLU", "smooth_relu": "nldpc SmoothReLU",
+                         "tanh": "torch.nn.Tanh"}
 
 
-def _activation(module: torch.nn.Module, what: str, *, allowed: tuple[str, ...]) -> tuple[str, Monotone]:
-    """``(name, relaxation)`` of an activation module, every parameter read from the module itself.
-
-    Exact types only (a subclass may compute anything); parameters that do not change the
-    function (``inplace``) are ignored.
-    """
-    from ..nn.activations import SmoothReLU as TorchSmoothReLU
-
-    t = type(module)
-    if t is torch.nn.ReLU:
-        name, fn = "relu", ReLU()
-    elif t is torch.nn.LeakyReLU:
-        slope = float(module.negative_slope)
-        name = "leaky_relu"
-        try:
-            fn = scalar_function(name, leaky_slope=slope)
-        except ValueError as exc:
-            raise UnsupportedModelError(f"{what}: {exc}") from None
-    elif t is TorchSmoothReLU:
-        name, fn = "smooth_relu", SmoothReLU(float(module.d))
-    elif t is torch.nn.Tanh:
-        name, fn = "tanh", scalar_function("tanh")
-    else:
-        kinds = {"relu": "torch.nn.ReLU", "leaky_relu": "torch.nn.LeakyReLU", "smooth_relu": "nldpc SmoothReLU",
-                 "tanh": "torch.nn.Tanh"}
-        extra = (" (torch's softplus has a threshold that breaks exact convexity)"
-                 if isinstance(module, torch.nn.Softplus) else "")
+def _monotone(act: Activation, what: str, *, allowed: tuple[str, ...]) -> Monotone:
+    """The relaxation of a described activation, every parameter taken from the description."""
+    if act.name not in allowed:
+        extra = " (torch's softplus has a threshold that breaks exact convexity)" if act.name == "softplus" else ""
         raise UnsupportedModelError(
-            f"{what}: the verifier does not model the activation module {t.__module__}.{t.__qualname__} "
-            f"({t.__name__.lower()}){extra}; "
-            f"expected exactly one of {', '.join(kinds[a] for a in allowed)} (subclasses are refused: they may "
-            "compute anything)")
-    if name not in allowed:
-        raise UnsupportedModelError(f"{what}: activation {name!r} is not supported here (supported: "
-                                    f"{', '.join(allowed)})")
-    return name, fn
-
-
-def _linear(module: torch.nn.Module, what: str) -> torch.nn.Linear:
-    if type(module) is not torch.nn.Linear:
-        raise UnsupportedModelError(f"{what}: expected exactly a torch.nn.Linear, found {type(module).__qualname__}")
-    for pname in ("weight", "bias"):
-        p = getattr(module, pname)
-        if p is not None and type(p) not in (torch.Tensor, torch.nn.Parameter):
-            raise UnsupportedModelError(f"{what}.{pname}: expected a plain tensor, found {type(p).__qualname__}")
-    return module
-
-
-def _act_params(fn: Monotone) -> tuple:
-    return (type(fn).__name__, getattr(fn, "a", None), getattr(fn, "d", None))
+            f"{what}: the verifier does not model the activation {act.name!r}{extra}; expected exactly one of "
+            f"{', '.join(_VERIFIED_ACTIVATIONS[a] for a in allowed)}")
+    if act.name == "relu":
+        return ReLU()
+    if act.name == "smooth_relu":
+        return SmoothReLU(act["d"])
+    try:
+        return scalar_function(act.name, leaky_slope=act["slope"]) if act.name == "leaky_relu" else (
+            scalar_function(act.name))
+    except ValueError as exc:
+        raise UnsupportedModelError(f"{what}: {exc}") from None
 
 
 @dataclass(frozen=True, eq=False)
@@ -159,50 +110,36 @@ class PolicyModel:
 
     @classmethod
     def from_module(cls, policy: MLPPolicy) -> PolicyModel:
-        _stock_methods(policy, MLPPolicy, _POLICY_METHODS, "policy")
-        _hook_free(policy, "policy")
-        if type(policy.net) is not torch.nn.Sequential:
-            raise UnsupportedModelError(
-                f"policy.net: expected exactly a torch.nn.Sequential, found {type(policy.net).__qualname__}")
-        mods = list(policy.net)
-        if len(mods) % 2 != 1:
-            raise UnsupportedModelError(
-                f"policy.net: expected Linear, activation, ..., Linear (an odd number of modules), found "
-                f"{[type(m).__name__ for m in mods]}")
-        lins = [_linear(m, f"policy.net[{2 * i}]") for i, m in enumerate(mods[::2])]
-        fns = [_activation(m, f"policy.net[{2 * i + 1}]", allowed=("relu", "leaky_relu", "smooth_relu", "tanh"))
-               for i, m in enumerate(mods[1::2])]
-        if len({_act_params(fn) for _, fn in fns}) > 1:
-            raise UnsupportedModelError(
-                f"policy: mixed hidden activations {[repr(m) for m in mods[1::2]]} (the verifier needs one)")
-        act = fns[0][1] if fns else ReLU()
-        if policy.saturation not in ("none", "clamp", "tanh"):
-            raise UnsupportedModelError(
-                f"policy.saturation: expected 'none', 'clamp' or 'tanh', found {policy.saturation!r}")
-        nu = policy.nu
+        try:
+            d = describe_policy(policy)
+        except UndescribableModuleError as exc:
+            raise _refused(exc) from None
+        act = ReLU() if d.activation is None else _monotone(
+            d.activation, "policy.net", allowed=("relu", "leaky_relu", "smooth_relu", "tanh"))
+        nu = d.nu
         layers = []
-        for i, lin in enumerate(lins):
+        for i, lin in enumerate(d.layers):
             W = lin.weight.detach().to(F64)
             b = lin.bias.detach().to(F64) if lin.bias is not None else torch.zeros(W.shape[0], dtype=F64)
-            if i == len(lins) - 1:  # only the first action matters: rows 0..nu-1 of the (N, nu) output
+            if i == len(d.layers) - 1:  # only the first action matters: rows 0..nu-1 of the (N, nu) output
                 W, b = W[:nu], b[:nu]
             layers.append((W, b))
-        scale = policy.input_scale.detach().to(F64)
+        scale = d.input_scale.detach().to(F64)
         first_rad = None
         if not torch.all(scale == 1.0):
             W0 = layers[0][0] / scale[None, :]
             layers[0] = (W0, layers[0][1])
             first_rad = up(2 * ROUND * W0.abs())
         sat, box = None, None
-        if policy.saturation != "none":
-            lo, hi = policy.u_lower.detach().to(F64), policy.u_upper.detach().to(F64)
-            sat = Clamp(lo, hi) if policy.saturation == "clamp" else TanhSaturation(lo, hi)
+        if d.saturation != "none":
+            lo, hi = d.u_lower.detach().to(F64), d.u_upper.detach().to(F64)
+            sat = Clamp(lo, hi) if d.saturation == "clamp" else TanhSaturation(lo, hi)
             box = (lo, hi)
-        K = policy.base_gains[0].detach().to(F64) if policy.base_gains is not None else None
-        model = cls(tuple(layers), first_rad, act, None, K, sat, box, policy.nx, nu)
-        if policy.zero_at_origin:
-            lo, hi = model.net_bounds(_point(torch.zeros(1, policy.nx))).concretize()
-            model = cls(tuple(layers), first_rad, act, (lo[:, 0], hi[:, 0]), K, sat, box, policy.nx, nu)
+        K = d.base_gains[0].detach().to(F64) if d.base_gains is not None else None
+        model = cls(tuple(layers), first_rad, act, None, K, sat, box, d.nx, nu)
+        if d.zero_at_origin:
+            lo, hi = model.net_bounds(_point(torch.zeros(1, d.nx))).concretize()
+            model = cls(tuple(layers), first_rad, act, (lo[:, 0], hi[:, 0]), K, sat, box, d.nx, nu)
         return model
 
     def net_bounds(self, xb: LinBounds) -> LinBounds:
@@ -245,29 +182,26 @@ class ICNNModel:
 
     @classmethod
     def from_module(cls, V: ICNNLyapunov) -> ICNNModel:
-        _stock_methods(V, ICNNLyapunov, _ICNN_METHODS, "lyapunov")
-        _hook_free(V, "lyapunov")
-        _, act = _activation(V.act, "lyapunov.act", allowed=("relu", "smooth_relu", "leaky_relu"))
-        _, act_out = _activation(V.act_out, "lyapunov.act_out (the outer s_out, >= 0 with s_out(0) = 0)",
-                                 allowed=("relu", "smooth_relu"))
-        if type(V.W) is not torch.nn.ModuleList or type(V.U_raw) is not torch.nn.ParameterList:
-            raise UnsupportedModelError(
-                f"lyapunov: expected W a torch.nn.ModuleList and U_raw a torch.nn.ParameterList, found "
-                f"{type(V.W).__qualname__} and {type(V.U_raw).__qualname__}")
-        for i, lin in enumerate(V.W):
-            _linear(lin, f"lyapunov.W[{i}]")
-        if V.offset not in ("value", "tangent"):
-            raise UnsupportedModelError(f"lyapunov.offset: expected 'value' or 'tangent', found {V.offset!r}")
-        Ws = tuple((lin.weight.detach().to(F64), lin.bias.detach().to(F64)) for lin in V.W)
+        try:
+            d = describe_lyapunov(V)
+        except UndescribableModuleError as exc:
+            raise _refused(exc) from None
+        if not isinstance(d, ICNNDescription):
+            raise UnsupportedModelError(f"lyapunov: expected an nldpc.ICNNLyapunov, got {type(V).__name__}")
+        act = _monotone(d.activation, "lyapunov.act", allowed=("relu", "smooth_relu", "leaky_relu"))
+        act_out = _monotone(d.out_activation, "lyapunov.act_out (the outer s_out, >= 0 with s_out(0) = 0)",
+                            allowed=("relu", "smooth_relu"))
+        Ws = tuple((lin.weight.detach().to(F64), lin.bias.detach().to(F64) if lin.bias is not None else
+                    torch.zeros(lin.out_features, dtype=F64)) for lin in d.W)
         Us = []
-        for raw in V.U_raw:
+        for raw in d.U_raw:
             U = F.softplus(raw.detach().to(F64))
             Us.append((U, up(8 * ROUND * U)))
-        model = cls(Ws, tuple(Us), act, act_out, float(V.eps), (torch.zeros(1), torch.zeros(1)), None, V.nx)
-        lo, hi = model.g_bounds(_point(torch.zeros(1, V.nx))).concretize()
+        model = cls(Ws, tuple(Us), act, act_out, d.eps, (torch.zeros(1), torch.zeros(1)), None, d.nx)
+        lo, hi = model.g_bounds(_point(torch.zeros(1, d.nx))).concretize()
         g0 = (lo[0], hi[0])
-        grad0 = model._grad_at_zero() if V.offset == "tangent" else None
-        return cls(Ws, tuple(Us), act, act_out, float(V.eps), g0, grad0, V.nx)
+        grad0 = model._grad_at_zero() if d.offset == "tangent" else None
+        return cls(Ws, tuple(Us), act, act_out, d.eps, g0, grad0, d.nx)
 
     def g_bounds(self, yb: LinBounds) -> LinBounds:
         """The convex network ``g(y)``, ``(1, M)``."""
@@ -387,13 +321,17 @@ class QuadraticModel:
 
     @classmethod
     def from_module(cls, V: QuadraticLyapunov) -> QuadraticModel:
-        _stock_methods(V, QuadraticLyapunov, _QUADRATIC_METHODS, "lyapunov")
-        _hook_free(V, "lyapunov")
-        if V.P_fixed is not None:
-            return cls.from_matrix(V.P_fixed.detach().to(F64))
-        L = V.L.detach().to(F64)
-        P = L @ L.T + V.eps * torch.eye(V.nx, dtype=F64)
-        rad = float(gamma(V.nx + 2) * ((L.abs() @ L.abs().T).max() + V.eps))
+        try:
+            d = describe_lyapunov(V)
+        except UndescribableModuleError as exc:
+            raise _refused(exc) from None
+        if not isinstance(d, QuadraticDescription):
+            raise UnsupportedModelError(f"lyapunov: expected an nldpc.QuadraticLyapunov, got {type(V).__name__}")
+        if d.P_fixed is not None:
+            return cls.from_matrix(d.P_fixed.detach().to(F64))
+        L = d.L.detach().to(F64)
+        P = L @ L.T + d.eps * torch.eye(d.nx, dtype=F64)
+        rad = float(gamma(d.nx + 2) * ((L.abs() @ L.abs().T).max() + d.eps))
         return cls.from_matrix(P, radius=rad)
 
     def bounds(self, yb: LinBounds) -> LinBounds:

@@ -7,65 +7,23 @@ tangent plane of the ICNN into its output layer.
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+from ..nn.describe import ACTIVATION_NAMES, Activation, UndescribableModuleError
+
 __all__ = ["Activation", "PolicyGraph", "LyapunovGraph", "UnsupportedActivationError", "SUPPORTED_ACTIVATIONS",
            "policy_graph", "lyapunov_graph"]
 
-SUPPORTED_ACTIVATIONS = ("relu", "tanh", "elu", "gelu", "gelu_tanh", "softplus", "leaky_relu", "smooth_relu")
+#: Every activation the emitters write (all that a network description can name).
+SUPPORTED_ACTIVATIONS = ACTIVATION_NAMES
 
 
 class UnsupportedActivationError(ValueError):
-    """A network uses an activation that the C and ONNX emitters cannot write."""
-
-
-@dataclass(frozen=True)
-class Activation:
-    """An elementwise activation by name with its numeric parameters.
-
-    Attributes
-    ----------
-    name : str
-        One of :data:`SUPPORTED_ACTIVATIONS`.
-    params : tuple of (str, float)
-        E.g. ``(("alpha", 1.0),)`` for ELU.
-    """
-
-    name: str
-    params: tuple[tuple[str, float], ...] = ()
-
-    def __getitem__(self, key: str) -> float:
-        return dict(self.params)[key]
-
-
-def _activation(module: torch.nn.Module, *, label: str | None, where: str) -> Activation:
-    from ..nn.activations import SmoothReLU
-
-    # Exact types: a subclass may compute something else under the same name.
-    kind = type(module)
-    if kind is torch.nn.ReLU:
-        return Activation("relu")
-    if kind is torch.nn.Tanh:
-        return Activation("tanh")
-    if kind is torch.nn.ELU:
-        return Activation("elu", (("alpha", float(module.alpha)),))
-    if kind is torch.nn.GELU:
-        return Activation("gelu" if module.approximate == "none" else "gelu_tanh")
-    if kind is torch.nn.Softplus:
-        return Activation("softplus", (("beta", float(module.beta)), ("threshold", float(module.threshold))))
-    if kind is torch.nn.LeakyReLU:
-        return Activation("leaky_relu", (("slope", float(module.negative_slope)),))
-    if kind is SmoothReLU:
-        return Activation("smooth_relu", (("d", float(module.d)),))
-    name = label or kind.__name__
-    raise UnsupportedActivationError(
-        f"cannot export the {where}: its activation {name!r} ({kind.__module__}.{kind.__qualname__}) is not "
-        f"supported by the C and ONNX emitters; supported: {', '.join(SUPPORTED_ACTIVATIONS)}"
-    )
+    """A network the emitters cannot write exactly (its description refused: an unknown or subclassed
+    activation or layer, a hook, an overridden forward method)."""
 
 
 def _np(t: torch.Tensor | None, shape: tuple[int, ...]) -> np.ndarray:
@@ -158,6 +116,10 @@ class LyapunovGraph:
     x_e: np.ndarray
 
 
+def _refused(exc: UndescribableModuleError, where: str) -> UnsupportedActivationError:
+    return UnsupportedActivationError(f"cannot export the {where}: {exc}")
+
+
 def policy_graph(policy: torch.nn.Module, *, x_e=None, u_e=None) -> PolicyGraph:
     """Fold an :class:`~nldpc.MLPPolicy` into a :class:`PolicyGraph`.
 
@@ -172,28 +134,26 @@ def policy_graph(policy: torch.nn.Module, *, x_e=None, u_e=None) -> PolicyGraph:
     Raises
     ------
     UnsupportedActivationError
-        Naming the activation, if the emitters cannot write it.
+        Naming the part, if the policy's description (:func:`~nldpc.nn.policy.describe_policy`) refuses it.
     """
-    mods = list(policy.net)
-    linears, acts = mods[0::2], mods[1::2]
-    if not all(type(m) is torch.nn.Linear for m in linears) or len(linears) != len(acts) + 1:
-        raise ValueError("policy.net: expected alternating Linear and activation layers ending in Linear")
-    label = getattr(policy, "activation_name", None)
-    found = [_activation(a, label=label, where="policy") for a in acts]
-    if any(a != found[0] for a in found):
-        raise ValueError(f"policy.net: every hidden layer must use the same activation, got {found}")
-    act = found[0] if found else Activation("relu")
-    nx, nu, N = policy.nx, policy.nu, policy.horizon
-    W = [_np(m.weight, ()) for m in linears]
-    b = [_np(m.bias, (m.out_features,)) for m in linears]
-    W[0] = W[0] / _np(policy.input_scale, ())[None, :]
-    if policy.zero_at_origin:
-        with torch.no_grad():
-            net0 = copy.deepcopy(policy.net).to(torch.float64)(torch.zeros(1, nx, dtype=torch.float64))
+    from ..nn.policy import describe_policy
+
+    try:
+        d = describe_policy(policy)
+    except UndescribableModuleError as exc:
+        raise _refused(exc, "policy") from None
+    act = d.activation or Activation("relu")
+    nx, nu, N = d.nx, d.nu, d.horizon
+    W = [_np(lin.weight, ()) for lin in d.layers]
+    b = [_np(lin.bias, (lin.out_features,)) for lin in d.layers]
+    W[0] = W[0] / _np(d.input_scale, ())[None, :]
+    if d.zero_at_origin:
+        with torch.no_grad():  # net(0) of the description, in float64
+            net0 = d.network(torch.zeros(1, nx, dtype=torch.float64))
         b[-1] = b[-1] - net0[0].numpy()
-    gain = None if policy.base_gains is None else _np(policy.base_gains, ()).reshape(N * nu, nx)
-    sat = policy.saturation
-    lo, hi = (None, None) if sat == "none" else (_np(policy.u_lower, ()), _np(policy.u_upper, ()))
+    gain = None if d.base_gains is None else _np(d.base_gains, ()).reshape(N * nu, nx)
+    sat = d.saturation
+    lo, hi = (None, None) if sat == "none" else (_np(d.u_lower, ()), _np(d.u_upper, ()))
     return PolicyGraph(
         nx=nx, nu=nu, horizon=N, weights=tuple(W), biases=tuple(b), activation=act, gain=gain, saturation=sat,
         u_lower=lo, u_upper=hi, x_e=_vector(x_e, nx, "x_e"), u_e=_vector(u_e, nu, "u_e"),
@@ -204,31 +164,31 @@ def lyapunov_graph(lyapunov: torch.nn.Module, *, x_e=None) -> LyapunovGraph:
     """Fold an :class:`~nldpc.ICNNLyapunov` or :class:`~nldpc.QuadraticLyapunov` into a graph.
 
     The offset ``g(0)`` (and the gradient ``grad g(0)`` for ``offset = "tangent"``) is computed
-    once, in float64, and folded into the output layer.
+    once, in float64, from the description (:func:`~nldpc.nn.lyapunov.describe_lyapunov`), and
+    folded into the output layer.
     """
-    from ..nn.lyapunov import ICNNLyapunov, QuadraticLyapunov
+    from ..nn.lyapunov import QuadraticDescription, describe_lyapunov
 
-    nx = lyapunov.nx
+    try:
+        d = describe_lyapunov(lyapunov)
+    except UndescribableModuleError as exc:
+        raise _refused(exc, "Lyapunov function") from None
+    nx = d.nx
     shift = _vector(x_e, nx, "x_e")
-    if isinstance(lyapunov, QuadraticLyapunov):
+    if isinstance(d, QuadraticDescription):
         with torch.no_grad():  # P = L L' + eps I formed in float64
-            P = _np(copy.deepcopy(lyapunov).to(torch.float64).P, ())
+            P = _np(d.P(torch.float64), ())
         return LyapunovGraph("quadratic", nx, (), (), (), None, None, 0.0, P, shift)
-    if not isinstance(lyapunov, ICNNLyapunov):
-        raise TypeError(f"cannot export a Lyapunov function of type {type(lyapunov).__name__}")
-    m = copy.deepcopy(lyapunov).to(torch.float64)
-    act = _activation(m.act, label=m.activation_name, where="Lyapunov function")
-    # s_out: ReLU or ReHU in current models; older ones applied ``act`` outside as well.
-    act_out = _activation(getattr(m, "act_out", m.act), label=None, where="Lyapunov function (outer)")
-    W = [_np(lin.weight, ()) for lin in m.W]
-    b = [_np(lin.bias, ()) for lin in m.W]
+    W = [_np(lin.weight, ()) for lin in d.W]
+    b = [_np(lin.bias, (lin.out_features,)) for lin in d.W]
     with torch.no_grad():
-        U = [None] + [_np(m.U(i), ()) for i in range(len(m.W) - 1)]
+        U = [None] + [_np(d.U(i, torch.float64), ()) for i in range(len(d.W) - 1)]
     zero = torch.zeros(1, nx, dtype=torch.float64, requires_grad=True)
     with torch.enable_grad():
-        g0 = m.g(zero)
+        g0 = d.g(zero)
         (grad0,) = torch.autograd.grad(g0.sum(), zero)
     b[-1] = b[-1] - g0.detach().numpy()
-    if m.offset == "tangent":
+    if d.offset == "tangent":
         W[-1] = W[-1] - grad0.numpy()
-    return LyapunovGraph("icnn", nx, tuple(W), tuple(b), tuple(U), act, act_out, float(m.eps), None, shift)
+    return LyapunovGraph("icnn", nx, tuple(W), tuple(b), tuple(U), d.activation, d.out_activation, d.eps, None,
+                         shift)

@@ -13,15 +13,28 @@ for ``x != 0`` and ``V`` is convex. :class:`QuadraticLyapunov` is ``x' P x``.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from .activations import CONVEX_MONOTONE, SmoothReLU, activation
+from .describe import (
+    MODULE_CALL,
+    Activation,
+    Dense,
+    UndescribableModuleError,
+    apply_activation,
+    check_hook_free,
+    check_stock_methods,
+    dense,
+    describe_activation,
+    describe_dense,
+)
 from .fused_relu import relu_network, stack_layers
 
-__all__ = ["ICNNLyapunov", "QuadraticLyapunov"]
+__all__ = ["ICNNLyapunov", "QuadraticLyapunov", "ICNNDescription", "QuadraticDescription", "describe_lyapunov"]
 
 
 def _inverse_softplus(y: torch.Tensor) -> torch.Tensor:
@@ -106,15 +119,17 @@ class ICNNLyapunov(torch.nn.Module):
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
         """Convex scalar function ``g(x)``, shape ``(batch,)``."""
-        if type(self.act) is torch.nn.ReLU:
-            # The training hot path: one fused product per layer (same function and gradients). Decided
-            # by the module, not the name: a replaced ``self.act`` runs layer by layer, as the verifier reads it.
-            W = [lin.weight for lin in self.W]
-            b = [lin.bias for lin in self.W]
-            U = [self.U(i) for i in range(len(self.U_raw))]
-            flat = x.reshape(-1, self.nx)
-            return relu_network(flat, stack_layers(W, b, U), input_convex=True)[:, 0].reshape(x.shape[:-1])
-        return self.g_layers(x)
+        try:  # the same reader as the verifier and the exporter: fused only what it describes exactly
+            d = _describe_layers(self)
+        except UndescribableModuleError:
+            return self.g_layers(x)
+        if d.activation.name != "relu":
+            return self.g_layers(x)
+        # The training hot path: one fused product per layer (same function and gradients).
+        U = [d.U(i) for i in range(len(d.U_raw))]
+        flat = x.reshape(-1, self.nx)
+        A = stack_layers([w.weight for w in d.W], [w.bias for w in d.W], U)
+        return relu_network(flat, A, input_convex=True)[:, 0].reshape(x.shape[:-1])
 
     def g_layers(self, x: torch.Tensor) -> torch.Tensor:
         """``g(x)`` layer by layer with autograd ops, for any activation; shape ``(batch,)``."""
@@ -193,3 +208,142 @@ class QuadraticLyapunov(torch.nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``V(x) = x' P x``, shape ``(batch,)`` for ``x`` of shape ``(batch, nx)``."""
         return ((x @ self.P) * x).sum(-1)
+
+
+_ICNN_METHODS = (*MODULE_CALL, "forward", "g", "g_layers", "centered", "U")
+_QUADRATIC_METHODS = (*MODULE_CALL, "forward", "P")
+
+
+@dataclass(frozen=True, eq=False)
+class ICNNDescription:
+    """What an :class:`ICNNLyapunov` computes, exactly (see :mod:`nldpc.nn.describe`)::
+
+        z_1 = act(W_0 x + b_0),  z_{i+1} = act(U_i z_i + W_i x + b_i),  g(x) = U_k z_k + W_k x + b_k
+        V(x) = act_out(g(x) - g(0) [- grad g(0)' x]) + eps ||x||^2,   U_i = softplus(U_raw_i)
+
+    Attributes
+    ----------
+    nx : int
+    W : tuple of Dense
+        ``W_i, b_i``, each mapping ``nx`` inputs; the last has one output.
+    U_raw : tuple of Tensor
+        Unconstrained ``U_i`` before the softplus, shapes ``(w_{i+1}, w_i)``.
+    activation, out_activation : Activation
+        ``act`` and ``act_out``.
+    eps : float
+    offset : {"value", "tangent"}
+        ``"tangent"`` subtracts ``grad g(0)' x`` too.
+    """
+
+    nx: int
+    W: tuple[Dense, ...]
+    U_raw: tuple[torch.Tensor, ...]
+    activation: Activation
+    out_activation: Activation | None
+    eps: float
+    offset: str
+
+    def U(self, i: int, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """``U_{i+1} = softplus(U_raw_i)``, formed in ``dtype`` (default: the stored one, as the module does)."""
+        raw = self.U_raw[i]
+        return F.softplus(raw if dtype is None else raw.to(dtype))
+
+    def g(self, x: torch.Tensor) -> torch.Tensor:
+        """``g(x)`` from the description, in ``x``'s dtype, shape ``(batch,)``."""
+        z = apply_activation(self.activation, dense(self.W[0], x))
+        for i in range(1, len(self.W)):
+            pre = dense(self.W[i], x) + z @ self.U(i - 1, x.dtype).T
+            z = pre if i == len(self.W) - 1 else apply_activation(self.activation, pre)
+        return z[..., 0]
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """``V(x)`` from the description, in ``x``'s dtype, shape ``(batch,)``."""
+        with torch.enable_grad():
+            zero = x.new_zeros(1, self.nx).requires_grad_(self.offset == "tangent")
+            g0 = self.g(zero)
+            h = self.g(x) - g0
+            if self.offset == "tangent":
+                (grad0,) = torch.autograd.grad(g0.sum(), zero, create_graph=torch.is_grad_enabled())
+                h = h - x @ grad0[0]
+        return apply_activation(self.out_activation, h) + self.eps * (x * x).sum(-1)
+
+
+@dataclass(frozen=True, eq=False)
+class QuadraticDescription:
+    """What a :class:`QuadraticLyapunov` computes: ``x' P x`` with ``P`` fixed or ``L L' + eps I``.
+
+    Attributes
+    ----------
+    nx : int
+    P_fixed : Tensor, shape (nx, nx), or None
+    L : Tensor, shape (nx, nx), or None
+        Exactly one of ``P_fixed`` and ``L`` is set.
+    eps : float
+    """
+
+    nx: int
+    P_fixed: torch.Tensor | None
+    L: torch.Tensor | None
+    eps: float
+
+    def P(self, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+        """``P`` formed in ``dtype``, shape ``(nx, nx)``."""
+        if self.P_fixed is not None:
+            return self.P_fixed.to(dtype)
+        L = self.L.to(dtype)
+        return L @ L.T + self.eps * torch.eye(self.nx, dtype=dtype, device=L.device)
+
+
+def _describe_layers(V: ICNNLyapunov) -> ICNNDescription:
+    """The layer structure of an ICNN (what :meth:`ICNNLyapunov.g` computes), by exact types."""
+    if type(V.W) is not torch.nn.ModuleList or type(V.U_raw) is not torch.nn.ParameterList:
+        raise UndescribableModuleError(
+            f"lyapunov: expected W a torch.nn.ModuleList and U_raw a torch.nn.ParameterList, found "
+            f"{type(V.W).__qualname__} and {type(V.U_raw).__qualname__}")
+    check_hook_free(V.act, "lyapunov.act")  # global hooks too; each layer checks its own below
+    W = tuple(describe_dense(lin, f"lyapunov.W[{i}]") for i, lin in enumerate(V.W))
+    U_raw = tuple(V.U_raw)
+    if len(U_raw) != len(W) - 1 or W[-1].weight.shape[0] != 1:
+        raise UndescribableModuleError(
+            f"lyapunov: expected {len(W) - 1} matrices U for {len(W)} layers W ending in one output, found "
+            f"{len(U_raw)} and {W[-1].out_features} outputs")
+    for i, u in enumerate(U_raw):
+        if type(u) not in (torch.Tensor, torch.nn.Parameter):
+            raise UndescribableModuleError(
+                f"lyapunov.U_raw[{i}]: expected a plain tensor, found {type(u).__qualname__}")
+        shape = (W[i + 1].weight.shape[0], W[i].weight.shape[0])
+        if tuple(u.shape) != shape:
+            raise UndescribableModuleError(f"lyapunov.U_raw[{i}]: expected shape {shape}, found {tuple(u.shape)}")
+    act = describe_activation(V.act, "lyapunov.act")
+    return ICNNDescription(int(V.nx), W, U_raw, act, None, float(V.eps), str(V.offset))
+
+
+def describe_lyapunov(V: torch.nn.Module) -> ICNNDescription | QuadraticDescription:
+    """The exact description of a stock :class:`ICNNLyapunov` or :class:`QuadraticLyapunov`.
+
+    Raises
+    ------
+    UndescribableModuleError
+        For anything else (see :func:`~nldpc.nn.policy.describe_policy`).
+    """
+    if isinstance(V, QuadraticLyapunov):
+        check_stock_methods(V, QuadraticLyapunov, _QUADRATIC_METHODS, "lyapunov")
+        check_hook_free(V, "lyapunov")
+        P, L = V.P_fixed, V.L
+        for name, t in (("P_fixed", P), ("L", L)):
+            if t is not None and type(t) not in (torch.Tensor, torch.nn.Parameter):
+                raise UndescribableModuleError(
+                    f"lyapunov.{name}: expected a plain tensor, found {type(t).__qualname__}")
+        if (P is None) == (L is None):
+            raise UndescribableModuleError("lyapunov: a QuadraticLyapunov has exactly one of P_fixed and L")
+        return QuadraticDescription(int(V.nx), P, L, float(V.eps))
+    if not isinstance(V, ICNNLyapunov):
+        raise UndescribableModuleError(
+            f"lyapunov: expected an nldpc.ICNNLyapunov or nldpc.QuadraticLyapunov, got {type(V).__name__}")
+    check_stock_methods(V, ICNNLyapunov, _ICNN_METHODS, "lyapunov")
+    check_hook_free(V, "lyapunov")
+    d = _describe_layers(V)
+    if V.offset not in ("value", "tangent"):
+        raise UndescribableModuleError(f"lyapunov.offset: expected 'value' or 'tangent', found {V.offset!r}")
+    out = describe_activation(V.act_out, "lyapunov.act_out")
+    return ICNNDescription(d.nx, d.W, d.U_raw, d.activation, out, d.eps, d.offset)

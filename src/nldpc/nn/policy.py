@@ -12,13 +12,26 @@ Options beyond the paper, each off by default in the paper configs:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
 from .activations import activation
+from .describe import (
+    MODULE_CALL,
+    Activation,
+    Dense,
+    UndescribableModuleError,
+    apply_activation,
+    check_hook_free,
+    check_stock_methods,
+    dense,
+    describe_layers,
+)
 from .fused_relu import MIN_BATCH, relu_network, stack_layers
 
-__all__ = ["MLPPolicy", "SATURATIONS"]
+__all__ = ["MLPPolicy", "SATURATIONS", "PolicyDescription", "describe_policy"]
 
 SATURATIONS = ("none", "clamp", "tanh")
 
@@ -132,15 +145,20 @@ class MLPPolicy(torch.nn.Module):
     def network(self, z: torch.Tensor) -> torch.Tensor:
         """``net(z)`` for ``z: (batch, nx)``; shape ``(batch, N * nu)``.
 
-        A ReLU network (every activation module of ``self.net`` a ``torch.nn.ReLU``) on a batch of
-        at least ``MIN_BATCH`` states runs as one fused product per layer (:mod:`nldpc.nn.fused_relu`),
-        the same function and gradients as ``self.net``; anything else runs ``self.net`` itself.
+        A ReLU network (as :func:`~nldpc.nn.describe.describe_layers` reads it: exact
+        ``torch.nn.Linear`` and ``torch.nn.ReLU`` modules, no hooks) on a batch of at least
+        ``MIN_BATCH`` states runs as one fused product per layer (:mod:`nldpc.nn.fused_relu`), the
+        same function and gradients as ``self.net``; anything else runs ``self.net`` itself.
         """
-        acts = self.net[1::2]
-        if z.shape[0] < MIN_BATCH or not all(type(a) is torch.nn.ReLU for a in acts):
+        if z.shape[0] < MIN_BATCH:
             return self.net(z)
-        linears = self.net[::2]
-        return relu_network(z, stack_layers([m.weight for m in linears], [m.bias for m in linears]))
+        try:  # the same reader as the verifier and the exporter: fused only what it describes exactly
+            layers, act = describe_layers(self.net, "policy.net")
+        except UndescribableModuleError:
+            return self.net(z)
+        if act is None or act.name != "relu":
+            return self.net(z)
+        return relu_network(z, stack_layers([d.weight for d in layers], [d.bias for d in layers]))
 
     def saturate(self, v: torch.Tensor) -> torch.Tensor:
         """Map raw inputs into the input box (identity for ``saturation='none'``)."""
@@ -169,3 +187,99 @@ class MLPPolicy(torch.nn.Module):
     def first_action(self, x: torch.Tensor) -> torch.Tensor:
         """Closed-loop input ``[pi(x)]_0``, shape ``(batch, nu)``."""
         return self.forward(x)[:, 0]
+
+
+# The methods that take part in computing ``policy(x)``.
+_POLICY_METHODS = (*MODULE_CALL, "forward", "raw", "network", "saturate", "first_action")
+
+
+@dataclass(frozen=True, eq=False)
+class PolicyDescription:
+    """What an :class:`MLPPolicy` computes, exactly (see :mod:`nldpc.nn.describe`)::
+
+        pi(x) = sat( net(x / s) - [net(0)] + K x ),   net = L_k o act o ... o act o L_0
+
+    Attributes
+    ----------
+    nx, nu, horizon : int
+    layers : tuple of Dense
+        ``L_0 .. L_k``; the last has ``N * nu`` outputs, input ``j`` at rows ``j*nu .. (j+1)*nu``.
+    activation : Activation or None
+        The hidden activation (``None`` without hidden layers).
+    input_scale : Tensor, shape (nx,)
+        ``s``.
+    zero_at_origin : bool
+        ``net(0)`` is subtracted.
+    base_gains : Tensor, shape (N, nu, nx), or None
+        ``K`` (the ``N`` predicted gains stacked).
+    saturation : {"none", "clamp", "tanh"}
+    u_lower, u_upper : Tensor, shape (nu,), or None
+    """
+
+    nx: int
+    nu: int
+    horizon: int
+    layers: tuple[Dense, ...]
+    activation: Activation | None
+    input_scale: torch.Tensor
+    zero_at_origin: bool
+    base_gains: torch.Tensor | None
+    saturation: str
+    u_lower: torch.Tensor | None
+    u_upper: torch.Tensor | None
+
+    def network(self, z: torch.Tensor) -> torch.Tensor:
+        """``net(z)`` from the description, in ``z``'s dtype, shape ``(batch, N * nu)``."""
+        for i, layer in enumerate(self.layers):
+            z = dense(layer, z)
+            if i < len(self.layers) - 1:
+                z = apply_activation(self.activation, z)
+        return z
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """``pi(x)`` from the description, in ``x``'s dtype, shape ``(batch, N, nu)``."""
+        dt = x.dtype
+        v = self.network(x / self.input_scale.to(dt))
+        if self.zero_at_origin:
+            v = v - self.network(x.new_zeros(1, self.nx))
+        if self.base_gains is not None:
+            v = v + x @ self.base_gains.to(dt).reshape(-1, self.nx).T
+        v = v.reshape(x.shape[0], self.horizon, self.nu)
+        if self.saturation == "clamp":
+            return torch.maximum(torch.minimum(v, self.u_upper.to(dt)), self.u_lower.to(dt))
+        if self.saturation == "tanh":
+            hi, lo = self.u_upper.to(dt), self.u_lower.to(dt)
+            return torch.where(v >= 0, hi * torch.tanh(v / hi), lo * torch.tanh(v / lo))
+        return v
+
+
+def describe_policy(policy: torch.nn.Module) -> PolicyDescription:
+    """The exact :class:`PolicyDescription` of a stock :class:`MLPPolicy`.
+
+    Raises
+    ------
+    UndescribableModuleError
+        For anything else: another class, a subclass overriding a method of the forward pass, a
+        hook, a layer or activation not known by exact type, tensors of a tensor subclass.
+    """
+    check_stock_methods(policy, MLPPolicy, _POLICY_METHODS, "policy")
+    check_hook_free(policy, "policy")
+    layers, act = describe_layers(policy.net, "policy.net")
+    if policy.saturation not in SATURATIONS:
+        raise UndescribableModuleError(f"policy.saturation: expected one of {SATURATIONS}, found {policy.saturation!r}")
+    nx, nu, N = int(policy.nx), int(policy.nu), int(policy.horizon)
+    if layers[0].weight.shape[1] != nx or layers[-1].out_features != N * nu:
+        raise UndescribableModuleError(
+            f"policy.net: maps {layers[0].weight.shape[1]} inputs to {layers[-1].out_features} outputs, expected "
+            f"nx = {nx} to N * nu = {N * nu}")
+    tensors = {"input_scale": policy.input_scale, "base_gains": policy.base_gains}
+    if policy.saturation != "none":
+        tensors.update(u_lower=policy.u_lower, u_upper=policy.u_upper)
+    for name, t in tensors.items():
+        if t is not None and type(t) not in (torch.Tensor, torch.nn.Parameter):
+            raise UndescribableModuleError(f"policy.{name}: expected a plain tensor, found {type(t).__qualname__}")
+    sat = policy.saturation
+    return PolicyDescription(
+        nx=nx, nu=nu, horizon=N, layers=layers, activation=act, input_scale=policy.input_scale,
+        zero_at_origin=bool(policy.zero_at_origin), base_gains=policy.base_gains, saturation=sat,
+        u_lower=None if sat == "none" else policy.u_lower, u_upper=None if sat == "none" else policy.u_upper)
