@@ -169,6 +169,9 @@ def test_divergence_names_epoch_and_term_and_keeps_the_last_good_checkpoint(tmp_
     run = nldpc.load(tmp_path / "run")
     info = run.info["training"]
     assert info["status"] == "diverged" and info["diverged_epoch"] == 6 and info["best_epoch"] <= 5
+    typed = run.training
+    assert (typed.status, typed.diverged_epoch, typed.best_epoch) == ("diverged", 6, info["best_epoch"])
+    assert typed.other == {}, "every key the trainer writes has a typed field"
     assert all(torch.isfinite(v).all() for v in run.policy.state_dict().values())
     ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.safetensors")
     assert ckpt.epoch == 4  # the last good checkpoint, not overwritten
@@ -405,3 +408,24 @@ def test_a_damaged_v_phase_checkpoint_or_log_is_refused_naming_the_file(tmp_path
     (run_dir / "lyapunov_log.jsonl").write_text("".join(lines[:2]))  # ends before the checkpoint's epoch 4
     with pytest.raises(nldpc.CorruptFileError, match="lyapunov_log.jsonl"):
         resume_run(run_dir, progress=False)
+
+
+def test_training_summary_types_every_key_of_a_two_phase_run(v_reference):
+    run = v_reference[0]
+    t = run.training
+    assert t.other == {}, f"keys without a typed field: {sorted(t.other)}"
+    record = run.info["training"]
+    assert (t.status, t.best_epoch, t.lyapunov_best_epoch) == ("complete", record["best_epoch"],
+                                                              record["lyapunov_best_epoch"])
+    assert 1 <= t.best_epoch <= JOINT and 1 <= t.lyapunov_best_epoch <= V_EPOCHS
+    assert t.train_seconds == record["train_seconds"] and t.threads == 1
+
+
+def test_training_summary_keeps_unknown_keys_and_refuses_a_non_object():
+    from nldpc.run.folder import TrainingSummary
+
+    t = TrainingSummary.from_json({"status": "complete", "best_epoch": 3, "from_the_future": [1, 2]})
+    assert (t.status, t.best_epoch, t.message, t.other) == ("complete", 3, "", {"from_the_future": [1, 2]})
+    assert TrainingSummary.from_json(None).status == "-"
+    with pytest.raises(ValueError, match="'training' must be an object"):
+        TrainingSummary.from_json(["complete"])

@@ -33,7 +33,7 @@ from .run.build import build_lyapunov, build_plant, build_policy, build_problem,
 from .run.config import ConfigError, ExperimentConfig, config_from_dict, default_config_path, load_config
 from .run.evaluate import evaluate_run
 from .run.experiment import resume_run, train_run
-from .run.folder import TrainedRun, load
+from .run.folder import TrainedRun, TrainingSummary, load
 from .run.storage import CorruptFileError
 from .sets import Box, InequalitySet
 from .training.local_decrease import repair_local_decrease
@@ -59,6 +59,6 @@ __all__ = [
     "evaluate", "EvaluationResult", "rollout_metrics", "uniform_box_states",
     "ExperimentConfig", "ConfigError", "load_config", "config_from_dict", "default_config_path",
     "build_plant", "build_problem", "build_policy", "build_lyapunov", "make_splits",
-    "train_run", "resume_run", "evaluate_run", "load", "TrainedRun", "CorruptFileError",
+    "train_run", "resume_run", "evaluate_run", "load", "TrainedRun", "TrainingSummary", "CorruptFileError",
     "solve_dare", "lqr_gain",
 ]

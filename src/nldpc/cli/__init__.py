@@ -132,12 +132,12 @@ def _cmd_train(args) -> int:
         else:
             run = train_run(cfg, out, progress=not args.quiet, source=str(path), stop=stop,
                             overwrite=args.overwrite)
-    t = run.info["training"]
-    if t.get("status") == "interrupted":
-        print(f"{t['message']}; the best weights so far (epoch {t.get('best_epoch')}) are in "
+    t = run.training
+    if t.status == "interrupted":
+        print(f"{t.message}; the best weights so far (epoch {t.best_epoch}) are in "
               f"{out / 'model.safetensors'}", file=sys.stderr)
         raise KeyboardInterrupt
-    print(f"done in {t['train_seconds']:.1f} s ({t['threads']} threads); best dev epoch {t['best_epoch']}; "
+    print(f"done in {t.train_seconds:.1f} s ({t.threads} threads); best dev epoch {t.best_epoch}; "
           f"weights in {out / 'model.safetensors'}", file=sys.stderr)
     return 0
 

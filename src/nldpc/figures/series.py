@@ -249,7 +249,8 @@ def training_curves(run, *, ax=None, log: list[dict] | None = None) -> Plot:
     fig, axes, owned = new_figure(ax, count=len(order), ncols=min(3, len(order)),
                                   figsize=(12.0, 3.0 * -(-len(order) // 3) + 0.8), sharex=True)
     ep = np.array([rec["epoch"] for rec in log], float)
-    best = (getattr(run, "info", None) or {}).get("training", {}).get("best_epoch")
+    summary = getattr(run, "training", None)
+    best = None if summary is None else summary.best_epoch
     art: dict = {"train": {}, "dev": {}}
     for a, term in zip(axes, order, strict=True):
         for split, color, ls in (("train", COLORS["policy"], "-"), ("dev", COLORS["dev"], "--")):

@@ -205,7 +205,7 @@ def _reproduce(doc: Document, run: TrainedRun) -> None:
         f"seeds: training `seed = {cfg.seed}` (initialization, splits, mini-batches); evaluation "
         f"`evaluation.seed = {ec.seed}`",
         f"git revision of nldpc: `{git_revision()}`",
-        f"training threads: {(info.get('training') or {}).get('threads', '-')}",
+        f"training threads: {_fmt(run.training.threads)}",
     ])
     trained = info.get("versions") or {}
     now = package_versions()
@@ -273,8 +273,7 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
                 notes.append(f"figures: not drawn ({exc})")
     say("evaluation table")
     metrics = _metrics(run, notes)
-    cfg, info = run.config, run.info
-    t = info.get("training") or {}
+    cfg, t = run.config, run.training
     doc = Document(f"nldpc run report: {cfg.name}")
     doc.para(f"Run folder `{rd}`; report written {_dt.datetime.now().astimezone().isoformat(timespec='seconds')}.")
     stamp = made_from(run.info)
@@ -285,8 +284,8 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
     doc.items([
         f"plant `{type(p.plant).__name__}` with nx = {p.nx}, nu = {p.nu}; horizon N = {p.horizon}; "
         f"Lyapunov candidate `{type(run.lyapunov).__name__}`",
-        f"training: {t.get('status', '-')}, best dev epoch {t.get('best_epoch', '-')} of {cfg.training.epochs}, "
-        f"{_fmt(t.get('train_seconds'))} s",
+        f"training: {t.status}, best dev epoch {_fmt(t.best_epoch)} of {cfg.training.epochs}, "
+        f"{_fmt(t.train_seconds)} s",
         "certificate: " + ("see below" if cert is not None else f"not available ({found.describe()})"),
         *notes,
     ])
@@ -303,7 +302,7 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
     _evaluation(doc, metrics)
     _certificate(doc, found, level)
     doc.heading("Training")
-    doc.table(["quantity", "value"], [[k, _fmt(v)] for k, v in t.items() if v not in ("", None)])
+    doc.table(["quantity", "value"], [[k, _fmt(v)] for k, v in t.as_dict().items()])
     _reproduce(doc, run)
     doc.heading("Config")
     cfg_text = (rd / "config.toml").read_text() if (rd / "config.toml").is_file() else ""

@@ -13,10 +13,10 @@ from .build import build_lyapunov, build_plant, build_policy, build_problem, mak
 from .config import ConfigError, ExperimentConfig, config_from_dict, default_config_path, load_config
 from .evaluate import compare_run, evaluate_run
 from .experiment import resume_run, train_run
-from .folder import DerivedFile, TrainedRun, UntrustedCodeError, load, made_from, read_derived
+from .folder import DerivedFile, TrainedRun, TrainingSummary, UntrustedCodeError, load, made_from, read_derived
 from .storage import CorruptFileError
 
 __all__ = ["ExperimentConfig", "ConfigError", "load_config", "config_from_dict", "default_config_path",
            "build_plant", "build_problem", "build_policy", "build_lyapunov", "make_splits",
            "train_run", "resume_run", "evaluate_run", "compare_run", "load", "TrainedRun", "CorruptFileError",
-           "UntrustedCodeError", "DerivedFile", "read_derived", "made_from"]
+           "UntrustedCodeError", "DerivedFile", "read_derived", "made_from", "TrainingSummary"]

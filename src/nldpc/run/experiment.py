@@ -43,6 +43,7 @@ from .config import ConfigError, ExperimentConfig, config_to_toml, load_config
 from .folder import (
     DERIVED,
     TrainedRun,
+    TrainingSummary,
     file_sha256,
     load,
     load_weights,
@@ -98,7 +99,7 @@ def _status(run_dir: Path) -> str | None:
     """``training.status`` of the run's ``model.json``, ``None`` without one."""
     if not (run_dir / "model.json").is_file():
         return None
-    return str((read_json(run_dir / "model.json").get("training") or {}).get("status"))
+    return TrainingSummary.from_json(read_json(run_dir / "model.json").get("training")).status
 
 
 def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = True, source: str | None = None,
@@ -222,7 +223,7 @@ def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[],
     if status == "complete" and _finished(ckpt, cfg):
         return load(run_dir, trust_code=trust_code)
     if status == "diverged":
-        msg = (read_json(run_dir / "model.json").get("training") or {}).get("message", "")
+        msg = TrainingSummary.from_json(read_json(run_dir / "model.json").get("training")).message
         raise ConfigError(f"{run_dir}: {msg or 'training diverged'}; resuming would repeat it: "
                           "change the config and train afresh")
     built = _build(trusted_config(cfg, run_dir, trust_code=trust_code), str(cfg_path))

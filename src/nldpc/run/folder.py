@@ -193,6 +193,75 @@ def read_derived(run: TrainedRun, name: str) -> DerivedFile:
     return DerivedFile(name, "current", data)
 
 
+@dataclass(frozen=True)
+class TrainingSummary:
+    """The ``training`` record of ``model.json``: how training ended, typed.
+
+    Attributes
+    ----------
+    status : {"complete", "interrupted", "diverged", "-"}
+        ``"-"`` for a folder without a record.
+    message : str
+        Why training stopped, and what to run next ("" when complete).
+    best_epoch, best_dev_loss : int, float or None
+        Model selection of the joint phase.
+    train_seconds, wall_seconds : float or None
+        Training time over all sessions (resumes included), and this session's wall time.
+    threads : int or None
+        Torch threads of the session that wrote the record.
+    lyapunov_best_epoch, lyapunov_dev_penalty, lyapunov_seconds : int, float or None
+        The V-only phase (``training.lyapunov_epochs``), where it ran.
+    lyapunov_extra_states : int or None
+        States sampled for the V-only phase beyond the training split.
+    lyapunov_local_mu, lyapunov_local_error : float, str or None
+        Outcome of ``training.lyapunov_local_decrease``.
+    resumed_from_epoch, resumed_from_lyapunov_epoch, stopped_at_epoch, stopped_at_lyapunov_epoch : int or None
+    diverged_epoch, diverged_term, diverged_phase : int, str or None
+    other : dict
+        Keys this version does not know (kept, so newer records load).
+    """
+
+    status: str = "-"
+    message: str = ""
+    best_epoch: int | None = None
+    best_dev_loss: float | None = None
+    train_seconds: float | None = None
+    wall_seconds: float | None = None
+    threads: int | None = None
+    lyapunov_best_epoch: int | None = None
+    lyapunov_dev_penalty: float | None = None
+    lyapunov_seconds: float | None = None
+    lyapunov_extra_states: int | None = None
+    lyapunov_local_mu: float | None = None
+    lyapunov_local_error: str | None = None
+    resumed_from_epoch: int | None = None
+    resumed_from_lyapunov_epoch: int | None = None
+    stopped_at_epoch: int | None = None
+    stopped_at_lyapunov_epoch: int | None = None
+    diverged_epoch: int | None = None
+    diverged_term: str | None = None
+    diverged_phase: str | None = None
+    other: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_json(cls, record: dict | None) -> TrainingSummary:
+        """From the ``training`` object of ``model.json`` (``None`` or missing: an empty summary)."""
+        if record is None:
+            return cls()
+        if not isinstance(record, dict):
+            raise ValueError(f"model.json: 'training' must be an object, found {type(record).__name__}")
+        known = {f for f in cls.__dataclass_fields__ if f != "other"}
+        kw = {k: v for k, v in record.items() if k in known}
+        kw["status"] = str(kw.get("status", "-"))
+        kw["message"] = str(kw.get("message") or "")
+        return cls(**kw, other={k: v for k, v in record.items() if k not in known})
+
+    def as_dict(self) -> dict:
+        """The fields that are set (not ``None`` or empty), then :attr:`other`: the record as written."""
+        out = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "other"}
+        return {**{k: v for k, v in out.items() if v not in (None, "")}, **self.other}
+
+
 @dataclass(frozen=True, eq=False)
 class TrainedRun:
     """A trained experiment: config, problem, policy and Lyapunov function.
@@ -216,6 +285,11 @@ class TrainedRun:
     lyapunov: torch.nn.Module
     run_dir: Path | None = None
     info: dict = field(default_factory=dict)
+
+    @property
+    def training(self) -> TrainingSummary:
+        """The typed ``training`` record of ``model.json``."""
+        return TrainingSummary.from_json(self.info.get("training"))
 
     def splits(self) -> dict[str, torch.Tensor]:
         """The train/dev/test initial states saved with the run."""
