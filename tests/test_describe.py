@@ -208,3 +208,24 @@ def test_description_holds_the_module_parameters():
     p = _policy()
     d = describe_policy(p)
     assert all(a.weight is m.weight and a.bias is m.bias for a, m in zip(d.layers, p.net[::2], strict=True))
+
+
+def test_icnn_weights_past_the_softplus_threshold_are_enclosed():
+    """torch's softplus is the identity above ``threshold = 20``; the module computes that function and
+    the verifier's enclosure of ``U = softplus(U_raw)`` must contain it (not the unthresholded one)."""
+    from nldpc.certificates.networks import _point
+
+    torch.manual_seed(0)
+    V = ICNNLyapunov(2, layers=2, width=4).double()
+    with torch.no_grad():
+        V.U_raw[0][0, 0] = 25.0  # thresholded: U = 25 exactly
+        V.U_raw[0][0, 1] = 19.99  # just below: log1p(exp(19.99))
+    m = ICNNModel.from_module(V)
+    U, rad = m.U[0]
+    exact = torch.nn.functional.softplus(torch.tensor([25.0, 19.99], dtype=torch.float64))
+    assert exact[0].item() == 25.0
+    assert ((U[0, :2] - rad[0, :2] <= exact) & (exact <= U[0, :2] + rad[0, :2])).all()
+    x = _states(16).double()
+    lo, hi = m.bounds(_point(x)).concretize()
+    v = V(x).detach()
+    assert ((lo[0] <= v) & (v <= hi[0])).all()
