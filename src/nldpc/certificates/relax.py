@@ -28,7 +28,6 @@ class Monotone:
     """A non-decreasing scalar function, applied entrywise to ``(k, M)`` tensors."""
 
     lipschitz = 1.0
-    piecewise_linear = False
 
     def enclose(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         raise NotImplementedError
@@ -48,7 +47,6 @@ class Monotone:
 
 
 class ReLU(Monotone):
-    piecewise_linear = True
 
     def enclose(self, z):
         f = z.clamp(min=0.0)
@@ -66,7 +64,6 @@ class ReLU(Monotone):
 
 
 class LeakyReLU(Monotone):
-    piecewise_linear = True
 
     def __init__(self, slope: float = 0.01) -> None:
         if not 0 <= slope <= 1:
@@ -140,7 +137,6 @@ class Tanh(Monotone):
 class Clamp(Monotone):
     """``min(max(z, lo), hi)`` with per-row bounds ``lo, hi`` of shape ``(k,)``."""
 
-    piecewise_linear = True
 
     def __init__(self, lo: torch.Tensor, hi: torch.Tensor) -> None:
         self.lo, self.hi = lo.to(torch.float64)[:, None], hi.to(torch.float64)[:, None]
