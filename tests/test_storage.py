@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
+import json
+import struct
+from pathlib import Path
+
 import pytest
+import safetensors.torch as st
 import torch
 
-from nldpc.run.storage import CorruptFileError, atomic_write_text, load_tensors, save_tensors
+from nldpc.run.storage import CHECKSUM_KEY, CorruptFileError, atomic_write_text, load_tensors, save_tensors
+
+# Written by the hand-written writer of nldpc 0.1 (commit c412c17), before the safetensors package.
+OLD_FORMAT = Path(__file__).parent / "data" / "nldpc_0_1_format.safetensors"
 
 
 def test_roundtrip_and_compatibility_with_safetensors(tmp_path):
-    st = pytest.importorskip("safetensors.torch")
     tensors = {"a": torch.randn(3, 4), "b": torch.arange(5, dtype=torch.int64), "c": torch.randn(2).double(),
                "scalar": torch.tensor(1.5)}
     p = tmp_path / "w.safetensors"
@@ -22,8 +29,67 @@ def test_roundtrip_and_compatibility_with_safetensors(tmp_path):
     assert all(torch.equal(theirs[k], v) for k, v in tensors.items())
     q = tmp_path / "theirs.safetensors"
     st.save_file(tensors, str(q))
-    mine, _ = load_tensors(q)
+    mine, meta = load_tensors(q)
     assert all(torch.equal(mine[k], v) for k, v in tensors.items())
+    assert meta == {}  # no checksum of ours: loaded unchecked
+
+
+def test_files_are_written_by_the_safetensors_package(tmp_path):
+    """The bytes on disk are the package's own serialisation (its layout and alignment), checksum included."""
+    tensors = {"w": torch.randn(3, 2), "n": torch.arange(4, dtype=torch.int64), "m": torch.tensor([True, False])}
+    p = tmp_path / "w.safetensors"
+    save_tensors(p, tensors, {"k": "v"})
+    with st.safe_open(str(p), framework="pt") as fh:
+        meta = fh.metadata()
+    assert set(meta) == {"k", CHECKSUM_KEY} and len(meta[CHECKSUM_KEY]) == 64
+    assert p.read_bytes() == st.save(tensors, metadata=meta)
+
+
+def test_old_format_run_files_still_load_and_are_still_checked(tmp_path):
+    """Files of nldpc 0.1 (tensors in name order, metadata last) verify against their checksum unchanged."""
+    tensors, meta = load_tensors(OLD_FORMAT)
+    assert meta == {"format": "nldpc", "commit": "c412c17"}
+    assert tensors["count"].tolist() == [0, 1, 2] and tensors["mask"].tolist() == [True, False]
+    assert tensors["policy.0.bias"].dtype == torch.float64 and tensors["scalar"].item() == 1.5
+    assert tensors["policy.0.weight"][0, 0].item() == pytest.approx(1.5409960746765137, abs=0)
+    data = bytearray(OLD_FORMAT.read_bytes())
+    data[-1] ^= 0x01  # one bit of the last tensor
+    p = tmp_path / "old.safetensors"
+    p.write_bytes(bytes(data))
+    with pytest.raises(CorruptFileError, match="checksum mismatch"):
+        load_tensors(p)
+
+
+def test_checksum_does_not_depend_on_the_layout(tmp_path):
+    """Re-saved by the package itself (another order of the data), a file keeps verifying; edits do not."""
+    tensors, meta = load_tensors(OLD_FORMAT)
+    with st.safe_open(str(OLD_FORMAT), framework="pt") as fh:
+        full = fh.metadata()
+    p = tmp_path / "resaved.safetensors"
+    st.save_file(tensors, str(p), metadata=full)
+    assert p.read_bytes() != OLD_FORMAT.read_bytes()
+    assert load_tensors(p)[1] == meta
+    st.save_file(tensors, str(p), metadata={**full, "commit": "0000000"})
+    with pytest.raises(CorruptFileError, match="checksum mismatch"):
+        load_tensors(p)
+    tensors["count"] = torch.tensor([0, 1, 3])
+    st.save_file(tensors, str(p), metadata=full)
+    with pytest.raises(CorruptFileError, match="checksum mismatch"):
+        load_tensors(p)
+
+
+def test_header_that_lies_about_sizes_is_refused(tmp_path):
+    """Offsets past the end of the file are refused before any tensor is built."""
+    p = tmp_path / "w.safetensors"
+    save_tensors(p, {"a": torch.zeros(4)})
+    data = p.read_bytes()
+    (n,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8:8 + n])
+    header["a"]["data_offsets"] = [0, 1 << 40]
+    h = json.dumps(header).encode()
+    p.write_bytes(struct.pack("<Q", len(h)) + h + data[8 + n:])
+    with pytest.raises(CorruptFileError, match="w.safetensors"):
+        load_tensors(p)
 
 
 @pytest.mark.parametrize("damage", ["empty", "truncated", "header", "missing"])

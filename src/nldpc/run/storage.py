@@ -1,35 +1,41 @@
-"""Atomic file writes and a pickle-free tensor format (safetensors).
+"""Atomic file writes and pickle-free tensor files (safetensors, through the ``safetensors`` package).
 
-The safetensors layout is small enough to write here without a dependency: an 8-byte
-little-endian header length, a JSON header mapping names to dtype, shape and byte
-offsets, then the raw little-endian bytes. Files written here load with the
-``safetensors`` package and vice versa (tested).
+Tensor files are written and read by the ``safetensors`` package (a Rust core that checks every
+offset, shape and dtype of the header against the file and never unpickles), so they load
+with ``safetensors.torch.load_file`` and files written by it load here (tested).
 
 Files written here also carry a SHA-256 of their tensors in the header metadata
-(``nldpc.sha256``), so a flipped byte anywhere in the data is reported as corruption
-rather than loaded as wrong numbers. Files without it (written by other tools) load
-unchecked. Loading never unpickles and never trusts sizes from the header: every
-offset, shape and dtype is checked against the file before any tensor is built.
+(``nldpc.sha256``), so a flipped byte anywhere in the data is reported as corruption rather
+than loaded as wrong numbers. Files without it (written by other tools) load unchecked.
+
+The checksum is a function of the tensors and the metadata alone, not of the file layout:
+names in sorted order, each with its dtype, shape and the byte range it would have if the
+tensors were laid out one after another in that order, then their little-endian bytes in
+that order. That is exactly the header and data section the writer of nldpc 0.1 produced
+(before this module used the package), so run folders written by it verify unchanged and
+need no migration (tested with a file written the old way), while the package is free to
+order and align the data as it likes.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import secrets
-import struct
 from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save as _st_save
 
 __all__ = ["atomic_write_bytes", "atomic_write_text", "save_tensors", "load_tensors", "tensors_to_bytes",
            "append_line", "CorruptFileError", "CHECKSUM_KEY"]
 
 CHECKSUM_KEY = "nldpc.sha256"
 
+# The dtypes run folders use; the checksum hashes their little-endian bytes.
 _DTYPES = {
     torch.float64: ("F64", np.float64),
     torch.float32: ("F32", np.float32),
@@ -38,7 +44,6 @@ _DTYPES = {
     torch.int32: ("I32", np.int32),
     torch.bool: ("BOOL", np.bool_),
 }
-_BY_CODE = {code: (tdt, ndt) for tdt, (code, ndt) in _DTYPES.items()}
 
 
 class CorruptFileError(ValueError):
@@ -107,53 +112,42 @@ def append_line(fd: int, text: str) -> None:
         view = view[os.write(fd, view):]
 
 
-def _digest(entries: dict, metadata: dict, body: bytes | memoryview) -> str:
+def _raw(name: str, t: torch.Tensor) -> tuple[str, bytes]:
+    """The dtype code and little-endian bytes of one tensor, as the checksum hashes them."""
+    if t.dtype not in _DTYPES:
+        raise TypeError(f"save_tensors: unsupported dtype {t.dtype} for {name!r}; "
+                        f"expected one of {', '.join(str(d) for d in _DTYPES)}")
+    code, ndt = _DTYPES[t.dtype]
+    return code, t.numpy().astype(np.dtype(ndt).newbyteorder("<"), copy=False).tobytes()
+
+
+def _digest(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> str:
+    """SHA-256 of ``tensors`` and ``metadata`` in the layout-independent form of the module docstring."""
+    entries, chunks, offset = {}, [], 0
+    for name in sorted(tensors):
+        code, raw = _raw(name, tensors[name])
+        entries[name] = {"dtype": code, "shape": list(tensors[name].shape), "data_offsets": [offset, offset + len(raw)]}
+        chunks.append(raw)
+        offset += len(raw)
     h = hashlib.sha256(json.dumps([entries, metadata], sort_keys=True, separators=(",", ":")).encode())
-    h.update(body)
+    for raw in chunks:
+        h.update(raw)
     return h.hexdigest()
 
 
 def tensors_to_bytes(tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> bytes:
     """The safetensors bytes of ``tensors`` (with the ``nldpc.sha256`` checksum), not written."""
-    header: dict = {}
-    chunks, offset = [], 0
-    for name in sorted(tensors):
-        t = tensors[name].detach().cpu().contiguous()
-        if t.dtype not in _DTYPES:
-            raise TypeError(f"save_tensors: unsupported dtype {t.dtype} for {name!r}")
-        code, ndt = _DTYPES[t.dtype]
-        raw = t.numpy().astype(np.dtype(ndt).newbyteorder("<"), copy=False).tobytes()
-        header[name] = {"dtype": code, "shape": list(t.shape), "data_offsets": [offset, offset + len(raw)]}
-        chunks.append(raw)
-        offset += len(raw)
+    # Own contiguous CPU copies: safetensors refuses tensors that share memory (views of one buffer).
+    own = {str(k): v.detach().cpu().clone(memory_format=torch.contiguous_format) for k, v in tensors.items()}
     meta = {str(k): str(v) for k, v in (metadata or {}).items()}
     meta.pop(CHECKSUM_KEY, None)
-    body = b"".join(chunks)
-    meta[CHECKSUM_KEY] = _digest(header, meta, body)
-    header["__metadata__"] = meta
-    hbytes = json.dumps(header, separators=(",", ":")).encode()
-    hbytes += b" " * (-len(hbytes) % 8)  # align the data section to 8 bytes
-    return struct.pack("<Q", len(hbytes)) + hbytes + body
+    meta[CHECKSUM_KEY] = _digest(own, meta)
+    return _st_save(own, metadata=meta)
 
 
 def save_tensors(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> None:
     """Write tensors as a safetensors file, atomically."""
     atomic_write_bytes(path, tensors_to_bytes(tensors, metadata))
-
-
-def _entry(path: Path, name: str, info, body_len: int) -> tuple[np.dtype, tuple[int, ...], int, int]:
-    """Check one header entry against the file; return its numpy dtype, shape and byte range."""
-    try:
-        _, ndt = _BY_CODE[info["dtype"]]
-        start, end = (int(v) for v in info["data_offsets"])
-        shape = tuple(int(s) for s in info["shape"])
-    except (KeyError, TypeError, ValueError):
-        raise CorruptFileError(f"{path}: corrupted entry for {name!r} in the header") from None
-    if any(s < 0 for s in shape) or not (0 <= start <= end <= body_len):
-        raise CorruptFileError(f"{path}: truncated or corrupted data for {name!r}")
-    if end - start != math.prod(shape) * np.dtype(ndt).itemsize:
-        raise CorruptFileError(f"{path}: truncated or corrupted data for {name!r} (size does not match its shape)")
-    return np.dtype(ndt), shape, start, end
 
 
 def load_tensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
@@ -171,34 +165,22 @@ def load_tensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, s
         If the file is missing, truncated, malformed, or its checksum does not match.
     """
     path = Path(path)
+    if not path.exists():
+        raise CorruptFileError(f"{path}: file is missing")
     try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise CorruptFileError(f"{path}: file is missing") from None
+        with safe_open(str(path), framework="pt", device="cpu") as fh:
+            metadata = dict(fh.metadata() or {})
+            tensors = {name: fh.get_tensor(name) for name in fh.keys()}  # noqa: SIM118 (not a dict)
+    except SafetensorError as exc:
+        raise CorruptFileError(f"{path}: truncated or corrupted safetensors file: {exc}") from None
     except OSError as exc:
         raise CorruptFileError(f"{path}: cannot be read: {exc}") from None
-    if len(data) < 8:
-        raise CorruptFileError(f"{path}: truncated ({len(data)} bytes), not a safetensors file")
-    (n,) = struct.unpack("<Q", data[:8])
-    if n > len(data) - 8:
-        raise CorruptFileError(f"{path}: truncated: header says {n} bytes, file has {len(data) - 8}")
-    try:
-        header = json.loads(data[8:8 + n])
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CorruptFileError(f"{path}: corrupted header: {exc}") from None
-    if not isinstance(header, dict):
-        raise CorruptFileError(f"{path}: corrupted header (not a JSON object)")
-    metadata = header.pop("__metadata__", None) or {}
-    if not isinstance(metadata, dict) or not all(isinstance(v, str) for v in metadata.values()):
-        raise CorruptFileError(f"{path}: corrupted header metadata")
-    body = memoryview(data)[8 + n:]
-    entries = {name: _entry(path, name, info, len(body)) for name, info in header.items()}
-    metadata = dict(metadata)
     digest = metadata.pop(CHECKSUM_KEY, None)
-    if digest is not None and digest != _digest(header, metadata, body):
-        raise CorruptFileError(f"{path}: checksum mismatch: the file was modified or damaged")
-    out = {}
-    for name, (ndt, shape, start, end) in entries.items():
-        arr = np.frombuffer(body[start:end], dtype=ndt.newbyteorder("<")).reshape(shape)
-        out[name] = torch.from_numpy(arr.astype(ndt, copy=True))
-    return out, metadata
+    if digest is not None:
+        try:
+            ok = digest == _digest(tensors, metadata)
+        except TypeError:  # a dtype nldpc never writes under a checksum of its own
+            ok = False
+        if not ok:
+            raise CorruptFileError(f"{path}: checksum mismatch: the file was modified or damaged")
+    return tensors, metadata
