@@ -111,6 +111,7 @@ def certify_run(
     compare: bool = True,
     write: bool = True,
     progress=None,
+    search_progress=None,
     threads: int | None = 1,
 ) -> CertificateReport:
     """Compute both certificates of a run folder and write ``RUN_DIR/certificate.json``.
@@ -128,7 +129,11 @@ def certify_run(
         See :func:`~nldpc.certificates.verify_region`; the quadratic comparisons get
         ``compare_time_limit`` each.
     progress : callable, optional, keyword-only
-        Called with a status string before each phase.
+        Called with a status string before each phase (and, without ``search_progress``, with a
+        line about every 10 s of each verifier search).
+    search_progress : SearchProgress, optional, keyword-only
+        Follows each verifier search instead (:class:`nldpc.training.progress.SearchProgress`:
+        a live counter of cells and the level proven so far on a terminal).
     threads : int or None, keyword-only
         Torch threads of the formal verification (see :func:`~nldpc.certificates.verify_region`).
 
@@ -146,6 +151,18 @@ def certify_run(
     def tick(sec, proven, refuted, open_cells, cells):
         say(f"  {sec:6.0f} s: proven level {proven:.6g}, refuted above {refuted:.6g}, "
             f"{open_cells} open cells, {cells} cells evaluated")
+
+    def follow(name: str, limit: float, **kw):
+        """verify_region with the search followed by ``search_progress`` (or ``tick``)."""
+        if search_progress is None:
+            return verify_region(problem, policy, kw.pop("V"), name=name, time_limit=limit,
+                                 progress=tick if progress else None, **kw)
+        search_progress.start(name, time_limit=limit)
+        try:
+            return verify_region(problem, policy, kw.pop("V"), name=name, time_limit=limit,
+                                 progress=search_progress, **kw)
+        finally:
+            search_progress.close()
     problem, policy, V = run.problem, run.policy, run.lyapunov
     steps = int(steps or run.config.evaluation.steps)
     params = {"m": m, "delta": delta, "steps": steps, "distribution": distribution, "seed": seed,
@@ -157,9 +174,8 @@ def certify_run(
     if formal:
         say(f"formal: largest verified sublevel set of the learned V (time limit {time_limit:g} s)")
         try:
-            region = verify_region(problem, policy, V, name=f"learned {type(V).__name__}", ball=ball,
-                                   margin=margin, time_limit=time_limit, rtol=rtol, seed=seed,
-                                   progress=tick if progress else None, threads=threads)
+            region = follow(f"learned {type(V).__name__}", time_limit, V=V, ball=ball, margin=margin, rtol=rtol,
+                            seed=seed, threads=threads)
         except UnsupportedModelError as exc:
             unavailable = str(exc)
             say(f"formal: not available: {unavailable}")
@@ -170,9 +186,8 @@ def certify_run(
             params["ball_source"] = region.ball_source
             for name, P in comparison_matrices(problem, policy).items():
                 say(f"formal: {name} (time limit {compare_time_limit:g} s)")
-                comp.append(verify_region(problem, policy, P, name=name, ball=region.ball, margin=margin,
-                                          time_limit=compare_time_limit, rtol=rtol, seed=seed, close_ball=False,
-                                          progress=tick if progress else None, threads=threads))
+                comp.append(follow(name, compare_time_limit, V=P, ball=region.ball, margin=margin, rtol=rtol,
+                                   seed=seed, close_ball=False, threads=threads))
     stat = None
     if statistical and params["ball"] == "auto":  # no formal part chose it: the same sampled heuristic
         params["ball"] = suggest_ball(problem, policy, V, seed=seed, margin=margin).ball

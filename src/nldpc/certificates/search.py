@@ -284,7 +284,9 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         Seconds for tightening the bound of ``V(F(x))`` on the ball after the search (default: a
         fifth of ``time_limit``, at most 20 s; it stops early once a state shows it cannot succeed).
     progress : callable, optional
-        Called about every 10 s as ``progress(seconds, proven, refuted, open_cells, cells)``.
+        Called as ``progress(seconds, proven, refuted, open_cells, cells)`` every ``progress.every``
+        seconds where it has that attribute (e.g. :class:`nldpc.training.progress.SearchProgress`),
+        else about every 10 s.
     """
     if inner_time is None:
         inner_time = min(20.0, 0.2 * time_limit)
@@ -314,11 +316,11 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
     stuck_hi = torch.zeros(0, n, dtype=F64)
     status = "converged"
     dropped = INF  # smallest key of the cells dropped as irrelevant (key >= goal at the time)
-    last_report = t0
+    last_report, report_every = t0, float(getattr(progress, "every", 10.0))
     while True:
         c_lo = min(float(key.min()) if key.numel() else INF, float(stuck_key.min()) if stuck_key.numel() else INF,
                    dropped)
-        if progress is not None and time.perf_counter() - last_report > 10.0:
+        if progress is not None and time.perf_counter() - last_report > report_every:
             last_report = time.perf_counter()
             progress(last_report - t0, c_lo, c_hi, int(key.numel()), S.cells)
         if target is not None:

@@ -128,10 +128,11 @@ def _cmd_train(args) -> int:
         print(f"training {cfg.name} from {path} into {out}", file=sys.stderr)
     with _StopOnSignal() as stop:
         if resume is not None:
-            run = resume_run(out, progress=not args.quiet, stop=stop, trust_code=args.trust_plant_code)
+            run = resume_run(out, progress=not args.quiet, stop=stop, trust_code=args.trust_plant_code,
+                             tensorboard=args.tensorboard)
         else:
             run = train_run(cfg, out, progress=not args.quiet, source=str(path), stop=stop,
-                            overwrite=args.overwrite)
+                            overwrite=args.overwrite, tensorboard=args.tensorboard)
     t = run.info["training"]
     if t.get("status") == "interrupted":
         print(f"{t['message']}; the best weights so far (epoch {t.get('best_epoch')}) are in "
@@ -229,6 +230,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "and figures are removed first)")
         s.add_argument("--epochs", type=positive_int, default=None, help="override training.epochs (>= 1)")
         s.add_argument("--quiet", action="store_true", help="no progress line")
+        s.add_argument("--tensorboard", metavar="DIR", default=None,
+                       help="write TensorBoard event files of every loss term, the dev loss and the learning rate "
+                            "to DIR (overrides the config's logging.tensorboard; needs nldpc[tensorboard])")
         if name == "run":
             s.add_argument("--no-certify", action="store_true", help="skip the certificate step")
     s = sub.add_parser("evaluate", help="closed-loop evaluation of a run folder")

@@ -63,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from ..certificates.certify import certify_run
+    from ..training.progress import SearchProgress
 
     try:
         report = certify_run(
@@ -70,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed, ball=args.ball, margin=args.margin, time_limit=args.time_limit,
             compare_time_limit=args.compare_time_limit, statistical=not args.no_statistical,
             formal=not args.no_formal, compare=not args.no_compare,
-            progress=lambda s: print(s, file=sys.stderr))
+            progress=lambda s: print(s, file=sys.stderr), search_progress=SearchProgress(stream=sys.stderr))
     except ValueError as exc:  # includes CorruptFileError and UnsupportedModelError
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -22,7 +22,7 @@ except ModuleNotFoundError:  # Python < 3.11
 
 __all__ = [
     "ConfigError", "ExperimentConfig", "PlantConfig", "ConstraintsConfig", "ObjectiveConfig",
-    "InitialStatesConfig", "PolicyConfig", "LyapunovConfig", "TrainingConfig", "EvaluationConfig",
+    "InitialStatesConfig", "PolicyConfig", "LyapunovConfig", "TrainingConfig", "EvaluationConfig", "LoggingConfig",
     "load_config", "config_from_dict", "config_to_toml", "default_config_path", "with_overrides",
 ]
 
@@ -200,6 +200,20 @@ class EvaluationConfig:
 
 
 @dataclass(frozen=True)
+class LoggingConfig:
+    """What training reports besides the run folder's own logs.
+
+    ``tensorboard``: a directory for TensorBoard event files of every loss term, the dev loss
+    terms and the learning rate of both phases (extra ``tensorboard``); ``""`` (default) writes
+    none. A relative path is taken relative to the run folder. ``progress_lines``: lines of
+    progress per phase when the output is not a terminal (on a terminal it is one live bar).
+    """
+
+    tensorboard: str = ""
+    progress_lines: int = 20
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """A whole experiment: one TOML file."""
 
@@ -213,6 +227,7 @@ class ExperimentConfig:
     lyapunov: LyapunovConfig = field(default_factory=LyapunovConfig)
     training: TrainingConfig = field(default_factory=TrainingConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
 
     def __post_init__(self) -> None:
         if self.training.lyapunov_local_decrease and self.lyapunov.type != "quadratic":
@@ -279,6 +294,9 @@ _RULES: dict[str, _Rule] = {
     "evaluation.seed": _SEED,
     "evaluation.reach_tol": _POSITIVE,
     "evaluation.ball": _NONNEG,
+    "logging.tensorboard": (lambda v: "\x00" not in v and v == v.strip(),
+                            "a directory path without NUL characters or surrounding spaces (\"\" = off)", False),
+    "logging.progress_lines": _POSITIVE_INT,
 }
 
 

@@ -28,6 +28,7 @@ from ..sets import Box
 from ..training.local_decrease import repair_local_decrease
 from ..training.loop import BestSoFar, TrainingDiverged, adamw, refine_lyapunov, train
 from ..training.lyapunov_states import converging_states
+from ..training.progress import TrainingCallback, TrainingProgress
 from .build import Splits, build_lyapunov, build_policy, build_problem, make_splits
 from .checkpoint import (
     CHECKPOINT,
@@ -102,7 +103,8 @@ def _status(run_dir: Path) -> str | None:
 
 
 def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = True, source: str | None = None,
-              stop: Callable[[], bool] | None = None, overwrite: bool = False) -> TrainedRun:
+              stop: Callable[[], bool] | None = None, overwrite: bool = False,
+              tensorboard: str | Path | None = None) -> TrainedRun:
     """Train the experiment of ``cfg`` into ``run_dir``.
 
     Everything is built and validated before anything is written. A folder that is not empty
@@ -119,7 +121,8 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
     run_dir : str or Path
         Created if missing.
     progress : bool, keyword-only
-        Show the progress line.
+        Show the progress on stderr: a live bar on a terminal, else ``logging.progress_lines``
+        plain lines per phase. ``False`` prints nothing.
     source : str, optional, keyword-only
         Where ``cfg`` came from (e.g. its file), named in configuration errors.
     stop : callable, optional, keyword-only
@@ -127,6 +130,9 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
         weights so far are saved with ``"status": "interrupted"``, and the run is returned.
     overwrite : bool, keyword-only
         Replace the run in a non-empty ``run_dir`` (see above).
+    tensorboard : str or Path, optional, keyword-only
+        Write TensorBoard event files there (relative to the working directory), instead of
+        ``logging.tensorboard`` of ``cfg`` (relative to ``run_dir``); needs the extra ``tensorboard``.
 
     Returns
     -------
@@ -146,6 +152,7 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
     """
     run_dir = Path(run_dir)
     _check_target(run_dir, overwrite)
+    tb = _tensorboard_dir(cfg, run_dir, tensorboard)
     try:
         cfg = pin_plant_code(cfg)
     except ConfigError as exc:
@@ -160,7 +167,36 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
     cfg = folder_config(cfg, run_dir)
     atomic_write_text(run_dir / "config.toml", config_to_toml(cfg))
     save_tensors(run_dir / "splits.safetensors", {"train": splits.train, "dev": splits.dev, "test": splits.test})
-    return _session(cfg, run_dir, built, splits, None, progress=progress, stop=stop)
+    return _session(cfg, run_dir, built, splits, None, progress=progress, stop=stop, tensorboard=tb)
+
+
+def _tensorboard_dir(cfg: ExperimentConfig, run_dir: Path, override: str | Path | None) -> Path | None:
+    """Where this session writes event files, if anywhere; checks that the extra is installed."""
+    if override is not None and str(override) == "":
+        raise ConfigError("tensorboard: expected a directory path, got ''")
+    where = Path(override) if override is not None else (
+        run_dir / cfg.logging.tensorboard if cfg.logging.tensorboard else None)
+    if where is not None:
+        from ..training.tensorboard import require_tensorboard
+
+        try:
+            require_tensorboard()
+        except ImportError as exc:
+            field = "--tensorboard" if override is not None else "logging.tensorboard"
+            raise ConfigError(f"{field} = {str(override or cfg.logging.tensorboard)!r}: {exc}") from None
+    return where
+
+
+def _callbacks(cfg: ExperimentConfig, progress: bool, tensorboard: Path | None) -> list[TrainingCallback]:
+    """The progress display and the TensorBoard logger of a session, as asked."""
+    out: list[TrainingCallback] = []
+    if progress:
+        out.append(TrainingProgress(lines=cfg.logging.progress_lines))
+    if tensorboard is not None:
+        from ..training.tensorboard import TensorBoardLogger
+
+        out.append(TensorBoardLogger(tensorboard))
+    return out
 
 
 def _check_target(run_dir: Path, overwrite: bool) -> None:
@@ -181,7 +217,7 @@ def _check_target(run_dir: Path, overwrite: bool) -> None:
 
 
 def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[], bool] | None = None,
-               trust_code: bool = False) -> TrainedRun:
+               trust_code: bool = False, tensorboard: str | Path | None = None) -> TrainedRun:
     """Continue an interrupted run from its last checkpoint, to the weights of an uninterrupted run.
 
     The config, splits and checkpoint are read from ``run_dir`` and checked against each
@@ -194,8 +230,8 @@ def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[],
     Parameters
     ----------
     run_dir : str or Path
-    progress, stop
-        As in :func:`train_run`.
+    progress, stop, tensorboard
+        As in :func:`train_run` (without ``tensorboard``, the saved config's ``logging.tensorboard``).
     trust_code : bool, keyword-only
         Allow running the run's plant code (see :func:`nldpc.load`).
 
@@ -225,6 +261,7 @@ def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[],
         msg = (read_json(run_dir / "model.json").get("training") or {}).get("message", "")
         raise ConfigError(f"{run_dir}: {msg or 'training diverged'}; resuming would repeat it: "
                           "change the config and train afresh")
+    tb = _tensorboard_dir(cfg, run_dir, tensorboard)
     built = _build(trusted_config(cfg, run_dir, trust_code=trust_code), str(cfg_path))
     splits = _saved_splits(run_dir, cfg, built.problem.nx)
     if ckpt is not None:
@@ -235,7 +272,7 @@ def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[],
                 raise CorruptFileError(f"{run_dir / name}: does not match {run_dir / CHECKPOINT} (changed or "
                                        "damaged since the checkpoint was written)")
     _cut_logs(run_dir, cfg, ckpt)
-    return _session(cfg, run_dir, built, splits, ckpt, progress=progress, stop=stop)
+    return _session(cfg, run_dir, built, splits, ckpt, progress=progress, stop=stop, tensorboard=tb)
 
 
 def _saved_splits(run_dir: Path, cfg: ExperimentConfig, nx: int) -> Splits:
@@ -274,7 +311,7 @@ def _cut_logs(run_dir: Path, cfg: ExperimentConfig, ckpt: Checkpoint | None) -> 
 
 
 def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits, ckpt: Checkpoint | None, *,
-             progress: bool, stop: Callable[[], bool] | None) -> TrainedRun:
+             progress: bool, stop: Callable[[], bool] | None, tensorboard: Path | None = None) -> TrainedRun:
     """One training session of a run folder, from scratch or from ``ckpt``, ending in :func:`save_model`.
 
     ``ckpt`` may be of the joint phase (:func:`train`, then the ``V``-only phase from its
@@ -319,6 +356,7 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
         summary = {"resumed_from_epoch": start} if ckpt else {}
     phase = "lyapunov" if in_v else "joint"
     status, message = "complete", ""
+    callbacks = _callbacks(cfg, progress, tensorboard)  # closed in the finally below
     t0 = time.perf_counter()
     try:
         if not in_v:
@@ -326,8 +364,9 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
                 fit_problem, policy, lyapunov, splits.train, splits.dev,
                 epochs=t.epochs, lr=t.lr, weight_decay=t.weight_decay, batch_size=t.batch_size or None,
                 rollout=t.rollout, rollout_steps=t.rollout_steps or None, lr_schedule=t.lr_schedule,
-                grad_clip=t.grad_clip or None, seed=cfg.seed, device=t.device, progress=progress, on_epoch=log,
+                grad_clip=t.grad_clip or None, seed=cfg.seed, device=t.device, progress=False, on_epoch=log,
                 start_epoch=start, optimizer_state=opt_state, best=best, stop=lambda: log.stopped,
+                callbacks=callbacks,
             )
             joint = {"best_epoch": result.best_epoch, "best_dev_loss": result.best_dev_loss,
                      "train_seconds": (ckpt.train_seconds if ckpt else 0.0) + result.seconds}
@@ -349,9 +388,9 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
                           seconds_before=joint["train_seconds"] + v_before, stop_requested=stop, append=in_v,
                           phase="lyapunov", joint=joint)
             ref = refine_lyapunov(fit_problem, policy, lyapunov, tr, dv, epochs=t.lyapunov_epochs,
-                                  lr=t.lyapunov_lr, steps=t.lyapunov_steps, device=t.device, progress=progress,
+                                  lr=t.lyapunov_lr, steps=t.lyapunov_steps, device=t.device, progress=False,
                                   on_epoch=vlog, start_epoch=v_start, optimizer_state=v_opt_state, best=v_best,
-                                  stop=lambda: vlog.stopped)
+                                  stop=lambda: vlog.stopped, callbacks=callbacks)
             summary.update({"lyapunov_best_epoch": ref.best_epoch, "lyapunov_dev_penalty": ref.best_dev_loss,
                             "lyapunov_seconds": v_before + ref.seconds, **extra})
             summary["train_seconds"] = joint["train_seconds"] + v_before + ref.seconds
@@ -375,6 +414,8 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
         else:
             _restore_best(policy, lyapunov, log.best or best, summary)
     except KeyboardInterrupt:
+        for cb in callbacks:  # the bar ends before the messages below
+            cb.close()
         for lg in (log, vlog):
             if lg is not None:
                 lg.close()
@@ -392,6 +433,8 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
             _save(cfg, run_dir, problem, policy, lyapunov, summary, t0)
         raise
     finally:
+        for cb in callbacks:
+            cb.close()
         for lg in (log, vlog):
             if lg is not None:
                 lg.close()

@@ -10,15 +10,15 @@ from __future__ import annotations
 
 import copy
 import math
-import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import torch
 
 from ..problem import ControlProblem
 from .loss import ROLLOUTS, nldpc_loss
+from .progress import Callbacks, TrainingCallback
 
 __all__ = ["train", "TrainingResult", "TrainingDiverged", "EpochRecord", "BestSoFar"]
 
@@ -94,30 +94,6 @@ class TrainingResult:
     stopped_at: int | None = None
 
 
-class _Progress:
-    """One self-overwriting status line on a stream (no dependency on tqdm)."""
-
-    def __init__(self, total: int, stream) -> None:
-        self.total, self.stream, self.t0, self.last = total, stream, time.perf_counter(), 0.0
-
-    def update(self, epoch: int, terms: dict[str, float], dev: float, force: bool = False) -> None:
-        now = time.perf_counter()
-        if not force and now - self.last < 0.25:
-            return
-        self.last = now
-        done = int(20 * epoch / self.total)
-        parts = " ".join(f"{k[:4]} {v:.3g}" for k, v in terms.items())
-        self.stream.write(
-            f"\r[{'#' * done}{'.' * (20 - done)}] {epoch}/{self.total} {parts} | dev {dev:.4g} "
-            f"[{now - self.t0:.0f}s]\x1b[K"
-        )
-        self.stream.flush()
-
-    def close(self) -> None:
-        self.stream.write("\n")
-        self.stream.flush()
-
-
 def _state(policy: torch.nn.Module, lyapunov: torch.nn.Module) -> dict:
     # Tensor clones, not copy.deepcopy: this runs every epoch and deepcopy's overhead showed in profiles.
     return {"policy": {k: v.detach().clone() for k, v in policy.state_dict().items()},
@@ -165,6 +141,7 @@ def train(
     optimizer_state: dict | None = None,
     best: BestSoFar | None = None,
     stop: Callable[[], bool] | None = None,
+    callbacks: Sequence[TrainingCallback] = (),
 ) -> TrainingResult:
     """Train policy and Lyapunov function jointly with AdamW (paper Algorithm 1).
 
@@ -191,7 +168,8 @@ def train(
         Seeds mini-batch shuffling.
     device : str or torch.device, keyword-only
     progress : bool, keyword-only
-        Show a progress line with every loss term.
+        Show the progress of the phase on ``progress_stream`` (default stderr) with every loss
+        term (:class:`~nldpc.training.progress.TrainingProgress`).
     on_epoch : callable, optional, keyword-only
         ``on_epoch(record, state)`` after every epoch, where ``state`` holds
         ``epoch, policy, lyapunov, optimizer, best_epoch, best_dev_loss, best`` (used to
@@ -206,6 +184,9 @@ def train(
     stop : callable, optional, keyword-only
         Checked after every epoch (after ``on_epoch``); when it returns true, training ends
         there with the best weights restored and ``stopped_at`` set (clean interruption).
+    callbacks : sequence of TrainingCallback, keyword-only
+        Started with ``phase="joint"``, called after every epoch (after ``on_epoch``), never
+        closed here (e.g. :class:`~nldpc.training.tensorboard.TensorBoardLogger`).
 
     Returns
     -------
@@ -234,7 +215,8 @@ def train(
                       batch_size=X.shape[0] if not batch_size else min(int(batch_size), X.shape[0]),
                       loss_kw={"rollout": rollout, "steps": rollout_steps})
     select = _Selection.start(policy, lyapunov, start_epoch, best)
-    bar = _Progress(epochs, progress_stream or sys.stderr) if progress else None
+    bar = Callbacks(callbacks, progress=progress, stream=progress_stream, phase="joint", total=epochs,
+                    start_epoch=start_epoch)
     stopped_at = None
     history: list[EpochRecord] = []
     t0 = time.perf_counter()
@@ -251,13 +233,11 @@ def train(
         if on_epoch is not None:
             on_epoch(record, {"epoch": epoch, "policy": policy, "lyapunov": lyapunov, "optimizer": opt,
                               "best_epoch": select.epoch, "best_dev_loss": select.dev_loss, "best": select.weights})
-        if bar is not None:
-            bar.update(epoch, sums, dev_items["total"], force=epoch == epochs)
+        bar.epoch(record)
         if stop is not None and epoch < epochs and stop():
             stopped_at = epoch
             break
-    if bar is not None:
-        bar.close()
+    bar.close()
     seconds = time.perf_counter() - t0
     _restore(policy, lyapunov, select.weights)
     return TrainingResult(select.epoch, select.dev_loss, history, seconds, stopped_at)
@@ -378,6 +358,7 @@ def refine_lyapunov(
     optimizer_state: dict | None = None,
     best: BestSoFar | None = None,
     stop: Callable[[], bool] | None = None,
+    callbacks: Sequence[TrainingCallback] = (),
 ) -> TrainingResult:
     """Train ``V`` alone on the closed loop of a fixed policy (a second phase after :func:`train`).
 
@@ -411,6 +392,8 @@ def refine_lyapunov(
         without it the weights ``lyapunov`` starts from are the best of epoch ``start_epoch``.
     stop : callable, optional, keyword-only
         As in :func:`train`: checked after every epoch but the last (after ``on_epoch``).
+    callbacks : sequence of TrainingCallback, keyword-only
+        As in :func:`train`, with ``phase="lyapunov"``.
 
     Returns
     -------
@@ -437,7 +420,8 @@ def refine_lyapunov(
     opt = adamw(lyapunov.parameters(), lr=lr, weight_decay=0.0)
     if optimizer_state is not None:
         opt.load_state_dict(optimizer_state)
-    bar = _Progress(epochs, progress_stream or sys.stderr) if progress else None
+    bar = Callbacks(callbacks, progress=progress, stream=progress_stream, phase="lyapunov", total=epochs,
+                    start_epoch=start_epoch)
     if best is None:
         best_weights = copy.deepcopy(lyapunov.state_dict())
         with torch.no_grad():
@@ -466,13 +450,11 @@ def refine_lyapunov(
             on_epoch(record, {"epoch": epoch, "policy": policy, "lyapunov": lyapunov, "optimizer": opt,
                               "best_epoch": best_epoch, "best_dev_loss": best_dev,
                               "best": {"lyapunov": best_weights}})
-        if bar is not None:
-            bar.update(epoch, record.train, dev, force=epoch == epochs)
+        bar.epoch(record)
         if stop is not None and epoch < epochs and stop():
             stopped_at = epoch
             break
-    if bar is not None:
-        bar.close()
+    bar.close()
     lyapunov.load_state_dict(best_weights)
     return TrainingResult(best_epoch, best_dev, history, time.perf_counter() - t0, stopped_at)
 
