@@ -42,7 +42,22 @@ def test_files_are_written_by_the_safetensors_package(tmp_path):
     with st.safe_open(str(p), framework="pt") as fh:
         meta = fh.metadata()
     assert set(meta) == {"k", CHECKSUM_KEY} and len(meta[CHECKSUM_KEY]) == 64
-    assert p.read_bytes() == st.save(tensors, metadata=meta)
+    ours, theirs = p.read_bytes(), st.save(tensors, metadata=meta)
+    n, m = struct.unpack("<Q", ours[:8])[0], struct.unpack("<Q", theirs[:8])[0]
+    assert json.loads(ours[8:8 + n]) == json.loads(theirs[8:8 + m])  # the package's header ...
+    assert ours[8 + n:] == theirs[8 + m:]  # ... and its data section, byte for byte
+
+
+def test_the_same_tensors_give_the_same_bytes(tmp_path):
+    """The package orders metadata keys by hash, differently per call; run folders must stay bit-identical."""
+    tensors = {"w": torch.randn(3, 2), "n": torch.arange(4, dtype=torch.int64)}
+    meta = {"format": "nldpc", "epoch": "3", "phase": "joint", "z": "last"}
+    files = []
+    for k in range(12):
+        save_tensors(tmp_path / f"{k}.safetensors", tensors, meta)
+        files.append((tmp_path / f"{k}.safetensors").read_bytes())
+    assert len(set(files)) == 1
+    assert all(torch.equal(st.load_file(str(tmp_path / "0.safetensors"))[k], v) for k, v in tensors.items())
 
 
 def test_old_format_run_files_still_load_and_are_still_checked(tmp_path):

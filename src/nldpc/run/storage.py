@@ -15,6 +15,11 @@ that order. That is exactly the header and data section the writer of nldpc 0.1 
 (before this module used the package), so run folders written by it verify unchanged and
 need no migration (tested with a file written the old way), while the package is free to
 order and align the data as it likes.
+
+The package writes the metadata keys in the order of a Rust hash map, which changes from call
+to call; the header is rewritten with them sorted (the data section and its offsets are the
+package's, untouched), so the same tensors give the same bytes and a run folder repeated
+with the same config and seed is bit-identical, as ``model.json``'s hashes promise.
 """
 
 from __future__ import annotations
@@ -142,7 +147,18 @@ def tensors_to_bytes(tensors: dict[str, torch.Tensor], metadata: dict[str, str] 
     meta = {str(k): str(v) for k, v in (metadata or {}).items()}
     meta.pop(CHECKSUM_KEY, None)
     meta[CHECKSUM_KEY] = _digest(own, meta)
-    return _st_save(own, metadata=meta)
+    return _sorted_metadata(_st_save(own, metadata=meta))
+
+
+def _sorted_metadata(data: bytes) -> bytes:
+    """``data`` (the package's output) with the header's metadata keys in sorted order."""
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8:8 + n])
+    out = {"__metadata__": dict(sorted(header.pop("__metadata__", {}).items()))}
+    out.update(header)  # the tensor entries in the package's (deterministic) order
+    head = json.dumps(out, separators=(",", ":")).encode()
+    head += b" " * (-len(head) % 8)  # the package's alignment of the data section
+    return len(head).to_bytes(8, "little") + head + data[8 + n:]
 
 
 def save_tensors(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None) -> None:
