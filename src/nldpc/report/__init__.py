@@ -160,21 +160,8 @@ def _evaluation(doc: Document, metrics: dict | None) -> None:
              f"`V(x_(k+1)) < V(x_k)` at every step with `||x_k|| >= {_fmt(first.get('ball'))}`.")
 
 
-def _flatten(d, prefix: str = "") -> list[tuple[str, str]]:
-    rows: list[tuple[str, str]] = []
-    for k, v in (d.items() if isinstance(d, dict) else []):
-        key = f"{prefix}.{k}" if prefix else str(k)
-        if isinstance(v, dict):
-            rows += _flatten(v, key)
-        elif isinstance(v, list) and not (len(v) <= 8 and all(isinstance(x, int | float) for x in v)):
-            rows.append((key, f"list of {len(v)}"))
-        elif not (isinstance(v, str) and len(v) > 160):
-            rows.append((key, _fmt(v)))
-    return rows
-
-
-def _certificate(doc: Document, found, level: float | None) -> None:
-    from ..figures._common import certificate_statements
+def _certificate(doc: Document, found, level: float | None, share) -> None:
+    from ._cert import certificate_rows, statements
 
     doc.heading("Certificate")
     if not found.current:
@@ -183,14 +170,15 @@ def _certificate(doc: Document, found, level: float | None) -> None:
         doc.para(f"certificate: not available ({why}; run `nldpc certify RUN_DIR`).")
         return
     cert = found.data
-    statements = certificate_statements(cert)
-    if statements:
-        doc.items(statements)
+    rows = certificate_rows(cert, share)
+    if rows:
+        doc.table(["what", "value", "holds on"], rows)
+    said = statements(cert)
+    if said:
+        doc.items(said)
     if level is not None:
         doc.para(f"Verified sublevel set drawn in the figures: `Omega_c = {{x : V(x) <= {level:.6g}}}`.")
-    rows = _flatten(cert)
-    if rows:
-        doc.table(["quantity", "value"], [list(r) for r in rows[:80]])
+    doc.para("Every parameter, counterexample and open box is in `certificate.json`.")
 
 
 def _reproduce(doc: Document, run: TrainedRun) -> None:
@@ -245,6 +233,7 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
     Report
     """
     from ..figures._common import certificate_level
+    from ._cert import summary_line
 
     if not isinstance(run, TrainedRun):
         run = load(run)
@@ -256,6 +245,12 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
     found = read_derived(run, "certificate.json")
     cert = found.data
     level = certificate_level(cert)
+    share = None
+    if found.current and level is not None:
+        from ._cert import stabilizable_share
+
+        say("share of the stabilizable set in Omega_c")
+        share = stabilizable_share(run, level)
     figs: dict = {}
     if not figures:
         notes.append("figures: not drawn (asked for a text-only report)")
@@ -287,7 +282,7 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
         f"Lyapunov candidate `{type(run.lyapunov).__name__}`",
         f"training: {t.get('status', '-')}, best dev epoch {t.get('best_epoch', '-')} of {cfg.training.epochs}, "
         f"{_fmt(t.get('train_seconds'))} s",
-        "certificate: " + ("see below" if cert is not None else f"not available ({found.describe()})"),
+        "certificate: " + (summary_line(cert, share) if found.current else f"not available ({found.describe()})"),
         *notes,
     ])
     doc.heading("Figures")
@@ -301,7 +296,7 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
             caption = f"**not drawn**: {rf.error}"
         doc.figure(name, png, caption, [f for f in rf.files if f.suffix != ".png"])
     _evaluation(doc, metrics)
-    _certificate(doc, found, level)
+    _certificate(doc, found, level, share)
     doc.heading("Training")
     doc.table(["quantity", "value"], [[k, _fmt(v)] for k, v in t.items() if v not in ("", None)])
     _reproduce(doc, run)

@@ -1,0 +1,158 @@
+"""The certificate in the report: one summary line, a small table (what, value, holds on), the statements.
+
+Everything is read from ``certificate.json`` (as :func:`nldpc.certify_run` writes it) except
+the share of the stabilizable set, which is estimated here by sampling (one QP per sampled state).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+__all__ = ["StabilizableShare", "stabilizable_share", "summary_line", "certificate_rows", "statements"]
+
+
+@dataclass(frozen=True)
+class StabilizableShare:
+    """Sampled share of the stabilizable set in ``Omega_c``; ``share`` is ``None`` (see ``note``) if not computed."""
+
+    share: float | None
+    stderr: float = math.nan
+    stabilizable: int = 0
+    samples: int = 0
+    note: str = ""
+
+
+def stabilizable_share(run, level: float | None, *, samples: int = 500, seed: int = 0) -> StabilizableShare:
+    """Share of the stabilizable states (uniform in the state box) that lie in ``Omega_c = {V <= level}``.
+
+    A state is stabilizable when the constrained optimal-control QP over ``evaluation.steps``
+    steps reaching the origin is feasible (:func:`nldpc.figures.maps.stabilizable_mask`); only
+    linear plants with a finite state box qualify.
+    """
+    from ..figures.maps import stabilizable_mask
+
+    if level is None:
+        return StabilizableShare(None, note="no verified level")
+    box = run.problem.state_set
+    lo, hi = np.asarray(box.lower, float), np.asarray(box.upper, float)
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        return StabilizableShare(None, note="the state box is not finite")
+    rng = np.random.default_rng(seed)
+    X = lo + (hi - lo) * rng.random((samples, lo.size))
+    mask, note = stabilizable_mask(run, X)
+    if mask is None:
+        return StabilizableShare(None, note=note.replace("stabilizable set: not drawn", "not computed"))
+    n = int(mask.sum())
+    if n == 0:
+        return StabilizableShare(None, samples=samples, note=f"no stabilizable state among {samples} samples")
+    with torch.no_grad():
+        v = run.lyapunov(torch.as_tensor(X[mask], dtype=torch.float64).to(next(run.lyapunov.parameters()).dtype))
+    inside = (v.double().reshape(-1) <= level).numpy()
+    p = float(inside.mean())
+    return StabilizableShare(p, math.sqrt(p * (1 - p) / n), n, samples)
+
+
+def _formal(cert: dict) -> dict | None:
+    formal = cert.get("formal")
+    return formal.get("learned") if isinstance(formal, dict) and formal.get("available") else None
+
+
+def _pct(p: float | None, se: float | None = None) -> str:
+    if p is None or not math.isfinite(p):
+        return "-"
+    return f"{100 * p:.1f} %" + (f" (± {100 * se:.1f} %)" if se is not None and math.isfinite(se) and se > 0 else "")
+
+
+def _ball(learned: dict) -> str:
+    local = learned.get("local")
+    if learned.get("asymptotically_stable"):
+        return "ball closed (Omega_c lies in the region of attraction of the origin)"
+    if isinstance(local, dict):
+        return f"ball not closed ({local.get('reason', 'local stability not proven')})"
+    return "ball not closed (not attempted)"
+
+
+def summary_line(cert: dict, share: StabilizableShare | None = None) -> str:
+    """The certificate's result in one line, for the report's summary."""
+    parts = []
+    learned = _formal(cert)
+    formal = cert.get("formal")
+    if learned is not None:
+        if learned.get("verified"):
+            s = (f"VERIFIED Omega_c = {{V <= {learned['level']:.4g}}}: {_pct(learned.get('volume_fraction'))} of "
+                 "the state box")
+            if share is not None and share.share is not None:
+                s += f", {_pct(share.share)} of the stabilizable set (sampled)"
+            parts.append(f"{s}; {_ball(learned)}")
+        else:
+            parts.append(f"formal: NOT VERIFIED (status {learned.get('status')}; largest level proven "
+                         f"{learned.get('proven_level', 0):.4g})")
+    elif isinstance(formal, dict) and formal.get("available") is False:
+        parts.append("formal: not available")
+    stat = cert.get("statistical")
+    if isinstance(stat, dict):
+        parts.append(f"statistical: success probability >= {stat['clopper_pearson_lower']:.4g} with confidence "
+                     f"1 - {stat['delta']:g} (m = {stat['m']}, sampled, not a proof)")
+    return "; ".join(parts) if parts else "no result in certificate.json"
+
+
+def certificate_rows(cert: dict, share: StabilizableShare | None = None) -> list[list[str]]:
+    """Rows ``[what, value, holds on]`` of the report's certificate table."""
+    rows: list[list[str]] = []
+    learned = _formal(cert)
+    formal = cert.get("formal")
+    if learned is not None:
+        box = ", ".join(f"[{a:.4g}, {b:.4g}]" for a, b in zip(learned.get("state_lower", []),
+                                                               learned.get("state_upper", []), strict=True))
+        if learned.get("verified"):
+            rows.append([f"formal: verified level c of {learned['lyapunov']}", f"{learned['level']:.6g}"
+                         + (" (a lower bound)" if learned.get("is_lower_bound") else ""),
+                         "Omega_c = {V <= c}: invariant, constraints met, enters the ball (proof, float64)"])
+            rows.append(["share of the state box", _pct(learned.get("volume_fraction"), learned.get("volume_stderr")),
+                         f"the state box {box} (sampled volume of the proven Omega_c)"])
+            if share is not None:
+                value = _pct(share.share, share.stderr) if share.share is not None else f"not computed ({share.note})"
+                where = (f"{share.stabilizable} of {share.samples} sampled states stabilizable (QP)"
+                         if share.share is not None else "the stabilizable set")
+                rows.append(["share of the stabilizable set", value, where])
+            rows.append(["ball closed", "yes" if learned.get("asymptotically_stable") else "no",
+                         f"|x|_inf <= {learned.get('ball', math.nan):.4g}: "
+                         + ("convergence to the origin proven" if learned.get("asymptotically_stable")
+                            else "trajectories reach the ball; convergence to the origin itself not claimed")])
+        else:
+            rows.append([f"formal: {learned['lyapunov']}", f"not verified (status {learned.get('status')})",
+                         f"largest level proven {learned.get('proven_level', 0):.4g}, refuted above "
+                         f"{learned.get('refuted_level', math.inf):.4g}"])
+        for c in (formal.get("comparison") or []):
+            rows.append([f"comparison: {c['lyapunov']}", f"c = {c['level']:.4g}" if c.get("verified")
+                         else f"not verified ({c.get('status')})",
+                         f"{_pct(c.get('volume_fraction'))} of the state box" if c.get("verified") else "-"])
+    elif isinstance(formal, dict) and formal.get("available") is False:
+        rows.append(["formal", "not available", str(formal.get("reason", ""))])
+    stat = cert.get("statistical")
+    if isinstance(stat, dict):
+        rows.append(["statistical: success probability (Clopper-Pearson)", f">= {stat['clopper_pearson_lower']:.4g}",
+                     f"{stat['distribution']}; confidence 1 - {stat['delta']:g}; m = {stat['m']}, "
+                     f"{stat['steps']} steps"])
+        rows.append(["statistical: success probability (Hoeffding, paper)", f">= {stat['hoeffding_lower']:.4g}",
+                     "the same samples"])
+        rows.append(["statistical: successes", f"{stat['successes']} of {stat['m']}", "sampled, not a proof"])
+    return rows
+
+
+def statements(cert: dict) -> list[str]:
+    """The plain-language statements, each once.
+
+    The top-level ``statement`` is the formal and the statistical statement joined; the same
+    sentences are stored again beside each part, so they are taken from one place only.
+    """
+    from ..figures._common import certificate_statements
+
+    top = cert.get("statement")
+    found = [s.strip() for s in top.split("\n\n") if s.strip()] if isinstance(top, str) and top.strip() \
+        else certificate_statements(cert)
+    return list(dict.fromkeys(found))
