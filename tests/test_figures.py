@@ -176,6 +176,7 @@ class _FakeCertify:
     def add_arguments(parser) -> None:
         parser.add_argument("run_dir")
         parser.add_argument("--trust-plant-code", action="store_true")
+        parser.add_argument("--quiet", action="store_true")  # `nldpc run --quiet` passes it on
 
     @staticmethod
     def run(args) -> int:

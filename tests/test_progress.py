@@ -239,3 +239,14 @@ def test_verifier_search_reports_to_its_progress_object_at_its_interval(tmp_path
     ticks = [e for e in spy.events if e[0] == "tick"]
     assert ticks and all(b[2] >= a[2] for a, b in zip(ticks, ticks[1:], strict=False))  # cells only grow
     assert report.region is not None
+
+
+def test_certify_quiet_prints_no_progress(tmp_path, capsys, one_thread):
+    run = tmp_path / "run"
+    nldpc.train_run(config_from_dict(tiny_config_dict()), run, progress=False)
+    args = ["certify", str(run), "--m", "100", "--steps", "10", "--no-compare", "--time-limit", "1"]
+    assert main(args) == 0
+    assert "formal: largest verified sublevel set" in capsys.readouterr().err
+    assert main([*args, "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == [f"certificate written to {run / 'certificate.json'}"]

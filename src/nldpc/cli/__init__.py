@@ -193,7 +193,7 @@ def _cmd_run(args) -> int:
         cp = argparse.ArgumentParser(prog="nldpc certify")
         mod.add_arguments(cp)
         try:
-            rc = mod.run(cp.parse_args([str(args.out), "--trust-plant-code"]))
+            rc = mod.run(cp.parse_args([str(args.out), "--trust-plant-code", *(["--quiet"] if args.quiet else [])]))
         except SystemExit as exc:  # its arguments need more than the run folder
             rc, why = exc.code or 1, "nldpc certify needs more arguments than the run folder"
         except Exception as exc:  # noqa: BLE001 - the report is still written, with the failure noted
@@ -206,7 +206,8 @@ def _cmd_run(args) -> int:
     step(4, "writing the report")
     from ..report import write_report
 
-    rep = write_report(load_run(args), notes=notes, progress=lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
+    rep = write_report(load_run(args), notes=notes,
+                       progress=None if args.quiet else lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
     print(f"report: {rep.markdown}" + (f" (and {rep.html})" if rep.html else ""))
     return 0
 

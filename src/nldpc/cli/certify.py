@@ -54,6 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--compare-time-limit", type=float, default=30.0, help="seconds per quadratic V")
     parser.add_argument("--no-compare", action="store_true", help="skip the quadratic comparison")
     parser.add_argument("--no-formal", action="store_true", help="skip the formal verification")
+    parser.add_argument("--quiet", action="store_true", help="no progress (phases and the verifier's search)")
     parser.add_argument("--no-statistical", action="store_true", help="skip the statistical certificate")
     add_trust_argument(parser)
 
@@ -71,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed, ball=args.ball, margin=args.margin, time_limit=args.time_limit,
             compare_time_limit=args.compare_time_limit, statistical=not args.no_statistical,
             formal=not args.no_formal, compare=not args.no_compare,
-            progress=lambda s: print(s, file=sys.stderr), search_progress=SearchProgress(stream=sys.stderr))
+            progress=None if args.quiet else (lambda s: print(s, file=sys.stderr)),
+            search_progress=None if args.quiet else SearchProgress(stream=sys.stderr))
     except ValueError as exc:  # includes CorruptFileError and UnsupportedModelError
         print(f"error: {exc}", file=sys.stderr)
         return 2
