@@ -108,3 +108,11 @@ def test_rows_and_line_without_a_stabilizable_share():
                                          "ball not closed (not Schur)")
     rows = certificate_rows(cert, share)
     assert ["share of the stabilizable set", "not computed (the plant is not linear)", "the stabilizable set"] in rows
+
+
+def test_a_certificate_of_another_format_is_summarised_from_its_level():
+    cert = {"formal": {"verified": True, "level": 0.5, "statement": "V decreases."},
+            "statistical": {"m": 10, "hoeffding_lower_bound": 0.9}}
+    assert certificate_rows(cert) == []  # the report then shows the flattened keys instead
+    assert summary_line(cert, None, 0.5) == ("verified level c = 0.5 (a certificate.json of another format; "
+                                             "details below)")

@@ -160,6 +160,19 @@ def _evaluation(doc: Document, metrics: dict | None) -> None:
              f"`V(x_(k+1)) < V(x_k)` at every step with `||x_k|| >= {_fmt(first.get('ball'))}`.")
 
 
+def _flatten(d, prefix: str = "") -> list[tuple[str, str]]:
+    rows: list[tuple[str, str]] = []
+    for k, v in (d.items() if isinstance(d, dict) else []):
+        key = f"{prefix}.{k}" if prefix else str(k)
+        if isinstance(v, dict):
+            rows += _flatten(v, key)
+        elif isinstance(v, list) and not (len(v) <= 8 and all(isinstance(x, int | float) for x in v)):
+            rows.append((key, f"list of {len(v)}"))
+        elif not (isinstance(v, str) and len(v) > 160):
+            rows.append((key, _fmt(v)))
+    return rows
+
+
 def _certificate(doc: Document, found, level: float | None, share) -> None:
     from ._cert import certificate_rows, statements
 
@@ -178,7 +191,10 @@ def _certificate(doc: Document, found, level: float | None, share) -> None:
         doc.items(said)
     if level is not None:
         doc.para(f"Verified sublevel set drawn in the figures: `Omega_c = {{x : V(x) <= {level:.6g}}}`.")
-    doc.para("Every parameter, counterexample and open box is in `certificate.json`.")
+    if rows:
+        doc.para("Every parameter, counterexample and open box is in `certificate.json`.")
+    else:  # not the format of nldpc.certify_run: show what is there
+        doc.table(["quantity", "value"], [list(r) for r in _flatten(cert)[:80]])
 
 
 def _reproduce(doc: Document, run: TrainedRun) -> None:
@@ -282,7 +298,8 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
         f"Lyapunov candidate `{type(run.lyapunov).__name__}`",
         f"training: {t.get('status', '-')}, best dev epoch {t.get('best_epoch', '-')} of {cfg.training.epochs}, "
         f"{_fmt(t.get('train_seconds'))} s",
-        "certificate: " + (summary_line(cert, share) if found.current else f"not available ({found.describe()})"),
+        "certificate: " + (summary_line(cert, share, level) if found.current
+                           else f"not available ({found.describe()})"),
         *notes,
     ])
     doc.heading("Figures")

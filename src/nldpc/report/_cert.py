@@ -56,9 +56,20 @@ def stabilizable_share(run, level: float | None, *, samples: int = 500, seed: in
     return StabilizableShare(p, math.sqrt(p * (1 - p) / n), n, samples)
 
 
+_LEARNED_KEYS = ("lyapunov", "level", "verified")
+_STAT_KEYS = ("m", "delta", "steps", "distribution", "successes", "clopper_pearson_lower", "hoeffding_lower")
+
+
 def _formal(cert: dict) -> dict | None:
+    """The learned V's part, if in the format of :func:`nldpc.certify_run` (else the report falls back)."""
     formal = cert.get("formal")
-    return formal.get("learned") if isinstance(formal, dict) and formal.get("available") else None
+    learned = formal.get("learned") if isinstance(formal, dict) and formal.get("available") else None
+    return learned if isinstance(learned, dict) and all(k in learned for k in _LEARNED_KEYS) else None
+
+
+def _statistical(cert: dict) -> dict | None:
+    stat = cert.get("statistical")
+    return stat if isinstance(stat, dict) and all(k in stat for k in _STAT_KEYS) else None
 
 
 def _pct(p: float | None, se: float | None = None) -> str:
@@ -76,8 +87,8 @@ def _ball(learned: dict) -> str:
     return "ball not closed (not attempted)"
 
 
-def summary_line(cert: dict, share: StabilizableShare | None = None) -> str:
-    """The certificate's result in one line, for the report's summary."""
+def summary_line(cert: dict, share: StabilizableShare | None = None, level: float | None = None) -> str:
+    """The certificate's result in one line for the report's summary (``level``: fallback for other formats)."""
     parts = []
     learned = _formal(cert)
     formal = cert.get("formal")
@@ -93,11 +104,14 @@ def summary_line(cert: dict, share: StabilizableShare | None = None) -> str:
                          f"{learned.get('proven_level', 0):.4g})")
     elif isinstance(formal, dict) and formal.get("available") is False:
         parts.append("formal: not available")
-    stat = cert.get("statistical")
-    if isinstance(stat, dict):
+    stat = _statistical(cert)
+    if stat is not None:
         parts.append(f"statistical: success probability >= {stat['clopper_pearson_lower']:.4g} with confidence "
                      f"1 - {stat['delta']:g} (m = {stat['m']}, sampled, not a proof)")
-    return "; ".join(parts) if parts else "no result in certificate.json"
+    if not parts:
+        return (f"verified level c = {level:.4g} (a certificate.json of another format; details below)"
+                if level is not None else "no result nldpc can read in certificate.json (details below)")
+    return "; ".join(parts)
 
 
 def certificate_rows(cert: dict, share: StabilizableShare | None = None) -> list[list[str]]:
@@ -127,14 +141,14 @@ def certificate_rows(cert: dict, share: StabilizableShare | None = None) -> list
             rows.append([f"formal: {learned['lyapunov']}", f"not verified (status {learned.get('status')})",
                          f"largest level proven {learned.get('proven_level', 0):.4g}, refuted above "
                          f"{learned.get('refuted_level', math.inf):.4g}"])
-        for c in (formal.get("comparison") or []):
-            rows.append([f"comparison: {c['lyapunov']}", f"c = {c['level']:.4g}" if c.get("verified")
+        for c in (x for x in (formal.get("comparison") or []) if isinstance(x, dict) and "level" in x):
+            rows.append([f"comparison: {c.get('lyapunov', '?')}", f"c = {c['level']:.4g}" if c.get("verified")
                          else f"not verified ({c.get('status')})",
                          f"{_pct(c.get('volume_fraction'))} of the state box" if c.get("verified") else "-"])
     elif isinstance(formal, dict) and formal.get("available") is False:
         rows.append(["formal", "not available", str(formal.get("reason", ""))])
-    stat = cert.get("statistical")
-    if isinstance(stat, dict):
+    stat = _statistical(cert)
+    if stat is not None:
         rows.append(["statistical: success probability (Clopper-Pearson)", f">= {stat['clopper_pearson_lower']:.4g}",
                      f"{stat['distribution']}; confidence 1 - {stat['delta']:g}; m = {stat['m']}, "
                      f"{stat['steps']} steps"])
