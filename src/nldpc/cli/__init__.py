@@ -230,7 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="replace the run in a non-empty --out folder (its model, metrics, certificate, report "
                             "and figures are removed first)")
         s.add_argument("--epochs", type=positive_int, default=None, help="override training.epochs (>= 1)")
-        s.add_argument("--quiet", action="store_true", help="no progress line")
+        s.add_argument("--quiet", action="store_true", help="no progress output")
         s.add_argument("--tensorboard", metavar="DIR", default=None,
                        help="write TensorBoard event files of every loss term, the dev loss and the learning rate "
                             "to DIR (overrides the config's logging.tensorboard; needs nldpc[tensorboard])")
