@@ -128,10 +128,11 @@ def _cmd_train(args) -> int:
         print(f"training {cfg.name} from {path} into {out}", file=sys.stderr)
     with _StopOnSignal() as stop:
         if resume is not None:
-            run = resume_run(out, progress=not args.quiet, stop=stop, trust_code=args.trust_plant_code)
+            run = resume_run(out, progress=not args.quiet, stop=stop, trust_code=args.trust_plant_code,
+                             tensorboard=args.tensorboard)
         else:
             run = train_run(cfg, out, progress=not args.quiet, source=str(path), stop=stop,
-                            overwrite=args.overwrite)
+                            overwrite=args.overwrite, tensorboard=args.tensorboard)
     t = run.training
     if t.status == "interrupted":
         print(f"{t.message}; the best weights so far (epoch {t.best_epoch}) are in "
@@ -192,7 +193,7 @@ def _cmd_run(args) -> int:
         cp = argparse.ArgumentParser(prog="nldpc certify")
         mod.add_arguments(cp)
         try:
-            rc = mod.run(cp.parse_args([str(args.out), "--trust-plant-code"]))
+            rc = mod.run(cp.parse_args([str(args.out), "--trust-plant-code", *(["--quiet"] if args.quiet else [])]))
         except SystemExit as exc:  # its arguments need more than the run folder
             rc, why = exc.code or 1, "nldpc certify needs more arguments than the run folder"
         except Exception as exc:  # noqa: BLE001 - the report is still written, with the failure noted
@@ -205,7 +206,8 @@ def _cmd_run(args) -> int:
     step(4, "writing the report")
     from ..report import write_report
 
-    rep = write_report(load_run(args), notes=notes, progress=lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
+    rep = write_report(load_run(args), notes=notes,
+                       progress=None if args.quiet else lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
     print(f"report: {rep.markdown}" + (f" (and {rep.html})" if rep.html else ""))
     return 0
 
@@ -228,7 +230,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="replace the run in a non-empty --out folder (its model, metrics, certificate, report "
                             "and figures are removed first)")
         s.add_argument("--epochs", type=positive_int, default=None, help="override training.epochs (>= 1)")
-        s.add_argument("--quiet", action="store_true", help="no progress line")
+        s.add_argument("--quiet", action="store_true", help="no progress output")
+        s.add_argument("--tensorboard", metavar="DIR", default=None,
+                       help="write TensorBoard event files of every loss term, the dev loss and the learning rate "
+                            "to DIR (overrides the config's logging.tensorboard; needs nldpc[tensorboard])")
         if name == "run":
             s.add_argument("--no-certify", action="store_true", help="skip the certificate step")
     s = sub.add_parser("evaluate", help="closed-loop evaluation of a run folder")
