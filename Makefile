@@ -14,7 +14,7 @@ venv: $(VENV)/.installed
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --disable-pip-version-check -c constraints.txt -e '.[baselines,plot,export,control,dev]'
+	$(PY) -m pip install -q --disable-pip-version-check -c constraints.txt -e '.[baselines,plot,export,control,casadi,gym,dev]'
 	touch $@
 
 run: $(VENV)/.installed

@@ -287,7 +287,8 @@ def test_cli_exports_everything(run, tmp_path):
     names = {p.name for p in out.iterdir()}
     assert names == {f"{stem}.onnx", f"{stem}.onnx.json", f"{stem}_policy.h", f"{stem}_policy.c",
                      f"{stem}_policy.json", f"{stem}_policy.pt", f"{stem}_policy.pt.json",
-                     f"{stem}_policy.pt2", f"{stem}_policy.pt2.json"}
+                     f"{stem}_policy.pt2", f"{stem}_policy.pt2.json", f"{stem}_policy.casadi",
+                     f"{stem}_lyapunov.casadi", f"{stem}_policy.casadi.json"}
     scripted = torch.jit.load(str(out / f"{stem}_policy.pt"))
     x = torch.as_tensor(box_states(run, 500), dtype=torch.float32)
     with torch.no_grad():

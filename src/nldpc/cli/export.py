@@ -1,4 +1,4 @@
-"""``nldpc export RUN_DIR --format onnx|c|torchscript|aoti|all --out DIR``: the policy out of Python.
+"""``nldpc export RUN_DIR --format onnx|c|torchscript|aoti|casadi|all --out DIR``: the policy out of Python.
 
 A thin layer over :func:`nldpc.export.export_run`; each export writes its metadata JSON
 beside it.
@@ -14,19 +14,19 @@ from . import add_trust_argument, load_run
 
 __all__ = ["HELP", "add_arguments", "run"]
 
-HELP = "export a trained policy to ONNX, dependency-free C, TorchScript or an AOTInductor package"
+HELP = "export a trained policy to ONNX, dependency-free C, TorchScript, an AOTInductor package or CasADi"
 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nldpc export``."""
     parser.add_argument("run_dir", help="run folder written by `nldpc train`")
-    parser.add_argument("--format", choices=("onnx", "c", "torchscript", "aoti", "all"), default="all",
+    parser.add_argument("--format", choices=("onnx", "c", "torchscript", "aoti", "casadi", "all"), default="all",
                         help="what to write (default: all; aoti compiles C++, about half a minute)")
     parser.add_argument("--out", required=True, help="folder to write the export into")
     parser.add_argument("--name", default=None, help="file and symbol prefix (default: the run's name)")
     parser.add_argument("--dtype", choices=("float32", "float64"), default="float32",
-                        help="C arithmetic (default float32; the ONNX model is always float32)")
+                        help="C arithmetic (default float32; ONNX is always float32, CasADi float64)")
     parser.add_argument("--lyapunov", action="store_true", help="also export the Lyapunov function V")
     parser.add_argument("--sequence", action="store_true", help="ONNX: also output the whole N-step sequence")
     add_trust_argument(parser)

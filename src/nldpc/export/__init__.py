@@ -17,6 +17,9 @@ is the origin, see :func:`operating_point`).
   (``torch.jit.load`` in Python or C++; no nldpc needed), float32.
 * :func:`export_aoti`: ``NAME_policy.pt2``, the folded controller compiled by PyTorch's
   AOTInductor (TorchScript's upstream successor; one state per call), float32.
+* :func:`export_casadi`: ``NAME_policy.casadi`` (and ``NAME_lyapunov.casadi``), ``casadi.Function``
+  objects in float64 serialized by CasADi, to call from CasADi-based MPC tools; needs the optional
+  dependency ``casadi`` (``pip install 'nldpc[casadi]'``).
 * :func:`export_run`: any of them, as ``nldpc export`` does.
 
 Each export writes a metadata JSON file beside it (dimensions, bounds, operating point,
@@ -34,7 +37,7 @@ import numpy as np
 import torch
 
 from ..plants.operating_point import OperatingPoint
-from . import aoti_export, c_export, onnx_export, torchscript_export
+from . import aoti_export, c_export, casadi_export, onnx_export, torchscript_export
 from .graph import (
     SUPPORTED_ACTIVATIONS,
     Activation,
@@ -51,11 +54,11 @@ __all__ = [
     "Activation", "PolicyGraph", "LyapunovGraph", "ExportResult",
     "UnsupportedActivationError", "SUPPORTED_ACTIVATIONS", "FORMATS", "EXPORT_FORMAT_VERSION",
     "policy_graph", "lyapunov_graph", "operating_point", "export_onnx", "export_c", "export_torchscript",
-    "export_aoti", "export_run",
+    "export_aoti", "export_casadi", "export_run",
 ]
 
 EXPORT_FORMAT_VERSION = 1
-FORMATS = ("onnx", "c", "torchscript", "aoti")
+FORMATS = ("onnx", "c", "torchscript", "aoti", "casadi")
 
 
 def _lookup(sources: Sequence, keys: Sequence[str]):
@@ -108,7 +111,7 @@ class ExportResult:
 
     Attributes
     ----------
-    format : {"onnx", "c", "torchscript"}
+    format : {"onnx", "c", "torchscript", "aoti", "casadi"}
     files : tuple of Path
         The export proper, then its metadata JSON.
     metadata : dict
@@ -358,11 +361,89 @@ def export_aoti(run, out_dir: str | Path, *, name: str | None = None, physical_c
                           batch=1, build=build, call=call)
 
 
+def _casadi_check(run, graph: PolicyGraph, lyap: LyapunovGraph | None, fn, vfn, *, n: int = 1000) -> dict:
+    """Largest difference between the CasADi functions and the torch networks in float64, on states of the box."""
+    import copy
+
+    box = run.problem.state_set
+    g = torch.Generator().manual_seed(0)
+    lo, hi = box.lower.double(), box.upper.double()
+    x = lo + (hi - lo) * torch.rand(n, graph.nx, generator=g, dtype=torch.float64)
+    x_phys = x.numpy() + graph.x_e
+    with torch.no_grad():
+        want = copy.deepcopy(run.policy).double().first_action(x).numpy() + graph.u_e
+    out = {"states": n, "dtype": "float64",
+           "max_abs_error": float(np.abs(casadi_export.evaluate(fn, x_phys) - want).max())}
+    if vfn is not None:
+        with torch.no_grad():
+            v_want = copy.deepcopy(run.lyapunov).double()(x).numpy()
+        out["lyapunov_max_abs_error"] = float(np.abs(casadi_export.evaluate(vfn, x_phys)[:, 0] - v_want).max())
+    return out
+
+
+def export_casadi(run, out_dir: str | Path, *, name: str | None = None, lyapunov: bool = False,
+                  physical_coordinates: bool = True, check: bool = True) -> ExportResult:
+    """Write ``NAME_policy.casadi`` (and ``NAME_lyapunov.casadi``) and ``NAME_policy.casadi.json``.
+
+    Each file is one serialized ``casadi.Function`` (SX, float64): ``NAME_policy: x (nx, 1) -> u (nu, 1)``
+    and ``NAME_lyapunov: x (nx, 1) -> V (1, 1)``; load with ``casadi.Function.load(path)``, call with
+    numbers or with CasADi symbols (see :mod:`nldpc.export.casadi_export`).
+
+    Parameters
+    ----------
+    run : TrainedRun or str or Path
+    out_dir : str or Path
+    name : str, optional, keyword-only
+        File and function name prefix; default: the run's name.
+    lyapunov : bool, keyword-only
+        Also write ``V``.
+    physical_coordinates : bool, keyword-only
+        See :func:`export_onnx`.
+    check : bool, keyword-only
+        Compare the CasADi functions with the torch networks in float64 on 1000 states of the
+        state box; the largest differences go into the metadata.
+
+    Returns
+    -------
+    ExportResult
+
+    Raises
+    ------
+    ImportError
+        If ``casadi`` is not installed.
+    UnsupportedActivationError
+    """
+    ca = casadi_export.require_casadi()
+    run, graph, lyap, op, stem, out = _prepare(run, out_dir, name, lyapunov=lyapunov, physical=physical_coordinates)
+    fn = casadi_export.policy_function(graph, name=f"{stem}_policy")
+    vfn = None if lyap is None else casadi_export.lyapunov_function(lyap, name=f"{stem}_lyapunov")
+    files = [out / f"{stem}_policy.casadi"] + ([] if vfn is None else [out / f"{stem}_lyapunov.casadi"])
+    files.append(out / f"{stem}_policy.casadi.json")
+    functions = [f"{stem}_policy: x ({graph.nx}, 1) -> u ({graph.nu}, 1)"]
+    if vfn is not None:
+        functions.append(f"{stem}_lyapunov: x ({graph.nx}, 1) -> V (1, 1)")
+    meta = _metadata(run, graph, lyap, op, fmt="casadi", name=stem, dtype="float64", files=[f.name for f in files],
+                     physical=physical_coordinates, functions=functions, casadi_version=ca.__version__)
+    if check:
+        meta["check"] = _casadi_check(run, graph, lyap, fn, vfn)
+    for f, path in zip([fn] + ([] if vfn is None else [vfn]), files[:-1], strict=True):
+        tmp = path.with_name(f".{path.name}.tmp")
+        try:
+            f.save(str(tmp))
+            tmp.replace(path)  # atomic: a reader sees the old file or the whole new one
+        finally:
+            tmp.unlink(missing_ok=True)
+    from ..run.folder import write_json
+
+    write_json(files[-1], meta)
+    return ExportResult("casadi", tuple(files), meta)
+
+
 def export_run(run, out_dir: str | Path, *, formats: Sequence[str] = FORMATS, name: str | None = None,
                dtype: str = "float32", sequence: bool = False, lyapunov: bool = False) -> dict[str, ExportResult]:
-    """Export a run in each of ``formats`` (``"onnx"``, ``"c"``, ``"torchscript"``, ``"aoti"``) into ``out_dir``.
+    """Export a run in each of ``formats`` (``"onnx"``, ``"c"``, ``"torchscript"``, ``"aoti"``, ``"casadi"``).
 
-    ONNX is checked for first, so a missing optional dependency fails before anything is written.
+    ONNX and CasADi are checked for first, so a missing optional dependency fails before anything is written.
 
     Returns
     -------
@@ -373,6 +454,8 @@ def export_run(run, out_dir: str | Path, *, formats: Sequence[str] = FORMATS, na
         raise ValueError(f"export formats: expected some of {FORMATS}, got {list(formats)}")
     if "onnx" in formats:
         onnx_export.require_onnx()
+    if "casadi" in formats:
+        casadi_export.require_casadi()
     run = _load(run)
     out: dict[str, ExportResult] = {}
     if "onnx" in formats:
@@ -383,4 +466,6 @@ def export_run(run, out_dir: str | Path, *, formats: Sequence[str] = FORMATS, na
         out["torchscript"] = export_torchscript(run, out_dir, name=name)
     if "aoti" in formats:
         out["aoti"] = export_aoti(run, out_dir, name=name)
+    if "casadi" in formats:
+        out["casadi"] = export_casadi(run, out_dir, name=name, lyapunov=lyapunov)
     return out
