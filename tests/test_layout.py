@@ -8,7 +8,8 @@ Layers, bottom to top (a module may import its own layer and the ones below, nev
 3. ``problem``, ``rollout``: the control problem and closed/open-loop rollouts
 4. ``evaluation``, ``comparison``, ``baselines``, ``training``: what works on plain objects
 5. ``run``: config, building, the run folder, training into it, evaluating it
-6. ``certificates``, ``figures``, ``report``, ``export``: what reads a run
+6. ``certificates``, ``figures``, ``report``, ``export``, ``integrations``: what reads a run (or
+   hands a problem or a policy to another library: Gymnasium)
 7. ``cli``: the command line
 """
 
@@ -29,7 +30,7 @@ LAYERS = {
     "problem": 3, "rollout": 3,
     "evaluation": 4, "comparison": 4, "baselines": 4, "training": 4,
     "run": 5,
-    "certificates": 6, "figures": 6, "report": 6, "export": 6,
+    "certificates": 6, "figures": 6, "report": 6, "export": 6, "integrations": 6,
     "cli": 7,
 }
 
