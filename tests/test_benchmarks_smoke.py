@@ -143,3 +143,10 @@ def test_quality_floors():
     bad = dataclasses.replace(good, cost_ratio=1.2, state_violations=1)
     ok, why = bench.floors({"|x_i| <= 4": bad, "|x_i| <= 2": good})
     assert not ok and "cost <= 1.10x" in why and "no violations" in why
+
+
+def test_gym_pendulum(tmp_path):
+    text = _run("gym_pendulum.py", "--train", str(tmp_path / "runs"), tmp_path=tmp_path)
+    for row in ("nldpc, stabilize.toml", "nldpc, swingup.toml", "clipped LQR", "zero torque", "TD3 (RL Zoo"):
+        assert row in text
+    assert "| a = 0.1 |" in text.replace("| a = 0.1 | a = 0.25", "| a = 0.1 |")
