@@ -20,7 +20,7 @@ Run (from the repository root; trains both configs, about 2 + 4 min with one thr
         --out benchmarks/results/gym_pendulum.md
 
 ``--stabilize RUN --swingup RUN`` evaluates existing run folders instead; ``--tiny`` trains one epoch
-each and runs 3 episodes (smoke test).
+each and runs 2 episodes (smoke test).
 """
 
 from __future__ import annotations
@@ -56,23 +56,29 @@ def cos_sin_state(obs: np.ndarray) -> np.ndarray:
     return np.stack([obs[:, 0] - 1.0, obs[:, 1], obs[:, 2]], axis=1)
 
 
-def episodes(env, act, n: int, *, seed: int, options: dict | None = None) -> dict[str, np.ndarray]:
-    """``n`` episodes of ``act(obs) -> action``: return, largest ``|theta|`` and final ``|theta|`` of each."""
-    ret, worst, final = np.zeros(n), np.zeros(n), np.zeros(n)
-    for k in range(n):
-        obs, _ = env.reset(seed=seed if k == 0 else None, options=options)
-        done = False
-        while not done:
-            obs, r, term, trunc, _ = env.step(act(obs))
-            th = abs(math.atan2(float(obs[1]), float(obs[0])))
-            ret[k] += float(r)
-            worst[k] = max(worst[k], th)
-            done = term or trunc
-        final[k] = th
-    return {"return": ret, "worst": worst, "final": final}
+def episodes(act, n: int, *, seed: int, options: dict | None = None) -> dict[str, np.ndarray]:
+    """``n`` episodes at once in gymnasium's vector env (seeds ``seed .. seed + n - 1``), ``act`` on the batch.
+
+    Returns the return, the largest ``|theta|`` and the final ``|theta|`` of each episode.
+    """
+    import gymnasium
+
+    envs = gymnasium.make_vec("Pendulum-v1", num_envs=n, vectorization_mode="sync")
+    obs, _ = envs.reset(seed=seed, options=options)
+    ret, worst = np.zeros(n), np.zeros(n)
+    while True:  # Pendulum-v1 never terminates; TimeLimit truncates every episode at step 200
+        obs, r, term, trunc, _ = envs.step(act(obs))
+        th = np.abs(np.arctan2(obs[:, 1], obs[:, 0]))
+        ret, worst = ret + r, np.maximum(worst, th)
+        if term.any() or trunc.any():
+            break
+    envs.close()
+    if term.any() or not trunc.all():
+        raise RuntimeError("Pendulum-v1 episodes should all end by truncation at the same step")
+    return {"return": ret, "worst": worst, "final": th}
 
 
-def lqr_controller(action_space):
+def lqr_controller():
     """``u = clip(K x)``, K the LQR gain (nldpc's sign: ``u = K x``) of gymnasium's cost, linearized at upright."""
     import nldpc
 
@@ -113,33 +119,33 @@ def main(argv: list[str] | None = None) -> int:
     import nldpc
     from nldpc.integrations.gym_env import PolicyController
 
-    n = 3 if args.tiny else args.episodes
+    n = 2 if args.tiny else args.episodes
     if args.train:
         args.stabilize, args.swingup = train(args.train, args.tiny)
     if args.stabilize is None or args.swingup is None:
         ap.error("give --train DIR, or both --stabilize RUN and --swingup RUN")
-    env = gymnasium.make("Pendulum-v1")
-    lqr, K = lqr_controller(env.action_space)
+    space = gymnasium.make("Pendulum-v1").action_space
+    lqr, K = lqr_controller()
     controllers = {
         "nldpc, stabilize.toml (local, with V)": PolicyController(
-            nldpc.load(args.stabilize, trust_code=True), action_space=env.action_space, to_state=angle_state),
+            nldpc.load(args.stabilize, trust_code=True), action_space=space, to_state=angle_state),
         "nldpc, swingup.toml (from anywhere, no V)": PolicyController(
-            nldpc.load(args.swingup, trust_code=True), action_space=env.action_space, to_state=cos_sin_state),
+            nldpc.load(args.swingup, trust_code=True), action_space=space, to_state=cos_sin_state),
         f"clipped LQR, K = [{K[0, 0]:.2f}, {K[0, 1]:.2f}]": PolicyController(
-            lqr, action_space=env.action_space, to_state=angle_state),
-        "zero torque": lambda obs: np.zeros(1, dtype=np.float32),
+            lqr, action_space=space, to_state=angle_state),
+        "zero torque": lambda obs: np.zeros((len(obs), 1), dtype=np.float32),
     }
     near_rows, random_rows = [], []
     for label, act in controllers.items():
         row = [label]
         for a in STARTS:
-            r = episodes(env, act, n, seed=0, options={"x_init": a, "y_init": 1.0})
+            r = episodes(act, n, seed=0, options={"x_init": a, "y_init": 1.0})
             up = (r["worst"] < math.pi / 2) & (r["final"] < 0.1)
             row.append(f"{100 * up.mean():.0f} % / {100 * (r['final'] < 0.1).mean():.0f} % ({r['return'].mean():.1f})")
         near_rows.append(row)
-        r = episodes(env, act, n, seed=0)
+        r = episodes(act, n, seed=0)
         random_rows.append([label, f"{r['return'].mean():.1f} ± {r['return'].std():.1f}",
-                            f"{100 * (r['final'] < 0.1).mean():.0f} %", f"{n} episodes, seed 0", "this run"])
+                            f"{100 * (r['final'] < 0.1).mean():.0f} %", f"{n} episodes, seeds 0-{n - 1}", "this run"])
     for algo, mean, std, steps in PUBLISHED:
         random_rows.append([f"{algo} (RL Zoo, {steps} training steps)", f"{mean:.1f} ± {std:.1f}", "not reported",
                             "750 episodes", "DLR-RM/rl-baselines3-zoo `benchmark.md`"])
@@ -152,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     text += ("\n### (a) Started near upright: share of episodes that stay up / end up (mean return)\n\n"
              "`reset(options={\"x_init\": a, \"y_init\": 1.0})`: theta ~ U(-a, a), theta_dot ~ U(-1, 1). Stays up: "
              "|theta| < pi/2 throughout and < 0.1 rad at the end; ends up: < 0.1 rad at the end (it may have "
-             f"fallen and come back). {n} episodes per cell, seed 0.\n\n")
+             f"fallen and come back). {n} episodes per cell, seeds 0-{n - 1}.\n\n")
     text += _bench.table(["controller"] + [f"a = {a}" for a in STARTS], near_rows)
     text += ("\n### (b) The environment's own random resets (theta ~ U(-pi, pi)): mean return\n\n"
              "Published rows: one trained agent each, deterministic policy, as listed in rl-baselines3-zoo's "
