@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import gymnasium
 import numpy as np
@@ -101,3 +102,37 @@ def test_policy_controller_in_gymnasium_pendulum():
     assert np.all(np.abs(stats.last_states[:, 0]) < 1e-2) and stats.lengths.tolist() == [200] * 5
     with pytest.raises(ValueError, match=r"to_state must map observations"):
         PolicyController(policy, action_space=env.action_space, to_state=lambda o: o)(obs)
+
+
+def test_pendulum_plant_is_gymnasiums_step():
+    """examples/gym_pendulum/pendulum.py against Pendulum-v1 itself: random torques, then pumping to the speed limit.
+
+    To 1e-6, not to round-off: gymnasium multiplies the float32 action in float32 (``3.0 * u`` stays
+    float32 under NumPy 2's promotion rules), the plant in float64.
+    """
+    from nldpc.plants.user import resolve_callable
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "gym_pendulum" / "pendulum.py"
+    angle = resolve_callable(f"{example}:make_plant")()
+    cos_sin = resolve_callable(f"{example}:make_plant_cos_sin")()
+    env = gymnasium.make("Pendulum-v1", max_episode_steps=300)
+    env.reset(seed=3)
+    th, thdot = env.unwrapped.state  # float64, where the observation is rounded to float32
+    x = torch.tensor([[th, thdot]], dtype=torch.float64)
+    z = torch.tensor([[math.cos(th) - 1.0, math.sin(th), thdot]], dtype=torch.float64)
+    random = np.random.default_rng(0).uniform(-2, 2, size=(100, 1)).astype(np.float32)
+    fastest = 0.0
+    for k in range(300):  # random torques, then 2 sign(theta_dot): pumps energy up to the speed limit
+        u = random[k] if k < 100 else np.array([2.0 if env.unwrapped.state[1] >= 0 else -2.0], dtype=np.float32)
+        obs, reward, *_ = env.step(u)
+        ut = torch.as_tensor(u[None].astype(np.float64))
+        cost = float(x[0, 0] ** 2 + 0.1 * x[0, 1] ** 2 + 0.001 * ut[0, 0] ** 2)  # the config's stage cost
+        x, z = angle.step(x, ut), cos_sin.step(z, ut)
+        th, thdot = env.unwrapped.state
+        assert reward == pytest.approx(-cost, rel=1e-5, abs=1e-6)
+        np.testing.assert_allclose([math.cos(th), math.sin(th), thdot],
+                                   [math.cos(x[0, 0]), math.sin(x[0, 0]), x[0, 1]], atol=1e-6)
+        np.testing.assert_allclose([math.cos(th) - 1, math.sin(th), thdot], z[0].numpy(), atol=1e-6)
+        assert -math.pi <= float(x[0, 0]) < math.pi
+        fastest = max(fastest, abs(thdot))
+    assert fastest == 8.0  # the speed clip was exercised
