@@ -18,6 +18,7 @@ from nldpc.cli import main as cli_main
 from nldpc.export import casadi_export
 from nldpc.export.graph import Activation
 from nldpc.nn.activations import SmoothReLU
+from nldpc.nn.describe import describe_activation
 
 CONFIG = {
     "name": "di-casadi test",
@@ -56,7 +57,7 @@ def box_states(run, n: int = 2000) -> np.ndarray:
 def test_every_activation_is_torchs_formula(name):
     """On a grid through every branch point (0, d, threshold / beta, large |z|), to 1e-12."""
     module = MODULES[name]
-    act = export.graph._activation(module, label=None, where="test")
+    act = describe_activation(module, "test")
     assert act.name == name
     z = np.concatenate([np.linspace(-40, 40, 4001), [0.0, 0.3, 0.5, -1e-9, 1e-9, 300.0, -300.0]])
     zs = casadi.SX.sym("z", z.size)
