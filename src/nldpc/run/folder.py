@@ -51,7 +51,8 @@ _REQUIRED = ("config.toml", "model.safetensors")
 #: What evaluation, certification, comparison and the report write into a run folder: each names the
 #: weights and config it was made from (``made_from``) and is removed when the folder is retrained.
 DERIVED = ("metrics.json", "comparison.json", "certificate.json", "report.md", "report.html", "figures")
-_OPTIONAL_PACKAGES = ("scipy", "clarabel", "osqp", "safetensors", "onnx", "onnxruntime", "matplotlib", "control")
+_OPTIONAL_PACKAGES = ("scipy", "clarabel", "osqp", "safetensors", "tqdm", "onnx", "onnxruntime", "matplotlib",
+                      "control", "tensorboard", "casadi", "gymnasium")
 
 
 def versions() -> dict[str, str]:
