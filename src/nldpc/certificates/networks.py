@@ -53,6 +53,17 @@ def _refused(exc: UndescribableModuleError) -> UnsupportedModelError:
     return UnsupportedModelError(str(exc))
 
 
+def _described_lyapunov(V: torch.nn.Module, kind: type, name: str):
+    """``describe_lyapunov(V)``, refused unless it is a ``kind`` (the description of an ``nldpc.NAME``)."""
+    try:
+        d = describe_lyapunov(V)
+    except UndescribableModuleError as exc:
+        raise _refused(exc) from None
+    if not isinstance(d, kind):
+        raise UnsupportedModelError(f"lyapunov: expected an nldpc.{name}, got {type(V).__name__}")
+    return d
+
+
 def _hook_free(module: torch.nn.Module, what: str) -> None:
     """:func:`~nldpc.nn.describe.check_hook_free`, refusing with :class:`UnsupportedModelError`."""
     try:
@@ -182,12 +193,7 @@ class ICNNModel:
 
     @classmethod
     def from_module(cls, V: ICNNLyapunov) -> ICNNModel:
-        try:
-            d = describe_lyapunov(V)
-        except UndescribableModuleError as exc:
-            raise _refused(exc) from None
-        if not isinstance(d, ICNNDescription):
-            raise UnsupportedModelError(f"lyapunov: expected an nldpc.ICNNLyapunov, got {type(V).__name__}")
+        d = _described_lyapunov(V, ICNNDescription, "ICNNLyapunov")
         act = _monotone(d.activation, "lyapunov.act", allowed=("relu", "smooth_relu", "leaky_relu"))
         act_out = _monotone(d.out_activation, "lyapunov.act_out (the outer s_out, >= 0 with s_out(0) = 0)",
                             allowed=("relu", "smooth_relu"))
@@ -321,12 +327,7 @@ class QuadraticModel:
 
     @classmethod
     def from_module(cls, V: QuadraticLyapunov) -> QuadraticModel:
-        try:
-            d = describe_lyapunov(V)
-        except UndescribableModuleError as exc:
-            raise _refused(exc) from None
-        if not isinstance(d, QuadraticDescription):
-            raise UnsupportedModelError(f"lyapunov: expected an nldpc.QuadraticLyapunov, got {type(V).__name__}")
+        d = _described_lyapunov(V, QuadraticDescription, "QuadraticLyapunov")
         if d.P_fixed is not None:
             return cls.from_matrix(d.P_fixed.detach().to(F64))
         L = d.L.detach().to(F64)
