@@ -9,7 +9,7 @@ pytest.importorskip("scipy")
 pytest.importorskip("clarabel")
 pytest.importorskip("osqp")
 
-from nldpc.baselines import ClippedLQR, LinearMPC, OptimalCosts, optimal_costs  # noqa: E402
+from nldpc.baselines import ClippedLQR, LinearMPC, optimal_costs  # noqa: E402
 from nldpc.baselines import optimal as optimal_mod  # noqa: E402
 from nldpc.lqr import lqr_gain  # noqa: E402
 
@@ -59,8 +59,7 @@ def lqr() -> ClippedLQR:
 def test_near_origin_matches_unconstrained_lqr(lqr: ClippedLQR) -> None:
     x0 = np.array([[0.5, -0.5], [0.1, 0.2], [-0.3, 0.1], [0.0, 0.0]])
     res = optimal_costs(A, B, x0, **KW)
-    assert isinstance(res, OptimalCosts)
-    assert res.steps == 50 and res.solve_time_s > 0
+    assert res.steps == 50  # solve_time_s is wall-clock: not asserted
     assert res.feasible.shape == (4,) and res.feasible.dtype == bool and res.feasible.all()
     assert res.cost.shape == (4,) and res.first_input.shape == (4, 1)
     # No constraint is active: the optimal input is the LQR input and the cost is x0' P x0
@@ -184,7 +183,8 @@ def test_mpc_rollout_from_feasible_state(x0: list[float]) -> None:
     mpc = make_mpc()
     X, U, times = mpc.rollout(x0, 50)
     assert X.shape == (51, 2) and U.shape == (50, 1) and times.shape == (50,)
-    assert np.all(times > 0) and len(mpc.step_times) == 50
+    # The returned times are exactly the ones the controller recorded (their values are wall-clock).
+    assert len(mpc.step_times) == 50 and np.array_equal(times, np.asarray(mpc.step_times))
     assert np.abs(U).max() <= 1.0
     assert np.abs(X).max() <= 10.0 + 1e-6
     assert np.abs(X[-1]).max() < 1e-6

@@ -99,7 +99,6 @@ def test_statistical_certificate_agrees_with_the_formal_one_on_the_verified_set(
     assert stat.clopper_pearson_lower == pytest.approx(1e-3 ** (1 / 4000), rel=1e-9)
     assert stat.hoeffding_lower == pytest.approx(1 - math.sqrt(math.log(2e3) / 8000))
     assert "(m = 4000" not in stat.statement() and "m = 4000" in stat.statement() and "1e-03" not in stat.statement()
-    assert stat.steps_per_second > 0
 
 
 def test_statistical_failures_are_broken_down_by_cause():
@@ -139,9 +138,14 @@ def tiny_run(tmp_path_factory):
 
 
 def test_statistical_alone_chooses_the_ball_by_sampling(tiny_run):
+    from nldpc.certificates import suggest_ball
+
     report = certify_run(tiny_run, m=500, steps=20, formal=False, write=False)
     assert report.region is None and report.statistical is not None
-    assert isinstance(report.statistical.ball, float) and report.statistical.ball > 0
+    run = nldpc.load(tiny_run)
+    # The same sampled heuristic (same seed) that the formal part would use, not a fixed default.
+    choice = suggest_ball(run.problem, run.policy, run.lyapunov, seed=20240617)
+    assert report.statistical.ball == choice.ball == report.parameters["ball"]
 
 
 def test_certify_cli_writes_both_certificates(tiny_run, capsys):
@@ -156,27 +160,41 @@ def test_certify_cli_writes_both_certificates(tiny_run, capsys):
         assert key in p
     assert p["m"] == 2000 and p["delta"] == 1e-6
     stat = cert["statistical"]
-    assert stat["m"] == 2000 and stat["delta"] == 1e-6 and 0 <= stat["clopper_pearson_lower"] <= 1
+    assert stat["m"] == 2000 and stat["delta"] == 1e-6
+    # The bounds of the written counts, by the formulas (scipy's beta quantile for Clopper-Pearson).
+    k = stat["successes"]
+    beta = pytest.importorskip("scipy.stats").beta
+    exact = 0.0 if k == 0 else (1e-6 ** (1 / 2000) if k == 2000 else beta.ppf(1e-6, k, 2000 - k + 1))
+    assert stat["clopper_pearson_lower"] == pytest.approx(exact, rel=1e-9, abs=1e-300)
+    assert stat["hoeffding_lower"] == pytest.approx(k / 2000 - math.sqrt(math.log(2e6) / 4000), rel=1e-12)
     formal = cert["formal"]
     learned = formal["learned"]
     for key in ("level", "verified", "ball", "margin", "seconds", "statement", "status", "counterexamples"):
         assert key in learned
     assert len(formal["table"]) == 1 + len(formal["comparison"]) >= 2
-    assert cert["statement"].startswith(("VERIFIED", "NOT VERIFIED"))
+    assert cert["statement"].startswith("VERIFIED" if learned["verified"] else "NOT VERIFIED")
 
 
-def test_certify_run_sublevel_distribution_needs_a_verified_level(tiny_run):
-    rep = certify_run(tiny_run, m=500, delta=1e-3, steps=20, time_limit=4, compare=False, write=False,
-                      statistical=False)
-    if rep.region.verified:
-        rep = certify_run(tiny_run, m=500, delta=1e-3, steps=20, time_limit=4, compare=False, write=False,
-                          distribution="sublevel")
-        assert "V <=" in rep.statistical.distribution and rep.statistical.failures["state"] == 0
-    else:
-        assert "NOT VERIFIED" in rep.statement()
-        with pytest.raises(ValueError, match="sublevel"):
-            certify_run(tiny_run, m=500, delta=1e-3, time_limit=4, compare=False, write=False,
-                        distribution="sublevel")
+def test_certify_run_sublevel_distribution_samples_the_verified_set(tiny_run):
+    """A pair the verifier proves (clipped LQR and its DARE V): the statistical part samples {V <= c}."""
+    import dataclasses
+
+    K, P = nldpc.lqr_gain(DI_A, DI_B, 5 * np.eye(2), 0.5 * np.eye(1))
+    run = dataclasses.replace(nldpc.load(tiny_run), run_dir=None, problem=di_problem(), policy=clipped(K),
+                              lyapunov=nldpc.QuadraticLyapunov(2, P=P))
+    rep = certify_run(run, m=500, delta=1e-3, steps=20, time_limit=20, compare=False, write=False,
+                      distribution="sublevel")
+    assert rep.region.verified and rep.region.level > 0
+    assert f"{{V <= {rep.region.level:g}}}" in rep.statistical.distribution
+    # What the formal certificate proves on that set holds on every sampled trajectory.
+    f = rep.statistical.failures
+    assert f["state"] == f["input"] == f["decrease"] == 0
+
+
+def test_certify_run_sublevel_distribution_needs_a_verified_level(tiny_run, tmp_path):
+    _, run = _unsupported_copy(tiny_run, tmp_path)  # the formal verifier refuses this plant: no level
+    with pytest.raises(ValueError, match="'sublevel' needs a verified level.*formal certificate not available"):
+        certify_run(run, m=500, delta=1e-3, steps=20, compare=False, write=False, distribution="sublevel")
 
 
 def test_certify_bad_input_gives_clear_errors(tiny_run, tmp_path, capsys):

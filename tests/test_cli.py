@@ -7,6 +7,7 @@ import json
 import pytest
 import torch
 
+import conftest
 import nldpc
 from conftest import tiny_config_dict
 from nldpc.cli import main
@@ -37,9 +38,24 @@ def test_train_evaluate_load_end_to_end(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "|x_i| <= 2" in out
     metrics = json.loads((run / "metrics.json").read_text())["evaluation"]["|x_i| <= 2"]
-    assert metrics["n_states"] == 40 and 0.0 <= metrics["reach_rate"] <= 1.0
-
     loaded = nldpc.load(run)
+    # The rates recomputed here: 40 states uniform in |x_i| <= 2 from the evaluation seed, the closed
+    # loop x+ = A x + B [pi(x)]_0 for 30 steps; reached when |x_30| < reach_tol; decreasing when
+    # V(x_k+1) < V(x_k) at every step with |x_k| >= ball. All 40 are stabilizable here.
+    ec = loaded.config.evaluation
+    x = -2.0 + 4.0 * torch.rand(40, 2, generator=torch.Generator().manual_seed(ec.seed))
+    A, B = torch.tensor(conftest.DI_A), torch.tensor(conftest.DI_B)
+    decreasing = torch.ones(40, dtype=torch.bool)
+    with torch.no_grad():
+        for _ in range(30):
+            x_next = x @ A.T + loaded.policy(x)[:, 0] @ B.T
+            decreasing &= (loaded.lyapunov(x_next) < loaded.lyapunov(x)) | (x.norm(dim=-1) < ec.ball)
+            x = x_next
+    reached = int((x.norm(dim=-1) < ec.reach_tol).sum())
+    assert metrics["n_states"] == metrics["n_stabilizable"] == 40
+    assert metrics["reach_rate"] == metrics["reach_rate_all"] == reached / 40
+    assert metrics["decrease_rate"] == int(decreasing.sum()) / 40
+
     x = torch.randn(7, 2)
     assert loaded.policy(x).shape == (7, 3, 1)
     assert loaded.lyapunov(x).shape == (7,)

@@ -16,7 +16,7 @@ import nldpc  # noqa: E402
 from conftest import DI_A, DI_B, tiny_config_dict  # noqa: E402
 from nldpc.baselines import optimal_costs  # noqa: E402
 from nldpc.cli import main  # noqa: E402
-from nldpc.comparison import Comparison, compare, comparison_table, parse_against  # noqa: E402
+from nldpc.comparison import compare, comparison_table, parse_against  # noqa: E402
 from nldpc.run.config import config_to_toml  # noqa: E402
 
 STEPS = 30
@@ -127,7 +127,7 @@ def test_table_formats_every_controller(di_problem):
     assert "policy" in text and "lqr" in text and "mpc N=10" in text
     md = comparison_table({"r": comp}, markdown=True).splitlines()
     assert md[0].startswith("| region") and md[2].startswith("| \\|x_i\\| <= 1 | policy")
-    assert isinstance(comp, Comparison) and comp.to_dict()["controllers"][2]["controller"] == "mpc"
+    assert comp.to_dict()["controllers"][2]["controller"] == "mpc"
 
 
 def test_cli_evaluate_against(tmp_path, capsys):

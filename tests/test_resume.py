@@ -48,25 +48,45 @@ def _config_file(tmp_path: Path) -> Path:
     return p
 
 
-def _start_training(tmp_path: Path) -> tuple[subprocess.Popen, Path]:
-    run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "nldpc.cli", "--threads", "1", "train", str(_config_file(tmp_path)),
-           "--out", str(run), "--quiet"]
+# The CLI in a child process whose ``stop`` hook, at the end of epoch ``n`` (its log line written,
+# before that epoch's checkpoint), writes a marker file and waits for a signal: the test kills or
+# interrupts it exactly there, however fast the machine trains.
+_HELD_CLI = """
+import signal, sys
+from pathlib import Path
+import nldpc.run.experiment as experiment
+from nldpc.cli import main
+marker, n, real = Path(sys.argv[1]), int(sys.argv[2]), experiment.train_run
+def train_run(*args, stop, **kwargs):
+    calls = [0]
+    def held():
+        calls[0] += 1
+        if calls[0] == n:
+            marker.write_text("held")
+            signal.pause()  # until SIGKILL, or SIGINT (the CLI's handler then requests the stop)
+        return stop()
+    return real(*args, stop=held, **kwargs)
+experiment.train_run = train_run
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+def _start_training(tmp_path: Path, hold_at: int) -> tuple[subprocess.Popen, Path]:
+    """Start ``nldpc train`` in a child held at the end of epoch ``hold_at``; return when it is held."""
+    run, marker = tmp_path / "run", tmp_path / "held"
+    cmd = [sys.executable, "-c", _HELD_CLI, str(marker), str(hold_at), "--threads", "1", "train",
+           str(_config_file(tmp_path)), "--out", str(run), "--quiet"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env), run
-
-
-def _wait_for_epochs(proc: subprocess.Popen, run: Path, n: int, timeout: float = 120.0) -> None:
-    """Wait until the log holds ``n`` epochs and a checkpoint exists, the process still running."""
-    log, deadline = run / "train_log.jsonl", time.monotonic() + timeout
-    while time.monotonic() < deadline:
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    deadline = time.monotonic() + 300.0  # only a bound on a broken child; the test does not race it
+    while not marker.is_file():
         if proc.poll() is not None:
-            pytest.fail(f"training ended before it could be interrupted: {proc.communicate()[1].decode()}")
-        if (run / "checkpoint.safetensors").is_file() and log.is_file() and log.read_bytes().count(b"\n") >= n:
-            return
-        time.sleep(0.005)
-    proc.kill()
-    pytest.fail("training did not reach the epoch to interrupt at")
+            pytest.fail(f"training ended before it was held: {proc.communicate()[1].decode()}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail("training was not held at the epoch to interrupt at")
+        time.sleep(0.01)
+    return proc, run
 
 
 def _same_weights(a: nldpc.TrainedRun, b: nldpc.TrainedRun) -> None:
@@ -84,15 +104,14 @@ def _same_log(log: list[dict], ref: list[dict]) -> None:
 
 
 def test_sigkill_then_resume_matches_an_uninterrupted_run(tmp_path, reference, one_thread, capsys):
-    proc, run = _start_training(tmp_path)
-    _wait_for_epochs(proc, run, 5)
+    proc, run = _start_training(tmp_path, hold_at=5)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
     # Killed mid-run: a resumable folder, not a loadable model, and it says so.
     ckpt = load_checkpoint(run / "checkpoint.safetensors")
     done = len(read_log(run / "train_log.jsonl"))
-    assert 3 <= ckpt.epoch <= done < EPOCHS and done - ckpt.epoch < 3  # at most K = 3 epochs lost
+    assert (ckpt.epoch, done) == (3, 5)  # killed after epoch 5: the checkpoint of epoch 3, K = 3
     with pytest.raises(nldpc.CorruptFileError, match="--resume"):
         nldpc.load(run)
     with pytest.raises(nldpc.ConfigError, match="unfinished run"):  # a fresh run will not overwrite it
@@ -110,15 +129,17 @@ def test_sigkill_then_resume_matches_an_uninterrupted_run(tmp_path, reference, o
 
 
 def test_ctrl_c_stops_cleanly_with_a_loadable_best_model(tmp_path, reference, one_thread):
-    proc, run = _start_training(tmp_path)
-    _wait_for_epochs(proc, run, 4)
+    proc, run = _start_training(tmp_path, hold_at=4)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err.decode()
     assert b"Traceback" not in err and b"--resume" in err
     stopped = nldpc.load(run)  # the best weights so far, loadable
     info = stopped.info["training"]
-    assert info["status"] == "interrupted" and 1 <= info["best_epoch"] <= info["stopped_at_epoch"] < EPOCHS
+    assert info["status"] == "interrupted" and info["stopped_at_epoch"] == 4
+    # The best weights so far: the first minimum of the dev losses of epochs 1..4 (ties keep the first).
+    dev = [r["dev"]["total"] for r in read_log(run / "train_log.jsonl")]
+    assert info["best_epoch"] == 1 + dev.index(min(dev))
     # Stopped at an epoch boundary, with a checkpoint of exactly that epoch: nothing lost.
     assert load_checkpoint(run / "checkpoint.safetensors").epoch == info["stopped_at_epoch"]
     assert len(read_log(run / "train_log.jsonl")) == info["stopped_at_epoch"]
@@ -334,7 +355,15 @@ def test_a_stop_in_the_v_phase_leaves_a_loadable_model_and_a_checkpoint(tmp_path
     info = nldpc.load(run_dir).info["training"]
     assert info["status"] == "interrupted" and info["stopped_at_lyapunov_epoch"] == 5
     assert "V-only phase" in info["message"] and "--resume" in info["message"]
-    assert 0 <= info["lyapunov_best_epoch"] <= 5
+    # The best V epoch is the first minimum of the logged dev penalties, or 0 (the V it started from)
+    # when none of them is below the recorded best.
+    dev = [r["dev"]["lyapunov"] for r in read_log(run_dir / "lyapunov_log.jsonl")]
+    best, penalty = info["lyapunov_best_epoch"], info["lyapunov_dev_penalty"]
+    assert len(dev) == 5
+    if best == 0:
+        assert min(dev) >= penalty
+    else:
+        assert dev[best - 1] == penalty == min(dev) and min(dev) not in dev[:best - 1]
     # The frozen policy is the joint phase's result; V the best of its phase so far.
     assert all(torch.equal(v, v_reference[0].policy.state_dict()[k]) for k, v in stopped.policy.state_dict().items())
     ckpt = load_checkpoint(run_dir / "checkpoint.safetensors")

@@ -220,10 +220,19 @@ def test_wrong_lyapunov_function_is_refuted_above_its_true_level():
     assert x @ x <= 10.0 and xn @ xn - x @ x >= -cert.margin
 
 
-def test_time_limit_never_reports_verified():
+def test_time_limit_never_reports_verified(monkeypatch):
+    import itertools
+    import types
+
+    from nldpc.certificates import search
+
+    # The search reads a clock that advances one second per reading, however fast the machine is:
+    # with a limit of 2.5 s it stops after two refinement rounds, short of the target.
+    ticks = itertools.count()
+    monkeypatch.setattr(search, "time", types.SimpleNamespace(perf_counter=lambda: float(next(ticks))))
     K, P = lqr()
     pol = linear_policy(DI_A, DI_B, K, residual=0.0)
-    cert = verify_level(problem(DI_A, DI_B), pol, P, 13.0, time_limit=1e-4, volume_samples=0, close_ball=False)
+    cert = verify_level(problem(DI_A, DI_B), pol, P, 13.0, time_limit=2.5, volume_samples=0, close_ball=False)
     assert cert.status == "time_limit" and not cert.verified
     assert cert.proven_level < 13.0 and len(cert.open_boxes) > 0
     assert "time limit" in cert.statement()
