@@ -1,6 +1,7 @@
 # Two commands on a fresh machine:
 #   make run    train, evaluate and report the double integrator into runs/double_integrator
 #   make test   the whole test suite
+#   make mutate mutation testing of the verifier core (mutmut, tens of minutes; tests/MUTANTS.md)
 # Both create the virtual environment .venv when it is missing. constraints.txt pins
 # torch==2.13.0, the CPU build on local disk (any other version downloads a CUDA build).
 PYTHON ?= python3
@@ -8,7 +9,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 RUN_DIR ?= runs/double_integrator
 
-.PHONY: run test lint venv
+.PHONY: run test lint venv mutate
 
 venv: $(VENV)/.installed
 
@@ -25,3 +26,7 @@ test: $(VENV)/.installed
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check src tests benchmarks
+
+mutate: $(VENV)/.installed
+	$(PY) -m pip install -q --disable-pip-version-check -c constraints.txt -e '.[mutation]'
+	PYTHON=$(PY) benchmarks/mutation_run.sh
