@@ -176,3 +176,37 @@ def test_quad_diff_upper_is_never_below_the_exact_difference(seed):
                 best = val if best is None else max(best, val)
         tight += bound - best < Fr(1, 10**6) * (abs(best) + 1)
     assert tight > 0  # some cells' bounds are within 1e-6 of a sampled value: the check is not vacuous
+
+
+# ---------------------------------------------------------------------------------------------
+# LinBounds.affine (with an interval constant, so LinBounds.shift too): exact band containment
+
+
+@pytest.mark.parametrize("seed", [8, 9])
+def test_linbounds_affine_contains_the_exact_image(seed):
+    g = torch.Generator().manual_seed(seed)
+    k, n, M = 3, 2, 40
+    b = _random_linbounds(g, k, n, M)
+    D = b.D.clone()
+    D[:, -1] = D[:, :-1].sum(1) + D[:, -1]  # a deviation >= 0 everywhere on the cell: a non-empty band
+    b = type(b)(b.C, D)
+    W = torch.round((2 * torch.rand(2, k, generator=g, dtype=F64) - 1) * 1e3) / 7e2
+    c_lo = torch.tensor([0.1, -1e15 / 3], dtype=F64)
+    c_hi = torch.tensor([0.3, 1e15 / 7], dtype=F64)
+    for lo_c, hi_c in ((c_lo, c_hi), (c_lo, None)):
+        out = b.affine(W, lo_c, hi_c)
+        top = c_lo if hi_c is None else c_hi
+        for i in range(2):
+            for m in range(M):
+                w = [Fr(float(x)) for x in W[i]]
+                bc = [[Fr(float(x)) for x in b.C[j, :, m]] for j in range(k)]
+                bd = [[Fr(float(x)) for x in b.D[j, :, m]] for j in range(k)]
+                oc, od = ([Fr(float(x)) for x in t[i, :, m]] for t in (out.C, out.D))
+                # max / min over the band of (W z)_i: sum_j W_ij C_j(s) +- |W_ij| D_j(s), then the constant
+                hi_img = [sum(w[j] * bc[j][t] + abs(w[j]) * bd[j][t] for j in range(k)) for t in range(n + 1)]
+                lo_img = [sum(w[j] * bc[j][t] - abs(w[j]) * bd[j][t] for j in range(k)) for t in range(n + 1)]
+                hi_img[-1] += Fr(float(top[i]))
+                lo_img[-1] += Fr(float(c_lo[i]))
+                upper = [o + d - h for o, d, h in zip(oc, od, hi_img, strict=True)]
+                lower = [lo - (o - d) for o, d, lo in zip(oc, od, lo_img, strict=True)]
+                assert _band_min(upper) >= 0 and _band_min(lower) >= 0, (i, m, hi_c is None)
