@@ -17,6 +17,7 @@ def tiny_config_dict(**sections) -> dict:
     base = {
         "name": "tiny",
         "seed": 3,
+        "recipe": "fixed",  # these tests are about the machinery, not the default recipe
         "plant": {"type": "linear", "A": DI_A, "B": DI_B},
         "constraints": {"x_min": -10.0, "x_max": 10.0, "u_min": -1.0, "u_max": 1.0,
                         "terminal_min": -0.1, "terminal_max": 0.1},

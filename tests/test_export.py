@@ -30,6 +30,7 @@ N_STATES = 10_000
 CONFIG = {
     "name": "di-export test",
     "seed": 0,
+    "recipe": "fixed",
     "plant": {"type": "linear", "A": [[1.2, 1.0], [0.0, 1.0]], "B": [[1.0], [0.5]]},
     "constraints": {"x_min": -4.0, "x_max": 4.0, "u_min": -1.0, "u_max": 1.0},
     "objective": {"horizon": 10, "Q_x": 5.0, "Q_u": 0.5, "terminal_cost": "dare"},

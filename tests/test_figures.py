@@ -24,6 +24,7 @@ from nldpc.run.folder import made_from  # noqa: E402
 TINY = {
     "name": "tiny_di",
     "seed": 0,
+    "recipe": "fixed",
     "plant": {"type": "linear", "A": [[1.2, 1.0], [0.0, 1.0]], "B": [[1.0], [0.5]]},
     "constraints": {"x_min": -10.0, "x_max": 10.0, "u_min": -1.0, "u_max": 1.0},
     "objective": {"horizon": 2, "Q_x": 5.0, "Q_u": 0.5, "terminal_cost": "dare"},

@@ -109,6 +109,7 @@ def hover_config(factory: str, **plant) -> dict:
     return {
         "name": "user_hover",
         "seed": 1,
+        "recipe": "fixed",
         "plant": {"type": "python", "factory": factory, "kwargs": {"dt": 0.1}, "x_e": [10.0, 0.0],
                   "u_e": [2.0 * 9.81], "constraints_in": "physical", "state_names": ["h", "v"],
                   "state_units": ["m", "m/s"], "input_names": ["T"], "input_units": ["N"], **plant},

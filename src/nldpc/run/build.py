@@ -147,6 +147,15 @@ def build_policy(cfg: ExperimentConfig, problem: ControlProblem) -> MLPPolicy:
         scale = torch.maximum(box.upper.abs(), box.lower.abs())
         if not torch.isfinite(scale).all():
             raise ConfigError("policy.input_scale = 'state_box' needs finite state bounds")
+    elif pc.input_scale == "region":
+        dist = problem.initial_states
+        if isinstance(dist, UniformStates):
+            scale = torch.maximum(torch.as_tensor(dist.low).abs(), torch.as_tensor(dist.high).abs())
+        else:
+            scale = 3 * torch.as_tensor(dist.scale).abs()
+        if not bool((scale > 0).all()):
+            raise ConfigError("policy.input_scale = 'region': the region of initial states must have a "
+                              f"non-zero extent in every state, got {scale.tolist()}")
     sat_box = problem.input_set if pc.saturation != "none" else None
     try:
         return MLPPolicy(

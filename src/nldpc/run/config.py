@@ -11,7 +11,7 @@ import difflib
 import math
 import types
 import typing
-from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Literal, Union, get_args, get_origin
 
@@ -125,7 +125,11 @@ class InitialStatesConfig:
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    """MLP policy (paper eq. dnn) and the structural options of :class:`nldpc.MLPPolicy`."""
+    """MLP policy (paper eq. dnn) and the structural options of :class:`nldpc.MLPPolicy`.
+
+    ``input_scale`` divides the network's input by the state box's half-widths
+    (``"state_box"``) or by the region of initial states (``"region"``: ``max(|low|, |high|)``
+    per state for a uniform region, ``3 scale`` for a normal one)."""
 
     layers: int = 4
     width: int = 20
@@ -134,7 +138,7 @@ class PolicyConfig:
     saturation: Literal["none", "clamp", "tanh"] = "none"
     zero_at_origin: bool = False
     base: Literal["none", "lqr"] = "none"
-    input_scale: Literal["none", "state_box"] = "none"
+    input_scale: Literal["none", "state_box", "region"] = "none"
 
 
 @dataclass(frozen=True)
@@ -161,6 +165,10 @@ class TrainingConfig:
     decrease on the policy's region of attraction beyond the training distribution.
     ``lyapunov_local_decrease`` (quadratic ``V``) then makes ``V`` decrease on the closed
     loop's linearization at the origin as well (:func:`nldpc.training.local_decrease.repair_local_decrease`).
+    ``multipliers = "dual_ascent"`` adapts ``Q_h``, ``Q_g`` and ``Q_V`` during the joint phase
+    from the dev split's violations (:mod:`nldpc.training.multipliers`): each weight grows by
+    ``exp(multiplier_rate)`` after an epoch whose dev term is violated and shrinks back towards
+    its configured value otherwise, never beyond ``multiplier_max`` times that value.
     """
 
     epochs: int = 300
@@ -179,6 +187,9 @@ class TrainingConfig:
     lyapunov_region: float = 0.0
     lyapunov_samples: int = 0
     lyapunov_local_decrease: bool = False
+    multipliers: Literal["none", "dual_ascent"] = "none"
+    multiplier_rate: float = 0.05
+    multiplier_max: float = 1000.0
 
     def __post_init__(self) -> None:
         # Without the V-only phase (lyapunov_epochs = 0) the region is unused, so not checked.
@@ -201,10 +212,18 @@ class EvaluationConfig:
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """A whole experiment: one TOML file."""
+    """A whole experiment: one TOML file.
+
+    ``recipe = "derived"`` (the default) fills every training knob the config does not give
+    with a value derived from the problem (:mod:`nldpc.run.recipe`) when training starts;
+    ``"fixed"`` keeps the library's constant defaults (the paper's, where it gives them).
+    ``given`` records which keys the source set (``None`` for a config built in Python, whose
+    every value counts as given); it is not part of the TOML text.
+    """
 
     name: str = "experiment"
     seed: int = 0
+    recipe: Literal["derived", "fixed"] = "derived"
     plant: PlantConfig = field(default_factory=PlantConfig)
     constraints: ConstraintsConfig = field(default_factory=ConstraintsConfig)
     objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
@@ -213,6 +232,7 @@ class ExperimentConfig:
     lyapunov: LyapunovConfig = field(default_factory=LyapunovConfig)
     training: TrainingConfig = field(default_factory=TrainingConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    given: frozenset[str] | None = field(default=None, compare=False, repr=False, metadata={"internal": True})
 
     def __post_init__(self) -> None:
         if self.training.lyapunov_local_decrease and self.lyapunov.type != "quadratic":
@@ -273,6 +293,8 @@ _RULES: dict[str, _Rule] = {
     "training.lyapunov_steps": _POSITIVE_INT,
     "training.lyapunov_region": (lambda v: v >= 0, "a number >= 0 (0 = only the train/dev splits)", True),
     "training.lyapunov_samples": _NONNEG_INT,
+    "training.multiplier_rate": _POSITIVE,
+    "training.multiplier_max": (lambda v: v >= 1, "a number >= 1", True),
     "evaluation.count": _POSITIVE_INT,
     "evaluation.boxes": _POSITIVE,
     "evaluation.steps": _POSITIVE_INT,
@@ -383,7 +405,7 @@ def _from_dict(cls, data: dict, where: str):
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a table, got {data!r}")
     hints = typing.get_type_hints(cls)
-    names = [f.name for f in fields(cls)]
+    names = [f.name for f in fields(cls) if not f.metadata.get("internal")]
     for key in data:
         if key not in names:
             near = difflib.get_close_matches(key, names, n=1)
@@ -391,6 +413,8 @@ def _from_dict(cls, data: dict, where: str):
             raise ConfigError(f"{where or 'top level'}: unknown key {key!r}{hint}")
     kwargs = {}
     for f in fields(cls):
+        if f.metadata.get("internal"):
+            continue
         if f.name not in data:
             if f.default is MISSING and f.default_factory is MISSING:  # pragma: no cover
                 raise ConfigError(f"{where}.{f.name}: missing")
@@ -420,7 +444,19 @@ def config_from_dict(data: dict, *, source: str = "config") -> ExperimentConfig:
         cfg = _from_dict(ExperimentConfig, data, "")
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
-    return cfg
+    return replace(cfg, given=given_keys(data))
+
+
+def given_keys(data: dict) -> frozenset[str]:
+    """The keys a config dict sets: ``"seed"``, ``"training.epochs"`` ... (sections as ``"section.key"``)."""
+    out = set()
+    for k, v in data.items():
+        if isinstance(v, dict) and k != "kwargs":
+            out.add(k)
+            out.update(f"{k}.{sub}" for sub in v)
+        else:
+            out.add(k)
+    return frozenset(out)
 
 
 def load_config(path: str | Path) -> ExperimentConfig:
@@ -450,10 +486,20 @@ def default_config_path(name: str = "double_integrator") -> Path:
 
 def with_overrides(cfg: ExperimentConfig, **sections: dict) -> ExperimentConfig:
     """Copy of ``cfg`` with fields of sections replaced, e.g. ``training={"epochs": 5}``."""
-    data = asdict(cfg)
+    data = _data(cfg)
     for sec, values in sections.items():
         data[sec] = {**data[sec], **values}
-    return config_from_dict(_plain(data), source="overrides")
+    out = config_from_dict(data, source="overrides")
+    if cfg.given is None:
+        return replace(out, given=None)
+    return replace(out, given=cfg.given | given_keys({s: dict(v) for s, v in sections.items()}))
+
+
+def _data(cfg: ExperimentConfig) -> dict:
+    """The config as a plain nested dict of TOML values (without the internal ``given``)."""
+    data = _plain(asdict(cfg))
+    data.pop("given", None)
+    return data
 
 
 def _plain(obj):
@@ -484,7 +530,7 @@ def _toml_value(v) -> str:
 
 def config_to_toml(cfg: ExperimentConfig) -> str:
     """Serialise a config to TOML text that :func:`load_config` reads back unchanged."""
-    data = _plain(asdict(cfg))
+    data = _data(cfg)
     lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
     for sec, values in data.items():
         if isinstance(values, dict):

@@ -50,6 +50,7 @@ from .folder import (
     save_model,
 )
 from .plant_code import PLANT_DIR, folder_config, pin_plant_code, trusted_config
+from .recipe import derive_config
 from .storage import CorruptFileError, atomic_write_text, load_tensors, save_tensors
 
 __all__ = ["train_run", "resume_run", "training_problem"]
@@ -148,6 +149,10 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
     _check_target(run_dir, overwrite)
     try:
         cfg = pin_plant_code(cfg)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
+    try:
+        cfg = derive_config(cfg)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
     built = _build(cfg, source)
@@ -328,6 +333,7 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
                 rollout=t.rollout, rollout_steps=t.rollout_steps or None, lr_schedule=t.lr_schedule,
                 grad_clip=t.grad_clip or None, seed=cfg.seed, device=t.device, progress=progress, on_epoch=log,
                 start_epoch=start, optimizer_state=opt_state, best=best, stop=lambda: log.stopped,
+                multipliers=_multipliers(cfg, fit_problem, run_dir, start),
             )
             joint = {"best_epoch": result.best_epoch, "best_dev_loss": result.best_dev_loss,
                      "train_seconds": (ckpt.train_seconds if ckpt else 0.0) + result.seconds}
@@ -400,6 +406,20 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
     if status == "diverged":
         raise TrainingDiverged(summary["diverged_epoch"], summary["diverged_term"])
     return run
+
+
+def _multipliers(cfg: ExperimentConfig, problem: ControlProblem, run_dir: Path, start: int):
+    """The adaptive penalty weights of ``training.multipliers``, restored from the log when resuming."""
+    t = cfg.training
+    if t.multipliers == "none":
+        return None
+    from ..training.multipliers import DualAscent
+    from .checkpoint import read_log
+
+    mult = DualAscent(problem, rate=t.multiplier_rate, max_factor=t.multiplier_max)
+    if start:
+        mult.restore(read_log(run_dir / LOG, upto=start)[-1]["dev"])
+    return mult
 
 
 def _restore_best_lyapunov(lyapunov, best: BestSoFar | None, summary: dict) -> bool:

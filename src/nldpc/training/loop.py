@@ -165,6 +165,7 @@ def train(
     optimizer_state: dict | None = None,
     best: BestSoFar | None = None,
     stop: Callable[[], bool] | None = None,
+    multipliers=None,
 ) -> TrainingResult:
     """Train policy and Lyapunov function jointly with AdamW (paper Algorithm 1).
 
@@ -206,6 +207,10 @@ def train(
     stop : callable, optional, keyword-only
         Checked after every epoch (after ``on_epoch``); when it returns true, training ends
         there with the best weights restored and ``stopped_at`` set (clean interruption).
+    multipliers : DualAscent, optional, keyword-only
+        Adaptive penalty weights (:mod:`nldpc.training.multipliers`): the epochs train on
+        ``multipliers.problem()``, updated from every epoch's dev terms; model selection uses
+        ``multipliers.score``, and the weights go into the dev record as ``"w_Q_h"`` ...
 
     Returns
     -------
@@ -233,6 +238,8 @@ def train(
     step = _EpochStep(problem, policy, lyapunov, opt, params, grad_clip=grad_clip,
                       batch_size=X.shape[0] if not batch_size else min(int(batch_size), X.shape[0]),
                       loss_kw={"rollout": rollout, "steps": rollout_steps})
+    if multipliers is not None:
+        step.problem = multipliers.problem()
     select = _Selection.start(policy, lyapunov, start_epoch, best)
     bar = _Progress(epochs, progress_stream or sys.stderr) if progress else None
     stopped_at = None
@@ -245,7 +252,12 @@ def train(
         perm = torch.randperm(X.shape[0], generator=gen).to(device)
         sums = step.run(X, perm, epoch, good)
         dev_items = step.dev(Xdev, epoch, good)
-        select.update(dev_items["total"], epoch, policy, lyapunov)
+        if multipliers is None:
+            select.update(dev_items["total"], epoch, policy, lyapunov)
+        else:  # weights change between epochs: select on a fixed pricing, then adapt them
+            select.update(multipliers.score(dev_items), epoch, policy, lyapunov)
+            step.problem = multipliers.update(dev_items)
+            dev_items = {**dev_items, **multipliers.log_items()}
         record = EpochRecord(epoch, sums, dev_items, time.perf_counter() - te, opt.param_groups[0]["lr"])
         history.append(record)
         if on_epoch is not None:

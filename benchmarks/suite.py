@@ -1,0 +1,153 @@
+"""The problem suite: every problem trained with the default recipe, scored on held-out states.
+
+Each config of ``configs/suite/`` gives only the problem (plant, constraint boxes, ``Q_x``,
+``Q_u``, region of initial states); :mod:`nldpc.run.recipe` derives every other knob. For each
+problem this trains one run (one thread), draws ``--count`` held-out states uniform in the
+problem's region from their own generator (seed ``evaluation.seed + 1000``, independent of the
+training splits), and reports, on the held-out states that the reference stabilizes:
+
+* reach ``||x_T|| < 0.01`` after ``evaluation.steps`` steps, state and input violations (count
+  of trajectories), ``V`` decreasing at every step outside the 0.01 ball;
+* the closed-loop cost over the reference cost. Linear plants: the reference is the exact
+  constrained optimum (a QP with ``x_50 = 0``, Clarabel), which is at most the cost of implicit
+  MPC; nonlinear plants: there is no nonlinear MPC baseline yet, so the cost is "n/a" and the
+  states kept are those the QP on the *linearization* stabilizes (marked "lin." in the table);
+* the training time (both phases).
+
+Floors (issue 15): reach >= 99.5 %, 0 violations, decrease >= 99 %, cost <= 1.05, time <= 180 s.
+A missed floor is marked with its value; no problem is dropped.
+
+Run (one thread; ``--epochs`` shortens the joint phase for development only)::
+
+    PYTHONPATH=src python benchmarks/suite.py --out benchmarks/results/suite.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "src"))
+
+import nldpc  # noqa: E402
+from nldpc.evaluation import evaluate  # noqa: E402
+from nldpc.plants.base import LinearPlant  # noqa: E402
+from nldpc.run.config import with_overrides  # noqa: E402
+
+SUITE = ("double_integrator", "pvtol", "pvtol_nonlinear", "pendulum", "cartpole", "coupled4", "random8", "maglev")
+FLOORS = {"reach": 0.995, "decrease": 0.99, "cost": 1.05, "seconds": 180.0}
+
+
+def held_out(cfg, nx: int, count: int) -> torch.Tensor:
+    """``count`` states uniform in the config's region, from a generator of their own."""
+    s = cfg.initial_states
+    lo = torch.as_tensor(s.low, dtype=torch.get_default_dtype()).reshape(-1).expand(nx)
+    hi = torch.as_tensor(s.high, dtype=torch.get_default_dtype()).reshape(-1).expand(nx)
+    gen = torch.Generator().manual_seed(cfg.evaluation.seed + 1000)
+    return lo + (hi - lo) * torch.rand(count, lo.numel(), generator=gen)
+
+
+def reference(problem, x0: torch.Tensor, steps: int):
+    """Stabilizable mask and optimal cost (``None`` for a nonlinear plant) from the QP."""
+    from nldpc.baselines import optimal_costs
+
+    data = problem.linear_box_data()
+    res = optimal_costs(data["A"], data["B"], x0.double().numpy(), steps=steps,
+                        **{k: data[k] for k in ("Q_x", "Q_u", "x_lb", "x_ub", "u_lb", "u_ub")})
+    linear = isinstance(problem.plant, LinearPlant)
+    return res.feasible, (res.cost if linear else None), linear
+
+
+def run_one(name: str, out_dir: Path, *, count: int, epochs: int | None, reuse: bool = False) -> dict:
+    cfg = nldpc.load_config(ROOT / "configs" / "suite" / f"{name}.toml")
+    if epochs:
+        cfg = with_overrides(cfg, training={"epochs": epochs})
+    t0, c0 = time.perf_counter(), time.process_time()
+    if reuse and (out_dir / name / "model.json").is_file():
+        run = nldpc.load(out_dir / name, trust_code=True)
+    else:
+        run = nldpc.train_run(cfg, out_dir / name, progress=False, overwrite=True)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    cfg, problem = run.config, run.problem
+    x0 = held_out(cfg, problem.nx, count)
+    feasible, opt_cost, linear = reference(problem, x0, cfg.evaluation.steps)
+    r = evaluate(problem, run.policy, run.lyapunov, x0, steps=cfg.evaluation.steps,
+                 reach_tol=cfg.evaluation.reach_tol, ball=cfg.evaluation.ball,
+                 stabilizable=feasible, optimal_cost=opt_cost)
+    t = run.info["training"]
+    return {"name": name, "nx": problem.nx, "nu": problem.nu, "linear": linear, "n": count,
+            "n_ref": int(np.sum(feasible)), "reach": r.reach_rate, "state_viol": r.state_violations,
+            "input_viol": r.input_violations, "decrease": r.decrease_rate, "cost": r.cost_ratio,
+            "seconds": float(t["train_seconds"]), "wall": wall, "cpu": cpu, "epochs": cfg.training.epochs,
+            "horizon": cfg.objective.horizon, "rollout": cfg.training.rollout_steps,
+            "weights": _final_weights(out_dir / name)}
+
+
+def _final_weights(run_dir: Path) -> dict:
+    lines = (run_dir / "train_log.jsonl").read_text().splitlines()
+    dev = json.loads(lines[-1])["dev"] if lines else {}
+    return {k: v for k, v in dev.items() if k.startswith("w_")}
+
+
+def _mark(ok: bool, text: str) -> str:
+    return text if ok else f"**{text}** (miss)"
+
+
+def table(rows: list[dict]) -> str:
+    head = ("| problem | nx/nu | N / T | ref. states | reach | state viol. | input viol. | V decrease | "
+            "cost / optimum | train s (wall / CPU) |")
+    lines = [head, "|" + "---|" * 10]
+    for r in rows:
+        cost = "n/a" if not r["linear"] else _mark(r["cost"] <= FLOORS["cost"], f"{r['cost']:.3f}")
+        ref = f"{r['n_ref']}/{r['n']}" + ("" if r["linear"] else " lin.")
+        reach = _mark(r["reach"] >= FLOORS["reach"], f"{100 * r['reach']:.1f} %")
+        dec = _mark(r["decrease"] >= FLOORS["decrease"], f"{100 * r['decrease']:.1f} %")
+        sv = _mark(r["state_viol"] == 0, str(r["state_viol"]))
+        iv = _mark(r["input_viol"] == 0, str(r["input_viol"]))
+        secs = _mark(r["seconds"] <= FLOORS["seconds"], f"{r['seconds']:.0f}") + f" / {r['cpu']:.0f}"
+        lines.append(f"| {r['name']} | {r['nx']}/{r['nu']} | {r['horizon']} / {r['rollout']} | {ref} | {reach} | "
+                     f"{sv} | {iv} | {dec} | {cost} | {secs} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--only", nargs="*", default=None, help="problems to run (default: all)")
+    p.add_argument("--count", type=int, default=1000)
+    p.add_argument("--epochs", type=int, default=None, help="override the joint phase's epochs (development)")
+    p.add_argument("--runs", default=None, help="keep the run folders here")
+    p.add_argument("--reuse", action="store_true", help="evaluate the runs already in --runs instead of training")
+    p.add_argument("--out", default=None, help="write the Markdown table here")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    names = args.only or SUITE
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = Path(args.runs or tmp)
+        for name in names:
+            try:
+                rows.append(run_one(name, runs, count=args.count, epochs=args.epochs, reuse=args.reuse))
+            except Exception as exc:  # noqa: BLE001 - a failing problem is reported, not dropped
+                print(f"{name}: FAILED: {type(exc).__name__}: {exc}", flush=True)
+                continue
+            print(json.dumps(rows[-1]), flush=True)
+    text = table(rows)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,228 @@
+"""The default recipe: every training knob a config leaves out, derived from the problem.
+
+A config that gives only the problem -- the plant, the constraint boxes, ``Q_x``, ``Q_u``
+and the region of initial states ``initial_states.low / high`` -- is completed here when
+training starts (``recipe = "derived"``, the default; ``"fixed"`` keeps the library's
+constants). A value the config gives always wins; only the keys it leaves out are derived.
+The completed config is what the run folder's ``config.toml`` holds, so a run is reproduced
+from it without this module.
+
+The derivation
+--------------
+From the linearization ``(A, B)`` at the origin and the stage weights:
+
+1. **LQR.** ``K, P`` of the DARE with ``Q_x, Q_u``; ``rho`` the spectral radius of
+   ``A + B K`` and ``tau = -1 / ln(rho)`` the closed loop's slowest time constant, in steps.
+2. **Saturation.** ``kappa >= 1``: the largest ratio ``|(K x)_j| / bound_j`` over the
+   corners of the region (and 2048 points drawn in it), i.e. how far the unconstrained LQR
+   asks beyond the input box; saturated transients last about ``tau * sqrt(kappa)`` longer.
+   ``t_s = tau * max(1, sqrt(kappa))``.
+3. **Horizon and rollout.** ``horizon N = clip(ceil(2 t_s), 10, 20)`` (the policy's
+   sequence spans the transient), ``rollout_steps T = clip(ceil(6 t_s), 20, 60)`` (a
+   closed-loop rollout long enough that ``exp(-6) < 0.3 %`` of the transient is left;
+   the rest is priced by the DARE terminal cost ``x_T' P x_T``).
+4. **Cost scale.** ``c0 = mean x0' P x0`` over the region: the LQR cost-to-go of a typical
+   initial state; the loss's objective term is about ``c0 / T`` per step.
+5. **Penalty weights** (starting values; dual ascent adapts them, see
+   :mod:`nldpc.training.multipliers`): ``Q_V = c0 / T`` (a 100 % relative decrease
+   excess costs as much as an average step), ``Q_h = 100 c0 / (T s_x)`` with ``s_x`` the
+   smallest finite half-width of the state box (a violation of 1 % of the box costs as much
+   as an average step), ``Q_g`` the same with the input box (moot with saturation).
+6. **Margin.** ``training_margin = 0.03 s_x``: training keeps 3 % of the smallest half-width
+   away from the state box, room for the overshoot of states between the training samples.
+7. **Decrease.** ``decrease_penalty = "relative"``, ``decrease_ball`` = the evaluation's
+   ball, ``decrease_rate = min(0.02, (1 - rho^2) / 4)``: a quarter of the per-step decrease
+   of the LQR's own ``x' P x``, at most 2 %.
+8. **Structure.** Policy: residual on the LQR predictive law (``base = "lqr"``),
+   ``pi(0) = 0``, clamped to the input box, inputs scaled by the region (``input_scale``);
+   ``width = max(20, 4 nx)``. ``V`` quadratic, fitted in a second phase on the closed loop
+   (500 epochs, lr 3e-3, over the evaluation's number of steps) and then made to decrease on
+   the linearized closed loop too (``lyapunov_local_decrease``).
+9. **Data and optimiser.** Uniform initial states in the region, only those the QP of the
+   linearization brings to the origin (``stabilizable_only``), 1000 train + 1000 dev;
+   closed-loop rollouts, AdamW lr ``1e-3`` on scaled inputs, 300 epochs,
+   ``multipliers = "dual_ascent"``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from ..plants.base import Plant
+from ..sets import Box
+from .config import ConfigError, ExperimentConfig, config_from_dict, given_keys
+
+__all__ = ["Derivation", "derive", "derive_config", "PROBLEM_KEYS"]
+
+# Keys that state the problem, never derived.
+PROBLEM_KEYS = ("plant", "constraints.x_min", "constraints.x_max", "constraints.u_min", "constraints.u_max",
+                "constraints.terminal_min", "constraints.terminal_max", "objective.Q_x", "objective.Q_u",
+                "initial_states.low", "initial_states.high", "initial_states.scale", "evaluation")
+
+
+@dataclass(frozen=True)
+class Derivation:
+    """The quantities of the derivation (module docstring) and the knobs they give.
+
+    Attributes
+    ----------
+    rho, tau, kappa, settle, cost_scale, state_scale, input_scale : float
+        Spectral radius, time constant (steps), saturation ratio, ``t_s``, ``c0``, ``s_x``, ``s_u``.
+    values : dict
+        ``{"section.key": value}`` for every derivable knob.
+    """
+
+    rho: float
+    tau: float
+    kappa: float
+    settle: float
+    cost_scale: float
+    state_scale: float
+    input_scale: float
+    values: dict
+
+
+def _region(cfg: ExperimentConfig, state_box: Box, nx: int) -> tuple[np.ndarray, np.ndarray]:
+    s = cfg.initial_states
+    given = cfg.given or frozenset()
+    if "initial_states.low" in given or "initial_states.high" in given:
+        lo = np.broadcast_to(np.asarray(s.low, float), (nx,)).copy()
+        hi = np.broadcast_to(np.asarray(s.high, float), (nx,)).copy()
+    elif "initial_states.scale" in given:
+        sc = np.broadcast_to(np.asarray(s.scale, float), (nx,))
+        lo, hi = -3 * sc, 3 * sc
+    else:
+        lo, hi = state_box.lower.double().numpy(), state_box.upper.double().numpy()
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ConfigError("initial_states: give the region of initial states as initial_states.low and "
+                              "initial_states.high (the state box is not finite, so it cannot serve as the region)")
+    return lo, hi
+
+
+def _finite_half_width(box: Box) -> float:
+    half = ((box.upper - box.lower) / 2).double().numpy()
+    half = half[np.isfinite(half)]
+    return float(half.min()) if half.size else math.inf
+
+
+def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
+    """Derive every knob of the default recipe from the problem of ``cfg``.
+
+    Parameters
+    ----------
+    cfg : ExperimentConfig
+        Only its problem data is read (:data:`PROBLEM_KEYS`).
+    plant : Plant, optional
+        The built plant (built from ``cfg`` if not given).
+
+    Returns
+    -------
+    Derivation
+
+    Raises
+    ------
+    ConfigError
+        If the linearization has no stabilizing LQR, or there is no region of initial states.
+    """
+    from .build import _lqr, build_problem
+
+    base = replace(cfg, objective=replace(cfg.objective, horizon=1, terminal_cost="none"))
+    problem = build_problem(base, plant)
+    nx = problem.nx
+    A, B = problem.plant.linearization()
+    K, P = _lqr(problem, "the default recipe (recipe = 'derived')")
+    rho = float(np.abs(np.linalg.eigvals(A + B @ K)).max())
+    tau = -1.0 / math.log(max(rho, 1e-12)) if rho > 0 else 0.0
+    lo, hi = _region(cfg, problem.state_set, nx)
+    gen = np.random.default_rng(0)
+    pts = lo + (hi - lo) * gen.random((2048, nx))
+    if nx <= 12:
+        corners = np.array(np.meshgrid(*[(a, b) for a, b in zip(lo, hi, strict=True)])).reshape(nx, -1).T
+        pts = np.concatenate([pts, corners])
+    ub, lb = problem.input_set.upper.double().numpy(), problem.input_set.lower.double().numpy()
+    u = pts @ K.T
+    with np.errstate(divide="ignore"):
+        ratio = np.where(u > 0, u / ub, np.where(u < 0, u / lb, 0.0))
+    kappa = float(max(1.0, np.nanmax(np.where(np.isfinite(ratio), ratio, 0.0))))
+    settle = max(tau, 1.0) * math.sqrt(kappa)
+    horizon = int(min(max(math.ceil(2 * settle), 10), 20))
+    steps = int(min(max(math.ceil(6 * settle), 20), 60))
+    cost = float(np.mean(np.einsum("bi,ij,bj->b", pts, P, pts)))
+    s_x = _finite_half_width(problem.state_set)
+    s_u = _finite_half_width(problem.input_set)
+    per_step = cost / steps
+    finite_u = math.isfinite(s_u)
+    ec = cfg.evaluation
+    values = {
+        "objective.horizon": horizon,
+        "objective.terminal_cost": "dare",
+        "objective.Q_V": _round(per_step),
+        "objective.Q_h": _round(100 * per_step / s_x) if math.isfinite(s_x) else 1.0,
+        "objective.Q_g": _round(100 * per_step / s_u) if finite_u else 1.0,
+        "objective.decrease_penalty": "relative",
+        "objective.decrease_rate": _round(min(0.02, (1 - rho**2) / 4)),
+        "objective.decrease_ball": ec.ball,
+        "constraints.training_margin": _round(0.03 * s_x) if math.isfinite(s_x) else 0.0,
+        "initial_states.distribution": "uniform",
+        "initial_states.low": [float(v) for v in lo],
+        "initial_states.high": [float(v) for v in hi],
+        "initial_states.stabilizable_only": True,
+        "initial_states.n_train": 1000,
+        "initial_states.n_dev": 1000,
+        "initial_states.n_test": 200,
+        "policy.width": max(20, 4 * nx),
+        "policy.saturation": "clamp" if finite_u else "none",
+        "policy.zero_at_origin": True,
+        "policy.base": "lqr",
+        "policy.input_scale": "region",
+        "lyapunov.type": "quadratic",
+        "training.epochs": 300,
+        "training.lr": 1e-3,
+        "training.rollout": "closed_loop",
+        "training.rollout_steps": steps,
+        "training.multipliers": "dual_ascent",
+        "training.lyapunov_epochs": 500,
+        "training.lyapunov_lr": 3e-3,
+        "training.lyapunov_steps": ec.steps,
+        "training.lyapunov_local_decrease": True,
+    }
+    return Derivation(rho, tau, kappa, settle, cost, s_x, s_u, values)
+
+
+def _round(v: float) -> float:
+    """Three significant digits: the derived numbers read well in a config and carry no false precision."""
+    return float(f"{v:.3g}")
+
+
+def derive_config(cfg: ExperimentConfig, plant: Plant | None = None) -> ExperimentConfig:
+    """``cfg`` with every knob it does not give filled by :func:`derive` (``recipe = "derived"``).
+
+    A config with ``recipe = "fixed"``, or built in Python (``cfg.given is None``), is returned
+    as it is. The result counts every key as given, so deriving again changes nothing.
+    """
+    if cfg.recipe != "derived" or cfg.given is None:
+        return cfg
+    d = derive(cfg, plant)
+    given = cfg.given
+    data = _plain(asdict(cfg))
+    data.pop("given", None)
+    for key, value in d.values.items():
+        sec, name = key.split(".")
+        # A distribution the config names keeps its own parameters (low/high are then unused).
+        if key in given or (sec == "initial_states" and name in ("low", "high", "distribution")
+                            and "initial_states.distribution" in given):
+            continue
+        data[sec][name] = value
+    out = config_from_dict(data, source="default recipe")
+    return replace(out, given=given_keys(data))
+
+
+def _plain(obj):
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items() if v is not None}
+    if isinstance(obj, tuple | list):
+        return [_plain(v) for v in obj]
+    return obj

@@ -1,0 +1,49 @@
+"""Adaptive penalty weights (nldpc.training.multipliers.DualAscent)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from nldpc.training.multipliers import DualAscent
+
+
+def _dev(state=0.0, lyapunov=0.0, inp=0.0, objective=1.0):
+    return {"total": 0.0, "objective": objective, "state": state, "lyapunov": lyapunov, "input": inp,
+            "terminal": 0.0}
+
+
+def test_weights_grow_on_dev_violations_and_relax_to_the_configured_floor(di_problem):
+    m = DualAscent(di_problem, rate=0.1, max_factor=10.0)
+    p = m.update(_dev(state=1e-3))
+    assert p.Q_h == pytest.approx(10.0 * math.exp(0.1)) and pytest.approx(2.0) == p.Q_V  # V term below tol
+    for _ in range(100):
+        p = m.update(_dev(state=1e-3, lyapunov=0.5))
+    assert p.Q_h == pytest.approx(100.0) and pytest.approx(20.0) == p.Q_V  # the ceiling, 10 x
+    for _ in range(3):
+        p = m.update(_dev())
+    assert p.Q_h == pytest.approx(100.0 * math.exp(-0.075))  # relaxes 4 times slower than it grows
+    for _ in range(1000):
+        p = m.update(_dev())
+    assert p.Q_h == pytest.approx(10.0) and p.Q_g == pytest.approx(100.0)  # never below the configured value
+    assert di_problem.Q_h == 10.0  # the problem given is not changed
+
+
+def test_selection_prices_every_epoch_the_same_and_restore_resumes(di_problem):
+    m = DualAscent(di_problem, rate=0.1, max_factor=10.0)
+    feasible, violating = _dev(objective=5.0), _dev(objective=4.0, state=0.02)
+    before = (m.score(feasible), m.score(violating))
+    for _ in range(7):
+        m.update(violating)
+    assert (m.score(feasible), m.score(violating)) == before  # independent of the current weights
+    assert m.score(feasible) < m.score(violating)  # 4 + 10 x 10 x 0.02 > 5
+    other = DualAscent(di_problem, rate=0.1, max_factor=10.0)
+    assert other.restore(m.log_items()).Q_h == pytest.approx(m.problem().Q_h)
+
+
+def test_bad_options_are_refused(di_problem):
+    with pytest.raises(ValueError, match="multiplier_rate"):
+        DualAscent(di_problem, rate=0.0)
+    with pytest.raises(ValueError, match="multiplier_max"):
+        DualAscent(di_problem, max_factor=0.5)

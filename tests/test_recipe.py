@@ -1,0 +1,124 @@
+"""The default recipe (nldpc.run.recipe): derived knobs, explicit values winning, the suite configs.
+
+The expected values are computed here independently of the library: the DARE by scipy, the
+saturation ratio on the region's corners (|K x| is convex, so its maximum over a box is at a
+corner), and the formulas of the recipe's docstring written out again.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.linalg
+import tomllib
+import torch
+
+import nldpc
+from conftest import DI_A, DI_B
+from nldpc.run.config import config_from_dict, config_to_toml, load_config, with_overrides
+from nldpc.run.recipe import derive, derive_config
+
+SUITE = Path(__file__).resolve().parent.parent / "src" / "nldpc" / "configs" / "suite"
+ROOT = Path(__file__).resolve().parent.parent
+
+PROBLEM_ONLY = {
+    "name": "di_problem_only",
+    "plant": {"type": "linear", "A": DI_A, "B": DI_B},
+    "constraints": {"x_min": -10.0, "x_max": 10.0, "u_min": -1.0, "u_max": 1.0},
+    "objective": {"Q_x": 5.0, "Q_u": 0.5},
+    "initial_states": {"low": -4.0, "high": 4.0},
+}
+
+
+def _expected_di():
+    A, B = np.array(DI_A), np.array(DI_B)
+    Q, R = 5.0 * np.eye(2), 0.5 * np.eye(1)
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    rho = np.abs(np.linalg.eigvals(A + B @ K)).max()
+    tau = -1 / math.log(rho)
+    corners = np.array([[a, b] for a in (-4, 4) for b in (-4, 4)], float)
+    kappa = max(1.0, np.abs(corners @ K.T).max() / 1.0)
+    settle = max(tau, 1.0) * math.sqrt(kappa)
+    return rho, tau, kappa, settle, P
+
+
+def test_derivation_on_the_double_integrator_matches_an_independent_computation():
+    rho, tau, kappa, settle, P = _expected_di()
+    d = derive(config_from_dict(PROBLEM_ONLY))
+    assert d.rho == pytest.approx(rho, rel=1e-4)
+    assert d.tau == pytest.approx(tau, rel=1e-3)
+    assert d.kappa == pytest.approx(kappa, rel=1e-4)  # the corners give the maximum
+    T = min(max(math.ceil(6 * settle), 20), 60)
+    assert d.values["objective.horizon"] == min(max(math.ceil(2 * settle), 10), 20) == 10
+    assert d.values["training.rollout_steps"] == T == 30
+    # c0 = mean x0' P x0 over the uniform region |x_i| <= 4: 16/3 trace(P) exactly; 2048 samples + corners.
+    c0 = 16 / 3 * np.trace(P)
+    assert d.cost_scale == pytest.approx(c0, rel=0.08)
+    assert d.values["objective.Q_V"] == pytest.approx(d.cost_scale / T, rel=2e-3)
+    assert d.values["objective.Q_h"] == pytest.approx(100 * d.cost_scale / T / 10.0, rel=2e-3)
+    assert d.values["constraints.training_margin"] == pytest.approx(0.3)
+    assert d.values["objective.decrease_rate"] == pytest.approx(min(0.02, (1 - rho**2) / 4), rel=1e-2)
+    assert d.values["policy.saturation"] == "clamp" and d.values["policy.base"] == "lqr"
+
+
+def test_explicit_values_win_and_the_rest_is_derived():
+    data = {**PROBLEM_ONLY, "objective": {**PROBLEM_ONLY["objective"], "horizon": 7},
+            "training": {"epochs": 11, "multipliers": "none"}}
+    cfg = derive_config(config_from_dict(data))
+    assert cfg.objective.horizon == 7 and cfg.training.epochs == 11 and cfg.training.multipliers == "none"
+    assert cfg.training.rollout_steps == 30 and cfg.policy.zero_at_origin and cfg.objective.terminal_cost == "dare"
+    assert cfg.initial_states.distribution == "uniform" and cfg.initial_states.low == -4.0
+    # Deriving again changes nothing; the TOML text reads back to the same completed config.
+    assert derive_config(cfg) == cfg
+    assert derive_config(config_from_dict(tomllib.loads(config_to_toml(cfg)))) == cfg
+
+
+def test_fixed_recipe_and_python_built_configs_are_left_alone():
+    fixed = config_from_dict({**PROBLEM_ONLY, "recipe": "fixed"})
+    assert derive_config(fixed) == fixed and fixed.objective.horizon == 1
+    built = nldpc.ExperimentConfig()
+    assert derive_config(built) is built
+    # with_overrides keeps track of what was given
+    over = with_overrides(config_from_dict(PROBLEM_ONLY), training={"epochs": 3})
+    assert derive_config(over).training.epochs == 3 and derive_config(over).objective.horizon == 10
+
+
+def test_a_region_is_needed_when_the_state_box_is_not_finite():
+    data = {**PROBLEM_ONLY, "constraints": {"u_min": -1.0, "u_max": 1.0}, "initial_states": {}}
+    with pytest.raises(nldpc.ConfigError, match="initial_states.low"):
+        derive_config(config_from_dict(data))
+
+
+def test_a_problem_only_config_builds_and_trains(tmp_path, one_thread):
+    cfg = with_overrides(config_from_dict(PROBLEM_ONLY), training={"epochs": 3, "lyapunov_epochs": 2},
+                         initial_states={"n_train": 64, "n_dev": 32, "n_test": 8})
+    run = nldpc.train_run(cfg, tmp_path / "run", progress=False)
+    saved = load_config(tmp_path / "run" / "config.toml")
+    assert saved.objective.horizon == 10 and saved.training.multipliers == "dual_ascent"
+    assert saved.training.epochs == 3 and saved.initial_states.n_train == 64
+    log = nldpc.run.checkpoint.read_log(tmp_path / "run" / "train_log.jsonl")
+    assert len(log) == 3 and {"w_Q_h", "w_Q_V", "w_Q_g"} <= set(log[-1]["dev"])
+    assert run.info["training"]["status"] == "complete"
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in SUITE.glob("*.toml")))
+def test_each_suite_config_loads_validates_and_derives(name, monkeypatch):
+    monkeypatch.chdir(ROOT)  # plant files are named relative to the repository root
+    cfg = load_config(SUITE / f"{name}.toml")
+    assert cfg.recipe == "derived"
+    # problem data only: no training knob is given
+    assert not {k for k in cfg.given if k.startswith(("training", "policy", "lyapunov"))}
+    full = derive_config(cfg)
+    problem = nldpc.build_problem(full)
+    policy = nldpc.build_policy(full, problem)
+    assert problem.horizon == full.objective.horizon >= 10
+    with torch.no_grad():
+        assert torch.equal(policy.first_action(torch.zeros(1, problem.nx)), torch.zeros(1, problem.nu))
+    corners = torch.stack([torch.as_tensor(np.broadcast_to(np.asarray(v, float), (problem.nx,)).copy(),
+                                           dtype=torch.get_default_dtype())
+                           for v in (full.initial_states.low, full.initial_states.high)])
+    assert bool(problem.state_set.contains(corners).all())  # the region lies inside the state box
