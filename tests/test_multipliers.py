@@ -47,3 +47,33 @@ def test_bad_options_are_refused(di_problem):
         DualAscent(di_problem, rate=0.0)
     with pytest.raises(ValueError, match="multiplier_max"):
         DualAscent(di_problem, max_factor=0.5)
+
+
+def test_a_resumed_run_continues_with_the_adapted_weights(tmp_path, one_thread):
+    """Stopped at a checkpoint and resumed, a dual-ascent run ends with the weights of an uninterrupted one."""
+    import torch
+
+    import nldpc
+    from conftest import tiny_config_dict
+    from nldpc.run.checkpoint import read_log
+    from nldpc.run.experiment import resume_run
+
+    # A tight state box so that the multipliers move during these few epochs.
+    data = tiny_config_dict(constraints={"x_min": -2.2, "x_max": 2.2},
+                            training={"epochs": 8, "checkpoint_every": 2, "multipliers": "dual_ascent",
+                                      "multiplier_rate": 0.3})
+    whole = nldpc.train_run(nldpc.config_from_dict(data), tmp_path / "whole", progress=False)
+    calls = {"n": 0}
+
+    def stop() -> bool:
+        calls["n"] += 1
+        return calls["n"] == 4
+
+    nldpc.train_run(nldpc.config_from_dict(data), tmp_path / "cut", progress=False, stop=stop)
+    resumed = resume_run(tmp_path / "cut", progress=False)
+    log_whole = read_log(tmp_path / "whole" / "train_log.jsonl")
+    assert log_whole[-1]["dev"]["w_Q_h"] > log_whole[0]["dev"]["w_Q_h"] / math.exp(0.3)  # it did adapt
+    assert [r["dev"]["w_Q_h"] for r in read_log(tmp_path / "cut" / "train_log.jsonl")] == \
+        [r["dev"]["w_Q_h"] for r in log_whole]
+    for a, b in zip(whole.policy.state_dict().values(), resumed.policy.state_dict().values(), strict=True):
+        assert torch.equal(a, b)

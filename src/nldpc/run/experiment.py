@@ -157,7 +157,11 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
         raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
     built = _build(cfg, source)
     try:
-        splits = make_splits(cfg, built.problem)
+        # The derived recipe keeps the states stabilizable inside the box trained on (less the
+        # margin); the fixed recipe keeps those of the real box, as it always has.
+        split_problem = (training_problem(built.problem, cfg.constraints.training_margin)
+                         if cfg.recipe == "derived" else built.problem)
+        splits = make_splits(cfg, split_problem)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
     run_dir.mkdir(parents=True, exist_ok=True)

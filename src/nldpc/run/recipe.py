@@ -35,13 +35,16 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    of the LQR's own ``x' P x``, at most 2 %.
 8. **Structure.** Policy: residual on the LQR predictive law (``base = "lqr"``),
    ``pi(0) = 0``, clamped to the input box, inputs scaled by the region (``input_scale``);
-   ``width = max(20, 4 nx)``. ``V`` quadratic, fitted in a second phase on the closed loop
-   (500 epochs, lr 3e-3, over the evaluation's number of steps) and then made to decrease on
-   the linearized closed loop too (``lyapunov_local_decrease``).
+   ``width = max(20, 4 nx)``. ``V`` an ICNN of 4 layers of ``max(32, 8 nx)`` with the tangent
+   offset (a quadratic ``V`` cannot decrease along the saturated transients: 63 % on the
+   double integrator), fitted again in a second phase on the closed loop (500 epochs, lr 3e-3,
+   over the evaluation's number of steps).
 9. **Data and optimiser.** Uniform initial states in the region, only those the QP of the
    linearization brings to the origin (``stabilizable_only``), 1000 train + 1000 dev;
    closed-loop rollouts, AdamW lr ``1e-3`` on scaled inputs, 300 epochs,
-   ``multipliers = "dual_ascent"``.
+   ``multipliers = "dual_ascent"`` with ceiling ``multiplier_max = 100``. With the derived
+   recipe the splits keep the states the QP brings to the origin inside the *training* box
+   (the box less the margin), so the dev violations the multipliers chase are avoidable.
 """
 
 from __future__ import annotations
@@ -178,7 +181,10 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "policy.zero_at_origin": True,
         "policy.base": "lqr",
         "policy.input_scale": "region",
-        "lyapunov.type": "quadratic",
+        "lyapunov.type": "icnn",
+        "lyapunov.layers": 4,
+        "lyapunov.width": max(32, 8 * nx),
+        "lyapunov.offset": "tangent",
         "training.epochs": 300,
         "training.lr": 1e-3,
         "training.rollout": "closed_loop",
@@ -187,7 +193,7 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "training.lyapunov_epochs": 500,
         "training.lyapunov_lr": 3e-3,
         "training.lyapunov_steps": ec.steps,
-        "training.lyapunov_local_decrease": True,
+        "training.multiplier_max": 100.0,
     }
     return Derivation(rho, tau, kappa, settle, cost, s_x, s_u, values)
 

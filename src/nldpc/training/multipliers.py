@@ -14,7 +14,9 @@ relative decrease excess) and ``w_k^0`` the configured (or derived) weight. The 
 multiplicative so that it needs no knowledge of the scale of the terms (dual ascent on
 ``log w``); it grows four times faster than it relaxes, so a weight settles just above the
 smallest value that keeps the dev split feasible. ``tol`` defaults to 0 for the constraint
-terms (any violation on dev counts) and to ``1e-4`` for the relative decrease excess.
+terms (any violation on dev counts) and to ``1e-2`` for the mean relative decrease excess
+(the joint phase's ``V`` is fitted again in the ``V``-only phase; a strict target there made
+``Q_V`` dominate the cost on the double integrator).
 
 Because the weights change from epoch to epoch, model selection cannot compare dev totals
 of different epochs; :meth:`DualAscent.score` prices every epoch's dev terms with the same
@@ -39,7 +41,7 @@ __all__ = ["DualAscent", "TERMS"]
 
 # Loss term -> the ControlProblem weight that prices it.
 TERMS = {"state": "Q_h", "input": "Q_g", "lyapunov": "Q_V"}
-_DEFAULT_TOL = {"state": 0.0, "input": 0.0, "lyapunov": 1e-4}
+_DEFAULT_TOL = {"state": 0.0, "input": 0.0, "lyapunov": 1e-2}
 
 
 class DualAscent:
