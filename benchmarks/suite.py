@@ -36,6 +36,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "src"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _bench  # noqa: E402
 
 import nldpc  # noqa: E402
 from nldpc.evaluation import evaluate  # noqa: E402
@@ -140,10 +142,11 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{name}: FAILED: {type(exc).__name__}: {exc}", flush=True)
                 continue
             print(json.dumps(rows[-1]), flush=True)
-    text = table(rows)
-    print(text)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
+    failed = [n for n in names if n not in {r["name"] for r in rows}]
+    notes = (f"Joint-phase epochs overridden to {args.epochs} (the recipe's are 300). " if args.epochs else "")
+    notes += f"Failed to train: {', '.join(failed)}." if failed else ""
+    text = _bench.header("Problem suite, default recipe (issue 15)", argv, notes=notes) + "\n" + table(rows) + "\n"
+    _bench.write(args.out, text)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     return 0

@@ -143,3 +143,15 @@ def test_quality_floors():
     bad = dataclasses.replace(good, cost_ratio=1.2, state_violations=1)
     ok, why = bench.floors({"|x_i| <= 4": bad, "|x_i| <= 2": good})
     assert not ok and "cost <= 1.10x" in why and "no violations" in why
+
+
+def test_suite_table_marks_every_missed_floor():
+    suite = _module("suite")
+    row = {"name": "p", "nx": 2, "nu": 1, "linear": True, "n": 10, "n_ref": 8, "reach": 0.99, "state_viol": 0,
+           "input_viol": 2, "decrease": 0.995, "cost": 1.2, "seconds": 10.0, "cpu": 9.0, "horizon": 10,
+           "rollout": 30}
+    text = suite.table([row, {**row, "name": "q", "linear": False, "reach": 1.0, "input_viol": 0}])
+    p_line, q_line = text.splitlines()[2:]
+    assert "**99.0 %** (miss)" in p_line and "**2** (miss)" in p_line and "**1.200** (miss)" in p_line
+    assert "99.5 %" in p_line  # decrease meets its floor, unmarked
+    assert "(miss)" not in q_line and "n/a" in q_line and "8/10 lin." in q_line

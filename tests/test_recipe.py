@@ -122,3 +122,19 @@ def test_each_suite_config_loads_validates_and_derives(name, monkeypatch):
                                            dtype=torch.get_default_dtype())
                            for v in (full.initial_states.low, full.initial_states.high)])
     assert bool(problem.state_set.contains(corners).all())  # the region lies inside the state box
+
+
+def test_nldpc_init_writes_the_completed_config_with_comments(tmp_path):
+    from nldpc.cli import main
+
+    problem = tmp_path / "problem.toml"
+    problem.write_text(
+        'name = "di"\n[plant]\ntype = "linear"\nA = [[1.2, 1.0], [0.0, 1.0]]\nB = [[1.0], [0.5]]\n'
+        "[constraints]\nx_min = -10.0\nx_max = 10.0\nu_min = -1.0\nu_max = 1.0\n"
+        "[objective]\nQ_x = 5.0\nQ_u = 0.5\n[initial_states]\nlow = -4.0\nhigh = 4.0\n")
+    out = tmp_path / "full.toml"
+    assert main(["init", str(problem), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "horizon = 10  # derived" in text and "Q_x = 5.0\n" in text and "# library default" in text
+    assert load_config(out) == derive_config(load_config(problem))
+    assert main(["init", str(problem), "--out", str(out)]) == 2  # exists: refused without --overwrite

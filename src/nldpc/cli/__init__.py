@@ -248,7 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # Subcommands that live beside the features they drive: module ``nldpc.cli.<name>`` defines
 # ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``.
-EXTENSIONS = ("certify", "report", "export")
+EXTENSIONS = ("certify", "report", "export", "init")
 
 
 def _extension(name: str):
