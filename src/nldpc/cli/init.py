@@ -38,7 +38,8 @@ def completed_text(cfg) -> str:
         "# (nldpc.run.recipe). Edit any value: a value given here is used as it is.",
         f"# LQR of the linearization: spectral radius rho = {d.rho:.4g}, time constant tau = {d.tau:.3g} steps;",
         f"# saturation ratio kappa = {d.kappa:.3g}, settling t_s = {d.settle:.3g} steps; cost scale",
-        f"# c0 = {d.cost_scale:.4g}; smallest half-widths of the boxes s_x = {d.state_scale:.4g}, s_u = {d.input_scale:.4g}.",
+        f"# c0 = {d.cost_scale:.4g}; smallest half-widths of the boxes s_x = {d.state_scale:.4g}, "
+        f"s_u = {d.input_scale:.4g}.",
     ]
     out, section = list(head), ""
     for line in config_to_toml(full).splitlines():
@@ -48,9 +49,7 @@ def completed_text(cfg) -> str:
             continue
         key = line.split(" = ", 1)[0].strip() if " = " in line else ""
         name = f"{section}.{key}" if section else key
-        if not key:
-            out.append(line)
-        elif name in given or section == "plant" or key in ("name", "seed", "recipe"):
+        if not key or name in given or section == "plant" or key in ("name", "seed", "recipe"):
             out.append(line)
         elif name in d.values:
             out.append(f"{line}  # derived")
