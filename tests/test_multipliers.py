@@ -18,13 +18,13 @@ def test_weights_grow_on_dev_violations_and_relax_to_the_configured_floor(di_pro
     m = DualAscent(di_problem, rate=0.1, max_factor=10.0)
     p = m.update(_dev(state=1e-3))
     assert p.Q_h == pytest.approx(10.0 * math.exp(0.1)) and pytest.approx(2.0) == p.Q_V  # V term below tol
-    for _ in range(100):
+    for _ in range(40):  # ln(10) / 0.1 = 23 growing steps reach the ceiling
         p = m.update(_dev(state=1e-3, lyapunov=0.5))
     assert p.Q_h == pytest.approx(100.0) and pytest.approx(20.0) == p.Q_V  # the ceiling, 10 x
     for _ in range(3):
         p = m.update(_dev())
     assert p.Q_h == pytest.approx(100.0 * math.exp(-0.075))  # relaxes 4 times slower than it grows
-    for _ in range(1000):
+    for _ in range(150):  # ln(10) / 0.025 = 92 relaxing steps reach the floor
         p = m.update(_dev())
     assert p.Q_h == pytest.approx(10.0) and p.Q_g == pytest.approx(100.0)  # never below the configured value
     assert di_problem.Q_h == 10.0  # the problem given is not changed

@@ -96,10 +96,11 @@ def test_a_region_is_needed_when_the_state_box_is_not_finite():
 def test_a_problem_only_config_builds_and_trains(tmp_path, one_thread):
     cfg = with_overrides(config_from_dict(PROBLEM_ONLY), training={"epochs": 3, "lyapunov_epochs": 2},
                          initial_states={"n_train": 64, "n_dev": 32, "n_test": 8})
+    assert cfg.initial_states.stabilizable_only is False  # not given: the recipe will switch it on
     run = nldpc.train_run(cfg, tmp_path / "run", progress=False)
     saved = load_config(tmp_path / "run" / "config.toml")
     assert saved.objective.horizon == 10 and saved.training.multipliers == "dual_ascent"
-    assert saved.training.epochs == 3 and saved.initial_states.n_train == 64
+    assert saved.training.epochs == 3 and saved.initial_states.n_train == 64 and saved.initial_states.stabilizable_only
     log = nldpc.run.checkpoint.read_log(tmp_path / "run" / "train_log.jsonl")
     assert len(log) == 3 and {"w_Q_h", "w_Q_V", "w_Q_g"} <= set(log[-1]["dev"])
     assert run.info["training"]["status"] == "complete"
