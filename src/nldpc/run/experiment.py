@@ -52,6 +52,7 @@ from .folder import (
     save_model,
 )
 from .plant_code import PLANT_DIR, folder_config, pin_plant_code, trusted_config
+from .recipe import derive_config
 from .storage import CorruptFileError, atomic_write_text, load_tensors, save_tensors
 
 __all__ = ["train_run", "resume_run", "training_problem"]
@@ -158,9 +159,17 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
         cfg = pin_plant_code(cfg)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
+    try:
+        cfg = derive_config(cfg)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
     built = _build(cfg, source)
     try:
-        splits = make_splits(cfg, built.problem)
+        # The derived recipe keeps the states stabilizable inside the box trained on (less the
+        # margin); the fixed recipe keeps those of the real box, as it always has.
+        split_problem = (training_problem(built.problem, cfg.constraints.training_margin)
+                         if cfg.recipe == "derived" else built.problem)
+        splits = make_splits(cfg, split_problem)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -368,6 +377,7 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
                 grad_clip=t.grad_clip or None, seed=cfg.seed, device=t.device, progress=False, on_epoch=log,
                 start_epoch=start, optimizer_state=opt_state, best=best, stop=lambda: log.stopped,
                 callbacks=callbacks,
+                multipliers=_multipliers(cfg, fit_problem, run_dir, start),
             )
             joint = {"best_epoch": result.best_epoch, "best_dev_loss": result.best_dev_loss,
                      "train_seconds": (ckpt.train_seconds if ckpt else 0.0) + result.seconds}
@@ -444,6 +454,20 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
     if status == "diverged":
         raise TrainingDiverged(summary["diverged_epoch"], summary["diverged_term"])
     return run
+
+
+def _multipliers(cfg: ExperimentConfig, problem: ControlProblem, run_dir: Path, start: int):
+    """The adaptive penalty weights of ``training.multipliers``, restored from the log when resuming."""
+    t = cfg.training
+    if t.multipliers == "none":
+        return None
+    from ..training.multipliers import DualAscent
+    from .checkpoint import read_log
+
+    mult = DualAscent(problem, rate=t.multiplier_rate, max_factor=t.multiplier_max)
+    if start:
+        mult.restore(read_log(run_dir / LOG, upto=start)[-1]["dev"])
+    return mult
 
 
 def _restore_best_lyapunov(lyapunov, best: BestSoFar | None, summary: dict) -> bool:

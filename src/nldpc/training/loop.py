@@ -142,6 +142,7 @@ def train(
     best: BestSoFar | None = None,
     stop: Callable[[], bool] | None = None,
     callbacks: Sequence[TrainingCallback] = (),
+    multipliers=None,
 ) -> TrainingResult:
     """Train policy and Lyapunov function jointly with AdamW (paper Algorithm 1).
 
@@ -187,6 +188,10 @@ def train(
     callbacks : sequence of TrainingCallback, keyword-only
         Started with ``phase="joint"``, called after every epoch (after ``on_epoch``), never
         closed here (e.g. :class:`~nldpc.training.tensorboard.TensorBoardLogger`).
+    multipliers : DualAscent, optional, keyword-only
+        Adaptive penalty weights (:mod:`nldpc.training.multipliers`): the epochs train on
+        ``multipliers.problem()``, updated from every epoch's dev terms; model selection uses
+        ``multipliers.score``, and the weights go into the dev record as ``"w_Q_h"`` ...
 
     Returns
     -------
@@ -214,6 +219,8 @@ def train(
     step = _EpochStep(problem, policy, lyapunov, opt, params, grad_clip=grad_clip,
                       batch_size=X.shape[0] if not batch_size else min(int(batch_size), X.shape[0]),
                       loss_kw={"rollout": rollout, "steps": rollout_steps})
+    if multipliers is not None:
+        step.problem = multipliers.problem()
     select = _Selection.start(policy, lyapunov, start_epoch, best)
     bar = Callbacks(callbacks, progress=progress, stream=progress_stream, phase="joint", total=epochs,
                     start_epoch=start_epoch)
@@ -227,7 +234,12 @@ def train(
         perm = torch.randperm(X.shape[0], generator=gen).to(device)
         sums = step.run(X, perm, epoch, good)
         dev_items = step.dev(Xdev, epoch, good)
-        select.update(dev_items["total"], epoch, policy, lyapunov)
+        if multipliers is None:
+            select.update(dev_items["total"], epoch, policy, lyapunov)
+        else:  # weights change between epochs: select on a fixed pricing, then adapt them
+            select.update(multipliers.score(dev_items), epoch, policy, lyapunov)
+            step.problem = multipliers.update(dev_items)
+            dev_items = {**dev_items, **multipliers.log_items()}
         record = EpochRecord(epoch, sums, dev_items, time.perf_counter() - te, opt.param_groups[0]["lr"])
         history.append(record)
         if on_epoch is not None:
