@@ -61,6 +61,30 @@ def test_terminal_shows_a_tqdm_bar_with_full_term_names():
     assert "total 4 objective 4 lyapunov 4 state 4 input 4 terminal 4 | dev 0.5" in final
 
 
+def test_terminal_without_tqdm_gets_the_plain_lines(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "tqdm", None)  # the optional package missing
+    out = _TTY()
+    bar = TrainingProgress(stream=out, lines=2)
+    bar.start(phase="joint", total=4, start_epoch=0)
+    for e in range(1, 5):
+        bar.epoch(_epoch_record(e, 1e-3), phase="joint")
+    bar.close()
+    lines = out.getvalue().splitlines()
+    assert "\r" not in out.getvalue()
+    assert [int(line.split()[2].split("/")[0]) for line in lines] == [1, 2, 4]
+    search = SearchProgress(stream=out)
+    search.start("learned", time_limit=5)
+    assert search.every == 10.0
+
+
+def test_eta_format():
+    from nldpc.training.progress import _interval
+
+    assert (_interval(59.6), _interval(61), _interval(3725)) == ("01:00", "01:01", "1:02:05")
+
+
 def test_search_progress_lines_and_interval():
     out = io.StringIO()
     p = SearchProgress(stream=out)

@@ -8,8 +8,8 @@ are provided: :class:`TrainingProgress` (progress on a stream) and
 On a terminal the progress is a ``tqdm`` bar (rate and ETA, every loss term by its full name);
 when the stream is not a terminal (CI, ``make run > log``) it is plain lines, one every
 ``1 / lines`` of the phase plus the first and the last epoch, never carriage returns. tqdm is
-a core dependency: it is pure Python and small, and progress is on by default, so an extra
-would mean keeping a hand-written fallback beside it.
+an extra (``pip install 'nldpc[progress]'``, part of ``all``): without it a terminal gets the same
+plain lines, so no hand-written bar stands in for it.
 """
 
 from __future__ import annotations
@@ -18,8 +18,6 @@ import math
 import sys
 import time
 from collections.abc import Iterable
-
-from tqdm import tqdm
 
 __all__ = ["TrainingCallback", "TrainingProgress", "SearchProgress", "Callbacks", "format_terms"]
 
@@ -47,6 +45,22 @@ def format_terms(terms: dict[str, float]) -> str:
     return " ".join(f"{k} {v:.3g}" for k, v in terms.items())
 
 
+def _tqdm():
+    """The ``tqdm`` class, or ``None`` where the optional package is not installed (plain lines then)."""
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm
+
+
+def _interval(seconds: float) -> str:
+    """``"mm:ss"`` or ``"h:mm:ss"``."""
+    m, s = divmod(int(round(seconds)), 60)
+    h, m = divmod(m, 60)
+    return f"{h:d}:{m:02d}:{s:02d}" if h else f"{m:02d}:{s:02d}"
+
+
 def _is_tty(stream) -> bool:
     try:
         return bool(stream.isatty())
@@ -63,14 +77,15 @@ class TrainingProgress(TrainingCallback):
     lines : int, keyword-only
         Plain lines per phase when ``stream`` is not a terminal (besides the first and last epoch).
     tty : bool, optional, keyword-only
-        Force the terminal (tqdm) or the plain-line form; default: ``stream.isatty()``.
+        Force the terminal (tqdm) or the plain-line form; default: ``stream.isatty()``. Without
+        the ``tqdm`` package the plain lines are used either way.
     """
 
     def __init__(self, *, stream=None, lines: int = 20, tty: bool | None = None) -> None:
         if not (isinstance(lines, int) and lines >= 1):
             raise ValueError(f"lines: expected an integer >= 1, got {lines!r}")
         self._stream, self.lines, self._tty = stream, lines, tty
-        self._bar: tqdm | None = None
+        self._bar = None
         self._phase, self._total, self._start, self._every, self._t0 = "", 0, 0, 1, 0.0
 
     def start(self, *, phase: str, total: int, start_epoch: int) -> None:
@@ -81,8 +96,9 @@ class TrainingProgress(TrainingCallback):
         self._every = max(1, math.ceil(total / self.lines))
         self._t0 = time.perf_counter()
         tty = _is_tty(stream) if self._tty is None else self._tty
-        if tty:
-            self._bar = tqdm(total=total, initial=start_epoch, desc=phase, unit="epoch", file=stream,
+        bar = _tqdm() if tty else None
+        if bar is not None:
+            self._bar = bar(total=total, initial=start_epoch, desc=phase, unit="epoch", file=stream,
                              dynamic_ncols=True, mininterval=0.25, leave=True)
 
     def epoch(self, record, *, phase: str) -> None:
@@ -98,7 +114,7 @@ class TrainingProgress(TrainingCallback):
         done = e - self._start
         elapsed = time.perf_counter() - self._t0
         rate = done / elapsed if elapsed > 0 else math.inf
-        eta = tqdm.format_interval((self._total - e) / rate) if math.isfinite(rate) and rate > 0 else "?"
+        eta = _interval((self._total - e) / rate) if math.isfinite(rate) and rate > 0 else "?"
         self._out.write(f"{phase} epoch {e}/{self._total} ({100 * e // self._total}%) {text} | "
                         f"lr {record.lr:.3g} | {rate:.3g} epochs/s, eta {eta}\n")
         self._out.flush()
@@ -120,7 +136,7 @@ class SearchProgress:
 
     def __init__(self, *, stream=None, tty: bool | None = None) -> None:
         self._stream, self._tty = stream, tty
-        self._bar: tqdm | None = None
+        self._bar = None
         self.every = 10.0
         self._desc = "search"
 
@@ -130,9 +146,10 @@ class SearchProgress:
         self._out = self._stream or sys.stderr
         tty = _is_tty(self._out) if self._tty is None else self._tty
         self._desc = f"{name} (limit {time_limit:g} s)"
-        self.every = 0.5 if tty else 10.0
-        if tty:
-            self._bar = tqdm(total=None, desc=self._desc, unit="cell", file=self._out, dynamic_ncols=True,
+        bar = _tqdm() if tty else None
+        self.every = 0.5 if bar is not None else 10.0
+        if bar is not None:
+            self._bar = bar(total=None, desc=self._desc, unit="cell", file=self._out, dynamic_ncols=True,
                              mininterval=0.25, leave=True)
 
     def __call__(self, seconds: float, proven: float, refuted: float, open_cells: int, cells: int) -> None:
