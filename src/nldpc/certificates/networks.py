@@ -457,18 +457,32 @@ class ClosedLoopModel:
         return raw, u, nxt
 
 
-def closed_loop_model(plant: Plant, policy: MLPPolicy, *, plant_rtol: float | None = None) -> ClosedLoopModel:
-    """The verifier's view of ``x+ = A x + B [pi(x)]_0``.
+def closed_loop_model(plant: Plant, policy: MLPPolicy, *, plant_rtol: float | None = None):
+    """The verifier's view of ``x+ = A x + B [pi(x)]_0``, or of ``x+ = f(x, pi(x))``.
+
+    A stock :class:`~nldpc.LinearPlant` (its own ``step``, plain ``A`` and ``B``) gets the exact
+    linear model (:class:`ClosedLoopModel`); any other plant, a ``LinearPlant`` subclass with its
+    own ``step`` included, gets the bound propagation through its traced step
+    (:class:`~nldpc.certificates.nonlinear.NonlinearClosedLoopModel`), or an
+    :class:`UnsupportedModelError` naming the op and the source line it cannot model.
 
     Parameters
     ----------
-    plant : LinearPlant
+    plant : Plant
     policy : MLPPolicy
     plant_rtol : float, optional, keyword-only
-        Relative radius of the plant matrices. Default: the rounding of the stored dtype
+        Relative radius of the linear plant's matrices. Default: the rounding of the stored dtype
         (``2^-24`` for float32), so a plant given in decimals and stored in float32 is covered.
+        Not used for a traced plant (its constants are taken as stored).
     """
-    check_linear_plant(plant)
+    try:
+        check_linear_plant(plant)
+    except UnsupportedModelError:
+        from .nonlinear import nonlinear_closed_loop_model
+
+        if isinstance(plant, torch.nn.Module):
+            _hook_free(plant, "plant")
+        return nonlinear_closed_loop_model(plant, policy)
     A32, B32 = plant.A.detach(), plant.B.detach()
     if plant_rtol is None:
         plant_rtol = float(torch.finfo(A32.dtype).eps)  # = 2 u of that dtype, i.e. one ulp
@@ -579,7 +593,15 @@ def cross_check(cl: ClosedLoopModel | None, Vm, *, plant: Plant | None = None, p
             for i in range(min(4, x.shape[0])):
                 one = policy.first_action(x[i:i + 1].to(dtype=dtype, device=dev)).to(F64).cpu()
                 _inside("the policy", "first action u", x[i:i + 1], one, lo[i:i + 1], hi[i:i + 1], dtype)
-            if plant is not None:
+            if plant is not None and not isinstance(cl, ClosedLoopModel):  # the traced step at (x, u)
+                from .nonlinear import step_enclosure
+
+                pdtype, pdev = _dtype_device(plant)
+                u_p = u_real.to(dtype=pdtype)
+                xn = plant.step(x.to(dtype=pdtype, device=pdev), u_p.to(device=pdev)).to(F64).cpu()
+                lo, hi = step_enclosure(cl, x.to(pdtype).to(F64), u_p.to(F64))
+                _inside("the plant", "next state x+", x, xn, lo, hi, pdtype)
+            elif plant is not None:
                 pdtype, pdev = _dtype_device(plant)
                 xn = plant.step(x.to(dtype=pdtype, device=pdev), u_real.to(dtype=pdtype, device=pdev))
                 xn = xn.to(F64).cpu()

@@ -41,6 +41,7 @@ from .networks import (
     lyapunov_model,
     probe_states,
 )
+from .nonlinear import NOT_CLOSED
 from .search import Counterexample, OpenBox, search_level
 
 __all__ = ["RegionCertificate", "verify_region", "verify_level", "region_statement"]
@@ -143,6 +144,7 @@ class RegionCertificate:
     is_lower_bound: bool = False
     threads: int = 0
     probes_checked: int = 0
+    plant_model: str = "linear"
 
     @property
     def ultimate_level(self) -> float:
@@ -213,9 +215,14 @@ def region_statement(c: RegionCertificate) -> str:
               f"stable: Omega lies in its region of attraction.")
     elif c.local is not None:
         s += f" The ball was not closed ({c.local.reason}): convergence to the origin itself is not claimed."
-    s += (f" The proof concerns the exact real-arithmetic closed loop with the stored weights and every plant "
-          f"(A, B) within a relative {_fmt(c.plant_rtol)} of the stored matrices; rounding in a deployed "
-          f"float32 evaluation is not covered. Search status: {c.status} (refuted above {_fmt(c.refuted_level)}).")
+    if c.plant_model == "linear":
+        plant = f"every plant (A, B) within a relative {_fmt(c.plant_rtol)} of the stored matrices"
+    else:
+        plant = (f"the plant's {c.plant_model.removeprefix('traced ')} as traced by torch.fx, its constants as "
+                 "stored and its operations in exact arithmetic")
+    s += (f" The proof concerns the exact real-arithmetic closed loop with the stored weights and {plant}; "
+          f"rounding in a deployed float32 evaluation is not covered. Search status: {c.status} "
+          f"(refuted above {_fmt(c.refuted_level)}).")
     return s
 
 
@@ -290,7 +297,10 @@ def _setup(problem, policy, lyapunov, ball, plant_rtol, seed, margin):
         raise ValueError(f"ball: expected a number, 'auto' or None, got {ball!r}")
     if not r > 0 or not bool((-r > xlo).all() and (r < xhi).all()):
         raise ValueError(f"ball: expected 0 < r inside the state box, got {ball!r}")
-    rt = plant_rtol if plant_rtol is not None else float(torch.finfo(problem.plant.A.dtype).eps)
+    if not isinstance(cl, ClosedLoopModel):  # traced plant: its constants as stored
+        rt = 0.0
+    else:
+        rt = plant_rtol if plant_rtol is not None else float(torch.finfo(problem.plant.A.dtype).eps)
     return xlo, xhi, ulo, uhi, cl, Vm, Vfun, r, rt, source, probes
 
 
@@ -447,7 +457,9 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
         level = float(target)
         verified = status == "target_verified" and proven >= level and ball_img <= level
     local = None
-    if close_ball and verified:
+    if close_ball and verified and not isinstance(cl, ClosedLoopModel):
+        local = LocalStability(False, NOT_CLOSED)
+    elif close_ball and verified:
         local = local_stability(cl, ball=r, seed=seed)
     vol, err, vol_method = _volume(Vm, Vfun, level if verified else proven, xlo, xhi, volume_samples, seed)
     seen, unique = set(), []
@@ -466,7 +478,8 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
         seconds=time.perf_counter() - t0, plant_rtol=float(up(torch.tensor(rt))), rtol=float(rtol), ball_source=source,
         volume_method=vol_method, proven_decrease=gam,
         is_lower_bound=bool(verified and target is None and status in ("time_limit", "cell_limit")),
-        threads=torch.get_num_threads(), probes_checked=n_probes)
+        threads=torch.get_num_threads(), probes_checked=n_probes,
+        plant_model="linear" if isinstance(cl, ClosedLoopModel) else f"traced {cl.traced.plant_name}.step")
 
 
 def _verify_auto(problem, policy, lyapunov, *, t0: float, time_limit: float, seed: int, margin: float,
