@@ -71,7 +71,10 @@ def nonlinear_closed_loop_model(plant: Plant, policy: MLPPolicy) -> NonlinearClo
     if pol.nx != plant.nx or pol.nu != plant.nu:
         raise UnsupportedModelError(
             f"policy: maps {pol.nx} states to {pol.nu} inputs, the plant has nx = {plant.nx}, nu = {plant.nu}")
-    return NonlinearClosedLoopModel(trace_step(plant), pol)
+    cl = NonlinearClosedLoopModel(trace_step(plant), pol)
+    zero = torch.zeros(1, plant.nx, dtype=F64)
+    cl.step(LinBounds.cells(zero, zero))  # every op of the graph met once: refusals happen here, early
+    return cl
 
 
 def step_enclosure(cl: NonlinearClosedLoopModel, x: torch.Tensor, u: torch.Tensor

@@ -191,12 +191,17 @@ def _sqrt(lo, hi):
     return (ku, mu, kl, ml), bad
 
 
+_RECIP_MIN = 2.0**-300
+
+
 def _reciprocal(lo, hi):
     """``1 / z`` on a range of one sign (``1/z = -1/(-z)`` below 0)."""
-    bad = (lo <= 0) & (hi >= 0)
     neg = hi < 0
-    a = torch.where(neg, -hi, lo).clamp(min=2.0**-500)
-    b = torch.where(neg, -lo, hi).clamp(min=2.0**-500)
+    a = torch.where(neg, -hi, lo)
+    # Ranges reaching 0 are undefined; ranges within 2^-300 of it are refused too (1/a^3 would overflow).
+    bad = ~(a >= _RECIP_MIN)
+    a = a.clamp(min=_RECIP_MIN)
+    b = torch.where(neg, -lo, hi).clamp(min=_RECIP_MIN)
     b = torch.maximum(a, b)
     va, vb = 1.0 / a, 1.0 / b
     enc_a, enc_b = (down(va), up(va)), (down(vb), up(vb))

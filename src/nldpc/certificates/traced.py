@@ -73,7 +73,8 @@ class Const:
 
     @staticmethod
     def exact(t) -> Const:
-        t = torch.as_tensor(t).detach().to("cpu", F64)
+        # Python numbers straight to float64 (through the default dtype they would be rounded).
+        t = t.detach().to("cpu", F64) if isinstance(t, torch.Tensor) else torch.tensor(t, dtype=F64)
         return Const(t, t)
 
 
@@ -109,6 +110,10 @@ def _name(node: fx.Node) -> str:
     t = node.target
     if isinstance(t, str):
         return f"{node.op} {t!r}" if node.op != "call_method" else f"Tensor.{t}"
+    short = getattr(t, "__name__", None)
+    for ns, prefix in ((torch, "torch"), (F, "torch.nn.functional"), (operator, "operator")):
+        if short and getattr(ns, short, None) is t:
+            return f"{prefix}.{short}"
     mod = getattr(t, "__module__", None) or ""
     qual = getattr(t, "__qualname__", None) or getattr(t, "__name__", repr(t))
     return f"{mod}.{qual}" if mod and mod != "builtins" else qual
