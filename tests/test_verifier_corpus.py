@@ -75,6 +75,8 @@ class Broken:
     lyapunov: object  # a matrix P or a module
     level: float | None = None
     expect: str = "decrease"  # the kind of violation built into the pair
+    nonlinear: bool = False  # re-evaluate with the plant's own step (in float64), not A x + B u
+    time_limit: float = 20.0
 
 
 def _V(lyapunov, x: torch.Tensor) -> torch.Tensor:
@@ -91,7 +93,10 @@ def _violations(case: Broken, x: torch.Tensor, level: float, ball: float) -> tor
     pol = _policy_double(case.policy)
     with torch.no_grad():
         u = pol.first_action(x)
-        xn = x @ torch.as_tensor(A).T + u @ torch.as_tensor(B).T
+        if case.nonlinear:
+            xn = copy.deepcopy(pb.plant).double().step(x, u)
+        else:
+            xn = x @ torch.as_tensor(A).T + u @ torch.as_tensor(B).T
         v, vn = _V(case.lyapunov, x), _V(case.lyapunov, xn)
     inside = v <= level * (1 + TOL)
     xlo, xhi = pb.state_set.lower.double(), pb.state_set.upper.double()
@@ -136,17 +141,56 @@ CORPUS = [
 ]
 
 
-@pytest.mark.parametrize("case", CORPUS, ids=[c.name for c in CORPUS])
+def _pendulum(*, dt: float = 0.05, damping: float = 0.1) -> nldpc.ContinuousPlant:
+    """An inverted pendulum (unstable, nonlinear): theta'' = 9.81 sin(theta) - b theta' + u."""
+    def f(x, u):
+        return torch.stack([x[:, 1], 9.81 * torch.sin(x[:, 0]) - damping * x[:, 1] + u[:, 0]], dim=-1)
+
+    return nldpc.ContinuousPlant(f, nx=2, nu=1, dt=dt, substeps=2, method="rk4", coordinates="deviation")
+
+
+def _pendulum_problem(plant=None, x_bound: float = 3.0, u_bound: float = 30.0) -> nldpc.ControlProblem:
+    return nldpc.ControlProblem(
+        plant=plant if plant is not None else _pendulum(), horizon=1, Q_x=1.0, Q_u=0.1,
+        state_set=nldpc.Box.symmetric(x_bound, 2), input_set=nldpc.Box.symmetric(u_bound, 1),
+        initial_states=nldpc.UniformStates(torch.full((2,), -1.0), torch.full((2,), 1.0)))
+
+
+def _gain_policy(gain, *, saturation: str = "none", limit: float = 30.0) -> nldpc.MLPPolicy:
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=2, saturation=saturation, u_lower=[-limit], u_upper=[limit],
+                          base_gains=np.asarray(gain, dtype=float).reshape(1, 1, 2))
+    with torch.no_grad():
+        for p in pol.net.parameters():
+            p.zero_()
+    return pol.eval()
+
+
+_PA, _PB = _pendulum().linearization()
+K_PEND, P_PEND = nldpc.lqr_gain(_PA, _PB, np.eye(2), 0.1 * np.eye(1))
+NONLINEAR_CORPUS = [
+    Broken("pendulum: LQR gain with the wrong sign (destabilizing)", _pendulum_problem(), _gain_policy(-K_PEND),
+           P_PEND, nonlinear=True, time_limit=6.0),
+    Broken("pendulum: open loop, V = |x|^2", _pendulum_problem(), _gain_policy(0 * K_PEND), np.eye(2),
+           nonlinear=True, time_limit=6.0),
+    Broken("pendulum: LQR, V = diag(1, 100) does not decrease", _pendulum_problem(), _gain_policy(K_PEND),
+           np.diag([1.0, 100.0]), nonlinear=True, time_limit=6.0),
+    Broken("pendulum: torque-limited LQR beyond the recoverable angle", _pendulum_problem(x_bound=3.0),
+           _gain_policy(K_PEND, saturation="clamp", limit=3.0), P_PEND,
+           level=_level_containing(P_PEND, [1.2, 0.0]), nonlinear=True, time_limit=6.0),
+]
+
+
+@pytest.mark.parametrize("case", CORPUS + NONLINEAR_CORPUS, ids=[c.name for c in CORPUS + NONLINEAR_CORPUS])
 def test_broken_pair_is_never_verified_and_its_counterexamples_truly_violate(case):
     if case.level is None:
-        result = cert.verify_region(case.problem, case.policy, case.lyapunov, margin=MARGIN, time_limit=20,
+        result = cert.verify_region(case.problem, case.policy, case.lyapunov, margin=MARGIN, time_limit=case.time_limit,
                                     close_ball=False, volume_samples=0)
         # Witnesses near the origin: the pair is broken at every scale.
         probe = _grid(case.problem, 4 * result.ball / float(case.problem.state_set.upper.min()))
         level = float(_V(case.lyapunov, probe).max())
     else:
         result = cert.verify_level(case.problem, case.policy, case.lyapunov, case.level, margin=MARGIN,
-                                   time_limit=20, close_ball=False, volume_samples=0)
+                                   time_limit=case.time_limit, close_ball=False, volume_samples=0)
         probe, level = _grid(case.problem, 1.5), case.level
     witnesses = probe[_violations(case, probe, level, result.ball)]
     assert len(witnesses) > 0, "the corpus pair is not broken: fix the corpus"
@@ -207,7 +251,8 @@ def _random_icnn(act: str = "relu", seed: int = 0) -> nldpc.ICNNLyapunov:
     return nldpc.ICNNLyapunov(2, layers=2, width=8, activation_name=act, offset="tangent", eps=0.05).eval()
 
 
-def test_linear_plant_subclass_with_a_nonlinear_step_is_refused():
+def test_linear_plant_subclass_with_a_nonlinear_step_is_verified_as_the_step_it_runs():
+    """Not the stock ``A x + B u``: the verifier models the real step (traced), cubic term included."""
     plant = _CubicPlant(A, B)
     # The pair is really broken: x = (2, 0) is inside Omega of the DARE level and V grows.
     x = torch.tensor([[2.0, 0.0]])
@@ -216,17 +261,55 @@ def test_linear_plant_subclass_with_a_nonlinear_step_is_refused():
         xn = plant.step(x, pol.first_action(x))
     P = torch.as_tensor(P_DARE, dtype=torch.float32)
     assert float(xn @ P @ xn.T) > float(x @ P @ x.T)
-    with pytest.raises(UnsupportedModelError, match="_CubicPlant.*not the stock linear step"):
-        cert.verify_region(_lqr_problem(plant), pol, P_DARE, ball=0.1, time_limit=5, volume_samples=0,
+    assert type(closed_loop_model(plant, pol)).__name__ == "NonlinearClosedLoopModel"
+    c = cert.verify_region(_lqr_problem(plant), pol, P_DARE, ball=0.1, time_limit=10, volume_samples=0,
                            close_ball=False)
+    assert c.proven_level < float(x.double() @ torch.as_tensor(P_DARE) @ x.double().T)
+    assert "traced _CubicPlant.step" in c.plant_model
 
 
-def test_instance_patched_plant_step_is_refused():
+def test_instance_patched_plant_step_is_modelled_as_patched():
+    from nldpc.certificates.nonlinear import step_enclosure
+
     plant = nldpc.LinearPlant(A, B)
     stock = plant.step
     plant.step = lambda x, u: stock(x, u) + 0.5 * x ** 3
-    with pytest.raises(UnsupportedModelError, match="not the stock linear step"):
-        closed_loop_model(plant, _policy(K))
+    cl = closed_loop_model(plant, _policy(K))
+    x, u = torch.tensor([[2.0, -1.0]], dtype=torch.float64), torch.tensor([[0.5]], dtype=torch.float64)
+    lo, hi = step_enclosure(cl, x, u)
+    real = x @ torch.as_tensor(A).T + u @ torch.as_tensor(B).T + 0.5 * x ** 3
+    assert bool(((lo <= real + 1e-6) & (real - 1e-6 <= hi)).all()) and float((hi - lo).max()) < 1e-5
+
+
+class _TraceAwarePlant(nldpc.Plant):
+    """Shows the tracer a stable damped step and runs an unstable one: what the verifier is shown
+    is not what runs. The cross-check by direct evaluation must refuse it."""
+
+    nx, nu = 2, 1
+
+    def step(self, x, u):
+        if isinstance(x, torch.fx.Proxy):
+            return 0.5 * x + 0.0 * u
+        return 1.5 * x + 0.0 * u
+
+
+def test_plant_whose_traced_step_differs_from_its_real_step_is_refused():
+    with pytest.raises(UnsupportedModelError, match="model of the plant disagrees with the plant itself"):
+        cert.verify_region(_pendulum_problem(_TraceAwarePlant(), u_bound=1.0), _gain_policy([0.0, 0.0]),
+                           np.eye(2), ball=0.1, time_limit=5, volume_samples=0, close_ball=False)
+
+
+def test_pendulum_with_lqr_is_verified_and_the_region_truly_decreases():
+    """The positive control of the nonlinear corpus: a verified level, and V really decreases
+    (direct float64 evaluation of the plant) on states sampled in it outside the ball."""
+    pb, pol = _pendulum_problem(), _gain_policy(K_PEND, saturation="clamp", limit=30.0)
+    c = cert.verify_region(pb, pol, P_PEND, ball=0.05, time_limit=30, volume_samples=0)
+    assert c.verified and c.level > 0, c.statement()
+    assert c.local is not None and not c.local.verified and "nonlinear plant" in c.local.reason
+    assert "convergence to the origin itself is not claimed" in c.statement()
+    case = Broken("control", pb, pol, P_PEND, nonlinear=True)
+    grid = _grid(pb, 1.0, n=201)
+    assert not bool(_violations(case, grid, c.level, c.ball).any())
 
 
 def test_stock_linear_plant_subclasses_are_accepted():
@@ -345,7 +428,8 @@ def test_verify_region_runs_on_one_thread_and_restores_the_count():
         c = cert.verify_level(_lqr_problem(), _policy(K, saturation="clamp"), P_DARE, 1.0, threads=None, **kw)
         assert c.threads == 2 and torch.get_num_threads() == 2
         with pytest.raises(UnsupportedModelError):  # restored on an exception too
-            cert.verify_region(_lqr_problem(_CubicPlant(A, B)), _policy(K), P_DARE, **kw)
+            cert.verify_region(_lqr_problem(nldpc.FunctionPlant(lambda x, u: torch.atan(x) + u, nx=2, nu=1)),
+                               _policy(K), P_DARE, **kw)
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
