@@ -9,6 +9,7 @@ deviation, and the bounds are evaluated as the affine functions they are.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -239,3 +240,28 @@ def test_unary_rules_on_a_dense_grid_of_ranges(name):
     if bad is not None:
         value = torch.where(bad[:, 0], torch.full_like(value, math.nan), value)
     _contains(out, value, s)
+
+
+def test_operating_point_shift_is_part_of_the_traced_step():
+    """A physical-coordinate model around ``x_e = (pi, 0)``: the traced step includes the shift by
+    the stored ``x_e``, ``u_e`` and the subtraction of the stored residual, exactly as training runs it."""
+    from nldpc.certificates.networks import cross_check, probe_states
+    from nldpc.plants.operating_point import OperatingPoint
+
+    def f(X, U):
+        return torch.stack([X[:, 1], -9.81 * torch.sin(X[:, 0]) - 0.5 * X[:, 1] + U[:, 0]], dim=-1)
+
+    op = OperatingPoint.create(2, 1, x_e=(math.pi, 0.0), u_e=(0.0,))
+    plant = nldpc.ContinuousPlant(f, nx=2, nu=1, dt=0.05, operating_point=op, coordinates="physical")
+    assert plant.shifted and float(plant.residual.abs().max()) > 0
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=4).eval()
+    cl = nldpc.certificates.closed_loop_model(plant, pol)
+    names = {str(n.target) for n in cl.traced.graph.nodes if n.op == "get_attr"}
+    assert {"plant.xe", "plant.ue", "plant.residual"} <= names
+    x = probe_states(torch.full((2,), -2.0), torch.full((2,), 2.0))
+    assert cross_check(cl, None, plant=plant, policy=pol, states=x) == x.shape[0]
+    u = torch.zeros(x.shape[0], 1, dtype=F64)
+    lo, hi = step_enclosure(cl, x, u)
+    with torch.no_grad():
+        real = copy.deepcopy(plant).double().step(x, u)
+    assert bool(((real >= lo - 1e-12) & (real <= hi + 1e-12)).all())

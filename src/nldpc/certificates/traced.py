@@ -139,7 +139,24 @@ def trace_step(plant: torch.nn.Module) -> TracedStep:
             f"plant: the formal verifier could not trace {type(plant).__name__}.step with torch.fx "
             f"({type(exc).__name__}: {exc}); the step must be straight-line torch code on x and u (no Python "
             "control flow on their values, no .item(), numpy or in-place writes)") from None
-    return TracedStep(graph, root, int(plant.nx), int(plant.nu), type(plant).__name__)
+    return TracedStep(graph, root, int(plant.nx), int(plant.nu), type(plant).__name__, _common_subexpressions(graph))
+
+
+def _common_subexpressions(graph: fx.Graph) -> dict[fx.Node, fx.Node]:
+    """``node -> earlier node computing the same thing`` (every modelled op is pure): the RK4
+    stages repeat ``x[:, i]`` and friends; sharing them saves work and keeps ``a * a`` a square."""
+    canon: dict[fx.Node, fx.Node] = {}
+    seen: dict[str, fx.Node] = {}
+    for node in graph.nodes:
+        if node.op in ("placeholder", "output"):
+            continue
+        args = fx.node.map_arg((node.args, node.kwargs), lambda n: f"%{canon.get(n, n).name}")
+        key = repr((node.op, node.target, args))
+        if key in seen:
+            canon[node] = seen[key]
+        else:
+            seen[key] = node
+    return canon
 
 
 def _norm_dim(d: int, rank: int, what: str) -> int:
@@ -196,6 +213,9 @@ class _Eval:
     def shape_of(self, *vals) -> tuple[tuple[int, ...], bool]:
         """Broadcast feature shape of the operands; ``True`` if all are constants."""
         syms = [v for v in vals if isinstance(v, Sym)]
+        if syms and all(isinstance(v, int | float) or (isinstance(v, Sym) and v.shape == syms[0].shape)
+                        for v in vals):  # the common case, without torch.broadcast_shapes
+            return syms[0].shape, False
         if not syms:
             shapes = [tuple(self.const(v).lo.shape) for v in vals]
             return tuple(torch.broadcast_shapes(*shapes)), True
@@ -541,6 +561,7 @@ class TracedStep:
     nx: int
     nu: int
     plant_name: str
+    alias: dict
 
     def bounds(self, xb: LinBounds, ub: LinBounds) -> LinBounds:
         """Bounds of ``step(x, u)``, ``(nx, M)``, for ``x`` and ``u`` given over the same cells.
@@ -558,6 +579,9 @@ class TracedStep:
             if node.op == "output":
                 out = fx.node.map_arg(node.args[0], env.__getitem__)
                 break
+            if node in self.alias:
+                env[node] = env[self.alias[node]]
+                continue
             try:
                 env[node] = self._run(ev, node, env)
             except _Refuse as exc:

@@ -1,0 +1,116 @@
+"""Formal verification of nonlinear closed loops (traced plant step): levels, coverage, time.
+
+For each run folder: the largest verified sublevel set ``{V <= c}`` of the learned ``V`` and of
+the quadratic comparison ``V``'s of ``nldpc certify`` (LQR/DARE, closed-loop Lyapunov, identity),
+with the same verifier, policy and ball, each with its own time limit. Reported per ``V``: the
+level, the wall time, whether the set contains the box ``|x_i| <= b`` (``--box``; decided by the
+verifier's own upper bound of ``V`` at the box corners, ``V`` convex) and, for 2-D plants, the
+fraction of the states of the evaluation box from which the policy converges (direct float64
+simulation, ``|x_T|_inf < 1e-3`` after ``--steps`` steps: sampled, not proven) that lie in the
+verified set. The levels are proven; the fractions are estimates on a grid.
+
+Run::
+
+    PYTHONPATH=src .venv/bin/python benchmarks/verify_nonlinear.py --run /tmp/pvn --box 0.1 \\
+        --run /tmp/pend --time-limit 120 --out benchmarks/results/verify_nonlinear.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import itertools
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _bench  # noqa: E402
+
+import nldpc  # noqa: E402
+from nldpc.certificates import verify_region  # noqa: E402
+from nldpc.certificates.certify import comparison_matrices  # noqa: E402
+from nldpc.certificates.networks import _point  # noqa: E402
+from nldpc.certificates.verify import _as_model  # noqa: E402
+
+F64 = torch.float64
+
+
+def box_inside(V, level: float, b: float, n: int) -> bool:
+    """``{|x_i| <= b} subset {V <= level}``: the sound upper bound of ``V`` at the corners (convex ``V``)."""
+    Vm, _ = _as_model(V)
+    corners = torch.tensor(list(itertools.product([-b, b], repeat=n)), dtype=F64)
+    return bool(Vm.bounds(_point(corners)).concretize()[1].max() <= level)
+
+
+def converging(problem, policy, half: float, steps: int, grid: int = 121) -> tuple[torch.Tensor, torch.Tensor]:
+    """Grid of the 2-D box ``|x_i| <= half`` and which states converge under the closed loop."""
+    ax = torch.linspace(-half, half, grid, dtype=F64)
+    x0 = torch.cartesian_prod(ax, ax)
+    pol, plant = copy.deepcopy(policy).double().eval(), copy.deepcopy(problem.plant).double()
+    xlo, xhi = problem.state_set.lower.double(), problem.state_set.upper.double()
+    x, ok = x0.clone(), torch.ones(x0.shape[0], dtype=torch.bool)
+    with torch.no_grad():
+        for _ in range(steps):
+            x = plant.step(x, pol.first_action(x))
+            ok &= ((x >= xlo) & (x <= xhi)).all(1)
+    return x0, ok & (x.abs().max(1).values < 1e-3)
+
+
+def run_one(path: str, *, time_limit: float, box: float | None, steps: int) -> list[list[str]]:
+    run = nldpc.load(path, trust_code=True)
+    problem, policy = run.problem, run.policy
+    cands = {f"learned {type(run.lyapunov).__name__}": run.lyapunov, **comparison_matrices(problem, policy)}
+    rows, ball = [], "auto"
+    conv = None
+    if problem.nx == 2:
+        conv = converging(problem, policy, float(run.config.evaluation.boxes[-1]), steps)
+    for name, V in cands.items():
+        t0 = time.perf_counter()
+        c = verify_region(problem, policy, V, name=name, ball=ball, time_limit=time_limit, volume_samples=0,
+                          close_ball=False)
+        sec = time.perf_counter() - t0
+        if ball == "auto" and c.verified:
+            ball = c.ball  # the comparisons use the learned V's ball, as nldpc certify does
+        row = [Path(path).name, name, f"{c.level:.4g}" if c.verified else "0 (not verified)", f"{c.ball:.3g}",
+               c.status, f"{sec:.1f}"]
+        row.append("-" if box is None else ("yes" if c.verified and box_inside(V, c.level, box, problem.nx)
+                                            else "no"))
+        if conv is not None:
+            x0, ok = conv
+            _, Vfun = _as_model(V)
+            with torch.no_grad():
+                inside = (Vfun(x0) <= c.level) if c.verified else torch.zeros_like(ok)
+            row.append(f"{float((inside & ok).sum()) / max(int(ok.sum()), 1):.3f} "
+                       f"({int(ok.sum())} of {ok.numel()} converge)")
+        else:
+            row.append("-")
+        rows.append(row)
+    return rows
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", action="append", required=True, help="run folder (repeatable)")
+    ap.add_argument("--box", type=float, action="append", help="box half-width to check, per run ('-' none)")
+    ap.add_argument("--time-limit", type=float, default=120.0, help="seconds per V")
+    ap.add_argument("--steps", type=int, default=300, help="simulation steps of the convergence grid")
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    boxes = (args.box or []) + [None] * len(args.run)
+    rows = []
+    for path, b in zip(args.run, boxes, strict=False):
+        rows += run_one(path, time_limit=args.time_limit, box=b, steps=args.steps)
+    head = ["run", "V", "verified level", "ball r", "status", "seconds", "box inside",
+            "converging states of the evaluation box inside"]
+    note = ("Levels are proven (sound bound propagation through the traced plant step); the ball is not "
+            "closed for nonlinear plants. Coverage of the converging states is a grid estimate.")
+    _bench.write(args.out, _bench.header("Verified sublevel sets of nonlinear closed loops", argv, notes=note)
+                 + "\n" + _bench.table(head, rows) + "\n")
+
+
+if __name__ == "__main__":
+    main()
