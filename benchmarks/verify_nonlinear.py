@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench  # noqa: E402
 
 import nldpc  # noqa: E402
-from nldpc.certificates import verify_region  # noqa: E402
+from nldpc.certificates import verify_level, verify_region  # noqa: E402
 from nldpc.certificates.certify import comparison_matrices  # noqa: E402
 from nldpc.certificates.networks import _point  # noqa: E402
 from nldpc.certificates.verify import _as_model  # noqa: E402
@@ -59,23 +59,31 @@ def converging(problem, policy, half: float, steps: int, grid: int = 121) -> tup
     return x0, ok & (x.abs().max(1).values < 1e-3)
 
 
-def run_one(path: str, *, time_limit: float, box: float | None, steps: int) -> list[list[str]]:
+def run_one(path: str, *, time_limit: float, box: float | None, steps: int, target: bool = False,
+            only: str | None = None, ball: float | str = "auto") -> list[list[str]]:
     run = nldpc.load(path, trust_code=True)
     problem, policy = run.problem, run.policy
     cands = {f"learned {type(run.lyapunov).__name__}": run.lyapunov, **comparison_matrices(problem, policy)}
-    rows, ball = [], "auto"
+    cands = {k: v for k, v in cands.items() if only is None or only in k}
+    rows = []
     conv = None
     if problem.nx == 2:
         conv = converging(problem, policy, float(run.config.evaluation.boxes[-1]), steps)
     for name, V in cands.items():
-        t0 = time.perf_counter()
-        c = verify_region(problem, policy, V, name=name, ball=ball, time_limit=time_limit, volume_samples=0,
-                          close_ball=False)
-        sec = time.perf_counter() - t0
+        t0, c0 = time.perf_counter(), time.process_time()
+        if target and box is not None:  # prove the level of the box's corners directly
+            level = float(_as_model(V)[0].bounds(_point(torch.tensor(
+                list(itertools.product([-box, box], repeat=problem.nx)), dtype=F64))).concretize()[1].max())
+            c = verify_level(problem, policy, V, level * (1 + 1e-6), name=name, ball=ball, time_limit=time_limit,
+                             volume_samples=0, close_ball=False)
+        else:
+            c = verify_region(problem, policy, V, name=name, ball=ball, time_limit=time_limit, volume_samples=0,
+                              close_ball=False)
+        sec, cpu = time.perf_counter() - t0, time.process_time() - c0
         if ball == "auto" and c.verified:
             ball = c.ball  # the comparisons use the learned V's ball, as nldpc certify does
         row = [Path(path).name, name, f"{c.level:.4g}" if c.verified else "0 (not verified)", f"{c.ball:.3g}",
-               c.status, f"{sec:.1f}"]
+               c.status, f"{sec:.1f} ({cpu:.1f})"]
         row.append("-" if box is None else ("yes" if c.verified and box_inside(V, c.level, box, problem.nx)
                                             else "no"))
         if conv is not None:
@@ -97,14 +105,18 @@ def main(argv=None) -> None:
     ap.add_argument("--box", type=float, action="append", help="box half-width to check, per run ('-' none)")
     ap.add_argument("--time-limit", type=float, default=120.0, help="seconds per V")
     ap.add_argument("--steps", type=int, default=300, help="simulation steps of the convergence grid")
+    ap.add_argument("--target", action="store_true", help="prove the level of the --box corners (verify_level)")
+    ap.add_argument("--only", help="only the V whose name contains this")
+    ap.add_argument("--ball", default="auto", help="half-width r of the exempt ball, or 'auto'")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     boxes = (args.box or []) + [None] * len(args.run)
     rows = []
     for path, b in zip(args.run, boxes, strict=False):
-        rows += run_one(path, time_limit=args.time_limit, box=b, steps=args.steps)
-    head = ["run", "V", "verified level", "ball r", "status", "seconds", "box inside",
+        rows += run_one(path, time_limit=args.time_limit, box=b, steps=args.steps, target=args.target,
+                        only=args.only, ball=args.ball if args.ball == "auto" else float(args.ball))
+    head = ["run", "V", "verified level", "ball r", "status", "wall s (CPU s)", "box inside",
             "converging states of the evaluation box inside"]
     note = ("Levels are proven (sound bound propagation through the traced plant step); the ball is not "
             "closed for nonlinear plants. Coverage of the converging states is a grid estimate.")

@@ -241,10 +241,10 @@ def test_auto_ball_retries_a_smaller_ball_when_the_sampled_choice_fails(monkeypa
 
 
 class _BentPlant(nldpc.LinearPlant):
-    """A plant the formal verifier does not support: its step is not ``A x + B u``."""
+    """A plant the formal verifier does not support: its step uses an op it has no rule for (atan)."""
 
     def step(self, x, u):
-        return super().step(x, u) + 0.01 * x ** 3
+        return super().step(x, u) + 0.01 * torch.atan(x) ** 3
 
 
 def _unsupported_copy(tiny_run, tmp_path, function_plant: bool = False):
@@ -262,7 +262,7 @@ def _unsupported_copy(tiny_run, tmp_path, function_plant: bool = False):
     plant = _BentPlant(run.problem.plant.A.numpy(), run.problem.plant.B.numpy())
     if function_plant:
         A, B = plant.A.clone(), plant.B.clone()
-        plant = nldpc.FunctionPlant(lambda x, u: x @ A.to(x.dtype).T + u @ B.to(x.dtype).T + 0.01 * x ** 3,
+        plant = nldpc.FunctionPlant(lambda x, u: x @ A.to(x.dtype).T + u @ B.to(x.dtype).T + 0.01 * torch.atan(x) ** 3,
                                     nx=plant.nx, nu=plant.nu)
     return run_dir, dataclasses.replace(run, problem=dataclasses.replace(run.problem, plant=plant))
 
@@ -271,7 +271,7 @@ def test_certify_run_without_a_formal_part_still_writes_the_statistical_one(tiny
     run_dir, run = _unsupported_copy(tiny_run, tmp_path)
     report = certify_run(run, m=300, delta=1e-3, steps=10, time_limit=4, compare_time_limit=2)
     assert report.region is None and report.statistical is not None
-    assert "not the stock linear step" in report.formal_unavailable
+    assert "does not model torch.atan" in report.formal_unavailable
     cert = json.loads((run_dir / "certificate.json").read_text())
     assert cert["formal"]["available"] is False and "_BentPlant" in cert["formal"]["reason"]
     assert cert["statistical"]["m"] == 300
@@ -283,7 +283,7 @@ def test_certify_run_without_a_formal_part_still_writes_the_statistical_one(tiny
     from nldpc.report import write_report
 
     write_report(run_dir, figures=False, html=False)
-    assert "formal certificate: not available: plant:" in (run_dir / "report.md").read_text()
+    assert "formal certificate: not available: plant _BentPlant.step" in (run_dir / "report.md").read_text()
 
 
 def test_certify_cli_exits_0_and_prints_why_the_formal_part_is_missing(tiny_run, tmp_path, monkeypatch, capsys):
@@ -297,6 +297,7 @@ def test_certify_cli_exits_0_and_prints_why_the_formal_part_is_missing(tiny_run,
                  "--time-limit", "4", "--compare-time-limit", "2"])
     assert code == 0
     out = capsys.readouterr().out
-    assert "formal certificate: not available: the formal verifier supports linear plants only" in out
+    assert "formal certificate: not available: plant FunctionPlant.step: the formal verifier does not model " \
+           "torch.atan" in out
     assert "STATISTICAL" in out
     assert json.loads((run_dir / "certificate.json").read_text())["formal"]["available"] is False

@@ -218,9 +218,8 @@ def test_broken_pair_is_never_verified_and_its_counterexamples_truly_violate(cas
 # function is different. The verifier must refuse it (or model its real parameters), never
 # verify the stock function in its place.
 
-from nldpc.certificates import UnsupportedModelError  # noqa: E402
+from nldpc.certificates import UnsupportedModelError, closed_loop_model  # noqa: E402  (traced unless stock linear)
 from nldpc.certificates.networks import (  # noqa: E402
-    closed_loop_model,
     cross_check,
     lyapunov_model,
     probe_states,

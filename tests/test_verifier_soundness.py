@@ -240,9 +240,11 @@ def test_unsupported_structures_are_named():
     soft = nldpc.ICNNLyapunov(2, layers=1, width=4, activation_name="softplus")
     with pytest.raises(UnsupportedModelError, match="softplus"):
         verify_region(problem(DI_A, DI_B), pol, soft)
-    plant = nldpc.FunctionPlant(lambda x, u: 0.5 * x + u, nx=2, nu=1)
-    with pytest.raises(UnsupportedModelError, match="linear plants"):
-        closed_loop_model(plant, pol)
+    plant = nldpc.FunctionPlant(lambda x, u: 0.5 * torch.atan(x) + u, nx=2, nu=1)
+    with pytest.raises(UnsupportedModelError, match="does not model torch.atan"):
+        nldpc.certificates.closed_loop_model(plant, pol)  # traced: the op without a rule is named
+    with pytest.raises(UnsupportedModelError, match="linear plants only"):  # the exact linear model alone
+        closed_loop_model(nldpc.FunctionPlant(lambda x, u: 0.5 * x + u, nx=2, nu=1), pol)
 
 
 # ----------------------------------------------------------------------------- random networks, sampled

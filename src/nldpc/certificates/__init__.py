@@ -13,7 +13,8 @@
 from .ball import BallChoice, suggest_ball
 from .certify import CertificateReport, certify_run, comparison_matrices
 from .local import LocalStability, local_stability
-from .networks import UnsupportedModelError, closed_loop_model, lyapunov_model
+from .networks import UnsupportedModelError, lyapunov_model
+from .nonlinear import NonlinearClosedLoopModel, closed_loop_model
 from .search import Counterexample, OpenBox
 from .statistical import (
     SampleSize,
@@ -31,5 +32,5 @@ __all__ = [
     "verify_region", "verify_level", "RegionCertificate", "region_statement", "Counterexample", "OpenBox",
     "LocalStability", "local_stability", "BallChoice", "suggest_ball",
     "certify_run", "CertificateReport", "comparison_matrices",
-    "UnsupportedModelError", "closed_loop_model", "lyapunov_model",
+    "UnsupportedModelError", "closed_loop_model", "lyapunov_model", "NonlinearClosedLoopModel",
 ]

@@ -457,32 +457,21 @@ class ClosedLoopModel:
         return raw, u, nxt
 
 
-def closed_loop_model(plant: Plant, policy: MLPPolicy, *, plant_rtol: float | None = None):
-    """The verifier's view of ``x+ = A x + B [pi(x)]_0``, or of ``x+ = f(x, pi(x))``.
+def closed_loop_model(plant: Plant, policy: MLPPolicy, *, plant_rtol: float | None = None) -> ClosedLoopModel:
+    """The verifier's view of ``x+ = A x + B [pi(x)]_0`` for a stock linear plant.
 
-    A stock :class:`~nldpc.LinearPlant` (its own ``step``, plain ``A`` and ``B``) gets the exact
-    linear model (:class:`ClosedLoopModel`); any other plant, a ``LinearPlant`` subclass with its
-    own ``step`` included, gets the bound propagation through its traced step
-    (:class:`~nldpc.certificates.nonlinear.NonlinearClosedLoopModel`), or an
-    :class:`UnsupportedModelError` naming the op and the source line it cannot model.
+    :func:`nldpc.certificates.closed_loop_model` (in :mod:`~nldpc.certificates.nonlinear`) calls
+    this for a stock :class:`~nldpc.LinearPlant` and traces the step of any other plant.
 
     Parameters
     ----------
-    plant : Plant
+    plant : LinearPlant
     policy : MLPPolicy
     plant_rtol : float, optional, keyword-only
-        Relative radius of the linear plant's matrices. Default: the rounding of the stored dtype
+        Relative radius of the plant matrices. Default: the rounding of the stored dtype
         (``2^-24`` for float32), so a plant given in decimals and stored in float32 is covered.
-        Not used for a traced plant (its constants are taken as stored).
     """
-    try:
-        check_linear_plant(plant)
-    except UnsupportedModelError:
-        from .nonlinear import nonlinear_closed_loop_model
-
-        if isinstance(plant, torch.nn.Module):
-            _hook_free(plant, "plant")
-        return nonlinear_closed_loop_model(plant, policy)
+    check_linear_plant(plant)
     A32, B32 = plant.A.detach(), plant.B.detach()
     if plant_rtol is None:
         plant_rtol = float(torch.finfo(A32.dtype).eps)  # = 2 u of that dtype, i.e. one ulp
@@ -501,15 +490,15 @@ def check_linear_plant(plant: Plant) -> None:
     if not isinstance(plant, LinearPlant):
         raise UnsupportedModelError(
             f"the formal verifier supports linear plants only (nldpc.LinearPlant); got {type(plant).__name__}. "
-            "Nonlinear plants need sound bounds of their step function, which this version does not provide")
+            "nldpc.certificates.closed_loop_model bounds any other plant through its traced step")
     cls = type(plant)
     try:
         _stock_methods(plant, LinearPlant, _PLANT_METHODS, "plant")
     except UnsupportedModelError as exc:
         raise UnsupportedModelError(
             f"plant: the step of {cls.__module__}.{cls.__qualname__} is not the stock linear step "
-            f"x+ = A x + B u of nldpc.LinearPlant ({exc}); nonlinear plants are not yet supported by the formal "
-            "verifier") from None
+            f"x+ = A x + B u of nldpc.LinearPlant ({exc}); nldpc.certificates.closed_loop_model bounds it through "
+            "its traced step instead") from None
     _hook_free(plant, "plant")
     for name in ("A", "B"):
         M = getattr(plant, name, None)
@@ -593,13 +582,11 @@ def cross_check(cl: ClosedLoopModel | None, Vm, *, plant: Plant | None = None, p
             for i in range(min(4, x.shape[0])):
                 one = policy.first_action(x[i:i + 1].to(dtype=dtype, device=dev)).to(F64).cpu()
                 _inside("the policy", "first action u", x[i:i + 1], one, lo[i:i + 1], hi[i:i + 1], dtype)
-            if plant is not None and not isinstance(cl, ClosedLoopModel):  # the traced step at (x, u)
-                from .nonlinear import step_enclosure
-
+            if plant is not None and hasattr(cl, "plant_enclosure"):  # a traced step: enclosed at (x, u)
                 pdtype, pdev = _dtype_device(plant)
                 u_p = u_real.to(dtype=pdtype)
                 xn = plant.step(x.to(dtype=pdtype, device=pdev), u_p.to(device=pdev)).to(F64).cpu()
-                lo, hi = step_enclosure(cl, x.to(pdtype).to(F64), u_p.to(F64))
+                lo, hi = cl.plant_enclosure(x.to(pdtype).to(F64), u_p.to(F64))
                 _inside("the plant", "next state x+", x, xn, lo, hi, pdtype)
             elif plant is not None:
                 pdtype, pdev = _dtype_device(plant)

@@ -29,10 +29,11 @@ import torch
 from ..nn.policy import MLPPolicy
 from ..plants.base import Plant
 from .bounds import LinBounds
-from .networks import PolicyModel, UnsupportedModelError, _hook_free
+from .networks import ClosedLoopModel, PolicyModel, UnsupportedModelError, _hook_free, check_linear_plant
+from .networks import closed_loop_model as linear_closed_loop_model
 from .traced import TracedStep, trace_step
 
-__all__ = ["NonlinearClosedLoopModel", "nonlinear_closed_loop_model", "step_enclosure"]
+__all__ = ["NonlinearClosedLoopModel", "closed_loop_model", "nonlinear_closed_loop_model", "step_enclosure"]
 
 F64 = torch.float64
 
@@ -57,6 +58,34 @@ class NonlinearClosedLoopModel:
         """``(raw, u, F)``: bounds of the unsaturated and applied input and of the next state."""
         raw, u = self.policy.bounds(xb)
         return raw, u, self.traced.bounds(xb, u)
+
+    def plant_enclosure(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Enclosure of the traced step at the points ``(x, u)`` (see :func:`step_enclosure`)."""
+        return step_enclosure(self, x, u)
+
+
+def closed_loop_model(plant: Plant, policy: MLPPolicy, *, plant_rtol: float | None = None
+                      ) -> ClosedLoopModel | NonlinearClosedLoopModel:
+    """The verifier's view of the closed loop ``x+ = f(x, pi(x))``.
+
+    A stock :class:`~nldpc.LinearPlant` (its own ``step``, plain ``A`` and ``B``) gets the exact
+    linear model (:func:`nldpc.certificates.networks.closed_loop_model`, unchanged); any other
+    plant, a ``LinearPlant`` subclass with its own ``step`` included, gets the bound propagation
+    through its traced step, or an :class:`UnsupportedModelError` naming the op and source line.
+
+    Parameters
+    ----------
+    plant : Plant
+    policy : MLPPolicy
+    plant_rtol : float, optional, keyword-only
+        Relative radius of a linear plant's matrices (see the linear model); a traced plant's
+        constants are taken as stored.
+    """
+    try:
+        check_linear_plant(plant)
+    except UnsupportedModelError:
+        return nonlinear_closed_loop_model(plant, policy)
+    return linear_closed_loop_model(plant, policy, plant_rtol=plant_rtol)
 
 
 def nonlinear_closed_loop_model(plant: Plant, policy: MLPPolicy) -> NonlinearClosedLoopModel:

@@ -40,14 +40,17 @@ import math
 import operator
 import re
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
-import torch.fx as fx
 import torch.nn.functional as F
 
 from .bounds import LinBounds, down, interval_mul, up
 from .networks import UnsupportedModelError
 from .oprules import clamp_lines, mul, scale, square, unary
+
+if TYPE_CHECKING:
+    import torch.fx as fx
 
 __all__ = ["TracedStep", "trace_step", "Sym", "Const"]
 
@@ -76,13 +79,6 @@ class Const:
         # Python numbers straight to float64 (through the default dtype they would be rounded).
         t = t.detach().to("cpu", F64) if isinstance(t, torch.Tensor) else torch.tensor(t, dtype=F64)
         return Const(t, t)
-
-
-class _Tracer(fx.Tracer):
-    record_stack_traces = True
-
-    def is_leaf_module(self, m, qualname) -> bool:  # trace through every module
-        return False
 
 
 class _Step(torch.nn.Module):
@@ -131,6 +127,14 @@ def trace_step(plant: torch.nn.Module) -> TracedStep:
     UnsupportedModelError
         When the step cannot be traced (e.g. Python control flow on the state).
     """
+    import torch.fx as fx  # lazily: importing torch.fx slows down plain torch calls (the linear path)
+
+    class _Tracer(fx.Tracer):
+        record_stack_traces = True
+
+        def is_leaf_module(self, m, qualname) -> bool:  # trace through every module
+            return False
+
     root = _Step(plant)
     try:
         graph = _Tracer().trace(root)
@@ -145,6 +149,8 @@ def trace_step(plant: torch.nn.Module) -> TracedStep:
 def _common_subexpressions(graph: fx.Graph) -> dict[fx.Node, fx.Node]:
     """``node -> earlier node computing the same thing`` (every modelled op is pure): the RK4
     stages repeat ``x[:, i]`` and friends; sharing them saves work and keeps ``a * a`` a square."""
+    import torch.fx as fx
+
     canon: dict[fx.Node, fx.Node] = {}
     seen: dict[str, fx.Node] = {}
     for node in graph.nodes:
@@ -511,6 +517,8 @@ def rule_identity(ev, a, *args, **kwargs):
 def rule_getattr(ev, a, name):
     if isinstance(a, Const) and name in ("T", "mT"):
         return Const(getattr(a.lo, name), getattr(a.hi, name))
+    if name in ("dtype", "device"):  # only ever an argument of a conversion, which is the identity here
+        return F64 if name == "dtype" else torch.device("cpu")
     raise _Refuse(f"attribute .{name} of {'a state-dependent tensor' if isinstance(a, Sym) else 'this value'}")
 
 
@@ -568,6 +576,8 @@ class TracedStep:
 
         Cells where an operation is undefined get unbounded outputs (deviation ``1e100``).
         """
+        import torch.fx as fx
+
         ev = _Eval(xb.n, xb.M)
         env: dict[fx.Node, object] = {}
         inputs = iter([Sym(xb, (self.nx,)), Sym(ub, (self.nu,))])
@@ -602,6 +612,8 @@ class TracedStep:
         return lb
 
     def _run(self, ev: _Eval, node: fx.Node, env):
+        import torch.fx as fx
+
         args = fx.node.map_arg(node.args, env.__getitem__)
         kwargs = dict(fx.node.map_arg(node.kwargs, env.__getitem__))
         if node.op == "get_attr":

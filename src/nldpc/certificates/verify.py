@@ -36,12 +36,11 @@ from .networks import (
     QuadraticModel,
     UnsupportedModelError,
     _point,
-    closed_loop_model,
     cross_check,
     lyapunov_model,
     probe_states,
 )
-from .nonlinear import NOT_CLOSED
+from .nonlinear import NOT_CLOSED, closed_loop_model
 from .search import Counterexample, OpenBox, search_level
 
 __all__ = ["RegionCertificate", "verify_region", "verify_level", "region_statement"]
