@@ -138,7 +138,7 @@ def _plant_fn(x, u):
     return w + v + torch.stack([q, r], 1) - (u.unsqueeze(2)[:, :, 0] * x[:, 1:2]).clamp(min=-1.0)
 
 
-@SETTINGS
+@settings(max_examples=25, deadline=None, derandomize=True)
 @given(c=st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3), r=st.lists(_radius(), min_size=3, max_size=3),
        seed=st.integers(0, 1000))
 def test_traced_step_contains_the_real_step(c, r, seed):
