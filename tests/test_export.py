@@ -30,6 +30,7 @@ N_STATES = 10_000
 CONFIG = {
     "name": "di-export test",
     "seed": 0,
+    "recipe": "fixed",
     "plant": {"type": "linear", "A": [[1.2, 1.0], [0.0, 1.0]], "B": [[1.0], [0.5]]},
     "constraints": {"x_min": -4.0, "x_max": 4.0, "u_min": -1.0, "u_max": 1.0},
     "objective": {"horizon": 10, "Q_x": 5.0, "Q_u": 0.5, "terminal_cost": "dare"},
@@ -287,7 +288,8 @@ def test_cli_exports_everything(run, tmp_path):
     names = {p.name for p in out.iterdir()}
     assert names == {f"{stem}.onnx", f"{stem}.onnx.json", f"{stem}_policy.h", f"{stem}_policy.c",
                      f"{stem}_policy.json", f"{stem}_policy.pt", f"{stem}_policy.pt.json",
-                     f"{stem}_policy.pt2", f"{stem}_policy.pt2.json"}
+                     f"{stem}_policy.pt2", f"{stem}_policy.pt2.json", f"{stem}_policy.casadi",
+                     f"{stem}_lyapunov.casadi", f"{stem}_policy.casadi.json"}
     scripted = torch.jit.load(str(out / f"{stem}_policy.pt"))
     x = torch.as_tensor(box_states(run, 500), dtype=torch.float32)
     with torch.no_grad():

@@ -173,8 +173,8 @@ def _flatten(d, prefix: str = "") -> list[tuple[str, str]]:
     return rows
 
 
-def _certificate(doc: Document, found, level: float | None) -> None:
-    from ..figures._common import certificate_statements
+def _certificate(doc: Document, found, level: float | None, share) -> None:
+    from ._cert import certificate_rows, statements
 
     doc.heading("Certificate")
     if not found.current:
@@ -183,14 +183,18 @@ def _certificate(doc: Document, found, level: float | None) -> None:
         doc.para(f"certificate: not available ({why}; run `nldpc certify RUN_DIR`).")
         return
     cert = found.data
-    statements = certificate_statements(cert)
-    if statements:
-        doc.items(statements)
+    rows = certificate_rows(cert, share)
+    if rows:
+        doc.table(["what", "value", "holds on"], rows)
+    said = statements(cert)
+    if said:
+        doc.items(said)
     if level is not None:
         doc.para(f"Verified sublevel set drawn in the figures: `Omega_c = {{x : V(x) <= {level:.6g}}}`.")
-    rows = _flatten(cert)
     if rows:
-        doc.table(["quantity", "value"], [list(r) for r in rows[:80]])
+        doc.para("Every parameter, counterexample and open box is in `certificate.json`.")
+    else:  # not the format of nldpc.certify_run: show what is there
+        doc.table(["quantity", "value"], [list(r) for r in _flatten(cert)[:80]])
 
 
 def _reproduce(doc: Document, run: TrainedRun) -> None:
@@ -205,7 +209,7 @@ def _reproduce(doc: Document, run: TrainedRun) -> None:
         f"seeds: training `seed = {cfg.seed}` (initialization, splits, mini-batches); evaluation "
         f"`evaluation.seed = {ec.seed}`",
         f"git revision of nldpc: `{git_revision()}`",
-        f"training threads: {(info.get('training') or {}).get('threads', '-')}",
+        f"training threads: {_fmt(run.training.threads)}",
     ])
     trained = info.get("versions") or {}
     now = package_versions()
@@ -245,6 +249,7 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
     Report
     """
     from ..figures._common import certificate_level
+    from ._cert import summary_line
 
     if not isinstance(run, TrainedRun):
         run = load(run)
@@ -256,6 +261,12 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
     found = read_derived(run, "certificate.json")
     cert = found.data
     level = certificate_level(cert)
+    share = None
+    if found.current and level is not None:
+        from ._cert import stabilizable_share
+
+        say("share of the stabilizable set in Omega_c")
+        share = stabilizable_share(run, level)
     figs: dict = {}
     if not figures:
         notes.append("figures: not drawn (asked for a text-only report)")
@@ -273,8 +284,7 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
                 notes.append(f"figures: not drawn ({exc})")
     say("evaluation table")
     metrics = _metrics(run, notes)
-    cfg, info = run.config, run.info
-    t = info.get("training") or {}
+    cfg, t = run.config, run.training
     doc = Document(f"nldpc run report: {cfg.name}")
     doc.para(f"Run folder `{rd}`; report written {_dt.datetime.now().astimezone().isoformat(timespec='seconds')}.")
     stamp = made_from(run.info)
@@ -285,9 +295,10 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
     doc.items([
         f"plant `{type(p.plant).__name__}` with nx = {p.nx}, nu = {p.nu}; horizon N = {p.horizon}; "
         f"Lyapunov candidate `{type(run.lyapunov).__name__}`",
-        f"training: {t.get('status', '-')}, best dev epoch {t.get('best_epoch', '-')} of {cfg.training.epochs}, "
-        f"{_fmt(t.get('train_seconds'))} s",
-        "certificate: " + ("see below" if cert is not None else f"not available ({found.describe()})"),
+        f"training: {t.status}, best dev epoch {_fmt(t.best_epoch)} of {cfg.training.epochs}, "
+        f"{_fmt(t.train_seconds)} s",
+        "certificate: " + (summary_line(cert, share, level) if found.current
+                           else f"not available ({found.describe()})"),
         *notes,
     ])
     doc.heading("Figures")
@@ -301,9 +312,9 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
             caption = f"**not drawn**: {rf.error}"
         doc.figure(name, png, caption, [f for f in rf.files if f.suffix != ".png"])
     _evaluation(doc, metrics)
-    _certificate(doc, found, level)
+    _certificate(doc, found, level, share)
     doc.heading("Training")
-    doc.table(["quantity", "value"], [[k, _fmt(v)] for k, v in t.items() if v not in ("", None)])
+    doc.table(["quantity", "value"], [[k, _fmt(v)] for k, v in t.as_dict().items()])
     _reproduce(doc, run)
     doc.heading("Config")
     cfg_text = (rd / "config.toml").read_text() if (rd / "config.toml").is_file() else ""
