@@ -397,7 +397,10 @@ class ClosedLoopModel:
 
 
 def closed_loop_model(plant: Plant, policy: MLPPolicy, *, plant_rtol: float | None = None) -> ClosedLoopModel:
-    """The verifier's view of ``x+ = A x + B [pi(x)]_0``.
+    """The verifier's view of ``x+ = A x + B [pi(x)]_0`` for a stock linear plant.
+
+    :func:`nldpc.certificates.closed_loop_model` (in :mod:`~nldpc.certificates.nonlinear`) calls
+    this for a stock :class:`~nldpc.LinearPlant` and traces the step of any other plant.
 
     Parameters
     ----------
@@ -426,15 +429,15 @@ def check_linear_plant(plant: Plant) -> None:
     if not isinstance(plant, LinearPlant):
         raise UnsupportedModelError(
             f"the formal verifier supports linear plants only (nldpc.LinearPlant); got {type(plant).__name__}. "
-            "Nonlinear plants need sound bounds of their step function, which this version does not provide")
+            "nldpc.certificates.closed_loop_model bounds any other plant through its traced step")
     cls = type(plant)
     try:
         _stock_methods(plant, LinearPlant, _PLANT_METHODS, "plant")
     except UnsupportedModelError as exc:
         raise UnsupportedModelError(
             f"plant: the step of {cls.__module__}.{cls.__qualname__} is not the stock linear step "
-            f"x+ = A x + B u of nldpc.LinearPlant ({exc}); nonlinear plants are not yet supported by the formal "
-            "verifier") from None
+            f"x+ = A x + B u of nldpc.LinearPlant ({exc}); nldpc.certificates.closed_loop_model bounds it through "
+            "its traced step instead") from None
     _hook_free(plant, "plant")
     for name in ("A", "B"):
         M = getattr(plant, name, None)
@@ -518,7 +521,13 @@ def cross_check(cl: ClosedLoopModel | None, Vm, *, plant: Plant | None = None, p
             for i in range(min(4, x.shape[0])):
                 one = policy.first_action(x[i:i + 1].to(dtype=dtype, device=dev)).to(F64).cpu()
                 _inside("the policy", "first action u", x[i:i + 1], one, lo[i:i + 1], hi[i:i + 1], dtype)
-            if plant is not None:
+            if plant is not None and hasattr(cl, "plant_enclosure"):  # a traced step: enclosed at (x, u)
+                pdtype, pdev = _dtype_device(plant)
+                u_p = u_real.to(dtype=pdtype)
+                xn = plant.step(x.to(dtype=pdtype, device=pdev), u_p.to(device=pdev)).to(F64).cpu()
+                lo, hi = cl.plant_enclosure(x.to(pdtype).to(F64), u_p.to(F64))
+                _inside("the plant", "next state x+", x, xn, lo, hi, pdtype)
+            elif plant is not None:
                 pdtype, pdev = _dtype_device(plant)
                 xn = plant.step(x.to(dtype=pdtype, device=pdev), u_real.to(dtype=pdtype, device=pdev))
                 xn = xn.to(F64).cpu()
