@@ -9,7 +9,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 RUN_DIR ?= runs/double_integrator
 
-.PHONY: run test lint venv mutate
+.PHONY: run test test-slow lint venv mutate
 
 venv: $(VENV)/.installed
 
@@ -23,6 +23,9 @@ run: $(VENV)/.installed
 
 test: $(VENV)/.installed
 	$(PY) -m pytest
+
+test-slow: $(VENV)/.installed
+	$(PY) -m pytest -m slow
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check src tests benchmarks

@@ -80,11 +80,13 @@ def test_certificate_throughput(tmp_path):
 
 
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="no C compiler")
+@pytest.mark.slow  # a minute or more: `make test-slow`
 def test_export_latency(tmp_path):
     text = _run("export_latency.py", "--calls", "500", "--reps", "1", tmp_path=tmp_path, tiny=False)
     assert "| PVTOL |" in text
 
 
+@pytest.mark.slow  # a minute or more: `make test-slow`
 def test_training_vs_neuromancer_our_side(tmp_path):
     text = _run("training_vs_neuromancer.py", "--skip-neuromancer", tmp_path=tmp_path)
     assert "nldpc, paper config" in text and "quality floors" in text
@@ -145,6 +147,7 @@ def test_quality_floors():
     assert not ok and "cost <= 1.10x" in why and "no violations" in why
 
 
+@pytest.mark.slow  # a minute or more: `make test-slow`
 def test_gym_pendulum(tmp_path):
     text = _run("gym_pendulum.py", "--train", str(tmp_path / "runs"), tmp_path=tmp_path)
     for row in ("nldpc, stabilize.toml", "nldpc, swingup.toml", "clipped LQR", "zero torque", "TD3 (RL Zoo"):

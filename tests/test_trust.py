@@ -35,15 +35,30 @@ def _rehash(run, name="config.toml"):
 
 # ----------------------------------------------------------------------------- stale artefacts
 
-@pytest.fixture
-def certified_run(tmp_path, one_thread):
-    cfg = _write_config(tmp_path / "tiny.toml")
-    run = tmp_path / "run"
-    assert main(["train", str(cfg), "--out", str(run), "--quiet"]) == 0
-    assert main(["evaluate", str(run)]) == 0
-    assert main(["certify", str(run), "--m", "200", "--no-compare", "--time-limit", "20"]) == 0
-    assert main(["report", str(run), "--no-figures"]) == 0
+@pytest.fixture(scope="module")
+def _certified_once(tmp_path_factory):
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        base = tmp_path_factory.mktemp("certified")
+        cfg = _write_config(base / "tiny.toml")
+        run = base / "run"
+        assert main(["train", str(cfg), "--out", str(run), "--quiet"]) == 0
+        assert main(["evaluate", str(run)]) == 0
+        assert main(["certify", str(run), "--m", "200", "--no-compare", "--time-limit", "20"]) == 0
+        assert main(["report", str(run), "--no-figures"]) == 0
+    finally:
+        torch.set_num_threads(before)
     return cfg, run
+
+
+@pytest.fixture
+def certified_run(_certified_once, tmp_path):
+    """A trained, evaluated, certified and reported run, a fresh copy for each test (they alter it)."""
+    cfg, run = _certified_once
+    shutil.copy(cfg, tmp_path / cfg.name)
+    shutil.copytree(run, tmp_path / "run")
+    return tmp_path / cfg.name, tmp_path / "run"
 
 
 def test_training_into_a_used_folder_is_refused_without_overwrite(certified_run, capsys):
