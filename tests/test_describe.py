@@ -158,12 +158,21 @@ def test_relu_subclass_would_change_the_output():
         assert not torch.allclose(p.net(z).detach(), ref), name
 
 
-def test_hooked_icnn_is_refused_and_runs_unfused():
+def _hook_layer(V):
+    V.W[1].register_forward_hook(lambda mod, inp, out: out + 5.0)
+
+
+def _triple_act(V):
+    V.act = TripledReLU()
+
+
+@pytest.mark.parametrize(("breaker", "named"), [(_hook_layer, r"lyapunov\.W\.?\[?1"), (_triple_act, "tripledrelu")])
+def test_undescribable_icnn_is_refused_everywhere_and_runs_unfused(breaker, named):
     torch.manual_seed(0)
     V = ICNNLyapunov(2, layers=2, width=6)
     ref = copy.deepcopy(V)
-    V.W[1].register_forward_hook(lambda mod, inp, out: out + 5.0)
-    with pytest.raises(UndescribableModuleError, match=r"lyapunov\.W"):
+    breaker(V)
+    with pytest.raises(UndescribableModuleError, match=named):
         describe_lyapunov(V)
     with pytest.raises(UnsupportedModelError):
         ICNNModel.from_module(V)
@@ -172,22 +181,7 @@ def test_hooked_icnn_is_refused_and_runs_unfused():
     x = _states()
     with torch.no_grad():
         torch.testing.assert_close(V.g(x), V.g_layers(x), rtol=0, atol=0)
-        assert not torch.allclose(V.g(x), ref.g(x))
-
-
-def test_icnn_activation_subclass_is_refused_everywhere():
-    torch.manual_seed(0)
-    V = ICNNLyapunov(2, layers=2, width=6)
-    V.act = TripledReLU()
-    with pytest.raises(UndescribableModuleError, match="tripledrelu"):
-        describe_lyapunov(V)
-    with pytest.raises(UnsupportedModelError):
-        ICNNModel.from_module(V)
-    with pytest.raises(UnsupportedActivationError):
-        lyapunov_graph(V)
-    x = _states()
-    with torch.no_grad():
-        torch.testing.assert_close(V.g(x), V.g_layers(x), rtol=0, atol=0)
+        assert not torch.allclose(V.g(x), ref.g(x))  # the break matters
 
 
 def test_overridden_forward_method_is_refused():

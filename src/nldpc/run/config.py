@@ -504,7 +504,7 @@ def default_config_path(name: str = "double_integrator") -> Path:
 
 def with_overrides(cfg: ExperimentConfig, **sections: dict) -> ExperimentConfig:
     """Copy of ``cfg`` with fields of sections replaced, e.g. ``training={"epochs": 5}``."""
-    data = _data(cfg)
+    data = config_data(cfg)
     for sec, values in sections.items():
         data[sec] = {**data[sec], **values}
     out = config_from_dict(data, source="overrides")
@@ -513,7 +513,7 @@ def with_overrides(cfg: ExperimentConfig, **sections: dict) -> ExperimentConfig:
     return replace(out, given=cfg.given | given_keys({s: dict(v) for s, v in sections.items()}))
 
 
-def _data(cfg: ExperimentConfig) -> dict:
+def config_data(cfg: ExperimentConfig) -> dict:
     """The config as a plain nested dict of TOML values (without the internal ``given``)."""
     data = _plain(asdict(cfg))
     data.pop("given", None)
@@ -548,7 +548,7 @@ def _toml_value(v) -> str:
 
 def config_to_toml(cfg: ExperimentConfig) -> str:
     """Serialise a config to TOML text that :func:`load_config` reads back unchanged."""
-    data = _data(cfg)
+    data = config_data(cfg)
     lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
     for sec, values in data.items():
         if isinstance(values, dict):

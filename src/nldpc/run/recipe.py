@@ -50,13 +50,13 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from ..plants.base import Plant
 from ..sets import Box
-from .config import ConfigError, ExperimentConfig, config_from_dict, given_keys
+from .config import ConfigError, ExperimentConfig, config_data, config_from_dict, given_keys
 
 __all__ = ["Derivation", "derive", "derive_config", "PROBLEM_KEYS"]
 
@@ -213,8 +213,7 @@ def derive_config(cfg: ExperimentConfig, plant: Plant | None = None) -> Experime
         return cfg
     d = derive(cfg, plant)
     given = cfg.given
-    data = _plain(asdict(cfg))
-    data.pop("given", None)
+    data = config_data(cfg)
     for key, value in d.values.items():
         sec, name = key.split(".")
         # A distribution the config names keeps its own parameters (low/high are then unused).
@@ -225,10 +224,3 @@ def derive_config(cfg: ExperimentConfig, plant: Plant | None = None) -> Experime
     out = config_from_dict(data, source="default recipe")
     return replace(out, given=given_keys(data))
 
-
-def _plain(obj):
-    if isinstance(obj, dict):
-        return {k: _plain(v) for k, v in obj.items() if v is not None}
-    if isinstance(obj, tuple | list):
-        return [_plain(v) for v in obj]
-    return obj
