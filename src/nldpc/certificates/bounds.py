@@ -193,9 +193,6 @@ class LinBounds:
         slack = gamma(8) * (d * self.mass + mu.abs() + ml.abs())
         return LinBounds._fresh(C, D, slack)
 
-    def sum(self) -> LinBounds:
-        """``sum_i z_i`` (shape ``(1, M)``)."""
-        return self.affine(torch.ones(1, self.k, dtype=torch.float64), nonneg=True)
 
 
 def imatmul(
