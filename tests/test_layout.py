@@ -10,7 +10,7 @@ Layers, bottom to top (a module may import its own layer and the ones below, nev
 5. ``run``: config, building, the run folder, training into it, evaluating it
 6. ``certificates``, ``figures``, ``report``, ``export``, ``integrations``: what reads a run (or
    hands a problem or a policy to another library: Gymnasium)
-7. ``cli``: the command line
+7. ``cli``: the command line (and ``__main__``, ``python -m nldpc``)
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ LAYERS = {
     "evaluation": 4, "comparison": 4, "baselines": 4, "training": 4,
     "run": 5,
     "certificates": 6, "figures": 6, "report": 6, "export": 6, "integrations": 6,
-    "cli": 7,
+    "cli": 7, "__main__": 7,
 }
 
 

@@ -8,6 +8,8 @@ Rates are reported on the stabilizable states when those are known.
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -17,7 +19,8 @@ from .problem import ControlProblem
 from .rollout import Trajectory, closed_loop
 from .sets import Box
 
-__all__ = ["EvaluationResult", "evaluate", "rollout_metrics", "uniform_box_states", "TrajectoryChecks"]
+__all__ = ["EvaluationResult", "evaluate", "rollout_metrics", "uniform_box_states", "TrajectoryChecks",
+           "check_device", "on_device"]
 
 VIOLATION_TOL = 1e-6
 
@@ -189,3 +192,43 @@ def uniform_box_states(box: Box, count: int, *, seed: int) -> torch.Tensor:
     gen = torch.Generator().manual_seed(int(seed))
     lo, hi = box.lower, box.upper
     return lo + (hi - lo) * torch.rand(count, box.dim, generator=gen)
+
+
+def check_device(device: str | torch.device, *, field: str = "device") -> torch.device:
+    """``torch.device(device)``, refused early where it does not exist here.
+
+    Raises
+    ------
+    ValueError
+        Naming ``field``: not a device name, or CUDA (MPS) asked for where it is not available.
+    """
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise ValueError(f"{field}: expected a torch device such as 'cpu', 'cuda' or 'cuda:0', "
+                         f"got {device!r}") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"{field}: {str(device)!r}, but CUDA is not available here (no GPU, or a CPU-only torch)")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"{field}: {str(device)!r}, but this machine has {torch.cuda.device_count()} "
+                             "CUDA device(s)")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"{field}: {str(device)!r}, but MPS is not available here")
+    return dev
+
+
+def on_device(problem: ControlProblem, policy: torch.nn.Module, lyapunov: torch.nn.Module,
+              device: str | torch.device, *, field: str = "device"):
+    """Copies of the problem's plant, the policy and ``V`` on ``device`` (the originals are untouched).
+
+    Returns
+    -------
+    problem, policy, lyapunov
+        The problem is the same but for its plant; the sets follow the tensors they are
+        applied to, so they need no copy.
+    """
+    dev = check_device(device, field=field)
+    plant = copy.deepcopy(problem.plant).to(dev)
+    return (dataclasses.replace(problem, plant=plant), copy.deepcopy(policy).to(dev),
+            copy.deepcopy(lyapunov).to(dev))

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..evaluation import check_device
 from ..lqr import discrete_lyapunov, solve_dare
 from ..rollout import closed_loop_jacobian
 from ..run.folder import TrainedRun, load, made_from, versions, write_json
@@ -113,6 +114,7 @@ def certify_run(
     progress=None,
     search_progress=None,
     threads: int | None = 1,
+    device: str | None = None,
 ) -> CertificateReport:
     """Compute both certificates of a run folder and write ``RUN_DIR/certificate.json``.
 
@@ -136,11 +138,18 @@ def certify_run(
         a live counter of cells and the level proven so far on a terminal).
     threads : int or None, keyword-only
         Torch threads of the formal verification (see :func:`~nldpc.certificates.verify_region`).
+    device : str, optional, keyword-only
+        Torch device of the statistical certificate's rollouts (e.g. ``"cuda"``). The formal
+        verification always runs on the CPU in float64: its outward rounding is reasoned about
+        for the CPU's IEEE arithmetic (``nextafter`` after every operation) and is not claimed
+        for a GPU's kernels.
 
     When the formal part cannot run (:class:`~nldpc.certificates.UnsupportedModelError`, e.g. a
     nonlinear plant), the statistical part is still computed and written, and the formal part is
     recorded as not available with the reason.
     """
+    if device is not None:
+        check_device(device, field="device")
     if not isinstance(run, TrainedRun):
         run = load(run)
     samples_needed(0.5, delta)  # validates delta before any work
@@ -169,7 +178,8 @@ def certify_run(
               "ball": ball, "margin": margin, "time_limit": time_limit, "compare_time_limit": compare_time_limit,
               "rtol": rtol, "ball_norm": "inf", "run_dir": str(run.run_dir) if run.run_dir else None,
               "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-              "versions": versions(), "threads": torch.get_num_threads()}
+              "versions": versions(), "threads": torch.get_num_threads(),
+              "device": str(device or "cpu"), "verifier_device": "cpu"}
     region, comp, unavailable = None, [], None
     if formal:
         say(f"formal: largest verified sublevel set of the learned V (time limit {time_limit:g} s)")
@@ -199,7 +209,7 @@ def certify_run(
         say(f"statistical: {m} rollouts of {steps} steps")
         stat = statistical_certificate(problem, policy, V, m=m, delta=delta, steps=steps,
                                        distribution=distribution, level=level, seed=seed,
-                                       ball=params["ball"])
+                                       ball=params["ball"], device=device)
         params["ball"] = stat.ball
     report = CertificateReport(params, stat, region, tuple(comp), unavailable)
     if write and run.run_dir is not None:

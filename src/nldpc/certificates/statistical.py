@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
+from ..evaluation import on_device
 from ..problem import ControlProblem, InitialStates, UniformStates
 from ..rollout import closed_loop
 from ..sets import Box
@@ -236,6 +237,7 @@ def statistical_certificate(
     terminal: Box | str | None = "problem",
     batch_size: int = 8192,
     failing_examples: int = 5,
+    device: str | torch.device | None = None,
 ) -> StatisticalCertificate:
     """Theorem 1 of the paper on ``m`` fresh closed-loop rollouts.
 
@@ -261,6 +263,9 @@ def statistical_certificate(
         and, without one, the ball ``|x|_inf <= ball``; ``None`` drops the requirement.
     batch_size : int, keyword-only
         Trajectories rolled out together.
+    device : str or torch.device, optional, keyword-only
+        Roll out on this device (copies of the plant and the networks; e.g. ``"cuda"``); the
+        samples are drawn on the CPU from ``seed`` as without it, so the states are the same.
 
     Returns
     -------
@@ -280,6 +285,10 @@ def statistical_certificate(
         "the terminal box " + ", ".join(f"[{a:g}, {b:g}]" for a, b in zip(
             terminal.lower.tolist(), terminal.upper.tolist(), strict=True)) if isinstance(terminal, Box)
         else "the terminal set")
+    sampler = lyapunov  # {V <= c} is sampled on the CPU, from the CPU generator
+    if device is not None:
+        problem, policy, lyapunov = on_device(problem, policy, lyapunov, device)
+    dev = next(iter(policy.parameters())).device
     gen = torch.Generator().manual_seed(int(seed))
     counts = dict.fromkeys((*CAUSES, "any"), 0)
     examples: list = []
@@ -292,11 +301,11 @@ def statistical_certificate(
             b = min(batch_size, m - done)
             if dist is None:
                 region = box if box is not None else problem.state_set
-                x0 = _sublevel_sample(region, lyapunov, float(level), b, gen, dtype)
+                x0 = _sublevel_sample(region, sampler, float(level), b, gen, dtype)
             else:
                 x0 = dist.sample(b, generator=gen)
             x0 = x0.to(dtype)
-            traj = closed_loop(plant, policy, x0, steps)
+            traj = closed_loop(plant, policy, x0.to(dev), steps)
             X, U = traj.x, traj.u
             nx = X.shape[-1]
             flat = X.reshape(-1, nx)
@@ -308,13 +317,13 @@ def statistical_certificate(
                 "input": ~problem.input_set.contains(U).all(1),
                 "decrease": ((Vk[:, 1:] >= Vk[:, :-1]) & (X[:, :-1].abs().amax(-1) >= ball)).any(1),
                 "terminal": (~terminal.contains(X[:, -1]) if terminal is not None
-                             else torch.zeros(b, dtype=torch.bool)),
+                             else torch.zeros(b, dtype=torch.bool, device=dev)),
             }
             anyb = bad["state"] | bad["input"] | bad["decrease"] | bad["terminal"]
             for k, v in bad.items():
                 counts[k] += int(v.sum())
             counts["any"] += int(anyb.sum())
-            for i in torch.nonzero(anyb).flatten()[: max(0, failing_examples - len(examples))].tolist():
+            for i in torch.nonzero(anyb.cpu()).flatten()[: max(0, failing_examples - len(examples))].tolist():
                 examples.append((tuple(x0[i].tolist()), tuple(k for k in CAUSES if bool(bad[k][i]))))
             done += b
     seconds = time.perf_counter() - t0

@@ -48,6 +48,26 @@ def add_trust_argument(parser: argparse.ArgumentParser) -> None:
                              "against the hash recorded at training); without it such a run is refused, nothing run")
 
 
+def device_name(text: str) -> str:
+    """``argparse`` type: a torch device name ('cpu', 'cuda', 'cuda:1'), checked to exist here."""
+    try:
+        dev = torch.device(text)
+    except (RuntimeError, ValueError):
+        raise argparse.ArgumentTypeError(f"expected a torch device such as 'cpu', 'cuda' or 'cuda:0', "
+                                         f"got {text!r}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise argparse.ArgumentTypeError(f"{text!r}: CUDA is not available here (no GPU, or a CPU-only torch)")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise argparse.ArgumentTypeError(f"{text!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return text
+
+
+def add_device_argument(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--device``: where the networks and the rollouts run."""
+    parser.add_argument("--device", type=device_name, default=None, metavar="DEVICE",
+                        help=f"torch device, e.g. cpu or cuda ({what})")
+
+
 def load_run(args):
     """``nldpc.load(args.run_dir)`` with the trust the command line gave."""
     from ..run.folder import load
@@ -108,31 +128,48 @@ class _StopOnSignal:
 
 def _cmd_train(args) -> int:
     from ..run.experiment import resume_run, train_run
+    from .distributed import join_group, launched, leave_group
 
     resume = getattr(args, "resume", None)
+    device = getattr(args, "device", None)
     if resume is not None:
-        if args.config or args.out or args.epochs is not None or args.overwrite:
+        if args.config or args.out or args.epochs is not None or args.overwrite or device is not None:
             raise ConfigError("train --resume RUN_DIR continues a run with its saved config and folder: "
-                              "give no CONFIG, --out or --epochs (nor --overwrite) with it")
+                              "give no CONFIG, --out, --epochs or --device (nor --overwrite) with it")
         out = Path(resume)
-        print(f"resuming the run in {out}", file=sys.stderr)
+        device = load_config(out / "config.toml").training.device if (out / "config.toml").is_file() else "cpu"
     else:
         if not args.out:
             raise ConfigError("train: give --out RUN_DIR (a new run) or --resume RUN_DIR (an interrupted one)")
         cfg, path = _config(args.config)
-        if args.epochs is not None:
+        overrides = {"epochs": args.epochs} if args.epochs is not None else {}
+        if device is not None:
+            overrides["device"] = device
+        if overrides:
             from ..run.config import with_overrides
 
-            cfg = with_overrides(cfg, training={"epochs": args.epochs})
+            cfg = with_overrides(cfg, training=overrides)
         out = Path(args.out)
-        print(f"training {cfg.name} from {path} into {out}", file=sys.stderr)
-    with _StopOnSignal() as stop:
-        if resume is not None:
-            run = resume_run(out, progress=not args.quiet, stop=stop, trust_code=args.trust_plant_code,
-                             tensorboard=args.tensorboard)
-        else:
-            run = train_run(cfg, out, progress=not args.quiet, source=str(path), stop=stop,
-                            overwrite=args.overwrite, tensorboard=args.tensorboard)
+        device = cfg.training.device
+    group = join_group(device) if launched() else None
+    lead = group is None or group.rank() == 0
+    args.lead = lead  # nldpc run: the other ranks end after training
+    try:
+        if lead:
+            ranks = f" on {group.size()} processes" if group is not None else ""
+            print(f"resuming the run in {out}{ranks}" if resume is not None
+                  else f"training {cfg.name} from {path} into {out}{ranks}", file=sys.stderr)
+        with _StopOnSignal() as stop:
+            if resume is not None:
+                run = resume_run(out, progress=lead and not args.quiet, stop=stop, trust_code=args.trust_plant_code,
+                                 tensorboard=args.tensorboard, group=group)
+            else:
+                run = train_run(cfg, out, progress=lead and not args.quiet, source=str(path), stop=stop,
+                                overwrite=args.overwrite, tensorboard=args.tensorboard, group=group)
+    finally:
+        leave_group(group)
+    if not lead:
+        return 0
     t = run.training
     if t.status == "interrupted":
         print(f"{t.message}; the best weights so far (epoch {t.best_epoch}) are in "
@@ -159,7 +196,7 @@ def _cmd_evaluate(args) -> int:
         except (ValueError, ImportError) as exc:
             print(f"error: --against: {exc}", file=sys.stderr)
             return 2
-    results = evaluate_run(run)
+    results = evaluate_run(run, device=getattr(args, "device", None))
     _print_metrics(results, comps if against else None)
     print(f"metrics written to {Path(args.run_dir) / 'metrics.json'}"
           + (f" and {Path(args.run_dir) / 'comparison.json'}" if against else ""), file=sys.stderr)
@@ -173,6 +210,8 @@ def _cmd_run(args) -> int:
 
     step(1, "training")
     _cmd_train(args)
+    if not args.lead:  # another torchrun rank: rank 0 evaluates, certifies and reports
+        return 0
     args.run_dir = args.out
     args.trust_plant_code = True  # the code this command just trained, from the config the user gave
     step(2, "evaluating")
@@ -230,6 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="replace the run in a non-empty --out folder (its model, metrics, certificate, report "
                             "and figures are removed first)")
         s.add_argument("--epochs", type=positive_int, default=None, help="override training.epochs (>= 1)")
+        add_device_argument(s, "override training.device")
         s.add_argument("--quiet", action="store_true", help="no progress output")
         s.add_argument("--tensorboard", metavar="DIR", default=None,
                        help="write TensorBoard event files of every loss term, the dev loss and the learning rate "
@@ -241,6 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--against", default=None, metavar="lqr,mpc",
                    help="also evaluate these baselines on the same states (clipped LQR, implicit OSQP MPC)")
     add_trust_argument(s)
+    add_device_argument(s, "run the closed-loop rollouts there")
     s.add_argument("--mpc-horizon", type=positive_int, default=10, help="horizon N of the implicit MPC (default 10)")
     s.add_argument("--timed-states", type=int, default=20,
                    help="time the policy and the LQR per step along this many closed loops (default 20)")
@@ -272,7 +313,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _threads(args.threads)
     handlers = {"train": _cmd_train, "evaluate": _cmd_evaluate, "run": _cmd_run}
+    from .distributed import COMMANDS, launched
+
     try:
+        if args.command not in COMMANDS and launched():
+            raise ConfigError(f"nldpc {args.command} runs in one process: torchrun (WORLD_SIZE > 1) is for "
+                              f"{' and '.join(COMMANDS)}; start it without torchrun")
         if args.command in handlers:
             return handlers[args.command](args)
         return _extension(args.command).run(args)

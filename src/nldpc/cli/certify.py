@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import add_trust_argument, load_run
+from . import add_trust_argument, device_name, load_run
 
 HELP = "stability certificates of a trained run (statistical and formally verified)"
 
@@ -56,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-formal", action="store_true", help="skip the formal verification")
     parser.add_argument("--quiet", action="store_true", help="no progress (phases and the verifier's search)")
     parser.add_argument("--no-statistical", action="store_true", help="skip the statistical certificate")
+    parser.add_argument("--device", type=device_name, default=None, metavar="DEVICE",
+                        help="torch device of the statistical certificate's rollouts, e.g. cuda (the formal "
+                             "verification always runs on the CPU in float64, where its outward rounding holds)")
     add_trust_argument(parser)
 
 
@@ -71,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
             load_run(args), m=args.m, delta=args.delta, steps=args.steps, distribution=args.distribution,
             seed=args.seed, ball=args.ball, margin=args.margin, time_limit=args.time_limit,
             compare_time_limit=args.compare_time_limit, statistical=not args.no_statistical,
-            formal=not args.no_formal, compare=not args.no_compare,
+            formal=not args.no_formal, compare=not args.no_compare, device=args.device,
             progress=None if args.quiet else (lambda s: print(s, file=sys.stderr)),
             search_progress=None if args.quiet else SearchProgress(stream=sys.stderr))
     except ValueError as exc:  # includes CorruptFileError and UnsupportedModelError

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from ..comparison import BASELINES, Comparison, compare, parse_against
-from ..evaluation import EvaluationResult, evaluate, uniform_box_states
+from ..evaluation import EvaluationResult, check_device, evaluate, on_device, uniform_box_states
 from ..sets import Box
 from .folder import TrainedRun, load, made_from, write_json
 
@@ -43,30 +43,48 @@ def reference_costs(problem, x0: torch.Tensor, steps: int):
         return None
 
 
-def evaluate_run(run: TrainedRun | str | Path, *, write: bool = True) -> dict[str, EvaluationResult]:
+def evaluate_run(run: TrainedRun | str | Path, *, write: bool = True,
+                 device: str | None = None) -> dict[str, EvaluationResult]:
     """Evaluate a trained run on held-out states uniform in each box of ``evaluation.boxes``.
 
     The states come from ``evaluation.seed``, independent of the training seed. Where the
     problem is linear with box constraints (and a QP solver is installed) rates are on the
     stabilizable states and the cost is compared with the optimal constrained cost.
 
+    Parameters
+    ----------
+    run : TrainedRun or path
+    write : bool, keyword-only
+        Write ``metrics.json``.
+    device : str, optional, keyword-only
+        Roll out on this torch device (copies of the networks and the plant; e.g. ``"cuda"``).
+
     Returns
     -------
     dict of str to EvaluationResult
         Keyed by region, e.g. ``"|x_i| <= 4"``; also written to ``metrics.json``.
+
+    Raises
+    ------
+    ValueError
+        If ``device`` does not exist here (e.g. ``"cuda"`` without a GPU).
     """
+    if device is not None:
+        check_device(device, field="device")
     if not isinstance(run, TrainedRun):
         run = load(run)
     ec = run.config.evaluation
-    problem = run.problem
+    problem, policy, lyapunov = run.problem, run.policy, run.lyapunov
+    if device is not None:
+        problem, policy, lyapunov = on_device(problem, policy, lyapunov, device)
     out: dict[str, EvaluationResult] = {}
     for i, b in enumerate(ec.boxes):
         region = f"|x_i| <= {b:g}"
         box = Box.symmetric(b, problem.nx)
         x0 = uniform_box_states(box, ec.count, seed=ec.seed + i)
-        ref = reference_costs(problem, x0, ec.steps)
+        ref = reference_costs(run.problem, x0, ec.steps)  # on the CPU: the QP solver reads numpy arrays
         out[region] = evaluate(
-            problem, run.policy, run.lyapunov, x0, steps=ec.steps, reach_tol=ec.reach_tol, ball=ec.ball,
+            problem, policy, lyapunov, x0, steps=ec.steps, reach_tol=ec.reach_tol, ball=ec.ball,
             stabilizable=None if ref is None else ref.feasible,
             optimal_cost=None if ref is None else ref.cost, region=region,
         )
@@ -112,7 +130,7 @@ def compare_run(
     for i, b in enumerate(ec.boxes):
         region = f"|x_i| <= {b:g}"
         x0 = uniform_box_states(Box.symmetric(b, problem.nx), ec.count, seed=ec.seed + i)
-        ref = reference_costs(problem, x0, ec.steps)
+        ref = reference_costs(run.problem, x0, ec.steps)  # on the CPU: the QP solver reads numpy arrays
         out[region] = compare(
             problem, run.policy, run.lyapunov, x0, against=against, steps=ec.steps, reach_tol=ec.reach_tol,
             ball=ec.ball, stabilizable=None if ref is None else ref.feasible,

@@ -51,6 +51,17 @@ from .folder import (
     read_json,
     save_model,
 )
+from .parallel import (
+    FollowerLog,
+    Session,
+    agreed_stop,
+    broadcast_object,
+    is_lead,
+    receive_session,
+    send_failure,
+    send_session,
+    to_cpu,
+)
 from .plant_code import PLANT_DIR, folder_config, pin_plant_code, trusted_config
 from .recipe import derive_config
 from .storage import CorruptFileError, atomic_write_text, load_tensors, save_tensors
@@ -106,7 +117,7 @@ def _status(run_dir: Path) -> str | None:
 
 def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = True, source: str | None = None,
               stop: Callable[[], bool] | None = None, overwrite: bool = False,
-              tensorboard: str | Path | None = None) -> TrainedRun:
+              tensorboard: str | Path | None = None, group=None) -> TrainedRun:
     """Train the experiment of ``cfg`` into ``run_dir``.
 
     Everything is built and validated before anything is written. A folder that is not empty
@@ -135,11 +146,15 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
     tensorboard : str or Path, optional, keyword-only
         Write TensorBoard event files there (relative to the working directory), instead of
         ``logging.tensorboard`` of ``cfg`` (relative to ``run_dir``); needs the extra ``tensorboard``.
+    group : ProcessGroup, optional, keyword-only
+        Train data-parallel over this ``torch.distributed`` group (every rank calls this with
+        the same arguments): rank 0 alone checks and writes ``run_dir`` and shows progress, the
+        others get the session from it (:mod:`nldpc.run.parallel`). ``None``: one process.
 
     Returns
     -------
     TrainedRun
-        ``run.info["training"]["status"]`` is ``"complete"`` or ``"interrupted"``.
+        ``run.info["training"]["status"]`` is ``"complete"`` or ``"interrupted"`` (on every rank).
 
     Raises
     ------
@@ -153,6 +168,31 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
         After the best weights so far were saved with ``"status": "interrupted"``.
     """
     run_dir = Path(run_dir)
+    if not is_lead(group):
+        return _follow(run_dir, group, stop)
+    try:
+        build_cfg, cfg, splits, built, tb = _prepare_new(cfg, run_dir, source=source, overwrite=overwrite,
+                                                         tensorboard=tensorboard)
+    except BaseException as exc:
+        send_failure(exc, group)
+        raise
+    send_session(Session(build_cfg, cfg, splits), group)
+    return _session(cfg, run_dir, built, splits, None, progress=progress, stop=stop, tensorboard=tb, group=group)
+
+
+def _follow(run_dir: Path, group, stop: Callable[[], bool] | None) -> TrainedRun:
+    """A follower's part of a run that rank 0 prepared (:func:`train_run`, :func:`resume_run`)."""
+    spec = receive_session(group)
+    if spec.finished is not None:
+        return spec.finished
+    built = _build(spec.build_config, None)
+    return _session(spec.config, run_dir, built, spec.splits, spec.checkpoint, progress=False, stop=stop,
+                    group=group)
+
+
+def _prepare_new(cfg: ExperimentConfig, run_dir: Path, *, source: str | None, overwrite: bool,
+                 tensorboard: str | Path | None):
+    """:func:`train_run` up to the session: every check, then the folder's config and splits."""
     _check_target(run_dir, overwrite)
     tb = _tensorboard_dir(cfg, run_dir, tensorboard)
     try:
@@ -174,10 +214,10 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
         raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
     run_dir.mkdir(parents=True, exist_ok=True)
     _clear_run(run_dir)
-    cfg = folder_config(cfg, run_dir)
+    build_cfg, cfg = cfg, folder_config(cfg, run_dir)
     atomic_write_text(run_dir / "config.toml", config_to_toml(cfg))
     save_tensors(run_dir / "splits.safetensors", {"train": splits.train, "dev": splits.dev, "test": splits.test})
-    return _session(cfg, run_dir, built, splits, None, progress=progress, stop=stop, tensorboard=tb)
+    return build_cfg, cfg, splits, built, tb
 
 
 def _tensorboard_dir(cfg: ExperimentConfig, run_dir: Path, override: str | Path | None) -> Path | None:
@@ -227,7 +267,7 @@ def _check_target(run_dir: Path, overwrite: bool) -> None:
 
 
 def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[], bool] | None = None,
-               trust_code: bool = False, tensorboard: str | Path | None = None) -> TrainedRun:
+               trust_code: bool = False, tensorboard: str | Path | None = None, group=None) -> TrainedRun:
     """Continue an interrupted run from its last checkpoint, to the weights of an uninterrupted run.
 
     The config, splits and checkpoint are read from ``run_dir`` and checked against each
@@ -244,6 +284,8 @@ def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[],
         As in :func:`train_run` (without ``tensorboard``, the saved config's ``logging.tensorboard``).
     trust_code : bool, keyword-only
         Allow running the run's plant code (see :func:`nldpc.load`).
+    group : ProcessGroup, optional, keyword-only
+        As in :func:`train_run`: rank 0 reads and checks the folder and sends the checkpoint.
 
     Returns
     -------
@@ -259,6 +301,23 @@ def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[],
         If the saved config no longer builds, or the run diverged (resuming would repeat it).
     """
     run_dir = Path(run_dir)
+    if not is_lead(group):
+        return _follow(run_dir, group, stop)
+    try:
+        prepared = _prepare_resume(run_dir, trust_code=trust_code, tensorboard=tensorboard)
+    except BaseException as exc:
+        send_failure(exc, group)
+        raise
+    if isinstance(prepared, TrainedRun):
+        send_session(Session(None, None, None, finished=prepared), group)
+        return prepared
+    build_cfg, cfg, built, splits, ckpt, tb = prepared
+    send_session(Session(build_cfg, cfg, splits, ckpt), group)
+    return _session(cfg, run_dir, built, splits, ckpt, progress=progress, stop=stop, tensorboard=tb, group=group)
+
+
+def _prepare_resume(run_dir: Path, *, trust_code: bool, tensorboard: str | Path | None):
+    """:func:`resume_run` up to the session: the complete run, or what the session starts from."""
     if not run_dir.is_dir():
         raise CorruptFileError(f"{run_dir}: no such run folder")
     cfg_path = run_dir / "config.toml"
@@ -272,7 +331,8 @@ def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[],
         raise ConfigError(f"{run_dir}: {msg or 'training diverged'}; resuming would repeat it: "
                           "change the config and train afresh")
     tb = _tensorboard_dir(cfg, run_dir, tensorboard)
-    built = _build(trusted_config(cfg, run_dir, trust_code=trust_code), str(cfg_path))
+    build_cfg = trusted_config(cfg, run_dir, trust_code=trust_code)
+    built = _build(build_cfg, str(cfg_path))
     splits = _saved_splits(run_dir, cfg, built.problem.nx)
     if ckpt is not None:
         for name, digest, saved in (("config.toml", file_sha256(cfg_path), ckpt.config_sha256),
@@ -282,7 +342,7 @@ def resume_run(run_dir: str | Path, *, progress: bool = True, stop: Callable[[],
                 raise CorruptFileError(f"{run_dir / name}: does not match {run_dir / CHECKPOINT} (changed or "
                                        "damaged since the checkpoint was written)")
     _cut_logs(run_dir, cfg, ckpt)
-    return _session(cfg, run_dir, built, splits, ckpt, progress=progress, stop=stop, tensorboard=tb)
+    return build_cfg, cfg, built, splits, ckpt, tb
 
 
 def _saved_splits(run_dir: Path, cfg: ExperimentConfig, nx: int) -> Splits:
@@ -321,8 +381,12 @@ def _cut_logs(run_dir: Path, cfg: ExperimentConfig, ckpt: Checkpoint | None) -> 
 
 
 def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits, ckpt: Checkpoint | None, *,
-             progress: bool, stop: Callable[[], bool] | None, tensorboard: Path | None = None) -> TrainedRun:
+             progress: bool, stop: Callable[[], bool] | None, tensorboard: Path | None = None,
+             group=None) -> TrainedRun:
     """One training session of a run folder, from scratch or from ``ckpt``, ending in :func:`save_model`.
+
+    With a process ``group`` every rank runs this; rank 0 (the lead) alone writes (see
+    :mod:`nldpc.run.parallel`), and every collective call comes at the same point on all ranks.
 
     ``ckpt`` may be of the joint phase (:func:`train`, then the ``V``-only phase from its
     start) or of the ``V``-only phase (:func:`refine_lyapunov`: the policy is the frozen
@@ -332,8 +396,11 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
     problem, policy, lyapunov = built.problem, built.policy, built.lyapunov
     fit_problem = training_problem(problem, cfg.constraints.training_margin)
     where = run_dir / CHECKPOINT
+    lead = is_lead(group)
+    if group is not None:  # a stop on one rank (Ctrl-C, SIGTERM) stops all of them after the same epoch
+        stop = agreed_stop(stop, group)
     hashes = {"config_sha256": file_sha256(run_dir / "config.toml"),
-              "splits_sha256": file_sha256(run_dir / "splits.safetensors")}
+              "splits_sha256": file_sha256(run_dir / "splits.safetensors")} if lead else {}
     in_v = ckpt is not None and ckpt.phase == "lyapunov"  # resuming inside the V-only phase
     opt_state, best, v_opt_state, v_best, joint = None, None, None, None, None
     if in_v:
@@ -345,7 +412,7 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
         v_opt_state = optimizer_state_dict(template, ckpt.optimizer, where)
         v_best = BestSoFar(ckpt.best.epoch, ckpt.best.dev_loss, {"lyapunov": ckpt.best.weights["lyapunov"]})
         joint = dict(ckpt.joint)
-    else:
+    elif lead:
         (run_dir / LYAPUNOV_LOG).unlink(missing_ok=True)  # a V-only phase of this run starts afresh
     if ckpt is not None and not in_v:
         for module, current, best_w in ((policy, ckpt.policy, ckpt.best.weights["policy"]),
@@ -354,9 +421,13 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
             load_weights(module, current, where)
         template = adamw([*policy.parameters(), *lyapunov.parameters()], lr=t.lr, weight_decay=t.weight_decay)
         opt_state, best = optimizer_state_dict(template, ckpt.optimizer, where), ckpt.best
-    log = None if in_v else RunLog(run_dir, every=t.checkpoint_every, total=t.epochs, **hashes,
-                                   seconds_before=ckpt.train_seconds if ckpt else 0.0, stop_requested=stop,
-                                   append=ckpt is not None)
+    if in_v:
+        log = None
+    elif lead:
+        log = RunLog(run_dir, every=t.checkpoint_every, total=t.epochs, **hashes,
+                     seconds_before=ckpt.train_seconds if ckpt else 0.0, stop_requested=stop, append=ckpt is not None)
+    else:
+        log = FollowerLog(stop)
     vlog: RunLog | None = None
     start = ckpt.epoch if ckpt else 0
     v_start = start if in_v else 0
@@ -366,7 +437,8 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
         summary = {"resumed_from_epoch": start} if ckpt else {}
     phase = "lyapunov" if in_v else "joint"
     status, message = "complete", ""
-    callbacks = _callbacks(cfg, progress, tensorboard)  # closed in the finally below
+    callbacks = _callbacks(cfg, progress, tensorboard) if lead else []  # closed in the finally below
+    mult = _multipliers(cfg, fit_problem, run_dir, start, group) if not in_v else None
     t0 = time.perf_counter()
     try:
         if not in_v:
@@ -376,8 +448,7 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
                 rollout=t.rollout, rollout_steps=t.rollout_steps or None, lr_schedule=t.lr_schedule,
                 grad_clip=t.grad_clip or None, seed=cfg.seed, device=t.device, progress=False, on_epoch=log,
                 start_epoch=start, optimizer_state=opt_state, best=best, stop=lambda: log.stopped,
-                callbacks=callbacks,
-                multipliers=_multipliers(cfg, fit_problem, run_dir, start),
+                callbacks=callbacks, multipliers=mult, group=group,
             )
             joint = {"best_epoch": result.best_epoch, "best_dev_loss": result.best_dev_loss,
                      "train_seconds": (ckpt.train_seconds if ckpt else 0.0) + result.seconds}
@@ -393,15 +464,17 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
                 for m in (policy, lyapunov, problem.plant):
                     m.to(t.device)
             # Seeded, and a function of the frozen policy only: a resumed phase gets the same states.
-            tr, dv, extra = _refinement_states(cfg, problem, policy, splits)
+            tr, dv, extra = _refinement_states(cfg, problem, policy, splits) if lead else (None, None, None)
+            if group is not None:  # computed once, by the lead
+                tr, dv, extra = broadcast_object((tr, dv, extra), group)
             v_before = ckpt.train_seconds - joint["train_seconds"] if in_v else 0.0  # V seconds of earlier sessions
             vlog = RunLog(run_dir, every=t.checkpoint_every, total=t.lyapunov_epochs, **hashes,
                           seconds_before=joint["train_seconds"] + v_before, stop_requested=stop, append=in_v,
-                          phase="lyapunov", joint=joint)
+                          phase="lyapunov", joint=joint) if lead else FollowerLog(stop)
             ref = refine_lyapunov(fit_problem, policy, lyapunov, tr, dv, epochs=t.lyapunov_epochs,
                                   lr=t.lyapunov_lr, steps=t.lyapunov_steps, device=t.device, progress=False,
                                   on_epoch=vlog, start_epoch=v_start, optimizer_state=v_opt_state, best=v_best,
-                                  stop=lambda: vlog.stopped, callbacks=callbacks)
+                                  stop=lambda: vlog.stopped, callbacks=callbacks, group=group)
             summary.update({"lyapunov_best_epoch": ref.best_epoch, "lyapunov_dev_penalty": ref.best_dev_loss,
                             "lyapunov_seconds": v_before + ref.seconds, **extra})
             summary["train_seconds"] = joint["train_seconds"] + v_before + ref.seconds
@@ -438,7 +511,7 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
         else:
             restored = _restore_best(policy, lyapunov, log.best or best, summary)
             when = f"epoch {log.epoch + 1}"
-        if restored:
+        if restored and lead:
             summary.update({"status": "interrupted", "message": f"interrupted during {when}; "
                             f"continue with `nldpc train --resume {run_dir}`"})
             _save(cfg, run_dir, problem, policy, lyapunov, summary, t0)
@@ -450,14 +523,23 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
             if lg is not None:
                 lg.close()
     summary.update({"status": status, "message": message})
-    run = _save(cfg, run_dir, problem, policy, lyapunov, summary, t0)
+    if lead:
+        run = _save(cfg, run_dir, problem, policy, lyapunov, summary, t0)
+    else:
+        to_cpu(policy, lyapunov, problem.plant)
+        run = TrainedRun(cfg, problem, policy, lyapunov, run_dir, {})
+    if group is not None:  # every rank returns the lead's model.json
+        run = dataclasses.replace(run, info=broadcast_object(run.info if lead else None, group))
     if status == "diverged":
         raise TrainingDiverged(summary["diverged_epoch"], summary["diverged_term"])
     return run
 
 
-def _multipliers(cfg: ExperimentConfig, problem: ControlProblem, run_dir: Path, start: int):
-    """The adaptive penalty weights of ``training.multipliers``, restored from the log when resuming."""
+def _multipliers(cfg: ExperimentConfig, problem: ControlProblem, run_dir: Path, start: int, group=None):
+    """The adaptive penalty weights of ``training.multipliers``, restored from the log when resuming.
+
+    With a process ``group`` the lead reads the log and sends the record to the other ranks.
+    """
     t = cfg.training
     if t.multipliers == "none":
         return None
@@ -466,7 +548,10 @@ def _multipliers(cfg: ExperimentConfig, problem: ControlProblem, run_dir: Path, 
 
     mult = DualAscent(problem, rate=t.multiplier_rate, max_factor=t.multiplier_max)
     if start:
-        mult.restore(read_log(run_dir / LOG, upto=start)[-1]["dev"])
+        record = read_log(run_dir / LOG, upto=start)[-1]["dev"] if is_lead(group) else None
+        if group is not None:
+            record = broadcast_object(record, group)
+        mult.restore(record)
     return mult
 
 

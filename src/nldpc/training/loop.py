@@ -143,6 +143,7 @@ def train(
     stop: Callable[[], bool] | None = None,
     callbacks: Sequence[TrainingCallback] = (),
     multipliers=None,
+    group=None,
 ) -> TrainingResult:
     """Train policy and Lyapunov function jointly with AdamW (paper Algorithm 1).
 
@@ -192,6 +193,12 @@ def train(
         Adaptive penalty weights (:mod:`nldpc.training.multipliers`): the epochs train on
         ``multipliers.problem()``, updated from every epoch's dev terms; model selection uses
         ``multipliers.score``, and the weights go into the dev record as ``"w_Q_h"`` ...
+    group : ProcessGroup, optional, keyword-only
+        Train data-parallel over this ``torch.distributed`` group (:mod:`nldpc.training.distributed`):
+        every rank passes the same arguments, takes its share of every batch and of the dev
+        split, and ends with the same weights (rank ``0``'s initial weights are broadcast
+        first). ``stop`` and ``on_epoch`` must then agree across ranks (a collective ``stop``:
+        :func:`~nldpc.training.distributed.agreed_stop`). ``None``: one process.
 
     Returns
     -------
@@ -209,6 +216,10 @@ def train(
     problem.plant.to(device)
     X = train_states.to(device)
     Xdev = dev_states.to(device)
+    if group is not None:  # DDP semantics: every rank starts from rank 0's weights
+        from .distributed import broadcast_modules
+
+        broadcast_modules(group, policy, lyapunov)
     params = list(policy.parameters()) + list(lyapunov.parameters())
     opt = adamw(params, lr=lr, weight_decay=weight_decay)
     if optimizer_state is not None:
@@ -218,7 +229,7 @@ def train(
         torch.randperm(X.shape[0], generator=gen)
     step = _EpochStep(problem, policy, lyapunov, opt, params, grad_clip=grad_clip,
                       batch_size=X.shape[0] if not batch_size else min(int(batch_size), X.shape[0]),
-                      loss_kw={"rollout": rollout, "steps": rollout_steps})
+                      loss_kw={"rollout": rollout, "steps": rollout_steps}, group=group)
     if multipliers is not None:
         step.problem = multipliers.problem()
     select = _Selection.start(policy, lyapunov, start_epoch, best)
@@ -296,6 +307,7 @@ class _EpochStep:
     grad_clip: float | None
     batch_size: int
     loss_kw: dict
+    group: object = None
 
     def _diverged(self, good: dict, epoch: int, term: str) -> TrainingDiverged:
         _restore(self.policy, self.lyapunov, good)
@@ -303,6 +315,8 @@ class _EpochStep:
 
     def run(self, X: torch.Tensor, perm: torch.Tensor, epoch: int, good: dict) -> dict[str, float]:
         """Train on ``X`` in the order ``perm``; the epoch's loss terms, weighted by batch size."""
+        if self.group is not None:
+            return self._run_sharded(X, perm, epoch, good)
         bs, sums = self.batch_size, {}
         for start in range(0, X.shape[0], bs):
             batch = X[perm[start:start + bs]] if bs < X.shape[0] else X
@@ -322,14 +336,77 @@ class _EpochStep:
                 sums[k] = sums.get(k, 0.0) + w * v
         return sums
 
+    def _run_sharded(self, X: torch.Tensor, perm: torch.Tensor, epoch: int, good: dict) -> dict[str, float]:
+        """:meth:`run` over the ranks of ``group``: each its share of every batch, one reduction a step."""
+        from .distributed import reduce_step
+
+        bs, sums = self.batch_size, {}
+        for start in range(0, X.shape[0], bs):
+            idx = perm[start:start + bs] if bs < X.shape[0] else None
+            n = X.shape[0] if idx is None else idx.shape[0]
+            self.opt.zero_grad(set_to_none=True)
+            local = self._local_terms(X, idx, n, grad=True)
+            items = dict(zip(_TERM_NAMES, reduce_step(self.params, local, self.group).tolist(), strict=True))
+            bad = _first_nonfinite(items)
+            if bad is not None:
+                raise self._diverged(good, epoch, bad)
+            if self.grad_clip:
+                torch.nn.utils.clip_grad_norm_(self.params, self.grad_clip)
+            self.opt.step()
+            if not _finite(self.policy, self.lyapunov):
+                raise self._diverged(good, epoch, "parameters")
+            w = n / X.shape[0]
+            for k, v in items.items():
+                sums[k] = sums.get(k, 0.0) + w * v
+        return sums
+
+    def _local_terms(self, X: torch.Tensor, idx: torch.Tensor | None, n: int, *, grad: bool) -> torch.Tensor:
+        """This rank's loss terms on its share of the batch ``X[idx]`` (``X`` if ``idx`` is ``None``), weighted.
+
+        The weight is the share's fraction of the ``n`` states of the batch, so that the sum over
+        ranks is the loss of the whole batch; with ``grad``, ``weight * total`` is back-propagated.
+        """
+        from .distributed import share, world
+
+        rank, size = world(self.group)
+        lo, hi = share(n, rank, size)
+        if hi == lo:  # fewer states than ranks: this one adds nothing
+            return torch.zeros(len(_TERM_NAMES), dtype=torch.float64)
+        batch = X[lo:hi] if idx is None else X[idx[lo:hi]]
+        w = (hi - lo) / n
+        with torch.set_grad_enabled(grad):
+            terms, _ = nldpc_loss(self.problem, self.policy, self.lyapunov, batch, **self.loss_kw)
+            if grad:
+                (terms.total * w).backward()
+        return torch.stack([getattr(terms, k).detach().double() for k in _TERM_NAMES]).cpu() * w
+
     def dev(self, Xdev: torch.Tensor, epoch: int, good: dict) -> dict[str, float]:
         """Every loss term on the dev split (no gradient)."""
+        if self.group is not None:
+            from .distributed import reduce_values
+
+            local = self._local_terms(Xdev, None, Xdev.shape[0], grad=False)
+            items = dict(zip(_TERM_NAMES, reduce_values(local, self.group).tolist(), strict=True))
+            if not math.isfinite(items["total"]):
+                raise self._diverged(good, epoch, f"dev {_first_nonfinite(items)}")
+            return items
         with torch.no_grad():
             dev = nldpc_loss(self.problem, self.policy, self.lyapunov, Xdev, **self.loss_kw)[0]
         items = dev.items()
         if not math.isfinite(items["total"]):
             raise self._diverged(good, epoch, f"dev {dev.first_nonfinite()}")
         return items
+
+
+_TERM_NAMES = ("total", "objective", "lyapunov", "state", "input", "terminal")  # LossTerms' fields
+
+
+def _first_nonfinite(items: dict[str, float]) -> str | None:
+    """As :meth:`LossTerms.first_nonfinite`, on reduced plain floats (components before ``total``)."""
+    for k in (*_TERM_NAMES[1:], _TERM_NAMES[0]):
+        if not math.isfinite(items[k]):
+            return k
+    return None
 
 
 @dataclass(eq=False)
@@ -371,6 +448,7 @@ def refine_lyapunov(
     best: BestSoFar | None = None,
     stop: Callable[[], bool] | None = None,
     callbacks: Sequence[TrainingCallback] = (),
+    group=None,
 ) -> TrainingResult:
     """Train ``V`` alone on the closed loop of a fixed policy (a second phase after :func:`train`).
 
@@ -406,6 +484,8 @@ def refine_lyapunov(
         As in :func:`train`: checked after every epoch but the last (after ``on_epoch``).
     callbacks : sequence of TrainingCallback, keyword-only
         As in :func:`train`, with ``phase="lyapunov"``.
+    group : ProcessGroup, optional, keyword-only
+        As in :func:`train`: each rank rolls out its share of the train and dev states.
 
     Returns
     -------
@@ -421,13 +501,36 @@ def refine_lyapunov(
     policy.to(device)
     lyapunov.to(device)
     problem.plant.to(device)
+    states, weights = (train_states, dev_states), (1.0, 1.0)
+    if group is not None:  # each rank its share of both splits, its penalty weighted by that share
+        from .distributed import broadcast_modules, share, world
+
+        broadcast_modules(group, policy, lyapunov)
+        rank, size = world(group)
+        bounds = [share(X.shape[0], rank, size) for X in states]
+        weights = tuple((hi - lo) / X.shape[0] for (lo, hi), X in zip(bounds, states, strict=True))
+        states = tuple(X[lo:hi] for (lo, hi), X in zip(bounds, states, strict=True))
     with torch.no_grad():
-        trajs = [closed_loop(problem.plant, policy, X.to(device), steps).x for X in (train_states, dev_states)]
+        trajs = [closed_loop(problem.plant, policy, X.to(device), steps).x for X in states]
     nx = problem.nx
 
     def penalty(x: torch.Tensor) -> torch.Tensor:
         v = lyapunov(x.reshape(-1, nx)).reshape(x.shape[:2])
         return decrease_penalty(problem, v[:, :-1], v[:, 1:], x[:, :-1])
+
+    if group is not None:
+        from .distributed import reduce_step, reduce_values
+
+        v_params = list(lyapunov.parameters())
+
+        def local(i: int) -> torch.Tensor:  # this rank's weighted share of the penalty (0 without states)
+            if trajs[i].shape[0] == 0:
+                return torch.zeros((), dtype=torch.float64)
+            return penalty(trajs[i]) * weights[i]
+
+        def dev_penalty() -> float:
+            with torch.no_grad():
+                return float(reduce_values(local(1).double().reshape(1), group)[0])
 
     opt = adamw(lyapunov.parameters(), lr=lr, weight_decay=0.0)
     if optimizer_state is not None:
@@ -436,23 +539,38 @@ def refine_lyapunov(
                     start_epoch=start_epoch)
     if best is None:
         best_weights = copy.deepcopy(lyapunov.state_dict())
-        with torch.no_grad():
-            best_dev = float(penalty(trajs[1]))
+        if group is not None:
+            best_dev = dev_penalty()
+        else:
+            with torch.no_grad():
+                best_dev = float(penalty(trajs[1]))
         best_epoch = start_epoch
     else:
         best_epoch, best_dev, best_weights = best.epoch, best.dev_loss, copy.deepcopy(best.weights["lyapunov"])
     stopped_at, history, t0 = None, [], time.perf_counter()
     for epoch in range(start_epoch + 1, epochs + 1):
         te = time.perf_counter()
-        loss = penalty(trajs[0])
-        if not torch.isfinite(loss):
-            lyapunov.load_state_dict(best_weights)
-            raise TrainingDiverged(epoch, "lyapunov")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        with torch.no_grad():
-            dev = float(penalty(trajs[1]))
+        if group is not None:
+            opt.zero_grad(set_to_none=True)
+            part = local(0)
+            if part.requires_grad:
+                part.backward()
+            loss = reduce_step(v_params, part.detach().double().reshape(1), group)[0]
+            if not torch.isfinite(loss):
+                lyapunov.load_state_dict(best_weights)
+                raise TrainingDiverged(epoch, "lyapunov")
+            opt.step()
+            dev = dev_penalty()
+        else:
+            loss = penalty(trajs[0])
+            if not torch.isfinite(loss):
+                lyapunov.load_state_dict(best_weights)
+                raise TrainingDiverged(epoch, "lyapunov")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            with torch.no_grad():
+                dev = float(penalty(trajs[1]))
         if dev < best_dev:
             best_dev, best_epoch, best_weights = dev, epoch, copy.deepcopy(lyapunov.state_dict())
         record = EpochRecord(epoch, {"lyapunov": float(loss.detach())}, {"lyapunov": dev},
