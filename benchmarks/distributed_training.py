@@ -1,0 +1,145 @@
+"""Data-parallel training: one process against ``torchrun --nproc-per-node K`` (gloo), one thread each.
+
+The shipped double-integrator config (``configs/double_integrator.toml``) scaled to ``--states``
+training states (default 100 000) and ``--dev`` dev states, mini-batches of ``--batch-size``,
+``--epochs`` epochs; the ``V``-only phase is off by default (``--lyapunov-epochs``) so that the
+numbers are of the joint loop that the ranks share, and the states are not filtered by the
+stabilizability QP (``stabilizable_only = false``: a QP per state for 10^5 states would dominate).
+Both runs are the command line as a user launches it::
+
+    python -m nldpc --threads 1 train CFG --out ONE
+    python -m torch.distributed.run --standalone --nproc-per-node K -m nldpc --threads 1 train CFG --out K_RANKS
+
+Reported: median and total epoch wall time (from ``train_log.jsonl``), the training seconds and
+the wall time of the whole command (imports and process start included), the best dev loss, the
+largest weight difference between the two runs, and the quality of each on held-out states
+(``nldpc.evaluate_run``). The load average (``/proc/loadavg``) is recorded before and after each
+run: on a shared machine the speed-up is only as good as the cores that were free.
+
+Run::
+
+    .venv/bin/python benchmarks/distributed_training.py --out benchmarks/results/distributed_training.md
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import torch  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _bench  # noqa: E402
+
+import nldpc  # noqa: E402
+from nldpc.run.config import config_to_toml, with_overrides  # noqa: E402
+from nldpc.run.storage import load_tensors  # noqa: E402
+
+
+def load_average() -> str:
+    """The 1, 5 and 15 minute load averages."""
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+
+
+def bench_config(args) -> nldpc.ExperimentConfig:
+    base = nldpc.load_config(_bench.ROOT / "configs" / "double_integrator.toml")
+    return with_overrides(
+        base,
+        initial_states={"n_train": args.states, "n_dev": args.dev, "n_test": 100, "stabilizable_only": False},
+        training={"epochs": args.epochs, "batch_size": args.batch_size, "lyapunov_epochs": args.lyapunov_epochs,
+                  "checkpoint_every": max(1, args.epochs)},
+        evaluation={"count": args.eval_count},
+    )
+
+
+def run(cmd: list[str], out: Path) -> dict:
+    """Run a training command; its timings and the run folder's summary."""
+    before = load_average()
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=_bench.ROOT)
+    wall = time.perf_counter() - t0
+    if proc.returncode:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    log = [json.loads(s) for s in (out / "train_log.jsonl").read_text().splitlines()]
+    info = json.loads((out / "model.json").read_text())["training"]
+    secs = [r["seconds"] for r in log]
+    return {"wall": wall, "epoch_median": statistics.median(secs[1:] or secs), "epochs_total": sum(secs),
+            "train_seconds": info["train_seconds"], "best_epoch": info["best_epoch"],
+            "best_dev": info["best_dev_loss"], "dev": [r["dev"]["total"] for r in log],
+            "load": (before, load_average())}
+
+
+def quality(out: Path) -> dict:
+    res = nldpc.evaluate_run(out, write=False)
+    return {k: v for k, v in res.items()}
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--states", type=int, default=100_000)
+    p.add_argument("--dev", type=int, default=5_000)
+    p.add_argument("--epochs", type=int, default=3)
+    p.add_argument("--batch-size", type=int, default=10_000)
+    p.add_argument("--lyapunov-epochs", type=int, default=0)
+    p.add_argument("--ranks", type=int, default=2)
+    p.add_argument("--eval-count", type=int, default=1000)
+    p.add_argument("--workdir", default=None, help="keep the run folders here (default: a temporary folder)")
+    p.add_argument("--tiny", action="store_true", help="a smoke-test size (no meaningful timing)")
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    if args.tiny:
+        args.states, args.dev, args.epochs, args.batch_size, args.eval_count = 400, 100, 2, 200, 50
+    torch.set_num_threads(1)
+    work = Path(args.workdir or tempfile.mkdtemp(prefix="nldpc-dist-"))
+    work.mkdir(parents=True, exist_ok=True)
+    cfg_path = work / "bench.toml"
+    cfg_path.write_text(config_to_toml(bench_config(args)))
+    py = sys.executable
+    one, many = work / "one", work / f"ranks{args.ranks}"
+    for d in (one, many):
+        if d.exists():
+            import shutil
+
+            shutil.rmtree(d)
+    r1 = run([py, "-m", "nldpc", "--threads", "1", "train", str(cfg_path), "--out", str(one), "--quiet"], one)
+    rk = run([py, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(args.ranks), "-m", "nldpc",
+              "--threads", "1", "train", str(cfg_path), "--out", str(many), "--quiet"], many)
+    w1, wk = load_tensors(one / "model.safetensors")[0], load_tensors(many / "model.safetensors")[0]
+    diff = max(float((w1[k] - wk[k]).abs().max()) for k in w1)
+    scale = max(float(w1[k].abs().max()) for k in w1)
+    q1, qk = quality(one), quality(many)
+    rows = []
+    for name, r, q in (("1 process", r1, q1), (f"torchrun, {args.ranks} ranks (gloo)", rk, qk)):
+        qual = "; ".join(f"{reg}: reach {100 * v.reach_rate:.1f} %, viol. {v.input_violations}/{v.state_violations}, "
+                         f"cost ratio {v.cost_ratio:.3f}" for reg, v in q.items())
+        rows.append([name, f"{r['epoch_median']:.2f}", f"{r['epochs_total']:.1f}", f"{r['train_seconds']:.1f}",
+                     f"{r['wall']:.1f}", f"{r['best_dev']:.6g} (epoch {r['best_epoch']})", qual,
+                     f"{r['load'][0]} -> {r['load'][1]}"])
+    speed = r1["epochs_total"] / rk["epochs_total"]
+    notes = (f"Config: `configs/double_integrator.toml` with {args.states} training and {args.dev} dev states "
+             f"(uniform, not filtered), mini-batches of {args.batch_size}, {args.epochs} epochs, V-only phase "
+             f"{args.lyapunov_epochs} epochs; float32. Quality: `nldpc.evaluate_run` ({args.eval_count} held-out "
+             "states per box, rates on the stabilizable ones).")
+    text = _bench.header("Data-parallel training: one process against torchrun", argv, notes=notes) + "\n"
+    text += _bench.table(["run", "epoch s (median)", "epochs s (sum)", "training s", "command wall s",
+                          "best dev loss", "quality (held-out)", "load average before -> after"], rows)
+    text += (f"\nSpeed-up of the epochs (sum of epoch seconds): {speed:.2f} x on {args.ranks} ranks. "
+             f"Largest weight difference between the runs: {diff:.3g} (largest weight {scale:.3g}); dev loss "
+             f"per epoch, 1 process: {', '.join(f'{v:.6g}' for v in r1['dev'])}; {args.ranks} ranks: "
+             f"{', '.join(f'{v:.6g}' for v in rk['dev'])}.\n")
+    _bench.write(args.out, text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,124 @@
+"""Data-parallel training over 2 gloo ranks, end to end through the command line, against one process.
+
+The ranks are started with ``torch.multiprocessing`` and the environment ``torchrun`` gives each
+worker (``RANK``, ``LOCAL_RANK``, ``WORLD_SIZE``, ``MASTER_ADDR``, ``MASTER_PORT``), and run
+``nldpc.cli.main``: the command line joins the group from those variables as under torchrun.
+They train in float64, where the only difference from one process, the order of the additions
+in the sums over the two shards, stays near 1e-15 per step. (In float32, AdamW's division by
+the root of the second moment turns the rounding of the ``V`` gradients, which are mostly
+cancellation noise near the origin, into steps of the size of the learning rate; the float32
+difference after a few epochs is then ~1e-2, see benchmarks/distributed_training.py.)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+import nldpc
+from conftest import tiny_config_dict
+from nldpc.cli import main
+from nldpc.run.config import config_to_toml
+from nldpc.run.storage import load_tensors
+from nldpc.training.distributed import share
+
+EPOCHS = 4
+# Batches of 32, 32 and 6 states: shards of 16 and 3 states; the V-only phase over the ranks too.
+CONFIG = tiny_config_dict(initial_states={"n_train": 70, "n_dev": 21, "n_test": 4},
+                          training={"epochs": EPOCHS, "batch_size": 32, "checkpoint_every": 1,
+                                    "lyapunov_epochs": 2, "lyapunov_steps": 10})
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rank(rank: int, size: int, ports: tuple[int, int], cfg_path: str, out: str, stop_after: int) -> None:
+    """One torchrun worker: float64; train_run stopped after ``stop_after`` epochs, then ``nldpc train --resume``.
+
+    Both sessions in the same processes (torch imports once), each in its own process group.
+    """
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(size), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(ports[0]))
+    torch.set_num_threads(1)
+    torch.set_default_dtype(torch.float64)
+    from nldpc.cli.distributed import join_group, leave_group
+
+    group = join_group("cpu")
+    epochs = iter(range(1, 10**6))
+    try:  # only rank 1 asks to stop: every rank must stop after the same epoch
+        run = nldpc.train_run(nldpc.load_config(cfg_path), out, progress=False, group=group,
+                              stop=lambda: next(epochs) >= stop_after and rank == 1)
+    finally:
+        leave_group(group)
+    assert run.training.status == "interrupted", run.training
+    os.environ["MASTER_PORT"] = str(ports[1])
+    rc = main(["train", "--resume", out, "--quiet"])
+    assert rc == 0, f"rank {rank}: nldpc train --resume exit status {rc}"
+
+
+def _weights(run_dir) -> dict[str, torch.Tensor]:
+    return load_tensors(run_dir / "model.safetensors")[0]
+
+
+def test_share_splits_every_count_into_contiguous_slices():
+    for n in (0, 1, 5, 70, 71):
+        for size in (1, 2, 3, 8):
+            bounds = [share(n, r, size) for r in range(size)]
+            assert bounds[0][0] == 0 and bounds[-1][1] == n
+            assert all(a[1] == b[0] for a, b in zip(bounds, bounds[1:], strict=False))
+            assert max(hi - lo for lo, hi in bounds) - min(hi - lo for lo, hi in bounds) <= 1
+
+
+def test_two_gloo_ranks_stopped_and_resumed_train_the_one_process_weights(tmp_path):
+    cfg_path = tmp_path / "tiny.toml"
+    cfg_path.write_text(config_to_toml(nldpc.config_from_dict(CONFIG)))
+    one, cut = tmp_path / "one", tmp_path / "cut"
+    before = (torch.get_default_dtype(), torch.get_num_threads())
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(1)
+    try:
+        assert main(["train", str(cfg_path), "--out", str(one), "--quiet"]) == 0
+    finally:
+        torch.set_default_dtype(before[0])
+        torch.set_num_threads(before[1])
+    # Stopped after epoch 2 on a request of rank 1 only, then resumed on 2 ranks by the command line.
+    mp.start_processes(_rank, args=(2, (_free_port(), _free_port()), str(cfg_path), str(cut), 2), nprocs=2,
+                       start_method="spawn")
+    info = json.loads((cut / "model.json").read_text())["training"]
+    assert info["status"] == "complete" and info["resumed_from_epoch"] == 2
+    # Written once, by rank 0: one log line per epoch, the files of a one-process run.
+    assert sorted(p.name for p in cut.iterdir()) == sorted(p.name for p in one.iterdir())
+    lines = (cut / "train_log.jsonl").read_text().splitlines()
+    assert [json.loads(s)["epoch"] for s in lines] == list(range(1, EPOCHS + 1))
+    dev_ref = [json.loads(s)["dev"]["total"] for s in (one / "train_log.jsonl").read_text().splitlines()]
+    assert [json.loads(s)["dev"]["total"] for s in lines] == pytest.approx(dev_ref, rel=1e-12)
+    ref = _weights(one)
+    res = _weights(cut)
+    assert set(res) == set(ref) and all(t.dtype == torch.float64 for t in res.values())
+    diff = max(float((ref[k] - res[k]).abs().max()) for k in ref)
+    assert diff < 1e-9, f"2 ranks (stopped, resumed) differ from one uninterrupted process by {diff:g}"
+
+
+def test_commands_that_run_in_one_process_refuse_torchrun(monkeypatch, capsys):
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    assert main(["evaluate", "no-such-run"]) == 2
+    assert "torchrun" in capsys.readouterr().err
+
+
+def test_train_under_torchrun_without_its_variables_is_refused(monkeypatch, capsys, tmp_path):
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    for k in ("RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        monkeypatch.delenv(k, raising=False)
+    cfg_path = tmp_path / "tiny.toml"
+    cfg_path.write_text(config_to_toml(nldpc.config_from_dict(CONFIG)))
+    assert main(["train", str(cfg_path), "--out", str(tmp_path / "r"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "RANK" in err and "torchrun" in err and not (tmp_path / "r").exists()
