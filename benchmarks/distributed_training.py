@@ -10,8 +10,9 @@ Both runs are the command line as a user launches it::
     python -m nldpc --threads 1 train CFG --out ONE
     python -m torch.distributed.run --standalone --nproc-per-node K -m nldpc --threads 1 train CFG --out K_RANKS
 
-Reported: median and total epoch wall time (from ``train_log.jsonl``), the training seconds and
-the wall time of the whole command (imports and process start included), the best dev loss, the
+Reported: median and total epoch wall time (from ``train_log.jsonl``), the training seconds, the
+wall time of the whole command (imports and process start included) and the CPU time of all its
+processes (``RUSAGE_CHILDREN``: the sum over the ranks and torchrun's agent), the best dev loss, the
 largest weight difference between the two runs, and the quality of each on held-out states
 (``nldpc.evaluate_run``). The load average (``/proc/loadavg``) is recorded before and after each
 run: on a shared machine the speed-up is only as good as the cores that were free.
@@ -30,6 +31,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import resource  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -66,15 +68,18 @@ def bench_config(args) -> nldpc.ExperimentConfig:
 def run(cmd: list[str], out: Path) -> dict:
     """Run a training command; its timings and the run folder's summary."""
     before = load_average()
+    cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=_bench.ROOT)
     wall = time.perf_counter() - t0
+    cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)
     if proc.returncode:
         raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     log = [json.loads(s) for s in (out / "train_log.jsonl").read_text().splitlines()]
     info = json.loads((out / "model.json").read_text())["training"]
     secs = [r["seconds"] for r in log]
-    return {"wall": wall, "epoch_median": statistics.median(secs[1:] or secs), "epochs_total": sum(secs),
+    return {"wall": wall, "cpu": cpu, "epoch_median": statistics.median(secs[1:] or secs), "epochs_total": sum(secs),
             "train_seconds": info["train_seconds"], "best_epoch": info["best_epoch"],
             "best_dev": info["best_dev_loss"], "dev": [r["dev"]["total"] for r in log],
             "load": (before, load_average())}
@@ -124,7 +129,7 @@ def main(argv: list[str] | None = None) -> None:
         qual = "; ".join(f"{reg}: reach {100 * v.reach_rate:.1f} %, viol. {v.input_violations}/{v.state_violations}, "
                          f"cost ratio {v.cost_ratio:.3f}" for reg, v in q.items())
         rows.append([name, f"{r['epoch_median']:.2f}", f"{r['epochs_total']:.1f}", f"{r['train_seconds']:.1f}",
-                     f"{r['wall']:.1f}", f"{r['best_dev']:.6g} (epoch {r['best_epoch']})", qual,
+                     f"{r['wall']:.1f}", f"{r['cpu']:.1f}", f"{r['best_dev']:.6g} (epoch {r['best_epoch']})", qual,
                      f"{r['load'][0]} -> {r['load'][1]}"])
     speed = r1["epochs_total"] / rk["epochs_total"]
     notes = (f"Config: `configs/double_integrator.toml` with {args.states} training and {args.dev} dev states "
@@ -133,7 +138,8 @@ def main(argv: list[str] | None = None) -> None:
              "states per box, rates on the stabilizable ones).")
     text = _bench.header("Data-parallel training: one process against torchrun", argv, notes=notes) + "\n"
     text += _bench.table(["run", "epoch s (median)", "epochs s (sum)", "training s", "command wall s",
-                          "best dev loss", "quality (held-out)", "load average before -> after"], rows)
+                          "command CPU s (all processes)", "best dev loss", "quality (held-out)",
+                          "load average before -> after"], rows)
     text += (f"\nSpeed-up of the epochs (sum of epoch seconds): {speed:.2f} x on {args.ranks} ranks. "
              f"Largest weight difference between the runs: {diff:.3g} (largest weight {scale:.3g}); dev loss "
              f"per epoch, 1 process: {', '.join(f'{v:.6g}' for v in r1['dev'])}; {args.ranks} ranks: "

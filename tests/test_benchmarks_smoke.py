@@ -86,6 +86,12 @@ def test_export_latency(tmp_path):
     assert "| PVTOL |" in text
 
 
+@pytest.mark.slow  # a minute or more (3 training processes); 2 ranks are tested in test_distributed.py
+def test_distributed_training(tmp_path):
+    text = _run("distributed_training.py", "--workdir", str(tmp_path / "work"), tmp_path=tmp_path)
+    assert "| 1 process |" in text and "| torchrun, 2 ranks (gloo) |" in text and "Largest weight difference" in text
+
+
 @pytest.mark.slow  # a minute or more: `make test-slow`
 def test_training_vs_neuromancer_our_side(tmp_path):
     text = _run("training_vs_neuromancer.py", "--skip-neuromancer", tmp_path=tmp_path)

@@ -5,7 +5,7 @@ worker (``RANK``, ``LOCAL_RANK``, ``WORLD_SIZE``, ``MASTER_ADDR``, ``MASTER_PORT
 group as the command line does (``nldpc.cli.distributed.join_group``), train until one rank asks
 to stop, then continue with ``nldpc train --resume`` through ``nldpc.cli.main``, which joins a new
 group from those variables as under torchrun. Both sessions run in the same two processes so
-that torch is imported once per rank (the test takes ~15 s of CPU; most of it is the imports).
+that torch is imported once per rank (most of the test's time is those imports and the four builds).
 They train in float64, where the only difference from one process, the order of the additions
 in the sums over the two shards, stays near 1e-15 per step. (In float32, AdamW's division by
 the root of the second moment turns the rounding of the ``V`` gradients, which are mostly
