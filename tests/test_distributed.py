@@ -31,8 +31,9 @@ from nldpc.run.storage import load_tensors
 from nldpc.training.distributed import share
 
 EPOCHS = 4
-# Batches of 32, 32 and 6 states: shards of 16 and 3 states; the V-only phase over the ranks too.
-CONFIG = tiny_config_dict(initial_states={"n_train": 70, "n_dev": 21, "n_test": 4},
+# Batches of 32, 32 and 1 states: shards of 16 and, in the last batch, 1 and none (a rank without
+# states adds nothing to that step); the V-only phase over the ranks too.
+CONFIG = tiny_config_dict(initial_states={"n_train": 65, "n_dev": 21, "n_test": 4},
                           training={"epochs": EPOCHS, "batch_size": 32, "checkpoint_every": 1,
                                     "lyapunov_epochs": 2, "lyapunov_steps": 10})
 
@@ -125,3 +126,35 @@ def test_train_under_torchrun_without_its_variables_is_refused(monkeypatch, caps
     assert main(["train", str(cfg_path), "--out", str(tmp_path / "r"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "RANK" in err and "torchrun" in err and not (tmp_path / "r").exists()
+
+
+@pytest.fixture
+def one_rank_group():
+    """A gloo group of this process alone (no spawn), destroyed after the test."""
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{_free_port()}", rank=0, world_size=1)
+    try:
+        yield dist.group.WORLD
+    finally:
+        dist.destroy_process_group()
+
+
+def test_one_rank_group_trains_the_one_process_bits(one_rank_group, di_problem):
+    """With one rank every share is the whole batch (weight 1): the sharded step is the plain one, bit for bit."""
+    results = []
+    for group in (None, one_rank_group):
+        torch.manual_seed(0)
+        policy = nldpc.MLPPolicy(2, 1, 3, layers=2, width=8, saturation="clamp", u_lower=[-1.0], u_upper=[1.0])
+        V = nldpc.ICNNLyapunov(2, layers=2, width=8)
+        gen = torch.Generator().manual_seed(1)
+        X, Xdev = 4 * torch.rand(70, 2, generator=gen) - 2, 4 * torch.rand(20, 2, generator=gen) - 2
+        r = nldpc.train(di_problem, policy, V, X, Xdev, epochs=3, batch_size=32, rollout="closed_loop",
+                        rollout_steps=5, progress=False, group=group)
+        r2 = nldpc.refine_lyapunov(di_problem, policy, V, X, Xdev, epochs=2, steps=5, progress=False, group=group)
+        results.append(([h.dev for h in r.history], [h.train for h in r2.history],
+                        [p.detach().clone() for p in [*policy.parameters(), *V.parameters()]]))
+    (dev_a, v_a, w_a), (dev_b, v_b, w_b) = results
+    assert [d["total"] for d in dev_b] == pytest.approx([d["total"] for d in dev_a], rel=1e-6)
+    assert [d["lyapunov"] for d in v_b] == pytest.approx([d["lyapunov"] for d in v_a], rel=1e-6)
+    assert all(torch.equal(a, b) for a, b in zip(w_a, w_b, strict=True))
