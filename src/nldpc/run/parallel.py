@@ -19,7 +19,7 @@ import torch
 from ..training.distributed import agreed_stop, broadcast_object, world
 from ..training.loop import BestSoFar, EpochRecord
 
-__all__ = ["Session", "is_lead", "send_session", "send_failure", "receive_session", "FollowerLog",
+__all__ = ["Session", "is_lead", "send_session", "send_failure", "receive_session", "FollowerLog", "to_cpu",
            "agreed_stop", "broadcast_object"]
 
 
