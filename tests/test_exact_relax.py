@@ -29,8 +29,18 @@ import torch
 
 from nldpc.certificates.bounds import ROUND, gamma
 from nldpc.certificates.relax import (
-    Clamp, LeakyReLU, Monotone, ReLU, SmoothReLU, Tanh, TanhSaturation, _chord, relax, scalar_function,
-    square_lines)
+    Clamp,
+    LeakyReLU,
+    Monotone,
+    ReLU,
+    SmoothReLU,
+    Tanh,
+    TanhSaturation,
+    _chord,
+    relax,
+    scalar_function,
+    square_lines,
+)
 
 F64 = torch.float64
 mpmath.mp.prec = 200
@@ -134,7 +144,7 @@ class ClampSpec(Spec):
 
     def slopes(self, z, r):
         a, b = self.lo_b[r], self.hi_b[r]
-        if z == a or z == b:
+        if z in (a, b):
             return 0, 1
         return (1, 1) if a < z < b else (0, 0)
 
@@ -297,8 +307,9 @@ def test_relax_lines_contain_the_exact_function_and_are_tight(name):
             up_ideal = chord if cvx else (fp if ccv else min(fb, fa + L_ * w / 2))
             lo_ideal = fp if cvx else (chord if ccv else max(fa, fb - L_ * w / 2))
             tol = _tol(float(a), float(b)) + (1e-13 * (1 + abs(float(fb))) if w == 0 else 0)
-            assert Ku * p + Mu - up_ideal <= tol, ("upper line looser than documented", name, r, j, float(a), float(b))
-            assert lo_ideal - (Kl * p + Ml) <= tol, ("lower line looser than documented", name, r, j, float(a), float(b))
+            where = (name, r, j, float(a), float(b))
+            assert Ku * p + Mu - up_ideal <= tol, ("upper line looser than documented", where)
+            assert lo_ideal - (Kl * p + Ml) <= tol, ("lower line looser than documented", where)
 
 
 def test_relu_relaxation_is_exact_where_relu_is_linear():
@@ -306,9 +317,9 @@ def test_relu_relaxation_is_exact_where_relu_is_linear():
     ku, mu, kl, ml = relax(ReLU(), lo[None], hi[None])
     pos, neg = lo >= 0, hi <= 0
     assert bool(pos.any() and neg.any() and (~pos & ~neg).any())
-    assert bool((ku[0][pos] == 1).all() and (kl[0][pos] == 1).all() and (mu[0][pos] == 0).all() and (ml[0][pos] == 0).all())
-    neg = neg & ~pos
-    assert bool((ku[0][neg] == 0).all() and (kl[0][neg] == 0).all() and (mu[0][neg] == 0).all() and (ml[0][neg] == 0).all())
+    for sel, slope in ((pos, 1.0), (neg & ~pos, 0.0)):  # the identity, zero: exact lines
+        assert bool((ku[0][sel] == slope).all() and (kl[0][sel] == slope).all())
+        assert bool((mu[0][sel] == 0).all() and (ml[0][sel] == 0).all())
 
 
 class _Parabola(Monotone):
@@ -416,7 +427,7 @@ def test_chord_clears_both_points_exactly_and_touches_them():
                     assert max(ea, eb) <= tol + abs(K - s) * (b - a), (kmax, above, j)
                     assert abs(K - s) <= 4 * ROUND * abs(s) + Fr(2.0**-1060), (kmax, above, j)
                 elif s is not None:
-                    assert K == (0 if s < 0 else kmax)
+                    assert (0 if s < 0 else kmax) == K
             # The inputs exercise rounding: the plain float line misses a point in some cases.
             kk = torch.where(w > 0, (fu_ - fl_) / torch.where(w > 0, w, 1.0), 0.0)
             mm = fl_ - kk * lo
@@ -454,7 +465,7 @@ def _width_bound(name: str, fn, z: float, f: float) -> float:
         return 0.0 if z <= 0 else 40 * ROUND * (abs(f) + abs(z) + fn.d) + tiny
     if name == "tanh":
         return 64 * ROUND * abs(f) + tiny
-    return 80 * ROUND * (abs(f) + abs(z)) + tiny  # tanhsat
+    return 80 * ROUND * (abs(f) + abs(z)) + 2.0**-1064  # tanhsat (subnormal z: an absolute term)
 
 
 @pytest.mark.parametrize("name", list(SPECS))
@@ -505,7 +516,7 @@ def test_tangent_is_a_supporting_line_within_its_stated_error(name):
             assert abs(K - s) <= E, (name, r, float(P[r, j]))
             assert abs(M - (fx - s * x)) <= E * (abs(x) + 1), (name, r, float(P[r, j]))
             if pl:
-                assert E == 0 and s == K and M == fx - K * x, (name, r, float(P[r, j]))
+                assert E == 0 and s == K and fx - K * x == M, (name, r, float(P[r, j]))
             else:
                 assert float(E) <= 100 * ROUND * (1 + abs(float(fx)) + abs(float(x)) + d), (name, float(P[r, j]))
 
@@ -522,7 +533,8 @@ SHAPES = {
     "tanh": [(-1.0, 0.0, True, False), (-1.0, 1e-300, False, False), (0.0, 1.0, False, True), (0.5, 2.0, False, True),
              (-1e-300, 1.0, False, False), (-3.0, -0.5, True, False), (1.0, 3.0, False, True), (0.0, 0.0, True, True)],
     "clamp": [(-5.0, 2.0, True, False), (-5.0, 2.0000001, False, False), (-1.0, 5.0, False, True),
-              (-1.0000001, 5.0, False, False), (0.0, 1.0, True, True), (-1.0, 2.0, True, True), (-3.0, 1.0, True, False)],
+              (-1.0000001, 5.0, False, False), (0.0, 1.0, True, True), (-1.0, 2.0, True, True),
+              (-3.0, 1.0, True, False)],
 }
 
 

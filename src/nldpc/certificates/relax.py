@@ -20,6 +20,10 @@ import torch
 
 from .bounds import ROUND, down, gamma, up
 
+# The smallest positive float64 (subnormal). ``up``/``down`` keep zeros, so a product that
+# underflows to zero although its exact value is not zero needs this absolute step.
+_TINY = 2.0**-1074
+
 __all__ = ["Monotone", "ReLU", "LeakyReLU", "SmoothReLU", "Tanh", "Clamp", "TanhSaturation", "relax",
            "square_lines", "scalar_function"]
 
@@ -73,7 +77,10 @@ class LeakyReLU(Monotone):
     def enclose(self, z):
         f = torch.where(z >= 0, z, self.a * z)
         neg = z < 0
-        return torch.where(neg, down(f), f), torch.where(neg, up(f), f)
+        lo = torch.where(neg, down(f), f)
+        if self.a > 0:  # a * z underflows to -0 for tiny z < 0, whose exact value is below zero
+            lo = torch.where(neg & (f == 0), torch.full_like(f, -_TINY), lo)
+        return lo, torch.where(neg, up(f), f)
 
     def tangent(self, p):
         k = torch.where(p > 0, torch.ones_like(p), torch.full_like(p, self.a))
@@ -170,7 +177,9 @@ class TanhSaturation(Monotone):
     def enclose(self, z):
         s = self._scale(z)
         f = s * torch.tanh(z / s)
-        err = 16 * ROUND * (f.abs() + z.abs())
+        # For subnormal z the relative term underflows; z / s and s * t then err by up to
+        # (|s| + 1) / 2 units of 2^-1074 (and f may even be 0), hence the absolute term.
+        err = 16 * ROUND * (f.abs() + z.abs()) + torch.where(z == 0, 0.0, 2 * _TINY * (1.0 + s.abs()))
         return down(f - err), up(f + err)
 
     def tangent(self, p):
@@ -255,9 +264,9 @@ def relax(fn: Monotone, lo: torch.Tensor, hi: torch.Tensor):
 
 def square_lines(lo: torch.Tensor, hi: torch.Tensor):
     """Lines bounding ``z^2`` on ``[lo, hi]``: the chord above, the tangent at the midpoint below."""
-    sl_lo, sl_hi = down(lo * lo), up(lo * lo)
-    su_lo, su_hi = down(hi * hi), up(hi * hi)
-    del sl_lo, su_lo
+    # z * z underflows to 0 for |z| < 2^-537; its exact value is then below one unit of 2^-1074.
+    sl_hi = torch.where((lo * lo == 0) & (lo != 0), _TINY, up(lo * lo))
+    su_hi = torch.where((hi * hi == 0) & (hi != 0), _TINY, up(hi * hi))
     ku, mu = _chord(sl_hi, su_hi, lo, hi, above=True, kmax=None)
     p = 0.5 * (lo + hi)
     kl = 2.0 * p
