@@ -404,6 +404,7 @@ def test_chord_clears_both_points_exactly_and_touches_them():
     fl_ = torch.randn(n, generator=g, dtype=F64) * 10.0 ** torch.randint(-3, 8, (n,), generator=g).to(F64)
     fu_ = fl_ + slope * (hi - lo) + torch.randn(n, generator=g, dtype=F64) * 1e-3 * (hi - lo)
     fu_[:20] = fl_[:20]
+    fu_[20:40] = fl_[20:40] + fl_[20:40].abs() * 1e-3 * torch.randn(20, generator=g, dtype=F64)  # one point, two values
     naive_miss = 0
     for kmax in (None, 1.0):
         for above in (True, False):
@@ -422,6 +423,8 @@ def test_chord_clears_both_points_exactly_and_touches_them():
                 tol = 4 * gamma(4) * scale + Fr(2.0**-1060)
                 assert min(ea, eb) <= tol, ("the line touches neither point", kmax, above, j)
                 s = (vb - va) / (b - a) if b > a else None
+                if s is None:
+                    assert K == 0, ("a single point gets a constant", kmax, above, j)
                 free = s is not None and (kmax is None or 0 <= s <= kmax)
                 if free:  # the chord slope itself: the line passes through both points
                     assert max(ea, eb) <= tol + abs(K - s) * (b - a), (kmax, above, j)
@@ -460,7 +463,7 @@ def _width_bound(name: str, fn, z: float, f: float) -> float:
     if name.startswith("relu") or name == "clamp":
         return 0.0
     if name.startswith("leaky"):
-        return 0.0 if z >= 0 else 4 * 2.0**-52 * abs(f) + tiny
+        return 0.0 if z >= 0 or fn.a == 0 else 4 * 2.0**-52 * abs(f) + tiny
     if name.startswith("rehu"):
         return 0.0 if z <= 0 else 40 * ROUND * (abs(f) + abs(z) + fn.d) + tiny
     if name == "tanh":
@@ -483,6 +486,8 @@ def test_enclose_contains_the_exact_value_and_is_as_tight_as_documented(name):
             a, b = spec.num(lo[r, j]), spec.num(hi[r, j])
             assert a <= v <= b, (name, r, float(Z[r, j]))
             assert b - a <= _width_bound(name, spec.fn, float(Z[r, j]), float(v)), (name, r, float(Z[r, j]))
+            if Z[r, j] == 0:  # f(0) = 0 is a float: no margin there
+                assert a == b == 0, (name, r)
             mid = spec.num(0.5 * (lo[r, j] + hi[r, j]))
             below += mid < v
             above += mid > v
@@ -560,6 +565,10 @@ def test_convex_and_concave_are_the_exact_shape(name):
 
 def test_square_lines_contain_the_exact_square_and_are_tight():
     lo, hi = _ranges([0.0], seed=4)
+    # Squares that underflow on one side only (below 2^-537 the square of z is 0 in float64).
+    tiny = torch.tensor([[-1e-300, 3e-162], [-3e-162, 1e-300], [0.0, 1e-300], [-1e-300, 0.0], [5e-324, 1e-170],
+                         [-1e-170, -5e-324], [1e-300, 1e-300], [-2e-162, 2e-162]], dtype=F64)
+    lo, hi = torch.cat([lo, tiny[:, 0]]), torch.cat([hi, tiny[:, 1]])
     ku, mu, kl, ml = square_lines(lo[None], hi[None])
     for t in (ku, mu, kl, ml):
         assert t.shape == (1, lo.shape[0]) and bool(torch.isfinite(t).all())
@@ -574,7 +583,7 @@ def test_square_lines_contain_the_exact_square_and_are_tight():
         assert Ku * p + Mu - (a * a + b * b) / 2 <= Fr(2e-14) * scale, ("chord looser than documented", j)
         assert p * p - (Kl * p + Ml) <= Fr(2e-14) * scale, ("tangent looser than documented", j)
         if a == b:
-            assert Ku == 0 and Mu - a * a <= Fr(3 * 2.0**-52) * a * a + Fr(2.0**-1070), j
+            assert Ku == 0 and Mu - a * a <= Fr(3 * 2.0**-52) * a * a + (Fr(2.0**-1072) if a else 0), j
 
 
 # ---------------------------------------------------------------------------------------------
