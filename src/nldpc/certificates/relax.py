@@ -270,7 +270,7 @@ def square_lines(lo: torch.Tensor, hi: torch.Tensor):
     ku, mu = _chord(sl_hi, su_hi, lo, hi, above=True, kmax=None)
     p = 0.5 * (lo + hi)
     kl = 2.0 * p
-    ml = down(-(p * p))
+    ml = torch.where((p * p == 0) & (p != 0), -_TINY, down(-(p * p)))  # p * p may underflow to 0
     flat = ~(hi > lo)
     zero = torch.zeros_like(lo)
     hi = torch.maximum(sl_hi, su_hi)
