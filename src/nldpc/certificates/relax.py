@@ -178,7 +178,7 @@ class TanhSaturation(Monotone):
         s = self._scale(z)
         f = s * torch.tanh(z / s)
         # For subnormal z the relative term underflows; z / s and s * t then err by up to
-        # (|s| + 1) / 2 units of 2^-1074 (and f may even be 0), hence the absolute term.
+        # (3 |s| + 1) / 2 units of 2^-1074 (f may even be 0), hence the absolute term 2 (1 + |s|).
         err = 16 * ROUND * (f.abs() + z.abs()) + torch.where(z == 0, 0.0, 2 * _TINY * (1.0 + s.abs()))
         return down(f - err), up(f + err)
 
