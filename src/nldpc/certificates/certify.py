@@ -113,6 +113,7 @@ def certify_run(
     progress=None,
     search_progress=None,
     threads: int | None = 1,
+    falsify: bool = True,
 ) -> CertificateReport:
     """Compute both certificates of a run folder and write ``RUN_DIR/certificate.json``.
 
@@ -136,6 +137,10 @@ def certify_run(
         a live counter of cells and the level proven so far on a terminal).
     threads : int or None, keyword-only
         Torch threads of the formal verification (see :func:`~nldpc.certificates.verify_region`).
+    falsify : bool, keyword-only
+        Run the falsifier (projected gradient ascent) on the learned ``V`` before its branch and
+        bound (``falsify`` of :func:`~nldpc.certificates.verify_region`): a cheap refutation whose
+        confirmed counterexamples keep the search off the refuted levels. It never proves anything.
 
     When the formal part cannot run (:class:`~nldpc.certificates.UnsupportedModelError`, e.g. a
     nonlinear plant), the statistical part is still computed and written, and the formal part is
@@ -167,7 +172,8 @@ def certify_run(
     steps = int(steps or run.config.evaluation.steps)
     params = {"m": m, "delta": delta, "steps": steps, "distribution": distribution, "seed": seed,
               "ball": ball, "margin": margin, "time_limit": time_limit, "compare_time_limit": compare_time_limit,
-              "rtol": rtol, "ball_norm": "inf", "run_dir": str(run.run_dir) if run.run_dir else None,
+              "rtol": rtol, "ball_norm": "inf", "falsify": bool(falsify),
+              "run_dir": str(run.run_dir) if run.run_dir else None,
               "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
               "versions": versions(), "threads": torch.get_num_threads()}
     region, comp, unavailable = None, [], None
@@ -175,7 +181,7 @@ def certify_run(
         say(f"formal: largest verified sublevel set of the learned V (time limit {time_limit:g} s)")
         try:
             region = follow(f"learned {type(V).__name__}", time_limit, V=V, ball=ball, margin=margin, rtol=rtol,
-                            seed=seed, threads=threads)
+                            seed=seed, threads=threads, falsify=falsify)
         except UnsupportedModelError as exc:
             unavailable = str(exc)
             say(f"formal: not available: {unavailable}")

@@ -261,7 +261,8 @@ def _tighten_inner(S: _Search, v: torch.Tensor, vf: torch.Tensor, lo: torch.Tens
 def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None, state_box=None,
                  target: float | None = None, rtol: float = 1e-3, time_limit: float = 60.0,
                  max_cells: int = 20_000_000, batch: int = 4096, probes: int = 4096, seed: int = 0,
-                 check_inner: bool = True, inner_time: float | None = None, progress=None) -> SearchResult:
+                 check_inner: bool = True, inner_time: float | None = None, progress=None,
+                 candidates: torch.Tensor | None = None) -> SearchResult:
     """Branch and bound for the largest level (or for ``target``); see the module docstring.
 
     Parameters
@@ -287,6 +288,10 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         Called as ``progress(seconds, proven, refuted, open_cells, cells)`` every ``progress.every``
         seconds where it has that attribute (e.g. :class:`nldpc.training.progress.SearchProgress`),
         else about every 10 s.
+    candidates : Tensor, shape (m, n), optional
+        Suspected counterexamples (e.g. from :func:`~nldpc.certificates.falsify.falsify`), checked
+        with the same rigorous point enclosures as the random probes before the search: those
+        confirmed bound the refuted level from the start; the others are ignored.
     """
     if inner_time is None:
         inner_time = min(20.0, 0.2 * time_limit)
@@ -304,6 +309,8 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         side = torch.rand(probes, generator=gen) < 0.5
         face[torch.arange(probes), which] = torch.where(side, lo[which], hi[which])
         cexs += S.violations(torch.cat([x, S.face_points(face, face)]))
+    if candidates is not None and candidates.numel():
+        cexs += S.violations(candidates.to(F64).reshape(-1, n))
     c_hi = min([c.level for c in cexs], default=INF)
 
     act_lo, act_hi = lo[None].clone(), hi[None].clone()

@@ -30,6 +30,9 @@ from ..problem import ControlProblem
 from ..sets import Box
 from .ball import suggest_ball
 from .bounds import up
+from .falsify import CONDITIONS as CONDITIONS_ALL
+from .falsify import Falsification
+from .falsify import falsify as _falsify
 from .local import LocalStability, local_stability
 from .networks import (
     ClosedLoopModel,
@@ -110,6 +113,9 @@ class RegionCertificate:
     probes_checked : int
         States at which the real modules were checked against the verifier's own model
         (:func:`~nldpc.certificates.networks.cross_check`) before the search.
+    falsification : Falsification or None
+        The falsifier's run before the search (``falsify=True``): sampled, it can only refute; the
+        states it reports are re-checked with rigorous enclosures before they bound the search.
     proven_decrease : float
         ``gamma > 0`` with ``V(F(x)) - V(x) <= -gamma`` proven on all of ``Omega`` outside the ball
         (the worst bound over the cells settled as decreasing; at least ``margin``).
@@ -144,6 +150,7 @@ class RegionCertificate:
     threads: int = 0
     probes_checked: int = 0
     plant_model: str = "linear"
+    falsification: Falsification | None = None
 
     @property
     def ultimate_level(self) -> float:
@@ -161,6 +168,7 @@ class RegionCertificate:
 
     def to_dict(self) -> dict:
         d = asdict(self)
+        d["falsification"] = None if self.falsification is None else self.falsification.to_dict()
         d["statement"] = self.statement()
         d["ultimate_level"] = self.ultimate_level
         d["asymptotically_stable"] = self.asymptotically_stable
@@ -365,6 +373,8 @@ def verify_region(
     probes: int = 4096,
     progress=None,
     threads: int | None = 1,
+    falsify: bool = False,
+    falsify_seeds: torch.Tensor | None = None,
 ) -> RegionCertificate:
     """Largest verified sublevel set of ``V`` for the closed loop of ``problem`` and ``policy``.
 
@@ -404,6 +414,14 @@ def verify_region(
         Torch threads to run with (default 1: the verifier's small products gain nothing from
         more, and on a loaded machine several threads oversubscribe the cores); the previous
         count is restored afterwards. ``None`` leaves the count as it is. Recorded in the result.
+    falsify : bool, keyword-only
+        Run the falsifier (:func:`~nldpc.certificates.falsify.falsify`, projected gradient ascent)
+        before the branch and bound: for ``target`` at that level, else for the smallest refuted
+        level. The states it finds are re-checked with rigorous enclosures; those confirmed refute
+        their levels before the search starts, so that no refuted level is searched. It never proves
+        anything: the verdict is the branch and bound's. Recorded as ``falsification``.
+    falsify_seeds : Tensor, shape (m, nx), optional, keyword-only
+        Extra starting states of the falsifier (e.g. centres of open cells of an earlier search).
 
     Before the search, the verifier's models are cross-checked against the real modules at a
     few dozen probe states (:func:`~nldpc.certificates.networks.cross_check`): a module the
@@ -426,22 +444,30 @@ def verify_region(
         return _verify_region(problem, policy, lyapunov, name=name, ball=ball, margin=margin,
                               time_limit=time_limit, rtol=rtol, close_ball=close_ball,
                               volume_samples=volume_samples, plant_rtol=plant_rtol, seed=seed, target=target,
-                              probes=probes, progress=progress)
+                              probes=probes, progress=progress, falsify=falsify, falsify_seeds=falsify_seeds)
 
 
 def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit, rtol, close_ball, volume_samples,
-                   plant_rtol, seed, target, probes, progress) -> RegionCertificate:
+                   plant_rtol, seed, target, probes, progress, falsify=False, falsify_seeds=None
+                   ) -> RegionCertificate:
     t0 = time.perf_counter()
     if isinstance(ball, str) and ball == "auto" and target is None:
         return _verify_auto(problem, policy, lyapunov, t0=t0, name=name, margin=margin, time_limit=time_limit,
                             rtol=rtol, close_ball=close_ball, volume_samples=volume_samples,
-                            plant_rtol=plant_rtol, seed=seed, probes=probes, progress=progress)
+                            plant_rtol=plant_rtol, seed=seed, probes=probes, progress=progress,
+                            falsify=falsify, falsify_seeds=falsify_seeds)
     xlo, xhi, ulo, uhi, cl, Vm, Vfun, r, rt, source, n_probes = _setup(problem, policy, lyapunov, ball, plant_rtol,
                                                                         seed, margin)
     in_box, in_mode = _input_mode(cl, ulo, uhi)
+    fals, candidates = None, None
+    if falsify:
+        fals = _falsify(problem, policy, lyapunov, ball=r, level=target, margin=margin, seed=seed,
+                        seeds=falsify_seeds, time_limit=min(10.0, 0.25 * time_limit),
+                        conditions=("state_box", "decrease", "ball_image") if in_box is None else CONDITIONS_ALL)
+        candidates = fals.states()
     res = search_level(cl, Vm, xlo, xhi, exempt=r, margin=margin, input_box=in_box, state_box=(xlo, xhi),
                        target=target, rtol=rtol, time_limit=time_limit, seed=seed, probes=probes,
-                       progress=progress)
+                       progress=progress, candidates=candidates)
     proven = float(torch.nextafter(torch.tensor(res.bound, dtype=F64), torch.tensor(0.0, dtype=F64)))
     proven = min(proven, res.refuted)
     status = res.status
@@ -478,7 +504,8 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
         volume_method=vol_method, proven_decrease=gam,
         is_lower_bound=bool(verified and target is None and status in ("time_limit", "cell_limit")),
         threads=torch.get_num_threads(), probes_checked=n_probes,
-        plant_model="linear" if isinstance(cl, ClosedLoopModel) else f"traced {cl.traced.plant_name}.step")
+        plant_model="linear" if isinstance(cl, ClosedLoopModel) else f"traced {cl.traced.plant_name}.step",
+        falsification=fals)
 
 
 def _verify_auto(problem, policy, lyapunov, *, t0: float, time_limit: float, seed: int, margin: float,

@@ -134,6 +134,16 @@ def _cmd_train(args) -> int:
             run = train_run(cfg, out, progress=not args.quiet, source=str(path), stop=stop,
                             overwrite=args.overwrite, tensorboard=args.tensorboard)
     t = run.training
+    if t.status == "complete" and run.config.cegis.enabled:
+        from ..certificates.cegis import cegis_run
+
+        c = run.config.cegis
+        print(f"counterexample-guided training of V: up to {c.rounds} rounds, {c.time_budget:g} s", file=sys.stderr)
+        run = cegis_run(run, say=None if args.quiet else (lambda s: print(f"  {s}", file=sys.stderr, flush=True)))
+        t = run.training
+        print(f"cegis: {t.cegis_status}; level {t.cegis_level:.6g} proven "
+              f"({'ball closed' if t.cegis_ball_closed else 'ball not closed'}) in {t.cegis_seconds:.1f} s",
+              file=sys.stderr)
     if t.status == "interrupted":
         print(f"{t.message}; the best weights so far (epoch {t.best_epoch}) are in "
               f"{out / 'model.safetensors'}", file=sys.stderr)

@@ -55,6 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-compare", action="store_true", help="skip the quadratic comparison")
     parser.add_argument("--no-formal", action="store_true", help="skip the formal verification")
     parser.add_argument("--quiet", action="store_true", help="no progress (phases and the verifier's search)")
+    parser.add_argument("--no-falsify", action="store_true",
+                        help="skip the falsifier (projected gradient ascent) before the branch and bound")
     parser.add_argument("--no-statistical", action="store_true", help="skip the statistical certificate")
     add_trust_argument(parser)
 
@@ -71,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
             load_run(args), m=args.m, delta=args.delta, steps=args.steps, distribution=args.distribution,
             seed=args.seed, ball=args.ball, margin=args.margin, time_limit=args.time_limit,
             compare_time_limit=args.compare_time_limit, statistical=not args.no_statistical,
-            formal=not args.no_formal, compare=not args.no_compare,
+            formal=not args.no_formal, compare=not args.no_compare, falsify=not args.no_falsify,
             progress=None if args.quiet else (lambda s: print(s, file=sys.stderr)),
             search_progress=None if args.quiet else SearchProgress(stream=sys.stderr))
     except ValueError as exc:  # includes CorruptFileError and UnsupportedModelError
@@ -85,6 +87,15 @@ def run(args: argparse.Namespace) -> int:
         for r in rows:
             print(f"{r['V']:<46} {r['verified']!s:>8} {r['level']:>12.6g} {r['volume_fraction']:>14.4g} "
                   f"{r['status']:>16} {r['seconds']:>8.1f}")
+    fals = report.region.falsification if report.region is not None else None
+    if fals is not None:
+        if fals.refuted:
+            print(f"\nfalsifier (projected gradient ascent, {fals.seconds:.1f} s; it refutes, never proves): "
+                  f"{len(fals.conditions)} counterexamples, every level >= {fals.refuted_level:.6g} fails:")
+            for line in fals.lines(3):
+                print(f"  {line}")
+        else:
+            print(f"\nfalsifier: no counterexample found in {fals.seconds:.1f} s (this proves nothing)")
     if report.region is not None and report.region.counterexamples:
         print("\ncounterexamples (levels at or above these fail):")
         for c in report.region.counterexamples[:3]:

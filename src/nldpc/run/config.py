@@ -23,6 +23,7 @@ except ModuleNotFoundError:  # Python < 3.11
 __all__ = [
     "ConfigError", "ExperimentConfig", "PlantConfig", "ConstraintsConfig", "ObjectiveConfig",
     "InitialStatesConfig", "PolicyConfig", "LyapunovConfig", "TrainingConfig", "EvaluationConfig", "LoggingConfig",
+    "CegisConfig",
     "load_config", "config_from_dict", "config_to_toml", "default_config_path", "with_overrides",
 ]
 
@@ -225,6 +226,42 @@ class LoggingConfig:
 
 
 @dataclass(frozen=True)
+class CegisConfig:
+    """Counterexample-guided training of ``V`` after the training phases (:mod:`nldpc.certificates.cegis`).
+
+    With ``enabled``, up to ``rounds`` rounds of: verify (:func:`nldpc.certificates.verify_region`,
+    ``verify_time`` seconds) -> stop if the target is proven with the ball closed -> falsify
+    (projected gradient ascent, ``restarts`` starts, seeded by the verifier's open cells) -> add the
+    ``per_round`` lowest counterexamples and ``samples`` states uniform in a box of half-width
+    ``neighbourhood`` (a fraction of the state box's half-widths) around each to ``V``'s training
+    states (half to its dev states) -> retrain ``V`` alone for ``epochs`` epochs (the ``V``-only
+    phase's learning rate and rollout length) -> verify again, until the target is proven or
+    ``time_budget`` seconds are spent. The target: the level ``target_level``; or the sublevel set
+    containing the box ``|x_i| <= target_box``; or (both 0) as large a level as the rounds reach.
+    The ``V`` kept is the best verified one of all rounds; the policy is never changed. ``ball``:
+    half-width of the verifier's exempt box ``|x|_inf <= r`` (0: its sampled ``"auto"`` choice, each round).
+    """
+
+    enabled: bool = False
+    rounds: int = 5
+    target_level: float = 0.0
+    target_box: float = 0.0
+    neighbourhood: float = 0.02
+    per_round: int = 64
+    samples: int = 16
+    epochs: int = 200
+    restarts: int = 512
+    verify_time: float = 30.0
+    time_budget: float = 600.0
+    ball: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.target_level > 0 and self.target_box > 0:
+            raise ConfigError("cegis.target_level and cegis.target_box: give at most one target (the other 0), "
+                              f"got target_level = {self.target_level!r} and target_box = {self.target_box!r}")
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """A whole experiment: one TOML file.
 
@@ -247,6 +284,7 @@ class ExperimentConfig:
     training: TrainingConfig = field(default_factory=TrainingConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
+    cegis: CegisConfig = field(default_factory=CegisConfig)
     given: frozenset[str] | None = field(default=None, compare=False, repr=False, metadata={"internal": True})
 
     def __post_init__(self) -> None:
@@ -319,6 +357,17 @@ _RULES: dict[str, _Rule] = {
     "logging.tensorboard": (lambda v: "\x00" not in v and v == v.strip(),
                             "a directory path without NUL characters or surrounding spaces (\"\" = off)", False),
     "logging.progress_lines": _POSITIVE_INT,
+    "cegis.rounds": _POSITIVE_INT,
+    "cegis.target_level": (lambda v: v >= 0, "a number >= 0 (0 = no target level)", True),
+    "cegis.target_box": (lambda v: v >= 0, "a number >= 0 (0 = no target box)", True),
+    "cegis.neighbourhood": (lambda v: 0 < v <= 1, "a number in (0, 1] (a fraction of the state box)", True),
+    "cegis.per_round": _POSITIVE_INT,
+    "cegis.samples": _NONNEG_INT,
+    "cegis.epochs": _POSITIVE_INT,
+    "cegis.restarts": _POSITIVE_INT,
+    "cegis.verify_time": _POSITIVE,
+    "cegis.time_budget": _POSITIVE,
+    "cegis.ball": (lambda v: v >= 0, "a number >= 0 (0 = the verifier's 'auto' choice)", True),
 }
 
 

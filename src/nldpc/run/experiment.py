@@ -55,11 +55,13 @@ from .plant_code import PLANT_DIR, folder_config, pin_plant_code, trusted_config
 from .recipe import derive_config
 from .storage import CorruptFileError, atomic_write_text, load_tensors, save_tensors
 
-__all__ = ["train_run", "resume_run", "training_problem"]
+__all__ = ["train_run", "resume_run", "training_problem", "lyapunov_training_states"]
+
+CEGIS_LOG = "cegis_log.jsonl"  # one line per round of counterexample-guided training (nldpc.certificates.cegis)
 
 # Files of a run that a fresh run in the same folder replaces; model.json first (the commit point), so
 # that no moment leaves a complete model beside artefacts of another one.
-_STALE = ("model.json", "model.safetensors", *DERIVED, CHECKPOINT, LOG, LYAPUNOV_LOG, "splits.safetensors",
+_STALE = ("model.json", "model.safetensors", *DERIVED, CHECKPOINT, LOG, LYAPUNOV_LOG, CEGIS_LOG, "splits.safetensors",
           "config.toml", PLANT_DIR, "model.safetensors.pending", "config.toml.pending")
 
 
@@ -490,6 +492,22 @@ def _refinement_states(cfg: ExperimentConfig, problem: ControlProblem, policy, s
     train_x = torch.cat([splits.train, wide[:half].to(splits.train)])
     dev_x = torch.cat([splits.dev, wide[half:].to(splits.dev)])
     return train_x, dev_x, {"lyapunov_extra_states": int(wide.shape[0])}
+
+
+def lyapunov_training_states(run: TrainedRun) -> tuple[torch.Tensor, torch.Tensor]:
+    """The train and dev states of a run's ``V``-only phase: its saved splits plus, with
+    ``training.lyapunov_region``, the same converging states that phase drew (seeded).
+
+    Returns
+    -------
+    (Tensor, Tensor)
+        Shapes ``(m_train, nx)`` and ``(m_dev, nx)``.
+    """
+    if run.run_dir is None:
+        raise ValueError("lyapunov_training_states needs a run loaded from its folder (run_dir is None)")
+    splits = _saved_splits(Path(run.run_dir), run.config, run.problem.nx)
+    tr, dv, _ = _refinement_states(run.config, run.problem, run.policy, splits)
+    return tr, dv
 
 
 def _restore_best(policy, lyapunov, best: BestSoFar | None, summary: dict) -> bool:

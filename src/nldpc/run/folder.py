@@ -218,6 +218,20 @@ class TrainingSummary:
         Outcome of ``training.lyapunov_local_decrease``.
     resumed_from_epoch, resumed_from_lyapunov_epoch, stopped_at_epoch, stopped_at_lyapunov_epoch : int or None
     diverged_epoch, diverged_term, diverged_phase : int, str or None
+    cegis_status : str or None
+        How counterexample-guided training (``[cegis]``) ended: ``"target_proven"``,
+        ``"no_counterexample"``, ``"rounds"`` (all rounds done), ``"time_budget"``.
+    cegis_rounds : int or None
+        Rounds of retraining done (each is a line of ``cegis_log.jsonl``, with round 0 the first
+        verification).
+    cegis_level, cegis_target_level : float or None
+        Level proven for the ``V`` kept, and the target level (``None``: no target).
+    cegis_best_round : int or None
+        The round whose ``V`` was kept (0: the ``V`` of the training phases).
+    cegis_ball_closed : bool or None
+        The kept ``V``'s certificate closes the ball (asymptotic stability on ``{V <= level}``).
+    cegis_states, cegis_seconds : int, float or None
+        States added to ``V``'s training and dev states, and the wall time of all rounds.
     other : dict
         Keys this version does not know (kept, so newer records load).
     """
@@ -242,6 +256,14 @@ class TrainingSummary:
     diverged_epoch: int | None = None
     diverged_term: str | None = None
     diverged_phase: str | None = None
+    cegis_status: str | None = None
+    cegis_rounds: int | None = None
+    cegis_level: float | None = None
+    cegis_target_level: float | None = None
+    cegis_best_round: int | None = None
+    cegis_ball_closed: bool | None = None
+    cegis_states: int | None = None
+    cegis_seconds: float | None = None
     other: dict = field(default_factory=dict)
 
     @classmethod

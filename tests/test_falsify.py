@@ -1,0 +1,172 @@
+"""The falsifier (projected gradient ascent) and counterexample-guided training of ``V``.
+
+The falsifier must find planted violations, and every state it reports must violate a condition
+when re-evaluated here independently (the corpus's own float64 check); on a pair the verifier
+proves at a level it must report nothing at that level. Used before the branch and bound it only
+refutes: the verdicts stay those of the search.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import nldpc
+from conftest import tiny_config_dict
+from nldpc.certificates import verify_level, verify_region
+from nldpc.certificates.falsify import falsify
+from test_verifier_corpus import _V, CORPUS, MARGIN, P_DARE, Broken, K, _policy, _problem, _violations
+
+FAST = {"restarts": 128, "steps": 20, "time_limit": 2.0}
+BUMP = next(c for c in CORPUS if "bump" in c.name)
+WRONG_SIGN = next(c for c in CORPUS if "wrong sign" in c.name)
+INPUT = next(c for c in CORPUS if c.expect == "input")
+BOX = next(c for c in CORPUS if c.expect == "state_box")
+
+
+def _true(case: Broken, f, ball: float) -> None:
+    """Each counterexample violates its condition when re-evaluated independently."""
+    assert f.refuted
+    for i, kind in enumerate(f.conditions):
+        x = f.counterexamples[i:i + 1]
+        if kind == "ball_image":
+            assert float(x.abs().max()) <= ball
+            assert float(_V(case.lyapunov, x)) <= f.level
+            continue
+        assert bool(_violations(case, x, float(f.values[i]), ball)[0]), (kind, x)
+
+
+@pytest.mark.parametrize("case", [BUMP, INPUT, BOX], ids=["bump", "input", "state_box"])
+def test_planted_violation_at_a_level_is_found_and_true(case, one_thread):
+    f = falsify(case.problem, case.policy, case.lyapunov, ball=0.05, level=case.level, margin=MARGIN, **FAST)
+    assert case.expect in f.conditions
+    assert bool((f.values <= case.level).all())
+    _true(case, f, 0.05)
+
+
+def test_smallest_refuted_level_of_a_destabilizing_policy_is_small_and_true(one_thread):
+    f = falsify(WRONG_SIGN.problem, WRONG_SIGN.policy, WRONG_SIGN.lyapunov, ball=0.05, margin=MARGIN, **FAST)
+    assert "decrease" in f.conditions
+    # The wrong-sign loop is unstable at every scale: the refuted level is far below the box's.
+    assert f.refuted_level < 0.1 * float(_V(P_DARE, torch.tensor([[4.0, 0.0]], dtype=torch.float64)))
+    _true(WRONG_SIGN, f, 0.05)
+
+
+def test_a_V_that_increases_somewhere_is_refuted_where_it_increases(one_thread):
+    """V = x' P x with P_DARE, and a policy that is the LQR except a push outwards for x_1 > 1."""
+    f = falsify(BUMP.problem, BUMP.policy, BUMP.lyapunov, ball=0.05, level=BUMP.level, margin=MARGIN,
+                conditions=("decrease",), **FAST)
+    assert f.conditions and set(f.conditions) == {"decrease"}
+    assert bool((f.counterexamples[:, 0] > 1.0).all())  # only there does it fail
+    assert bool((f.violations >= 0).all())
+
+
+def test_correct_pair_is_never_reported_at_its_verified_level(one_thread):
+    pb, pol = _problem(), _policy(K, saturation="clamp")
+    c = verify_region(pb, pol, P_DARE, ball=0.05, time_limit=60, volume_samples=0, close_ball=False)
+    assert c.verified
+    f = falsify(pb, pol, P_DARE, ball=0.05, level=c.level, **FAST)
+    assert not f.refuted, f.lines()
+    assert f.counterexamples.shape == (0, 2)
+
+
+def test_falsifier_before_the_search_refutes_but_never_changes_a_proof(one_thread):
+    pb, pol = _problem(), _policy(K, saturation="clamp")
+    plain = verify_region(pb, pol, P_DARE, ball=0.05, time_limit=60, volume_samples=0, close_ball=False)
+    with_f = verify_region(pb, pol, P_DARE, ball=0.05, time_limit=60, volume_samples=0, close_ball=False,
+                           falsify=True)
+    assert with_f.verified and with_f.falsification is not None
+    assert with_f.level <= with_f.falsification.refuted_level  # a refuted level is never claimed
+    assert with_f.level == pytest.approx(plain.level, rel=2e-3)
+    json.dumps(with_f.to_dict()["falsification"])  # serialisable (certificate.json)
+    broken = verify_level(BUMP.problem, BUMP.policy, BUMP.lyapunov, BUMP.level, margin=MARGIN, time_limit=60,
+                          close_ball=False, volume_samples=0, falsify=True)
+    assert not broken.verified and broken.status == "target_refuted"
+    assert broken.falsification.refuted
+
+
+def test_falsify_arguments_are_checked():
+    with pytest.raises(ValueError, match="ball"):
+        falsify(BUMP.problem, BUMP.policy, BUMP.lyapunov, ball=0.0)
+    with pytest.raises(ValueError, match="conditions"):
+        falsify(BUMP.problem, BUMP.policy, BUMP.lyapunov, ball=0.1, conditions=("decay",))
+    with pytest.raises(ValueError, match="restarts"):
+        falsify(BUMP.problem, BUMP.policy, BUMP.lyapunov, ball=0.1, restarts=0)
+
+
+# ----------------------------------------------------------------------------- counterexample-guided training
+
+def _cegis_dict(**cegis) -> dict:
+    return tiny_config_dict(
+        training={"lyapunov_epochs": 5, "lyapunov_lr": 0.01, "lyapunov_steps": 20},
+        cegis={"enabled": True, "rounds": 1, "epochs": 5, "restarts": 64, "per_round": 8, "samples": 4,
+               "verify_time": 30.0, "time_budget": 120.0, "ball": 0.2, **cegis})
+
+
+def test_cegis_rounds_run_log_and_keep_the_best_verified_V(tmp_path, one_thread):
+    from nldpc.certificates.cegis import cegis_run
+    from nldpc.run.experiment import train_run
+
+    # An unreachable target: every round runs. Its outcome (levels) does not matter here, only the records.
+    cfg = nldpc.config_from_dict(_cegis_dict(target_level=1e6, verify_time=3.0))
+    run = train_run(cfg, tmp_path / "run", progress=False)
+    lines = []
+    out = cegis_run(run, say=lines.append)
+    t = out.training
+    assert t.cegis_status in ("rounds", "no_counterexample", "time_budget")
+    recs = [json.loads(s) for s in (tmp_path / "run" / "cegis_log.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in recs] == list(range(len(recs))) and 1 <= len(recs) <= 2
+    assert t.cegis_rounds == len(recs) - 1 and len(lines) == len(recs)
+    for r in recs:
+        assert r["phase"] == "cegis" and r["target_level"] == 1e6 and not r["target_met"]
+        assert {"level", "counterexamples", "states_added", "seconds", "verify_seconds"} <= set(r)
+    best = max(recs, key=lambda r: (r["ball_closed"], r["level"]))
+    assert t.cegis_level == pytest.approx(best["level"])
+    assert isinstance(t.cegis_states, int) and t.cegis_states == sum(max(r["states_added"], 0) for r in recs)
+    again = nldpc.load(tmp_path / "run")  # the saved V is the kept one, and loads
+    assert again.training.cegis_status == t.cegis_status
+    x = torch.randn(16, 2)
+    with torch.no_grad():
+        assert torch.equal(again.lyapunov(x), out.lyapunov(x))
+
+
+def test_cegis_stops_when_the_target_is_proven(tmp_path, one_thread):
+    from nldpc.certificates.cegis import cegis
+
+    pb = _problem()
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=2, saturation="clamp", u_lower=[-1.0], u_upper=[1.0],
+                          base_gains=np.asarray(K)[None], zero_at_origin=True)
+    with torch.no_grad():
+        for p in pol.net.parameters():
+            p.zero_()
+    V = nldpc.QuadraticLyapunov(2, P=P_DARE)
+    cfg = nldpc.config_from_dict(_cegis_dict(target_level=1e-3)).cegis
+    res = cegis(pb, pol, V, torch.zeros(4, 2), torch.zeros(4, 2), config=cfg)
+    assert res.status == "target_proven" and len(res.rounds) == 1 and res.states_added == 0
+    assert res.certificate.asymptotically_stable and res.rounds[0].target_met
+
+
+@pytest.mark.parametrize(("cegis", "match"), [
+    ({"rounds": 0}, r"cegis.rounds: expected an integer >= 1, got 0"),
+    ({"neighbourhood": 2.0}, r"cegis.neighbourhood: expected a number in \(0, 1\]"),
+    ({"target_level": -1.0}, r"cegis.target_level: expected a number >= 0"),
+    ({"target_level": 1.0, "target_box": 0.5}, r"give at most one target"),
+    ({"verify_time": 0.0}, r"cegis.verify_time: expected a number > 0"),
+    ({"enabled": "yes"}, r"cegis.enabled: expected true or false"),
+    ({"round": 3}, r"unknown key 'round'; did you mean 'rounds'"),
+])
+def test_cegis_config_errors_name_the_field(cegis, match):
+    with pytest.raises(nldpc.ConfigError, match=match):
+        nldpc.config_from_dict(tiny_config_dict(cegis=cegis))
+
+
+def test_cegis_section_round_trips_through_toml(tmp_path):
+    from nldpc.run.config import config_to_toml, load_config
+
+    cfg = nldpc.config_from_dict(_cegis_dict(target_box=0.5))
+    p = tmp_path / "c.toml"
+    p.write_text(config_to_toml(cfg))
+    assert load_config(p).cegis == cfg.cegis
