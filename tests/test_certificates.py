@@ -173,6 +173,12 @@ def test_certify_cli_writes_both_certificates(tiny_run, capsys):
         assert key in learned
     assert len(formal["table"]) == 1 + len(formal["comparison"]) >= 2
     assert cert["statement"].startswith("VERIFIED" if learned["verified"] else "NOT VERIFIED")
+    # The falsifier ran first, is printed and recorded; a level it refutes is never the verified one.
+    assert p["falsify"] is True and "falsifier" in out
+    fals = learned["falsification"]
+    assert fals["method"].startswith("projected gradient ascent")
+    if fals["refuted_level"] is not None and learned["verified"]:
+        assert learned["level"] <= fals["refuted_level"]
 
 
 def test_certify_run_sublevel_distribution_samples_the_verified_set(tiny_run):

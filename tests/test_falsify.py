@@ -142,6 +142,7 @@ def test_cegis_stops_when_the_target_is_proven(tmp_path, one_thread):
     with torch.no_grad():
         for p in pol.net.parameters():
             p.zero_()
+        pol.net[0].bias.fill_(-1.0)  # every hidden unit off near the origin: the loop is linear there
     V = nldpc.QuadraticLyapunov(2, P=P_DARE)
     cfg = nldpc.config_from_dict(_cegis_dict(target_level=1e-3)).cegis
     res = cegis(pb, pol, V, torch.zeros(4, 2), torch.zeros(4, 2), config=cfg)

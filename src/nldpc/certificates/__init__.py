@@ -8,10 +8,15 @@
   small box, with the box closed by the local linearization where the loop is piecewise linear;
   :func:`verify_level` proves or refutes one level.
 * :func:`certify_run` -- both for a trained run folder, written to ``certificate.json``.
+* :func:`falsify` -- projected gradient ascent for states violating the verifier's conditions
+  (sampled: it refutes, never proves); :func:`cegis` / :func:`cegis_run` -- counterexample-guided
+  training of ``V`` (``[cegis]`` of a config).
 """
 
 from .ball import BallChoice, suggest_ball
+from .cegis import CegisResult, CegisRound, cegis, cegis_run
 from .certify import CertificateReport, certify_run, comparison_matrices
+from .falsify import Falsification, falsify
 from .local import LocalStability, local_stability
 from .networks import UnsupportedModelError, lyapunov_model
 from .nonlinear import NonlinearClosedLoopModel, closed_loop_model
@@ -32,5 +37,6 @@ __all__ = [
     "verify_region", "verify_level", "RegionCertificate", "region_statement", "Counterexample", "OpenBox",
     "LocalStability", "local_stability", "BallChoice", "suggest_ball",
     "certify_run", "CertificateReport", "comparison_matrices",
+    "falsify", "Falsification", "cegis", "cegis_run", "CegisRound", "CegisResult",
     "UnsupportedModelError", "closed_loop_model", "lyapunov_model", "NonlinearClosedLoopModel",
 ]

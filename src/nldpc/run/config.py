@@ -240,6 +240,8 @@ class CegisConfig:
     containing the box ``|x_i| <= target_box``; or (both 0) as large a level as the rounds reach.
     The ``V`` kept is the best verified one of all rounds; the policy is never changed. ``ball``:
     half-width of the verifier's exempt box ``|x|_inf <= r`` (0: its sampled ``"auto"`` choice, each round).
+    The rounds need the verifier, which sits above the training layer: ``nldpc train`` and ``nldpc run``
+    run them after :func:`nldpc.train_run`; in Python call :func:`nldpc.certificates.cegis_run` on the run.
     """
 
     enabled: bool = False
