@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from ..sets import Box
+from ._threads import torch_threads
 
 __all__ = ["Falsification", "falsify", "CONDITIONS"]
 
@@ -318,8 +319,6 @@ def falsify(problem, policy, lyapunov, *, ball: float, level: float | None = Non
     -------
     Falsification
     """
-    from .verify import torch_threads
-
     if not (isinstance(ball, int | float) and ball > 0):
         raise ValueError(f"ball: expected a number > 0, got {ball!r}")
     if level is not None and not level > 0:

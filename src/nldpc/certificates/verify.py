@@ -16,7 +16,6 @@ volume estimate, which is labelled as such.
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import dataclasses
 import math
@@ -28,6 +27,7 @@ import torch
 
 from ..problem import ControlProblem
 from ..sets import Box
+from ._threads import torch_threads
 from .ball import suggest_ball
 from .bounds import up
 from .falsify import CONDITIONS as CONDITIONS_ALL
@@ -268,23 +268,6 @@ def _models(problem, policy, lyapunov, plant_rtol, seed):
     n = cross_check(cl, Vm, plant=problem.plant, policy=policy, lyapunov=V_module,
                     states=probe_states(xlo, xhi, seed=seed))
     return xlo, xhi, ulo, uhi, cl, Vm, Vfun, n
-
-
-@contextlib.contextmanager
-def torch_threads(threads: int | None):
-    """Run the block with ``torch.set_num_threads(threads)``; the previous count is restored
-    afterwards, also on an exception. ``None`` leaves the count as it is."""
-    if threads is None:
-        yield torch.get_num_threads()
-        return
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        raise ValueError(f"threads: expected an integer >= 1 or None, got {threads!r}")
-    before = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        yield threads
-    finally:
-        torch.set_num_threads(before)
 
 
 def _setup(problem, policy, lyapunov, ball, plant_rtol, seed, margin):
