@@ -170,7 +170,7 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
                              time_limit=max(1.0, min(config.verify_time, left)), seed=seed, volume_samples=0,
                              ball=config.ball if config.ball > 0 else "auto")
         tv = time.perf_counter() - tr0
-        if best is None or _score(cert, target) >= _score(best_cert, target):
+        if best is None or _score(cert, target) > _score(best_cert, target):  # a tie keeps the earlier V
             best, best_cert, best_round = copy.deepcopy(lyapunov.state_dict()), cert, k
         met = cert.asymptotically_stable and target is not None and cert.level >= target
         fals: Falsification | None = None
@@ -206,7 +206,7 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
                 tt = time.perf_counter() - tt0
         rec = CegisRound(round=k, level=cert.level if cert.verified else 0.0, verified=cert.verified,
                          ball_closed=cert.asymptotically_stable, status=cert.status, target_level=target,
-                         target_met=bool(met), counterexamples=0 if fals is None else len(fals.conditions),
+                         target_met=bool(met), counterexamples=-1 if fals is None else len(fals.conditions),
                          refuted_level=math.inf if fals is None else fals.refuted_level, states_added=n_add,
                          verify_seconds=tv, falsify_seconds=tf, train_seconds=tt,
                          seconds=time.perf_counter() - tr0)
@@ -214,9 +214,10 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
         if on_round is not None:
             on_round(rec)
         if say is not None:
+            found = "not searched (last round)" if fals is None else f"{rec.counterexamples} counterexamples"
             say(f"cegis round {k}: level {rec.level:.6g} ({'ball closed' if rec.ball_closed else 'ball open'}, "
-                f"{cert.status}), target {target if target is not None else '-'}; {rec.counterexamples} "
-                f"counterexamples, {max(n_add, 0)} states added, {rec.seconds:.1f} s")
+                f"{cert.status}), target {target if target is not None else '-'}; {found}, "
+                f"{max(n_add, 0)} states added, {rec.seconds:.1f} s")
         if stop is not None:
             status = stop
             break
