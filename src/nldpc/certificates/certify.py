@@ -115,6 +115,7 @@ def certify_run(
     search_progress=None,
     threads: int | None = 1,
     device: str | None = None,
+    falsify: bool = True,
 ) -> CertificateReport:
     """Compute both certificates of a run folder and write ``RUN_DIR/certificate.json``.
 
@@ -143,6 +144,10 @@ def certify_run(
         verification always runs on the CPU in float64: its outward rounding is reasoned about
         for the CPU's IEEE arithmetic (``nextafter`` after every operation) and is not claimed
         for a GPU's kernels.
+    falsify : bool, keyword-only
+        Run the falsifier (projected gradient ascent) on the learned ``V`` before its branch and
+        bound (``falsify`` of :func:`~nldpc.certificates.verify_region`): a cheap refutation whose
+        confirmed counterexamples keep the search off the refuted levels. It never proves anything.
 
     When the formal part cannot run (:class:`~nldpc.certificates.UnsupportedModelError`, e.g. a
     nonlinear plant), the statistical part is still computed and written, and the formal part is
@@ -176,7 +181,8 @@ def certify_run(
     steps = int(steps or run.config.evaluation.steps)
     params = {"m": m, "delta": delta, "steps": steps, "distribution": distribution, "seed": seed,
               "ball": ball, "margin": margin, "time_limit": time_limit, "compare_time_limit": compare_time_limit,
-              "rtol": rtol, "ball_norm": "inf", "run_dir": str(run.run_dir) if run.run_dir else None,
+              "rtol": rtol, "ball_norm": "inf", "falsify": bool(falsify),
+              "run_dir": str(run.run_dir) if run.run_dir else None,
               "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
               "versions": versions(), "threads": torch.get_num_threads(),
               "device": str(device or "cpu"), "verifier_device": "cpu"}
@@ -185,7 +191,7 @@ def certify_run(
         say(f"formal: largest verified sublevel set of the learned V (time limit {time_limit:g} s)")
         try:
             region = follow(f"learned {type(V).__name__}", time_limit, V=V, ball=ball, margin=margin, rtol=rtol,
-                            seed=seed, threads=threads)
+                            seed=seed, threads=threads, falsify=falsify)
         except UnsupportedModelError as exc:
             unavailable = str(exc)
             say(f"formal: not available: {unavailable}")
