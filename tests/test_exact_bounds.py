@@ -65,7 +65,8 @@ def exact_box_max(Q: list[list[Fr]], lin: list[Fr], c0: Fr) -> tuple[Fr, list[Fr
     n = len(lin)
 
     def value(s):
-        return sum(s[i] * Q[i][j] * s[j] for i in range(n) for j in range(n)) + sum(a * b for a, b in zip(lin, s, strict=True)) + c0
+        quad = sum(s[i] * Q[i][j] * s[j] for i in range(n) for j in range(n))
+        return quad + sum(a * b for a, b in zip(lin, s, strict=True)) + c0
 
     best, arg = None, None
     for pattern in itertools.product((-1, 1, None), repeat=n):
