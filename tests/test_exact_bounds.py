@@ -343,10 +343,11 @@ def test_affine_matrix_radius_is_covered_beyond_the_centre_product():
 
 def test_shift_slack_covers_the_rounding_of_a_large_intercept():
     # intercept 1e16 (ulp 2) plus c = 0.3 rounds by up to 1: only the gamma(4) |intercept| term covers
-    # it (the s-coefficients are 0 and 1e-300, so a slack taken from them is far too small)
+    # it (the s-coefficients are 0 and 1e-300, so a slack taken from one of them is far too small;
+    # n = 2, so that no s-column is also the last one)
     z = torch.tensor([[1e16, -1e16 / 3, 3e15, 7e16, -1e16, 1e16 + 2]], dtype=F64)
-    grad = torch.tensor([[[0.0, 1e-300, 0.0, 1e-300, 0.0, 0.0]]], dtype=F64)
-    b = _point_band(z, 1, grad)
+    grad = torch.tensor([[[0.0, 1e-300, 0.0, 1e-300, 0.0, 0.0], [1e-300, 0.0, 0.0, 1e-300, 0.0, 1e-300]]], dtype=F64)
+    b = _point_band(z, 2, grad)
     c3, c7 = torch.tensor([0.3], dtype=F64), torch.tensor([0.7], dtype=F64)
     for c_lo, c_hi in ((c3, None), (c3, c7)):
         out = b.shift(c_lo, c_lo if c_hi is None else c_hi)
