@@ -379,3 +379,38 @@ def test_lines_band_contains_both_lines_over_the_input_band():
                 top = max(a_u * (zc - zd), a_u * (zc + zd)) + Fr(float(mu[i, m]))
                 bot = min(a_l * (zc - zd), a_l * (zc + zd)) + Fr(float(ml[i, m]))
                 assert oc + od >= top and oc - od <= bot, (i, m, s)
+
+
+@pytest.mark.parametrize("diagonal", [True, False])
+def test_quad_diff_upper_covers_the_rounding_of_the_deviation_term(diagonal):
+    # y = h + delta with |delta_i| <= d_i (a band with a wide deviation and no s-dependence), x = r s:
+    # the maximum is max_delta (h + delta)' P (h + delta) - min_s x' P x, at a vertex of the delta box
+    # and s = 0. The deviation term 2 d' |P| |h| + d' |P| d is summed in plain float64; only the final
+    # slack gamma(n + 8) (|total| + extra) covers that rounding. For diagonal P the bound is exact up
+    # to rounding, so it must also be tight.
+    n, M = 2, 40
+    g = torch.Generator().manual_seed(60 + diagonal)
+    xb = LinBounds.cells(torch.zeros(M, n, dtype=F64), torch.rand(M, n, generator=g, dtype=F64) * 1e-3 + 1e-4)
+    h = (2 * torch.rand(M, n, generator=g, dtype=F64) - 1) / 7
+    d = (1 + torch.rand(M, n, generator=g, dtype=F64)) * 10.0 ** torch.randint(0, 4, (M, 1), generator=g) / 3
+    C = torch.zeros(n, n + 1, M, dtype=F64)
+    C[:, n] = h.T
+    D = torch.zeros_like(C)
+    D[:, n] = d.T
+    yb = LinBounds(C, D)
+    P = torch.diag(torch.tensor([1.0, 0.7], dtype=F64)) / 3
+    if not diagonal:
+        P = P + torch.tensor([[0.0, 0.1], [0.1, 0.0]], dtype=F64)
+    ub = quad_diff_upper(P, xb, yb)
+    Pf = _fr(P)
+    for m in range(M):
+        hm, dm = _fr(h[m]), _fr(d[m])
+        exact = None
+        for signs in itertools.product((-1, 1), repeat=n):
+            y = [hm[i] + signs[i] * dm[i] for i in range(n)]
+            val = sum(y[i] * Pf[i][j] * y[j] for i in range(n) for j in range(n))
+            exact = val if exact is None else max(exact, val)
+        bound = Fr(float(ub[m]))
+        assert bound >= exact, (m, float(bound - exact))
+        if diagonal:
+            assert bound - exact <= TIGHT * exact, (m, float(bound - exact))
