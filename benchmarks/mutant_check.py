@@ -1,0 +1,71 @@
+"""Re-check chosen mutmut mutants against chosen tests, without a full ``mutmut run`` (issue 20).
+
+Uses the mutants a ``mutmut run`` (or ``--generate``) left in ``mutants/src``: each mutant runs in a
+forked child of one warm process (torch imported once), with ``MUTANT_UNDER_TEST`` set, the way
+mutmut's own workers do. A mutant is killed when the tests fail. This is how the kills by tests
+written after a recorded run are checked (tests/MUTANTS.md)::
+
+    PYTHONPATH=src python benchmarks/mutant_check.py --generate            # mutants/ only (minutes)
+    PYTHONPATH=src python benchmarks/mutant_check.py "tests/test_exact_bounds.py -k quad" \\
+        nldpc.certificates.bounds.x_quad_diff_upper__mutmut_255 ...       # or @file with names
+
+Run from the repository root, with the ``mutation`` extra installed.
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+import sys
+
+
+def _generate() -> None:
+    from mutmut.__main__ import copy_also_copy_files, copy_src_dir, create_mutants, setup_source_paths
+    from mutmut.mutation.trampoline import set_mutant_under_test
+
+    set_mutant_under_test("mutant_generation")
+    os.makedirs("mutants", exist_ok=True)
+    copy_src_dir()
+    copy_also_copy_files()
+    setup_source_paths()
+    print(create_mutants(1))
+
+
+def main(argv: list[str]) -> int:
+    if argv[:1] == ["--generate"]:
+        _generate()
+        return 0
+    if len(argv) < 2:
+        print(__doc__)
+        return 2
+    sys.path.insert(0, os.path.abspath("mutants/src"))
+    os.environ["MUTANT_UNDER_TEST"] = ""
+    import pytest
+    import torch
+
+    torch.set_num_threads(1)
+    args = shlex.split(argv[0]) + ["-x", "-q", "-p", "no:cacheprovider", "-o", "addopts="]
+    names = argv[1:]
+    if names[0].startswith("@"):
+        with open(names[0][1:]) as f:
+            names = f.read().split()
+    survived = 0
+    for name in names:
+        pid = os.fork()
+        if pid == 0:
+            fd = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(fd, 1)
+            os.dup2(fd, 2)
+            from mutmut.mutation.trampoline import set_mutant_under_test
+
+            set_mutant_under_test(name)
+            os._exit(int(pytest.main(args)))
+        _, status = os.waitpid(pid, 0)
+        code = os.waitstatus_to_exitcode(status)
+        survived += code == 0
+        print(("killed  " if code != 0 else "SURVIVED ") + name, flush=True)
+    return 1 if survived else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
