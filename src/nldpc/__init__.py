@@ -37,8 +37,9 @@ from .run.folder import TrainedRun, TrainingSummary, load
 from .run.storage import CorruptFileError
 from .sets import Box, InequalitySet
 from .training.local_decrease import repair_local_decrease
-from .training.loop import TrainingDiverged, TrainingResult, refine_lyapunov, train
+from .training.loop import TrainingDiverged, TrainingResult, train
 from .training.loss import LossTerms, nldpc_loss
+from .training.lyapunov_phase import refine_lyapunov
 from .training.lyapunov_states import converging_states
 
 __all__ = [

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from ..sets import Box
-from ..training.loop import refine_lyapunov
+from ..training.lyapunov_phase import refine_lyapunov
 from .falsify import Falsification, falsify
 from .verify import RegionCertificate, verify_region
 

@@ -26,7 +26,8 @@ import torch
 from ..problem import ControlProblem
 from ..sets import Box
 from ..training.local_decrease import repair_local_decrease
-from ..training.loop import BestSoFar, TrainingDiverged, adamw, refine_lyapunov, train
+from ..training.loop import BestSoFar, TrainingDiverged, adamw, train
+from ..training.lyapunov_phase import refine_lyapunov
 from ..training.lyapunov_states import converging_states
 from ..training.progress import TrainingCallback, TrainingProgress
 from .build import Splits, build_lyapunov, build_policy, build_problem, make_splits

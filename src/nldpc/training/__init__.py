@@ -7,8 +7,9 @@ initial states); knows nothing of configs or run folders.
 from __future__ import annotations
 
 from .local_decrease import repair_local_decrease
-from .loop import BestSoFar, EpochRecord, TrainingDiverged, TrainingResult, refine_lyapunov, train
+from .loop import BestSoFar, EpochRecord, TrainingDiverged, TrainingResult, train
 from .loss import LossTerms, decrease_penalty, nldpc_loss
+from .lyapunov_phase import refine_lyapunov
 from .lyapunov_states import converging_states
 
 __all__ = ["train", "refine_lyapunov", "TrainingResult", "TrainingDiverged", "EpochRecord", "BestSoFar",

@@ -1,0 +1,178 @@
+"""The second training phase: ``V`` alone on the closed loop of the fixed, trained policy.
+
+Split from :mod:`nldpc.training.loop` (the joint phase, Algorithm 1), whose result types,
+optimizer and divergence error it shares.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Callable, Sequence
+
+import torch
+
+from ..problem import ControlProblem
+from .loop import BestSoFar, EpochRecord, TrainingDiverged, TrainingResult, adamw
+from .progress import Callbacks, TrainingCallback
+
+
+def refine_lyapunov(
+    problem: ControlProblem,
+    policy: torch.nn.Module,
+    lyapunov: torch.nn.Module,
+    train_states: torch.Tensor,
+    dev_states: torch.Tensor,
+    *,
+    epochs: int,
+    lr: float = 1e-3,
+    steps: int = 50,
+    device: str | torch.device = "cpu",
+    progress: bool = True,
+    progress_stream=None,
+    on_epoch: Callable[[EpochRecord, dict], None] | None = None,
+    start_epoch: int = 0,
+    optimizer_state: dict | None = None,
+    best: BestSoFar | None = None,
+    stop: Callable[[], bool] | None = None,
+    callbacks: Sequence[TrainingCallback] = (),
+    group=None,
+) -> TrainingResult:
+    """Train ``V`` alone on the closed loop of a fixed policy (a second phase after :func:`~nldpc.training.loop.train`).
+
+    The closed-loop trajectories of the frozen policy are rolled out once; ``V`` is then
+    fitted to decrease along them with the problem's decrease penalty. The policy, and
+    so the control performance, is untouched; the dev split selects the returned ``V``.
+
+    Parameters
+    ----------
+    problem, policy, lyapunov
+        ``lyapunov`` is trained in place.
+    train_states, dev_states : Tensor, shape (m, nx)
+    epochs : int, keyword-only
+    lr : float, keyword-only
+    steps : int, keyword-only
+        Rollout length; every visited state contributes a decrease condition.
+    device, progress, progress_stream
+        As in :func:`~nldpc.training.loop.train`.
+    on_epoch : callable, optional, keyword-only
+        ``on_epoch(record, state)`` after every epoch, as in :func:`~nldpc.training.loop.train`; ``state`` holds
+        ``epoch, policy, lyapunov, optimizer, best_epoch, best_dev_loss`` and ``best``
+        (``{"lyapunov": state_dict}``: the policy is not trained here).
+    start_epoch : int, keyword-only
+        Epochs of this phase already done (resuming); ``lyapunov`` then holds the weights
+        at the end of epoch ``start_epoch``. The rollouts depend only on the policy and the
+        states, so a resumed phase reproduces the uninterrupted one.
+    optimizer_state : dict, optional, keyword-only
+        AdamW state (of ``lyapunov``'s parameters) to resume from.
+    best : BestSoFar, optional, keyword-only
+        Best dev epoch of the epochs already done (resuming), ``weights = {"lyapunov": ...}``;
+        without it the weights ``lyapunov`` starts from are the best of epoch ``start_epoch``.
+    stop : callable, optional, keyword-only
+        As in :func:`~nldpc.training.loop.train`: checked after every epoch but the last (after ``on_epoch``).
+    callbacks : sequence of TrainingCallback, keyword-only
+        As in :func:`~nldpc.training.loop.train`, with ``phase="lyapunov"``.
+    group : ProcessGroup, optional, keyword-only
+        As in :func:`~nldpc.training.loop.train`: each rank rolls out its share of the train and dev states.
+
+    Returns
+    -------
+    TrainingResult
+        ``history`` holds the decrease penalty under ``"lyapunov"``.
+    """
+    from ..rollout import closed_loop
+    from .loss import decrease_penalty
+
+    if not (isinstance(start_epoch, int) and 0 <= start_epoch <= epochs):
+        raise ValueError(f"start_epoch: expected an integer in [0, epochs = {epochs}], got {start_epoch!r}")
+    device = torch.device(device)
+    policy.to(device)
+    lyapunov.to(device)
+    problem.plant.to(device)
+    states, weights = (train_states, dev_states), (1.0, 1.0)
+    if group is not None:  # each rank its share of both splits, its penalty weighted by that share
+        from .distributed import broadcast_modules, share, world
+
+        broadcast_modules(group, policy, lyapunov)
+        rank, size = world(group)
+        bounds = [share(X.shape[0], rank, size) for X in states]
+        weights = tuple((hi - lo) / X.shape[0] for (lo, hi), X in zip(bounds, states, strict=True))
+        states = tuple(X[lo:hi] for (lo, hi), X in zip(bounds, states, strict=True))
+    with torch.no_grad():
+        trajs = [closed_loop(problem.plant, policy, X.to(device), steps).x for X in states]
+    nx = problem.nx
+
+    def penalty(x: torch.Tensor) -> torch.Tensor:
+        v = lyapunov(x.reshape(-1, nx)).reshape(x.shape[:2])
+        return decrease_penalty(problem, v[:, :-1], v[:, 1:], x[:, :-1])
+
+    if group is not None:
+        from .distributed import reduce_step, reduce_values
+
+        v_params = list(lyapunov.parameters())
+
+        def local(i: int) -> torch.Tensor:  # this rank's weighted share of the penalty (0 without states)
+            if trajs[i].shape[0] == 0:
+                return torch.zeros((), dtype=torch.float64)
+            return penalty(trajs[i]) * weights[i]
+
+        def dev_penalty() -> float:
+            with torch.no_grad():
+                return float(reduce_values(local(1).double().reshape(1), group)[0])
+
+    opt = adamw(lyapunov.parameters(), lr=lr, weight_decay=0.0)
+    if optimizer_state is not None:
+        opt.load_state_dict(optimizer_state)
+    bar = Callbacks(callbacks, progress=progress, stream=progress_stream, phase="lyapunov", total=epochs,
+                    start_epoch=start_epoch)
+    if best is None:
+        best_weights = copy.deepcopy(lyapunov.state_dict())
+        if group is not None:
+            best_dev = dev_penalty()
+        else:
+            with torch.no_grad():
+                best_dev = float(penalty(trajs[1]))
+        best_epoch = start_epoch
+    else:
+        best_epoch, best_dev, best_weights = best.epoch, best.dev_loss, copy.deepcopy(best.weights["lyapunov"])
+    stopped_at, history, t0 = None, [], time.perf_counter()
+    for epoch in range(start_epoch + 1, epochs + 1):
+        te = time.perf_counter()
+        if group is not None:
+            opt.zero_grad(set_to_none=True)
+            part = local(0)
+            if part.requires_grad:
+                part.backward()
+            loss = reduce_step(v_params, part.detach().double().reshape(1), group)[0]
+            if not torch.isfinite(loss):
+                lyapunov.load_state_dict(best_weights)
+                raise TrainingDiverged(epoch, "lyapunov")
+            opt.step()
+            dev = dev_penalty()
+        else:
+            loss = penalty(trajs[0])
+            if not torch.isfinite(loss):
+                lyapunov.load_state_dict(best_weights)
+                raise TrainingDiverged(epoch, "lyapunov")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            with torch.no_grad():
+                dev = float(penalty(trajs[1]))
+        if dev < best_dev:
+            best_dev, best_epoch, best_weights = dev, epoch, copy.deepcopy(lyapunov.state_dict())
+        record = EpochRecord(epoch, {"lyapunov": float(loss.detach())}, {"lyapunov": dev},
+                             time.perf_counter() - te, opt.param_groups[0]["lr"])
+        history.append(record)
+        if on_epoch is not None:
+            on_epoch(record, {"epoch": epoch, "policy": policy, "lyapunov": lyapunov, "optimizer": opt,
+                              "best_epoch": best_epoch, "best_dev_loss": best_dev,
+                              "best": {"lyapunov": best_weights}})
+        bar.epoch(record)
+        if stop is not None and epoch < epochs and stop():
+            stopped_at = epoch
+            break
+    bar.close()
+    lyapunov.load_state_dict(best_weights)
+    return TrainingResult(best_epoch, best_dev, history, time.perf_counter() - t0, stopped_at)
+
