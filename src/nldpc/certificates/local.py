@@ -54,6 +54,9 @@ class LocalStability:
     beta : float
         Level of ``S``; ``S`` contains the main certificate's ball.
     seconds : float
+    kind : str
+        ``"linear"``: ``F`` is exactly linear on the box ``|x|_inf <= rho``; ``"jacobian"``: ``F`` is
+        smooth there with ``F(0) = 0`` proven and its Jacobian enclosed (nonlinear plants).
     """
 
     verified: bool
@@ -66,6 +69,7 @@ class LocalStability:
     mu: float = float("nan")
     beta: float = float("nan")
     seconds: float = 0.0
+    kind: str = "linear"
 
 
 def _linear_box(cl: ClosedLoopModel, rho: float) -> tuple[bool, list[torch.Tensor]]:
@@ -153,10 +157,18 @@ def local_stability(cl: ClosedLoopModel, *, ball: float, time_limit: float = 30.
         return LocalStability(False, "no box around the origin with a fixed activation pattern (a unit is exactly "
                               "at its kink at x = 0?)", seconds=time.perf_counter() - t0)
     Mc, Mr = _closed_loop_matrix(cl, masks)
+    return close_with_matrix(cl, Mc, Mr, rho=rho, ball=ball, t0=t0, time_limit=time_limit, rtol=rtol, seed=seed)
+
+
+def close_with_matrix(cl, Mc: torch.Tensor, Mr: torch.Tensor, *, rho: float, ball: float, t0: float,
+                      time_limit: float, rtol: float, seed: int, kind: str = "linear") -> LocalStability:
+    """The rest of the closure, given an enclosure ``Mc +- Mr`` of every matrix ``M`` with
+    ``F(x) = M x`` on ``N = {|x|_inf <= rho}`` (the exact matrix of a piecewise-linear loop, or
+    a mean-value matrix of the Jacobian enclosure of a smooth one, ``kind = "jacobian"``)."""
     Mn = Mc.numpy()
     srad = float(np.abs(np.linalg.eigvals(Mn)).max())
     base = {"rho": rho, "M": tuple(map(tuple, Mn.tolist())), "M_radius": float(torch.linalg.norm(Mr)),
-            "spectral_radius": srad}
+            "spectral_radius": srad, "kind": kind}
     if srad >= 1:
         return LocalStability(False, f"the local closed-loop matrix is not Schur (spectral radius {srad:.6g})",
                               seconds=time.perf_counter() - t0, **base)
@@ -175,12 +187,12 @@ def local_stability(cl: ClosedLoopModel, *, ball: float, time_limit: float = 30.
     Pinv = np.linalg.inv(P.numpy())
     half = np.sqrt(beta * np.diag(Pinv)) * 1.02 + 1e-12
     if np.all(half <= rho):
-        return LocalStability(True, "S lies inside the linear box", seconds=time.perf_counter() - t0, **base)
+        return LocalStability(True, "S lies inside the box |x|_inf <= rho", seconds=time.perf_counter() - t0, **base)
     lo = torch.as_tensor(-half, dtype=F64)
     res = search_level(cl, Vloc, lo, -lo, exempt=rho, margin=0.0, target=beta, rtol=rtol,
                        time_limit=time_limit, check_inner=False, seed=seed)
     if res.status == "target_verified":
-        return LocalStability(True, f"V_loc decreases on S outside the linear box ({res.cells} cells)",
+        return LocalStability(True, f"V_loc decreases on S outside the box |x|_inf <= rho ({res.cells} cells)",
                               seconds=time.perf_counter() - t0, **base)
     why = {"target_refuted": "V_loc does not decrease on all of S (counterexample found)",
            "time_limit": "time limit reached before S was covered"}.get(res.status, res.status)

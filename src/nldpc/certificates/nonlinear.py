@@ -15,9 +15,11 @@ Operating points: the problem lives in deviation coordinates (a
 and so of the traced graph: the verifier proves exactly the function training used.
 
 What the proof covers: the real-arithmetic closed loop with the policy's stored weights and the
-plant's step as traced, its constants as stored. The ball ``|x|_inf <= r`` is not closed for
-nonlinear plants: convergence is proven to the smallest verified sublevel set that contains
-the ball (``{V <= ultimate_level}``), not to the origin itself.
+plant's step as traced, its constants as stored. The ball ``|x|_inf <= r`` is closed by
+:func:`~nldpc.certificates.local_nonlinear.nonlinear_local_stability` (``F(0) = 0`` proven exactly
+and an interval enclosure of the closed loop's Jacobian near 0); where that fails the
+certificate says so and convergence is proven only to the smallest verified sublevel set that
+contains the ball (``{V <= ultimate_level}``), not to the origin itself.
 """
 
 from __future__ import annotations
@@ -36,10 +38,6 @@ from .traced import TracedStep, trace_step
 __all__ = ["NonlinearClosedLoopModel", "closed_loop_model", "nonlinear_closed_loop_model", "step_enclosure"]
 
 F64 = torch.float64
-
-#: Why the ball is not closed for a nonlinear plant (recorded in the certificate).
-NOT_CLOSED = ("nonlinear plant: the ball is not closed (no local linearization with a bounded remainder is "
-              "proven); convergence is proven only to the smallest sublevel set of V containing the ball")
 
 
 @dataclass(frozen=True, eq=False)

@@ -31,6 +31,7 @@ from ..sets import Box
 from .ball import suggest_ball
 from .bounds import up
 from .local import LocalStability, local_stability
+from .local_nonlinear import nonlinear_local_stability
 from .networks import (
     ClosedLoopModel,
     QuadraticModel,
@@ -40,7 +41,7 @@ from .networks import (
     lyapunov_model,
     probe_states,
 )
-from .nonlinear import NOT_CLOSED, closed_loop_model
+from .nonlinear import closed_loop_model
 from .search import Counterexample, OpenBox, search_level
 
 __all__ = ["RegionCertificate", "verify_region", "verify_level", "region_statement"]
@@ -206,8 +207,15 @@ def region_statement(c: RegionCertificate) -> str:
     else:
         s += "."
     if c.local is not None and c.local.verified:
-        s += (f" Closing the ball: on |x|_inf <= {_fmt(c.local.rho)} the closed loop is exactly linear with a Schur "
-              f"matrix (spectral radius {_fmt(c.local.spectral_radius)}), and S = {{x' P x <= {_fmt(c.local.beta)}}},"
+        if c.local.kind == "jacobian":
+            near = (f"F(0) = 0 is proven exactly, and on |x|_inf <= {_fmt(c.local.rho)} the closed loop is "
+                    f"continuously differentiable with every Jacobian in an interval matrix enclosure (centre of "
+                    f"spectral radius {_fmt(c.local.spectral_radius)}) all of whose members M satisfy "
+                    f"M' P M - P <= -{_fmt(c.local.mu)} I, so F(x) = M x there (mean-value theorem)")
+        else:
+            near = (f"on |x|_inf <= {_fmt(c.local.rho)} the closed loop is exactly linear with a Schur "
+                    f"matrix (spectral radius {_fmt(c.local.spectral_radius)})")
+        s += (f" Closing the ball: {near}, and S = {{x' P x <= {_fmt(c.local.beta)}}},"
               f" which contains the ball |x|_inf <= {_fmt(c.ball)}, is forward invariant with x' P x strictly"
               f" decreasing on S minus the origin."
               f" Therefore every trajectory from Omega converges to the origin, which is locally exponentially "
@@ -457,7 +465,7 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
         verified = status == "target_verified" and proven >= level and ball_img <= level
     local = None
     if close_ball and verified and not isinstance(cl, ClosedLoopModel):
-        local = LocalStability(False, NOT_CLOSED)
+        local = nonlinear_local_stability(cl, ball=r, seed=seed)
     elif close_ball and verified:
         local = local_stability(cl, ball=r, seed=seed)
     vol, err, vol_method = _volume(Vm, Vfun, level if verified else proven, xlo, xhi, volume_samples, seed)

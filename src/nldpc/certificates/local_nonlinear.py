@@ -1,0 +1,170 @@
+"""Closing the ball for a nonlinear plant: a mean-value matrix enclosure of the closed loop near 0.
+
+On a box ``N = {|x|_inf <= rho}`` where the closed loop ``F(x) = f(x, pi(x))`` is continuously
+differentiable (the policy's hidden units keep their sign or are smooth, its clamp stays
+inactive, the plant's step has no kink or singularity on ``N x pi(N)``) and ``F(0) = 0`` is
+proven exactly, the mean-value theorem gives ``F(x) = M_x x`` with ``M_x`` the average of the
+Jacobian of ``F`` along the segment ``[0, x]``. Every such Jacobian lies in the interval matrix
+``[J_x] + [J_u] [J_pi]`` (plant Jacobian enclosed over ``N x U`` with ``U`` enclosing ``pi(N)``,
+:func:`~nldpc.certificates.jacobian.step_jacobian`; policy Jacobian enclosed over ``N``), and so
+does ``M_x`` (an interval matrix is convex). From there the proof is the linear one
+(:func:`~nldpc.certificates.local.close_with_matrix`): ``M' P M - P <= -mu I`` for every ``M``
+of the enclosure makes ``x' P x`` decrease on ``N \\ {0}``, and branch and bound proves it on
+the rest of ``S = {x' P x <= beta}``, which contains the main certificate's ball.
+``rho`` starts at the ball's half-width and is halved until the enclosure is tight enough.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from ..lqr import discrete_lyapunov
+from .bounds import ROUND, LinBounds, down, to_centre_radius, up
+from .jacobian import NotDifferentiable, iadd, imm, imul, step_jacobian
+from .local import LocalStability, _robust_decrease, close_with_matrix
+from .networks import PolicyModel, UnsupportedModelError, _activate
+from .relax import Clamp, LeakyReLU, ReLU, Tanh, TanhSaturation
+
+__all__ = ["nonlinear_local_stability", "policy_jacobian"]
+
+F64 = torch.float64
+
+
+def _slopes(act, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Enclosure of ``act'`` over ``[lo, hi]`` (entrywise), where ``act`` is C^1 there."""
+    pos, neg = lo >= 0, hi <= 0
+    if isinstance(act, ReLU | LeakyReLU):
+        if not bool((pos | neg).all()):
+            raise NotDifferentiable("a hidden unit of the policy changes sign on the box (a ReLU kink)")
+        a = act.a if isinstance(act, LeakyReLU) else 0.0
+        g = torch.where(pos, torch.ones_like(lo), torch.full_like(lo, a))
+        return g, g
+    if isinstance(act, Tanh):
+        return _tanh_slope(torch.maximum(lo.abs(), hi.abs()), torch.where(pos | neg, torch.minimum(lo.abs(), hi.abs()),
+                                                                             torch.zeros_like(lo)))
+    raise NotDifferentiable(f"the policy's activation {type(act).__name__} is not modelled for the closure")
+
+
+def _tanh_slope(big: torch.Tensor, small: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``1 - tanh(t)^2`` for ``small <= |t| <= big``: in ``[1 - tanh(big)^2, 1 - tanh(small)^2]``."""
+    tb, ts = torch.tanh(big), torch.tanh(small)
+    tb_hi = up(tb + 8 * ROUND * tb).clamp(max=1.0)
+    ts_lo = down(ts - 8 * ROUND * ts).clamp(min=0.0)
+    return down(1.0 - up(tb_hi * tb_hi)).clamp(min=0.0), up(1.0 - down(ts_lo * ts_lo)).clamp(max=1.0)
+
+
+def policy_jacobian(pol: PolicyModel, rho: float):
+    """Enclosures over ``|x|_inf <= rho`` of ``d pi / dx`` (``(nu, nx)`` lo, hi) and of ``pi`` (``(nu,)`` lo, hi).
+
+    Raises
+    ------
+    NotDifferentiable
+        Where ``pi`` is not C^1 on the box (a ReLU unit or the clamp changing regime).
+    """
+    n = pol.nx
+    xb = LinBounds.cells(torch.zeros(1, n, dtype=F64), torch.full((1, n), float(rho), dtype=F64))
+    z, Jl, Jh = xb, None, None
+    last = len(pol.layers) - 1
+    for i, (W, b) in enumerate(pol.layers):
+        z = z.affine(W, b, b, W_rad=pol.first_rad if i == 0 else None)
+        if i == 0:
+            rad = pol.first_rad if pol.first_rad is not None else torch.zeros_like(W)
+            Jl, Jh = down(W - rad), up(W + rad)
+        else:
+            Jl, Jh = imm(W, W, Jl, Jh)
+        if i < last:
+            lo, hi = z.concretize()
+            gl, gh = _slopes(pol.act, lo[:, 0], hi[:, 0])
+            Jl, Jh = imul(Jl, Jh, gl[:, None], gh[:, None])
+            z = _activate(z, pol.act)
+    if pol.K is not None:
+        Jl, Jh = iadd(Jl, Jh, pol.K, pol.K)
+    raw, u = pol.bounds(xb)
+    rlo, rhi = (t[:, 0] for t in raw.concretize())
+    sat = pol.saturation
+    if isinstance(sat, Clamp):
+        s_lo, s_hi = pol.sat_box
+        if not bool(((rlo > s_lo) & (rhi < s_hi)).all()):
+            raise NotDifferentiable("the policy's clamp saturation is active on the box")
+    elif isinstance(sat, TanhSaturation):
+        s_lo, s_hi = (t.to(F64) for t in pol.sat_box)
+        big = torch.maximum(up(rhi.clamp(min=0.0) / s_hi), up(rlo.clamp(max=0.0) / s_lo))
+        small = torch.where(rlo > 0, down(rlo / s_hi), torch.where(rhi < 0, down(rhi / s_lo), torch.zeros_like(rlo)))
+        gl, gh = _tanh_slope(big, small)
+        Jl, Jh = imul(Jl, Jh, gl[:, None], gh[:, None])
+    elif sat is not None:
+        raise NotDifferentiable(f"the policy's saturation {type(sat).__name__} is not modelled for the closure")
+    ulo, uhi = u.concretize()
+    return Jl, Jh, ulo[:, 0], uhi[:, 0]
+
+
+def closed_loop_jacobian_enclosure(cl, rho: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(centre, radius)`` of ``[J_x] + [J_u][J_pi]`` over ``|x|_inf <= rho`` (see the module docstring)."""
+    Jpl, Jph, ulo, uhi = policy_jacobian(cl.policy, rho)
+    r = torch.full((cl.nx,), float(rho), dtype=F64)
+    sj = step_jacobian(cl.traced, -r, r, ulo, uhi)
+    Ml, Mh = iadd(sj.Jx_lo, sj.Jx_hi, *imm(sj.Ju_lo, sj.Ju_hi, Jpl, Jph))
+    return to_centre_radius(Ml, Mh)
+
+
+def _refuse(reason: str, t0: float, **kw) -> LocalStability:
+    return LocalStability(False, reason, seconds=time.perf_counter() - t0, kind="jacobian", **kw)
+
+
+def nonlinear_local_stability(cl, *, ball: float, time_limit: float = 30.0, rtol: float = 1e-3, seed: int = 0,
+                              halvings: int = 30) -> LocalStability:
+    """Prove that every trajectory entering ``{|x|_inf <= ball}`` converges to the origin (nonlinear loop).
+
+    Parameters
+    ----------
+    cl : NonlinearClosedLoopModel
+    ball : float
+        Half-width ``r`` of the main certificate's ball ``B_r``.
+    time_limit : float, keyword-only
+        Seconds for the branch and bound on ``S \\ N``.
+    halvings : int, keyword-only
+        How often ``rho`` may be halved, starting from ``ball``.
+    """
+    t0 = time.perf_counter()
+    pol = cl.policy
+    if pol.offset is None and any(float(b.abs().max()) > 0 for _, b in pol.layers):
+        return _refuse("pi(0) = 0 is not guaranteed: the policy has biases but no zero_at_origin", t0)
+    zx, zu = torch.zeros(cl.nx, dtype=F64), torch.zeros(pol.nu, dtype=F64)
+    try:
+        at0 = step_jacobian(cl.traced, zx, zx, zu, zu)
+    except (NotDifferentiable, UnsupportedModelError) as exc:
+        return _refuse(f"the plant's step at the origin: {exc}", t0)
+    if not bool(((at0.value_lo == 0) & (at0.value_hi == 0)).all()):
+        return _refuse("F(0) = 0 is not proven exactly (an operating point with a round-off residual, or a step "
+                       f"whose value at 0 is only enclosed in [{float(at0.value_lo.min()):.3g}, "
+                       f"{float(at0.value_hi.max()):.3g}]): convergence to the origin itself is not claimed", t0)
+    rho, why, enc = float(ball), "", None
+    for _ in range(halvings + 1):
+        try:
+            Mc, Mr = closed_loop_jacobian_enclosure(cl, rho)
+        except NotDifferentiable as exc:
+            why = str(exc)
+        else:
+            enc = (Mc, Mr, rho)
+            Mn = Mc.numpy()
+            if not np.all(np.isfinite(Mn)):
+                why = "the Jacobian enclosure is not finite"
+            elif float(np.abs(np.linalg.eigvals(Mn)).max()) < 1:
+                P = torch.as_tensor(discrete_lyapunov(Mn, np.eye(cl.nx)), dtype=F64)
+                if _robust_decrease(Mc, Mr, P) > 0:
+                    break
+                why = "the Jacobian enclosure is too wide for a robust decrease (mu <= 0)"
+            else:
+                why = "the centre of the Jacobian enclosure is not Schur"
+                if float(torch.linalg.norm(Mr)) < 1e-3 * float(torch.linalg.norm(Mc)):
+                    break  # already tight: a smaller box only narrows it further (refused below)
+        rho *= 0.5
+    else:
+        if enc is None:
+            return _refuse(f"no box around the origin on which the closed loop is C^1 ({why})", t0)
+        Mc, Mr, rho = enc  # report the tightest enclosure found, refused below
+    return close_with_matrix(cl, Mc, Mr, rho=rho, ball=ball, t0=t0, time_limit=time_limit, rtol=rtol, seed=seed,
+                             kind="jacobian")
