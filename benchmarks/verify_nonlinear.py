@@ -4,10 +4,12 @@ For each run folder: the largest verified sublevel set ``{V <= c}`` of the learn
 the quadratic comparison ``V``'s of ``nldpc certify`` (LQR/DARE, closed-loop Lyapunov, identity),
 with the same verifier, policy and ball, each with its own time limit. Reported per ``V``: the
 level, the wall time, whether the set contains the box ``|x_i| <= b`` (``--box``; decided by the
-verifier's own upper bound of ``V`` at the box corners, ``V`` convex) and, for 2-D plants, the
-fraction of the states of the evaluation box from which the policy converges (direct float64
-simulation, ``|x_T|_inf < 1e-3`` after ``--steps`` steps: sampled, not proven) that lie in the
-verified set. The levels are proven; the fractions are estimates on a grid.
+verifier's own upper bound of ``V`` at the box corners, ``V`` convex), whether the ball was
+closed (convergence to the origin itself, :mod:`nldpc.certificates.local_nonlinear`), the
+fraction of the evaluation box inside the verified set and the fraction of its states from which
+the policy converges (direct float64 simulation, ``|x_T|_inf < 1e-3`` after ``--steps`` steps:
+sampled, not proven) that lie in it. The levels are proven; the fractions are estimates on a
+grid (2-D plants) or on uniform samples (higher dimensions).
 
 Run::
 
@@ -45,10 +47,21 @@ def box_inside(V, level: float, b: float, n: int) -> bool:
     return bool(Vm.bounds(_point(corners)).concretize()[1].max() <= level)
 
 
-def converging(problem, policy, half: float, steps: int, grid: int = 121) -> tuple[torch.Tensor, torch.Tensor]:
-    """Grid of the 2-D box ``|x_i| <= half`` and which states converge under the closed loop."""
-    ax = torch.linspace(-half, half, grid, dtype=F64)
-    x0 = torch.cartesian_prod(ax, ax)
+def _half_widths(problem, b: float) -> torch.Tensor:
+    """Half-widths of the evaluation box ``|x_i| <= b``, clipped to the state box."""
+    lo, hi = problem.state_set.lower.double(), problem.state_set.upper.double()
+    return torch.minimum(torch.full_like(lo, b), torch.minimum(lo.abs(), hi.abs()))
+
+
+def converging(problem, policy, half: float, steps: int, grid: int = 121, samples: int = 20000,
+               seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """States of the evaluation box (a grid for 2-D plants, uniform samples otherwise) and which converge."""
+    h = _half_widths(problem, half)
+    if problem.nx == 2:
+        x0 = torch.cartesian_prod(*(torch.linspace(-float(v), float(v), grid, dtype=F64) for v in h))
+    else:
+        g = torch.Generator().manual_seed(seed)
+        x0 = h * (2 * torch.rand(samples, problem.nx, generator=g, dtype=F64) - 1)
     pol, plant = copy.deepcopy(policy).double().eval(), copy.deepcopy(problem.plant).double()
     xlo, xhi = problem.state_set.lower.double(), problem.state_set.upper.double()
     x, ok = x0.clone(), torch.ones(x0.shape[0], dtype=torch.bool)
@@ -59,26 +72,33 @@ def converging(problem, policy, half: float, steps: int, grid: int = 121) -> tup
     return x0, ok & (x.abs().max(1).values < 1e-3)
 
 
+def _closed(c) -> str:
+    if c.local is None:
+        return "-"
+    if c.local.verified:
+        return f"yes (rho = {c.local.rho:.3g})"
+    return f"no ({c.local.reason[:60]})"
+
+
 def run_one(path: str, *, time_limit: float, box: float | None, steps: int, target: bool = False,
-            only: str | None = None, ball: float | str = "auto") -> list[list[str]]:
+            only: str | None = None, ball: float | str = "auto", close_ball: bool = True) -> list[list[str]]:
     run = nldpc.load(path, trust_code=True)
     problem, policy = run.problem, run.policy
     cands = {f"learned {type(run.lyapunov).__name__}": run.lyapunov, **comparison_matrices(problem, policy)}
     cands = {k: v for k, v in cands.items() if only is None or only in k}
     rows = []
     conv = None
-    if problem.nx == 2:
-        conv = converging(problem, policy, float(run.config.evaluation.boxes[-1]), steps)
+    conv = converging(problem, policy, float(run.config.evaluation.boxes[-1]), steps)
     for name, V in cands.items():
         t0, c0 = time.perf_counter(), time.process_time()
         if target and box is not None:  # prove the level of the box's corners directly
             level = float(_as_model(V)[0].bounds(_point(torch.tensor(
                 list(itertools.product([-box, box], repeat=problem.nx)), dtype=F64))).concretize()[1].max())
             c = verify_level(problem, policy, V, level * (1 + 1e-6), name=name, ball=ball, time_limit=time_limit,
-                             volume_samples=0, close_ball=False)
+                             volume_samples=0, close_ball=close_ball)
         else:
             c = verify_region(problem, policy, V, name=name, ball=ball, time_limit=time_limit, volume_samples=0,
-                              close_ball=False)
+                              close_ball=close_ball)
         sec, cpu = time.perf_counter() - t0, time.process_time() - c0
         if ball == "auto" and c.verified:
             ball = c.ball  # the comparisons use the learned V's ball, as nldpc certify does
@@ -86,15 +106,15 @@ def run_one(path: str, *, time_limit: float, box: float | None, steps: int, targ
                c.status, f"{sec:.1f} ({cpu:.1f})"]
         row.append("-" if box is None else ("yes" if c.verified and box_inside(V, c.level, box, problem.nx)
                                             else "no"))
-        if conv is not None:
-            x0, ok = conv
-            _, Vfun = _as_model(V)
-            with torch.no_grad():
-                inside = (Vfun(x0) <= c.level) if c.verified else torch.zeros_like(ok)
-            row.append(f"{float((inside & ok).sum()) / max(int(ok.sum()), 1):.3f} "
-                       f"({int(ok.sum())} of {ok.numel()} converge)")
-        else:
-            row.append("-")
+        x0, ok = conv
+        _, Vfun = _as_model(V)
+        with torch.no_grad():
+            inside = (Vfun(x0) <= c.level) if c.verified else torch.zeros_like(ok)
+        what = "grid" if problem.nx == 2 else "samples"
+        row.append(f"{float(inside.sum()) / ok.numel():.3f}")
+        row.append(f"{float((inside & ok).sum()) / max(int(ok.sum()), 1):.3f} "
+                   f"({int(ok.sum())} of {ok.numel()} {what} converge)")
+        row.insert(5, _closed(c))
         rows.append(row)
     return rows
 
@@ -108,6 +128,7 @@ def main(argv=None) -> None:
     ap.add_argument("--target", action="store_true", help="prove the level of the --box corners (verify_level)")
     ap.add_argument("--only", help="only the V whose name contains this")
     ap.add_argument("--ball", default="auto", help="half-width r of the exempt ball, or 'auto'")
+    ap.add_argument("--no-close-ball", action="store_true", help="skip the closure of the ball")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -115,11 +136,15 @@ def main(argv=None) -> None:
     rows = []
     for path, b in zip(args.run, boxes, strict=False):
         rows += run_one(path, time_limit=args.time_limit, box=b, steps=args.steps, target=args.target,
-                        only=args.only, ball=args.ball if args.ball == "auto" else float(args.ball))
-    head = ["run", "V", "verified level", "ball r", "status", "wall s (CPU s)", "box inside",
-            "converging states of the evaluation box inside"]
-    note = ("Levels are proven (sound bound propagation through the traced plant step); the ball is not "
-            "closed for nonlinear plants. Coverage of the converging states is a grid estimate.")
+                        only=args.only, ball=args.ball if args.ball == "auto" else float(args.ball),
+                        close_ball=not args.no_close_ball)
+    head = ["run", "V", "verified level", "ball r", "status", "ball closed", "wall s (CPU s)", "box inside",
+            "evaluation box inside", "converging states of the evaluation box inside"]
+    note = ("Levels are proven (sound bound propagation through the traced plant step); 'ball closed': "
+            "convergence to the origin itself proven by the Jacobian enclosure near 0 (else only to the "
+            "smallest sublevel set containing the ball). The evaluation box is |x_i| <= evaluation.boxes[-1], "
+            "clipped to the state box; the fractions of it (and of its converging states) inside the "
+            "verified set are estimates on a grid (2-D) or on 20000 uniform samples (higher dimensions).")
     _bench.write(args.out, _bench.header("Verified sublevel sets of nonlinear closed loops", argv, notes=note)
                  + "\n" + _bench.table(head, rows) + "\n")
 
