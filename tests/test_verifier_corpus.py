@@ -304,8 +304,9 @@ def test_pendulum_with_lqr_is_verified_and_the_region_truly_decreases():
     pb, pol = _pendulum_problem(), _gain_policy(K_PEND, saturation="clamp", limit=30.0)
     c = cert.verify_region(pb, pol, P_PEND, ball=0.05, time_limit=30, volume_samples=0)
     assert c.verified and c.level > 0, c.statement()
-    assert c.local is not None and not c.local.verified and "nonlinear plant" in c.local.reason
-    assert "convergence to the origin itself is not claimed" in c.statement()
+    # The ball is closed by the Jacobian enclosure of the nonlinear loop near 0 (F(0) = 0 exactly).
+    assert c.local is not None and c.local.verified and c.local.kind == "jacobian", c.local
+    assert c.asymptotically_stable and "F(0) = 0 is proven exactly" in c.statement()
     case = Broken("control", pb, pol, P_PEND, nonlinear=True)
     grid = _grid(pb, 1.0, n=201)
     assert not bool(_violations(case, grid, c.level, c.ball).any())

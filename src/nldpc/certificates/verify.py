@@ -108,6 +108,9 @@ class RegionCertificate:
     volume_method : str
     threads : int
         Torch threads the verification ran with (see ``threads`` of :func:`verify_region`).
+    matrix : tuple of tuple of float
+        ``P`` of a quadratic candidate given as a matrix (``V = x' P x``; empty otherwise), so that
+        the set can be redrawn from the certificate alone.
     probes_checked : int
         States at which the real modules were checked against the verifier's own model
         (:func:`~nldpc.certificates.networks.cross_check`) before the search.
@@ -145,6 +148,7 @@ class RegionCertificate:
     threads: int = 0
     probes_checked: int = 0
     plant_model: str = "linear"
+    matrix: tuple = ()
 
     @property
     def ultimate_level(self) -> float:
@@ -486,7 +490,14 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
         volume_method=vol_method, proven_decrease=gam,
         is_lower_bound=bool(verified and target is None and status in ("time_limit", "cell_limit")),
         threads=torch.get_num_threads(), probes_checked=n_probes,
-        plant_model="linear" if isinstance(cl, ClosedLoopModel) else f"traced {cl.traced.plant_name}.step")
+        plant_model="linear" if isinstance(cl, ClosedLoopModel) else f"traced {cl.traced.plant_name}.step",
+        matrix=_matrix_of(lyapunov))
+
+
+def _matrix_of(lyapunov) -> tuple:
+    if isinstance(lyapunov, torch.nn.Module):
+        return ()
+    return tuple(map(tuple, np.asarray(lyapunov, dtype=float).tolist()))
 
 
 def _verify_auto(problem, policy, lyapunov, *, t0: float, time_limit: float, seed: int, margin: float,

@@ -24,12 +24,14 @@ from pathlib import Path
 from ._common import COLORS, Plot, certificate_level, certificate_statements, read_certificate, require_matplotlib
 from .maps import dare_matrix, lyapunov_surface, phase_portrait, stability_regions, stabilizable_mask
 from .plane import PlaneSlice, default_dims, default_plane
+from .region import slice_planes, verified_region, verified_sets
 from .series import default_initial_state, mpc_rollout, read_train_log, time_series, training_curves
 
 __all__ = [
     "Plot", "PlaneSlice", "COLORS", "FIGURES", "RenderedFigure",
     "phase_portrait", "lyapunov_surface", "stability_regions", "time_series", "training_curves",
-    "render_figures", "default_plane", "default_dims", "default_initial_state",
+    "verified_region", "verified_sets", "slice_planes", "render_figures", "default_plane", "default_dims",
+    "default_initial_state",
     "stabilizable_mask", "dare_matrix", "mpc_rollout", "read_train_log",
     "read_certificate", "certificate_level", "certificate_statements", "require_matplotlib",
 ]
@@ -39,6 +41,7 @@ FIGURES: dict[str, str] = {
     "phase_portrait": "Closed-loop phase portrait with level sets of the learned V",
     "lyapunov_surface": "Learned Lyapunov function V",
     "stability_regions": "Stability regions: sign of V(F(x)) - V(x) for learned, x'x and DARE V",
+    "verified_region": "Formally verified region of attraction (slices through the origin for nx > 2)",
     "time_series": "Closed-loop states and inputs against implicit MPC",
     "training_curves": "Training curves of every loss term",
 }
@@ -71,7 +74,7 @@ class RenderedFigure:
 def render_figures(run, out_dir: str | Path, *, formats: Sequence[str] = ("png",), dims: tuple[int, int] | None = None,
                    resolution: int = 61, dpi: int = 150, progress: Callable[[str], None] | None = None,
                    strict: bool = False) -> dict[str, RenderedFigure]:
-    """Draw all five figures of a run and save them under ``out_dir``.
+    """Draw all six figures of a run and save them under ``out_dir``.
 
     Parameters
     ----------
@@ -104,6 +107,7 @@ def render_figures(run, out_dir: str | Path, *, formats: Sequence[str] = ("png",
         "phase_portrait": lambda: phase_portrait(run, plane=region),
         "lyapunov_surface": lambda: lyapunov_surface(run, plane=region),
         "stability_regions": lambda: stability_regions(run, plane=box, resolution=resolution),
+        "verified_region": lambda: verified_region(run),
         "time_series": lambda: time_series(run),
         "training_curves": lambda: training_curves(run),
     }

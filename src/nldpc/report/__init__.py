@@ -44,6 +44,12 @@ _CAPTIONS = {
         "constraints; dashed: boundary of the set of states any admissible controller can stabilize; purple: "
         "the verified region Omega_c where a certificate provides one."
     ),
+    "verified_region": (
+        "The formally verified sublevel sets {V <= c} of the certificate (learned V and the quadratic comparisons "
+        "it verified), proven by sound bound propagation for linear and nonlinear plants alike: the set itself "
+        "for two states, 2-D slices through the origin otherwise. Dashed: the exempt ball |x|_inf <= r; the legend "
+        "says whether it was closed (convergence to the origin itself)."
+    ),
     "time_series": (
         "Every state and input of the closed loop against time from one held-out initial state, with the "
         "constraint bounds (dotted) and implicit MPC from the same state (dashed) where it applies."
