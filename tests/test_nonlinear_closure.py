@@ -142,3 +142,18 @@ def test_kink_at_the_origin_is_not_closed():
     pol = nldpc.MLPPolicy(1, 1, 1, layers=1, width=2, zero_at_origin=True, activation_name="tanh")
     loc = nonlinear_local_stability(nldpc.certificates.closed_loop_model(plant, pol), ball=0.1)
     assert not loc.verified and "C^1" in loc.reason and "abs" in loc.reason
+
+
+def test_origin_stays_exact_through_matmul_and_constants():
+    """``F(0) = 0`` is decided exactly: matmul with a constant, sums and products of zeros stay 0."""
+    W = torch.tensor([[0.9, 0.1], [-0.2, 0.8]], dtype=F64)
+
+    def f(x, u):
+        return x @ W.T.to(x) + 0.1 * torch.sin(x) * torch.cos(x) + torch.stack([0 * u[:, 0], u[:, 0]], 1)
+
+    ts = trace_step(nldpc.FunctionPlant(f, nx=2, nu=1))
+    z2, z1 = torch.zeros(2, dtype=F64), torch.zeros(1, dtype=F64)
+    J = step_jacobian(ts, z2, z2, z1, z1)
+    assert bool((J.value_lo == 0).all() and (J.value_hi == 0).all())
+    J = step_jacobian(ts, z2, z2, z1 + 1e-3, z1 + 1e-3)  # u != 0: not zero, and enclosed
+    assert float(J.value_hi[1]) >= 1e-3 >= float(J.value_lo[1]) > 0

@@ -80,11 +80,15 @@ def iadd(al, ah, bl, bh):
 
 
 def imm(Al, Ah, Bl, Bh):
-    """Interval matrix product ``[A] @ [B]``, outward, as ``(lo, hi)``."""
+    """Interval matrix product ``[A] @ [B]``, outward, as ``(lo, hi)``; exactly 0 where every term
+    of the sum has a factor that is exactly 0 (so that ``x @ W`` keeps ``F(0) = 0`` exact)."""
     Ac, Ar = to_centre_radius(Al, Ah)
     Bc, Br = to_centre_radius(Bl, Bh)
     C, R = imatmul(Ac, Ar, Bc, Br)
-    return _dn(C - R), _up(C + R)
+    nzA = ((Al != 0) | (Ah != 0)).to(F64)
+    nzB = ((Bl != 0) | (Bh != 0)).to(F64)
+    zero = (nzA @ nzB) == 0
+    return _dn(C - R, zero), _up(C + R, zero)
 
 
 @dataclass(frozen=True, eq=False)
