@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import itertools
 import sys
 import time
@@ -81,12 +82,13 @@ def _closed(c) -> str:
 
 
 def run_one(path: str, *, time_limit: float, box: float | None, steps: int, target: bool = False,
-            only: str | None = None, ball: float | str = "auto", close_ball: bool = True) -> list[list[str]]:
+            only: str | None = None, ball: float | str = "auto", close_ball: bool = True,
+            figure: Path | None = None) -> list[list[str]]:
     run = nldpc.load(path, trust_code=True)
     problem, policy = run.problem, run.policy
     cands = {f"learned {type(run.lyapunov).__name__}": run.lyapunov, **comparison_matrices(problem, policy)}
     cands = {k: v for k, v in cands.items() if only is None or only in k}
-    rows = []
+    rows, certs = [], []
     conv = None
     conv = converging(problem, policy, float(run.config.evaluation.boxes[-1]), steps)
     for name, V in cands.items():
@@ -116,7 +118,26 @@ def run_one(path: str, *, time_limit: float, box: float | None, steps: int, targ
                    f"({int(ok.sum())} of {ok.numel()} {what} converge)")
         row.insert(5, _closed(c))
         rows.append(row)
+        certs.append(c)
+    if figure is not None:
+        draw(run, certs, figure)
     return rows
+
+
+def draw(run, certs, figure: Path) -> None:
+    """Write the certificates into the run's ``certificate.json`` (as ``nldpc certify`` would, first one as
+    the learned entry) and draw :func:`nldpc.figures.verified_region` to ``figure`` (a .png path)."""
+    from nldpc.certificates import CertificateReport
+    from nldpc.figures import verified_region
+    from nldpc.run.folder import made_from, write_json
+
+    learned = next((c for c in certs if c.lyapunov.startswith("learned")), None)
+    rest = tuple(c for c in certs if c is not learned)
+    if learned is None:  # the figure draws the learned entry from the run's own V: mark it as not verified
+        learned = dataclasses.replace(rest[0], lyapunov="learned (not run)", verified=False)
+    report = CertificateReport({"source": "benchmarks/verify_nonlinear.py"}, None, learned, rest)
+    write_json(Path(run.run_dir) / "certificate.json", {"made_from": made_from(run.info), **report.to_dict()})
+    verified_region(nldpc.load(run.run_dir, trust_code=True)).save(figure.with_suffix(""), formats=("png",))
 
 
 def main(argv=None) -> None:
@@ -129,6 +150,8 @@ def main(argv=None) -> None:
     ap.add_argument("--only", help="only the V whose name contains this")
     ap.add_argument("--ball", default="auto", help="half-width r of the exempt ball, or 'auto'")
     ap.add_argument("--no-close-ball", action="store_true", help="skip the closure of the ball")
+    ap.add_argument("--figure", type=Path, help="draw the verified region to this .png (one --run only); writes "
+                    "the run's certificate.json")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -137,7 +160,7 @@ def main(argv=None) -> None:
     for path, b in zip(args.run, boxes, strict=False):
         rows += run_one(path, time_limit=args.time_limit, box=b, steps=args.steps, target=args.target,
                         only=args.only, ball=args.ball if args.ball == "auto" else float(args.ball),
-                        close_ball=not args.no_close_ball)
+                        close_ball=not args.no_close_ball, figure=args.figure)
     head = ["run", "V", "verified level", "ball r", "status", "ball closed", "wall s (CPU s)", "box inside",
             "evaluation box inside", "converging states of the evaluation box inside"]
     note = ("Levels are proven (sound bound propagation through the traced plant step); 'ball closed': "

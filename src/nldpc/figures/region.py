@@ -66,6 +66,30 @@ def slice_planes(run, *, count: int = 3) -> list[PlaneSlice]:
     return [default_plane(run, dims=p, which="box") for p in seen[:count]]
 
 
+def _fit(plane: PlaneSlice, sets: list[dict], *, rays: int = 72) -> PlaneSlice:
+    """The plane zoomed to the verified sets (1.3 times their extent along rays from the origin, found by
+    bisection on ``V <= c``), never beyond the given extent; the plane itself when there are none."""
+    if not sets:
+        return plane
+    ang = np.linspace(0.0, 2 * np.pi, rays, endpoint=False)
+    d = np.stack([np.cos(ang) * max(abs(v) for v in plane.xlim), np.sin(ang) * max(abs(v) for v in plane.ylim)], 1)
+    ext = np.zeros(2)
+    for s in sets:
+        lo, hi = np.zeros(rays), np.ones(rays)
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            inside = batched(s["V"], plane.lift(d * mid[:, None])) <= s["level"]
+            lo, hi = np.where(inside, mid, lo), np.where(inside, hi, mid)
+        ext = np.maximum(ext, np.abs(d * hi[:, None]).max(0))
+    if not np.all(ext > 0):
+        return plane
+    hx = min(1.3 * ext[0], max(abs(v) for v in plane.xlim))
+    hy = min(1.3 * ext[1], max(abs(v) for v in plane.ylim))
+    i, j = plane.dims
+    c = plane.center
+    return PlaneSlice(plane.dims, c, (c[i] - hx, c[i] + hx), (c[j] - hy, c[j] + hy))
+
+
 def verified_region(run, *, ax=None, planes: list[PlaneSlice] | None = None, resolution: int = 201) -> Plot:
     """Draw the verified sets of the run's certificate on 2-D planes (slices through 0 for ``nx > 2``).
 
@@ -75,7 +99,7 @@ def verified_region(run, *, ax=None, planes: list[PlaneSlice] | None = None, res
     ax : Axes or sequence of Axes, optional, keyword-only
         One per plane; a new figure when omitted.
     planes : list of PlaneSlice, optional, keyword-only
-        Default :func:`slice_planes`.
+        Default :func:`slice_planes`, each zoomed to the verified sets.
     resolution : int, keyword-only
         Grid points per axis on which each ``V`` is evaluated.
 
@@ -87,10 +111,10 @@ def verified_region(run, *, ax=None, planes: list[PlaneSlice] | None = None, res
     """
     mpl = require_matplotlib()
     Line2D, Patch = mpl.lines.Line2D, mpl.patches.Patch
-    planes = planes or slice_planes(run)
-    fig, axes, owned = new_figure(ax, count=len(planes), figsize=(5.2 * len(planes), 5.4))
-    names, _, labels = state_labels(run)
     sets = verified_sets(run)
+    planes = planes or [_fit(p, sets) for p in slice_planes(run)]
+    fig, axes, owned = new_figure(ax, count=len(planes), figsize=(max(5.2 * len(planes), 7.0), 5.8))
+    names, _, labels = state_labels(run)
     notes: list[str] = []
     if not sets:
         notes.append("no verified set: the run has no current certificate.json with a verified level "
@@ -132,7 +156,8 @@ def verified_region(run, *, ax=None, planes: list[PlaneSlice] | None = None, res
         handles.append(Line2D([], [], color="k", ls="--", lw=1.0, label=f"ball $|x|_\\infty \\leq$ {r:.3g}"))
     handles.append(Line2D([], [], color=COLORS["box"], lw=1.4, label="state box"))
     art["legend"] = (fig.legend if owned else axes[0].legend)(handles=handles, loc="outside lower center" if owned
-                                                              else "best", ncol=2, fontsize="small", frameon=False)
+                                                              else "best", ncol=1 if len(planes) == 1 else 2,
+                                                              fontsize="small", frameon=False)
     stamp = made_from(run.info)
     text = (f"made from model.safetensors sha256 {str(stamp['model_sha256'])[:16]}, config.toml sha256 "
             f"{str(stamp['config_sha256'])[:16]}")
