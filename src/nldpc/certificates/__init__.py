@@ -5,7 +5,8 @@
 * :func:`verify_region` -- the largest sublevel set ``{V <= c}`` proven (by sound bound
   propagation with branch and bound, never by sampling) to be inside the state constraints,
   to satisfy the input constraints and to have ``V`` decrease along the closed loop outside a
-  small box, with the box closed by the local linearization where the loop is piecewise linear;
+  small box, with the box closed by the local linearization where the loop is piecewise linear
+  and by an interval enclosure of the Jacobian near 0 for nonlinear plants;
   :func:`verify_level` proves or refutes one level.
 * :func:`certify_run` -- both for a trained run folder, written to ``certificate.json``.
 """

@@ -10,7 +10,8 @@ and ``F`` the closed-loop map, branch and bound with sound bounds proves
 (d) ``V(F(x)) <= c`` for every ``x`` in ``Omega_c`` with ``|x|_inf <= r``.
 
 and, optionally, closes the ball ``B_r`` with the local linearization
-(:func:`~nldpc.certificates.local.local_stability`). Nothing here is sampled except the
+(:func:`~nldpc.certificates.local.local_stability`; for a nonlinear plant the Jacobian enclosure
+of :func:`~nldpc.certificates.local_nonlinear.nonlinear_local_stability`). Nothing here is sampled except the
 volume estimate, which is labelled as such.
 """
 
