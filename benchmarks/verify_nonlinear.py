@@ -140,6 +140,43 @@ def draw(run, certs, figure: Path) -> None:
     verified_region(nldpc.load(run.run_dir, trust_code=True)).save(figure.with_suffix(""), formats=("png",))
 
 
+def run_local(path: str, *, ball: float, time_limit: float, steps: int) -> list[list[str]]:
+    """The closure alone as a certificate: ``S = {x' P x <= beta}`` with ``x' P x`` strictly decreasing on
+    ``S \\ {0}`` (Jacobian enclosure on the box ``|x|_inf <= rho``, branch and bound on the rest), which is
+    forward invariant and in the region of attraction; inside the state box by its half-widths
+    ``sqrt(beta (P^-1)_ii)`` (with 2 % margin), the inputs by the policy's saturation box."""
+    from nldpc.certificates.local_nonlinear import nonlinear_local_stability
+    from nldpc.certificates.nonlinear import closed_loop_model
+    from nldpc.certificates.verify import _input_mode
+
+    run = nldpc.load(path, trust_code=True)
+    problem, policy = run.problem, run.policy
+    cl = closed_loop_model(problem.plant, policy)
+    t0, c0 = time.perf_counter(), time.process_time()
+    loc = nonlinear_local_stability(cl, ball=ball, time_limit=time_limit)
+    sec, cpu = time.perf_counter() - t0, time.process_time() - c0
+    x0, ok = converging(problem, policy, float(run.config.evaluation.boxes[-1]), steps)
+    row = [Path(path).name, "local quadratic x'P x (P: discrete Lyapunov of the Jacobian centre)"]
+    if not (loc.verified and loc.P):
+        return [row + ["0 (not verified)", f"{ball:.3g}", loc.reason[:80], "no", f"{sec:.1f} ({cpu:.1f})", "-", "0",
+                       "0"]]
+    P = torch.tensor(loc.P, dtype=F64)
+    half = torch.sqrt(loc.beta * torch.diag(torch.linalg.inv(P))) * 1.02
+    lo, hi = problem.state_set.lower.double(), problem.state_set.upper.double()
+    in_box = bool((half < hi).all() and (-half > lo).all())
+    in_mode = _input_mode(cl, problem.input_set.lower.double(), problem.input_set.upper.double())[1]
+    verified = in_box and in_mode.startswith("by construction")
+    inside = ((x0 @ P) * x0).sum(1) <= loc.beta
+    what = "grid" if problem.nx == 2 else "samples"
+    status = (f"S in the state box: {in_box}; inputs {in_mode}; rho = {loc.rho:.3g}, mu = {loc.mu:.3g}; "
+              f"S half-widths {', '.join(f'{v:.3g}' for v in half.tolist())}")
+    return [row + [f"{loc.beta:.4g}" if verified else "0 (not verified)", f"{ball:.3g}", status,
+                   f"yes (rho = {loc.rho:.3g})", f"{sec:.1f} ({cpu:.1f})", "-",
+                   f"{float(inside.sum()) / ok.numel():.2e}",
+                   f"{float((inside & ok).sum()) / max(int(ok.sum()), 1):.2e} "
+                   f"({int(ok.sum())} of {ok.numel()} {what} converge)"]]
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", action="append", required=True, help="run folder (repeatable)")
@@ -152,12 +189,17 @@ def main(argv=None) -> None:
     ap.add_argument("--no-close-ball", action="store_true", help="skip the closure of the ball")
     ap.add_argument("--figure", type=Path, help="draw the verified region to this .png (one --run only); writes "
                     "the run's certificate.json")
+    ap.add_argument("--local", type=float, help="certify only the closure of the ball of this half-width "
+                    "(S = {x' P x <= beta} around the origin, see run_local)")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     boxes = (args.box or []) + [None] * len(args.run)
     rows = []
     for path, b in zip(args.run, boxes, strict=False):
+        if args.local is not None:
+            rows += run_local(path, ball=args.local, time_limit=args.time_limit, steps=args.steps)
+            continue
         rows += run_one(path, time_limit=args.time_limit, box=b, steps=args.steps, target=args.target,
                         only=args.only, ball=args.ball if args.ball == "auto" else float(args.ball),
                         close_ball=not args.no_close_ball, figure=args.figure)
