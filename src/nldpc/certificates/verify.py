@@ -10,7 +10,8 @@ and ``F`` the closed-loop map, branch and bound with sound bounds proves
 (d) ``V(F(x)) <= c`` for every ``x`` in ``Omega_c`` with ``|x|_inf <= r``.
 
 and, optionally, closes the ball ``B_r`` with the local linearization
-(:func:`~nldpc.certificates.local.local_stability`). Nothing here is sampled except the
+(:func:`~nldpc.certificates.local.local_stability`; for a nonlinear plant the Jacobian enclosure
+of :func:`~nldpc.certificates.local_nonlinear.nonlinear_local_stability`). Nothing here is sampled except the
 volume estimate, which is labelled as such.
 """
 
@@ -34,6 +35,7 @@ from .falsify import CONDITIONS as CONDITIONS_ALL
 from .falsify import Falsification
 from .falsify import falsify as _falsify
 from .local import LocalStability, local_stability
+from .local_nonlinear import nonlinear_local_stability
 from .networks import (
     ClosedLoopModel,
     QuadraticModel,
@@ -43,7 +45,7 @@ from .networks import (
     lyapunov_model,
     probe_states,
 )
-from .nonlinear import NOT_CLOSED, closed_loop_model
+from .nonlinear import closed_loop_model
 from .search import Counterexample, OpenBox, search_level
 
 __all__ = ["RegionCertificate", "verify_region", "verify_level", "region_statement"]
@@ -110,6 +112,9 @@ class RegionCertificate:
     volume_method : str
     threads : int
         Torch threads the verification ran with (see ``threads`` of :func:`verify_region`).
+    matrix : tuple of tuple of float
+        ``P`` of a quadratic candidate given as a matrix (``V = x' P x``; empty otherwise), so that
+        the set can be redrawn from the certificate alone.
     probes_checked : int
         States at which the real modules were checked against the verifier's own model
         (:func:`~nldpc.certificates.networks.cross_check`) before the search.
@@ -151,6 +156,7 @@ class RegionCertificate:
     probes_checked: int = 0
     plant_model: str = "linear"
     falsification: Falsification | None = None
+    matrix: tuple = ()
 
     @property
     def ultimate_level(self) -> float:
@@ -214,8 +220,15 @@ def region_statement(c: RegionCertificate) -> str:
     else:
         s += "."
     if c.local is not None and c.local.verified:
-        s += (f" Closing the ball: on |x|_inf <= {_fmt(c.local.rho)} the closed loop is exactly linear with a Schur "
-              f"matrix (spectral radius {_fmt(c.local.spectral_radius)}), and S = {{x' P x <= {_fmt(c.local.beta)}}},"
+        if c.local.kind == "jacobian":
+            near = (f"F(0) = 0 is proven exactly, and on |x|_inf <= {_fmt(c.local.rho)} the closed loop is "
+                    f"continuously differentiable with every Jacobian in an interval matrix enclosure (centre of "
+                    f"spectral radius {_fmt(c.local.spectral_radius)}) all of whose members M satisfy "
+                    f"M' P M - P <= -{_fmt(c.local.mu)} I, so F(x) = M x there (mean-value theorem)")
+        else:
+            near = (f"on |x|_inf <= {_fmt(c.local.rho)} the closed loop is exactly linear with a Schur "
+                    f"matrix (spectral radius {_fmt(c.local.spectral_radius)})")
+        s += (f" Closing the ball: {near}, and S = {{x' P x <= {_fmt(c.local.beta)}}},"
               f" which contains the ball |x|_inf <= {_fmt(c.ball)}, is forward invariant with x' P x strictly"
               f" decreasing on S minus the origin."
               f" Therefore every trajectory from Omega converges to the origin, which is locally exponentially "
@@ -466,7 +479,7 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
         verified = status == "target_verified" and proven >= level and ball_img <= level
     local = None
     if close_ball and verified and not isinstance(cl, ClosedLoopModel):
-        local = LocalStability(False, NOT_CLOSED)
+        local = nonlinear_local_stability(cl, ball=r, seed=seed)
     elif close_ball and verified:
         local = local_stability(cl, ball=r, seed=seed)
     vol, err, vol_method = _volume(Vm, Vfun, level if verified else proven, xlo, xhi, volume_samples, seed)
@@ -488,7 +501,13 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
         is_lower_bound=bool(verified and target is None and status in ("time_limit", "cell_limit")),
         threads=torch.get_num_threads(), probes_checked=n_probes,
         plant_model="linear" if isinstance(cl, ClosedLoopModel) else f"traced {cl.traced.plant_name}.step",
-        falsification=fals)
+        falsification=fals, matrix=_matrix_of(lyapunov))
+
+
+def _matrix_of(lyapunov) -> tuple:
+    if isinstance(lyapunov, torch.nn.Module):
+        return ()
+    return tuple(map(tuple, np.asarray(lyapunov, dtype=float).tolist()))
 
 
 def _verify_auto(problem, policy, lyapunov, *, t0: float, time_limit: float, seed: int, margin: float,
