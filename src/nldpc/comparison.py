@@ -9,7 +9,13 @@ constrained cost, and the wall time of one control step (median and 99th percent
 
 The baselines are built from the linearization at the origin with the problem's weights and
 box constraints (so they need box state and input sets and the optional ``baselines``
-extra). On a nonlinear plant they are still simulated on the nonlinear model.
+extra), and simulated on the problem's own plant. On a nonlinear plant the MPC baseline is
+the nonlinear MPC :class:`nldpc.baselines.NonlinearMPC` (a sequential QP on the linearizations
+along its own predictions, same horizon, weights and boxes). There no optimal cost is known, so
+unless the caller gives one the costs are compared with the nonlinear MPC's closed-loop cost
+on the states it brings to the origin without a violation (which are then the states the
+rates are taken on, when stabilizability is not given either); ``Comparison.reference`` says
+which.
 
 Example
 -------
@@ -28,7 +34,7 @@ import numpy as np
 import torch
 
 from .evaluation import TrajectoryChecks, rollout_metrics
-from .plants.base import plant_dtype
+from .plants.base import LinearPlant, plant_dtype
 from .problem import ControlProblem
 from .rollout import Trajectory, closed_loop
 
@@ -106,9 +112,13 @@ class Comparison:
     steps, reach_tol, ball : int, float, float
         Rollout length and the thresholds of :func:`nldpc.rollout_metrics`.
     mean_optimal_cost : float
-        Mean optimal constrained cost on the stabilizable states (``nan`` if unknown).
+        Mean reference cost on the stabilizable states (``nan`` if unknown).
     controllers : tuple of ControllerMetrics
         The policy first, then the baselines in the order asked for.
+    reference : str
+        What the cost ratios and the stabilizable states are taken against: ``"optimal"`` (given
+        optimal costs, e.g. the constrained optimum of a linear plant), ``"nonlinear mpc"`` (the
+        nonlinear MPC's closed loop) or ``""`` (none: ratios are ``nan``).
     """
 
     region: str
@@ -119,6 +129,7 @@ class Comparison:
     ball: float
     mean_optimal_cost: float
     controllers: tuple[ControllerMetrics, ...]
+    reference: str = ""
 
     def __getitem__(self, controller: str) -> ControllerMetrics:
         for c in self.controllers:
@@ -242,6 +253,27 @@ def _baseline_mpc(problem: ControlProblem, data: dict, x0: np.ndarray, steps: in
     return _trajectory(X, U), list(mpc.step_times), f"implicit MPC (OSQP, N = {horizon})", notes
 
 
+def _baseline_nmpc(problem: ControlProblem, data: dict, x0: np.ndarray, steps: int, step, horizon: int,
+                   mpc_options: dict, n_timed: int):
+    """Nonlinear MPC: closed loops of all states in lockstep, then timed one state at a time."""
+    from .baselines import NonlinearMPC
+
+    plant = problem.plant
+    mpc = NonlinearMPC(plant.step, data["A"], data["B"], horizon=horizon, dtype=plant_dtype(plant),
+                       **{k: data[k] for k in ("Q_x", "Q_u", "x_lb", "x_ub", "u_lb", "u_ub")}, **mpc_options)
+    X, U = mpc.closed_loop(x0, steps, step)
+    counts = (mpc.infeasible_steps, mpc.failed_steps, mpc.unconverged_steps, mpc.sqp_iterations)
+    for x in x0[:n_timed]:  # as deployed: one state at a time, warm-started along its own closed loop
+        mpc.reset()
+        xk = x[None, :]
+        for _ in range(steps):
+            xk = step(xk, mpc.step(xk[0])[None, :])
+    notes = (f"SQP, {mpc.sqp_iters} QPs per step at most, {counts[3] / max(1, x0.shape[0] * steps):.2f} on "
+             f"average; infeasible QPs (clipped LQR applied): {counts[0]}; failed solves: {counts[1]}; "
+             f"steps at the iteration limit: {counts[2]} (of {x0.shape[0] * steps})")
+    return _trajectory(X, U), list(mpc.step_times), f"nonlinear MPC (SQP with OSQP, N = {horizon})", notes
+
+
 def compare(
     problem: ControlProblem,
     policy: torch.nn.Module,
@@ -282,10 +314,12 @@ def compare(
     mpc_horizon : int, keyword-only
         Prediction horizon of the implicit MPC.
     mpc_options : dict, optional, keyword-only
-        Further keyword options of :class:`nldpc.baselines.LinearMPC` (tolerances, ``max_iter``).
+        Further keyword options of :class:`nldpc.baselines.LinearMPC` (tolerances, ``max_iter``)
+        or, on a nonlinear plant, of :class:`nldpc.baselines.NonlinearMPC` (also ``sqp_iters``, ``tol``).
     timed_states : int, keyword-only
-        The policy and the clipped LQR are timed one state at a time along the closed loops
-        from the first ``timed_states`` states (``steps`` calls each); the MPC along all of them.
+        The policy, the clipped LQR and the nonlinear MPC are timed one state at a time along
+        the closed loops from the first ``timed_states`` states (``steps`` calls each); the
+        linear MPC along all of them.
     region : str, keyword-only
         Label kept in the result.
 
@@ -303,9 +337,8 @@ def compare(
     against = parse_against(against)
     data = problem.linear_box_data() if against else {}
     m = x0.shape[0]
-    mask = np.ones(m, bool) if stabilizable is None else np.asarray(stabilizable, bool)
-    if mask.shape != (m,):
-        raise ValueError(f"stabilizable: expected shape ({m},), got {mask.shape}")
+    if stabilizable is not None and np.asarray(stabilizable).shape != (m,):
+        raise ValueError(f"stabilizable: expected shape ({m},), got {np.asarray(stabilizable).shape}")
     kw = {"reach_tol": reach_tol, "ball": ball}
     dev = next(policy.parameters()).device
     with torch.no_grad():
@@ -315,6 +348,27 @@ def compare(
     n_timed = max(0, min(int(timed_states), m))
     x0_np = x0.double().cpu().numpy()
     pdtype = next(policy.parameters()).dtype
+    vdtype = next(lyapunov.parameters(), torch.empty(0, dtype=pdtype)).dtype
+    baselines: dict[str, tuple] = {}
+    for name in against:
+        if name == "lqr":
+            out = _baseline_lqr(problem, data, x0_np, steps, step, n_timed)
+        elif isinstance(problem.plant, LinearPlant):
+            out = _baseline_mpc(problem, data, x0_np, steps, step, int(mpc_horizon), dict(mpc_options or {}))
+        else:
+            out = _baseline_nmpc(problem, data, x0_np, steps, step, int(mpc_horizon), dict(mpc_options or {}),
+                                 n_timed)
+        # V is not reported for the baselines; the cast only lets rollout_metrics evaluate it.
+        btraj = Trajectory(out[0].x.to(vdtype), out[0].u.to(vdtype))
+        baselines[name] = (rollout_metrics(problem, lyapunov, btraj, **kw), *out[1:])
+    reference = "" if optimal_cost is None else "optimal"
+    if "mpc" in baselines and not isinstance(problem.plant, LinearPlant):
+        ref = baselines["mpc"][0]
+        if stabilizable is None:  # the states the nonlinear MPC brings home without a violation
+            stabilizable = ref.reached & ref.state_ok & ref.input_ok
+        if optimal_cost is None:
+            optimal_cost, reference = np.where(stabilizable, ref.cost, np.nan), "nonlinear mpc"
+    mask = np.ones(m, bool) if stabilizable is None else np.asarray(stabilizable, bool)
 
     def act(x: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
@@ -324,22 +378,14 @@ def compare(
                      _time_calls(act, step, x0_np[:n_timed], steps), decrease=True,
                      horizon=problem.horizon)]
     for name in against:
-        if name == "lqr":
-            btraj, times, label, notes = _baseline_lqr(problem, data, x0_np, steps, step, n_timed)
-        else:
-            btraj, times, label, notes = _baseline_mpc(problem, data, x0_np, steps, step, int(mpc_horizon),
-                                                       dict(mpc_options or {}))
-        # V is not reported for the baselines; the cast only lets rollout_metrics evaluate it.
-        vdtype = next(lyapunov.parameters(), torch.empty(0, dtype=pdtype)).dtype
-        btraj = Trajectory(btraj.x.to(vdtype), btraj.u.to(vdtype))
-        bchecks = rollout_metrics(problem, lyapunov, btraj, **kw)
+        bchecks, times, label, notes = baselines[name]
         rows.append(_summary(name, label, bchecks, mask, optimal_cost, times, decrease=False,
                              horizon=int(mpc_horizon) if name == "mpc" else None, notes=notes))
     n_s = int(mask.sum())
     mean_opt = float(np.asarray(optimal_cost, float)[mask].mean()) if optimal_cost is not None and n_s else float("nan")
     return Comparison(region=region, n_states=m, n_stabilizable=None if stabilizable is None else n_s,
                       steps=int(steps), reach_tol=float(reach_tol), ball=float(ball), mean_optimal_cost=mean_opt,
-                      controllers=tuple(rows))
+                      controllers=tuple(rows), reference=reference)
 
 
 def _fmt_time(s: float) -> str:
@@ -382,5 +428,8 @@ def comparison_table(results: dict[str, Comparison] | Comparison, *, markdown: b
     else:
         widths = [max(len(str(x)) for x in col) for col in zip(cols, *rows, strict=False)]
         lines = ["  ".join(f"{v!s:>{w}}" for v, w in zip(row, widths, strict=True)) for row in (cols, *rows)]
-    notes = [f"{c.region}, {r.controller}: {r.notes}" for c in comps for r in c.controllers if r.notes]
+    notes = [f"{c.region}: cost ratios against the nonlinear MPC's closed-loop cost; rates on the "
+             f"{c.n_stabilizable} states it brings to the origin without a violation"
+             for c in comps if c.reference == "nonlinear mpc"]
+    notes += [f"{c.region}, {r.controller}: {r.notes}" for c in comps for r in c.controllers if r.notes]
     return "\n".join(lines + notes)

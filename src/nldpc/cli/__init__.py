@@ -143,10 +143,33 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def parse_regions(args) -> list | None:
+    """The regions of ``--region`` (TOML values) and ``--states`` (files), in order; ``None`` without any."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python < 3.11
+        import tomli as tomllib  # type: ignore[no-redef]
+
+    out: list = []
+    for text in getattr(args, "region", None) or ():
+        try:
+            out.append(tomllib.loads(f"v = {text}")["v"])
+        except tomllib.TOMLDecodeError:
+            raise ConfigError(f"--region {text!r}: expected a number b (the cube |x_i| <= b) or a TOML table "
+                              "such as '{lower = [-1, -2], upper = [1, 2]}'") from None
+    out += [{"file": f} for f in getattr(args, "states", None) or ()]
+    return out or None
+
+
 def _cmd_evaluate(args) -> int:
     from ..run.evaluate import evaluate_run
 
     run = load_run(args)
+    regions = parse_regions(args)
+    if regions is not None:
+        from ..run.evaluate import held_out_states
+
+        held_out_states(run, regions, where="--region/--states")  # a bad one is refused before any rollout
     against = getattr(args, "against", None)
     if against:
         from ..comparison import parse_against
@@ -155,11 +178,11 @@ def _cmd_evaluate(args) -> int:
         try:
             baselines = parse_against(against)
             comps = compare_run(run, against=baselines, mpc_horizon=args.mpc_horizon,
-                                timed_states=args.timed_states)
+                                timed_states=args.timed_states, regions=regions)
         except (ValueError, ImportError) as exc:
             print(f"error: --against: {exc}", file=sys.stderr)
             return 2
-    results = evaluate_run(run)
+    results = evaluate_run(run, regions=regions)
     _print_metrics(results, comps if against else None)
     print(f"metrics written to {Path(args.run_dir) / 'metrics.json'}"
           + (f" and {Path(args.run_dir) / 'comparison.json'}" if against else ""), file=sys.stderr)
@@ -239,7 +262,14 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("evaluate", help="closed-loop evaluation of a run folder")
     s.add_argument("run_dir")
     s.add_argument("--against", default=None, metavar="lqr,mpc",
-                   help="also evaluate these baselines on the same states (clipped LQR, implicit OSQP MPC)")
+                   help="also evaluate these baselines on the same states (clipped LQR; implicit MPC: OSQP on a "
+                        "linear plant, sequential QP on the linearizations of a nonlinear one)")
+    s.add_argument("--region", action="append", default=None, metavar="REGION",
+                   help="evaluate on this region instead of the config's: a number b (|x_i| <= b) or per-state "
+                        "bounds as a TOML table, e.g. '{lower = [-1, -2], upper = [1, 2]}' (repeatable)")
+    s.add_argument("--states", action="append", default=None, metavar="FILE",
+                   help="evaluate on the initial states of this .npy or .csv file, shape (k, nx) (repeatable; "
+                        "after the --region ones)")
     add_trust_argument(s)
     s.add_argument("--mpc-horizon", type=positive_int, default=10, help="horizon N of the implicit MPC (default 10)")
     s.add_argument("--timed-states", type=int, default=20,

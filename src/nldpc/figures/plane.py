@@ -113,8 +113,13 @@ def default_dims(run) -> tuple[int, int]:
 def _region(run) -> np.ndarray:
     """Half-widths ``(nx,)`` of the region the metrics are reported on, inside the state box."""
     nx = run.problem.nx
-    boxes = getattr(run.config.evaluation, "boxes", None) or (1.0,)
-    half = np.full(nx, float(max(boxes)))
+    ec = run.config.evaluation
+    if getattr(ec, "regions", None) is not None:  # per-state bounds (or files of states)
+        from ..run.regions import region_half_widths
+
+        half = region_half_widths(ec, nx)
+    else:
+        half = np.full(nx, float(max(getattr(ec, "boxes", None) or (1.0,))))
     box = getattr(run.problem, "state_set", None)
     lo, hi = getattr(box, "lower", None), getattr(box, "upper", None)
     if lo is not None and hi is not None:

@@ -40,9 +40,17 @@ def default_initial_state(run) -> np.ndarray:
     from .maps import stabilizable_mask
 
     ec = run.config.evaluation
-    b = float(max(ec.boxes))
-    X = uniform_box_states(Box.symmetric(b, run.problem.nx), 64, seed=ec.seed).double().numpy()
-    big = X[np.abs(X).max(1) >= 0.5 * b]
+    nx = run.problem.nx
+    if ec.regions is not None:  # the box spanned by the regions' largest |x_i| per state
+        from ..run.regions import region_half_widths
+
+        half = region_half_widths(ec, nx)
+        X = uniform_box_states(Box(torch.as_tensor(-half), torch.as_tensor(half)), 64, seed=ec.seed).double().numpy()
+        big = X[(np.abs(X) / np.where(half > 0, half, 1.0)).max(1) >= 0.5]
+    else:
+        b = float(max(ec.boxes))
+        X = uniform_box_states(Box.symmetric(b, nx), 64, seed=ec.seed).double().numpy()
+        big = X[np.abs(X).max(1) >= 0.5 * b]
     cand = big if big.shape[0] else X
     mask, _ = stabilizable_mask(run, cand[:16])
     if mask is not None and mask.any():

@@ -28,6 +28,9 @@ __all__ = [
 
 Vector = Union[float, tuple[float, ...]]  # noqa: UP007 - runtime-inspected annotation
 Matrix = tuple[tuple[float, ...], ...]
+# A region of states: a number b (the cube |x_i| <= b) or a table of per-state bounds
+# {lower = [...], upper = [...]} (for evaluation also {file = "states.npy"}); see nldpc.run.regions.
+Region = Union[float, dict]  # noqa: UP007 - runtime-inspected annotation
 
 
 class ConfigError(ValueError):
@@ -160,7 +163,8 @@ class TrainingConfig:
     :func:`nldpc.refine_lyapunov` (``V`` alone, on the frozen policy's closed loop).
 
     ``lyapunov_region > 0`` adds to that phase ``lyapunov_samples`` states drawn uniform in
-    ``|x_i| <= lyapunov_region``, of which those the trained policy brings to the origin
+    ``|x_i| <= lyapunov_region`` (or, given as a table ``{lower = [...], upper = [...]}``, in
+    those per-state bounds), intersected with the state box, of which those the trained policy brings to the origin
     inside the state constraints are kept (half train, half dev): ``V`` then learns to
     decrease on the policy's region of attraction beyond the training distribution.
     ``lyapunov_local_decrease`` (quadratic ``V``) then makes ``V`` decrease on the closed
@@ -184,7 +188,7 @@ class TrainingConfig:
     lyapunov_epochs: int = 0
     lyapunov_lr: float = 1e-3
     lyapunov_steps: int = 50
-    lyapunov_region: float = 0.0
+    lyapunov_region: Region = 0.0
     lyapunov_samples: int = 0
     lyapunov_local_decrease: bool = False
     multipliers: Literal["none", "dual_ascent"] = "none"
@@ -193,17 +197,32 @@ class TrainingConfig:
 
     def __post_init__(self) -> None:
         # Without the V-only phase (lyapunov_epochs = 0) the region is unused, so not checked.
-        if self.lyapunov_epochs and self.lyapunov_region > 0 and self.lyapunov_samples < 2:
+        if self.lyapunov_epochs and _region_on(self.lyapunov_region) and self.lyapunov_samples < 2:
             raise ConfigError("training.lyapunov_samples: expected an integer >= 2 when "
                               f"training.lyapunov_region > 0, got {self.lyapunov_samples!r}")
 
 
+def _region_on(region) -> bool:
+    """Whether a ``training.lyapunov_region`` asks for extra states (a table, or a number > 0)."""
+    return isinstance(region, dict) or region > 0
+
+
 @dataclass(frozen=True)
 class EvaluationConfig:
-    """Held-out evaluation: ``count`` states uniform in each box ``|x_i| <= b`` of ``boxes``."""
+    """Held-out evaluation on each region of ``regions`` (or, the older spelling, of ``boxes``).
+
+    A region is a number ``b`` (the cube ``|x_i| <= b``), a table of per-state bounds
+    ``{lower = [...], upper = [...]}`` (a number broadcasts to every state), from which
+    ``count`` states are drawn uniform (seed ``seed + i`` for the ``i``-th region), or a
+    file of states ``{file = "states.npy"}`` (``.npy`` or ``.csv``, shape ``(k, nx)``, in
+    deviation coordinates; a relative path is taken from the working directory), used as
+    they are. ``boxes`` lists cubes only and is used when ``regions`` is not given; give one
+    of the two. See :mod:`nldpc.run.regions`.
+    """
 
     count: int = 1000
     boxes: tuple[float, ...] = (1.0,)
+    regions: tuple[Region, ...] | None = None
     steps: int = 50
     seed: int = 12345
     reach_tol: float = 0.01
@@ -306,12 +325,14 @@ _RULES: dict[str, _Rule] = {
     "training.lyapunov_epochs": (lambda v: v >= 0, "an integer >= 0 (0 = no refinement phase)", True),
     "training.lyapunov_lr": _POSITIVE,
     "training.lyapunov_steps": _POSITIVE_INT,
-    "training.lyapunov_region": (lambda v: v >= 0, "a number >= 0 (0 = only the train/dev splits)", True),
+    "training.lyapunov_region": (lambda v: isinstance(v, dict) or v >= 0,
+                                 "a number >= 0 (0 = only the train/dev splits) or a table {lower, upper}", True),
     "training.lyapunov_samples": _NONNEG_INT,
     "training.multiplier_rate": _POSITIVE,
     "training.multiplier_max": (lambda v: v >= 1, "a number >= 1", True),
     "evaluation.count": _POSITIVE_INT,
     "evaluation.boxes": _POSITIVE,
+    "evaluation.regions": (lambda v: isinstance(v, dict) or v > 0, "a number > 0 or a table", True),
     "evaluation.steps": _POSITIVE_INT,
     "evaluation.seed": _SEED,
     "evaluation.reach_tol": _POSITIVE,
@@ -320,6 +341,57 @@ _RULES: dict[str, _Rule] = {
                             "a directory path without NUL characters or surrounding spaces (\"\" = off)", False),
     "logging.progress_lines": _POSITIVE_INT,
 }
+
+
+# Fields that hold regions (one, or a list), and whether a file of states is allowed there.
+_REGION_FIELDS = {"evaluation.regions": True, "training.lyapunov_region": False}
+_BOUND_KEYS = ("lower", "upper")
+
+
+def _check_regions(value, where: str, *, allow_file: bool):
+    """Check the table entries of a region field; return it with each table normalised."""
+    if isinstance(value, tuple):
+        return tuple(_check_region(v, f"{where}[{i}]", allow_file=allow_file) for i, v in enumerate(value))
+    return _check_region(value, where, allow_file=allow_file)
+
+
+def _check_region(value, where: str, *, allow_file: bool):
+    """One region: a number is left to the field's rule; a table must be bounds (or a file)."""
+    if not isinstance(value, dict):
+        return value
+    known = (*_BOUND_KEYS, "file") if allow_file else _BOUND_KEYS
+    for key in value:
+        if key not in known:
+            near = difflib.get_close_matches(key, known, n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            raise ConfigError(f"{where}: unknown key {key!r} (a region table has {', '.join(known)}){hint}")
+    if "file" in value:
+        if set(value) != {"file"}:
+            raise ConfigError(f"{where}: a file of states takes no bounds; give either file or lower and upper")
+        path = value["file"]
+        if not isinstance(path, str) or not path.strip() or "\x00" in path:
+            raise ConfigError(f"{where}.file: expected a path to a .npy or .csv file, got {path!r}")
+        if Path(path).suffix.lower() not in (".npy", ".csv"):
+            raise ConfigError(f"{where}.file: expected a .npy or .csv file, got {path!r}")
+        return {"file": path}
+    missing = [k for k in _BOUND_KEYS if k not in value]
+    if missing:
+        also = " (or file)" if allow_file else ""
+        raise ConfigError(f"{where}: a region table needs both lower and upper{also}; {missing[0]} is missing")
+    out = {k: _convert(Vector, value[k], f"{where}.{k}") for k in _BOUND_KEYS}
+    for k in _BOUND_KEYS:
+        _check_rule(_ANY_FINITE, out[k], f"{where}.{k}")
+    lo, hi = (v if isinstance(v, tuple) else (v,) for v in (out["lower"], out["upper"]))
+    if len(lo) > 1 and len(hi) > 1 and len(lo) != len(hi):
+        raise ConfigError(f"{where}: lower has {len(lo)} entries and upper {len(hi)}; give one per state "
+                          "(or a number for all)")
+    n = max(len(lo), len(hi))
+    for i in range(n):
+        a, b = lo[i % len(lo)], hi[i % len(hi)]
+        if a > b:
+            at = f"[{i}]" if n > 1 else ""
+            raise ConfigError(f"{where}: lower{at} = {a} is above upper{at} = {b}; lower must not exceed upper")
+    return out
 
 
 def _check_rule(rule: _Rule, value, where: str) -> None:
@@ -345,7 +417,9 @@ def _describe(tp) -> str:
     if origin in (Union, types.UnionType):
         return " or ".join(_describe(a) for a in get_args(tp) if a is not type(None))
     if origin is tuple:
-        return "a list of numbers"
+        return "a list of regions (numbers or tables)" if get_args(tp)[0] is Region else "a list of numbers"
+    if tp is Region:
+        return "a number or a table"
     return {int: "an integer", float: "a number", bool: "true or false", str: "a string",
             dict: "a table"}.get(tp, str(tp))
 
@@ -400,6 +474,8 @@ def _convert(tp, value, where: str):
         options = [a for a in get_args(tp) if a is not type(None)]
         if value is None and len(options) < len(get_args(tp)):
             return None
+        if len(options) == 1 and get_args(options[0])[:1] == (Region,):  # a list of regions: its own errors
+            return _convert(options[0], value, where)
         # The options accept disjoint values (number, flat list, list of lists): first fit
         # wins; otherwise report the error of the option of the same kind as the value.
         errors = []
@@ -443,6 +519,8 @@ def _from_dict(cls, data: dict, where: str):
             kwargs[f.name] = _from_dict(tp, data[f.name], sub)
         else:
             value = _convert(tp, data[f.name], sub)
+            if sub in _REGION_FIELDS and value is not None:
+                value = _check_regions(value, sub, allow_file=_REGION_FIELDS[sub])
             rule = _RULES.get(sub)
             if rule is not None and value is not None:
                 _check_rule(rule, value, sub)
@@ -460,9 +538,12 @@ def config_from_dict(data: dict, *, source: str = "config") -> ExperimentConfig:
     """
     try:
         cfg = _from_dict(ExperimentConfig, data, "")
+        given = given_keys(data)
+        if {"evaluation.boxes", "evaluation.regions"} <= given:
+            raise ConfigError("evaluation: give regions or boxes (the older spelling, cubes only), not both")
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
-    return replace(cfg, given=given_keys(data))
+    return replace(cfg, given=given)
 
 
 def given_keys(data: dict) -> frozenset[str]:
@@ -507,6 +588,11 @@ def with_overrides(cfg: ExperimentConfig, **sections: dict) -> ExperimentConfig:
     data = config_data(cfg)
     for sec, values in sections.items():
         data[sec] = {**data[sec], **values}
+    ev = sections.get("evaluation", {})
+    if "regions" in ev and "boxes" not in ev:  # the one given replaces the other
+        data["evaluation"].pop("boxes", None)
+    elif "boxes" in ev and "regions" not in ev:
+        data["evaluation"].pop("regions", None)
     out = config_from_dict(data, source="overrides")
     if cfg.given is None:
         return replace(out, given=None)
@@ -517,6 +603,8 @@ def config_data(cfg: ExperimentConfig) -> dict:
     """The config as a plain nested dict of TOML values (without the internal ``given``)."""
     data = _plain(asdict(cfg))
     data.pop("given", None)
+    if "regions" in data["evaluation"]:  # regions replace boxes; writing both would not load back
+        data["evaluation"].pop("boxes", None)
     return data
 
 

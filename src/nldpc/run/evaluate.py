@@ -1,7 +1,9 @@
 """Evaluation of a run folder: closed-loop metrics and the comparison with baselines, on held-out states.
 
 :func:`evaluate_run` writes ``metrics.json`` and :func:`compare_run` ``comparison.json``; both are
-stamped with the weights they were made from (``made_from``).
+stamped with the weights they were made from (``made_from``). The held-out states come from the
+regions of ``evaluation.regions`` (cubes, per-state bounds or files of states, see
+:mod:`nldpc.run.regions`), or from regions given to the call instead.
 """
 
 from __future__ import annotations
@@ -13,11 +15,12 @@ import numpy as np
 import torch
 
 from ..comparison import BASELINES, Comparison, compare, parse_against
-from ..evaluation import EvaluationResult, evaluate, uniform_box_states
-from ..sets import Box
+from ..evaluation import EvaluationResult, evaluate
+from .config import ConfigError, _check_region
 from .folder import TrainedRun, load, made_from, write_json
+from .regions import evaluation_regions, file_sha256, region_label, region_states
 
-__all__ = ["evaluate_run", "compare_run", "reference_costs"]
+__all__ = ["evaluate_run", "compare_run", "reference_costs", "held_out_states"]
 
 
 def reference_costs(problem, x0: torch.Tensor, steps: int):
@@ -43,12 +46,60 @@ def reference_costs(problem, x0: torch.Tensor, steps: int):
         return None
 
 
-def evaluate_run(run: TrainedRun | str | Path, *, write: bool = True) -> dict[str, EvaluationResult]:
-    """Evaluate a trained run on held-out states uniform in each box of ``evaluation.boxes``.
+def held_out_states(run: TrainedRun, regions: Sequence | None = None, *,
+                    where: str = "regions") -> list[tuple[str, torch.Tensor]]:
+    """``(label, x0)`` of each evaluation region: ``regions`` if given (named ``where`` in errors),
+    else the config's.
 
-    The states come from ``evaluation.seed``, independent of the training seed. Where the
-    problem is linear with box constraints (and a QP solver is installed) rates are on the
-    stabilizable states and the cost is compared with the optimal constrained cost.
+    The ``i``-th region drawn from bounds uses the seed ``evaluation.seed + i`` (independent of
+    training); a file of states gives its states as they are.
+
+    Raises
+    ------
+    ConfigError
+        If a region is malformed, does not match the plant's dimension, or its file is bad.
+    """
+    ec = run.config.evaluation
+    if regions is None:
+        where = "evaluation.regions" if ec.regions is not None else "evaluation.boxes"
+    specs = tuple(regions) if regions is not None else evaluation_regions(ec)
+    if not specs:
+        raise ConfigError(f"{where}: no region to evaluate on")
+    out: list[tuple[str, torch.Tensor]] = []
+    for i, spec in enumerate(specs):
+        at = f"{where}[{i}]"
+        if regions is not None:
+            spec = _check_region(spec, at, allow_file=True)
+        x0 = region_states(spec, run.problem.nx, count=ec.count, seed=ec.seed + i, where=at)
+        label = region_label(spec)
+        if label in dict(out):
+            label = f"{label} #{i}"
+        out.append((label, x0))
+    return out
+
+
+def _region_records(specs: Sequence) -> list:
+    """The regions as written into ``metrics.json``: files with their SHA-256."""
+    return [{**s, "sha256": file_sha256(s["file"])} if isinstance(s, dict) and "file" in s else s for s in specs]
+
+
+def evaluate_run(run: TrainedRun | str | Path, *, regions: Sequence | None = None,
+                 write: bool = True) -> dict[str, EvaluationResult]:
+    """Evaluate a trained run on held-out states of each region of ``evaluation.regions``.
+
+    The states are drawn from ``evaluation.seed``, independent of the training seed, or read
+    from a file (:mod:`nldpc.run.regions`). Where the problem is linear with box constraints
+    (and a QP solver is installed) rates are on the stabilizable states and the cost is
+    compared with the optimal constrained cost.
+
+    Parameters
+    ----------
+    run : TrainedRun, str or Path
+    regions : sequence, optional, keyword-only
+        Evaluate on these regions instead of the config's: numbers (cubes), tables
+        ``{"lower": [...], "upper": [...]}`` or ``{"file": "states.npy"}``.
+    write : bool, keyword-only
+        Write ``metrics.json`` into the run folder.
 
     Returns
     -------
@@ -60,10 +111,7 @@ def evaluate_run(run: TrainedRun | str | Path, *, write: bool = True) -> dict[st
     ec = run.config.evaluation
     problem = run.problem
     out: dict[str, EvaluationResult] = {}
-    for i, b in enumerate(ec.boxes):
-        region = f"|x_i| <= {b:g}"
-        box = Box.symmetric(b, problem.nx)
-        x0 = uniform_box_states(box, ec.count, seed=ec.seed + i)
+    for region, x0 in held_out_states(run, regions):
         ref = reference_costs(problem, x0, ec.steps)
         out[region] = evaluate(
             problem, run.policy, run.lyapunov, x0, steps=ec.steps, reach_tol=ec.reach_tol, ball=ec.ball,
@@ -74,7 +122,7 @@ def evaluate_run(run: TrainedRun | str | Path, *, write: bool = True) -> dict[st
         write_json(run.run_dir / "metrics.json", {
             "made_from": made_from(run.info),
             "evaluation": {k: v.to_dict() for k, v in out.items()},
-            "config": {"count": ec.count, "steps": ec.steps, "seed": ec.seed, "boxes": list(ec.boxes)},
+            "config": _config_record(ec, regions),
             "stabilizable_known": bool(np.all([v.n_stabilizable is not None for v in out.values()])),
         })
     return out
@@ -87,9 +135,10 @@ def compare_run(
     mpc_horizon: int = 10,
     mpc_options: dict | None = None,
     timed_states: int = 20,
+    regions: Sequence | None = None,
     write: bool = True,
 ) -> dict[str, Comparison]:
-    """:func:`compare` on the held-out states of :func:`nldpc.evaluate_run`, one set per evaluation box.
+    """:func:`compare` on the held-out states of :func:`nldpc.evaluate_run`, one set per evaluation region.
 
     Parameters
     ----------
@@ -97,6 +146,8 @@ def compare_run(
         A trained run or its folder.
     against, mpc_horizon, mpc_options, timed_states
         As in :func:`nldpc.comparison.compare`.
+    regions : sequence, optional, keyword-only
+        As in :func:`evaluate_run`.
     write : bool, keyword-only
         Write ``comparison.json`` into the run folder.
 
@@ -109,9 +160,7 @@ def compare_run(
         run = load(run)
     ec, problem = run.config.evaluation, run.problem
     out: dict[str, Comparison] = {}
-    for i, b in enumerate(ec.boxes):
-        region = f"|x_i| <= {b:g}"
-        x0 = uniform_box_states(Box.symmetric(b, problem.nx), ec.count, seed=ec.seed + i)
+    for region, x0 in held_out_states(run, regions):
         ref = reference_costs(problem, x0, ec.steps)
         out[region] = compare(
             problem, run.policy, run.lyapunov, x0, against=against, steps=ec.steps, reach_tol=ec.reach_tol,
@@ -125,6 +174,14 @@ def compare_run(
             "comparison": {k: v.to_dict() for k, v in out.items()},
             "against": list(parse_against(against)), "mpc_horizon": int(mpc_horizon),
             "timed_states": int(timed_states), "threads": torch.get_num_threads(),
-            "config": {"count": ec.count, "steps": ec.steps, "seed": ec.seed, "boxes": list(ec.boxes)},
+            "config": _config_record(ec, regions),
         })
     return out
+
+
+def _config_record(ec, regions: Sequence | None) -> dict:
+    """What the held-out states were made from, for the JSON files."""
+    rec = {"count": ec.count, "steps": ec.steps, "seed": ec.seed}
+    if regions is None and ec.regions is None:
+        return {**rec, "boxes": list(ec.boxes)}  # as before for a config of cubes
+    return {**rec, "regions": _region_records(evaluation_regions(ec) if regions is None else regions)}

@@ -53,6 +53,7 @@ from .folder import (
 )
 from .plant_code import PLANT_DIR, folder_config, pin_plant_code, trusted_config
 from .recipe import derive_config
+from .regions import check_regions, region_box
 from .storage import CorruptFileError, atomic_write_text, load_tensors, save_tensors
 
 __all__ = ["train_run", "resume_run", "training_problem"]
@@ -87,6 +88,7 @@ def _build(cfg: ExperimentConfig, source: str | None) -> _Built:
         problem = build_problem(cfg)
         built = _Built(problem, build_policy(cfg, problem), build_lyapunov(cfg, problem))
         training_problem(problem, cfg.constraints.training_margin)  # validate the margin now
+        check_regions(cfg, problem.nx, files=False)  # evaluation and V-fitting regions against the plant
         device = torch.device(cfg.training.device)
         if device.type == "cuda" and not torch.cuda.is_available():
             raise ConfigError(f"training.device: {cfg.training.device!r}, but CUDA is not available here")
@@ -165,6 +167,7 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
         raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
     built = _build(cfg, source)
     try:
+        check_regions(cfg, built.problem.nx)  # and the evaluation's files of states, before training
         # The derived recipe keeps the states stabilizable inside the box trained on (less the
         # margin); the fixed recipe keeps those of the real box, as it always has.
         split_problem = (training_problem(built.problem, cfg.constraints.training_margin)
@@ -482,9 +485,11 @@ def _restore_best_lyapunov(lyapunov, best: BestSoFar | None, summary: dict) -> b
 def _refinement_states(cfg: ExperimentConfig, problem: ControlProblem, policy, splits: Splits):
     """Train and dev states of the ``V``-only phase: the splits, plus converging states of a wider box."""
     t = cfg.training
-    if not t.lyapunov_region:
+    if not isinstance(t.lyapunov_region, dict) and not t.lyapunov_region:
         return splits.train, splits.dev, {}
-    wide = converging_states(problem, policy, region=t.lyapunov_region, count=t.lyapunov_samples,
+    region = (region_box(t.lyapunov_region, problem.nx, where="training.lyapunov_region")
+              if isinstance(t.lyapunov_region, dict) else t.lyapunov_region)
+    wide = converging_states(problem, policy, region=region, count=t.lyapunov_samples,
                              steps=t.lyapunov_steps, seed=cfg.seed + 7919, tol=cfg.evaluation.reach_tol)
     half = wide.shape[0] // 2
     train_x = torch.cat([splits.train, wide[:half].to(splits.train)])

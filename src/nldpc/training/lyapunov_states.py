@@ -22,21 +22,22 @@ def converging_states(
     problem: ControlProblem,
     policy: torch.nn.Module,
     *,
-    region: float,
+    region: float | Box,
     count: int,
     steps: int,
     seed: int,
     tol: float = 0.01,
 ) -> torch.Tensor:
-    """States uniform in ``|x_i| <= region`` (within the state box) whose closed loop converges.
+    """States uniform in ``region`` (within the state box) whose closed loop converges.
 
     Parameters
     ----------
     problem : ControlProblem
     policy : torch.nn.Module
         The trained (frozen) policy.
-    region : float, keyword-only
-        Half-width of the sampling box; it is intersected with the state box when that is a box.
+    region : float or Box, keyword-only
+        The sampling box: a half-width ``b`` (the cube ``|x_i| <= b``) or per-state bounds; it
+        is intersected with the state box when that is a box.
     count : int, keyword-only
         States drawn (before filtering).
     steps : int, keyword-only
@@ -52,12 +53,19 @@ def converging_states(
     Tensor, shape (kept, nx)
         ``kept <= count``; dtype of the plant's matrices (float32 by default).
     """
-    if not (region > 0 and count >= 1 and steps >= 1):
-        raise ValueError(f"converging_states: need region > 0, count >= 1, steps >= 1; "
-                         f"got region={region!r}, count={count!r}, steps={steps!r}")
     nx = problem.nx
-    lo = torch.full((nx,), -float(region), dtype=torch.float64)
-    hi = -lo
+    if isinstance(region, Box):
+        if region.dim != nx:
+            raise ValueError(f"converging_states: region has {region.dim} states, the problem {nx}")
+        lo, hi = region.lower.double().cpu(), region.upper.double().cpu()
+        ok_region = bool(torch.isfinite(lo).all() and torch.isfinite(hi).all() and (lo <= hi).all())
+    else:
+        ok_region = region > 0
+        lo = torch.full((nx,), -float(region), dtype=torch.float64)
+        hi = -lo
+    if not (ok_region and count >= 1 and steps >= 1):
+        raise ValueError(f"converging_states: need region > 0 (or a finite box), count >= 1, steps >= 1; "
+                         f"got region={region!r}, count={count!r}, steps={steps!r}")
     box = problem.state_set
     if isinstance(box, Box):
         lo = torch.maximum(lo, box.lower.double().cpu())
