@@ -10,8 +10,10 @@ training splits), and reports, on the held-out states that the reference stabili
   of trajectories), ``V`` decreasing at every step outside the 0.01 ball;
 * the closed-loop cost over the reference cost. Linear plants: the reference is the exact
   constrained optimum (a QP with ``x_50 = 0``, Clarabel), which is at most the cost of implicit
-  MPC; nonlinear plants: there is no nonlinear MPC baseline yet, so the cost is "n/a" and the
-  states kept are those the QP on the *linearization* stabilizes (marked "lin." in the table);
+  MPC; nonlinear plants: the reference is the nonlinear MPC baseline
+  (:class:`nldpc.baselines.NonlinearMPC`, SQP with OSQP, horizon ``--mpc-horizon``, default 10 as
+  in ``nldpc evaluate``) simulated on the nonlinear plant, and the states kept are those it brings
+  to the origin without a violation (marked "NMPC" in the table);
 * the training time (both phases).
 
 Floors (issue 15): reach >= 99.5 %, 0 violations, decrease >= 99 %, cost <= 1.05, time <= 180 s.
@@ -40,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench  # noqa: E402
 
 import nldpc  # noqa: E402
+from nldpc.comparison import compare  # noqa: E402
 from nldpc.evaluation import evaluate  # noqa: E402
 from nldpc.plants.base import LinearPlant  # noqa: E402
 from nldpc.run.config import with_overrides  # noqa: E402
@@ -68,7 +71,8 @@ def reference(problem, x0: torch.Tensor, steps: int):
     return res.feasible, (res.cost if linear else None), linear
 
 
-def run_one(name: str, out_dir: Path, *, count: int, epochs: int | None, reuse: bool = False) -> dict:
+def run_one(name: str, out_dir: Path, *, count: int, epochs: int | None, reuse: bool = False,
+            mpc_horizon: int = 10) -> dict:
     cfg = nldpc.load_config(ROOT / "configs" / "suite" / f"{name}.toml")
     if epochs:
         cfg = with_overrides(cfg, training={"epochs": epochs})
@@ -80,13 +84,21 @@ def run_one(name: str, out_dir: Path, *, count: int, epochs: int | None, reuse: 
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     cfg, problem = run.config, run.problem
     x0 = held_out(cfg, problem.nx, count)
-    feasible, opt_cost, linear = reference(problem, x0, cfg.evaluation.steps)
-    r = evaluate(problem, run.policy, run.lyapunov, x0, steps=cfg.evaluation.steps,
-                 reach_tol=cfg.evaluation.reach_tol, ball=cfg.evaluation.ball,
-                 stabilizable=feasible, optimal_cost=opt_cost)
+    linear = isinstance(problem.plant, LinearPlant)
+    if linear:
+        feasible, opt_cost, _ = reference(problem, x0, cfg.evaluation.steps)
+        r = evaluate(problem, run.policy, run.lyapunov, x0, steps=cfg.evaluation.steps,
+                     reach_tol=cfg.evaluation.reach_tol, ball=cfg.evaluation.ball,
+                     stabilizable=feasible, optimal_cost=opt_cost)
+        notes = ""
+    else:  # the nonlinear MPC is the reference: its stabilized states, its closed-loop cost
+        comp = compare(problem, run.policy, run.lyapunov, x0, against=("mpc",), steps=cfg.evaluation.steps,
+                       reach_tol=cfg.evaluation.reach_tol, ball=cfg.evaluation.ball, mpc_horizon=mpc_horizon,
+                       timed_states=0)
+        r, feasible, notes = comp["policy"], np.array([comp.n_stabilizable]), comp["mpc"].notes
     t = run.info["training"]
     return {"name": name, "nx": problem.nx, "nu": problem.nu, "linear": linear, "n": count,
-            "n_ref": int(np.sum(feasible)), "reach": r.reach_rate, "state_viol": r.state_violations,
+            "n_ref": int(np.sum(feasible)), "reach": r.reach_rate, "ref_notes": notes, "state_viol": r.state_violations,
             "input_viol": r.input_violations, "decrease": r.decrease_rate, "cost": r.cost_ratio,
             "seconds": float(t["train_seconds"]), "wall": wall, "cpu": cpu, "epochs": cfg.training.epochs,
             "horizon": cfg.objective.horizon, "rollout": cfg.training.rollout_steps,
@@ -105,11 +117,11 @@ def _mark(ok: bool, text: str) -> str:
 
 def table(rows: list[dict]) -> str:
     head = ("| problem | nx/nu | N / T | ref. states | reach | state viol. | input viol. | V decrease | "
-            "cost / optimum | train s (wall / CPU) |")
+            "cost / reference | train s (wall / CPU) |")
     lines = [head, "|" + "---|" * 10]
     for r in rows:
-        cost = "n/a" if not r["linear"] else _mark(r["cost"] <= FLOORS["cost"], f"{r['cost']:.3f}")
-        ref = f"{r['n_ref']}/{r['n']}" + ("" if r["linear"] else " lin.")
+        cost = _mark(r["cost"] <= FLOORS["cost"], f"{r['cost']:.3f}")
+        ref = f"{r['n_ref']}/{r['n']}" + ("" if r["linear"] else " NMPC")
         reach = _mark(r["reach"] >= FLOORS["reach"], f"{100 * r['reach']:.1f} %")
         dec = _mark(r["decrease"] >= FLOORS["decrease"], f"{100 * r['decrease']:.1f} %")
         sv = _mark(r["state_viol"] == 0, str(r["state_viol"]))
@@ -117,6 +129,8 @@ def table(rows: list[dict]) -> str:
         secs = _mark(r["seconds"] <= FLOORS["seconds"], f"{r['seconds']:.0f}") + f" / {r['cpu']:.0f}"
         lines.append(f"| {r['name']} | {r['nx']}/{r['nu']} | {r['horizon']} / {r['rollout']} | {ref} | {reach} | "
                      f"{sv} | {iv} | {dec} | {cost} | {secs} |")
+    notes = [f"* {r['name']}: nonlinear MPC reference: {r['ref_notes']}" for r in rows if r.get("ref_notes")]
+    lines += ["", *notes] if notes else []
     return "\n".join(lines)
 
 
@@ -129,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reuse", action="store_true", help="evaluate the runs already in --runs instead of training")
     p.add_argument("--out", default=None, help="write the Markdown table here")
     p.add_argument("--json", default=None)
+    p.add_argument("--mpc-horizon", type=int, default=10, help="horizon of the nonlinear MPC reference")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     names = args.only or SUITE
@@ -137,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
         runs = Path(args.runs or tmp)
         for name in names:
             try:
-                rows.append(run_one(name, runs, count=args.count, epochs=args.epochs, reuse=args.reuse))
+                rows.append(run_one(name, runs, count=args.count, epochs=args.epochs, reuse=args.reuse,
+                                    mpc_horizon=args.mpc_horizon))
             except Exception as exc:  # noqa: BLE001 - a failing problem is reported, not dropped
                 print(f"{name}: FAILED: {type(exc).__name__}: {exc}", flush=True)
                 continue

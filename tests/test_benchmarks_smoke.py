@@ -160,8 +160,11 @@ def test_suite_table_marks_every_missed_floor():
     row = {"name": "p", "nx": 2, "nu": 1, "linear": True, "n": 10, "n_ref": 8, "reach": 0.99, "state_viol": 0,
            "input_viol": 2, "decrease": 0.995, "cost": 1.2, "seconds": 10.0, "cpu": 9.0, "horizon": 10,
            "rollout": 30}
-    text = suite.table([row, {**row, "name": "q", "linear": False, "reach": 1.0, "input_viol": 0}])
-    p_line, q_line = text.splitlines()[2:]
+    text = suite.table([row, {**row, "name": "q", "linear": False, "reach": 1.0, "input_viol": 0, "cost": 1.02,
+                              "ref_notes": "SQP, 10 QPs per step at most"}])
+    p_line, q_line, _, note = text.splitlines()[2:]
     assert "**99.0 %** (miss)" in p_line and "**2** (miss)" in p_line and "**1.200** (miss)" in p_line
     assert "99.5 %" in p_line  # decrease meets its floor, unmarked
-    assert "(miss)" not in q_line and "n/a" in q_line and "8/10 lin." in q_line
+    # A nonlinear problem: the cost against the nonlinear MPC, on the states it stabilizes.
+    assert "(miss)" not in q_line and "| 1.020 |" in q_line and "8/10 NMPC" in q_line
+    assert note == "* q: nonlinear MPC reference: SQP, 10 QPs per step at most"

@@ -178,3 +178,10 @@ steps = 60
     policy, mpc = comp["controllers"]
     assert np.isfinite(policy["cost_ratio"]) and 0.9 < policy["cost_ratio"] < 2.0
     assert mpc["cost_ratio"] == pytest.approx(1.0) and mpc["step_median_s"] > 0 and mpc["timed_steps"] == 60
+    # The report shows the comparison, with what the ratios are taken against.
+    from nldpc.report import write_report
+
+    rep = write_report(nldpc.load(run, trust_code=True), figures=False, html=False)
+    text = rep.markdown.read_text()
+    assert "## Comparison with baselines" in text and "the nonlinear MPC's closed-loop cost" in text
+    assert "nonlinear MPC (SQP with OSQP, N = 5)" in text

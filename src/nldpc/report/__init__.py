@@ -143,7 +143,8 @@ def _evaluation(doc: Document, metrics: dict | None) -> None:
     if not ev:
         doc.para("No evaluation available.")
         return
-    doc.para("Closed-loop rollouts from held-out initial states uniform in each box. Rates, violations and the "
+    doc.para("Closed-loop rollouts from held-out initial states of each region (uniform in its box, or a file "
+             "of states). Rates, violations and the "
              "cost ratio are over the states the QP baseline finds stabilizable where it applies "
              "(`stabilizable` column), else over all states; `reach (all)` counts every state.")
     header = ["region", "states", "stabilizable", "reach", "reach (all)", "input viol.", "state viol.",
@@ -158,6 +159,36 @@ def _evaluation(doc: Document, metrics: dict | None) -> None:
     doc.para(f"A state counts as reached when `||x_T|| < {_fmt(first.get('reach_tol'))}` after "
              f"{first.get('steps')} steps; `V decreasing` is the share of trajectories along which "
              f"`V(x_(k+1)) < V(x_k)` at every step with `||x_k|| >= {_fmt(first.get('ball'))}`.")
+
+
+def _comparison(doc: Document, run: TrainedRun) -> None:
+    """The policy beside the baselines, from a current ``comparison.json`` (``nldpc evaluate --against``)."""
+    found = read_derived(run, "comparison.json")
+    if found.status == "missing":
+        return
+    doc.heading("Comparison with baselines")
+    if not found.current:
+        doc.para(f"comparison: not shown ({found.describe()}; rerun `nldpc evaluate RUN_DIR --against lqr,mpc`).")
+        return
+    header = ["region", "controller", "stabilizable", "reach", "input viol.", "state viol.", "cost ratio",
+              "step median (s)", "step p99 (s)"]
+    rows, notes = [], []
+    for region, c in (found.data.get("comparison") or {}).items():
+        stab = c.get("n_stabilizable")
+        for r in c.get("controllers") or []:
+            rows.append([region, r.get("label", r.get("controller")), _fmt(stab), _pct(r.get("reach_rate")),
+                         r.get("input_violations"), r.get("state_violations"), _fmt(r.get("cost_ratio")),
+                         _fmt(r.get("step_median_s")), _fmt(r.get("step_p99_s"))])
+            if r.get("notes"):
+                notes.append(f"{region}, {r.get('controller')}: {r['notes']}")
+        ref = {"optimal": "the optimal constrained cost of each state",
+               "nonlinear mpc": "the nonlinear MPC's closed-loop cost (rates on the states it brings to the "
+                                "origin without a violation)"}.get(c.get("reference", ""))
+        if ref:
+            notes.insert(0, f"{region}: cost ratios against {ref}")
+    doc.table(header, rows)
+    if notes:
+        doc.items(notes)
 
 
 def _flatten(d, prefix: str = "") -> list[tuple[str, str]]:
@@ -312,6 +343,7 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
             caption = f"**not drawn**: {rf.error}"
         doc.figure(name, png, caption, [f for f in rf.files if f.suffix != ".png"])
     _evaluation(doc, metrics)
+    _comparison(doc, run)
     _certificate(doc, found, level, share)
     doc.heading("Training")
     doc.table(["quantity", "value"], [[k, _fmt(v)] for k, v in t.as_dict().items()])
