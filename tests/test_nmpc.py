@@ -185,3 +185,15 @@ steps = 60
     text = rep.markdown.read_text()
     assert "## Comparison with baselines" in text and "the nonlinear MPC's closed-loop cost" in text
     assert "nonlinear MPC (SQP with OSQP, N = 5)" in text
+
+
+def test_a_step_that_autograd_cannot_differentiate_is_refused():
+    A, B = np.array(DI_A), np.array(DI_B)
+    kw = {"Q_x": np.eye(2), "Q_u": np.eye(1), "x_lb": np.full(2, -5.0), "x_ub": np.full(2, 5.0),
+          "u_lb": np.array([-1.0]), "u_ub": np.array([1.0])}
+
+    def numpy_step(x, u):  # leaves torch: no gradient flows
+        return torch.as_tensor(x.detach().numpy() @ A.T + u.detach().numpy() @ B.T)
+
+    with pytest.raises(ValueError, match="not differentiable by torch autograd"):
+        NonlinearMPC(numpy_step, A, B, horizon=3, **kw).solve(np.array([[0.5, 0.0]]))

@@ -172,3 +172,14 @@ def test_cli_evaluate_region_and_states(tiny_run, tmp_path, capsys):
     assert "--region/--states[0]: lower[0] = 1.0 is above upper[0] = 0.0" in capsys.readouterr().err
     assert main(["evaluate", rd, "--region", "lower = 1"]) == 2
     assert "--region 'lower = 1'" in capsys.readouterr().err
+
+
+def test_figures_span_the_per_state_regions(tmp_path):
+    from nldpc.run.regions import region_half_widths
+
+    ec = config_from_dict(_cfg({"regions": [BOX, 0.5]})).evaluation
+    assert region_half_widths(ec, 2).tolist() == [1.0, 2.0]
+    np.save(tmp_path / "s.npy", np.array([[0.1, -3.0], [-0.7, 0.2]]))
+    only_file = config_from_dict(_cfg({"regions": [{"file": str(tmp_path / "s.npy")}]})).evaluation
+    assert region_half_widths(only_file, 2).tolist() == pytest.approx([0.7, 3.0])
+    assert region_half_widths(config_from_dict(_cfg({"boxes": [2.0, 3.0]})).evaluation, 2).tolist() == [3.0, 3.0]

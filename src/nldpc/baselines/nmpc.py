@@ -158,6 +158,10 @@ class NonlinearMPC:
         u = torch.as_tensor(U, dtype=self.dtype).requires_grad_(True)
         with torch.enable_grad():
             y = self.f(x, u)
+            if not y.requires_grad:
+                raise ValueError("NonlinearMPC: the plant's step is not differentiable by torch autograd (its "
+                                 "output does not depend on x and u through torch operations), so it cannot be "
+                                 "linearized; write the step with torch operations")
             rows = [torch.autograd.grad(y[:, i].sum(), (x, u), retain_graph=i + 1 < self.nx, allow_unused=True)
                     for i in range(self.nx)]
         Ja = np.stack([(g[0] if g[0] is not None else torch.zeros_like(x)).double().numpy() for g in rows], 1)
