@@ -153,7 +153,7 @@ def test_cli_train_arguments_are_checked(tmp_path, capsys):
     assert main(["train", "--quiet"]) == 2
     assert "--out RUN_DIR" in capsys.readouterr().err
     assert main(["train", "--resume", str(tmp_path), "--out", str(tmp_path / "x")]) == 2
-    assert "give no CONFIG, --out or --epochs" in capsys.readouterr().err
+    assert "give no CONFIG, --out, --epochs or --device" in capsys.readouterr().err
     assert main(["train", "--resume", str(tmp_path / "nothing")]) == 2
     assert "no such run folder" in capsys.readouterr().err
 
