@@ -94,6 +94,10 @@ def comparison_matrices(problem, policy) -> dict[str, np.ndarray]:
     return out
 
 
+def _limit(seconds: float | None) -> str:
+    return "no time limit" if seconds is None else f"time limit {seconds:g} s"
+
+
 def certify_run(
     run: TrainedRun | str | Path,
     *,
@@ -104,8 +108,9 @@ def certify_run(
     seed: int = 20240617,
     ball: float | str | None = "auto",
     margin: float = 0.0,
-    time_limit: float = 90.0,
-    compare_time_limit: float = 30.0,
+    time_limit: float | None = 90.0,
+    compare_time_limit: float | None = 30.0,
+    max_cells: int = 20_000_000,
     rtol: float = 1e-3,
     statistical: bool = True,
     formal: bool = True,
@@ -130,7 +135,11 @@ def certify_run(
         ``"sublevel"`` samples ``{V <= c}`` with the verified ``c`` (needs ``formal``).
     ball, margin, time_limit, rtol : keyword-only
         See :func:`~nldpc.certificates.verify_region`; the quadratic comparisons get
-        ``compare_time_limit`` each.
+        ``compare_time_limit`` each. ``None``: no wall-clock limit (a result that does not
+        depend on the machine's speed).
+    max_cells : int, keyword-only
+        Cells each verifier search may bound (``max_cells`` of
+        :func:`~nldpc.certificates.verify_region`).
     progress : callable, optional, keyword-only
         Called with a status string before each phase (and, without ``search_progress``, with a
         line about every 10 s of each verifier search).
@@ -160,27 +169,33 @@ def certify_run(
     samples_needed(0.5, delta)  # validates delta before any work
     if not isinstance(m, int) or m < 1:
         raise ValueError(f"m: expected an integer number of samples >= 1, got {m!r}")
+    for field, limit in (("time_limit", time_limit), ("compare_time_limit", compare_time_limit)):
+        if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int | float) or not limit > 0):
+            raise ValueError(f"{field}: expected seconds > 0 or None (no wall-clock limit), got {limit!r}")
+    if isinstance(max_cells, bool) or not isinstance(max_cells, int) or max_cells < 1:
+        raise ValueError(f"max_cells: expected an integer >= 1, got {max_cells!r}")
     say = progress or (lambda s: None)
 
     def tick(sec, proven, refuted, open_cells, cells):
         say(f"  {sec:6.0f} s: proven level {proven:.6g}, refuted above {refuted:.6g}, "
             f"{open_cells} open cells, {cells} cells evaluated")
 
-    def follow(name: str, limit: float, **kw):
+    def follow(name: str, limit: float | None, **kw):
         """verify_region with the search followed by ``search_progress`` (or ``tick``)."""
         if search_progress is None:
             return verify_region(problem, policy, kw.pop("V"), name=name, time_limit=limit,
-                                 progress=tick if progress else None, **kw)
+                                 max_cells=max_cells, progress=tick if progress else None, **kw)
         search_progress.start(name, time_limit=limit)
         try:
             return verify_region(problem, policy, kw.pop("V"), name=name, time_limit=limit,
-                                 progress=search_progress, **kw)
+                                 max_cells=max_cells, progress=search_progress, **kw)
         finally:
             search_progress.close()
     problem, policy, V = run.problem, run.policy, run.lyapunov
     steps = int(steps or run.config.evaluation.steps)
     params = {"m": m, "delta": delta, "steps": steps, "distribution": distribution, "seed": seed,
               "ball": ball, "margin": margin, "time_limit": time_limit, "compare_time_limit": compare_time_limit,
+              "max_cells": max_cells,
               "rtol": rtol, "ball_norm": "inf", "falsify": bool(falsify),
               "run_dir": str(run.run_dir) if run.run_dir else None,
               "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -188,7 +203,7 @@ def certify_run(
               "device": str(device or "cpu"), "verifier_device": "cpu"}
     region, comp, unavailable = None, [], None
     if formal:
-        say(f"formal: largest verified sublevel set of the learned V (time limit {time_limit:g} s)")
+        say(f"formal: largest verified sublevel set of the learned V ({_limit(time_limit)})")
         try:
             region = follow(f"learned {type(V).__name__}", time_limit, V=V, ball=ball, margin=margin, rtol=rtol,
                             seed=seed, threads=threads, falsify=falsify)
@@ -201,7 +216,7 @@ def certify_run(
         if compare:
             params["ball_source"] = region.ball_source
             for name, P in comparison_matrices(problem, policy).items():
-                say(f"formal: {name} (time limit {compare_time_limit:g} s)")
+                say(f"formal: {name} ({_limit(compare_time_limit)})")
                 comp.append(follow(name, compare_time_limit, V=P, ball=region.ball, margin=margin, rtol=rtol,
                                    seed=seed, close_ball=False, threads=threads))
     stat = None

@@ -281,7 +281,7 @@ def _run(L, kinds, level, r, margin, *, restarts, steps, gen, seeds):
 
 def falsify(problem, policy, lyapunov, *, ball: float, level: float | None = None, margin: float = 0.0,
             restarts: int = 512, steps: int = 40, seeds: torch.Tensor | None = None, seed: int = 0,
-            time_limit: float = 5.0, keep: int = 8, conditions: tuple[str, ...] = CONDITIONS,
+            time_limit: float | None = 5.0, keep: int = 8, conditions: tuple[str, ...] = CONDITIONS,
             threads: int | None = None) -> Falsification:
     """Search for states that violate a condition of the verifier (see the module docstring).
 
@@ -306,8 +306,9 @@ def falsify(problem, policy, lyapunov, *, ball: float, level: float | None = Non
         Extra starting states (e.g. centres and corners of the verifier's open cells).
     seed : int, keyword-only
         Seeds the random starts (its own generator).
-    time_limit : float, keyword-only
-        Seconds for the level bisection (``level=None``); each run finishes once started.
+    time_limit : float or None, keyword-only
+        Seconds for the level bisection (``level=None``); each run finishes once started. ``None``:
+        no wall-clock limit (the bisection's at most 8 runs; a result independent of the machine's speed).
     keep : int, keyword-only
         Counterexamples kept per condition (lowest ``V(x)`` first).
     conditions : tuple of str, keyword-only
@@ -328,6 +329,9 @@ def falsify(problem, policy, lyapunov, *, ball: float, level: float | None = Non
     for name, v in (("restarts", restarts), ("steps", steps), ("keep", keep)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+    if time_limit is not None and (isinstance(time_limit, bool) or not isinstance(time_limit, int | float)
+                                   or not time_limit > 0):
+        raise ValueError(f"time_limit: expected seconds > 0 or None (no wall-clock limit), got {time_limit!r}")
     bad = [c for c in conditions if c not in CONDITIONS]
     if bad or not conditions:
         raise ValueError(f"conditions: expected a non-empty subset of {CONDITIONS}, got {conditions!r}")
@@ -340,7 +344,8 @@ def falsify(problem, policy, lyapunov, *, ball: float, level: float | None = Non
             found = _run(L, conditions, float(level), r, float(margin), **kw)
             examined = float(level)
         else:
-            found, examined = _smallest_level(L, conditions, r, float(margin), t0=t0, time_limit=time_limit, **kw)
+            found, examined = _smallest_level(L, conditions, r, float(margin), t0=t0,
+                                              time_limit=math.inf if time_limit is None else time_limit, **kw)
     xs, vs, vals, kinds = [], [], [], []
     for kind, (x, viol, v) in found.items():
         order = torch.argsort(v)[:keep]

@@ -123,8 +123,8 @@ def _robust_decrease(Mc: torch.Tensor, Mr: torch.Tensor, P: torch.Tensor) -> flo
     return -worst - 1e-9 * abs(worst)
 
 
-def local_stability(cl: ClosedLoopModel, *, ball: float, time_limit: float = 30.0, rtol: float = 1e-3,
-                    seed: int = 0) -> LocalStability:
+def local_stability(cl: ClosedLoopModel, *, ball: float, time_limit: float | None = 30.0, rtol: float = 1e-3,
+                    seed: int = 0, max_cells: int = 20_000_000) -> LocalStability:
     """Prove that every trajectory entering ``{|x|_inf <= ball}`` converges to the origin.
 
     Parameters
@@ -132,8 +132,10 @@ def local_stability(cl: ClosedLoopModel, *, ball: float, time_limit: float = 30.
     cl : ClosedLoopModel
     ball : float
         Half-width ``r`` of the main certificate's ball ``B_r``.
-    time_limit : float, keyword-only
-        Seconds for the branch and bound on ``S \\ N``.
+    time_limit : float or None, keyword-only
+        Seconds for the branch and bound on ``S \\ N`` (``None``: no wall-clock limit).
+    max_cells : int, keyword-only
+        Cells that branch and bound may bound.
     """
     t0 = time.perf_counter()
     pol = cl.policy
@@ -178,10 +180,11 @@ def local_stability(cl: ClosedLoopModel, *, ball: float, time_limit: float = 30.
         return LocalStability(True, "S lies inside the linear box", seconds=time.perf_counter() - t0, **base)
     lo = torch.as_tensor(-half, dtype=F64)
     res = search_level(cl, Vloc, lo, -lo, exempt=rho, margin=0.0, target=beta, rtol=rtol,
-                       time_limit=time_limit, check_inner=False, seed=seed)
+                       time_limit=time_limit, max_cells=max_cells, check_inner=False, seed=seed)
     if res.status == "target_verified":
         return LocalStability(True, f"V_loc decreases on S outside the linear box ({res.cells} cells)",
                               seconds=time.perf_counter() - t0, **base)
     why = {"target_refuted": "V_loc does not decrease on all of S (counterexample found)",
-           "time_limit": "time limit reached before S was covered"}.get(res.status, res.status)
+           "time_limit": "time limit reached before S was covered",
+           "cell_limit": "cell limit reached before S was covered"}.get(res.status, res.status)
     return LocalStability(False, why, seconds=time.perf_counter() - t0, **base)

@@ -218,19 +218,21 @@ class _Search:
 
 
 def _tighten_inner(S: _Search, v: torch.Tensor, vf: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
-                   level: float, *, deadline: float, batch: int):
+                   level: float, *, deadline: float, batch: int, max_cells: int = 20_000_000):
     """Split the ball's cells whose bound of ``V(F(x))`` exceeds ``level`` (condition (d)).
 
     The cells that can meet ``{V <= level}`` and whose bound of ``V(F(x))`` is above ``level`` are
     split and bounded again, highest bound first, until every such bound is at most ``level``, the
-    time is up or they cannot be split. The children partition their parents and each child's bound
-    is sound on it, so the maximum over the returned cells that meet ``{V <= c}`` still bounds
-    ``V(F(x))`` on the ball's part of ``{V <= c}``. Children of a cell whose inputs were proven keep
-    that proof (they are subsets). Returns ``(V_lo, VF_hi, lo, hi)`` of the new partition.
+    time is up, ``max_cells`` cells have been bounded here or they cannot be split. The children
+    partition their parents and each child's bound is sound on it, so the maximum over the returned
+    cells that meet ``{V <= c}`` still bounds ``V(F(x))`` on the ball's part of ``{V <= c}``.
+    Children of a cell whose inputs were proven keep that proof (they are subsets). Returns
+    ``(V_lo, VF_hi, lo, hi)`` of the new partition.
     """
     if not level < INF:
         return v, vf, lo, hi
-    while time.perf_counter() < deadline:
+    start = S.cells
+    while time.perf_counter() < deadline and S.cells - start < max_cells:
         bad = (v < level) & (vf > level)
         if not bool(bad.any()):
             break
@@ -259,7 +261,7 @@ def _tighten_inner(S: _Search, v: torch.Tensor, vf: torch.Tensor, lo: torch.Tens
 
 
 def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None, state_box=None,
-                 target: float | None = None, rtol: float = 1e-3, time_limit: float = 60.0,
+                 target: float | None = None, rtol: float = 1e-3, time_limit: float | None = 60.0,
                  max_cells: int = 20_000_000, batch: int = 4096, probes: int = 4096, seed: int = 0,
                  check_inner: bool = True, inner_time: float | None = None, progress=None,
                  candidates: torch.Tensor | None = None) -> SearchResult:
@@ -281,9 +283,16 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         The state constraints, for counterexamples to condition (a).
     target : float, optional
         Stop as soon as every level up to ``target`` is proven, or one below it refuted.
+    time_limit : float or None
+        Seconds for the search (``status = "time_limit"`` when reached); ``None``: no wall-clock
+        limit, only ``max_cells`` (a result that does not depend on the machine's speed).
+    max_cells : int
+        Cells bounded before the search stops (``status = "cell_limit"``); the ball's tightening
+        afterwards may bound up to as many again.
     inner_time : float, optional
         Seconds for tightening the bound of ``V(F(x))`` on the ball after the search (default: a
-        fifth of ``time_limit``, at most 20 s; it stops early once a state shows it cannot succeed).
+        fifth of ``time_limit``, at most 20 s, and no limit but ``max_cells`` when ``time_limit``
+        is ``None``; it stops early once a state shows it cannot succeed).
     progress : callable, optional
         Called as ``progress(seconds, proven, refuted, open_cells, cells)`` every ``progress.every``
         seconds where it has that attribute (e.g. :class:`nldpc.training.progress.SearchProgress`),
@@ -293,8 +302,10 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         with the same rigorous point enclosures as the random probes before the search: those
         confirmed bound the refuted level from the start; the others are ignored.
     """
+    if time_limit is None:
+        time_limit = INF
     if inner_time is None:
-        inner_time = min(20.0, 0.2 * time_limit)
+        inner_time = min(20.0, 0.2 * time_limit) if time_limit < INF else INF
     t0 = time.perf_counter()
     lo, hi = lo.to(F64), hi.to(F64)
     S = _Search(cl, V, lo, hi, exempt=exempt, margin=margin, input_box=input_box, state_box=state_box)
@@ -400,7 +411,8 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
     if check_inner and inner_vf:
         deadline = time.perf_counter() + inner_time
         v, vf, blo, bhi = _tighten_inner(S, torch.cat(inner_v), torch.cat(inner_vf), torch.cat(inner_lo),
-                                         torch.cat(inner_hi), c_lo, deadline=deadline, batch=batch)
+                                         torch.cat(inner_hi), c_lo, deadline=deadline, batch=batch,
+                                         max_cells=max_cells)
         meet = v < c_lo  # only cells that can meet {V <= c} for c below the bound matter
         inner_level = float(vf[meet].max()) if bool(meet.any()) else 0.0
     allk = torch.cat([key, stuck_key])

@@ -346,7 +346,8 @@ def verify_region(
     name: str = "learned",
     ball: float | str | None = "auto",
     margin: float = 0.0,
-    time_limit: float = 60.0,
+    time_limit: float | None = 60.0,
+    max_cells: int = 20_000_000,
     rtol: float = 1e-3,
     close_ball: bool = True,
     volume_samples: int = 200_000,
@@ -377,8 +378,14 @@ def verify_region(
     margin : float, keyword-only
         Required decrease ``V(F(x)) - V(x) < -margin`` outside the ball (default 0: strict
         decrease; the uniform decrease actually proven is reported as ``proven_decrease``).
-    time_limit : float, keyword-only
-        Seconds for the main search (the ball closure has its own 30 s).
+    time_limit : float or None, keyword-only
+        Seconds for the main search (the ball closure has its own 30 s); when reached, ``status``
+        is ``"time_limit"``. ``None``: no wall-clock limit anywhere (search, ball tightening, ball
+        closure, falsifier), only ``max_cells``: the result then does not depend on the machine's
+        speed.
+    max_cells : int, keyword-only
+        Cells the main search may bound (``status = "cell_limit"`` when reached); the tightening of
+        the ball's image and the ball closure's search may each bound as many again.
     rtol : float, keyword-only
         Stop when the proven level is within ``rtol`` of a refuted one.
     close_ball : bool, keyword-only
@@ -421,21 +428,26 @@ def verify_region(
     """
     if not margin >= 0:
         raise ValueError(f"margin: expected a number >= 0, got {margin!r}")
-    if not time_limit > 0:
-        raise ValueError(f"time_limit: expected seconds > 0, got {time_limit!r}")
+    if time_limit is not None and (isinstance(time_limit, bool) or not isinstance(time_limit, int | float)
+                                   or not time_limit > 0):
+        raise ValueError(f"time_limit: expected seconds > 0 or None (no wall-clock limit), got {time_limit!r}")
+    if isinstance(max_cells, bool) or not isinstance(max_cells, int) or max_cells < 1:
+        raise ValueError(f"max_cells: expected an integer >= 1, got {max_cells!r}")
     with torch_threads(threads):
         return _verify_region(problem, policy, lyapunov, name=name, ball=ball, margin=margin,
-                              time_limit=time_limit, rtol=rtol, close_ball=close_ball,
+                              time_limit=time_limit, max_cells=max_cells, rtol=rtol, close_ball=close_ball,
                               volume_samples=volume_samples, plant_rtol=plant_rtol, seed=seed, target=target,
                               probes=probes, progress=progress, falsify=falsify, falsify_seeds=falsify_seeds)
 
 
-def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit, rtol, close_ball, volume_samples,
+def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit, max_cells, rtol, close_ball,
+                   volume_samples,
                    plant_rtol, seed, target, probes, progress, falsify=False, falsify_seeds=None
                    ) -> RegionCertificate:
     t0 = time.perf_counter()
     if isinstance(ball, str) and ball == "auto" and target is None:
         return _verify_auto(problem, policy, lyapunov, t0=t0, name=name, margin=margin, time_limit=time_limit,
+                            max_cells=max_cells,
                             rtol=rtol, close_ball=close_ball, volume_samples=volume_samples,
                             plant_rtol=plant_rtol, seed=seed, probes=probes, progress=progress,
                             falsify=falsify, falsify_seeds=falsify_seeds)
@@ -445,11 +457,13 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
     fals, candidates = None, None
     if falsify:
         fals = _falsify(problem, policy, lyapunov, ball=r, level=target, margin=margin, seed=seed,
-                        seeds=falsify_seeds, time_limit=min(10.0, 0.25 * time_limit),
+                        seeds=falsify_seeds,
+                        time_limit=None if time_limit is None else min(10.0, 0.25 * time_limit),
                         conditions=("state_box", "decrease", "ball_image") if in_box is None else CONDITIONS_ALL)
         candidates = fals.states()
     res = search_level(cl, Vm, xlo, xhi, exempt=r, margin=margin, input_box=in_box, state_box=(xlo, xhi),
-                       target=target, rtol=rtol, time_limit=time_limit, seed=seed, probes=probes,
+                       target=target, rtol=rtol, time_limit=time_limit, max_cells=max_cells, seed=seed,
+                       probes=probes,
                        progress=progress, candidates=candidates)
     proven = float(torch.nextafter(torch.tensor(res.bound, dtype=F64), torch.tensor(0.0, dtype=F64)))
     proven = min(proven, res.refuted)
@@ -468,7 +482,8 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
     if close_ball and verified and not isinstance(cl, ClosedLoopModel):
         local = LocalStability(False, NOT_CLOSED)
     elif close_ball and verified:
-        local = local_stability(cl, ball=r, seed=seed)
+        local = local_stability(cl, ball=r, seed=seed, max_cells=max_cells,
+                                **({"time_limit": None} if time_limit is None else {}))
     vol, err, vol_method = _volume(Vm, Vfun, level if verified else proven, xlo, xhi, volume_samples, seed)
     seen, unique = set(), []
     for c in res.counterexamples:
@@ -491,7 +506,7 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
         falsification=fals)
 
 
-def _verify_auto(problem, policy, lyapunov, *, t0: float, time_limit: float, seed: int, margin: float,
+def _verify_auto(problem, policy, lyapunov, *, t0: float, time_limit: float | None, seed: int, margin: float,
                  **kwargs) -> RegionCertificate:
     """``ball = "auto"``: the sampled choice first; if its ball image fails, neighbouring candidates.
 
@@ -507,13 +522,14 @@ def _verify_auto(problem, policy, lyapunov, *, t0: float, time_limit: float, see
     cands = list(choice.candidates)
     i, tried, cert, failed, first = cands.index(choice.ball), set(), None, [], None
     while 0 <= i < len(cands) and i not in tried:
-        left = time_limit - (time.perf_counter() - t0)
-        if cert is not None and left < 1.0:
+        left = None if time_limit is None else time_limit - (time.perf_counter() - t0)
+        if cert is not None and left is not None and left < 1.0:
             break
         tried.add(i)
         note = source if not failed else f"{source}; ball image failed for r = {', '.join(failed)}"
         cert = _verify_region(problem, policy, lyapunov, ball=(cands[i], note), margin=margin,
-                              time_limit=max(left, 1.0), seed=seed, target=None, **kwargs)
+                              time_limit=None if left is None else max(left, 1.0), seed=seed, target=None,
+                              **kwargs)
         if cert.status != "ball_image_failed":
             break
         first = first or cert
@@ -530,8 +546,8 @@ def verify_level(problem: ControlProblem, policy: torch.nn.Module, lyapunov, lev
                  ) -> RegionCertificate:
     """Prove or refute one level ``c`` (conditions (a)-(d) of :func:`verify_region`).
 
-    ``verified`` is true only when the level is proven; on a time limit the result reports
-    the largest level proven so far (``status = "time_limit"``, ``verified = False``). Runs with
+    ``verified`` is true only when the level is proven; on a time or cell limit the result reports
+    the largest level proven so far (``status = "time_limit"`` or ``"cell_limit"``, ``verified = False``). Runs with
     one torch thread unless ``threads`` says otherwise (see :func:`verify_region`).
     """
     if not level > 0:

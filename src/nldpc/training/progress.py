@@ -140,12 +140,12 @@ class SearchProgress:
         self.every = 10.0
         self._desc = "search"
 
-    def start(self, name: str, *, time_limit: float) -> None:
-        """A search of ``V = name`` with ``time_limit`` seconds starts."""
+    def start(self, name: str, *, time_limit: float | None) -> None:
+        """A search of ``V = name`` with ``time_limit`` seconds (``None``: no limit) starts."""
         self.close()
         self._out = self._stream or sys.stderr
         tty = _is_tty(self._out) if self._tty is None else self._tty
-        self._desc = f"{name} (limit {time_limit:g} s)"
+        self._desc = f"{name} (no time limit)" if time_limit is None else f"{name} (limit {time_limit:g} s)"
         bar = _tqdm() if tty else None
         self.every = 0.5 if bar is not None else 10.0
         if bar is not None:
