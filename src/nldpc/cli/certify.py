@@ -28,6 +28,15 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _seconds(text: str) -> float | None:
+    if text == "none":
+        return None
+    v = float(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected seconds > 0 or 'none' (no wall-clock limit), got {text}")
+    return v
+
+
 def _ball(text: str):
     if text == "auto":
         return text
@@ -50,8 +59,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="half-width r of the exempt box |x|_inf <= r, or 'auto' (default: chosen by sampling)")
     parser.add_argument("--margin", type=float, default=0.0,
                         help="required decrease V(F(x)) - V(x) < -margin (default 0: strict decrease)")
-    parser.add_argument("--time-limit", type=float, default=90.0, help="seconds for the learned V's verification")
-    parser.add_argument("--compare-time-limit", type=float, default=30.0, help="seconds per quadratic V")
+    parser.add_argument("--time-limit", type=_seconds, default=90.0,
+                        help="seconds for the learned V's verification, or 'none' (only --max-cells limits it)")
+    parser.add_argument("--compare-time-limit", type=_seconds, default=30.0,
+                        help="seconds per quadratic V, or 'none'")
+    parser.add_argument("--max-cells", type=_positive_int, default=20_000_000,
+                        help="cells each verifier search may bound (a limit independent of the machine's speed)")
     parser.add_argument("--no-compare", action="store_true", help="skip the quadratic comparison")
     parser.add_argument("--no-formal", action="store_true", help="skip the formal verification")
     parser.add_argument("--quiet", action="store_true", help="no progress (phases and the verifier's search)")
@@ -75,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         report = certify_run(
             load_run(args), m=args.m, delta=args.delta, steps=args.steps, distribution=args.distribution,
             seed=args.seed, ball=args.ball, margin=args.margin, time_limit=args.time_limit,
-            compare_time_limit=args.compare_time_limit, statistical=not args.no_statistical,
+            compare_time_limit=args.compare_time_limit, max_cells=args.max_cells, statistical=not args.no_statistical,
             formal=not args.no_formal, compare=not args.no_compare, device=args.device,
             falsify=not args.no_falsify,
             progress=None if args.quiet else (lambda s: print(s, file=sys.stderr)),
