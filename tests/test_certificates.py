@@ -87,7 +87,7 @@ def test_bad_m_is_rejected(m):
 def test_statistical_certificate_agrees_with_the_formal_one_on_the_verified_set():
     K, P = nldpc.lqr_gain(DI_A, DI_B, 5 * np.eye(2), 0.5 * np.eye(1))
     problem, pol = di_problem(), clipped(K)
-    formal = verify_region(problem, pol, P, time_limit=20, volume_samples=0, close_ball=False, probes=256)
+    formal = verify_region(problem, pol, P, time_limit=None, volume_samples=0, close_ball=False, probes=256)
     assert formal.verified
     V = nldpc.QuadraticLyapunov(2, P=P).double()
     problem.plant.double()
@@ -150,7 +150,7 @@ def test_statistical_alone_chooses_the_ball_by_sampling(tiny_run):
 
 def test_certify_cli_writes_both_certificates(tiny_run, capsys):
     code = main(["--threads", "1", "certify", str(tiny_run), "--m", "2000", "--delta", "1e-6", "--steps", "20",
-                 "--time-limit", "4", "--compare-time-limit", "2"])
+                 "--time-limit", "none", "--compare-time-limit", "none", "--max-cells", "200000", "--ball", "0.1"])
     assert code == 0
     out = capsys.readouterr().out
     assert "STATISTICAL" in out and "vol. fraction" in out
@@ -159,6 +159,7 @@ def test_certify_cli_writes_both_certificates(tiny_run, capsys):
     for key in ("m", "delta", "ball", "margin", "steps", "seed", "time_limit", "rtol", "versions"):
         assert key in p
     assert p["m"] == 2000 and p["delta"] == 1e-6
+    assert p["time_limit"] is None and p["compare_time_limit"] is None and p["max_cells"] == 200_000
     stat = cert["statistical"]
     assert stat["m"] == 2000 and stat["delta"] == 1e-6
     # The bounds of the written counts, by the formulas (scipy's beta quantile for Clopper-Pearson).
@@ -188,7 +189,7 @@ def test_certify_run_sublevel_distribution_samples_the_verified_set(tiny_run):
     K, P = nldpc.lqr_gain(DI_A, DI_B, 5 * np.eye(2), 0.5 * np.eye(1))
     run = dataclasses.replace(nldpc.load(tiny_run), run_dir=None, problem=di_problem(), policy=clipped(K),
                               lyapunov=nldpc.QuadraticLyapunov(2, P=P))
-    rep = certify_run(run, m=500, delta=1e-3, steps=20, time_limit=20, compare=False, write=False,
+    rep = certify_run(run, m=500, delta=1e-3, steps=20, time_limit=None, compare=False, write=False,
                       distribution="sublevel")
     assert rep.region.verified and rep.region.level > 0
     assert f"{{V <= {rep.region.level:g}}}" in rep.statistical.distribution
@@ -213,7 +214,8 @@ def test_certify_bad_input_gives_clear_errors(tiny_run, tmp_path, capsys):
             (broken / f.name).write_bytes(f.read_bytes())
     assert main(["certify", str(broken)]) == 2
     assert "model.safetensors" in capsys.readouterr().err
-    for bad in (["--delta", "0"], ["--delta", "1"], ["--m", "0"]):
+    for bad in (["--delta", "0"], ["--delta", "1"], ["--m", "0"], ["--time-limit", "0"], ["--time-limit", "never"],
+                ["--compare-time-limit", "-1"], ["--max-cells", "0"]):
         with pytest.raises(SystemExit) as exc:
             main(["certify", str(tiny_run), *bad])
         assert exc.value.code == 2
@@ -221,6 +223,10 @@ def test_certify_bad_input_gives_clear_errors(tiny_run, tmp_path, capsys):
         certify_run(tiny_run, delta=2.0, write=False)
     with pytest.raises(ValueError, match="m: expected"):
         certify_run(tiny_run, m=0, write=False)
+    with pytest.raises(ValueError, match=r"compare_time_limit: expected seconds > 0 or None"):
+        certify_run(tiny_run, compare_time_limit=0, write=False)
+    with pytest.raises(ValueError, match=r"max_cells: expected an integer >= 1, got 0"):
+        certify_run(tiny_run, max_cells=0, write=False)
 
 
 def test_ball_is_chosen_by_sampling_and_stated():
@@ -230,13 +236,19 @@ def test_ball_is_chosen_by_sampling_and_stated():
     problem, pol = di_problem(), clipped(K)
     choice = suggest_ball(problem, pol, P, samples=4000)
     assert choice.ball in choice.candidates and len(choice.estimates) == len(choice.candidates)
-    cert = verify_region(problem, pol, P, time_limit=10, volume_samples=0, close_ball=False, probes=256)
+    cert = verify_region(problem, pol, P, time_limit=None, volume_samples=0, close_ball=False, probes=256)
     assert cert.ball_source.startswith("auto") and cert.ball in choice.candidates
     for bad in (-1.0, 0.0, 20.0, "big"):
         with pytest.raises(ValueError, match="ball"):
             verify_region(problem, pol, P, ball=bad, time_limit=1)
     with pytest.raises(ValueError, match="margin"):
         verify_region(problem, pol, P, margin=-1.0)
+    for bad in (0, -1.0, True, "5"):
+        with pytest.raises(ValueError, match=r"time_limit: expected seconds > 0 or None"):
+            verify_region(problem, pol, P, time_limit=bad)
+    for bad in (0, 2.5, True, None):
+        with pytest.raises(ValueError, match=r"max_cells: expected an integer >= 1"):
+            verify_region(problem, pol, P, max_cells=bad)
 
 
 def test_auto_ball_retries_a_smaller_ball_when_the_sampled_choice_fails(monkeypatch):
@@ -248,7 +260,7 @@ def test_auto_ball_retries_a_smaller_ball_when_the_sampled_choice_fails(monkeypa
     K, _ = nldpc.lqr_gain(DI_A, DI_B, 5 * np.eye(2), 0.5 * np.eye(1))
     problem, pol, P = di_problem(), clipped(K), np.eye(2)
     # With the ball's cells refined after the search, x'x with r = 1 verifies ...
-    tight = verify_region(problem, pol, P, ball=1.0, time_limit=10, volume_samples=0, close_ball=False, probes=256)
+    tight = verify_region(problem, pol, P, ball=1.0, time_limit=None, volume_samples=0, close_ball=False, probes=256)
     assert tight.verified and tight.ball_image_level <= tight.level
     # ... without that refinement the coarse bound of the ball's image (12.5) lies above the largest
     # provable level (2.42), so a sampled choice of r = 1 fails; "auto" must go on to smaller
@@ -256,9 +268,9 @@ def test_auto_ball_retries_a_smaller_ball_when_the_sampled_choice_fails(monkeypa
     monkeypatch.setattr(verify, "search_level", functools.partial(verify.search_level, inner_time=0.0))
     bad = BallChoice(1.0, (0.25, 0.5, 1.0), (2.4, 2.4, 2.4), 0)
     monkeypatch.setattr(verify, "suggest_ball", lambda *a, **k: bad)
-    direct = verify_region(problem, pol, P, ball=1.0, time_limit=10, volume_samples=0, close_ball=False, probes=256)
+    direct = verify_region(problem, pol, P, ball=1.0, time_limit=None, volume_samples=0, close_ball=False, probes=256)
     assert direct.status == "ball_image_failed" and not direct.verified
-    cert = verify_region(problem, pol, P, time_limit=20, volume_samples=0, close_ball=False, probes=256)
+    cert = verify_region(problem, pol, P, time_limit=None, volume_samples=0, close_ball=False, probes=256)
     assert cert.verified and cert.ball == 0.5
     assert cert.level == pytest.approx(2.42, rel=2e-3)
     assert "ball image failed for r = 1" in cert.ball_source

@@ -20,7 +20,7 @@ from nldpc.certificates import verify_level, verify_region
 from nldpc.certificates.falsify import falsify
 from test_verifier_corpus import _V, CORPUS, MARGIN, P_DARE, Broken, K, _policy, _problem, _violations
 
-FAST = {"restarts": 128, "steps": 20, "time_limit": 2.0}
+FAST = {"restarts": 128, "steps": 20, "time_limit": None}  # the bisection by its run count, not the clock
 BUMP = next(c for c in CORPUS if "bump" in c.name)
 WRONG_SIGN = next(c for c in CORPUS if "wrong sign" in c.name)
 INPUT = next(c for c in CORPUS if c.expect == "input")
@@ -66,7 +66,7 @@ def test_a_V_that_increases_somewhere_is_refuted_where_it_increases(one_thread):
 
 def test_correct_pair_is_never_reported_at_its_verified_level(one_thread):
     pb, pol = _problem(), _policy(K, saturation="clamp")
-    c = verify_region(pb, pol, P_DARE, ball=0.05, time_limit=60, volume_samples=0, close_ball=False)
+    c = verify_region(pb, pol, P_DARE, ball=0.05, time_limit=None, volume_samples=0, close_ball=False)
     assert c.verified
     f = falsify(pb, pol, P_DARE, ball=0.05, level=c.level, **FAST)
     assert not f.refuted, f.lines()
@@ -75,14 +75,14 @@ def test_correct_pair_is_never_reported_at_its_verified_level(one_thread):
 
 def test_falsifier_before_the_search_refutes_but_never_changes_a_proof(one_thread):
     pb, pol = _problem(), _policy(K, saturation="clamp")
-    plain = verify_region(pb, pol, P_DARE, ball=0.05, time_limit=60, volume_samples=0, close_ball=False)
-    with_f = verify_region(pb, pol, P_DARE, ball=0.05, time_limit=60, volume_samples=0, close_ball=False,
+    plain = verify_region(pb, pol, P_DARE, ball=0.05, time_limit=None, volume_samples=0, close_ball=False)
+    with_f = verify_region(pb, pol, P_DARE, ball=0.05, time_limit=None, volume_samples=0, close_ball=False,
                            falsify=True)
     assert with_f.verified and with_f.falsification is not None
     assert with_f.level <= with_f.falsification.refuted_level  # a refuted level is never claimed
     assert with_f.level == pytest.approx(plain.level, rel=2e-3)
     json.dumps(with_f.to_dict()["falsification"])  # serialisable (certificate.json)
-    broken = verify_level(BUMP.problem, BUMP.policy, BUMP.lyapunov, BUMP.level, margin=MARGIN, time_limit=60,
+    broken = verify_level(BUMP.problem, BUMP.policy, BUMP.lyapunov, BUMP.level, margin=MARGIN, time_limit=None,
                           close_ball=False, volume_samples=0, falsify=True)
     assert not broken.verified and broken.status == "target_refuted"
     assert broken.falsification.refuted
@@ -95,6 +95,8 @@ def test_falsify_arguments_are_checked():
         falsify(BUMP.problem, BUMP.policy, BUMP.lyapunov, ball=0.1, conditions=("decay",))
     with pytest.raises(ValueError, match="restarts"):
         falsify(BUMP.problem, BUMP.policy, BUMP.lyapunov, ball=0.1, restarts=0)
+    with pytest.raises(ValueError, match=r"time_limit: expected seconds > 0 or None"):
+        falsify(BUMP.problem, BUMP.policy, BUMP.lyapunov, ball=0.1, time_limit=0)
 
 
 # ----------------------------------------------------------------------------- counterexample-guided training

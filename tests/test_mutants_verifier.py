@@ -49,7 +49,10 @@ def _wide_clamp_case():
 
 def test_saturation_wider_than_the_input_box_is_not_an_input_proof(one_thread):
     pb, pol = _wide_clamp_case()
-    c = verify_region(pb, pol, P_DARE, ball=0.05, time_limit=60.0, volume_samples=0, close_ball=False)
+    # A work limit, not a wall-clock one: the outcome is the same on any machine (it converges in
+    # about 2100 cells); a mutant that slows the search down stops at the cell limit, not the clock.
+    c = verify_region(pb, pol, P_DARE, ball=0.05, time_limit=None, max_cells=50_000, volume_samples=0,
+                      close_ball=False)
     assert c.verified
     assert c.inputs == "verified"
     # Every input over the verified set {x' P x <= c} respects the input box |u| <= 1.

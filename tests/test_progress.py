@@ -258,8 +258,9 @@ def test_verifier_search_reports_to_its_progress_object_at_its_interval(tmp_path
     run = tmp_path / "run"
     nldpc.train_run(config_from_dict(tiny_config_dict()), run, progress=False)
     spy = Spy()
-    report = certify_run(run, statistical=False, compare=False, time_limit=3, write=False, search_progress=spy)
-    assert spy.events[0] == ("start", "learned ICNNLyapunov", 3) and spy.events[-1] == ("close",)
+    report = certify_run(run, statistical=False, compare=False, time_limit=None, max_cells=200_000,
+                          ball=0.1, falsify=False, write=False, search_progress=spy)  # one search, no clock
+    assert spy.events[0] == ("start", "learned ICNNLyapunov", None) and spy.events[-1] == ("close",)
     ticks = [e for e in spy.events if e[0] == "tick"]
     assert ticks and all(b[2] >= a[2] for a, b in zip(ticks, ticks[1:], strict=False))  # cells only grow
     assert report.region is not None
@@ -268,9 +269,10 @@ def test_verifier_search_reports_to_its_progress_object_at_its_interval(tmp_path
 def test_certify_quiet_prints_no_progress(tmp_path, capsys, one_thread):
     run = tmp_path / "run"
     nldpc.train_run(config_from_dict(tiny_config_dict()), run, progress=False)
-    args = ["certify", str(run), "--m", "100", "--steps", "10", "--no-compare", "--time-limit", "1"]
+    args = ["certify", str(run), "--m", "100", "--steps", "10", "--no-compare", "--time-limit", "none",
+            "--max-cells", "200000", "--ball", "0.1", "--no-falsify"]
     assert main(args) == 0
-    assert "formal: largest verified sublevel set" in capsys.readouterr().err
+    assert "formal: largest verified sublevel set of the learned V (no time limit)" in capsys.readouterr().err
     assert main([*args, "--quiet"]) == 0
     err = capsys.readouterr().err
     assert err.strip().splitlines() == [f"certificate written to {run / 'certificate.json'}"]

@@ -45,7 +45,8 @@ def test_statistical_only_certificate_is_stated_once_and_summarised_in_one_line(
 
 
 def test_formal_statement_is_not_repeated(tiny):
-    report = certify_run(tiny, m=200, steps=20, time_limit=2, compare=False)
+    report = certify_run(tiny, m=200, steps=20, time_limit=None, max_cells=200_000, ball=0.1, compare=False,
+                          falsify=False)
     md = write_report(tiny, figures=False, html=False).markdown.read_text()
     assert md.count(report.region.statement()) == 1 and md.count(report.statistical.statement()) == 1
 

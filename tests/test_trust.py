@@ -45,7 +45,8 @@ def _certified_once(tmp_path_factory):
         run = base / "run"
         assert main(["train", str(cfg), "--out", str(run), "--quiet"]) == 0
         assert main(["evaluate", str(run)]) == 0
-        assert main(["certify", str(run), "--m", "200", "--no-compare", "--time-limit", "20"]) == 0
+        assert main(["certify", str(run), "--m", "200", "--no-compare", "--time-limit", "none",
+                     "--max-cells", "200000", "--ball", "0.1", "--no-falsify"]) == 0
         assert main(["report", str(run), "--no-figures"]) == 0
     finally:
         torch.set_num_threads(before)

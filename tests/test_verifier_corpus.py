@@ -76,7 +76,8 @@ class Broken:
     level: float | None = None
     expect: str = "decrease"  # the kind of violation built into the pair
     nonlinear: bool = False  # re-evaluate with the plant's own step (in float64), not A x + B u
-    time_limit: float = 20.0
+    max_cells: int = 100_000  # a work limit instead of a wall-clock one (each case converges in < 2000 cells)
+    ball: float | str = "auto"
 
 
 def _V(lyapunov, x: torch.Tensor) -> torch.Tensor:
@@ -167,30 +168,32 @@ def _gain_policy(gain, *, saturation: str = "none", limit: float = 30.0) -> nldp
 
 _PA, _PB = _pendulum().linearization()
 K_PEND, P_PEND = nldpc.lqr_gain(_PA, _PB, np.eye(2), 0.1 * np.eye(1))
+NL_BALL = 0.05  # fixed: "auto" tries ~6 balls of ~5 s each on the traced plant (covered by CORPUS)
 NONLINEAR_CORPUS = [
     Broken("pendulum: LQR gain with the wrong sign (destabilizing)", _pendulum_problem(), _gain_policy(-K_PEND),
-           P_PEND, nonlinear=True, time_limit=6.0),
+           P_PEND, nonlinear=True, ball=NL_BALL),
     Broken("pendulum: open loop, V = |x|^2", _pendulum_problem(), _gain_policy(0 * K_PEND), np.eye(2),
-           nonlinear=True, time_limit=6.0),
+           nonlinear=True, ball=NL_BALL),
     Broken("pendulum: LQR, V = diag(1, 100) does not decrease", _pendulum_problem(), _gain_policy(K_PEND),
-           np.diag([1.0, 100.0]), nonlinear=True, time_limit=6.0),
+           np.diag([1.0, 100.0]), nonlinear=True, ball=NL_BALL),
     Broken("pendulum: torque-limited LQR beyond the recoverable angle", _pendulum_problem(x_bound=3.0),
            _gain_policy(K_PEND, saturation="clamp", limit=3.0), P_PEND,
-           level=_level_containing(P_PEND, [1.2, 0.0]), nonlinear=True, time_limit=6.0),
+           level=_level_containing(P_PEND, [1.2, 0.0]), nonlinear=True),
 ]
 
 
 @pytest.mark.parametrize("case", CORPUS + NONLINEAR_CORPUS, ids=[c.name for c in CORPUS + NONLINEAR_CORPUS])
 def test_broken_pair_is_never_verified_and_its_counterexamples_truly_violate(case):
     if case.level is None:
-        result = cert.verify_region(case.problem, case.policy, case.lyapunov, margin=MARGIN, time_limit=case.time_limit,
-                                    close_ball=False, volume_samples=0)
+        result = cert.verify_region(case.problem, case.policy, case.lyapunov, margin=MARGIN, time_limit=None,
+                                    max_cells=case.max_cells, ball=case.ball, close_ball=False, volume_samples=0)
         # Witnesses near the origin: the pair is broken at every scale.
         probe = _grid(case.problem, 4 * result.ball / float(case.problem.state_set.upper.min()))
         level = float(_V(case.lyapunov, probe).max())
     else:
         result = cert.verify_level(case.problem, case.policy, case.lyapunov, case.level, margin=MARGIN,
-                                   time_limit=case.time_limit, close_ball=False, volume_samples=0)
+                                   time_limit=None, max_cells=case.max_cells, ball=case.ball, close_ball=False,
+                                   volume_samples=0)
         probe, level = _grid(case.problem, 1.5), case.level
     witnesses = probe[_violations(case, probe, level, result.ball)]
     assert len(witnesses) > 0, "the corpus pair is not broken: fix the corpus"
@@ -261,7 +264,7 @@ def test_linear_plant_subclass_with_a_nonlinear_step_is_verified_as_the_step_it_
     P = torch.as_tensor(P_DARE, dtype=torch.float32)
     assert float(xn @ P @ xn.T) > float(x @ P @ x.T)
     assert type(closed_loop_model(plant, pol)).__name__ == "NonlinearClosedLoopModel"
-    c = cert.verify_region(_lqr_problem(plant), pol, P_DARE, ball=0.1, time_limit=10, volume_samples=0,
+    c = cert.verify_region(_lqr_problem(plant), pol, P_DARE, ball=0.1, time_limit=None, volume_samples=0,
                            close_ball=False)
     assert c.proven_level < float(x.double() @ torch.as_tensor(P_DARE) @ x.double().T)
     assert "traced _CubicPlant.step" in c.plant_model
@@ -295,14 +298,14 @@ class _TraceAwarePlant(nldpc.Plant):
 def test_plant_whose_traced_step_differs_from_its_real_step_is_refused():
     with pytest.raises(UnsupportedModelError, match="model of the plant disagrees with the plant itself"):
         cert.verify_region(_pendulum_problem(_TraceAwarePlant(), u_bound=1.0), _gain_policy([0.0, 0.0]),
-                           np.eye(2), ball=0.1, time_limit=5, volume_samples=0, close_ball=False)
+                           np.eye(2), ball=0.1, time_limit=None, volume_samples=0, close_ball=False)
 
 
 def test_pendulum_with_lqr_is_verified_and_the_region_truly_decreases():
     """The positive control of the nonlinear corpus: a verified level, and V really decreases
     (direct float64 evaluation of the plant) on states sampled in it outside the ball."""
     pb, pol = _pendulum_problem(), _gain_policy(K_PEND, saturation="clamp", limit=30.0)
-    c = cert.verify_region(pb, pol, P_PEND, ball=0.05, time_limit=30, volume_samples=0)
+    c = cert.verify_region(pb, pol, P_PEND, ball=0.05, time_limit=None, volume_samples=0)
     assert c.verified and c.level > 0, c.statement()
     assert c.local is not None and not c.local.verified and "nonlinear plant" in c.local.reason
     assert "convergence to the origin itself is not claimed" in c.statement()
@@ -387,7 +390,7 @@ def test_forward_hooks_are_refused(target):
     else:
         plant.register_forward_hook(lambda m, i, o: 2 * o)
     with pytest.raises(UnsupportedModelError, match="hook"):
-        cert.verify_region(_lqr_problem(plant), pol, V, ball=0.1, time_limit=5, volume_samples=0,
+        cert.verify_region(_lqr_problem(plant), pol, V, ball=0.1, time_limit=None, volume_samples=0,
                            close_ball=False)
 
 
@@ -413,7 +416,7 @@ def test_cross_check_catches_what_the_structure_checks_cannot_see(monkeypatch):
     monkeypatch.setattr(torch.nn.Sequential, "forward", lambda self, z: 1.5 * stock(self, z))
     closed_loop_model(nldpc.LinearPlant(A, B), pol)  # the structure checks pass
     with pytest.raises(UnsupportedModelError, match="disagrees with the policy itself"):
-        cert.verify_region(_lqr_problem(), pol, P_DARE, ball=0.1, time_limit=5, volume_samples=0,
+        cert.verify_region(_lqr_problem(), pol, P_DARE, ball=0.1, time_limit=None, volume_samples=0,
                            close_ball=False)
 
 
@@ -421,7 +424,7 @@ def test_verify_region_runs_on_one_thread_and_restores_the_count():
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
-        kw = {"ball": 0.1, "time_limit": 5, "volume_samples": 0, "close_ball": False}
+        kw = {"ball": 0.1, "time_limit": None, "volume_samples": 0, "close_ball": False}
         c = cert.verify_region(_lqr_problem(), _policy(K, saturation="clamp"), P_DARE, **kw)
         assert c.threads == 1 and torch.get_num_threads() == 2
         c = cert.verify_level(_lqr_problem(), _policy(K, saturation="clamp"), P_DARE, 1.0, threads=None, **kw)
@@ -441,13 +444,24 @@ def test_time_limit_without_target_is_a_stated_lower_bound(monkeypatch):
     real = verify_mod.search_level
     monkeypatch.setattr(verify_mod, "search_level",
                         lambda *a, **k: dataclasses.replace(real(*a, **k), status="time_limit"))
-    c = cert.verify_region(_lqr_problem(), _policy(K, saturation="clamp"), P_DARE, ball=0.1, time_limit=10,
+    c = cert.verify_region(_lqr_problem(), _policy(K, saturation="clamp"), P_DARE, ball=0.1, time_limit=None,
                            volume_samples=0, close_ball=False)
     assert c.verified and c.level > 0 and c.status == "time_limit"
     assert c.is_lower_bound and c.to_dict()["is_lower_bound"] is True
     assert c.statement().startswith("VERIFIED (lower bound: the search stopped at the time limit; the largest "
                                     "verifiable level may be higher")
     monkeypatch.setattr(verify_mod, "search_level", real)
-    c = cert.verify_region(_lqr_problem(), _policy(K, saturation="clamp"), P_DARE, ball=0.1, time_limit=10,
+    c = cert.verify_region(_lqr_problem(), _policy(K, saturation="clamp"), P_DARE, ball=0.1, time_limit=None,
                            volume_samples=0, close_ball=False)
     assert c.status == "converged" and not c.is_lower_bound and "lower bound" not in c.statement()
+
+
+def test_cell_limit_without_target_is_a_stated_lower_bound():
+    """The same pair stopped by the deterministic work limit (about 1600 cells converge; 400 prove
+    a level but stop short of it): verified, and stated as a lower bound."""
+    kw = dict(ball=0.1, time_limit=None, volume_samples=0, close_ball=False)
+    full = cert.verify_region(_lqr_problem(), _policy(K, saturation="clamp"), P_DARE, **kw)
+    c = cert.verify_region(_lqr_problem(), _policy(K, saturation="clamp"), P_DARE, max_cells=400, **kw)
+    assert full.status == "converged" and c.status == "cell_limit" and c.cells < full.cells
+    assert c.verified and 0 < c.level <= full.level and c.is_lower_bound
+    assert c.statement().startswith("VERIFIED (lower bound: the search stopped at the cell limit")

@@ -163,7 +163,7 @@ def test_stable_linear_system_level_is_the_analytic_box_limit():
     P = 0.5 * (P + P.T)
     prob = problem(A, [[1.0], [0.0]], xbox=3.0)
     pol = linear_policy(A, [[1.0], [0.0]], None, residual=0.0)
-    cert = verify_region(prob, pol, P, name="analytic", margin=1e-9, time_limit=20, rtol=1e-4, volume_samples=0)
+    cert = verify_region(prob, pol, P, name="analytic", margin=1e-9, time_limit=None, rtol=1e-4, volume_samples=0)
     exact = min(9.0 / np.linalg.inv(P)[i, i] for i in range(2))
     assert cert.verified and cert.status == "converged"
     assert exact * (1 - 2e-4) <= cert.level <= exact
@@ -179,7 +179,7 @@ def test_one_dimensional_saturated_loop_level_is_analytic():
     margin = 1e-6
     prob = problem([[1.2]], [[1.0]], xbox=10.0)
     pol = linear_policy([[1.2]], [[1.0]], [[-1.0]], residual=0.0)
-    cert = verify_region(prob, pol, np.eye(1), margin=margin, time_limit=20, rtol=1e-5, volume_samples=0)
+    cert = verify_region(prob, pol, np.eye(1), margin=margin, time_limit=None, rtol=1e-5, volume_samples=0)
     root = (2.4 + math.sqrt(2.4**2 - 4 * 0.44 * (1 + margin))) / (2 * 0.44)
     exact = root**2
     assert cert.verified
@@ -198,7 +198,7 @@ def test_wrong_policy_is_refuted_with_a_true_counterexample():
     """An unstable gain cannot make x'x decrease: the level is refuted by a real violating state."""
     prob = problem(DI_A, DI_B)
     pol = linear_policy(DI_A, DI_B, [[0.3, 0.3]], residual=0.0)
-    cert = verify_level(prob, pol, np.eye(2), 5.0, time_limit=20, volume_samples=0, close_ball=False)
+    cert = verify_level(prob, pol, np.eye(2), 5.0, time_limit=None, volume_samples=0, close_ball=False)
     assert not cert.verified and cert.status == "target_refuted"
     c = next(c for c in cert.counterexamples if c.kind == "decrease")
     x = np.array(c.x)
@@ -213,7 +213,7 @@ def test_wrong_lyapunov_function_is_refuted_above_its_true_level():
     K, _ = lqr()
     prob = problem(DI_A, DI_B)
     pol = linear_policy(DI_A, DI_B, K, residual=0.0)
-    cert = verify_level(prob, pol, np.eye(2), 10.0, time_limit=20, volume_samples=0, close_ball=False)
+    cert = verify_level(prob, pol, np.eye(2), 10.0, time_limit=None, volume_samples=0, close_ball=False)
     assert cert.status == "target_refuted" and not cert.verified
     x = np.array(cert.counterexamples[0].x)
     xn = DI_A @ x + DI_B[:, 0] * np.clip(K @ x, -1, 1)
@@ -236,6 +236,19 @@ def test_time_limit_never_reports_verified(monkeypatch):
     assert cert.status == "time_limit" and not cert.verified
     assert cert.proven_level < 13.0 and len(cert.open_boxes) > 0
     assert "time limit" in cert.statement()
+
+
+def test_cell_limit_never_reports_verified():
+    """The deterministic work limit: 100 cells are far short of the 437 that prove level 13, on any machine."""
+    K, P = lqr()
+    pol = linear_policy(DI_A, DI_B, K, residual=0.0)
+    kw = dict(volume_samples=0, close_ball=False, time_limit=None)
+    cert = verify_level(problem(DI_A, DI_B), pol, P, 13.0, max_cells=100, **kw)
+    assert cert.status == "cell_limit" and not cert.verified and cert.cells < 437
+    assert cert.proven_level < 13.0 and len(cert.open_boxes) > 0
+    assert "the cell limit was reached" in cert.statement()
+    full = verify_level(problem(DI_A, DI_B), pol, P, 13.0, max_cells=10_000, **kw)  # the same search, converged
+    assert full.status == "target_verified" and full.verified
 
 
 def test_unsupported_structures_are_named():
@@ -272,7 +285,7 @@ def test_verified_regions_of_random_networks_show_no_violation_among_1e5_samples
     with torch.no_grad():  # a small convex bump on 0.05 |x|^2, so that some level verifies
         V.U_raw[-1].fill_(-4.0)
         V.W[-1].weight.mul_(0.1)
-    cert = verify_region(prob, pol, V, time_limit=20, rtol=1e-2, volume_samples=0, close_ball=False, seed=seed,
+    cert = verify_region(prob, pol, V, time_limit=None, rtol=1e-2, volume_samples=0, close_ball=False, seed=seed,
                          probes=256)
     assert cert.verified, cert.statement()
     c, r = cert.level, cert.ball
@@ -307,8 +320,11 @@ def test_ball_closure_reports_why_it_cannot_close():
     unstable = linear_policy(DI_A, DI_B, [[0.3, 0.3]], residual=0.0)
     res = local_stability(closed_loop_model(plant, unstable), ball=0.1)
     assert not res.verified and "not Schur" in res.reason and res.spectral_radius > 1
-    good = local_stability(closed_loop_model(plant, linear_policy(DI_A, DI_B, K, residual=0.0)), ball=0.1)
+    lqr_loop = closed_loop_model(plant, linear_policy(DI_A, DI_B, K, residual=0.0))
+    good = local_stability(lqr_loop, ball=0.1, time_limit=None, max_cells=100_000)  # about 700 cells needed
     assert good.verified and good.mu > 0 and good.spectral_radius < 1
+    short = local_stability(lqr_loop, ball=0.1, time_limit=None, max_cells=10)
+    assert not short.verified and short.reason == "cell limit reached before S was covered"
     M = np.array(good.M)
     np.testing.assert_allclose(M, DI_A + DI_B @ np.asarray(K), atol=1e-6)
 
@@ -347,9 +363,9 @@ def test_tightened_ball_image_bound_is_sound_and_tighter():
     cl = closed_loop_model(prob.plant, pol)
     Vm = QuadraticModel.from_matrix(torch.eye(2, dtype=F64))
     lo, hi = torch.full((2,), -10.0, dtype=F64), torch.full((2,), 10.0, dtype=F64)
-    kw = dict(exempt=1.0, margin=0.0, state_box=(lo, hi), time_limit=10, probes=256)
+    kw = dict(exempt=1.0, margin=0.0, state_box=(lo, hi), time_limit=None, probes=256)
     coarse = search_level(cl, Vm, lo, hi, inner_time=0.0, **kw)
-    fine = search_level(cl, Vm, lo, hi, inner_time=10.0, **kw)
+    fine = search_level(cl, Vm, lo, hi, **kw)  # no time limit: tightened until done
     assert fine.bound == coarse.bound
     assert fine.inner_level <= coarse.inner_level
     x = torch.rand(200_000, 2, generator=torch.Generator().manual_seed(0), dtype=F64) * 2 - 1  # the ball
