@@ -112,7 +112,7 @@ def test_pendulum_ball_is_closed_and_stated():
         input_set=nldpc.Box.symmetric(6.0, 1),
         initial_states=nldpc.UniformStates(torch.full((2,), -1.0), torch.full((2,), 1.0)))
     P = solve_dare(A, B, np.eye(2), 0.05 * np.eye(1))
-    cert = verify_level(problem, pol, P, 0.5, ball=0.05, time_limit=60, volume_samples=0)
+    cert = verify_level(problem, pol, P, 0.5, ball=0.05, time_limit=None, max_cells=200_000, volume_samples=0)
     assert cert.verified and cert.asymptotically_stable, cert.statement()
     loc = cert.local
     assert loc.kind == "jacobian" and loc.mu > 0 and loc.spectral_radius < 1 and 0 < loc.rho <= 0.05

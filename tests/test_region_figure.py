@@ -45,7 +45,7 @@ def certified(tmp_path_factory):
         mp.undo()
     P = comparison_matrices(run.problem, run.policy)["quadratic (LQR / DARE)"]
     dare = verify_level(run.problem, run.policy, P, 0.05, name="quadratic (LQR / DARE)", ball=0.02,
-                        time_limit=60, volume_samples=0, close_ball=False)
+                        time_limit=None, max_cells=200_000, volume_samples=0, close_ball=False)
     report = CertificateReport({}, None, dataclasses.replace(dare, lyapunov="learned", verified=False), (dare,))
     write_json(Path(run.run_dir) / "certificate.json", {"made_from": made_from(run.info), **report.to_dict()})
     return nldpc.load(out / "run", trust_code=True), report

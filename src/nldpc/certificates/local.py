@@ -159,14 +159,17 @@ def local_stability(cl: ClosedLoopModel, *, ball: float, time_limit: float | Non
         return LocalStability(False, "no box around the origin with a fixed activation pattern (a unit is exactly "
                               "at its kink at x = 0?)", seconds=time.perf_counter() - t0)
     Mc, Mr = _closed_loop_matrix(cl, masks)
-    return close_with_matrix(cl, Mc, Mr, rho=rho, ball=ball, t0=t0, time_limit=time_limit, rtol=rtol, seed=seed)
+    return close_with_matrix(cl, Mc, Mr, rho=rho, ball=ball, t0=t0, time_limit=time_limit, rtol=rtol, seed=seed,
+                             max_cells=max_cells)
 
 
 def close_with_matrix(cl, Mc: torch.Tensor, Mr: torch.Tensor, *, rho: float, ball: float, t0: float,
-                      time_limit: float, rtol: float, seed: int, kind: str = "linear") -> LocalStability:
+                      time_limit: float | None, rtol: float, seed: int, max_cells: int = 20_000_000,
+                      kind: str = "linear") -> LocalStability:
     """The rest of the closure, given an enclosure ``Mc +- Mr`` of every matrix ``M`` with
     ``F(x) = M x`` on ``N = {|x|_inf <= rho}`` (the exact matrix of a piecewise-linear loop, or
-    a mean-value matrix of the Jacobian enclosure of a smooth one, ``kind = "jacobian"``)."""
+    a mean-value matrix of the Jacobian enclosure of a smooth one, ``kind = "jacobian"``).
+    ``time_limit`` (seconds, ``None``: no clock) and ``max_cells`` bound the search on ``S \\ N``."""
     Mn = Mc.numpy()
     srad = float(np.abs(np.linalg.eigvals(Mn)).max())
     base = {"rho": rho, "M": tuple(map(tuple, Mn.tolist())), "M_radius": float(torch.linalg.norm(Mr)),

@@ -114,8 +114,8 @@ def _refuse(reason: str, t0: float, **kw) -> LocalStability:
     return LocalStability(False, reason, seconds=time.perf_counter() - t0, kind="jacobian", **kw)
 
 
-def nonlinear_local_stability(cl, *, ball: float, time_limit: float = 30.0, rtol: float = 1e-3, seed: int = 0,
-                              halvings: int = 30) -> LocalStability:
+def nonlinear_local_stability(cl, *, ball: float, time_limit: float | None = 30.0, rtol: float = 1e-3, seed: int = 0,
+                              halvings: int = 30, max_cells: int = 20_000_000) -> LocalStability:
     """Prove that every trajectory entering ``{|x|_inf <= ball}`` converges to the origin (nonlinear loop).
 
     Parameters
@@ -123,10 +123,12 @@ def nonlinear_local_stability(cl, *, ball: float, time_limit: float = 30.0, rtol
     cl : NonlinearClosedLoopModel
     ball : float
         Half-width ``r`` of the main certificate's ball ``B_r``.
-    time_limit : float, keyword-only
-        Seconds for the branch and bound on ``S \\ N``.
+    time_limit : float or None, keyword-only
+        Seconds for the branch and bound on ``S \\ N``; ``None``: no wall-clock limit.
     halvings : int, keyword-only
         How often ``rho`` may be halved, starting from ``ball``.
+    max_cells : int, keyword-only
+        Cells of that branch and bound at most (a deterministic work limit).
     """
     t0 = time.perf_counter()
     pol = cl.policy
@@ -167,4 +169,4 @@ def nonlinear_local_stability(cl, *, ball: float, time_limit: float = 30.0, rtol
             return _refuse(f"no box around the origin on which the closed loop is C^1 ({why})", t0)
         Mc, Mr, rho = enc  # report the tightest enclosure found, refused below
     return close_with_matrix(cl, Mc, Mr, rho=rho, ball=ball, t0=t0, time_limit=time_limit, rtol=rtol, seed=seed,
-                             kind="jacobian")
+                             max_cells=max_cells, kind="jacobian")

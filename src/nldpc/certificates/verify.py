@@ -493,7 +493,8 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
         verified = status == "target_verified" and proven >= level and ball_img <= level
     local = None
     if close_ball and verified and not isinstance(cl, ClosedLoopModel):
-        local = nonlinear_local_stability(cl, ball=r, seed=seed)
+        local = nonlinear_local_stability(cl, ball=r, seed=seed, max_cells=max_cells,
+                                          **({"time_limit": None} if time_limit is None else {}))
     elif close_ball and verified:
         local = local_stability(cl, ball=r, seed=seed, max_cells=max_cells,
                                 **({"time_limit": None} if time_limit is None else {}))
