@@ -192,20 +192,7 @@ class _JEval(_Eval):
         super().__init__(0, 1)
         self.q = q
 
-    def sym_of(self, v, shape: tuple[int, ...]) -> Sym:
-        if isinstance(v, Sym):
-            if v.shape == shape:
-                return v
-            idx = torch.arange(v.lb.k).reshape(v.shape).expand(shape).reshape(-1)
-            return Sym(v.lb.rows(idx), shape)
-        c = self.const(v)
-        lo, hi = c.lo, c.hi
-        if lo.ndim > len(shape):
-            if lo.ndim == len(shape) + 1 and lo.shape[0] == 1:
-                lo, hi = lo[0], hi[0]
-            else:
-                raise _Refuse(f"a constant of shape {tuple(c.lo.shape)} would broadcast over the batch dimension")
-        lo, hi = lo.expand(shape).reshape(-1), hi.expand(shape).reshape(-1)
+    def const_sym(self, lo: torch.Tensor, hi: torch.Tensor, shape: tuple[int, ...]) -> Sym:
         z = torch.zeros(lo.numel(), self.q, dtype=F64)
         return Sym(_Dual(lo, hi, z, z), shape)
 

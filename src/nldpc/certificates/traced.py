@@ -177,6 +177,10 @@ class _Eval:
             else:
                 raise _Refuse(f"a constant of shape {tuple(c.lo.shape)} would broadcast over the batch dimension")
         lo, hi = lo.expand(shape).reshape(-1), hi.expand(shape).reshape(-1)
+        return self.const_sym(lo, hi, shape)
+
+    def const_sym(self, lo: torch.Tensor, hi: torch.Tensor, shape: tuple[int, ...]) -> Sym:
+        """The constant interval ``[lo, hi]`` (flattened features) as a symbolic value of ``shape``."""
         k = lo.numel()
         cc = 0.5 * (lo + hi)
         cr = up(torch.maximum(hi - cc, cc - lo))
