@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from .bounds import LinBounds, down, imatmul, to_centre_radius, up
 from .networks import UnsupportedModelError
 from .oprules import unary
-from .traced import _FUNCTIONS, _METHODS, TracedStep, _Eval, _name, source_line
+from .traced import _FUNCTIONS, _METHODS, TracedStep, _Eval, source_line
 from .traced_structure import (
     Const,
     Sym,
@@ -376,33 +376,20 @@ def step_jacobian(traced: TracedStep, x_lo, x_hi, u_lo, u_hi) -> StepJacobian:
     UnsupportedModelError
         For an op the verifier does not model (as the bound propagation).
     """
-    import torch.fx as fx
-
     nx, nu = traced.nx, traced.nu
     q = nx + nu
     eye = torch.eye(q, dtype=F64)
     ev = _JEval(q)
     xs = Sym(_Dual(x_lo.to(F64), x_hi.to(F64), eye[:nx], eye[:nx]), (nx,))
     us = Sym(_Dual(u_lo.to(F64), u_hi.to(F64), eye[nx:], eye[nx:]), (nu,))
-    inputs, env, out = iter([xs, us]), {}, None
-    for node in traced.graph.nodes:
-        if node.op == "placeholder":
-            env[node] = next(inputs)
-            continue
-        if node.op == "output":
-            out = fx.node.map_arg(node.args[0], env.__getitem__)
-            break
-        if node in traced.alias:
-            env[node] = env[traced.alias[node]]
-            continue
+
+    def run(node, env):
         try:
-            env[node] = _run(traced, ev, node, env)
-        except _Refuse as exc:
-            raise UnsupportedModelError(
-                f"plant {traced.plant_name}.step: the Jacobian enclosure does not model {_name(node)} here: {exc} "
-                f"(at {source_line(node)})") from None
+            return _run(traced, ev, node, env)
         except NotDifferentiable as exc:
             raise NotDifferentiable(f"{exc} (at {source_line(node)})") from None
+
+    out = traced.walk([xs, us], run, what="the Jacobian enclosure does not model")
     if not isinstance(out, Sym) or not isinstance(out.lb, _Dual) or out.shape != (nx,):
         raise UnsupportedModelError(f"plant {traced.plant_name}.step: expected a state-dependent (batch, {nx}) output")
     d = out.lb

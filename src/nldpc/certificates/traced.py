@@ -438,28 +438,9 @@ class TracedStep:
 
         Cells where an operation is undefined get unbounded outputs (deviation ``1e100``).
         """
-        import torch.fx as fx
-
         ev = _Eval(xb.n, xb.M)
-        env: dict[fx.Node, object] = {}
-        inputs = iter([Sym(xb, (self.nx,)), Sym(ub, (self.nu,))])
-        out = None
-        for node in self.graph.nodes:
-            if node.op == "placeholder":
-                env[node] = next(inputs)
-                continue
-            if node.op == "output":
-                out = fx.node.map_arg(node.args[0], env.__getitem__)
-                break
-            if node in self.alias:
-                env[node] = env[self.alias[node]]
-                continue
-            try:
-                env[node] = self._run(ev, node, env)
-            except _Refuse as exc:
-                raise UnsupportedModelError(
-                    f"plant {self.plant_name}.step: the formal verifier does not model {_name(node)} here: {exc} "
-                    f"(at {source_line(node)}); supported: see nldpc.certificates.traced") from None
+        out = self.walk([Sym(xb, (self.nx,)), Sym(ub, (self.nu,))], lambda node, env: self._run(ev, node, env),
+                        what="the formal verifier does not model", hint="; supported: see nldpc.certificates.traced")
         if not isinstance(out, Sym | Const) or isinstance(out, Const) or out.shape != (self.nx,):
             got = out.shape if isinstance(out, Sym) else type(out).__name__
             raise UnsupportedModelError(
@@ -472,6 +453,33 @@ class TracedStep:
             D[:, -1, ev.bad] = UNBOUNDED
             lb = LinBounds(C, D)
         return lb
+
+    def walk(self, inputs: list, run, *, what: str, hint: str = ""):
+        """Interpret the graph: ``inputs`` for the placeholders, ``run(node, env)`` for every other node.
+
+        Returns the value of the output node. A node that ``run`` refuses (``_Refuse``) raises
+        :class:`UnsupportedModelError` naming the op, ``what`` the caller cannot do with it, and the
+        user's source line.
+        """
+        import torch.fx as fx
+
+        env: dict[fx.Node, object] = {}
+        feed = iter(inputs)
+        for node in self.graph.nodes:
+            if node.op == "placeholder":
+                env[node] = next(feed)
+            elif node.op == "output":
+                return fx.node.map_arg(node.args[0], env.__getitem__)
+            elif node in self.alias:
+                env[node] = env[self.alias[node]]
+            else:
+                try:
+                    env[node] = run(node, env)
+                except _Refuse as exc:
+                    raise UnsupportedModelError(
+                        f"plant {self.plant_name}.step: {what} {_name(node)} here: {exc} "
+                        f"(at {source_line(node)}){hint}") from None
+        return None
 
     def _run(self, ev: _Eval, node: fx.Node, env):
         import torch.fx as fx
