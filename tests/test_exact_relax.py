@@ -77,24 +77,12 @@ class Spec:
         return []
 
 
-class ReLUSpec(Spec):
-    def f(self, z, r):
-        return max(z, 0 * z)
-
-    def slopes(self, z, r):
-        return (0, 1) if z == 0 else ((1, 1) if z > 0 else (0, 0))
-
-    def kinks(self, r):
-        return [Fr(0)]
-
-    def shape(self, lo, hi, r):
-        return True, hi <= 0 or lo >= 0
-
-
 class LeakySpec(Spec):
+    """``max(z, a z)``; a ReLU (``a = 0``) for the modules without ``a``."""
+
     def __init__(self, fn, rows=1):
         super().__init__(fn, rows)
-        self.a = Fr(fn.a)
+        self.a = Fr(getattr(fn, "a", 0.0))
 
     def f(self, z, r):
         return z if z >= 0 else self.a * z
@@ -215,8 +203,8 @@ def _two(a, b):
 
 
 SPECS = {
-    "relu": lambda: ReLUSpec(ReLU()),
-    "relu_generic": lambda: ReLUSpec(GenericReLU()),
+    "relu": lambda: LeakySpec(ReLU()),
+    "relu_generic": lambda: LeakySpec(GenericReLU()),
     "leaky": lambda: LeakySpec(LeakyReLU(0.05)),
     "leaky_decimal": lambda: LeakySpec(LeakyReLU(0.1)),
     "leaky_zero": lambda: LeakySpec(LeakyReLU(0.0)),
