@@ -9,6 +9,8 @@ refutes: the verdicts stay those of the search.
 from __future__ import annotations
 
 import json
+import math
+import shutil
 
 import numpy as np
 import pytest
@@ -105,22 +107,24 @@ def _cegis_dict(**cegis) -> dict:
     return tiny_config_dict(
         training={"lyapunov_epochs": 5, "lyapunov_lr": 0.01, "lyapunov_steps": 20},
         cegis={"enabled": True, "rounds": 1, "epochs": 5, "restarts": 64, "per_round": 8, "samples": 4,
-               "verify_time": 30.0, "time_budget": 120.0, "ball": 0.2, **cegis})
+               "verify_time": math.inf, "time_budget": math.inf, "verify_cells": 20_000, "ball": 0.2, **cegis})
 
 
 def test_cegis_rounds_run_log_and_keep_the_best_verified_V(tmp_path, one_thread):
     from nldpc.certificates.cegis import cegis_run
     from nldpc.run.experiment import train_run
 
-    # An unreachable target: every round runs. Its outcome (levels) does not matter here, only the records.
-    cfg = nldpc.config_from_dict(_cegis_dict(target_level=1e6, verify_time=3.0))
+    # An unreachable target: every round runs. No clock bounds it (verify_cells and the falsifier's
+    # step count do), so the same rounds run on any machine.
+    cfg = nldpc.config_from_dict(_cegis_dict(target_level=1e6))
     run = train_run(cfg, tmp_path / "run", progress=False)
+    shutil.copytree(tmp_path / "run", tmp_path / "twin")
     lines = []
     out = cegis_run(run, say=lines.append)
     t = out.training
-    assert t.cegis_status in ("rounds", "no_counterexample", "time_budget")
+    assert t.cegis_status == "rounds"  # round 0 refuted (counterexamples found, V retrained), round 1 the last
     recs = [json.loads(s) for s in (tmp_path / "run" / "cegis_log.jsonl").read_text().splitlines()]
-    assert [r["round"] for r in recs] == list(range(len(recs))) and 1 <= len(recs) <= 2
+    assert [r["round"] for r in recs] == [0, 1] and recs[0]["counterexamples"] > 0 and recs[0]["states_added"] > 0
     assert t.cegis_rounds == len(recs) - 1 and len(lines) == len(recs)
     for r in recs:
         assert r["phase"] == "cegis" and r["target_level"] == 1e6 and not r["target_met"]
@@ -133,6 +137,14 @@ def test_cegis_rounds_run_log_and_keep_the_best_verified_V(tmp_path, one_thread)
     x = torch.randn(16, 2)
     with torch.no_grad():
         assert torch.equal(again.lyapunov(x), out.lyapunov(x))
+    # Bit-identical on a second run from the same trained folder: same rounds, same V.
+    twin = cegis_run(tmp_path / "twin")
+    recs2 = [json.loads(s) for s in (tmp_path / "twin" / "cegis_log.jsonl").read_text().splitlines()]
+    clock = {"seconds", "verify_seconds", "falsify_seconds", "train_seconds"}
+    assert [{k: v for k, v in r.items() if k not in clock} for r in recs2] == \
+        [{k: v for k, v in r.items() if k not in clock} for r in recs]
+    sa, sb = twin.lyapunov.state_dict(), out.lyapunov.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
 def test_cegis_stops_when_the_target_is_proven(tmp_path, one_thread):
@@ -157,7 +169,10 @@ def test_cegis_stops_when_the_target_is_proven(tmp_path, one_thread):
     ({"neighbourhood": 2.0}, r"cegis.neighbourhood: expected a number in \(0, 1\]"),
     ({"target_level": -1.0}, r"cegis.target_level: expected a number >= 0"),
     ({"target_level": 1.0, "target_box": 0.5}, r"give at most one target"),
-    ({"verify_time": 0.0}, r"cegis.verify_time: expected a number > 0"),
+    ({"verify_time": 0.0}, r"cegis.verify_time: expected a number > 0 or inf \(seconds; inf: no clock\), got 0.0"),
+    ({"time_budget": math.nan}, r"cegis.time_budget: expected a number, got NaN"),
+    ({"time_budget": -math.inf}, r"cegis.time_budget: expected a number > 0 or inf"),
+    ({"verify_cells": 0}, r"cegis.verify_cells: expected an integer >= 1, got 0"),
     ({"enabled": "yes"}, r"cegis.enabled: expected true or false"),
     ({"round": 3}, r"unknown key 'round'; did you mean 'rounds'"),
 ])

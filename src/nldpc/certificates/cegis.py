@@ -166,9 +166,10 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
         target = (config.target_level if config.target_level > 0 else
                   box_level(lyapunov, config.target_box, problem) if config.target_box > 0 else None)
         left = config.time_budget - (time.perf_counter() - t0)
+        limit = min(config.verify_time, left)
         cert = verify_region(problem, policy, lyapunov, name=f"learned {type(lyapunov).__name__} (CEGIS round {k})",
-                             time_limit=max(1.0, min(config.verify_time, left)), seed=seed, volume_samples=0,
-                             ball=config.ball if config.ball > 0 else "auto")
+                             time_limit=None if math.isinf(limit) else max(1.0, limit), max_cells=config.verify_cells,
+                             seed=seed, volume_samples=0, ball=config.ball if config.ball > 0 else "auto")
         tv = time.perf_counter() - tr0
         if best is None or _score(cert, target) > _score(best_cert, target):  # a tie keeps the earlier V
             best, best_cert, best_round = copy.deepcopy(lyapunov.state_dict()), cert, k
@@ -186,7 +187,7 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
             tf0 = time.perf_counter()
             fals = falsify(problem, policy, lyapunov, ball=cert.ball, level=target, restarts=config.restarts,
                            seeds=_open_cell_seeds(cert), seed=seed + k, keep=config.per_round,
-                           time_limit=max(1.0, min(10.0, left / 4)))
+                           time_limit=None if math.isinf(left) else max(1.0, min(10.0, left / 4)))
             tf = time.perf_counter() - tf0
             if not fals.refuted:
                 stop = "no_counterexample"

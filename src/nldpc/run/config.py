@@ -255,7 +255,10 @@ class CegisConfig:
     ``neighbourhood`` (a fraction of the state box's half-widths) around each to ``V``'s training
     states (half to its dev states) -> retrain ``V`` alone for ``epochs`` epochs (the ``V``-only
     phase's learning rate and rollout length) -> verify again, until the target is proven or
-    ``time_budget`` seconds are spent. The target: the level ``target_level``; or the sublevel set
+    ``time_budget`` seconds are spent (``verify_time`` and ``time_budget`` may be ``inf``: then only
+    the deterministic work limits bound a round -- ``verify_cells`` cells per verification and the
+    falsifier's fixed step count -- and the rounds' outcome does not depend on the machine's speed).
+    The target: the level ``target_level``; or the sublevel set
     containing the box ``|x_i| <= target_box``; or (both 0) as large a level as the rounds reach.
     The ``V`` kept is the best verified one of all rounds; the policy is never changed. ``ball``:
     half-width of the verifier's exempt box ``|x|_inf <= r`` (0: its sampled ``"auto"`` choice, each round).
@@ -274,6 +277,7 @@ class CegisConfig:
     restarts: int = 512
     verify_time: float = 30.0
     time_budget: float = 600.0
+    verify_cells: int = 20_000_000
     ball: float = 0.0
 
     def __post_init__(self) -> None:
@@ -388,8 +392,9 @@ _RULES: dict[str, _Rule] = {
     "cegis.samples": _NONNEG_INT,
     "cegis.epochs": _POSITIVE_INT,
     "cegis.restarts": _POSITIVE_INT,
-    "cegis.verify_time": _POSITIVE,
-    "cegis.time_budget": _POSITIVE,
+    "cegis.verify_time": (lambda v: v > 0, "a number > 0 or inf (seconds; inf: no clock)", False),
+    "cegis.time_budget": (lambda v: v > 0, "a number > 0 or inf (seconds; inf: no clock)", False),
+    "cegis.verify_cells": _POSITIVE_INT,
     "cegis.ball": (lambda v: v >= 0, "a number >= 0 (0 = the verifier's 'auto' choice)", True),
 }
 
