@@ -18,10 +18,12 @@ import torch
 
 from ..evaluation import check_device
 from ..lqr import discrete_lyapunov, solve_dare
+from ..nn.lyapunov import QuadraticLyapunov
 from ..rollout import closed_loop_jacobian
 from ..run.folder import TrainedRun, load, made_from, versions, write_json
 from .ball import suggest_ball
-from .networks import UnsupportedModelError
+from .local_roa import LocalROA, local_roa_candidates
+from .networks import QuadraticModel, UnsupportedModelError
 from .statistical import StatisticalCertificate, samples_needed, statistical_certificate
 from .verify import RegionCertificate, verify_region
 
@@ -35,6 +37,11 @@ class CertificateReport:
     ``formal_unavailable`` is the reason the formal part could not run (e.g. a plant the verifier
     does not support), ``None`` when it ran or was not requested; ``certificate.json`` then records
     ``"formal": {"available": false, "reason": ...}`` and the statement says so.
+
+    ``local_roa``: for a nonlinear plant, the stand-alone local regions of attraction
+    ``{x' P x <= beta}`` (:mod:`~nldpc.certificates.local_roa`), one per ``P`` tried, largest verified
+    volume first; recorded under ``formal.local_roa``. They are their own certificates (with the
+    ball closed), not levels of the learned ``V``.
     """
 
     parameters: dict
@@ -42,6 +49,7 @@ class CertificateReport:
     region: RegionCertificate | None
     comparison: tuple[RegionCertificate, ...]
     formal_unavailable: str | None = None
+    local_roa: tuple[LocalROA, ...] = ()
 
     def table(self) -> list[dict]:
         """One row per ``V``: level, estimated volume fraction, status and time."""
@@ -57,6 +65,12 @@ class CertificateReport:
         parts = []
         if self.region is not None:
             parts.append(self.region.statement())
+            best = next((r for r in self.local_roa if r.verified), None)
+            if best is not None:
+                parts.append(best.statement())
+            elif self.local_roa:
+                parts.append("local ROA: not verified for any P tried (" + "; ".join(
+                    f"{r.name}: {r.reason}" for r in self.local_roa) + ")")
         elif self.formal_unavailable is not None:
             parts.append(f"formal certificate: not available: {self.formal_unavailable}")
         if self.statistical is not None:
@@ -77,7 +91,7 @@ class CertificateReport:
                 "available": False, "reason": self.formal_unavailable}
         return {"available": True, "learned": self.region.to_dict(),
                 "comparison": [c.to_dict() for c in self.comparison],
-                "table": self.table()}
+                "table": self.table(), "local_roa": [r.to_dict() for r in self.local_roa]}
 
 
 def comparison_matrices(problem, policy) -> dict[str, np.ndarray]:
@@ -121,6 +135,7 @@ def certify_run(
     threads: int | None = 1,
     device: str | None = None,
     falsify: bool = True,
+    local_roa: bool = True,
 ) -> CertificateReport:
     """Compute both certificates of a run folder and write ``RUN_DIR/certificate.json``.
 
@@ -157,6 +172,12 @@ def certify_run(
         Run the falsifier (projected gradient ascent) on the learned ``V`` before its branch and
         bound (``falsify`` of :func:`~nldpc.certificates.verify_region`): a cheap refutation whose
         confirmed counterexamples keep the search off the refuted levels. It never proves anything.
+    local_roa : bool, keyword-only
+        For a nonlinear plant, also compute the stand-alone local region of attraction
+        ``{x' P x <= beta}`` from the closed loop's Jacobian enclosure
+        (:func:`~nldpc.certificates.local_roa.local_roa_candidates`) for the learned ``V``'s ``P``
+        (a quadratic ``V``) and the comparison matrices: a verified region with the ball closed,
+        also when the main certificate fails. A few Jacobian enclosures per ``P``, no branch and bound.
 
     When the formal part cannot run (:class:`~nldpc.certificates.UnsupportedModelError`, e.g. a
     nonlinear plant), the statistical part is still computed and written, and the formal part is
@@ -219,6 +240,14 @@ def certify_run(
                 say(f"formal: {name} ({_limit(compare_time_limit)})")
                 comp.append(follow(name, compare_time_limit, V=P, ball=region.ball, margin=margin, rtol=rtol,
                                    seed=seed, close_ball=False, threads=threads))
+    rois: tuple[LocalROA, ...] = ()
+    if region is not None and local_roa:
+        mats = {f"learned {type(V).__name__}": QuadraticModel.from_module(V).P.numpy()} \
+            if isinstance(V, QuadraticLyapunov) else {}
+        mats.update(comparison_matrices(problem, policy))
+        say("formal: local region of attraction from the Jacobian enclosure (nonlinear plants)")
+        with contextlib.suppress(UnsupportedModelError):  # a linear plant: its main certificate closes the ball
+            rois = local_roa_candidates(problem, policy, mats, seed=seed)
     stat = None
     if statistical and params["ball"] == "auto":  # no formal part chose it: the same sampled heuristic
         params["ball"] = suggest_ball(problem, policy, V, seed=seed, margin=margin).ball
@@ -232,7 +261,7 @@ def certify_run(
                                        distribution=distribution, level=level, seed=seed,
                                        ball=params["ball"], device=device)
         params["ball"] = stat.ball
-    report = CertificateReport(params, stat, region, tuple(comp), unavailable)
+    report = CertificateReport(params, stat, region, tuple(comp), unavailable, rois)
     if write and run.run_dir is not None:
         write_json(Path(run.run_dir) / "certificate.json", {"made_from": made_from(run.info), **report.to_dict()})
     return report

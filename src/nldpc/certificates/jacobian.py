@@ -10,7 +10,13 @@ exactly when the graph keeps zeros structurally (``sin(0) = 0``, ``0 * c = 0``, 
 
 The enclosure is valid only where the step is continuously differentiable: a kink inside the
 box (``abs``, ``relu`` or ``clamp`` of a range reaching the kink), ``sqrt`` of a range reaching
-0, a division by a range containing 0, or an overflow raise :class:`NotDifferentiable`; ops
+0, a division by a range containing 0, or an overflow raise :class:`NotDifferentiable`. With
+``kinks=True`` a kink inside the box is allowed instead: its slope is enclosed by the interval
+of its one-sided slopes (``relu``, ``clamp``: ``[0, 1]``; ``abs``: ``[-1, 1]``). The result then
+encloses, at every point ``y`` of the box and for every direction ``d``, a matrix ``J`` with
+``step'(y; d) = J d`` (the directional derivative; chain rule of directionally differentiable
+functions, one slope per kink and direction), which is what the mean-value argument for a
+Lipschitz, piecewise-smooth map needs. Ops
 the bound propagation does not model raise :class:`~nldpc.certificates.UnsupportedModelError`
 as there. Constants are propagated by the bound propagation's own rules.
 """
@@ -142,7 +148,7 @@ def _range(name: str, lo: torch.Tensor, hi: torch.Tensor):
     return flo, fhi
 
 
-def _unary(name: str, d: _Dual) -> _Dual:
+def _unary(name: str, d: _Dual, kinks: bool = False) -> _Dual:
     lo, hi = d.vl, d.vh
     fl, fh = _range(name, lo, hi)
     one = torch.ones_like(lo)
@@ -165,11 +171,14 @@ def _unary(name: str, d: _Dual) -> _Dual:
         sl, sh = imul(fl, fh, fl, fh)
         gl, gh = -sh, -sl.clamp(min=0.0)
     elif name in ("abs", "relu"):
-        pos, neg = lo >= 0, hi <= 0
-        if not bool((pos | neg).all()):
-            raise NotDifferentiable(f"{name} of a range containing its kink at 0")
-        g = torch.where(pos, one, -one if name == "abs" else 0 * one)
-        gl, gh = g, g
+        g_neg = -one if name == "abs" else 0 * one
+        if kinks:  # a range reaching the kink: every one-sided slope, in [g_neg, 1]
+            gl, gh = torch.where(lo > 0, one, g_neg), torch.where(hi < 0, g_neg, one)
+        else:
+            pos, neg = lo >= 0, hi <= 0
+            if not bool((pos | neg).all()):
+                raise NotDifferentiable(f"{name} of a range containing its kink at 0")
+            gl = gh = torch.where(pos, one, g_neg)
     else:
         raise AssertionError(name)
     return _chain(d, fl, fh, gl, gh)
@@ -188,9 +197,10 @@ def _has_dual(obj) -> bool:
 class _JEval(_Eval):
     """Shapes and broadcasting as in the bound propagation; constants become duals with zero derivative."""
 
-    def __init__(self, q: int) -> None:
+    def __init__(self, q: int, kinks: bool = False) -> None:
         super().__init__(0, 1)
         self.q = q
+        self.kinks = kinks
 
     def const_sym(self, lo: torch.Tensor, hi: torch.Tensor, shape: tuple[int, ...]) -> Sym:
         z = torch.zeros(lo.numel(), self.q, dtype=F64)
@@ -268,21 +278,25 @@ def _pow(ev, a, e):
 
 
 def _fn(name):
-    return lambda ev, a: Sym(_unary(name, a.lb), a.shape)
+    return lambda ev, a: Sym(_unary(name, a.lb, getattr(ev, "kinks", False)), a.shape)
 
 
 def _clamp(ev, a, min=None, max=None):  # noqa: A002 - torch's names
     d = a.lb
     lo = -math.inf if min is None else float(ev.const(min).lo.reshape(()))
     hi = math.inf if max is None else float(ev.const(max).hi.reshape(()))
-    inside = (d.vl >= lo) & (d.vh <= hi)
-    below, above = d.vh <= lo, d.vl >= hi
-    if not bool((inside | below | above).all()):
+    kinks = getattr(ev, "kinks", False)
+    if kinks:  # a range reaching a clamp bound counts as across it (one-sided slopes 0 and 1)
+        inside, below, above = (d.vl > lo) & (d.vh < hi), d.vh < lo, d.vl > hi
+    else:
+        inside, below, above = (d.vl >= lo) & (d.vh <= hi), d.vh <= lo, d.vl >= hi
+    across = ~(inside | below | above)
+    if bool(across.any()) and not kinks:
         raise NotDifferentiable("clamp of a range containing a clamp bound")
-    vl = torch.where(inside, d.vl, torch.where(below, lo, hi))
-    vh = torch.where(inside, d.vh, torch.where(below, lo, hi))
-    g = inside.to(F64)
-    return Sym(_chain(d, vl, vh, g, g), a.shape)
+    vl = torch.where(inside | across, d.vl.clamp(min=lo, max=hi), torch.where(below, lo, hi))
+    vh = torch.where(inside | across, d.vh.clamp(min=lo, max=hi), torch.where(below, lo, hi))
+    gl, gh = inside.to(F64), (inside | across).to(F64)  # across a bound: one-sided slopes 0 and 1
+    return Sym(_chain(d, vl, vh, gl, gh), a.shape)
 
 
 def _linear_dual(a: Sym, Wl, Wh, bias: Const | None, out_shape) -> Sym:
@@ -366,8 +380,11 @@ class StepJacobian:
     Ju_hi: torch.Tensor
 
 
-def step_jacobian(traced: TracedStep, x_lo, x_hi, u_lo, u_hi) -> StepJacobian:
+def step_jacobian(traced: TracedStep, x_lo, x_hi, u_lo, u_hi, *, kinks: bool = False) -> StepJacobian:
     """Enclose ``step`` and its Jacobian over the box ``[x_lo, x_hi] x [u_lo, u_hi]`` (1-D tensors).
+
+    ``kinks``: allow ``relu``, ``abs`` and ``clamp`` kinks inside the box (a generalized Jacobian, see
+    the module docstring) instead of raising :class:`NotDifferentiable`.
 
     Raises
     ------
@@ -379,7 +396,7 @@ def step_jacobian(traced: TracedStep, x_lo, x_hi, u_lo, u_hi) -> StepJacobian:
     nx, nu = traced.nx, traced.nu
     q = nx + nu
     eye = torch.eye(q, dtype=F64)
-    ev = _JEval(q)
+    ev = _JEval(q, kinks)
     xs = Sym(_Dual(x_lo.to(F64), x_hi.to(F64), eye[:nx], eye[:nx]), (nx,))
     us = Sym(_Dual(u_lo.to(F64), u_hi.to(F64), eye[nx:], eye[nx:]), (nu,))
 

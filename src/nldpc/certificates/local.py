@@ -13,6 +13,7 @@ every trajectory in it converges to the origin, and the origin is locally expone
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass
 
@@ -114,17 +115,67 @@ def _closed_loop_matrix(cl: ClosedLoopModel, masks: list[torch.Tensor]) -> tuple
 
 
 def _robust_decrease(Mc: torch.Tensor, Mr: torch.Tensor, P: torch.Tensor) -> float:
-    """A lower bound on ``mu`` with ``M' P M - P <= -mu I`` for every ``M`` in the enclosure."""
+    """A lower bound on ``mu`` with ``M' P M - P <= -mu I`` for every ``M`` in the enclosure.
+
+    ``M = Mc + D`` with ``|D| <= Mr`` entrywise and ``S = Mc' P Mc - P`` give
+    ``x' (M' P M - P) x = x' S x + w(x)``; three sound bounds, the best one is used:
+
+    * norms: ``w <= (2 |P|_F |Mc|_F e + |P|_F e^2) |x|^2``, ``e = |Mr|_F``, plus ``lambda_max(S)``;
+    * entrywise: ``w <= |x|' N |x|`` with the non-negative symmetric
+      ``N = Mr' G + G' Mr + Mr' |P| Mr``, ``G >= |P Mc|``, and ``|x|' N |x| <= lambda_max(N) |x|^2 <=
+      max_i (N v)_i / v_i |x|^2`` for any ``v > 0`` (Collatz-Wielandt), plus ``lambda_max(S)``;
+    * signs (``n <= 10``): with ``|x| = D_s x`` for the sign pattern ``s`` of ``x``,
+      ``x' S x + |x|' N |x| = x' (S + D_s N D_s) x <= lambda_max(S + D_s N D_s) |x|^2``, the largest
+      over the ``2^(n-1)`` patterns (``s`` and ``-s`` give the same matrix).
+
+    Every float step carries an a-priori rounding bound (the eigenvalue error of a symmetric
+    eigensolver as :math:`8 n u |A|_F`, as the rest of this module).
+    """
     n = P.shape[0]
     S = Mc.T @ P @ Mc - P
     S = 0.5 * (S + S.T)
-    s_err = gamma(2 * n + 4) * torch.linalg.norm(Mc.abs().T @ P.abs() @ Mc.abs() + P.abs())
+    s_err = float(gamma(2 * n + 4) * torch.linalg.norm(Mc.abs().T @ P.abs() @ Mc.abs() + P.abs()))
     lam = float(torch.linalg.eigvalsh(S).max())
-    lam_up = lam + float(s_err) + 8 * n * ROUND * float(torch.linalg.norm(S))
+    lam_up = lam + s_err + 8 * n * ROUND * float(torch.linalg.norm(S))
     e = float(torch.linalg.norm(Mr))
     pn, mn = float(torch.linalg.norm(P)), float(torch.linalg.norm(Mc))
     worst = lam_up + 2 * pn * mn * e + pn * e * e
+    N = _perturbation_matrix(Mc, Mr, P)
+    if N is not None:
+        worst = min(worst, lam_up + _perron_upper(N))
+        if n <= 10:
+            signs = torch.tensor(list(itertools.product([1.0, -1.0], repeat=n - 1)), dtype=F64).reshape(
+                2 ** (n - 1), n - 1)
+            signs = torch.cat([torch.ones(signs.shape[0], 1, dtype=F64), signs], 1)
+            T = S + signs[:, :, None] * N * signs[:, None, :]  # (2^(n-1), n, n)
+            t_err = s_err + float(gamma(2) * torch.linalg.norm(S.abs() + N)) \
+                + 8 * n * ROUND * float(torch.linalg.norm(S.abs() + N))
+            worst = min(worst, float(torch.linalg.eigvalsh(T).max()) + t_err)
+    worst = float(up(torch.tensor(worst, dtype=F64)))
     return -worst - 1e-9 * abs(worst)
+
+
+def _perturbation_matrix(Mc: torch.Tensor, Mr: torch.Tensor, P: torch.Tensor) -> torch.Tensor | None:
+    """An entrywise upper bound of ``Mr' G + G' Mr + Mr' |P| Mr``, ``G = |P Mc|``.
+
+    Symmetric; ``None`` where it is not finite."""
+    n = P.shape[0]
+    R, Pa = Mr.abs(), P.abs()
+    G = up((P @ Mc).abs() + gamma(n + 2) * (Pa @ Mc.abs()))
+    N = up((R.T @ G + G.T @ R + R.T @ Pa @ R) * (1 + gamma(2 * n + 4)))
+    N = torch.maximum(N, N.T)  # still an entrywise upper bound of the symmetric exact matrix
+    return N if bool(torch.isfinite(N).all()) else None
+
+
+def _perron_upper(N: torch.Tensor) -> float:
+    """``lambda_max(N) <= max_i (N v)_i / v_i`` for a non-negative symmetric ``N`` and any ``v > 0``."""
+    n = N.shape[0]
+    if float(N.max()) == 0.0:
+        return 0.0
+    v = torch.linalg.eigh(N).eigenvectors[:, -1].abs()
+    v = v + 1e-6 * float(v.max())  # strictly positive
+    Nv = up((N @ v) * (1 + gamma(n + 2)))
+    return float(up((Nv / v).max() * (1 + 4 * ROUND)))
 
 
 def local_stability(cl: ClosedLoopModel, *, ball: float, time_limit: float | None = 30.0, rtol: float = 1e-3,

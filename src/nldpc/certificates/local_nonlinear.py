@@ -33,9 +33,14 @@ __all__ = ["nonlinear_local_stability", "policy_jacobian"]
 F64 = torch.float64
 
 
-def _slopes(act, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Enclosure of ``act'`` over ``[lo, hi]`` (entrywise), where ``act`` is C^1 there."""
+def _slopes(act, lo: torch.Tensor, hi: torch.Tensor, kinks: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Enclosure of ``act'`` over ``[lo, hi]`` (entrywise), where ``act`` is C^1 there; ``kinks``: a
+    ReLU range reaching 0 gets every one-sided slope (``[a, 1]``) instead of a refusal."""
     pos, neg = lo >= 0, hi <= 0
+    if isinstance(act, ReLU | LeakyReLU) and kinks:
+        a = act.a if isinstance(act, LeakyReLU) else 0.0
+        return (torch.where(lo > 0, torch.ones_like(lo), torch.full_like(lo, a)),
+                torch.where(hi < 0, torch.full_like(lo, a), torch.ones_like(lo)))
     if isinstance(act, ReLU | LeakyReLU):
         if not bool((pos | neg).all()):
             raise NotDifferentiable("a hidden unit of the policy changes sign on the box (a ReLU kink)")
@@ -56,8 +61,19 @@ def _tanh_slope(big: torch.Tensor, small: torch.Tensor) -> tuple[torch.Tensor, t
     return down(1.0 - up(tb_hi * tb_hi)).clamp(min=0.0), up(1.0 - down(ts_lo * ts_lo)).clamp(max=1.0)
 
 
-def policy_jacobian(pol: PolicyModel, rho: float):
+def _half_widths(rho, n: int) -> torch.Tensor:
+    """``rho`` (a float: the cube ``|x|_inf <= rho``; or ``(n,)`` half-widths of a box) as ``(n,)`` float64."""
+    h = torch.as_tensor(rho, dtype=F64).reshape(-1)
+    return h.expand(n).clone() if h.numel() == 1 else h
+
+
+def policy_jacobian(pol: PolicyModel, rho, *, kinks: bool = False):
     """Enclosures over ``|x|_inf <= rho`` of ``d pi / dx`` (``(nu, nx)`` lo, hi) and of ``pi`` (``(nu,)`` lo, hi).
+
+    ``rho`` may also be a ``(nx,)`` tensor of half-widths: the box ``|x_i| <= rho_i``. ``kinks``: ReLU
+    units changing sign and a clamp reaching its bound get the interval of their one-sided slopes
+    (a generalized Jacobian: ``pi'(x; d) = J d`` for some ``J`` in the enclosure, at every ``x`` and
+    direction ``d``) instead of a refusal.
 
     Raises
     ------
@@ -65,7 +81,7 @@ def policy_jacobian(pol: PolicyModel, rho: float):
         Where ``pi`` is not C^1 on the box (a ReLU unit or the clamp changing regime).
     """
     n = pol.nx
-    xb = LinBounds.cells(torch.zeros(1, n, dtype=F64), torch.full((1, n), float(rho), dtype=F64))
+    xb = LinBounds.cells(torch.zeros(1, n, dtype=F64), _half_widths(rho, n)[None])
     z, Jl, Jh = xb, None, None
     last = len(pol.layers) - 1
     for i, (W, b) in enumerate(pol.layers):
@@ -77,7 +93,7 @@ def policy_jacobian(pol: PolicyModel, rho: float):
             Jl, Jh = imm(W, W, Jl, Jh)
         if i < last:
             lo, hi = z.concretize()
-            gl, gh = _slopes(pol.act, lo[:, 0], hi[:, 0])
+            gl, gh = _slopes(pol.act, lo[:, 0], hi[:, 0], kinks)
             Jl, Jh = imul(Jl, Jh, gl[:, None], gh[:, None])
             z = _activate(z, pol.act)
     if pol.K is not None:
@@ -87,7 +103,12 @@ def policy_jacobian(pol: PolicyModel, rho: float):
     sat = pol.saturation
     if isinstance(sat, Clamp):
         s_lo, s_hi = pol.sat_box
-        if not bool(((rlo > s_lo) & (rhi < s_hi)).all()):
+        inside = (rlo > s_lo) & (rhi < s_hi)
+        if kinks and not bool(inside.all()):
+            outside = (rhi < s_lo) | (rlo > s_hi)  # saturated on the whole box: slope 0
+            gl, gh = inside.to(F64), (~outside).to(F64)
+            Jl, Jh = imul(Jl, Jh, gl[:, None], gh[:, None])
+        elif not bool(inside.all()):
             raise NotDifferentiable("the policy's clamp saturation is active on the box")
     elif isinstance(sat, TanhSaturation):
         s_lo, s_hi = (t.to(F64) for t in pol.sat_box)
@@ -101,13 +122,19 @@ def policy_jacobian(pol: PolicyModel, rho: float):
     return Jl, Jh, ulo[:, 0], uhi[:, 0]
 
 
-def closed_loop_jacobian_enclosure(cl, rho: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(centre, radius)`` of ``[J_x] + [J_u][J_pi]`` over ``|x|_inf <= rho`` (see the module docstring)."""
-    Jpl, Jph, ulo, uhi = policy_jacobian(cl.policy, rho)
-    r = torch.full((cl.nx,), float(rho), dtype=F64)
-    sj = step_jacobian(cl.traced, -r, r, ulo, uhi)
+def closed_loop_jacobian_enclosure(cl, rho, *, with_inputs: bool = False, kinks: bool = False):
+    """``(centre, radius)`` of ``[J_x] + [J_u][J_pi]`` over ``|x|_inf <= rho`` (see the module docstring).
+
+    ``rho``: a float or ``(nx,)`` half-widths of a box. ``with_inputs``: also return the
+    enclosure ``(lo, hi)`` of the applied input ``pi(x)`` over the box, ``(nu,)`` each. ``kinks``: the
+    generalized Jacobian of a Lipschitz, piecewise-smooth loop (see :func:`policy_jacobian`).
+    """
+    Jpl, Jph, ulo, uhi = policy_jacobian(cl.policy, rho, kinks=kinks)
+    r = _half_widths(rho, cl.nx)
+    sj = step_jacobian(cl.traced, -r, r, ulo, uhi, kinks=kinks)
     Ml, Mh = iadd(sj.Jx_lo, sj.Jx_hi, *imm(sj.Ju_lo, sj.Ju_hi, Jpl, Jph))
-    return to_centre_radius(Ml, Mh)
+    Mc, Mr = to_centre_radius(Ml, Mh)
+    return (Mc, Mr, ulo, uhi) if with_inputs else (Mc, Mr)
 
 
 def _refuse(reason: str, t0: float, **kw) -> LocalStability:

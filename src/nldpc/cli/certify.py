@@ -104,6 +104,11 @@ def run(args: argparse.Namespace) -> int:
         for r in rows:
             print(f"{r['V']:<46} {r['verified']!s:>8} {r['level']:>12.6g} {r['volume_fraction']:>14.4g} "
                   f"{r['status']:>16} {r['seconds']:>8.1f}")
+    if report.local_roa:
+        print("\nlocal ROA {x' P x <= beta} from the Jacobian enclosure (its own certificate, ball closed):")
+        print(f"{'P':<46} {'verified':>8} {'beta':>12} {'box |x_i| <=':>13} {'seconds':>8}")
+        for r in report.local_roa:
+            print(f"{r.name:<46} {r.verified!s:>8} {r.beta:>12.6g} {r.box:>13.4g} {r.seconds:>8.1f}")
     fals = report.region.falsification if report.region is not None else None
     if fals is not None:
         if fals.refuted:

@@ -27,7 +27,9 @@ def verified_sets(run, cert: dict | None = None) -> list[dict]:
     """The verified sets of a certificate: ``name``, ``level``, ``V`` (callable), ``ball``, ``closed``.
 
     The learned ``V`` is the run's own module; a quadratic comparison is drawn from the matrix
-    the certificate records (older certificates without it are skipped).
+    the certificate records (older certificates without it are skipped). A verified local region
+    of attraction ``{x' P x <= beta}`` (nonlinear plants, ``formal.local_roa``: the largest one) is
+    drawn too, named as such (its own ``V = x' P x``, ball closed), with ``ball`` 0 (none exempt).
     """
     cert = read_certificate(run) if cert is None else cert
     formal = (cert or {}).get("formal") or {}
@@ -47,6 +49,12 @@ def verified_sets(run, cert: dict | None = None) -> list[dict]:
                 return ((x @ P) * x).sum(-1)
         out.append({"name": str(d.get("lyapunov", "V")), "level": float(d["level"]), "V": module,
                     "ball": float(d.get("ball") or 0.0), "closed": bool(d.get("asymptotically_stable"))})
+    loc = next((d for d in formal.get("local_roa") or [] if isinstance(d, dict) and d.get("verified")
+                and float(d.get("beta") or 0) > 0 and d.get("P")), None)
+    if loc is not None:
+        P = torch.as_tensor(np.asarray(loc["P"], dtype=float), dtype=torch.get_default_dtype())
+        out.append({"name": f"local ROA, x' P x with P: {loc.get('name', '?')}", "level": float(loc["beta"]),
+                    "V": lambda x, P=P: ((x @ P) * x).sum(-1), "ball": 0.0, "closed": True})
     return out
 
 
@@ -132,8 +140,8 @@ def verified_region(run, *, ax=None, planes: list[PlaneSlice] | None = None, res
                 a.contourf(XX, YY, V, levels=[-np.inf, s["level"]], colors=[col], alpha=0.18 if k else 0.3)
                 art["sets"][s["name"]].append(a.contour(XX, YY, V, levels=[s["level"]], colors=[col],
                                                         linewidths=2.0))
-        if sets:
-            r = sets[0]["ball"]
+        r = next((s["ball"] for s in sets if s["ball"] > 0), 0.0)
+        if r > 0:
             art["ball"].append(a.add_patch(mpl.patches.Rectangle((-r, -r), 2 * r, 2 * r, fill=False,
                                                                  ec="k", ls="--", lw=1.0)))
         if np.isfinite([lo[i], hi[i], lo[j], hi[j]]).all():
@@ -151,8 +159,8 @@ def verified_region(run, *, ax=None, planes: list[PlaneSlice] | None = None, res
         how = "ball closed: converges to 0" if s["closed"] else "ball not closed"
         handles.append(Patch(fc=_PALETTE[k % len(_PALETTE)], alpha=0.5,
                              label=f"{s['name']}: $V \\leq$ {s['level']:.4g} ({how})"))
-    if sets:
-        r = sets[0]["ball"]
+    r = next((s["ball"] for s in sets if s["ball"] > 0), 0.0)
+    if r > 0:
         handles.append(Line2D([], [], color="k", ls="--", lw=1.0, label=f"ball $|x|_\\infty \\leq$ {r:.3g}"))
     handles.append(Line2D([], [], color=COLORS["box"], lw=1.4, label="state box"))
     art["legend"] = (fig.legend if owned else axes[0].legend)(handles=handles, loc="outside lower center" if owned
