@@ -177,6 +177,41 @@ def run_local(path: str, *, ball: float, time_limit: float, steps: int) -> list[
                    f"({int(ok.sum())} of {ok.numel()} {what} converge)"]]
 
 
+def run_local_roa(path: str, *, steps: int, box: float | None) -> list[list[str]]:
+    """The stand-alone local region of attraction of :mod:`nldpc.certificates.local_roa` (what ``nldpc certify``
+    reports for a nonlinear run): ``{x' P x <= beta}`` for the learned ``P`` (quadratic ``V``), the comparison
+    ``P``'s and the Lyapunov ``P`` of the Jacobian at 0, ball closed, no branch and bound."""
+    from nldpc.certificates.local_roa import local_roa_candidates
+    from nldpc.certificates.networks import QuadraticModel
+    from nldpc.nn.lyapunov import QuadraticLyapunov
+
+    run = nldpc.load(path, trust_code=True)
+    problem, policy, V = run.problem, run.policy, run.lyapunov
+    mats = {f"learned {type(V).__name__}": QuadraticModel.from_module(V).P.numpy()} \
+        if isinstance(V, QuadraticLyapunov) else {}
+    mats.update(comparison_matrices(problem, policy))
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = local_roa_candidates(problem, policy, mats)
+    sec, cpu = time.perf_counter() - t0, time.process_time() - c0
+    x0, ok = converging(problem, policy, float(run.config.evaluation.boxes[-1]), steps)
+    what = "grid" if problem.nx == 2 else "samples"
+    rows = []
+    for r in res:
+        row = [Path(path).name, f"local ROA, P: {r.name}", f"{r.beta:.4g}" if r.verified else "0 (not verified)",
+               "-", r.reason[:90], "yes" if r.verified else "-", f"{r.seconds:.1f} (all P: {sec:.1f} wall, "
+               f"{cpu:.1f} CPU)", f"{r.box:.3g}" + ("" if box is None else f" ({'>=' if r.box >= box else '<'} {box})")]
+        if r.verified:
+            P = torch.tensor(r.P, dtype=F64)
+            inside = ((x0 @ P) * x0).sum(1) <= r.beta
+        else:
+            inside = torch.zeros_like(ok)
+        row.append(f"{float(inside.sum()) / ok.numel():.3g}")
+        row.append(f"{float((inside & ok).sum()) / max(int(ok.sum()), 1):.3g} "
+                   f"({int(ok.sum())} of {ok.numel()} {what} converge)")
+        rows.append(row)
+    return rows
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", action="append", required=True, help="run folder (repeatable)")
@@ -191,12 +226,17 @@ def main(argv=None) -> None:
                     "the run's certificate.json")
     ap.add_argument("--local", type=float, help="certify only the closure of the ball of this half-width "
                     "(S = {x' P x <= beta} around the origin, see run_local)")
+    ap.add_argument("--local-roa", action="store_true", help="the stand-alone local region of attraction from the "
+                    "Jacobian enclosure (run_local_roa); 'box inside' is then the largest b with |x_i| <= b inside")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     boxes = (args.box or []) + [None] * len(args.run)
     rows = []
     for path, b in zip(args.run, boxes, strict=False):
+        if args.local_roa:
+            rows += run_local_roa(path, steps=args.steps, box=b)
+            continue
         if args.local is not None:
             rows += run_local(path, ball=args.local, time_limit=args.time_limit, steps=args.steps)
             continue
@@ -210,6 +250,13 @@ def main(argv=None) -> None:
             "smallest sublevel set containing the ball). The evaluation box is |x_i| <= evaluation.boxes[-1], "
             "clipped to the state box; the fractions of it (and of its converging states) inside the "
             "verified set are estimates on a grid (2-D) or on 20000 uniform samples (higher dimensions).")
+    if args.local_roa:
+        note = ("Local ROA rows: S = {x' P x <= beta} (the 'verified level' column is beta) proven forward invariant "
+                "with every trajectory converging to the origin (ball closed) by the interval enclosure of the closed "
+                "loop's generalized Jacobian on a box around S (nldpc.certificates.local_roa), one P per row, the "
+                "time of that P and of all P together; 'box inside': the largest b with |x_i| <= b inside S. "
+                "The fractions of the evaluation box and of its converging states inside S are estimates on a grid "
+                "(2-D) or on 20000 uniform samples (higher dimensions).")
     _bench.write(args.out, _bench.header("Verified sublevel sets of nonlinear closed loops", argv, notes=note)
                  + "\n" + _bench.table(head, rows) + "\n")
 

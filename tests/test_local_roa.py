@@ -187,3 +187,48 @@ def test_broken_pairs_are_refused():
     assert not off.verified and "F(0) = 0 is not proven" in off.reason
     with pytest.raises(ValueError, match="P: expected shape"):
         local_roa(cl, np.eye(3), state_lower=lo, state_upper=hi)
+
+
+TINY_PENDULUM = {
+    "name": "tiny_pendulum_roa", "seed": 0, "recipe": "fixed",
+    "plant": {"type": "python", "factory": "examples/pendulum.py:make_plant"},
+    "constraints": {"x_min": -4.0, "x_max": 4.0, "u_min": -6.0, "u_max": 6.0},
+    "objective": {"horizon": 3, "Q_x": 1.0, "Q_u": 0.05, "terminal_cost": "dare"},
+    "initial_states": {"distribution": "uniform", "low": -0.5, "high": 0.5, "n_train": 32, "n_dev": 16,
+                       "n_test": 8},
+    "policy": {"layers": 1, "width": 4, "activation": "relu", "saturation": "clamp", "zero_at_origin": True,
+               "base": "lqr"},
+    "lyapunov": {"type": "quadratic"},
+    "training": {"epochs": 1, "lyapunov_epochs": 5},
+    "evaluation": {"count": 8, "boxes": [1.0], "steps": 20},
+}
+
+
+def test_cli_certify_reports_and_records_the_local_roa(tmp_path, capsys, monkeypatch):
+    """``nldpc certify`` on a tiny nonlinear run: the local ROA in the printout, in certificate.json (kind,
+    P, beta, half-widths, made_from) and in the region figure's sets, named as its own certificate."""
+    import json
+
+    from nldpc import figures
+    from nldpc.cli import main
+
+    monkeypatch.chdir(ROOT)  # the plant file path is relative to the working directory
+    run = nldpc.train_run(nldpc.config_from_dict(TINY_PENDULUM), tmp_path / "run", progress=False)
+    code = main(["--threads", "1", "certify", str(run.run_dir), "--trust-plant-code", "--no-statistical",
+                 "--no-compare", "--no-falsify", "--quiet", "--time-limit", "none", "--max-cells", "50",
+                 "--ball", "0.04"])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "local ROA" in out and "ball closed" in out and "not a level of the main certificate" in out
+    cert = json.loads((Path(run.run_dir) / "certificate.json").read_text())
+    assert cert["made_from"]["model_sha256"]
+    loc = cert["formal"]["local_roa"]
+    best = loc[0]
+    assert best["verified"] and best["kind"] == "local_roa" and best["beta"] > 0 and best["box"] > 0
+    P = np.asarray(best["P"])
+    assert P.shape == (2, 2) and len(best["half_widths"]) == 2
+    assert np.all(np.sqrt(best["beta"] * np.diag(np.linalg.inv(P))) <= np.asarray(best["half_widths"]))
+    assert {d["name"] for d in loc} >= {"learned QuadraticLyapunov", "quadratic (LQR / DARE)"}
+    sets = figures.verified_sets(nldpc.load(run.run_dir, trust_code=True))
+    names = [s["name"] for s in sets]
+    assert any(n.startswith("local ROA") for n in names) and all(s["closed"] for s in sets if "local" in s["name"])

@@ -61,6 +61,14 @@ class CertificateReport:
                          "seconds": c.seconds, "cells": c.cells})
         return rows
 
+    def balls_closed_by_local_roa(self) -> list[str]:
+        """Verified sets whose ball was not closed but lies in the best verified local ROA (its box ``>= r``)."""
+        best = next((r for r in self.local_roa if r.verified), None)
+        if best is None:
+            return []
+        cands = ((self.region,) if self.region is not None else ()) + self.comparison
+        return [c.lyapunov for c in cands if c.verified and not c.asymptotically_stable and 0 < c.ball <= best.box]
+
     def statement(self) -> str:
         parts = []
         if self.region is not None:
@@ -68,6 +76,12 @@ class CertificateReport:
             best = next((r for r in self.local_roa if r.verified), None)
             if best is not None:
                 parts.append(best.statement())
+                closes = self.balls_closed_by_local_roa()
+                if closes:
+                    parts.append(
+                        f"S contains the ball |x|_inf <= r of {', '.join(closes)}: each of those sets is entered "
+                        f"by its trajectories' way into the ball (V decreases strictly outside it, on a compact "
+                        f"set), so every trajectory from them converges to the origin too (ball closed by S).")
             elif self.local_roa:
                 parts.append("local ROA: not verified for any P tried (" + "; ".join(
                     f"{r.name}: {r.reason}" for r in self.local_roa) + ")")
@@ -91,7 +105,8 @@ class CertificateReport:
                 "available": False, "reason": self.formal_unavailable}
         return {"available": True, "learned": self.region.to_dict(),
                 "comparison": [c.to_dict() for c in self.comparison],
-                "table": self.table(), "local_roa": [r.to_dict() for r in self.local_roa]}
+                "table": self.table(), "local_roa": [r.to_dict() for r in self.local_roa],
+                "balls_closed_by_local_roa": self.balls_closed_by_local_roa()}
 
 
 def comparison_matrices(problem, policy) -> dict[str, np.ndarray]:
@@ -244,7 +259,7 @@ def certify_run(
     if region is not None and local_roa:
         mats = {f"learned {type(V).__name__}": QuadraticModel.from_module(V).P.numpy()} \
             if isinstance(V, QuadraticLyapunov) else {}
-        mats.update(comparison_matrices(problem, policy))
+        mats.update((k, v) for k, v in comparison_matrices(problem, policy).items() if "identity" not in k)
         say("formal: local region of attraction from the Jacobian enclosure (nonlinear plants)")
         with contextlib.suppress(UnsupportedModelError):  # a linear plant: its main certificate closes the ball
             rois = local_roa_candidates(problem, policy, mats, seed=seed)

@@ -264,8 +264,8 @@ def _volume(P: torch.Tensor, beta: float) -> float:
     return math.exp(logv)
 
 
-def local_roa_candidates(problem, policy, matrices: dict, *, seed: int = 0, halvings: int = 40,
-                         bisections: int = 14) -> tuple[LocalROA, ...]:
+def local_roa_candidates(problem, policy, matrices: dict, *, seed: int = 0, halvings: int = 24,
+                         bisections: int = 10) -> tuple[LocalROA, ...]:
     """:func:`local_roa` for each named ``P`` of ``matrices`` plus the discrete Lyapunov ``P`` of the Jacobian
     at the origin (``Q = I``), largest verified volume first.
 
@@ -296,8 +296,12 @@ def local_roa_candidates(problem, policy, matrices: dict, *, seed: int = 0, halv
             cands.setdefault("Lyapunov P of the Jacobian at 0 (Q = I)", discrete_lyapunov(Mc.numpy(), np.eye(cl.nx)))
     except NotDifferentiable:
         pass
+    uniq: dict = {}
+    for name, P in cands.items():  # the same matrix under two names is tried once
+        if not any(np.allclose(np.asarray(P, float), np.asarray(Q, float), rtol=1e-12, atol=0) for Q in uniq.values()):
+            uniq[name] = P
     out = [local_roa(cl, P, name=name, state_lower=xlo, state_upper=xhi,
                      input_lower=None if check_u is None else ulo, input_upper=None if check_u is None else uhi,
                      halvings=halvings, bisections=bisections)
-           for name, P in cands.items()]
+           for name, P in uniq.items()]
     return tuple(sorted(out, key=lambda r: (not r.verified, -r.volume)))
