@@ -24,7 +24,7 @@ from nldpc.certificates.bounds import gamma
 from nldpc.certificates.jacobian import step_jacobian
 from nldpc.certificates.local import _robust_decrease
 from nldpc.certificates.local_nonlinear import closed_loop_jacobian_enclosure
-from nldpc.certificates.local_roa import local_roa, local_roa_candidates
+from nldpc.certificates.local_roa import local_roa
 from nldpc.certificates.traced import trace_step
 from nldpc.lqr import discrete_lyapunov, lqr_gain, solve_dare
 
@@ -56,6 +56,13 @@ def _loop(gain_sign: float = 1.0, activation: str = "relu"):
         input_set=nldpc.Box.symmetric(6.0, 1),
         initial_states=nldpc.UniformStates(torch.full((2,), -1.0), torch.full((2,), 1.0)))
     return problem, pol, solve_dare(A, B, np.eye(2), 0.05 * np.eye(1))
+
+
+@pytest.fixture(scope="module")
+def loop():
+    """The stabilized loop, its DARE ``P`` and the verifier's model (traced once for the module)."""
+    problem, pol, P = _loop()
+    return problem, pol, P, closed_loop_model(problem.plant, pol)
 
 
 def _old_robust_decrease(Mc, Mr, P):
@@ -142,17 +149,15 @@ def _simulate(problem, pol, x0, steps):
     return torch.stack(xs)
 
 
-def test_local_roa_is_sound_on_sampled_trajectories_and_its_box_passes_again():
-    problem, pol, P_dare = _loop()
-    res = local_roa_candidates(problem, pol, {"quadratic (LQR / DARE)": P_dare}, bisections=3)
-    best = res[0]
-    assert best.verified and best.beta > 0 and best.box > 0, [r.reason for r in res]
-    assert res == tuple(sorted(res, key=lambda r: (not r.verified, -r.volume)))
+def test_local_roa_is_sound_on_sampled_trajectories_and_its_box_passes_again(loop):
+    problem, pol, P_dare, cl = loop
+    lo, hi = problem.state_set.lower.double(), problem.state_set.upper.double()
+    best = local_roa(cl, P_dare, name="dare", state_lower=lo, state_upper=hi, bisections=4)
+    assert best.verified and best.beta > 0 and best.box > 0, best.reason
     P = torch.tensor(best.P, dtype=F64)
     h = torch.tensor(best.half_widths, dtype=F64)
     # S inside the enclosure's box, and the box passes the robust test again
     assert bool((torch.sqrt(best.beta * torch.diag(torch.linalg.inv(P))) <= h).all())
-    cl = closed_loop_model(problem.plant, pol)
     Mc, Mr = closed_loop_jacobian_enclosure(cl, h, kinks=True)
     assert _robust_decrease(Mc, Mr, P) > 0
     # trajectories from S (boundary and inside): x'Px decreases at every step and goes to 0
@@ -170,14 +175,13 @@ def test_local_roa_is_sound_on_sampled_trajectories_and_its_box_passes_again():
     assert "ball closed" in best.statement() and "not a level of the main certificate" in best.statement()
 
 
-def test_broken_pairs_are_refused():
-    problem, pol, P_dare = _loop(gain_sign=-1.0)  # destabilizing: positive feedback
-    cl = closed_loop_model(problem.plant, pol)
+def test_broken_pairs_are_refused(loop):
+    problem, pol, P_dare, cl = loop
     lo, hi = problem.state_set.lower.double(), problem.state_set.upper.double()
-    bad = local_roa(cl, P_dare, state_lower=lo, state_upper=hi, halvings=8, bisections=0)
+    bad_problem, bad_pol, _ = _loop(gain_sign=-1.0)  # destabilizing: positive feedback
+    bad = local_roa(closed_loop_model(bad_problem.plant, bad_pol), P_dare, state_lower=lo, state_upper=hi,
+                    halvings=8, bisections=0)
     assert not bad.verified and "robust decrease" in bad.reason
-    problem, pol, _ = _loop()
-    cl = closed_loop_model(problem.plant, pol)
     wrong = local_roa(cl, np.diag([1.0, 1e-4]), state_lower=lo, state_upper=hi, halvings=8, bisections=0)
     assert not wrong.verified  # a P for which the linearization does not decrease x'Px
     A = torch.tensor([[1.0, 0.1], [0.0, 1.0]], dtype=F64)  # not an equilibrium at 0
@@ -229,6 +233,26 @@ def test_cli_certify_reports_and_records_the_local_roa(tmp_path, capsys, monkeyp
     assert P.shape == (2, 2) and len(best["half_widths"]) == 2
     assert np.all(np.sqrt(best["beta"] * np.diag(np.linalg.inv(P))) <= np.asarray(best["half_widths"]))
     assert {d["name"] for d in loc} >= {"learned QuadraticLyapunov", "quadratic (LQR / DARE)"}
+    assert [d["volume"] for d in loc if d["verified"]] == sorted((d["volume"] for d in loc if d["verified"]),
+                                                               reverse=True)
     sets = figures.verified_sets(nldpc.load(run.run_dir, trust_code=True))
     names = [s["name"] for s in sets]
     assert any(n.startswith("local ROA") for n in names) and all(s["closed"] for s in sets if "local" in s["name"])
+
+
+def test_local_roa_closes_only_the_balls_it_contains():
+    """A verified set whose ball was not closed gets convergence to 0 only when S contains its ball."""
+    from types import SimpleNamespace
+
+    from nldpc.certificates import CertificateReport
+    from nldpc.certificates.local_roa import LocalROA
+
+    def cert(name, ball, verified=True, closed=False):
+        return SimpleNamespace(lyapunov=name, ball=ball, verified=verified, asymptotically_stable=closed)
+
+    region = cert("learned", 0.01)
+    comp = (cert("dare", 0.05), cert("closed", 0.01, closed=True), cert("refused", 0.01, verified=False))
+    good = LocalROA("P", True, "", beta=1.0, box=0.02)
+    assert CertificateReport({}, None, region, comp, None, (good,)).balls_closed_by_local_roa() == ["learned"]
+    bad = LocalROA("P", False, "refused", box=0.0)
+    assert CertificateReport({}, None, region, comp, None, (bad,)).balls_closed_by_local_roa() == []

@@ -79,9 +79,9 @@ class CertificateReport:
                 closes = self.balls_closed_by_local_roa()
                 if closes:
                     parts.append(
-                        f"S contains the ball |x|_inf <= r of {', '.join(closes)}: each of those sets is entered "
-                        f"by its trajectories' way into the ball (V decreases strictly outside it, on a compact "
-                        f"set), so every trajectory from them converges to the origin too (ball closed by S).")
+                        f"S contains the ball |x|_inf <= r of {', '.join(closes)}: every trajectory from those "
+                        f"verified sets reaches that ball (V decreases strictly outside it, on a compact set) and "
+                        f"from there stays in S, so it converges to the origin too (their ball closed by S).")
             elif self.local_roa:
                 parts.append("local ROA: not verified for any P tried (" + "; ".join(
                     f"{r.name}: {r.reason}" for r in self.local_roa) + ")")
