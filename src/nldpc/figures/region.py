@@ -29,13 +29,15 @@ def verified_sets(run, cert: dict | None = None) -> list[dict]:
     The learned ``V`` is the run's own module; a quadratic comparison is drawn from the matrix
     the certificate records (older certificates without it are skipped). A verified local region
     of attraction ``{x' P x <= beta}`` (nonlinear plants, ``formal.local_roa``: the largest one) is
-    drawn too, named as such (its own ``V = x' P x``, ball closed), with ``ball`` 0 (none exempt).
+    drawn too, named as such (its own ``V = x' P x``, ball closed), with ``ball`` 0 (none exempt); a set
+    whose ball lies inside it counts as closed (``formal.balls_closed_by_local_roa``).
     """
     cert = read_certificate(run) if cert is None else cert
     formal = (cert or {}).get("formal") or {}
     if not formal.get("available", True):
         return []
     out = []
+    closed_by_roa = list(formal.get("balls_closed_by_local_roa") or [])  # their ball lies in the local ROA
     entries = [(formal.get("learned"), run.lyapunov)] + [(c, None) for c in formal.get("comparison") or []]
     for d, module in entries:
         if not isinstance(d, dict) or not d.get("verified") or not (float(d.get("level") or 0) > 0):
@@ -48,7 +50,8 @@ def verified_sets(run, cert: dict | None = None) -> list[dict]:
             def module(x, P=P):
                 return ((x @ P) * x).sum(-1)
         out.append({"name": str(d.get("lyapunov", "V")), "level": float(d["level"]), "V": module,
-                    "ball": float(d.get("ball") or 0.0), "closed": bool(d.get("asymptotically_stable"))})
+                    "ball": float(d.get("ball") or 0.0),
+                    "closed": bool(d.get("asymptotically_stable")) or d.get("lyapunov") in closed_by_roa})
     loc = next((d for d in formal.get("local_roa") or [] if isinstance(d, dict) and d.get("verified")
                 and float(d.get("beta") or 0) > 0 and d.get("P")), None)
     if loc is not None:
