@@ -15,7 +15,7 @@ venv: $(VENV)/.installed
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --disable-pip-version-check -c constraints.txt -e '.[baselines,plot,export,control,progress,tensorboard,casadi,gym,dev]'
+	$(PY) -m pip install -q --disable-pip-version-check -c constraints.txt -e '.[baselines,plot,export,control,progress,tensorboard,casadi,gym,ray,dev]'
 	touch $@
 
 run: $(VENV)/.installed

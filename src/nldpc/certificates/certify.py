@@ -22,6 +22,7 @@ from ..rollout import closed_loop_jacobian
 from ..run.folder import TrainedRun, load, made_from, versions, write_json
 from .ball import suggest_ball
 from .networks import UnsupportedModelError
+from .parallel_search import check_workers, ray_session
 from .statistical import StatisticalCertificate, samples_needed, statistical_certificate
 from .verify import RegionCertificate, verify_region
 
@@ -121,6 +122,8 @@ def certify_run(
     threads: int | None = 1,
     device: str | None = None,
     falsify: bool = True,
+    workers: int = 1,
+    ray: str | None = None,
 ) -> CertificateReport:
     """Compute both certificates of a run folder and write ``RUN_DIR/certificate.json``.
 
@@ -157,6 +160,10 @@ def certify_run(
         Run the falsifier (projected gradient ascent) on the learned ``V`` before its branch and
         bound (``falsify`` of :func:`~nldpc.certificates.verify_region`): a cheap refutation whose
         confirmed counterexamples keep the search off the refuted levels. It never proves anything.
+    workers, ray : keyword-only
+        Worker processes of each branch and bound, and the Ray cluster to run them on (``workers``
+        and ``ray`` of :func:`~nldpc.certificates.verify_region`); recorded as ``verifier_backend``
+        and ``verifier_workers``.
 
     When the formal part cannot run (:class:`~nldpc.certificates.UnsupportedModelError`, e.g. a
     nonlinear plant), the statistical part is still computed and written, and the formal part is
@@ -174,6 +181,7 @@ def certify_run(
             raise ValueError(f"{field}: expected seconds > 0 or None (no wall-clock limit), got {limit!r}")
     if isinstance(max_cells, bool) or not isinstance(max_cells, int) or max_cells < 1:
         raise ValueError(f"max_cells: expected an integer >= 1, got {max_cells!r}")
+    check_workers(workers, ray)
     say = progress or (lambda s: None)
 
     def tick(sec, proven, refuted, open_cells, cells):
@@ -184,11 +192,12 @@ def certify_run(
         """verify_region with the search followed by ``search_progress`` (or ``tick``)."""
         if search_progress is None:
             return verify_region(problem, policy, kw.pop("V"), name=name, time_limit=limit,
-                                 max_cells=max_cells, progress=tick if progress else None, **kw)
+                                 max_cells=max_cells, progress=tick if progress else None, workers=workers,
+                                 ray=ray, **kw)
         search_progress.start(name, time_limit=limit)
         try:
             return verify_region(problem, policy, kw.pop("V"), name=name, time_limit=limit,
-                                 max_cells=max_cells, progress=search_progress, **kw)
+                                 max_cells=max_cells, progress=search_progress, workers=workers, ray=ray, **kw)
         finally:
             search_progress.close()
     problem, policy, V = run.problem, run.policy, run.lyapunov
@@ -200,25 +209,27 @@ def certify_run(
               "run_dir": str(run.run_dir) if run.run_dir else None,
               "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
               "versions": versions(), "threads": torch.get_num_threads(),
-              "device": str(device or "cpu"), "verifier_device": "cpu"}
+              "device": str(device or "cpu"), "verifier_device": "cpu", "workers": workers, "ray": ray}
     region, comp, unavailable = None, [], None
-    if formal:
-        say(f"formal: largest verified sublevel set of the learned V ({_limit(time_limit)})")
-        try:
-            region = follow(f"learned {type(V).__name__}", time_limit, V=V, ball=ball, margin=margin, rtol=rtol,
-                            seed=seed, threads=threads, falsify=falsify)
-        except UnsupportedModelError as exc:
-            unavailable = str(exc)
-            say(f"formal: not available: {unavailable}")
-    if region is not None:
-        params["verifier_threads"] = region.threads
-        params["ball"] = region.ball
-        if compare:
-            params["ball_source"] = region.ball_source
-            for name, P in comparison_matrices(problem, policy).items():
-                say(f"formal: {name} ({_limit(compare_time_limit)})")
-                comp.append(follow(name, compare_time_limit, V=P, ball=region.ball, margin=margin, rtol=rtol,
-                                   seed=seed, close_ball=False, threads=threads))
+    with ray_session(ray if formal else None, workers):  # one Ray session for all the searches
+        if formal:
+            say(f"formal: largest verified sublevel set of the learned V ({_limit(time_limit)})")
+            try:
+                region = follow(f"learned {type(V).__name__}", time_limit, V=V, ball=ball, margin=margin, rtol=rtol,
+                                seed=seed, threads=threads, falsify=falsify)
+            except UnsupportedModelError as exc:
+                unavailable = str(exc)
+                say(f"formal: not available: {unavailable}")
+        if region is not None:
+            params["verifier_threads"] = region.threads
+            params["verifier_backend"], params["verifier_workers"] = region.backend, region.workers
+            params["ball"] = region.ball
+            if compare:
+                params["ball_source"] = region.ball_source
+                for name, P in comparison_matrices(problem, policy).items():
+                    say(f"formal: {name} ({_limit(compare_time_limit)})")
+                    comp.append(follow(name, compare_time_limit, V=P, ball=region.ball, margin=margin, rtol=rtol,
+                                       seed=seed, close_ball=False, threads=threads))
     stat = None
     if statistical and params["ball"] == "auto":  # no formal part chose it: the same sampled heuristic
         params["ball"] = suggest_ball(problem, policy, V, seed=seed, margin=margin).ball

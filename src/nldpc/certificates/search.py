@@ -21,12 +21,16 @@ counterexamples (checked with rigorous point enclosures) give the smallest refut
 and the search stops when the two meet within ``rtol``, at the time limit, or at the cell
 limit. A stop for time never turns into a claim: the level proven so far is returned with
 the open boxes that block a higher one.
+
+The same search over worker processes, its open cells sharded once there are enough of them, is
+:func:`~nldpc.certificates.parallel_search.sharded_search_level`: every shard runs this module's
+refinement loop (:func:`_refine`) and they share the refuted level.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -65,7 +69,12 @@ class OpenBox:
 
 @dataclass(frozen=True)
 class SearchResult:
-    """Raw outcome of :func:`search_level` (see :class:`~nldpc.certificates.RegionCertificate`)."""
+    """Raw outcome of :func:`search_level` (see :class:`~nldpc.certificates.RegionCertificate`).
+
+    ``backend`` is ``"serial"``, ``"process pool"`` or ``"ray"`` (with the reason where a sharded
+    search ran serially after all), ``workers`` the shards it ran with and ``worker_cpu`` the CPU
+    seconds the shards took in the workers (not in this process's ``time.process_time``).
+    """
 
     bound: float
     refuted: float
@@ -76,6 +85,9 @@ class SearchResult:
     open_boxes: tuple[OpenBox, ...]
     cells: int
     seconds: float
+    backend: str = "serial"
+    workers: int = 1
+    worker_cpu: float = 0.0
 
 
 class _Search:
@@ -88,6 +100,7 @@ class _Search:
         self.state_box = state_box
         self.scale = (hi - lo).clamp(min=1e-300)
         self.cells = 0
+        self.worker_cpu = 0.0  # CPU seconds of a sharded search's shards, in their workers
         self.settled_V: list[torch.Tensor] = []  # V_lo and sup dV of the cells settled as decreasing
         self.settled_dV: list[torch.Tensor] = []
 
@@ -260,6 +273,122 @@ def _tighten_inner(S: _Search, v: torch.Tensor, vf: torch.Tensor, lo: torch.Tens
     return v, vf, lo, hi
 
 
+@dataclass(eq=False)
+class _Frontier:
+    """The search's state between rounds (mutable, private): the open cells with their keys, the
+    cells too small to split, the smallest key dropped, the refuted level, the counterexamples
+    and the settled cells inside the ball (``(V_lo, VF_hi, lo, hi)`` chunks, for the tightening)."""
+
+    lo: torch.Tensor
+    hi: torch.Tensor
+    key: torch.Tensor
+    stuck_lo: torch.Tensor
+    stuck_hi: torch.Tensor
+    stuck_key: torch.Tensor
+    dropped: float = INF
+    c_hi: float = INF
+    cexs: list = field(default_factory=list)
+    inner: list = field(default_factory=list)
+
+    @classmethod
+    def of(cls, lo: torch.Tensor, hi: torch.Tensor, key: torch.Tensor, *, c_hi: float = INF,
+           cexs: list | None = None) -> _Frontier:
+        n = lo.shape[1]
+        return cls(lo, hi, key, torch.zeros(0, n, dtype=F64), torch.zeros(0, n, dtype=F64),
+                   torch.zeros(0, dtype=F64), c_hi=c_hi, cexs=list(cexs or []))
+
+    def bound(self) -> float:
+        """The smallest key: every level below it is proven (up to the ball's condition (d))."""
+        return min(float(self.key.min()) if self.key.numel() else INF,
+                   float(self.stuck_key.min()) if self.stuck_key.numel() else INF, self.dropped)
+
+
+def _refine(S: _Search, fr: _Frontier, *, t0: float, target, rtol, time_limit, max_cells, batch, check_inner,
+            progress=None, shared=None, split_at: int | None = None) -> str:
+    """Refine ``fr`` lowest key first until a stop rule holds; returns the status.
+
+    The one copy of the loop, for the serial search and for each shard of the sharded one.
+    ``shared`` (a shard's link to the others, :mod:`~nldpc.certificates.parallel_search`) is polled
+    every round: ``shared.exchange(c_hi, cells) -> (best refuted level, cells of all shards)``.
+    ``split_at``: return ``"split"`` once that many cells are open (before refining them).
+    """
+    cells = S.cells
+    last_report, report_every = t0, float(getattr(progress, "every", 10.0))
+    while True:
+        if shared is not None:
+            best, cells = shared.exchange(fr.c_hi, S.cells)
+            fr.c_hi = min(fr.c_hi, best)
+        else:
+            cells = S.cells
+        c_lo, c_hi = fr.bound(), fr.c_hi
+        if progress is not None and time.perf_counter() - last_report > report_every:
+            last_report = time.perf_counter()
+            progress(last_report - t0, c_lo, c_hi, int(fr.key.numel()), S.cells)
+        if target is not None:
+            if c_lo > target:
+                return "target_verified"
+            if c_hi <= target:
+                return "target_refuted"
+        goal = c_hi * (1.0 - rtol) if c_hi < INF else INF
+        if target is not None:
+            goal = min(goal, target * (1.0 + 1e-12) + 1e-300)
+        if c_lo >= goal or fr.key.numel() == 0:
+            return "converged"
+        if time.perf_counter() - t0 > time_limit:
+            return "time_limit"
+        if cells >= max_cells:
+            return "cell_limit"
+        if split_at is not None and fr.key.numel() >= split_at:
+            return "split"
+        _round(S, fr, goal=goal, batch=batch, check_inner=check_inner)
+
+
+def _round(S: _Search, fr: _Frontier, *, goal: float, batch: int, check_inner: bool) -> None:
+    """One round: drop the cells at or above ``goal``, split the ``batch`` lowest keys, bound the
+    children, look for counterexamples at the failing ones."""
+    live = fr.key < goal
+    if not bool(live.all()):
+        fr.dropped = min(fr.dropped, float(fr.key[~live].min()))
+        fr.lo, fr.hi, fr.key = fr.lo[live], fr.hi[live], fr.key[live]
+    k = min(batch, fr.key.numel())
+    sel = torch.topk(fr.key, k, largest=False).indices
+    keep = torch.ones(fr.key.numel(), dtype=torch.bool)
+    keep[sel] = False
+    plo, phi, pkey = fr.lo[sel], fr.hi[sel], fr.key[sel]
+    fr.lo, fr.hi, fr.key = fr.lo[keep], fr.hi[keep], fr.key[keep]
+    clo, chi, ok = S.split(plo, phi)
+    floor = torch.cat([pkey, pkey])
+    if not bool(ok.all()):  # too small to split in float64: they stay open for good
+        fr.stuck_lo = torch.cat([fr.stuck_lo, plo[~ok]])
+        fr.stuck_hi = torch.cat([fr.stuck_hi, phi[~ok]])
+        fr.stuck_key = torch.cat([fr.stuck_key, pkey[~ok]])
+        okk = torch.cat([ok, ok])
+        clo, chi, floor = clo[okk], chi[okk], floor[okk]
+    ev = S.evaluate(clo, chi)
+    ck, cin = S.keys(clo, chi, ev, floor)
+    settled_inner = cin & torch.isinf(ck)
+    if check_inner and bool(settled_inner.any()):
+        fr.inner.append((ev["V_lo"][settled_inner], ev["VF_hi"][settled_inner], clo[settled_inner],
+                         chi[settled_inner]))
+    # Counterexample candidates: centres of the failing children with the lowest keys.
+    fail = torch.isfinite(ck)
+    if bool(fail.any()):
+        idx = torch.nonzero(fail).flatten()
+        idx = idx[torch.topk(ck[idx], min(256, idx.numel()), largest=False).indices]
+        pts = torch.cat([0.5 * (clo[idx] + chi[idx]), S.face_points(clo[idx], chi[idx])])
+        new = S.violations(pts)
+        if new:
+            fr.cexs += new
+            fr.c_hi = min(fr.c_hi, min(c.level for c in new))
+    keepc = torch.isfinite(ck) & (ck < fr.c_hi)
+    gone = torch.isfinite(ck) & ~keepc
+    if bool(gone.any()):
+        fr.dropped = min(fr.dropped, float(ck[gone].min()))
+    fr.lo = torch.cat([fr.lo, clo[keepc]])
+    fr.hi = torch.cat([fr.hi, chi[keepc]])
+    fr.key = torch.cat([fr.key, ck[keepc]])
+
+
 def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None, state_box=None,
                  target: float | None = None, rtol: float = 1e-3, time_limit: float | None = 60.0,
                  max_cells: int = 20_000_000, batch: int = 4096, probes: int = 4096, seed: int = 0,
@@ -301,7 +430,20 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         Suspected counterexamples (e.g. from :func:`~nldpc.certificates.falsify.falsify`), checked
         with the same rigorous point enclosures as the random probes before the search: those
         confirmed bound the refuted level from the start; the others are ignored.
+
+    The search on several processes: :func:`~nldpc.certificates.parallel_search.sharded_search_level`.
     """
+    S, fr, t0, opts, inner_time = _start(cl, V, lo, hi, exempt=exempt, margin=margin, input_box=input_box,
+                                         state_box=state_box, target=target, rtol=rtol, time_limit=time_limit,
+                                         max_cells=max_cells, batch=batch, probes=probes, seed=seed,
+                                         check_inner=check_inner, inner_time=inner_time, candidates=candidates)
+    status = _refine(S, fr, t0=t0, progress=progress, **opts)
+    return _finish(S, fr, status, t0=t0, inner_time=inner_time, **opts)
+
+
+def _start(cl, V, lo, hi, *, exempt, margin, input_box, state_box, target, rtol, time_limit, max_cells, batch, probes,
+           seed, check_inner, inner_time, candidates) -> tuple[_Search, _Frontier, float, dict, float]:
+    """The search's first steps (probes, candidates, the root cell): ``(S, fr, t0, opts, inner_time)``."""
     if time_limit is None:
         time_limit = INF
     if inner_time is None:
@@ -311,7 +453,6 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
     S = _Search(cl, V, lo, hi, exempt=exempt, margin=margin, input_box=input_box, state_box=state_box)
     n = lo.numel()
     cexs: list[Counterexample] = []
-    c_hi = INF
     gen = torch.Generator().manual_seed(seed)
     if probes:
         x = lo + (hi - lo) * torch.rand(probes, n, generator=gen, dtype=F64)
@@ -325,102 +466,32 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
     c_hi = min([c.level for c in cexs], default=INF)
 
     act_lo, act_hi = lo[None].clone(), hi[None].clone()
-    ev = S.evaluate(act_lo, act_hi)
-    key, _ = S.keys(act_lo, act_hi, ev)
-    inner_v, inner_vf = [], []  # V_lo and the bound of V(F(x)) of the settled cells inside the ball
-    inner_lo, inner_hi = [], []  # ... and their boxes, to tighten that bound afterwards
-    stuck_key = torch.zeros(0, dtype=F64)
-    stuck_lo = torch.zeros(0, n, dtype=F64)
-    stuck_hi = torch.zeros(0, n, dtype=F64)
-    status = "converged"
-    dropped = INF  # smallest key of the cells dropped as irrelevant (key >= goal at the time)
-    last_report, report_every = t0, float(getattr(progress, "every", 10.0))
-    while True:
-        c_lo = min(float(key.min()) if key.numel() else INF, float(stuck_key.min()) if stuck_key.numel() else INF,
-                   dropped)
-        if progress is not None and time.perf_counter() - last_report > report_every:
-            last_report = time.perf_counter()
-            progress(last_report - t0, c_lo, c_hi, int(key.numel()), S.cells)
-        if target is not None:
-            if c_lo > target:
-                status = "target_verified"
-                break
-            if c_hi <= target:
-                status = "target_refuted"
-                break
-        goal = c_hi * (1.0 - rtol) if c_hi < INF else INF
-        if target is not None:
-            goal = min(goal, target * (1.0 + 1e-12) + 1e-300)
-        if c_lo >= goal or key.numel() == 0:
-            break
-        if time.perf_counter() - t0 > time_limit:
-            status = "time_limit"
-            break
-        if S.cells >= max_cells:
-            status = "cell_limit"
-            break
-        live = key < goal
-        if not bool(live.all()):
-            dropped = min(dropped, float(key[~live].min()))
-            act_lo, act_hi, key = act_lo[live], act_hi[live], key[live]
-        k = min(batch, key.numel())
-        sel = torch.topk(key, k, largest=False).indices
-        keep = torch.ones(key.numel(), dtype=torch.bool)
-        keep[sel] = False
-        plo, phi, pkey = act_lo[sel], act_hi[sel], key[sel]
-        act_lo, act_hi, key = act_lo[keep], act_hi[keep], key[keep]
-        clo, chi, ok = S.split(plo, phi)
-        floor = torch.cat([pkey, pkey])
-        if not bool(ok.all()):  # too small to split in float64: they stay open for good
-            stuck_lo = torch.cat([stuck_lo, plo[~ok]])
-            stuck_hi = torch.cat([stuck_hi, phi[~ok]])
-            stuck_key = torch.cat([stuck_key, pkey[~ok]])
-            okk = torch.cat([ok, ok])
-            clo, chi, floor = clo[okk], chi[okk], floor[okk]
-        ev = S.evaluate(clo, chi)
-        ck, cin = S.keys(clo, chi, ev, floor)
-        settled_inner = cin & torch.isinf(ck)
-        if check_inner and bool(settled_inner.any()):
-            inner_v.append(ev["V_lo"][settled_inner])
-            inner_vf.append(ev["VF_hi"][settled_inner])
-            inner_lo.append(clo[settled_inner])
-            inner_hi.append(chi[settled_inner])
-        # Counterexample candidates: centres of the failing children with the lowest keys.
-        fail = torch.isfinite(ck)
-        if bool(fail.any()):
-            idx = torch.nonzero(fail).flatten()
-            idx = idx[torch.topk(ck[idx], min(256, idx.numel()), largest=False).indices]
-            pts = torch.cat([0.5 * (clo[idx] + chi[idx]), S.face_points(clo[idx], chi[idx])])
-            new = S.violations(pts)
-            if new:
-                cexs += new
-                c_hi = min(c_hi, min(c.level for c in new))
-        keepc = torch.isfinite(ck) & (ck < c_hi)
-        gone = torch.isfinite(ck) & ~keepc
-        if bool(gone.any()):
-            dropped = min(dropped, float(ck[gone].min()))
-        act_lo = torch.cat([act_lo, clo[keepc]])
-        act_hi = torch.cat([act_hi, chi[keepc]])
-        key = torch.cat([key, ck[keepc]])
+    key, _ = S.keys(act_lo, act_hi, S.evaluate(act_lo, act_hi))
+    fr = _Frontier.of(act_lo, act_hi, key, c_hi=c_hi, cexs=cexs)
+    opts = dict(target=target, rtol=rtol, time_limit=time_limit, max_cells=max_cells, batch=batch,
+                check_inner=check_inner)
+    return S, fr, t0, opts, inner_time
 
-    c_lo = min(float(key.min()) if key.numel() else INF, float(stuck_key.min()) if stuck_key.numel() else INF,
-               dropped)
+
+def _finish(S: _Search, fr: _Frontier, status: str, *, t0: float, check_inner: bool, inner_time: float, batch: int,
+            max_cells: int, backend: str = "serial", workers: int = 1, **_) -> SearchResult:
+    """The result of a finished search: the consistency check, the ball's tightening, the open boxes."""
+    c_lo, c_hi = fr.bound(), fr.c_hi
     if c_lo > c_hi * (1 + 1e-9) + 1e-300:
         raise RuntimeError(f"verifier inconsistency: proven level {c_lo} above a refuted level {c_hi}; please report")
     inner_level = 0.0
-    if check_inner and inner_vf:
+    if check_inner and fr.inner:
         deadline = time.perf_counter() + inner_time
-        v, vf, blo, bhi = _tighten_inner(S, torch.cat(inner_v), torch.cat(inner_vf), torch.cat(inner_lo),
-                                         torch.cat(inner_hi), c_lo, deadline=deadline, batch=batch,
-                                         max_cells=max_cells)
+        v, vf, blo, bhi = _tighten_inner(S, *(torch.cat(part) for part in zip(*fr.inner, strict=True)), c_lo,
+                                         deadline=deadline, batch=batch, max_cells=max_cells)
         meet = v < c_lo  # only cells that can meet {V <= c} for c below the bound matter
         inner_level = float(vf[meet].max()) if bool(meet.any()) else 0.0
-    allk = torch.cat([key, stuck_key])
-    alllo, allhi = torch.cat([act_lo, stuck_lo]), torch.cat([act_hi, stuck_hi])
+    allk = torch.cat([fr.key, fr.stuck_key])
+    alllo, allhi = torch.cat([fr.lo, fr.stuck_lo]), torch.cat([fr.hi, fr.stuck_hi])
     order = torch.argsort(allk)[:20]
     boxes = tuple(OpenBox(tuple(alllo[i].tolist()), tuple(allhi[i].tolist()), float(allk[i])) for i in order.tolist()
                   if allk[i] < INF)
-    cexs.sort(key=lambda c: c.level)
+    cexs = sorted(fr.cexs, key=lambda c: c.level)
     worst = -INF  # sup dV over the settled cells that can meet {V <= c} for c below the proven bound
     if S.settled_V:
         sv, sd = torch.cat(S.settled_V), torch.cat(S.settled_dV)
@@ -428,6 +499,5 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         if bool(meet.any()):
             worst = float(sd[meet].max())
     return SearchResult(bound=c_lo, refuted=c_hi, inner_level=inner_level, worst_decrease=worst,
-                        status=status,
-                        counterexamples=tuple(cexs[:10]), open_boxes=boxes, cells=S.cells,
-                        seconds=time.perf_counter() - t0)
+                        status=status, counterexamples=tuple(cexs[:10]), open_boxes=boxes, cells=S.cells,
+                        seconds=time.perf_counter() - t0, backend=backend, workers=workers, worker_cpu=S.worker_cpu)

@@ -46,7 +46,8 @@ from .networks import (
     probe_states,
 )
 from .nonlinear import closed_loop_model
-from .search import Counterexample, OpenBox, search_level
+from .parallel_search import check_workers, ray_session, sharded_search_level
+from .search import Counterexample, OpenBox
 
 __all__ = ["RegionCertificate", "verify_region", "verify_level", "region_statement"]
 
@@ -124,6 +125,9 @@ class RegionCertificate:
     proven_decrease : float
         ``gamma > 0`` with ``V(F(x)) - V(x) <= -gamma`` proven on all of ``Omega`` outside the ball
         (the worst bound over the cells settled as decreasing; at least ``margin``).
+    backend, workers : str, int
+        How the branch and bound ran (``"serial"``, ``"process pool"``, ``"ray"``; see ``workers``
+        and ``ray`` of :func:`verify_region`) and on how many shards.
     """
 
     lyapunov: str
@@ -157,6 +161,8 @@ class RegionCertificate:
     plant_model: str = "linear"
     falsification: Falsification | None = None
     matrix: tuple = ()
+    backend: str = "serial"
+    workers: int = 1
 
     @property
     def ultimate_level(self) -> float:
@@ -372,6 +378,8 @@ def verify_region(
     threads: int | None = 1,
     falsify: bool = False,
     falsify_seeds: torch.Tensor | None = None,
+    workers: int = 1,
+    ray: str | None = None,
 ) -> RegionCertificate:
     """Largest verified sublevel set of ``V`` for the closed loop of ``problem`` and ``policy``.
 
@@ -425,6 +433,13 @@ def verify_region(
         anything: the verdict is the branch and bound's. Recorded as ``falsification``.
     falsify_seeds : Tensor, shape (m, nx), optional, keyword-only
         Extra starting states of the falsifier (e.g. centres of open cells of an earlier search).
+    workers : int, keyword-only
+        Worker processes of the branch and bound (default 1: this process; see
+        :mod:`~nldpc.certificates.parallel_search`). The verdict and levels do not depend on it
+        beyond ``rtol``; each worker runs one torch thread.
+    ray : str, optional, keyword-only
+        Run the branch and bound's shards on Ray: ``"auto"``, ``"local"`` (a new local cluster
+        with ``workers`` CPUs) or a cluster address (needs ``pip install 'nldpc[ray]'``).
 
     Before the search, the verifier's models are cross-checked against the real modules at a
     few dozen probe states (:func:`~nldpc.certificates.networks.cross_check`): a module the
@@ -446,16 +461,18 @@ def verify_region(
         raise ValueError(f"time_limit: expected seconds > 0 or None (no wall-clock limit), got {time_limit!r}")
     if isinstance(max_cells, bool) or not isinstance(max_cells, int) or max_cells < 1:
         raise ValueError(f"max_cells: expected an integer >= 1, got {max_cells!r}")
-    with torch_threads(threads):
+    check_workers(workers, ray)
+    with torch_threads(threads), ray_session(ray, workers):  # one session for all its searches
         return _verify_region(problem, policy, lyapunov, name=name, ball=ball, margin=margin,
                               time_limit=time_limit, max_cells=max_cells, rtol=rtol, close_ball=close_ball,
                               volume_samples=volume_samples, plant_rtol=plant_rtol, seed=seed, target=target,
-                              probes=probes, progress=progress, falsify=falsify, falsify_seeds=falsify_seeds)
+                              probes=probes, progress=progress, falsify=falsify, falsify_seeds=falsify_seeds,
+                              workers=workers, ray=ray)
 
 
 def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit, max_cells, rtol, close_ball,
                    volume_samples,
-                   plant_rtol, seed, target, probes, progress, falsify=False, falsify_seeds=None
+                   plant_rtol, seed, target, probes, progress, falsify=False, falsify_seeds=None, workers=1, ray=None
                    ) -> RegionCertificate:
     t0 = time.perf_counter()
     if isinstance(ball, str) and ball == "auto" and target is None:
@@ -463,7 +480,7 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
                             max_cells=max_cells,
                             rtol=rtol, close_ball=close_ball, volume_samples=volume_samples,
                             plant_rtol=plant_rtol, seed=seed, probes=probes, progress=progress,
-                            falsify=falsify, falsify_seeds=falsify_seeds)
+                            falsify=falsify, falsify_seeds=falsify_seeds, workers=workers, ray=ray)
     xlo, xhi, ulo, uhi, cl, Vm, Vfun, r, rt, source, n_probes = _setup(problem, policy, lyapunov, ball, plant_rtol,
                                                                         seed, margin)
     in_box, in_mode = _input_mode(cl, ulo, uhi)
@@ -474,10 +491,10 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
                         time_limit=None if time_limit is None else min(10.0, 0.25 * time_limit),
                         conditions=("state_box", "decrease", "ball_image") if in_box is None else CONDITIONS_ALL)
         candidates = fals.states()
-    res = search_level(cl, Vm, xlo, xhi, exempt=r, margin=margin, input_box=in_box, state_box=(xlo, xhi),
+    res = sharded_search_level(cl, Vm, xlo, xhi, exempt=r, margin=margin, input_box=in_box, state_box=(xlo, xhi),
                        target=target, rtol=rtol, time_limit=time_limit, max_cells=max_cells, seed=seed,
                        probes=probes,
-                       progress=progress, candidates=candidates)
+                       progress=progress, candidates=candidates, workers=workers, ray=ray)
     proven = float(torch.nextafter(torch.tensor(res.bound, dtype=F64), torch.tensor(0.0, dtype=F64)))
     proven = min(proven, res.refuted)
     status = res.status
@@ -517,7 +534,7 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
         is_lower_bound=bool(verified and target is None and status in ("time_limit", "cell_limit")),
         threads=torch.get_num_threads(), probes_checked=n_probes,
         plant_model="linear" if isinstance(cl, ClosedLoopModel) else f"traced {cl.traced.plant_name}.step",
-        falsification=fals, matrix=_matrix_of(lyapunov))
+        falsification=fals, matrix=_matrix_of(lyapunov), backend=res.backend, workers=res.workers)
 
 
 def _matrix_of(lyapunov) -> tuple:

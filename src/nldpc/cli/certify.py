@@ -74,6 +74,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", type=device_name, default=None, metavar="DEVICE",
                         help="torch device of the statistical certificate's rollouts, e.g. cuda (the formal "
                              "verification always runs on the CPU in float64, where its outward rounding holds)")
+    parser.add_argument("--workers", type=_positive_int, default=1, metavar="N",
+                        help="worker processes of the verifier's branch and bound (default 1; the verdict and "
+                             "levels do not depend on N beyond the search's rtol)")
+    parser.add_argument("--ray", nargs="?", const="auto", default=None, metavar="ADDRESS",
+                        help="run the branch and bound's shards on Ray: 'auto' (the default with no ADDRESS: a "
+                             "running cluster, else a local one), 'local' (a new local cluster with --workers CPUs) "
+                             "or a cluster address; needs pip install 'nldpc[ray]'")
     add_trust_argument(parser)
 
 
@@ -90,10 +97,15 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed, ball=args.ball, margin=args.margin, time_limit=args.time_limit,
             compare_time_limit=args.compare_time_limit, max_cells=args.max_cells, statistical=not args.no_statistical,
             formal=not args.no_formal, compare=not args.no_compare, device=args.device,
-            falsify=not args.no_falsify,
+            falsify=not args.no_falsify, workers=args.workers, ray=args.ray,
             progress=None if args.quiet else (lambda s: print(s, file=sys.stderr)),
             search_progress=None if args.quiet else SearchProgress(stream=sys.stderr))
     except ValueError as exc:  # includes CorruptFileError and UnsupportedModelError
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except ImportError as exc:  # an optional extra that is not installed (--ray)
+        if "pip install 'nldpc[" not in str(exc):
+            raise
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(report.statement())

@@ -1,0 +1,127 @@
+"""The verifier's branch and bound on one process, a 2-worker process pool and a local 2-worker Ray cluster.
+
+For each trained run (``--run``, or trained here from ``configs/double_integrator.toml`` and
+``configs/pvtol.toml`` with ``--train-epochs``): the ball is chosen once (the sampled ``"auto"``
+heuristic, or ``--ball``), then the same search (:func:`nldpc.certificates.parallel_search.sharded_search_level`
+on the learned ``V``, the same models :func:`~nldpc.certificates.verify_region` builds, no wall-clock
+limit, ``--max-cells`` cap; the largest level, or ``--level``) runs on each backend. Reported:
+status, proven and refuted level, cells, wall seconds, CPU seconds (this process plus the shards
+in the workers; worker start-up not included), speed-up in wall time against one process. The
+Ray cluster's start is timed apart (column "start s"); the process pool's start (the forkserver,
+paid once per process, and the workers) is inside its wall time. Prints Markdown (and writes it
+with ``--out``).
+
+Run (on a quiet machine)::
+
+    .venv/bin/python benchmarks/distributed_verify.py --train-epochs 300 --workers 2 \\
+        --out benchmarks/results/distributed_verify.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _bench  # noqa: E402
+
+import nldpc  # noqa: E402
+from nldpc.certificates.parallel_search import ray_session, sharded_search_level  # noqa: E402
+from nldpc.certificates.verify import _input_mode, _setup  # noqa: E402
+from nldpc.run.config import with_overrides  # noqa: E402
+
+CONFIGS = ("double_integrator.toml", "pvtol.toml")
+
+
+def train(config: Path, out: Path, epochs: int, tiny: bool) -> Path:
+    cfg = nldpc.load_config(config)
+    over = {"training": {"epochs": epochs, "lyapunov_epochs": epochs}}
+    if tiny:
+        over["initial_states"] = {"n_train": 64, "n_dev": 32, "n_test": 32}
+    cfg = with_overrides(cfg, **over)
+    print(f"training {config.name} ({epochs} epochs) into {out}", file=sys.stderr)
+    nldpc.train_run(cfg, out, progress=False)
+    return out
+
+
+def timed_search(setup: dict, level: float | None, max_cells: int, **backend) -> tuple:
+    w0, c0 = time.perf_counter(), time.process_time()
+    res = sharded_search_level(setup["cl"], setup["Vm"], setup["xlo"], setup["xhi"], exempt=setup["r"], margin=0.0,
+                               input_box=setup["in_box"], state_box=(setup["xlo"], setup["xhi"]), target=level,
+                               time_limit=None, max_cells=max_cells, seed=0, **backend)
+    return res, time.perf_counter() - w0, time.process_time() - c0 + res.worker_cpu
+
+
+def bench_run(run_dir: str, args) -> str:
+    run = nldpc.load(run_dir)
+    problem, policy, V = run.problem, run.policy.eval(), run.lyapunov.eval()
+    ball = args.ball if args.ball == "auto" else float(args.ball)
+    xlo, xhi, ulo, uhi, cl, Vm, _, r, _, source, _ = _setup(problem, policy, V, ball, None, 0, 0.0)
+    in_box, _ = _input_mode(cl, ulo, uhi)
+    setup = dict(cl=cl, Vm=Vm, xlo=xlo, xhi=xhi, r=r, in_box=in_box)
+    rows, base = [], None
+    k = args.workers
+    for name, opts in (("1 process", {}), (f"process pool, {k} workers", {"workers": k}),
+                       (f"Ray local, {k} workers", {"workers": k, "ray": "local"})):
+        start = "-"
+        if "ray" in opts:
+            s0 = time.perf_counter()
+            with ray_session("local", k):
+                start = f"{time.perf_counter() - s0:.1f}"
+                res, wall, cpu = timed_search(setup, args.level, args.max_cells, **opts)
+        else:
+            res, wall, cpu = timed_search(setup, args.level, args.max_cells, **opts)
+        base = base or wall
+        rows.append([name, res.backend, res.status, f"{res.bound:.6g}", f"{res.refuted:.6g}", res.cells,
+                     f"{wall:.1f}", f"{cpu:.1f}", start, f"{base / wall:.2f}"])
+        print(f"  {run.config.name}: {name}: {res.status}, bound {res.bound:.6g}, {wall:.1f} s", file=sys.stderr)
+    what = f"level {args.level:g}" if args.level is not None else "the largest level"
+    text = (f"\n### {run.config.name} (`{run_dir}`)\n\n{problem.nx} states; ball r = {r:.4g} ({source}); "
+            f"{what}, no time limit, at most {args.max_cells} cells.\n\n")
+    return text + _bench.table(["backend", "ran as", "status", "proven bound", "refuted", "cells", "wall s",
+                                "CPU s", "start s", "speed-up"], rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", action="append", default=None, help="trained run folder (repeatable)")
+    ap.add_argument("--train-epochs", type=int, default=None,
+                    help="train the double integrator and PVTOL configs with this many epochs instead of --run")
+    ap.add_argument("--workdir", default=None, help="where to train (default: a temporary folder)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--ball", default="auto", help="exempt box half-width, or 'auto'")
+    ap.add_argument("--level", type=float, default=None, help="prove this level instead of the largest")
+    ap.add_argument("--max-cells", type=int, default=2_000_000)
+    ap.add_argument("--tiny", action="store_true", help="a smoke run: tiny training sets, few cells")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    if args.tiny:
+        args.train_epochs, args.max_cells = args.train_epochs or 3, min(args.max_cells, 20_000)
+    runs = list(args.run or [])
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.train_epochs is not None:
+            work = Path(args.workdir or tmp)
+            runs += [str(train(_bench.ROOT / "configs" / c, work / Path(c).stem, args.train_epochs, args.tiny))
+                     for c in CONFIGS]
+        if not runs:
+            ap.error("give --run RUN_DIR (repeatable) or --train-epochs N")
+        text = _bench.header("Distributed verification: one process, a process pool, a local Ray cluster", argv,
+                             extra_versions=("ray",),
+                             notes=f"One torch thread per process; {args.workers} workers. Wall time includes "
+                                   "the process pool's start; the Ray cluster's start is the column 'start s'. "
+                                   "The levels are proven (sound bound propagation); the results agree "
+                                   "within the search's rtol = 1e-3 whatever the backend.")
+        for run_dir in runs:
+            text += bench_run(run_dir, args)
+    _bench.write(args.out, text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
