@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -47,7 +48,7 @@ from .networks import (
 )
 from .nonlinear import closed_loop_model
 from .parallel_search import check_workers, ray_session, sharded_search_level
-from .search import Counterexample, OpenBox
+from .search import Counterexample, OpenBox, search_level
 
 __all__ = ["RegionCertificate", "verify_region", "verify_level", "region_statement"]
 
@@ -491,10 +492,11 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
                         time_limit=None if time_limit is None else min(10.0, 0.25 * time_limit),
                         conditions=("state_box", "decrease", "ball_image") if in_box is None else CONDITIONS_ALL)
         candidates = fals.states()
-    res = sharded_search_level(cl, Vm, xlo, xhi, exempt=r, margin=margin, input_box=in_box, state_box=(xlo, xhi),
-                       target=target, rtol=rtol, time_limit=time_limit, max_cells=max_cells, seed=seed,
-                       probes=probes,
-                       progress=progress, candidates=candidates, workers=workers, ray=ray)
+    search = search_level if workers == 1 and ray is None else functools.partial(sharded_search_level,
+                                                                                   workers=workers, ray=ray)
+    res = search(cl, Vm, xlo, xhi, exempt=r, margin=margin, input_box=in_box, state_box=(xlo, xhi),
+                 target=target, rtol=rtol, time_limit=time_limit, max_cells=max_cells, seed=seed, probes=probes,
+                 progress=progress, candidates=candidates)
     proven = float(torch.nextafter(torch.tensor(res.bound, dtype=F64), torch.tensor(0.0, dtype=F64)))
     proven = min(proven, res.refuted)
     status = res.status
