@@ -1,9 +1,10 @@
 """The verifier's branch and bound sharded over worker processes: a process pool or a Ray cluster.
 
 :func:`sharded_search_level` runs the serial refinement (:func:`~nldpc.certificates.search._refine`)
-until ``8 * workers`` cells are open, deals them round-robin in key order into ``workers`` shards
-(so that each shard gets a like share of low and high keys) and runs the same loop on each shard
-in a worker, from the refuted level known at the split. The shards share two numbers through a
+until ``8 * workers`` cells are open, deals them round-robin in key order into ``4 * workers``
+shards (so that each shard gets a like share of low and high keys; four per worker, so that a
+worker whose shard ends early takes the next one) and runs the same loop on each shard in a
+worker, from the refuted level known when it starts. The shards share two numbers through a
 small shared object, polled once a round: the smallest refuted level (a counterexample in one
 shard lowers every shard's goal: early refutation) and the cells bounded by all of them (for
 ``max_cells``). The merge is exact bookkeeping: the proven bound is the minimum of the shards'
@@ -14,13 +15,14 @@ cells, so the merged bound is sound; the search stops on the same rules, so the 
 levels agree with the serial search's up to its ``rtol`` (which cells are refined in which order
 differs, hence not bit for bit).
 
-Backends: a :class:`concurrent.futures.ProcessPoolExecutor` with the ``"spawn"`` start method
-(no fork of a process holding torch's thread pools) and a ``multiprocessing`` array as the
-shared object; or Ray (``ray`` extra), the shards as tasks and the shared object an actor. The
-models travel pickled (the pool) or with Ray's serializer; a closed loop that the standard
-pickle cannot carry (a traced nonlinear plant) makes the pool run the search serially instead,
-with the reason recorded in ``backend``: the serial search is the one-worker case of the same
-search, so nothing about the result changes but the time.
+Backends: a :class:`concurrent.futures.ProcessPoolExecutor` with the ``"forkserver"`` start method
+(``"spawn"`` where there is none; never a fork of a process holding torch's thread pools; as with
+any of these, a script that searches needs the ``if __name__ == "__main__":`` guard) and a
+``multiprocessing`` array as the shared object; or Ray (``ray`` extra), the shards as tasks and
+the shared object an actor. The models travel pickled (the pool) or with Ray's serializer; a
+closed loop that the standard pickle cannot carry (a traced nonlinear plant) makes the pool run
+the search serially instead, with the reason recorded in ``backend``: the serial search is the
+one-worker case of the same search, so nothing about the result changes but the time.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from .search import INF, SearchResult, _finish, _Frontier, _refine, _Search, _st
 
 __all__ = ["sharded_search_level", "ray_session"]
 
+_PER_WORKER = 4  # shards per worker process
 _WORKER: dict = {}  # a pool worker's models and shared array, set once by its initializer
 _RAY_HINT = "the ray backend needs Ray: pip install 'nldpc[ray]'"
 
@@ -281,16 +284,18 @@ def sharded_refine(S: _Search, fr: _Frontier, *, t0: float, workers: int, ray: s
                    **opts) -> tuple[str, str, int]:
     """The refinement of :func:`~nldpc.certificates.search.search_level` over ``workers`` shards.
 
-    Returns ``(status, backend, shards)``; ``fr`` and ``S`` hold the merged result. A search that
+    Returns ``(status, backend, workers)``; ``fr`` and ``S`` hold the merged result. A search that
     ends before ``8 * workers`` cells are open never starts a worker.
     """
     if ray is not None:
         with ray_session(ray, workers) as rt:
-            shards = workers if workers > 1 else max(1, int(rt.cluster_resources().get("CPU", 1)))
-            status = _refine(S, fr, t0=t0, progress=progress, split_at=8 * shards, **opts)
+            if workers == 1:
+                workers = max(1, int(rt.cluster_resources().get("CPU", 1)))
+            status = _refine(S, fr, t0=t0, progress=progress, split_at=8 * workers, **opts)
             if status != "split":
-                return status, "ray (ended before the split)", shards
-            return _run_ray(rt, S, fr, t0=t0, shards=shards, progress=progress, opts=opts), "ray", shards
+                return status, "ray (ended before the split)", workers
+            return (_run_ray(rt, S, fr, t0=t0, shards=_PER_WORKER * workers, progress=progress, opts=opts), "ray",
+                    workers)
     status = _refine(S, fr, t0=t0, progress=progress, split_at=8 * workers, **opts)
     if status != "split":
         return status, "process pool (ended before the split)", workers
@@ -314,11 +319,14 @@ def _report(progress, t0: float, bound: float, shared_view, shards: list[_Fronti
 
 
 def _run_pool(payload: bytes, S: _Search, fr: _Frontier, *, t0: float, workers: int, progress, opts: dict) -> str:
-    ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload([__name__])  # the server imports torch once; each worker forks from it
-    arr = ctx.Array("d", [fr.c_hi] + [0.0] * workers)
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload([__name__])  # the server imports torch once; each worker forks from it
+    else:
+        ctx = mp.get_context("spawn")
+    arr = ctx.Array("d", [fr.c_hi] + [0.0] * (_PER_WORKER * workers))
     shared = _Shared(arr, S.cells)
-    shards, bound = _deal(fr, workers, fr.c_hi), fr.bound()
+    shards, bound = _deal(fr, _PER_WORKER * workers, fr.c_hi), fr.bound()
     fr.lo, fr.hi, fr.key = fr.lo[:0], fr.hi[:0], fr.key[:0]  # all dealt out; stuck and dropped stay here
     deadline, every = _deadline(t0, opts["time_limit"]), float(getattr(progress, "every", 10.0))
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_pool_init,
