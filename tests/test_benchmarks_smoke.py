@@ -175,3 +175,12 @@ def test_suite_table_marks_every_missed_floor():
     # A nonlinear problem: the cost against the nonlinear MPC, on the states it stabilizes.
     assert "(miss)" not in q_line and "| 1.020 |" in q_line and "8/10 NMPC" in q_line
     assert note == "* q: nonlinear MPC reference: SQP, 10 QPs per step at most"
+
+
+@pytest.mark.slow
+def test_distributed_verify(tmp_path):
+    """One process, a process pool and a local Ray cluster on tiny trained runs (no timing asserted)."""
+    text = _run("distributed_verify.py", tmp_path=tmp_path)
+    for row in ("| 1 process | serial |", "| process pool, 2 workers |", "| Ray local, 2 workers |"):
+        assert row in text
+    assert "### double_integrator" in text and "### pvtol" in text
