@@ -11,10 +11,16 @@ Ray cluster's start is timed apart (column "start s"); the process pool's start 
 paid once per process, and the workers) is inside its wall time. Prints Markdown (and writes it
 with ``--out``).
 
-Run (on a quiet machine)::
+Run (on a quiet machine, with fully trained runs)::
 
-    .venv/bin/python benchmarks/distributed_verify.py --train-epochs 300 --workers 2 \\
-        --out benchmarks/results/distributed_verify.md
+    .venv/bin/nldpc --threads 1 train configs/double_integrator.toml --out /tmp/di_run
+    .venv/bin/nldpc --threads 1 train configs/pvtol.toml --out /tmp/pvtol_run
+    .venv/bin/python benchmarks/distributed_verify.py --run /tmp/di_run --run /tmp/pvtol_run --workers 2 \\
+        --max-cells 5000000 --out benchmarks/results/distributed_verify.md
+
+A search that stops at the cell limit is not comparable across backends (which cells were refined
+differs); then prove a level instead, e.g. ``--level C_DI --level C_PVTOL`` with levels a little
+below the largest ones found (``--train-epochs N`` trains both configs here instead of ``--run``).
 """
 
 from __future__ import annotations
@@ -57,7 +63,7 @@ def timed_search(setup: dict, level: float | None, max_cells: int, **backend) ->
     return res, time.perf_counter() - w0, time.process_time() - c0 + res.worker_cpu
 
 
-def bench_run(run_dir: str, args) -> str:
+def bench_run(run_dir: str, level: float | None, args) -> str:
     run = nldpc.load(run_dir)
     problem, policy, V = run.problem, run.policy.eval(), run.lyapunov.eval()
     ball = args.ball if args.ball == "auto" else float(args.ball)
@@ -73,14 +79,14 @@ def bench_run(run_dir: str, args) -> str:
             s0 = time.perf_counter()
             with ray_session("local", k):
                 start = f"{time.perf_counter() - s0:.1f}"
-                res, wall, cpu = timed_search(setup, args.level, args.max_cells, **opts)
+                res, wall, cpu = timed_search(setup, level, args.max_cells, **opts)
         else:
-            res, wall, cpu = timed_search(setup, args.level, args.max_cells, **opts)
+            res, wall, cpu = timed_search(setup, level, args.max_cells, **opts)
         base = base or wall
         rows.append([name, res.backend, res.status, f"{res.bound:.6g}", f"{res.refuted:.6g}", res.cells,
                      f"{wall:.1f}", f"{cpu:.1f}", start, f"{base / wall:.2f}"])
         print(f"  {run.config.name}: {name}: {res.status}, bound {res.bound:.6g}, {wall:.1f} s", file=sys.stderr)
-    what = f"level {args.level:g}" if args.level is not None else "the largest level"
+    what = f"level {level:g}" if level is not None else "the largest level"
     text = (f"\n### {run.config.name} (`{run_dir}`)\n\n{problem.nx} states; ball r = {r:.4g} ({source}); "
             f"{what}, no time limit, at most {args.max_cells} cells.\n\n")
     return text + _bench.table(["backend", "ran as", "status", "proven bound", "refuted", "cells", "wall s",
@@ -95,7 +101,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workdir", default=None, help="where to train (default: a temporary folder)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--ball", default="auto", help="exempt box half-width, or 'auto'")
-    ap.add_argument("--level", type=float, default=None, help="prove this level instead of the largest")
+    ap.add_argument("--level", type=float, action="append", default=None,
+                    help="prove this level instead of the largest: one for every run, or one per run in order "
+                         "(the double integrator, then PVTOL with --train-epochs)")
     ap.add_argument("--max-cells", type=int, default=2_000_000)
     ap.add_argument("--tiny", action="store_true", help="a smoke run: tiny training sets, few cells")
     ap.add_argument("--out", default=None)
@@ -117,8 +125,11 @@ def main(argv: list[str] | None = None) -> int:
                                    "the process pool's start; the Ray cluster's start is the column 'start s'. "
                                    "The levels are proven (sound bound propagation); the results agree "
                                    "within the search's rtol = 1e-3 whatever the backend.")
-        for run_dir in runs:
-            text += bench_run(run_dir, args)
+        levels = args.level or [None]
+        if len(levels) not in (1, len(runs)):
+            ap.error(f"--level: expected one value or one per run ({len(runs)}), got {len(levels)}")
+        for run_dir, level in zip(runs, levels * len(runs) if len(levels) == 1 else levels, strict=True):
+            text += bench_run(run_dir, level, args)
     _bench.write(args.out, text)
     return 0
 
