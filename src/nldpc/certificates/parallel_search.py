@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .search import INF, SearchResult, _finish, _Frontier, _refine, _Search, _start, search_level
+from .search import INF, SearchResult, _finish, _Frontier, _refine, _Search, _start, _tighten_inner, search_level
 
 __all__ = ["sharded_search_level", "ray_session"]
 
@@ -233,7 +233,8 @@ def sharded_search_level(cl, V, lo, hi, *, workers: int = 1, ray: str | None = N
         return search_level(cl, V, lo, hi, progress=progress, **kwargs)
     S, fr, t0, opts, inner_time = _start(cl, V, lo, hi, **{"input_box": None, "state_box": None,
                                                            **_SEARCH_DEFAULTS, **kwargs})
-    status, backend, used = sharded_refine(S, fr, t0=t0, progress=progress, workers=workers, ray=ray, **opts)
+    status, backend, used = sharded_refine(S, fr, t0=t0, progress=progress, workers=workers, ray=ray,
+                                           inner_time=inner_time, **opts)
     return _finish(S, fr, status, t0=t0, inner_time=inner_time, backend=backend, workers=used, **opts)
 
 
@@ -283,11 +284,15 @@ def _payload(S: _Search) -> bytes | str:
 
 
 def sharded_refine(S: _Search, fr: _Frontier, *, t0: float, workers: int, ray: str | None, progress=None,
-                   **opts) -> tuple[str, str, int]:
+                   inner_time: float = INF, **opts) -> tuple[str, str, int]:
     """The refinement of :func:`~nldpc.certificates.search.search_level` over ``workers`` shards.
 
     Returns ``(status, backend, workers)``; ``fr`` and ``S`` hold the merged result. A search that
-    ends before ``8 * workers`` cells are open never starts a worker.
+    ends before ``8 * workers`` cells are open never starts a worker. After the merge the same
+    workers tighten the ball's image (:func:`~nldpc.certificates.search._tighten_inner`) on their
+    share of the ball's cells, to the merged level: the cells are refined each on its own, so this
+    is the serial tightening's work dealt out; the parent's pass in ``_finish`` then finds them
+    done (or goes on where a share stopped at its time or cell budget).
     """
     if ray is not None:
         with ray_session(ray, workers) as rt:
@@ -296,8 +301,9 @@ def sharded_refine(S: _Search, fr: _Frontier, *, t0: float, workers: int, ray: s
             status = _refine(S, fr, t0=t0, progress=progress, split_at=8 * workers, **opts)
             if status != "split":
                 return status, "ray (ended before the split)", workers
-            return (_run_ray(rt, S, fr, t0=t0, shards=_PER_WORKER * workers, progress=progress, opts=opts), "ray",
-                    workers)
+            status = _run_ray(rt, S, fr, t0=t0, shards=_PER_WORKER * workers, progress=progress, opts=opts,
+                              inner_time=inner_time)
+            return status, "ray", workers
     status = _refine(S, fr, t0=t0, progress=progress, split_at=8 * workers, **opts)
     if status != "split":
         return status, "process pool (ended before the split)", workers
@@ -306,7 +312,8 @@ def sharded_refine(S: _Search, fr: _Frontier, *, t0: float, workers: int, ray: s
         warnings.warn(f"workers={workers}: {payload}; running the search serially (the same search, one "
                       "worker; the ray backend's serializer can carry it)", RuntimeWarning, stacklevel=3)
         return _refine(S, fr, t0=t0, progress=progress, **opts), f"serial ({payload})", 1
-    return _run_pool(payload, S, fr, t0=t0, workers=workers, progress=progress, opts=opts), "process pool", workers
+    status = _run_pool(payload, S, fr, t0=t0, workers=workers, progress=progress, opts=opts, inner_time=inner_time)
+    return status, "process pool", workers
 
 
 def _deadline(t0: float, time_limit: float) -> float:
@@ -320,7 +327,8 @@ def _report(progress, t0: float, bound: float, shared_view, shards: list[_Fronti
         progress(time.perf_counter() - t0, bound, level, sum(int(s.key.numel()) for s in shards), cells)
 
 
-def _run_pool(payload: bytes, S: _Search, fr: _Frontier, *, t0: float, workers: int, progress, opts: dict) -> str:
+def _run_pool(payload: bytes, S: _Search, fr: _Frontier, *, t0: float, workers: int, progress, opts: dict,
+              inner_time: float) -> str:
     if "forkserver" in mp.get_all_start_methods():
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload([__name__])  # the server imports torch once; each worker forks from it
@@ -336,11 +344,14 @@ def _run_pool(payload: bytes, S: _Search, fr: _Frontier, *, t0: float, workers: 
         futs = [pool.submit(_pool_shard, j, s, opts, deadline) for j, s in enumerate(shards)]
         while cf.wait(futs, timeout=every).not_done:
             _report(progress, t0, bound, shared.view, shards)
-        results = [f.result() for f in futs]
-    return _merge(S, fr, results, opts["target"])
+        status = _merge(S, fr, [f.result() for f in futs], opts["target"])
+        jobs = _inner_jobs(fr, workers, inner_time, opts)
+        if jobs:
+            _gather_inner(S, fr, [f.result() for f in [pool.submit(_pool_tighten, *job) for job in jobs]])
+    return status
 
 
-def _run_ray(rt, S: _Search, fr: _Frontier, *, t0: float, shards: int, progress, opts: dict) -> str:
+def _run_ray(rt, S: _Search, fr: _Frontier, *, t0: float, shards: int, progress, opts: dict, inner_time: float) -> str:
     actor = rt.remote(num_cpus=0)(_RayShared).remote(fr.c_hi, shards, S.cells)
     task = rt.remote(num_cpus=1)(_ray_shard)
     problem = rt.put(_Problem.of(S))
@@ -352,4 +363,44 @@ def _run_ray(rt, S: _Search, fr: _Frontier, *, t0: float, shards: int, progress,
         _report(progress, t0, bound, lambda: rt.get(actor.view.remote()), parts)
     results = rt.get(refs)
     rt.kill(actor)
-    return _merge(S, fr, results, opts["target"])
+    status = _merge(S, fr, results, opts["target"])
+    jobs = _inner_jobs(fr, shards, inner_time, opts)
+    if jobs:
+        tighten = rt.remote(num_cpus=1)(_tighten_part)
+        _gather_inner(S, fr, rt.get([tighten.remote(problem, *job) for job in jobs]))
+    return status
+
+
+def _inner_jobs(fr: _Frontier, parts: int, inner_time: float, opts: dict) -> list[tuple]:
+    """The ball's settled cells in ``parts`` shares (round-robin by their bound of ``V(F(x))``,
+    highest first) with the merged level, the deadline and a share of ``max_cells``."""
+    level = fr.bound()
+    if not (opts["check_inner"] and fr.inner and level < INF):
+        return []
+    v, vf, lo, hi = (torch.cat(c) for c in zip(*fr.inner, strict=True))
+    order = torch.argsort(vf, descending=True, stable=True)
+    deadline = time.time() + inner_time if inner_time < INF else INF
+    return [(tuple(t[order[j::parts]] for t in (v, vf, lo, hi)), level, deadline, opts["batch"],
+             max(1, opts["max_cells"] // parts)) for j in range(parts)]
+
+
+def _tighten_part(problem: _Problem, part: tuple, level: float, deadline: float, batch: int, max_cells: int):
+    """A worker's share of the ball's tightening: ``((V_lo, VF_hi, lo, hi), cells, CPU seconds)``."""
+    torch.set_num_threads(1)
+    cpu = time.process_time()
+    S = problem.search()
+    left = deadline - time.time() if deadline < INF else INF
+    out = _tighten_inner(S, *part, level, deadline=time.perf_counter() + max(left, 0.0), batch=batch,
+                         max_cells=max_cells)
+    return out, S.cells, time.process_time() - cpu
+
+
+def _pool_tighten(part: tuple, level: float, deadline: float, batch: int, max_cells: int):
+    return _tighten_part(_WORKER["problem"], part, level, deadline, batch, max_cells)
+
+
+def _gather_inner(S: _Search, fr: _Frontier, results: list) -> None:
+    fr.inner = [r[0] for r in results]
+    for _, cells, cpu in results:
+        S.cells += cells
+        S.worker_cpu += cpu
