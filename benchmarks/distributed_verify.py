@@ -41,6 +41,7 @@ from nldpc.certificates.parallel_search import ray_session, sharded_search_level
 from nldpc.certificates.verify import _input_mode, _setup  # noqa: E402
 from nldpc.run.config import with_overrides  # noqa: E402
 
+INF = float("inf")
 CONFIGS = ("double_integrator.toml", "pvtol.toml")
 
 
@@ -83,14 +84,15 @@ def bench_run(run_dir: str, level: float | None, args) -> str:
         else:
             res, wall, cpu = timed_search(setup, level, args.max_cells, **opts)
         base = base or wall
-        rows.append([name, res.backend, res.status, f"{res.bound:.6g}", f"{res.refuted:.6g}", res.cells,
+        ball = "holds" if res.inner_level <= min(res.bound, level or INF) else f"fails ({res.inner_level:.4g})"
+        rows.append([name, res.backend, res.status, f"{res.bound:.6g}", f"{res.refuted:.6g}", ball, res.cells,
                      f"{wall:.1f}", f"{cpu:.1f}", start, f"{base / wall:.2f}"])
         print(f"  {run.config.name}: {name}: {res.status}, bound {res.bound:.6g}, {wall:.1f} s", file=sys.stderr)
     what = f"level {level:g}" if level is not None else "the largest level"
     text = (f"\n### {run.config.name} (`{run_dir}`)\n\n{problem.nx} states; ball r = {r:.4g} ({source}); "
             f"{what}, no time limit, at most {args.max_cells} cells.\n\n")
-    return text + _bench.table(["backend", "ran as", "status", "proven bound", "refuted", "cells", "wall s",
-                                "CPU s", "start s", "speed-up"], rows)
+    return text + _bench.table(["backend", "ran as", "status", "proven bound", "refuted", "ball image (d)", "cells",
+                                "wall s", "CPU s", "start s", "speed-up"], rows)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -403,4 +403,5 @@ def _gather_inner(S: _Search, fr: _Frontier, results: list) -> None:
     fr.inner = [r[0] for r in results]
     for _, cells, cpu in results:
         S.cells += cells
+        S.tightened += cells  # the parent's pass gets only what is left of max_cells
         S.worker_cpu += cpu

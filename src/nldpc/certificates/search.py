@@ -101,6 +101,7 @@ class _Search:
         self.scale = (hi - lo).clamp(min=1e-300)
         self.cells = 0
         self.worker_cpu = 0.0  # CPU seconds of a sharded search's shards, in their workers
+        self.tightened = 0  # cells the workers already bounded for the ball's tightening (of max_cells)
         self.settled_V: list[torch.Tensor] = []  # V_lo and sup dV of the cells settled as decreasing
         self.settled_dV: list[torch.Tensor] = []
 
@@ -483,7 +484,7 @@ def _finish(S: _Search, fr: _Frontier, status: str, *, t0: float, check_inner: b
     if check_inner and fr.inner:
         deadline = time.perf_counter() + inner_time
         v, vf, blo, bhi = _tighten_inner(S, *(torch.cat(part) for part in zip(*fr.inner, strict=True)), c_lo,
-                                         deadline=deadline, batch=batch, max_cells=max_cells)
+                                         deadline=deadline, batch=batch, max_cells=max_cells - S.tightened)
         meet = v < c_lo  # only cells that can meet {V <= c} for c below the bound matter
         inner_level = float(vf[meet].max()) if bool(meet.any()) else 0.0
     allk = torch.cat([fr.key, fr.stuck_key])
