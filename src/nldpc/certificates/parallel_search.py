@@ -1,21 +1,23 @@
 """The verifier's branch and bound sharded over worker processes: a process pool or a Ray cluster.
 
-:func:`sharded_search_level` runs the serial refinement (:func:`~nldpc.certificates.search._refine`)
-until ``8 * workers`` cells are open, deals them round-robin in key order into one shard per
-worker (so that each shard gets a like share of low and high keys; all shards run at once, so
-that under a cell or time limit every one of them is refined lowest key first, as the serial
-search would) and runs the same loop on each shard in a worker, from the refuted level known at
-the split. The shards share two numbers through a
-small shared object, polled once a round: the smallest refuted level (a counterexample in one
-shard lowers every shard's goal: early refutation) and the cells bounded by all of them (for
+:func:`sharded_search_level` runs the serial refinement
+(:func:`~nldpc.certificates.search._refine`) until ``8 * workers`` cells are open, deals them
+round-robin in key order into one shard per worker (so that each shard gets a like share of low
+and high keys; all shards run at once, so that under a cell or time limit every one of them is
+refined lowest key first, as the serial search would) and runs the same loop on each shard in a
+worker, from the refuted level known at the split. The shards share two numbers through a small
+shared object, polled once a round: the smallest refuted level (a counterexample in one shard
+lowers every shard's goal: early refutation) and the cells bounded by all of them (for
 ``max_cells``). The merge is exact bookkeeping: the proven bound is the minimum of the shards'
 bounds and of what the warm-up dropped, the refuted level the minimum, counterexamples and the
-ball's cells are gathered, and the ball's tightening runs in this process on the gathered cells,
-as in the serial search. Every shard's bound is sound for its cells, the shards partition the open
-cells, so the merged bound is sound; the search stops on the same rules, so the verdict and the
-levels of a search that converges (or settles its target) agree with the serial search's up to its
-``rtol`` (which cells are refined in which order differs, hence not bit for bit); one stopped by
-the cell or time limit has a sound bound that can differ by more.
+ball's cells are gathered; then the same workers tighten the ball's image on shares of the ball's
+cells to the merged level (each cell is refined on its own, so this is the serial tightening's
+work dealt out), and this process finishes what a share's budget left. Every shard's bound is
+sound for its cells, the shards partition the open cells, so the merged bound is sound; the search
+stops on the same rules, so the verdict and the levels of a search that converges (or settles its
+target) agree with the serial search's up to its ``rtol`` (which cells are refined in which order
+differs, hence not bit for bit); one stopped by the cell or time limit has a sound bound that can
+differ by more.
 
 Backends: a :class:`concurrent.futures.ProcessPoolExecutor` with the ``"forkserver"`` start method
 (``"spawn"`` where there is none; never a fork of a process holding torch's thread pools; as with
