@@ -414,3 +414,46 @@ def test_quad_diff_upper_covers_the_rounding_of_the_deviation_term(diagonal):
         assert bound >= exact, (m, float(bound - exact))
         if diagonal:
             assert bound - exact <= TIGHT * exact, (m, float(bound - exact))
+
+
+def _cancelling_case(kind: str, n: int, M: int, seed: int):
+    """Cells where every term of ``y'Py - x'Px`` cancels to a few ulps (found by
+    ``benchmarks/quad_margin_search.py``): ``y = x (1 + j 2^-52)`` entrywise with small integers ``j``.
+
+    ``"H"``: no centre (``h = 0``), only the quadratic part ``H = Gy' P Gy - Gx' P Gx`` is left, and its
+    float64 value is rounding noise of the size of its exact value. ``"balanced"``: ``|h| = |G|``, where
+    the margins of ``c0``, ``lin`` and ``H`` are of one size. Scales of ``P`` and of the cells span
+    ``1e-9 .. 1e8``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    ulp = 2.0**-52
+    scale = 10.0 ** (-9 + 17 * torch.rand(M, 1, generator=g, dtype=F64))
+    rad = scale * (0.5 + torch.rand(M, n, generator=g, dtype=F64))
+    hx = torch.zeros(M, n, dtype=F64) if kind == "H" else torch.where(torch.rand(M, n, generator=g) < 0.5, -rad, rad)
+    Gx = torch.diag_embed(rad)
+    Gy = Gx * (1 + torch.randint(-4, 5, (M, n, n), generator=g).to(F64) * ulp)
+    hy = hx * (1 + torch.randint(-4, 5, (M, n), generator=g).to(F64) * ulp)
+    R = (2 * torch.rand(n, n, generator=g, dtype=F64) - 1) * 10.0 ** (4 * torch.rand(n, n, generator=g, dtype=F64) - 2)
+    P = R @ R.T + 1e-2 * torch.eye(n, dtype=F64)
+    P = 0.5 * (P + P.T)
+    return P, LinBounds.cells(hx, rad), _affine_in_s(Gy, hy)
+
+
+@pytest.mark.parametrize(("kind", "n"), [("H", 1), ("H", 2), ("balanced", 1), ("balanced", 2)])
+def test_quad_diff_upper_covers_rounding_when_every_term_cancels(kind, n):
+    # The exact maximum is a few ulps of the terms' magnitude (positive or negative), the float64 H,
+    # lin and c0 are as large as their own rounding errors: only the a-priori margins (eH for H; eH,
+    # e_lin and e_c0 together in the balanced case) keep the bound above it. Killed: a margin with a
+    # wrong sign (mutmut quad_diff_upper 73, 133, 134; tests/MUTANTS.md).
+    P, xb, yb = _cancelling_case(kind, n, 60, 70 + 2 * n + (kind == "H"))
+    _check(P, xb, yb, tight=False)
+    # the inputs are adversarial: on some cells the plain float64 quadratic part, rounded one ulp up,
+    # is still below the exact one
+    Gy, Gx = yb.C[:, :n].permute(2, 0, 1), xb.C[:, :n].permute(2, 0, 1)
+    H = Gy.transpose(1, 2) @ P @ Gy - Gx.transpose(1, 2) @ P @ Gx
+    below = 0
+    for m in range(xb.M):
+        Q, _, _ = _difference_form(P, xb, yb, m)
+        h00 = float(torch.nextafter(H[m, 0, 0], torch.tensor(float("inf"), dtype=F64)))
+        below += Fr(h00) < Q[0][0]
+    assert below > 0

@@ -1,0 +1,354 @@
+"""Exact-arithmetic checks of the verifier's network models (``certificates/networks.py``), issue 20.
+
+Written against the survivors of the mutmut run on ``networks.py`` (tests/MUTANTS.md). The function
+each model claims to bound is evaluated from the module's own stored weights in exact arithmetic
+(``fractions.Fraction`` for the piecewise-linear and rational parts, 200-bit ``mpmath`` for
+``softplus``); every bound band ``C(s) -+ D(s)`` must contain it at the box's vertices and at
+random points of each cell with zero slack, and on zero-radius cells it must also be tight (a few
+hundred ``u`` of the terms), so that a model made looser than rounding fails too.
+"""
+
+from __future__ import annotations
+
+import itertools
+from fractions import Fraction as Fr
+
+import mpmath
+import numpy as np
+import pytest
+import torch
+
+import nldpc
+from nldpc.certificates.bounds import LinBounds
+from nldpc.certificates.networks import ICNNModel, PolicyModel, QuadraticModel, _point, closed_loop_model
+from nldpc.nn.lyapunov import describe_lyapunov
+from nldpc.nn.policy import describe_policy
+
+F64 = torch.float64
+mpmath.mp.prec = 200
+
+
+def _fr(t) -> Fr:
+    return Fr(float(t))
+
+
+def _points(n: int, M: int, seed: int) -> list[list[Fr]]:
+    """The vertices of ``[-1, 1]^n``, its centre and a few random (exact float) interior points."""
+    g = torch.Generator().manual_seed(seed)
+    pts = [[Fr(v) for v in p] for p in itertools.product((-1, 1), repeat=n)] + [[Fr(0)] * n]
+    pts += [[_fr(v) for v in row] for row in (2 * torch.rand(4, n, generator=g, dtype=F64) - 1)]
+    return pts
+
+
+def _band(b: LinBounds, i: int, m: int, s) -> tuple:
+    """Lower and upper end of the band of entry ``i`` on cell ``m`` at ``s``, exactly."""
+    n = b.n
+    c = sum(_fr(b.C[i, j, m]) * s[j] for j in range(n)) + _fr(b.C[i, n, m])
+    d = sum(_fr(b.D[i, j, m]) * s[j] for j in range(n)) + _fr(b.D[i, n, m])
+    return c - d, c + d
+
+
+def _contains(b: LinBounds, i: int, m: int, s, value) -> None:
+    lo, hi = _band(b, i, m, s)
+    if isinstance(value, mpmath.mpf):
+        lo, hi = (mpmath.mpf(v.numerator) / v.denominator for v in (lo, hi))
+    assert lo <= value <= hi, (i, m, [float(v) for v in s], float(lo - value), float(hi - value))
+
+
+# ---------------------------------------------------------------------------------------------
+# the policy's first action
+
+
+def _act_exact(name: str, params: dict, v):
+    if name == "relu":
+        return max(v, 0 * v)
+    if name == "leaky_relu":
+        a = type(v)(params["slope"]) if isinstance(v, Fr) else mpmath.mpf(params["slope"])
+        return v if v >= 0 else a * v
+    if name == "smooth_relu":
+        d = Fr(params["d"]) if isinstance(v, Fr) else mpmath.mpf(params["d"])
+        return 0 * v if v <= 0 else (v * v / (2 * d) if v < d else v - d / 2)
+    if name == "tanh":
+        return mpmath.tanh(v)
+    raise AssertionError(name)
+
+
+def _policy_exact(pol: nldpc.MLPPolicy, x: list) -> tuple:
+    """``(net(x / s)[:nu], raw u0, sat(u0))`` of the module's stored weights, exactly (mpmath for tanh)."""
+    d = describe_policy(pol)
+    conv = _fr if d.activation is None or d.activation.name != "tanh" else (lambda t: mpmath.mpf(float(t)))
+    params = dict(d.activation.params) if d.activation is not None else {}
+
+    def net(z):
+        for i, lin in enumerate(d.layers):
+            W, b = lin.weight.detach(), lin.bias.detach() if lin.bias is not None else None
+            z = [sum(conv(W[r, c]) * z[c] for c in range(len(z))) + (conv(b[r]) if b is not None else 0)
+                 for r in range(W.shape[0])]
+            if i < len(d.layers) - 1:
+                z = [_act_exact(d.activation.name, params, v) for v in z]
+        return z[: d.nu]
+
+    s = [conv(v) for v in d.input_scale.detach()]
+    out = net([x[j] / s[j] for j in range(d.nx)])
+    raw = list(out)
+    if d.zero_at_origin:
+        raw = [a - b for a, b in zip(raw, net([conv(0)] * d.nx), strict=True)]
+    if d.base_gains is not None:
+        K = d.base_gains[0].detach()
+        raw = [raw[i] + sum(conv(K[i, j]) * x[j] for j in range(d.nx)) for i in range(d.nu)]
+    if d.saturation == "clamp":
+        lo, hi = [conv(v) for v in d.u_lower.detach()], [conv(v) for v in d.u_upper.detach()]
+        u = [min(max(r, lo[i]), hi[i]) for i, r in enumerate(raw)]
+    elif d.saturation == "tanh":
+        lo, hi = [mpmath.mpf(float(v)) for v in d.u_lower.detach()], [mpmath.mpf(float(v)) for v in d.u_upper.detach()]
+        u = [hi[i] * mpmath.tanh(r / hi[i]) if r >= 0 else lo[i] * mpmath.tanh(r / lo[i]) for i, r in enumerate(raw)]
+    else:
+        u = raw
+    return out, raw, u
+
+
+def _make_policy(act: str, sat: str, seed: int) -> nldpc.MLPPolicy:
+    torch.manual_seed(seed)
+    pol = nldpc.MLPPolicy(2, 1, 2, layers=2, width=4, activation_name=act, saturation=sat, u_lower=[-0.6],
+                          u_upper=[0.5], zero_at_origin=True, base_gains=np.array([[[0.3, -0.7]], [[0.1, 0.2]]]),
+                          input_scale=[0.3, 3.0])
+    with torch.no_grad():  # decimal-like float32 weights, biases that move the kinks into the cells
+        for p in pol.net.parameters():
+            p.mul_(3.0).add_(0.1)
+    return pol.eval()
+
+
+CASES = [("relu", "clamp"), ("leaky_relu", "none"), ("smooth_relu", "clamp"), ("tanh", "tanh"), ("relu", "tanh")]
+
+
+@pytest.mark.parametrize(("act", "sat"), CASES)
+def test_policy_bands_contain_the_exact_action_and_are_tight_at_points(act, sat):
+    pol = _make_policy(act, sat, 5)
+    model = PolicyModel.from_module(pol)
+    centre = torch.tensor([[0.0, 0.0], [0.4, -0.3], [-0.7, 0.9], [0.15, 0.05]], dtype=F64)
+    radius = torch.tensor([[0.3, 0.2], [0.1, 0.4], [0.05, 0.05], [1e-3, 2e-3]], dtype=F64)
+    xb = LinBounds.cells(centre, radius)
+    net, (raw, u) = model.net_bounds(xb), model.bounds(xb)
+    for m in range(xb.M):
+        for s in _points(2, xb.M, m):
+            x = [_fr(centre[m, j]) + _fr(radius[m, j]) * s[j] for j in range(2)]
+            if act == "tanh" or sat == "tanh":
+                x = [mpmath.mpf(v.numerator) / v.denominator for v in x]
+            e_net, e_raw, e_u = _policy_exact(pol, x)
+            _contains(net, 0, m, s, e_net[0])
+            _contains(raw, 0, m, s, e_raw[0])
+            _contains(u, 0, m, s, e_u[0])
+    # zero-radius cells: rigorous enclosures, tight to rounding
+    pts = torch.tensor([[0.0, 0.0], [0.1, -0.2], [1.3, 0.7], [-2.0, 0.4], [1e-3, -1e-3]], dtype=F64)
+    pb = _point(pts)
+    raw, u = model.bounds(pb)
+    for m in range(pts.shape[0]):
+        x = [_fr(v) for v in pts[m]]
+        if act == "tanh" or sat == "tanh":
+            x = [mpmath.mpf(float(v)) for v in pts[m]]
+        _, e_raw, e_u = _policy_exact(pol, x)
+        for b, e in ((raw, e_raw[0]), (u, e_u[0])):
+            lo, hi = b.concretize()
+            if isinstance(e, mpmath.mpf):
+                assert mpmath.mpf(float(lo[0, m])) <= e <= mpmath.mpf(float(hi[0, m])), m
+            else:
+                assert _fr(lo[0, m]) <= e <= _fr(hi[0, m]), m
+            assert float(hi[0, m] - lo[0, m]) <= 1e-12 * (1 + abs(float(e))), (m, float(hi[0, m] - lo[0, m]))
+
+
+def test_policy_without_scale_offset_or_gains_is_exact_at_points():
+    # no input scale (no first-layer radius), no zero_at_origin, no base law: the enclosure of a ReLU
+    # net at a point is only the rounding of its affine layers
+    torch.manual_seed(3)
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=3).eval()
+    model = PolicyModel.from_module(pol)
+    assert model.first_rad is None and model.offset is None and model.K is None and model.saturation is None
+    pts = torch.tensor([[0.3, -0.1], [2.0, 5.0]], dtype=F64)
+    raw, u = model.bounds(_point(pts))
+    assert u is raw
+    for m in range(2):
+        _, e, _ = _policy_exact(pol, [_fr(v) for v in pts[m]])
+        lo, hi = raw.concretize()
+        assert _fr(lo[0, m]) <= e[0] <= _fr(hi[0, m])
+        assert float(hi[0, m] - lo[0, m]) <= 1e-13 * (1 + abs(float(e[0])))
+
+
+# ---------------------------------------------------------------------------------------------
+# Lyapunov models: quadratic and ICNN
+
+
+def _quad_exact(P, y) -> Fr:
+    n = len(y)
+    return sum(y[i] * P[i][j] * y[j] for i in range(n) for j in range(n))
+
+
+def _affine_cells(G: torch.Tensor, h: torch.Tensor) -> LinBounds:
+    """``y = G[m] s + h[m]`` with no deviation, ``G (M, k, n)``, ``h (M, k)``."""
+    C = torch.cat([G, h[:, :, None]], 2).permute(1, 2, 0).contiguous()
+    return LinBounds(C, torch.zeros_like(C))
+
+
+def _cells_and_image(seed: int, n: int = 2, M: int = 5):
+    g = torch.Generator().manual_seed(seed)
+    centre = (2 * torch.rand(M, n, generator=g, dtype=F64) - 1) * 2
+    centre[0] = 0.0
+    radius = torch.rand(M, n, generator=g, dtype=F64) * 0.3 + 1e-3
+    radius[-1] = 0.0  # a point
+    xb = LinBounds.cells(centre, radius)
+    A = torch.tensor([[0.7, 0.2], [-0.3, 0.6]], dtype=F64)
+    fb = _affine_cells(A @ torch.diag_embed(radius), centre @ A.T + 0.01)
+    return xb, fb, centre, radius, A
+
+
+def _x_at(centre, radius, m, s):
+    return [_fr(centre[m, j]) + _fr(radius[m, j]) * s[j] for j in range(len(s))]
+
+
+@pytest.mark.parametrize("learned", [False, True])
+def test_quadratic_model_bands_lower_and_decrease_contain_the_exact_values(learned):
+    if learned:  # P = L L' + eps I from the module's float32 L, in exact arithmetic
+        torch.manual_seed(4)
+        V = nldpc.QuadraticLyapunov(2, eps=0.1)
+        with torch.no_grad():
+            V.L.copy_(torch.tensor([[1.1, 0.0], [0.3, 0.7]]))
+        model = QuadraticModel.from_module(V)
+        d = describe_lyapunov(V)
+        L = [[_fr(v) for v in row] for row in d.L.detach()]
+        P = [[sum(L[i][k] * L[j][k] for k in range(2)) + (_fr(d.eps) if i == j else 0) for j in range(2)]
+             for i in range(2)]
+    else:  # a decimal P, stored in float64
+        Pt = torch.tensor([[2.1, -0.3], [-0.3, 0.9]], dtype=F64)
+        model = QuadraticModel.from_matrix(Pt)
+        P = [[_fr(v) for v in row] for row in Pt]
+    xb, fb, centre, radius, A = _cells_and_image(7)
+    vx = model.bounds(xb)
+    vx2, vf, sup_diff = model.pair(xb, fb)
+    low = model.lower(xb, vx)
+    for m in range(xb.M):
+        vals = []
+        for s in _points(2, xb.M, m):
+            x = _x_at(centre, radius, m, s)
+            y = [_band(fb, i, m, s)[0] for i in range(2)]  # fb has no deviation: y exactly
+            vxe, vfe = _quad_exact(P, x), _quad_exact(P, y)
+            for b, e in ((vx, vxe), (vx2, vxe), (vf, vfe)):
+                _contains(b, 0, m, s, e)
+            assert _fr(sup_diff[m]) >= vfe - vxe, m
+            vals.append(vxe)
+        assert _fr(low[m]) <= min(vals), m
+    # tight at the point cell and at the origin (V = 0 there)
+    lo, hi = vx.concretize()
+    m = xb.M - 1
+    e = _quad_exact(P, _x_at(centre, radius, m, [Fr(0)] * 2))
+    assert float(hi[0, m] - lo[0, m]) <= 1e-12 * float(e)
+    assert float(hi[0, 0]) <= 1.0 * float(radius[0].square().sum()) * 4  # small near 0: no inflated remainder
+    assert float(low[0]) <= 0.0
+
+
+def _softplus(x: float) -> mpmath.mpf:
+    return mpmath.log1p(mpmath.exp(mpmath.mpf(x)))
+
+
+def _icnn_exact(V: nldpc.ICNNLyapunov, y: list) -> mpmath.mpf:
+    """``V(y)`` of the module's stored weights in 200-bit arithmetic (``grad g(0)`` by forward mode)."""
+    d = describe_lyapunov(V)
+    ap = dict(d.activation.params)
+    op = dict(d.out_activation.params) if d.out_activation is not None else {}
+    Us = [[[_softplus(float(v)) for v in row] for row in raw.detach()] for raw in d.U_raw]
+
+    def dact(v):
+        if d.activation.name == "relu":
+            return mpmath.mpf(1) if v > 0 else mpmath.mpf(0)
+        if d.activation.name == "leaky_relu":
+            return mpmath.mpf(1) if v > 0 else mpmath.mpf(ap["slope"])
+        dd = mpmath.mpf(ap["d"])  # smooth_relu
+        return mpmath.mpf(0) if v <= 0 else (v / dd if v < dd else mpmath.mpf(1))
+
+    def g(x):
+        z, dz = None, None  # value and Jacobian (rows: units, cols: inputs)
+        for i, lin in enumerate(d.W):
+            W, b = lin.weight.detach(), lin.bias.detach()
+            pre = [sum(mpmath.mpf(float(W[r, c])) * x[c] for c in range(d.nx)) + mpmath.mpf(float(b[r]))
+                   for r in range(W.shape[0])]
+            dpre = [[mpmath.mpf(float(W[r, c])) for c in range(d.nx)] for r in range(W.shape[0])]
+            if i > 0:
+                U = Us[i - 1]
+                pre = [pre[r] + sum(U[r][q] * z[q] for q in range(len(z))) for r in range(len(pre))]
+                dpre = [[dpre[r][c] + sum(U[r][q] * dz[q][c] for q in range(len(z))) for c in range(d.nx)]
+                        for r in range(len(pre))]
+            if i == len(d.W) - 1:
+                return pre[0], dpre[0]
+            z = [_act_exact(d.activation.name, ap, mpmath.mpf(v)) for v in pre]
+            dz = [[dact(pre[r]) * dpre[r][c] for c in range(d.nx)] for r in range(len(pre))]
+
+    zero = [mpmath.mpf(0)] * d.nx
+    g0, grad0 = g(zero)
+    gy, _ = g(y)
+    h = gy - g0
+    if d.offset == "tangent":
+        h -= sum(grad0[c] * y[c] for c in range(d.nx))
+    out = _act_exact(d.out_activation.name, op, h)
+    return out + mpmath.mpf(d.eps) * sum(v * v for v in y)
+
+
+def _mpf(v: Fr) -> mpmath.mpf:
+    return mpmath.mpf(v.numerator) / v.denominator
+
+
+def _contains_mp(b: LinBounds, m: int, s, value) -> None:
+    lo, hi = _band(b, 0, m, s)
+    assert _mpf(lo) <= value <= _mpf(hi), (m, [float(v) for v in s], float(_mpf(lo) - value), float(_mpf(hi) - value))
+
+
+@pytest.mark.parametrize(("act", "offset"), [("relu", "value"), ("relu", "tangent"), ("smooth_relu", "tangent"),
+                                           ("smooth_relu", "value"), ("leaky_relu", "tangent")])
+def test_icnn_model_bands_lower_and_decrease_contain_the_exact_values(act, offset):
+    torch.manual_seed(11)
+    V = nldpc.ICNNLyapunov(2, layers=2, width=3, eps=0.05, activation_name=act, smooth_d=0.3, offset=offset)
+    with torch.no_grad():  # weights of both signs in W, kinks inside the cells
+        for p in V.parameters():
+            p.mul_(2.0)
+    V = V.eval()
+    model = ICNNModel.from_module(V)
+    xb, fb, centre, radius, _ = _cells_and_image(8)
+    vx, vf, sup_diff = model.pair(xb, fb)
+    vb = model.bounds(xb)
+    low = model.lower(xb, vb)
+    for m in range(xb.M):
+        vals = []
+        for s in _points(2, xb.M, m):
+            x = [_mpf(v) for v in _x_at(centre, radius, m, s)]
+            y = [_mpf(_band(fb, i, m, s)[0]) for i in range(2)]
+            vxe, vfe = _icnn_exact(V, x), _icnn_exact(V, y)
+            for b, e in ((vx, vxe), (vb, vxe), (vf, vfe)):
+                _contains_mp(b, m, s, e)
+            assert mpmath.mpf(float(sup_diff[m])) >= vfe - vxe, m
+            vals.append(vxe)
+        assert mpmath.mpf(float(low[m])) <= min(vals), m
+    # the point cell: tight; the origin's cell: V(0) = 0 lies in the band and the floor is 0
+    lo, hi = vb.concretize()
+    m = xb.M - 1
+    e = _icnn_exact(V, [mpmath.mpf(float(v)) for v in centre[m]])
+    assert float(hi[0, m] - lo[0, m]) <= 1e-11 * (1 + float(e)), float(hi[0, m] - lo[0, m])
+    assert float(low[0]) <= 0.0
+
+
+def test_closed_loop_step_contains_the_exact_next_state_over_cells():
+    # the whole step F(x) = A x + B u0(x) for every A, B in the plant radius: the exact map of the
+    # float32 matrices and of the exact policy lies in the band at every sampled point
+    plant = nldpc.LinearPlant([[1.1, 0.1], [0.0, 0.3]], [[0.1], [0.7]])
+    pol = _make_policy("relu", "clamp", 9)
+    cl = closed_loop_model(plant, pol)
+    centre = torch.tensor([[0.0, 0.0], [0.5, -0.4], [1e-3, 2e-3]], dtype=F64)
+    radius = torch.tensor([[0.2, 0.2], [0.05, 0.3], [0.0, 0.0]], dtype=F64)
+    xb = LinBounds.cells(centre, radius)
+    _, _, nxt = cl.step(xb)
+    A = [[_fr(v) for v in row] for row in plant.A.detach()]
+    B = [[_fr(v) for v in row] for row in plant.B.detach()]
+    for m in range(xb.M):
+        for s in _points(2, xb.M, 20 + m):
+            x = _x_at(centre, radius, m, s)
+            _, _, u = _policy_exact(pol, x)
+            for i in range(2):
+                _contains(nxt, i, m, s, sum(A[i][j] * x[j] for j in range(2)) + B[i][0] * u[0])
+    lo, hi = nxt.concretize()
+    assert float((hi[:, -1] - lo[:, -1]).max()) <= 1e-6 * 2e-3  # the point: only the plant's float32 radius
