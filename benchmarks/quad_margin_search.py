@@ -40,7 +40,7 @@ def _families(torch, gen, M: int):
 
     out = []
     for n in (1, 2):
-        for fam in range(8):
+        for fam in range(9):
             R = (2 * r(n, n) - 1) * logu(-2, 2, n, n)
             P = R @ R.T + logu(-3, 1, 1) * torch.eye(n, dtype=F)
             if fam == 4:  # indefinite P (the verifier's P is positive definite; the bound does not need it)
@@ -59,6 +59,10 @@ def _families(torch, gen, M: int):
                 Gy = Gx * (1 + sgn(M, n, n) * logu(-15, -8, M, n, n))
                 Gy = Gy + (2 * r(M, n, n) - 1) * rad[:, :, None] * logu(-15, -9, M, 1, 1)
                 hy = hx * (1 + (2 * r(M, n) - 1) * logu(-15, -8, M, n))
+            elif fam == 8:  # x balanced (|h| = |G|), y nearly 0: the x terms dominate every margin
+                hx = sgn(M, n) * rad
+                Gy = Gx * logu(-8, -2, M, 1, 1) * (2 * r(M, n, n) - 1)
+                hy = hx * logu(-8, -2, M, 1) * (2 * r(M, n) - 1)
             elif fam in (5, 6, 7):  # every term cancels to a few ulps: h = 0 (H only), |h| = |G|, G = 0 (c0 only)
                 ulp = 2.0**-52
                 if fam == 5:

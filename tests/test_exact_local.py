@@ -1,0 +1,127 @@
+"""Exact-arithmetic checks of the local closure (``certificates/local.py``), issue 20.
+
+``_closed_loop_matrix`` claims an enclosure ``Mc +- Mr`` of the exact matrix
+``A + B (W_L D_L ... D_1 W_1 / s + K)`` of a piecewise-linear loop with a fixed activation pattern,
+for every ``A, B`` within the plant radius; ``_linear_box`` claims the pattern is fixed and the
+saturation inactive on the whole box. Both are checked against the stored float32 weights in
+``fractions.Fraction`` with zero slack (tests/MUTANTS.md).
+"""
+
+from __future__ import annotations
+
+import itertools
+from fractions import Fraction as Fr
+
+import numpy as np
+import pytest
+import torch
+
+import nldpc
+from nldpc.certificates.local import _closed_loop_matrix, _linear_box
+from nldpc.certificates.networks import closed_loop_model
+from nldpc.nn.policy import describe_policy
+
+F64 = torch.float64
+
+
+def _fr(t) -> Fr:
+    return Fr(float(t))
+
+
+def _mat(t) -> list[list[Fr]]:
+    return [[_fr(v) for v in row] for row in t]
+
+
+def _mul(A, B):
+    return [[sum(A[i][k] * B[k][j] for k in range(len(B))) for j in range(len(B[0]))] for i in range(len(A))]
+
+
+def _loop(act: str, seed: int, sat: str = "none"):
+    torch.manual_seed(seed)
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=2, width=3, activation_name=act, zero_at_origin=True, saturation=sat,
+                          u_lower=[-5.0], u_upper=[5.0], base_gains=np.array([[[-0.4, -0.9]]]), input_scale=[0.3, 3.0])
+    pol = pol.eval()
+    plant = nldpc.LinearPlant([[1.0, 0.1], [0.0, 1.0]], [[0.005], [0.1]])
+    return plant, pol, closed_loop_model(plant, pol)
+
+
+def _pre_activation_signs(pol, x: list[Fr]) -> list[list[int]]:
+    """Signs of the hidden pre-activations at ``x`` (exact), layer by layer."""
+    d = describe_policy(pol)
+    slope = Fr(float(d.activation["slope"])) if d.activation.name == "leaky_relu" else Fr(0)
+    z = [x[j] / _fr(d.input_scale[j]) for j in range(d.nx)]
+    signs = []
+    for lin in d.layers[:-1]:
+        W, b = _mat(lin.weight.detach()), [_fr(v) for v in lin.bias.detach()]
+        pre = [sum(W[r][c] * z[c] for c in range(len(z))) + b[r] for r in range(len(W))]
+        signs.append([1 if v > 0 else (-1 if v < 0 else 0) for v in pre])
+        z = [v if v > 0 else slope * v for v in pre]
+    return signs
+
+
+@pytest.mark.parametrize("act", ["relu", "leaky_relu"])
+def test_closed_loop_matrix_encloses_the_exact_matrix_for_every_plant_in_the_radius(act):
+    plant, pol, cl = _loop(act, 3)
+    rho = 1e-3
+    ok, masks = _linear_box(cl, rho)
+    assert ok
+    Mc, Mr = _closed_loop_matrix(cl, masks)
+    d = describe_policy(pol)
+    slope = Fr(float(d.activation["slope"])) if act == "leaky_relu" else Fr(0)
+    # the exact Jacobian of the net for the pattern at 0 (the masks the box proved)
+    W0 = _mat(d.layers[0].weight.detach())
+    s = [_fr(v) for v in d.input_scale]
+    J = [[W0[i][j] / s[j] for j in range(2)] for i in range(len(W0))]
+    for lin, m in zip(d.layers[1:], masks, strict=True):
+        Dg = [Fr(1) if float(v) > 0 else slope for v in m]
+        J = _mul(_mat(lin.weight.detach()), [[Dg[i] * J[i][j] for j in range(2)] for i in range(len(J))])
+    K = _mat(d.base_gains[0].detach())
+    J = [[J[0][j] + K[0][j] for j in range(2)]]
+    A0, B0 = _mat(cl.A), _mat(cl.B)
+    Ar, Br = _mat(cl.A_rad), _mat(cl.B_rad)
+    C, R = _mat(Mc), _mat(Mr)
+    for sa in itertools.product((-1, 1), repeat=6):  # every corner of the plant's radius (M is affine in A, B)
+        A = [[A0[i][j] + sa[2 * i + j] * Ar[i][j] for j in range(2)] for i in range(2)]
+        B = [[B0[i][0] + sa[4 + i] * Br[i][0]] for i in range(2)]
+        M = [[A[i][j] + v for j, v in enumerate(row)] for i, row in enumerate(_mul(B, J))]
+        for i in range(2):
+            for j in range(2):
+                assert abs(M[i][j] - C[i][j]) <= R[i][j], (sa, i, j, float(abs(M[i][j] - C[i][j]) - R[i][j]))
+    # and the enclosure is tight: only the float32 radius of the plant and rounding
+    assert float(Mr.max()) <= 1e-6
+
+
+@pytest.mark.parametrize("act", ["relu", "leaky_relu"])
+def test_linear_box_proves_a_fixed_pattern_only_where_it_is_fixed(act):
+    plant, pol, cl = _loop(act, 4)
+    ref = _pre_activation_signs(pol, [Fr(0), Fr(0)])
+    assert all(v != 0 for layer in ref for v in layer)
+    # for growing boxes, wherever _linear_box says "fixed", no vertex or sampled point of the box has
+    # another sign; and it must say "not fixed" once a point of the box does
+    g = torch.Generator().manual_seed(5)
+    seen_false = False
+    for rho in (1e-4, 1e-3, 1e-2, 0.05, 0.1, 0.3, 1.0, 3.0):
+        ok, masks = _linear_box(cl, rho)
+        pts = [[Fr(a) * _fr(rho), Fr(b) * _fr(rho)] for a, b in itertools.product((-1, 1), repeat=2)]
+        pts += [[_fr(v) * _fr(rho) for v in row] for row in (2 * torch.rand(30, 2, generator=g, dtype=F64) - 1)]
+        same = all(_pre_activation_signs(pol, x) == ref for x in pts)
+        if ok:
+            assert same, rho
+            assert [[1 if float(v) > 0 else -1 for v in m] for m in masks] == ref
+        seen_false |= not ok
+    assert seen_false  # the boxes grow until the pattern changes
+
+
+def test_linear_box_refuses_a_box_where_the_saturation_is_active():
+    plant, pol, cl = _loop("relu", 3, sat="clamp")
+    ok_small, _ = _linear_box(cl, 1e-4)
+    assert ok_small
+    # the unsaturated action |u0| grows linearly: find a box where it reaches the clamp at +-5 while the
+    # hidden pattern is still fixed, by shrinking the clamp instead (same weights, u in +-1e-4)
+    torch.manual_seed(3)
+    pol2 = nldpc.MLPPolicy(2, 1, 1, layers=2, width=3, zero_at_origin=True, saturation="clamp",
+                           u_lower=[-1e-6], u_upper=[1e-6], base_gains=np.array([[[-0.4, -0.9]]]),
+                           input_scale=[0.3, 3.0]).eval()
+    cl2 = closed_loop_model(plant, pol2)
+    ok, _ = _linear_box(cl2, 1e-4)
+    assert not ok  # |K x| alone reaches 1.3e-4 > 1e-6 at a vertex
