@@ -20,7 +20,15 @@ import torch
 
 import nldpc
 from nldpc.certificates.bounds import LinBounds
-from nldpc.certificates.networks import ICNNModel, PolicyModel, QuadraticModel, _point, closed_loop_model
+from nldpc.certificates.networks import (
+    ICNNModel,
+    PolicyModel,
+    QuadraticModel,
+    UnsupportedModelError,
+    _point,
+    closed_loop_model,
+    lyapunov_model,
+)
 from nldpc.nn.lyapunov import describe_lyapunov
 from nldpc.nn.policy import describe_policy
 
@@ -299,14 +307,18 @@ def _contains_mp(b: LinBounds, m: int, s, value) -> None:
     assert _mpf(lo) <= value <= _mpf(hi), (m, [float(v) for v in s], float(_mpf(lo) - value), float(_mpf(hi) - value))
 
 
-@pytest.mark.parametrize(("act", "offset"), [("relu", "value"), ("relu", "tangent"), ("smooth_relu", "tangent"),
-                                           ("smooth_relu", "value"), ("leaky_relu", "tangent")])
-def test_icnn_model_bands_lower_and_decrease_contain_the_exact_values(act, offset):
+@pytest.mark.parametrize(("act", "offset", "kink"), [("relu", "value", False), ("relu", "tangent", False),
+                                                   ("smooth_relu", "tangent", False), ("smooth_relu", "value", False),
+                                                   ("leaky_relu", "tangent", False), ("relu", "tangent", True),
+                                                   ("leaky_relu", "tangent", True)])
+def test_icnn_model_bands_lower_and_decrease_contain_the_exact_values(act, offset, kink):
     torch.manual_seed(11)
     V = nldpc.ICNNLyapunov(2, layers=2, width=3, eps=0.05, activation_name=act, smooth_d=0.3, offset=offset)
     with torch.no_grad():  # weights of both signs in W, kinks inside the cells
         for p in V.parameters():
             p.mul_(2.0)
+        if kink:  # a unit exactly at its kink at 0: grad g(0) is known only within a wide interval
+            V.W[0].bias[0] = 0.0
     V = V.eval()
     model = ICNNModel.from_module(V)
     xb, fb, centre, radius, _ = _cells_and_image(8)
@@ -328,7 +340,8 @@ def test_icnn_model_bands_lower_and_decrease_contain_the_exact_values(act, offse
     lo, hi = vb.concretize()
     m = xb.M - 1
     e = _icnn_exact(V, [mpmath.mpf(float(v)) for v in centre[m]])
-    assert float(hi[0, m] - lo[0, m]) <= 1e-11 * (1 + float(e)), float(hi[0, m] - lo[0, m])
+    if not kink:  # (at a kink the tangent offset is only known within the wide interval of grad g(0))
+        assert float(hi[0, m] - lo[0, m]) <= 1e-11 * (1 + float(e)), float(hi[0, m] - lo[0, m])
     assert float(low[0]) <= 0.0
 
 
@@ -352,3 +365,101 @@ def test_closed_loop_step_contains_the_exact_next_state_over_cells():
                 _contains(nxt, i, m, s, sum(A[i][j] * x[j] for j in range(2)) + B[i][0] * u[0])
     lo, hi = nxt.concretize()
     assert float((hi[:, -1] - lo[:, -1]).max()) <= 1e-6 * 2e-3  # the point: only the plant's float32 radius
+
+
+def test_lyapunov_models_refuse_the_other_kind_by_name():
+    icnn = nldpc.ICNNLyapunov(2, layers=1, width=2)
+    quad = nldpc.QuadraticLyapunov(2)
+    msg = r"^lyapunov: expected an nldpc\.{}, got {}$"
+    with pytest.raises(UnsupportedModelError, match=msg.format("QuadraticLyapunov", "ICNNLyapunov")):
+        QuadraticModel.from_module(icnn)
+    with pytest.raises(UnsupportedModelError, match=msg.format("ICNNLyapunov", "QuadraticLyapunov")):
+        ICNNModel.from_module(quad)
+    with pytest.raises(UnsupportedModelError, match=r"convex, with a known structure\), got Linear$"):
+        lyapunov_model(torch.nn.Linear(2, 1))
+    assert lyapunov_model(quad).P.shape == (2, 2)
+
+
+def _icnn_grad0_exact(V) -> list:
+    """``grad g(0)`` of the module (torch's convention at a kink: ``relu'(0) = 0``, ``leaky'(0) = slope``)."""
+    d = describe_lyapunov(V)
+    ap = dict(d.activation.params)
+    Us = [[[_softplus(float(v)) for v in row] for row in raw.detach()] for raw in d.U_raw]
+    z, dz = None, None
+    for i, lin in enumerate(d.W):
+        W, b = lin.weight.detach(), lin.bias.detach()
+        pre = [mpmath.mpf(float(b[r])) for r in range(W.shape[0])]
+        dpre = [[mpmath.mpf(float(W[r, c])) for c in range(d.nx)] for r in range(W.shape[0])]
+        if i > 0:
+            U = Us[i - 1]
+            pre = [pre[r] + sum(U[r][q] * z[q] for q in range(len(z))) for r in range(len(pre))]
+            dpre = [[dpre[r][c] + sum(U[r][q] * dz[q][c] for q in range(len(z))) for c in range(d.nx)]
+                    for r in range(len(pre))]
+        if i == len(d.W) - 1:
+            return dpre[0]
+        z = [_act_exact(d.activation.name, ap, v) for v in pre]
+        if d.activation.name == "relu":
+            sl = [mpmath.mpf(1) if v > 0 else mpmath.mpf(0) for v in pre]
+        elif d.activation.name == "leaky_relu":
+            sl = [mpmath.mpf(1) if v > 0 else mpmath.mpf(ap["slope"]) for v in pre]
+        else:
+            dd = mpmath.mpf(ap["d"])
+            sl = [mpmath.mpf(0) if v <= 0 else (v / dd if v < dd else mpmath.mpf(1)) for v in pre]
+        dz = [[sl[r] * dpre[r][c] for c in range(d.nx)] for r in range(len(pre))]
+
+
+@pytest.mark.parametrize("act", ["relu", "leaky_relu", "smooth_relu"])
+def test_icnn_gradient_at_zero_interval_contains_the_exact_gradient(act):
+    # grad g(0) of the module's weights, and of the same module with two units exactly at their kink at
+    # 0 (a zero bias in the first layer, and one in the second layer fed by it), where the slope is
+    # only known to lie in [slope(0-), slope(0+)]: the interval (gc +- gr) must contain it, exactly
+    torch.manual_seed(13)
+    V = nldpc.ICNNLyapunov(2, layers=2, width=3, eps=0.05, activation_name=act, smooth_d=0.3, offset="tangent")
+    with torch.no_grad():
+        for p in V.parameters():
+            p.mul_(2.0).add_(0.05)
+    for kink in (False, True):
+        if kink:
+            with torch.no_grad():
+                V.W[0].bias[0] = 0.0
+        model = ICNNModel.from_module(V.eval())
+        gc, gr = model.grad0
+        exact = _icnn_grad0_exact(V)
+        for j in range(2):
+            assert mpmath.mpf(float(gc[j])) - mpmath.mpf(float(gr[j])) <= exact[j], (kink, j)
+            assert exact[j] <= mpmath.mpf(float(gc[j])) + mpmath.mpf(float(gr[j])), (kink, j)
+            assert float(gr[j]) >= 0
+        if not kink:  # no kink: the interval is rounding-sized
+            assert float(gr.max()) <= 1e-13 * (1 + float(gc.abs().max()))
+
+
+def test_lower_floors_are_sound_and_tight_when_the_linear_bound_is_useless():
+    # With a linear lower bound of -1e30, lower() returns its interval floor: eps sum_i min y_i^2 for the
+    # ICNN, sum_k lam_k min (q_k' y)^2 minus the remainder for the quadratic model. On cells away from the
+    # origin both are positive; they must stay below the exact minimum and within rounding of the floor.
+    centre = torch.tensor([[1.0, -2.0], [0.5, 0.3], [-0.2, 0.0], [3.0, 0.25]], dtype=F64)
+    radius = torch.tensor([[0.1, 0.2], [0.05, 0.01], [0.1, 0.1], [0.5, 0.5]], dtype=F64)
+    xb = LinBounds.cells(centre, radius)
+    useless = LinBounds(torch.zeros(1, 3, 4, dtype=F64), torch.full((1, 3, 4), 1e30, dtype=F64))
+    torch.manual_seed(2)
+    icnn = ICNNModel.from_module(nldpc.ICNNLyapunov(2, layers=1, width=2, eps=0.3).eval())
+    low = icnn.lower(xb, useless)
+    for m in range(4):
+        mins = []
+        for j in range(2):
+            lo, hi = _fr(centre[m, j]) - _fr(radius[m, j]), _fr(centre[m, j]) + _fr(radius[m, j])
+            mins.append(Fr(0) if lo <= 0 <= hi else min(lo * lo, hi * hi))
+        floor = _fr(icnn.eps) * sum(mins)
+        assert _fr(low[m]) <= floor, m  # the learned part is >= 0: V >= eps ||y||^2 >= floor
+        assert _fr(low[m]) >= floor * (1 - Fr(1, 10**12)), (m, float(low[m]), float(floor))
+    Pt = torch.tensor([[2.0, 0.0], [0.0, 0.5]], dtype=F64)
+    qm = QuadraticModel.from_matrix(Pt)
+    low = qm.lower(xb, useless)
+    for m in range(4):
+        mins = []
+        for j in range(2):
+            lo, hi = _fr(centre[m, j]) - _fr(radius[m, j]), _fr(centre[m, j]) + _fr(radius[m, j])
+            mins.append(Fr(0) if lo <= 0 <= hi else min(lo * lo, hi * hi))
+        exact_min = 2 * mins[0] + Fr(1, 2) * mins[1]  # diagonal P: the minimum over the box, exactly
+        assert _fr(low[m]) <= exact_min, m
+        assert _fr(low[m]) >= exact_min * (1 - Fr(1, 10**9)) - Fr(1, 10**12), (m, float(low[m]), float(exact_min))
