@@ -463,3 +463,23 @@ def test_lower_floors_are_sound_and_tight_when_the_linear_bound_is_useless():
         exact_min = 2 * mins[0] + Fr(1, 2) * mins[1]  # diagonal P: the minimum over the box, exactly
         assert _fr(low[m]) <= exact_min, m
         assert _fr(low[m]) >= exact_min * (1 - Fr(1, 10**9)) - Fr(1, 10**12), (m, float(low[m]), float(exact_min))
+
+
+def test_unmodelled_activations_are_refused_with_the_exact_message():
+    # the verifier models exactly the listed activations; every other one is refused, naming the part
+    with pytest.raises(UnsupportedModelError) as e:
+        ICNNModel.from_module(nldpc.ICNNLyapunov(2, layers=1, width=2, activation_name="softplus"))
+    assert str(e.value) == (
+        "lyapunov.act: the verifier does not model the activation 'softplus' (torch's softplus has a threshold "
+        "that breaks exact convexity); expected exactly one of torch.nn.ReLU, nldpc SmoothReLU, torch.nn.LeakyReLU")
+    V = nldpc.ICNNLyapunov(2, layers=1, width=2)
+    V.act_out = torch.nn.LeakyReLU(0.1)
+    with pytest.raises(UnsupportedModelError) as e:
+        ICNNModel.from_module(V)
+    assert str(e.value) == (
+        "lyapunov.act_out (the outer s_out, >= 0 with s_out(0) = 0): the verifier does not model the activation "
+        "'leaky_relu'; expected exactly one of torch.nn.ReLU, nldpc SmoothReLU")
+    with pytest.raises(UnsupportedModelError) as e:
+        PolicyModel.from_module(nldpc.MLPPolicy(2, 1, 1, layers=1, width=2, activation_name="elu"))
+    assert str(e.value) == ("policy.net: the verifier does not model the activation 'elu'; expected exactly one of "
+                            "torch.nn.ReLU, torch.nn.LeakyReLU, nldpc SmoothReLU, torch.nn.Tanh")
