@@ -437,14 +437,15 @@ def test_lower_floors_are_sound_and_tight_when_the_linear_bound_is_useless():
     # With a linear lower bound of -1e30, lower() returns its interval floor: eps sum_i min y_i^2 for the
     # ICNN, sum_k lam_k min (q_k' y)^2 minus the remainder for the quadratic model. On cells away from the
     # origin both are positive; they must stay below the exact minimum and within rounding of the floor.
-    centre = torch.tensor([[1.0, -2.0], [0.5, 0.3], [-0.2, 0.0], [3.0, 0.25]], dtype=F64)
-    radius = torch.tensor([[0.1, 0.2], [0.05, 0.01], [0.1, 0.1], [0.5, 0.5]], dtype=F64)
+    # (the last cell is a point with a zero coordinate: its interval is exactly [0, 0])
+    centre = torch.tensor([[1.0, -2.0], [0.5, 0.3], [-0.2, 0.0], [3.0, 0.25], [0.0, 0.7]], dtype=F64)
+    radius = torch.tensor([[0.1, 0.2], [0.05, 0.01], [0.1, 0.1], [0.5, 0.5], [0.0, 0.0]], dtype=F64)
     xb = LinBounds.cells(centre, radius)
-    useless = LinBounds(torch.zeros(1, 3, 4, dtype=F64), torch.full((1, 3, 4), 1e30, dtype=F64))
+    useless = LinBounds(torch.zeros(1, 3, 5, dtype=F64), torch.full((1, 3, 5), 1e30, dtype=F64))
     torch.manual_seed(2)
     icnn = ICNNModel.from_module(nldpc.ICNNLyapunov(2, layers=1, width=2, eps=0.3).eval())
     low = icnn.lower(xb, useless)
-    for m in range(4):
+    for m in range(5):
         mins = []
         for j in range(2):
             lo, hi = _fr(centre[m, j]) - _fr(radius[m, j]), _fr(centre[m, j]) + _fr(radius[m, j])
@@ -455,7 +456,7 @@ def test_lower_floors_are_sound_and_tight_when_the_linear_bound_is_useless():
     Pt = torch.tensor([[2.0, 0.0], [0.0, 0.5]], dtype=F64)
     qm = QuadraticModel.from_matrix(Pt)
     low = qm.lower(xb, useless)
-    for m in range(4):
+    for m in range(5):
         mins = []
         for j in range(2):
             lo, hi = _fr(centre[m, j]) - _fr(radius[m, j]), _fr(centre[m, j]) + _fr(radius[m, j])
@@ -483,3 +484,22 @@ def test_unmodelled_activations_are_refused_with_the_exact_message():
         PolicyModel.from_module(nldpc.MLPPolicy(2, 1, 1, layers=1, width=2, activation_name="elu"))
     assert str(e.value) == ("policy.net: the verifier does not model the activation 'elu'; expected exactly one of "
                             "torch.nn.ReLU, torch.nn.LeakyReLU, nldpc SmoothReLU, torch.nn.Tanh")
+
+
+def test_icnn_softplus_radius_covers_large_weights():
+    # softplus(U_raw) for U_raw up to 19.9 (below torch's threshold of 20, where F.softplus is the
+    # mathematical function): U grows to ~20, its float error to ~8 u, and the radius (8 u U) must
+    # cover it exactly; a radius not proportional to U fails here
+    V = nldpc.ICNNLyapunov(2, layers=2, width=3, eps=0.01)
+    raws = torch.tensor([[0.3, 2.5, 5.5], [9.75, 10.1, 12.3], [15.3, 17.77, 19.9]])
+    with torch.no_grad():
+        V.U_raw[0].copy_(raws)
+    U, Ur = ICNNModel.from_module(V).U[0]
+    outside = 0
+    for i in range(3):
+        for j in range(3):
+            t = _softplus(float(V.U_raw[0][i, j].detach()))
+            u, r = mpmath.mpf(float(U[i, j])), mpmath.mpf(float(Ur[i, j]))
+            assert u - r <= t <= u + r, (i, j)
+            outside += abs(u - t) > 2.0**-53  # the float error exceeds u: a radius 8 u / U misses it
+    assert outside > 0
