@@ -503,3 +503,19 @@ def test_icnn_softplus_radius_covers_large_weights():
             assert u - r <= t <= u + r, (i, j)
             outside += abs(u - t) > 2.0**-53  # the float error exceeds u: a radius 8 u / U misses it
     assert outside > 0
+
+
+def test_quadratic_model_from_a_list_of_decimals_and_refusal_of_singular_p():
+    # a P given as Python floats means exactly those float64 values (not their float32 roundings)
+    P = [[2.1, -0.3], [-0.3, 0.9]]
+    model = QuadraticModel.from_matrix(P)
+    assert model.P.dtype == F64 and model.Q.dtype == F64
+    Pf = [[Fr(v) for v in row] for row in P]
+    pts = torch.tensor([[1.0, 2.0], [-3.7, 0.1], [1e3, -1e3 / 3]], dtype=F64)
+    lo, hi = model.bounds(_point(pts)).concretize()
+    for m in range(3):
+        e = _quad_exact(Pf, [_fr(v) for v in pts[m]])
+        assert _fr(lo[0, m]) <= e <= _fr(hi[0, m]), m
+    with pytest.raises(UnsupportedModelError) as exc:
+        QuadraticModel.from_matrix([[1.0, 0.0], [0.0, 0.0]])
+    assert str(exc.value) == "quadratic V: P must be positive definite, eigenvalues [0.0, 1.0]"
