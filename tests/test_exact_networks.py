@@ -511,9 +511,9 @@ def test_quadratic_model_from_a_list_of_decimals_and_refusal_of_singular_p():
     model = QuadraticModel.from_matrix(P)
     assert model.P.dtype == F64 and model.Q.dtype == F64
     Pf = [[Fr(v) for v in row] for row in P]
-    pts = torch.tensor([[1.0, 2.0], [-3.7, 0.1], [1e3, -1e3 / 3]], dtype=F64)
+    pts = torch.tensor([[1.0, 2.0], [-3.7, 0.1], [1e3, -1e3 / 3], [0.0, 0.7]], dtype=F64)  # (a zero end too)
     lo, hi = model.bounds(_point(pts)).concretize()
-    for m in range(3):
+    for m in range(4):
         e = _quad_exact(Pf, [_fr(v) for v in pts[m]])
         assert _fr(lo[0, m]) <= e <= _fr(hi[0, m]), m
     with pytest.raises(UnsupportedModelError) as exc:
