@@ -351,20 +351,22 @@ def test_closed_loop_step_contains_the_exact_next_state_over_cells():
     plant = nldpc.LinearPlant([[1.1, 0.1], [0.0, 0.3]], [[0.1], [0.7]])
     pol = _make_policy("relu", "clamp", 9)
     cl = closed_loop_model(plant, pol)
-    centre = torch.tensor([[0.0, 0.0], [0.5, -0.4], [1e-3, 2e-3]], dtype=F64)
-    radius = torch.tensor([[0.2, 0.2], [0.05, 0.3], [0.0, 0.0]], dtype=F64)
+    # (the last cell: x2 = 0, so the second row's A x is exact and only B's radius covers B u)
+    centre = torch.tensor([[0.0, 0.0], [0.5, -0.4], [1e-3, 2e-3], [0.3, 0.0]], dtype=F64)
+    radius = torch.tensor([[0.2, 0.2], [0.05, 0.3], [0.0, 0.0], [0.0, 0.0]], dtype=F64)
     xb = LinBounds.cells(centre, radius)
     _, _, nxt = cl.step(xb)
-    A = [[_fr(v) for v in row] for row in plant.A.detach()]
-    B = [[_fr(v) for v in row] for row in plant.B.detach()]
+    stored = ([[_fr(v) for v in row] for row in plant.A.detach()], [[_fr(v) for v in row] for row in plant.B.detach()])
+    decimal = ([[Fr("1.1"), Fr("0.1")], [Fr(0), Fr("0.3")]], [[Fr("0.1")], [Fr("0.7")]])  # what the user wrote
     for m in range(xb.M):
         for s in _points(2, xb.M, 20 + m):
             x = _x_at(centre, radius, m, s)
             _, _, u = _policy_exact(pol, x)
-            for i in range(2):
-                _contains(nxt, i, m, s, sum(A[i][j] * x[j] for j in range(2)) + B[i][0] * u[0])
+            for A, B in (stored, decimal):
+                for i in range(2):
+                    _contains(nxt, i, m, s, sum(A[i][j] * x[j] for j in range(2)) + B[i][0] * u[0])
     lo, hi = nxt.concretize()
-    assert float((hi[:, -1] - lo[:, -1]).max()) <= 1e-6 * 2e-3  # the point: only the plant's float32 radius
+    assert float((hi[:, 2] - lo[:, 2]).max()) <= 1e-6 * 2e-3  # a point: only the plant's float32 radius
 
 
 def test_lyapunov_models_refuse_the_other_kind_by_name():
