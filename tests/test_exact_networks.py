@@ -521,3 +521,29 @@ def test_quadratic_model_from_a_list_of_decimals_and_refusal_of_singular_p():
     with pytest.raises(UnsupportedModelError) as exc:
         QuadraticModel.from_matrix([[1.0, 0.0], [0.0, 0.0]])
     assert str(exc.value) == "quadratic V: P must be positive definite, eigenvalues [0.0, 1.0]"
+
+
+def test_policy_without_biases_or_hidden_layers_and_a_refused_module():
+    # no biases: the model's constants are exact zeros; no hidden layer: no activation to relax, the
+    # first action is affine and its point enclosure is tight
+    for kw in ({"layers": 1, "width": 3, "bias": False}, {"layers": 0, "width": 3}):
+        torch.manual_seed(6)
+        pol = nldpc.MLPPolicy(2, 1, 1, zero_at_origin=True, **kw).eval()
+        model = PolicyModel.from_module(pol)
+        pts = torch.tensor([[0.3, -0.1], [2.0, 5.0]], dtype=F64)
+        raw, _ = model.bounds(_point(pts))
+        lo, hi = raw.concretize()
+        for m in range(2):
+            _, e, _ = _policy_exact(pol, [_fr(v) for v in pts[m]])
+            assert _fr(lo[0, m]) <= e[0] <= _fr(hi[0, m]), (kw, m)
+            assert float(hi[0, m] - lo[0, m]) <= 1e-13 * (1 + abs(float(e[0])))
+    # a module the description refuses is refused with the description's own message
+    from nldpc.nn.describe import UndescribableModuleError
+
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=2)
+    pol.net.register_forward_hook(lambda mod, inp, out: 3 * out)
+    with pytest.raises(UndescribableModuleError) as ref:
+        describe_policy(pol)
+    with pytest.raises(UnsupportedModelError) as exc:
+        PolicyModel.from_module(pol)
+    assert str(exc.value) == str(ref.value) and str(exc.value)
