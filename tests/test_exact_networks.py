@@ -547,3 +547,40 @@ def test_policy_without_biases_or_hidden_layers_and_a_refused_module():
     with pytest.raises(UnsupportedModelError) as exc:
         PolicyModel.from_module(pol)
     assert str(exc.value) == str(ref.value) and str(exc.value)
+
+
+def test_offset_enclosure_is_used_in_full_where_the_network_is_exact():
+    # net(x) = relu(10 x1 + 1): at x1 = -1 the unit is off and net(x) = 0 exactly (a band of width 0),
+    # while the enclosure of net(0) = 1 has a rounding-sized width. raw = net(x) - net(0) = -1 exactly:
+    # only the whole interval of net(0) keeps the band around it (its upper end alone does not)
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=1, zero_at_origin=True)
+    with torch.no_grad():
+        pol.net[0].weight.copy_(torch.tensor([[10.0, 0.0]]))
+        pol.net[0].bias.fill_(1.0)
+        pol.net[2].weight.fill_(1.0)
+        pol.net[2].bias.fill_(0.0)
+    model = PolicyModel.from_module(pol.eval())
+    lo, hi = model.raw_bounds(_point(torch.tensor([[-1.0, 0.0], [-0.5, 3.0]], dtype=F64))).concretize()
+    assert float(model.offset[1] - model.offset[0]) > 0  # the enclosure of net(0) is not a point
+    for m in range(2):
+        assert _fr(lo[0, m]) <= -1 <= _fr(hi[0, m]), m
+
+
+@pytest.mark.parametrize("offset", ["value", "tangent"])
+def test_icnn_offset_enclosure_is_used_in_full_where_the_network_is_exact(offset):
+    # g(y) = U relu(10 y1 + 1) - 5 y1 with U = softplus(19.5): at y1 = -4 the unit is off and g(y) = 20 is
+    # nearly exact, while the enclosure of g(0) = U has the width of U's radius. V(y) = g(y) - g(0) [- ...]
+    # + eps |y|^2 lies in the band only if the whole interval of g(0) is used (found by a search over U,
+    # the slope and y against mutmut's ICNNModel.learned 12; tests/MUTANTS.md)
+    V = nldpc.ICNNLyapunov(2, layers=1, width=1, eps=1e-3, offset=offset)
+    with torch.no_grad():
+        V.W[0].weight.copy_(torch.tensor([[10.0, 0.0]]))
+        V.W[0].bias.fill_(1.0)
+        V.W[1].weight.copy_(torch.tensor([[-5.0, 0.0]]))
+        V.W[1].bias.fill_(0.0)
+        V.U_raw[0].fill_(19.5)
+    model = ICNNModel.from_module(V.eval())
+    pts = torch.tensor([[-4.0, 0.0], [-2.0, 0.0], [-7.0, 1.0]], dtype=F64)
+    vb = model.bounds(_point(pts))
+    for m in range(pts.shape[0]):
+        _contains_mp(vb, m, [Fr(0), Fr(0)], _icnn_exact(V, [mpmath.mpf(float(v)) for v in pts[m]]))
