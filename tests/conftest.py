@@ -35,6 +35,27 @@ def tiny_config_dict(**sections) -> dict:
     return base
 
 
+def tiny_pendulum_dict(**sections) -> dict:
+    """A torque-limited pendulum (``examples/pendulum.py``, a nonlinear plant file) small enough to
+    train in seconds; ``sections`` update the base as in :func:`tiny_config_dict`."""
+    base = {
+        "name": "tiny_pendulum", "seed": 0, "recipe": "fixed",
+        "plant": {"type": "python", "factory": "examples/pendulum.py:make_plant"},
+        "constraints": {"x_min": -4.0, "x_max": 4.0, "u_min": -6.0, "u_max": 6.0},
+        "objective": {"horizon": 3, "Q_x": 1.0, "Q_u": 0.05, "terminal_cost": "dare"},
+        "initial_states": {"distribution": "uniform", "low": -0.5, "high": 0.5, "n_train": 64, "n_dev": 32,
+                           "n_test": 8},
+        "policy": {"layers": 1, "width": 8, "activation": "relu", "saturation": "clamp", "zero_at_origin": True,
+                   "base": "lqr"},
+        "lyapunov": {"type": "quadratic"},
+        "training": {"epochs": 2, "lyapunov_epochs": 20},
+        "evaluation": {"count": 20, "boxes": [1.0], "steps": 30},
+    }
+    for sec, values in sections.items():
+        base[sec] = {**base.get(sec, {}), **values} if isinstance(values, dict) else values
+    return base
+
+
 @pytest.fixture
 def one_thread():
     """One torch thread for the test: the verifier's small products gain nothing from more."""

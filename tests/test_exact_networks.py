@@ -256,11 +256,11 @@ def _softplus(x: float) -> mpmath.mpf:
     return mpmath.log1p(mpmath.exp(mpmath.mpf(x)))
 
 
-def _icnn_exact(V: nldpc.ICNNLyapunov, y: list) -> mpmath.mpf:
-    """``V(y)`` of the module's stored weights in 200-bit arithmetic (``grad g(0)`` by forward mode)."""
+def _icnn_g_exact(V: nldpc.ICNNLyapunov, x: list) -> tuple:
+    """``g(x)`` and ``grad g(x)`` of the module's stored weights in 200-bit arithmetic, by forward mode
+    (torch's convention at a kink: ``relu'(0) = 0``, ``leaky'(0) = slope``)."""
     d = describe_lyapunov(V)
     ap = dict(d.activation.params)
-    op = dict(d.out_activation.params) if d.out_activation is not None else {}
     Us = [[[_softplus(float(v)) for v in row] for row in raw.detach()] for raw in d.U_raw]
 
     def dact(v):
@@ -271,26 +271,29 @@ def _icnn_exact(V: nldpc.ICNNLyapunov, y: list) -> mpmath.mpf:
         dd = mpmath.mpf(ap["d"])  # smooth_relu
         return mpmath.mpf(0) if v <= 0 else (v / dd if v < dd else mpmath.mpf(1))
 
-    def g(x):
-        z, dz = None, None  # value and Jacobian (rows: units, cols: inputs)
-        for i, lin in enumerate(d.W):
-            W, b = lin.weight.detach(), lin.bias.detach()
-            pre = [sum(mpmath.mpf(float(W[r, c])) * x[c] for c in range(d.nx)) + mpmath.mpf(float(b[r]))
-                   for r in range(W.shape[0])]
-            dpre = [[mpmath.mpf(float(W[r, c])) for c in range(d.nx)] for r in range(W.shape[0])]
-            if i > 0:
-                U = Us[i - 1]
-                pre = [pre[r] + sum(U[r][q] * z[q] for q in range(len(z))) for r in range(len(pre))]
-                dpre = [[dpre[r][c] + sum(U[r][q] * dz[q][c] for q in range(len(z))) for c in range(d.nx)]
-                        for r in range(len(pre))]
-            if i == len(d.W) - 1:
-                return pre[0], dpre[0]
-            z = [_act_exact(d.activation.name, ap, mpmath.mpf(v)) for v in pre]
-            dz = [[dact(pre[r]) * dpre[r][c] for c in range(d.nx)] for r in range(len(pre))]
+    z, dz = None, None  # value and Jacobian (rows: units, cols: inputs)
+    for i, lin in enumerate(d.W):
+        W, b = lin.weight.detach(), lin.bias.detach()
+        pre = [sum(mpmath.mpf(float(W[r, c])) * x[c] for c in range(d.nx)) + mpmath.mpf(float(b[r]))
+               for r in range(W.shape[0])]
+        dpre = [[mpmath.mpf(float(W[r, c])) for c in range(d.nx)] for r in range(W.shape[0])]
+        if i > 0:
+            U = Us[i - 1]
+            pre = [pre[r] + sum(U[r][q] * z[q] for q in range(len(z))) for r in range(len(pre))]
+            dpre = [[dpre[r][c] + sum(U[r][q] * dz[q][c] for q in range(len(z))) for c in range(d.nx)]
+                    for r in range(len(pre))]
+        if i == len(d.W) - 1:
+            return pre[0], dpre[0]
+        z = [_act_exact(d.activation.name, ap, mpmath.mpf(v)) for v in pre]
+        dz = [[dact(pre[r]) * dpre[r][c] for c in range(d.nx)] for r in range(len(pre))]
 
-    zero = [mpmath.mpf(0)] * d.nx
-    g0, grad0 = g(zero)
-    gy, _ = g(y)
+
+def _icnn_exact(V: nldpc.ICNNLyapunov, y: list) -> mpmath.mpf:
+    """``V(y)`` of the module's stored weights in 200-bit arithmetic (``grad g(0)`` by forward mode)."""
+    d = describe_lyapunov(V)
+    op = dict(d.out_activation.params) if d.out_activation is not None else {}
+    g0, grad0 = _icnn_g_exact(V, [mpmath.mpf(0)] * d.nx)
+    gy, _ = _icnn_g_exact(V, y)
     h = gy - g0
     if d.offset == "tangent":
         h -= sum(grad0[c] * y[c] for c in range(d.nx))
@@ -383,31 +386,8 @@ def test_lyapunov_models_refuse_the_other_kind_by_name():
 
 
 def _icnn_grad0_exact(V) -> list:
-    """``grad g(0)`` of the module (torch's convention at a kink: ``relu'(0) = 0``, ``leaky'(0) = slope``)."""
-    d = describe_lyapunov(V)
-    ap = dict(d.activation.params)
-    Us = [[[_softplus(float(v)) for v in row] for row in raw.detach()] for raw in d.U_raw]
-    z, dz = None, None
-    for i, lin in enumerate(d.W):
-        W, b = lin.weight.detach(), lin.bias.detach()
-        pre = [mpmath.mpf(float(b[r])) for r in range(W.shape[0])]
-        dpre = [[mpmath.mpf(float(W[r, c])) for c in range(d.nx)] for r in range(W.shape[0])]
-        if i > 0:
-            U = Us[i - 1]
-            pre = [pre[r] + sum(U[r][q] * z[q] for q in range(len(z))) for r in range(len(pre))]
-            dpre = [[dpre[r][c] + sum(U[r][q] * dz[q][c] for q in range(len(z))) for c in range(d.nx)]
-                    for r in range(len(pre))]
-        if i == len(d.W) - 1:
-            return dpre[0]
-        z = [_act_exact(d.activation.name, ap, v) for v in pre]
-        if d.activation.name == "relu":
-            sl = [mpmath.mpf(1) if v > 0 else mpmath.mpf(0) for v in pre]
-        elif d.activation.name == "leaky_relu":
-            sl = [mpmath.mpf(1) if v > 0 else mpmath.mpf(ap["slope"]) for v in pre]
-        else:
-            dd = mpmath.mpf(ap["d"])
-            sl = [mpmath.mpf(0) if v <= 0 else (v / dd if v < dd else mpmath.mpf(1)) for v in pre]
-        dz = [[sl[r] * dpre[r][c] for c in range(d.nx)] for r in range(len(pre))]
+    """``grad g(0)`` of the module."""
+    return _icnn_g_exact(V, [mpmath.mpf(0)] * V.nx)[1]
 
 
 @pytest.mark.parametrize("act", ["relu", "leaky_relu", "smooth_relu"])

@@ -19,6 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import nldpc
+from conftest import tiny_pendulum_dict
 from nldpc.certificates import closed_loop_model
 from nldpc.certificates.bounds import gamma
 from nldpc.certificates.jacobian import step_jacobian
@@ -193,19 +194,9 @@ def test_broken_pairs_are_refused(loop):
         local_roa(cl, np.eye(3), state_lower=lo, state_upper=hi)
 
 
-TINY_PENDULUM = {
-    "name": "tiny_pendulum_roa", "seed": 0, "recipe": "fixed",
-    "plant": {"type": "python", "factory": "examples/pendulum.py:make_plant"},
-    "constraints": {"x_min": -4.0, "x_max": 4.0, "u_min": -6.0, "u_max": 6.0},
-    "objective": {"horizon": 3, "Q_x": 1.0, "Q_u": 0.05, "terminal_cost": "dare"},
-    "initial_states": {"distribution": "uniform", "low": -0.5, "high": 0.5, "n_train": 32, "n_dev": 16,
-                       "n_test": 8},
-    "policy": {"layers": 1, "width": 4, "activation": "relu", "saturation": "clamp", "zero_at_origin": True,
-               "base": "lqr"},
-    "lyapunov": {"type": "quadratic"},
-    "training": {"epochs": 1, "lyapunov_epochs": 5},
-    "evaluation": {"count": 8, "boxes": [1.0], "steps": 20},
-}
+TINY_PENDULUM = tiny_pendulum_dict(name="tiny_pendulum_roa", initial_states={"n_train": 32, "n_dev": 16},
+                                   policy={"width": 4}, training={"epochs": 1, "lyapunov_epochs": 5},
+                                   evaluation={"count": 8, "steps": 20})
 
 
 def test_cli_certify_reports_and_records_the_local_roa(tmp_path, capsys, monkeypatch):

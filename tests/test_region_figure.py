@@ -11,25 +11,14 @@ import pytest
 pytest.importorskip("matplotlib")
 
 import nldpc  # noqa: E402
+from conftest import tiny_pendulum_dict  # noqa: E402
 from nldpc import figures  # noqa: E402
 from nldpc.certificates import CertificateReport, verify_level  # noqa: E402
 from nldpc.certificates.certify import comparison_matrices  # noqa: E402
 from nldpc.run.folder import made_from, write_json  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-PENDULUM = {
-    "name": "tiny_pendulum", "seed": 0, "recipe": "fixed",
-    "plant": {"type": "python", "factory": "examples/pendulum.py:make_plant"},
-    "constraints": {"x_min": -4.0, "x_max": 4.0, "u_min": -6.0, "u_max": 6.0},
-    "objective": {"horizon": 3, "Q_x": 1.0, "Q_u": 0.05, "terminal_cost": "dare"},
-    "initial_states": {"distribution": "uniform", "low": -0.5, "high": 0.5, "n_train": 64, "n_dev": 32,
-                       "n_test": 8},
-    "policy": {"layers": 1, "width": 8, "activation": "relu", "saturation": "clamp", "zero_at_origin": True,
-               "base": "lqr"},
-    "lyapunov": {"type": "quadratic"},
-    "training": {"epochs": 2, "lyapunov_epochs": 20},
-    "evaluation": {"count": 20, "boxes": [1.0], "steps": 30},
-}
+PENDULUM = tiny_pendulum_dict()
 
 
 @pytest.fixture(scope="module")
