@@ -51,6 +51,7 @@ def _module(name: str):
     return mod
 
 
+@pytest.mark.slow  # 5-12 s each; the default CI run keeps inside its budget: `make test-slow`
 def test_control_step(tmp_path):
     text = _run("control_step.py", tmp_path=tmp_path)
     for row in ("torch eager", "torch inference_mode", "TorchScript, frozen", "numpy", "OSQP MPC N = 10",
@@ -59,12 +60,14 @@ def test_control_step(tmp_path):
     assert "| PVTOL |" in text and "| double integrator |" in text
 
 
+@pytest.mark.slow  # 5-12 s each; the default CI run keeps inside its budget: `make test-slow`
 def test_training_floor(tmp_path):
     text = _run("training_floor.py", tmp_path=tmp_path)
     for row in ("| nldpc.train |", "| bare loop (loss, backward, step, dev loss) |", "| bare loop without"):
         assert row in text
 
 
+@pytest.mark.slow  # 5-12 s each; the default CI run keeps inside its budget: `make test-slow`
 def test_training_scaling(tmp_path):
     text = _run("training_scaling.py", tmp_path=tmp_path)
     assert "| nx | 4 |" in text and "| N | 3 |" in text and "| m | 100 |" in text
@@ -73,6 +76,7 @@ def test_training_scaling(tmp_path):
         assert (tmp_path / "training_scaling.png").is_file()
 
 
+@pytest.mark.slow  # 5-12 s each; the default CI run keeps inside its budget: `make test-slow`
 def test_certificate_throughput(tmp_path):
     pytest.importorskip("nldpc.certificates.statistical")
     text = _run("certificate_throughput.py", "--m", "50", "--steps", "3", "--repeats", "1", tmp_path=tmp_path,
