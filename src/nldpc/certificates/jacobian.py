@@ -38,6 +38,7 @@ from .traced import _FUNCTIONS, _METHODS, TracedStep, _Eval, source_line
 from .traced_structure import (
     Const,
     Sym,
+    _apply_rule,
     _norm_dim,
     _Refuse,
     rule_getattr,
@@ -427,9 +428,4 @@ def _run(traced: TracedStep, ev: _JEval, node, env):
     if rule is None or (node.op == "call_function" and node.target not in _FUNCTIONS) \
             or (node.op == "call_method" and node.target not in _METHODS):
         raise _Refuse("no rule for this operation")
-    if kwargs.pop("out", None) is not None:
-        raise _Refuse("out= arguments (in-place writes)")
-    try:
-        return rule(ev, *args, **kwargs)
-    except TypeError as exc:
-        raise _Refuse(f"unexpected arguments ({exc})") from None
+    return _apply_rule(rule, ev, args, kwargs)

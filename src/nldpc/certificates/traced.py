@@ -51,6 +51,7 @@ from .oprules import clamp_lines, mul, scale, square, unary
 from .traced_structure import (
     Const,
     Sym,
+    _apply_rule,
     _Refuse,
     rule_cat,
     rule_getattr,
@@ -501,9 +502,4 @@ class TracedStep:
             rule = None
         if rule is None:
             raise _Refuse("no bound propagation rule for this operation")
-        if kwargs.pop("out", None) is not None:
-            raise _Refuse("out= arguments (in-place writes)")
-        try:
-            return rule(ev, *args, **kwargs)
-        except TypeError as exc:
-            raise _Refuse(f"unexpected arguments ({exc})") from None
+        return _apply_rule(rule, ev, args, kwargs)

@@ -46,6 +46,17 @@ class _Refuse(Exception):
     pass
 
 
+def _apply_rule(rule, ev, args, kwargs: dict):
+    """Call an op's rule as both graph interpreters do: ``out=`` (an in-place write) refused, and a
+    call the rule's signature does not take refused with the arguments named."""
+    if kwargs.pop("out", None) is not None:
+        raise _Refuse("out= arguments (in-place writes)")
+    try:
+        return rule(ev, *args, **kwargs)
+    except TypeError as exc:
+        raise _Refuse(f"unexpected arguments ({exc})") from None
+
+
 def _norm_dim(d: int, rank: int, what: str) -> int:
     d = int(d)
     if d < 0:
