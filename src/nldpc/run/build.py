@@ -19,12 +19,16 @@ from .config import ConfigError, ExperimentConfig
 __all__ = ["build_plant", "build_problem", "build_policy", "build_lyapunov", "make_splits", "Splits"]
 
 
-def _vec(value, n: int, where: str) -> torch.Tensor:
+def _vec(value, n: int, where: str, *, what: str = "", finite: bool = False) -> torch.Tensor:
+    """``value`` (a number, broadcast, or ``n`` numbers) as a tensor of shape ``(n,)``; ``what`` is
+    added to the count in the error, ``finite`` refuses infinite entries."""
     arr = np.asarray(value, dtype=float).reshape(-1)
     if arr.size == 1:
         arr = np.full(n, arr.item())
     if arr.size != n:
-        raise ConfigError(f"{where}: expected a number or {n} numbers, got {arr.size}")
+        raise ConfigError(f"{where}: expected a number or {n} numbers{what}, got {arr.size}")
+    if finite and not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{where}: expected finite numbers, got {arr.tolist()}")
     return torch.as_tensor(arr, dtype=torch.get_default_dtype())
 
 

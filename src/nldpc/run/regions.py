@@ -28,6 +28,7 @@ import torch
 
 from ..evaluation import uniform_box_states
 from ..sets import Box
+from .build import _vec
 from .config import ConfigError, EvaluationConfig
 
 __all__ = ["evaluation_regions", "region_box", "region_label", "region_states", "load_states_file",
@@ -40,14 +41,7 @@ def evaluation_regions(ec: EvaluationConfig) -> tuple:
 
 
 def _bounds(value, nx: int, where: str) -> torch.Tensor:
-    arr = np.asarray(value, dtype=float).reshape(-1)
-    if arr.size == 1:
-        arr = np.full(nx, arr.item())
-    if arr.size != nx:
-        raise ConfigError(f"{where}: expected a number or {nx} numbers (one per state of the plant), got {arr.size}")
-    if not np.all(np.isfinite(arr)):
-        raise ConfigError(f"{where}: expected finite numbers, got {arr.tolist()}")
-    return torch.as_tensor(arr, dtype=torch.get_default_dtype())
+    return _vec(value, nx, where, what=" (one per state of the plant)", finite=True)
 
 
 def region_box(spec, nx: int, *, where: str = "region") -> Box:
