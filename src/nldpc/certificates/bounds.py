@@ -24,32 +24,10 @@ from functools import cached_property
 
 import torch
 
+from .eigen import lambda_max_upper
+from .rounding import ROUND, down, gamma, up
+
 __all__ = ["LinBounds", "gamma", "up", "down", "ROUND", "imatmul", "interval_mul", "to_centre_radius"]
-
-ROUND = 2.0**-53
-_INF = float("inf")
-
-
-def gamma(n: int) -> float:
-    """Twice Higham's ``gamma_n``: a bound on the relative rounding error of an ``n``-term sum."""
-    nu = n * ROUND
-    return 2.0 * nu / (1.0 - nu)
-
-
-def up(t: torch.Tensor) -> torch.Tensor:
-    """The next float above every non-zero entry (covers the rounding of the last operation).
-
-    Exact zeros stay zero: every call site rounds an expression that includes its own
-    rounding slack, which is zero only when all its terms are (then the result is exact).
-    This keeps subnormal numbers, and their slow arithmetic, out of the computation.
-    """
-    return torch.where(t == 0, t, torch.nextafter(t, torch.full_like(t, _INF)))
-
-
-def down(t: torch.Tensor) -> torch.Tensor:
-    """The next float below every non-zero entry (see :func:`up`)."""
-    return torch.where(t == 0, t, torch.nextafter(t, torch.full_like(t, -_INF)))
-
 
 def _mm(W: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
     """``W (k', k)`` times ``A (k, ...)`` over the first axis."""
@@ -249,7 +227,7 @@ def quad_diff_upper(P: torch.Tensor, xb: LinBounds, yb: LinBounds) -> torch.Tens
     g = gamma(2 * n + 6)
     aGy, aGx, ahy, ahx = Gy.abs(), Gx.abs(), hy.abs(), hx.abs()
     eH = g * (aGy.transpose(1, 2) @ (Pa @ aGy) + aGx.transpose(1, 2) @ (Pa @ aGx))
-    lam_up = torch.linalg.eigvalsh(H)[:, -1] + 8 * n * ROUND * torch.linalg.matrix_norm(H)
+    lam_up = lambda_max_upper(H)  # proven, not the eigensolver's word
     lam_p = lam_up.clamp(min=0.0)
     e_lin = g * 2.0 * (((ahy @ Pa)[:, None, :] @ aGy)[:, 0] + ((ahx @ Pa)[:, None, :] @ aGx)[:, 0]).sum(1)
     e_c0 = g * (((ahy @ Pa) * ahy).sum(1) + ((ahx @ Pa) * ahx).sum(1))

@@ -22,6 +22,7 @@ import torch
 
 from ..lqr import discrete_lyapunov
 from .bounds import ROUND, LinBounds, gamma, imatmul, up
+from .eigen import lambda_max_upper
 from .networks import ClosedLoopModel, QuadraticModel, _point
 from .relax import Clamp, LeakyReLU, ReLU, relax
 from .search import search_level
@@ -128,15 +129,14 @@ def _robust_decrease(Mc: torch.Tensor, Mr: torch.Tensor, P: torch.Tensor) -> flo
       ``x' S x + |x|' N |x| = x' (S + D_s N D_s) x <= lambda_max(S + D_s N D_s) |x|^2``, the largest
       over the ``2^(n-1)`` patterns (``s`` and ``-s`` give the same matrix).
 
-    Every float step carries an a-priori rounding bound (the eigenvalue error of a symmetric
-    eigensolver as :math:`8 n u |A|_F`, as the rest of this module).
+    Every float step carries an a-priori rounding bound; the largest eigenvalues are proven
+    (:func:`~nldpc.certificates.eigen.lambda_max_upper`), not taken from the eigensolver.
     """
     n = P.shape[0]
     S = Mc.T @ P @ Mc - P
     S = 0.5 * (S + S.T)
     s_err = float(gamma(2 * n + 4) * torch.linalg.norm(Mc.abs().T @ P.abs() @ Mc.abs() + P.abs()))
-    lam = float(torch.linalg.eigvalsh(S).max())
-    lam_up = lam + s_err + 8 * n * ROUND * float(torch.linalg.norm(S))
+    lam_up = float(lambda_max_upper(S)) + s_err
     e = float(torch.linalg.norm(Mr))
     pn, mn = float(torch.linalg.norm(P)), float(torch.linalg.norm(Mc))
     worst = lam_up + 2 * pn * mn * e + pn * e * e
@@ -148,9 +148,8 @@ def _robust_decrease(Mc: torch.Tensor, Mr: torch.Tensor, P: torch.Tensor) -> flo
                 2 ** (n - 1), n - 1)
             signs = torch.cat([torch.ones(signs.shape[0], 1, dtype=F64), signs], 1)
             T = S + signs[:, :, None] * N * signs[:, None, :]  # (2^(n-1), n, n)
-            t_err = s_err + float(gamma(2) * torch.linalg.norm(S.abs() + N)) \
-                + 8 * n * ROUND * float(torch.linalg.norm(S.abs() + N))
-            worst = min(worst, float(torch.linalg.eigvalsh(T).max()) + t_err)
+            t_err = s_err + float(gamma(2) * torch.linalg.norm(S.abs() + N))  # S's error, T's one rounding
+            worst = min(worst, float(lambda_max_upper(T).max()) + t_err)
     worst = float(up(torch.tensor(worst, dtype=F64)))
     return -worst - 1e-9 * abs(worst)
 

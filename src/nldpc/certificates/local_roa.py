@@ -39,6 +39,7 @@ import torch
 
 from ..lqr import discrete_lyapunov
 from .bounds import ROUND, down, gamma, up
+from .eigen import lambda_max_upper
 from .jacobian import NotDifferentiable, step_jacobian
 from .local import _robust_decrease
 from .local_nonlinear import closed_loop_jacobian_enclosure
@@ -180,9 +181,8 @@ def local_roa(cl, P, *, name: str = "x' P x", state_lower: torch.Tensor, state_u
     why = _zero_fixed(cl)
     if why is not None:
         return refuse(why)
-    lam = torch.linalg.eigvalsh(P)
-    if not float(lam.min()) > 8 * n * ROUND * float(torch.linalg.norm(P)):
-        return refuse(f"P is not (provably) positive definite: eigenvalues {lam.tolist()}")
+    if not float(lambda_max_upper(-P)) < 0:  # a proof that P is positive definite
+        return refuse(f"P is not (provably) positive definite: eigenvalues {torch.linalg.eigvalsh(P).tolist()}")
     try:
         w = torch.sqrt(_inverse_diagonal_upper(P))
     except ValueError as exc:
