@@ -564,3 +564,35 @@ def test_icnn_offset_enclosure_is_used_in_full_where_the_network_is_exact(offset
     vb = model.bounds(_point(pts))
     for m in range(pts.shape[0]):
         _contains_mp(vb, m, [Fr(0), Fr(0)], _icnn_exact(V, [mpmath.mpf(float(v)) for v in pts[m]]))
+
+
+def test_icnn_tangent_offset_uses_the_whole_enclosure_of_g0():
+    # Two layers: z1 = relu(B) = B is constant (no input weights), z2 = relu(U0 z1 + 10 y1 + b1) with
+    # b1 = 1 - U0 B, g = U1 z2. g(0) = U1 (U0 B + b1) ~ 1 carries the width of U0's radius times
+    # B ~ 1e6 (about 1e-9), while grad g(0) = (10 U1, 0) is nearly exact. At y1 = -1 the unit is off,
+    # g(y) = 0 exactly, and V(y) = g(y) - g(0) - grad g(0)' y ~ 9 lies in the band only if the offset
+    # constant keeps the whole interval of g(0) (mutmut's ICNNModel.learned 17, 20, 21, 27:
+    # the tangent offset with g(0) collapsed to one end; the slack of the gradient's radius, which
+    # covered it in the one-layer test above, is here rounding-sized).
+    V = nldpc.ICNNLyapunov(2, layers=2, width=1, eps=1e-3, offset="tangent")
+    B = 72_000.0
+    with torch.no_grad():
+        V.W[0].weight.zero_()
+        V.W[0].bias.fill_(B)
+        V.U_raw[0].fill_(13.8)
+        U0 = mpmath.log1p(mpmath.exp(mpmath.mpf(float(V.U_raw[0].item()))))
+        V.W[1].weight.copy_(torch.tensor([[10.0, 0.0]]))
+        V.W[1].bias.fill_(float(1 - U0 * B))
+        V.W[2].weight.zero_()
+        V.W[2].bias.zero_()
+        V.U_raw[1].fill_(0.5413)
+    pre0 = U0 * B + mpmath.mpf(float(V.W[1].bias.item()))
+    assert 0.5 < pre0 < 1.5  # the unit is on at 0, off at y1 = -1
+    model = ICNNModel.from_module(V.eval())
+    width = float(model.g0[1] - model.g0[0])
+    assert width > 1e-10  # the enclosure of g(0) is wide ...
+    assert float(model.grad0[1].abs().max()) < 1e-12  # ... the gradient's is not
+    pts = torch.tensor([[-1.0, 0.0], [-2.0, 0.5], [-1.5, -3.0]], dtype=F64)
+    vb = model.bounds(_point(pts))
+    for m in range(pts.shape[0]):
+        _contains_mp(vb, m, [Fr(0), Fr(0)], _icnn_exact(V, [mpmath.mpf(float(v)) for v in pts[m]]))
