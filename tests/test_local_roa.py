@@ -229,6 +229,17 @@ def test_cli_certify_reports_and_records_the_local_roa(tmp_path, capsys, monkeyp
     sets = figures.verified_sets(nldpc.load(run.run_dir, trust_code=True))
     names = [s["name"] for s in sets]
     assert any(n.startswith("local ROA") for n in names) and all(s["closed"] for s in sets if "local" in s["name"])
+    # The printed table marks a level that is only a lower bound (the search stopped at --max-cells 50).
+    assert "lower bound" in out.splitlines()[[i for i, s in enumerate(out.splitlines()) if "level c" in s][0]]
+    for row in cert["formal"]["table"]:
+        line = next(s for s in out.splitlines() if s.startswith(row["V"]) and "seconds" not in s)
+        assert line.split()[-4] == ("yes" if row["verified"] and row["is_lower_bound"] else "-"), (line, row)
+    # The report shows the local ROA as its own certificate.
+    from nldpc.report import write_report
+
+    md = write_report(nldpc.load(run.run_dir, trust_code=True), figures=False, html=False).markdown.read_text()
+    assert f"| local ROA: {best['name']} | beta = {best['beta']:.4g} |" in md
+    assert "local ROA VERIFIED" in md
 
 
 def test_local_roa_closes_only_the_balls_it_contains():

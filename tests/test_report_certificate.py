@@ -117,3 +117,22 @@ def test_a_certificate_of_another_format_is_summarised_from_its_level():
     assert certificate_rows(cert) == []  # the report then shows the flattened keys instead
     assert summary_line(cert, None, 0.5) == ("verified level c = 0.5 (a certificate.json of another format; "
                                              "details below)")
+
+
+def test_local_regions_of_attraction_are_reported():
+    # A nonlinear plant's learned V is not verified, but a stand-alone local ROA is (formal.local_roa):
+    # the report names it, its level and its box, and the refused candidate with its reason.
+    learned = {"lyapunov": "V", "verified": False, "level": 0.0, "status": "refuted", "proven_level": 0.0,
+               "refuted_level": 0.2}
+    roas = [{"name": "DARE P", "verified": True, "beta": 0.0202, "box": 0.0041, "reason": "ok"},
+            {"name": "learned P", "verified": False, "beta": 0.0, "box": 0.0, "reason": "mu <= 0"}]
+    cert = {"formal": {"available": True, "learned": learned, "comparison": [], "local_roa": roas}}
+    line = summary_line(cert)
+    assert "local ROA VERIFIED (DARE P: {x' P x <= 0.0202}, contains |x_i| <= 0.0041, converges to the origin)" \
+        in line
+    rows = certificate_rows(cert)
+    assert ["local ROA: learned P", "not verified", "mu <= 0"] in rows
+    assert rows[-2][:2] == ["local ROA: DARE P", "beta = 0.0202"] and "|x_i| <= 0.0041" in rows[-2][2]
+    # Without verified candidates the summary claims nothing about them.
+    cert["formal"]["local_roa"] = roas[1:]
+    assert "local ROA" not in summary_line(cert)

@@ -58,7 +58,8 @@ class CertificateReport:
         for c in ((self.region,) if self.region else ()) + self.comparison:
             rows.append({"V": c.lyapunov, "verified": c.verified, "level": c.level,
                          "volume_fraction": c.volume_fraction, "volume_stderr": c.volume_stderr,
-                         "status": c.status, "asymptotically_stable": c.asymptotically_stable,
+                         "status": c.status, "is_lower_bound": c.is_lower_bound,
+                         "asymptotically_stable": c.asymptotically_stable,
                          "seconds": c.seconds, "cells": c.cells})
         return rows
 

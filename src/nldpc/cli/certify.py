@@ -112,9 +112,11 @@ def run(args: argparse.Namespace) -> int:
     rows = report.table()
     if rows:
         print()
-        print(f"{'V':<46} {'verified':>8} {'level c':>12} {'vol. fraction':>14} {'status':>16} {'seconds':>8}")
-        for r in rows:
-            print(f"{r['V']:<46} {r['verified']!s:>8} {r['level']:>12.6g} {r['volume_fraction']:>14.4g} "
+        print(f"{'V':<46} {'verified':>8} {'level c':>12} {'lower bound':>11} {'vol. fraction':>14} {'status':>16} "
+              f"{'seconds':>8}")
+        for r in rows:  # "lower bound": the search stopped early; the level is proven, a larger one may hold
+            low = "yes" if r["verified"] and r["is_lower_bound"] else "-"
+            print(f"{r['V']:<46} {r['verified']!s:>8} {r['level']:>12.6g} {low:>11} {r['volume_fraction']:>14.4g} "
                   f"{r['status']:>16} {r['seconds']:>8.1f}")
     if report.local_roa:
         print("\nlocal ROA {x' P x <= beta} from the Jacobian enclosure (its own certificate, ball closed):")

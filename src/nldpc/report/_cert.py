@@ -104,6 +104,10 @@ def summary_line(cert: dict, share: StabilizableShare | None = None, level: floa
                          f"{learned.get('proven_level', 0):.4g})")
     elif isinstance(formal, dict) and formal.get("available") is False:
         parts.append("formal: not available")
+    best = next((r for r in _local_roas(cert) if r.get("verified")), None)
+    if best is not None:
+        parts.append(f"local ROA VERIFIED ({best['name']}: {{x' P x <= {best.get('beta', math.nan):.4g}}}, "
+                     f"contains |x_i| <= {best.get('box', math.nan):.4g}, converges to the origin)")
     stat = _statistical(cert)
     if stat is not None:
         parts.append(f"statistical: success probability >= {stat['clopper_pearson_lower']:.4g} with confidence "
@@ -147,6 +151,7 @@ def certificate_rows(cert: dict, share: StabilizableShare | None = None) -> list
                          f"{_pct(c.get('volume_fraction'))} of the state box" if c.get("verified") else "-"])
     elif isinstance(formal, dict) and formal.get("available") is False:
         rows.append(["formal", "not available", str(formal.get("reason", ""))])
+    rows += local_roa_rows(cert)
     stat = _statistical(cert)
     if stat is not None:
         rows.append(["statistical: success probability (Clopper-Pearson)", f">= {stat['clopper_pearson_lower']:.4g}",
@@ -155,6 +160,26 @@ def certificate_rows(cert: dict, share: StabilizableShare | None = None) -> list
         rows.append(["statistical: success probability (Hoeffding, paper)", f">= {stat['hoeffding_lower']:.4g}",
                      "the same samples"])
         rows.append(["statistical: successes", f"{stat['successes']} of {stat['m']}", "sampled, not a proof"])
+    return rows
+
+
+def _local_roas(cert: dict) -> list[dict]:
+    formal = cert.get("formal")
+    found = formal.get("local_roa") if isinstance(formal, dict) and formal.get("available") else None
+    return [r for r in found if isinstance(r, dict) and "verified" in r and "name" in r] if isinstance(found, list) \
+        else []
+
+
+def local_roa_rows(cert: dict) -> list[list[str]]:
+    """Rows of the stand-alone local regions of attraction ``{x' P x <= beta}`` (nonlinear plants)."""
+    rows = []
+    for r in _local_roas(cert):
+        if r.get("verified"):
+            rows.append([f"local ROA: {r['name']}", f"beta = {r.get('beta', math.nan):.4g}",
+                         f"{{x' P x <= beta}} contains |x_i| <= {r.get('box', math.nan):.4g}: invariant, constraints "
+                         "met, converges to the origin (proof, float64)"])
+        else:
+            rows.append([f"local ROA: {r['name']}", "not verified", str(r.get("reason", ""))])
     return rows
 
 
