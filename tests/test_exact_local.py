@@ -125,3 +125,77 @@ def test_linear_box_refuses_a_box_where_the_saturation_is_active():
     cl2 = closed_loop_model(plant, pol2)
     ok, _ = _linear_box(cl2, 1e-4)
     assert not ok  # |K x| alone reaches 1.3e-4 > 1e-6 at a vertex
+
+
+def _inverse_exact(P: list[list[Fr]]) -> list[list[Fr]]:
+    """Gauss-Jordan in exact rationals."""
+    n = len(P)
+    A = [row[:] + [Fr(int(i == j)) for j in range(n)] for i, row in enumerate(P)]
+    for k in range(n):
+        piv = next(i for i in range(k, n) if A[i][k] != 0)
+        A[k], A[piv] = A[piv], A[k]
+        A[k] = [v / A[k][k] for v in A[k]]
+        for i in range(n):
+            if i != k and A[i][k] != 0:
+                A[i] = [a - A[i][k] * b for a, b in zip(A[i], A[k], strict=True)]
+    return [row[n:] for row in A]
+
+
+def _spd(n: int, cond: float, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    Q = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=F64))[0]
+    lam = torch.logspace(0, np.log10(cond), n, dtype=F64)
+    P = (Q * lam) @ Q.T
+    return 0.5 * (P + P.T)
+
+
+@pytest.mark.parametrize(("n", "cond"), [(2, 10.0), (3, 1e6), (4, 1e10)])
+def test_inverse_diagonal_bound_encloses_the_exact_inverse(n, cond):
+    from nldpc.certificates.local import _inverse_diagonal_upper
+
+    P = _spd(n, cond, seed=n)
+    w = _inverse_diagonal_upper(P)
+    exact = _inverse_exact(_mat(P))
+    for i in range(n):
+        assert _fr(w[i]) >= exact[i][i], (i, float(w[i]), float(exact[i][i]))
+    assert torch.all(w <= torch.diagonal(torch.linalg.inv(P)) * (1 + 1e-3) + 1e-300)  # and not loose
+
+
+def test_box_of_the_local_sublevel_set_does_not_trust_the_inverse(monkeypatch):
+    """The closure searches V_loc's decrease on a box that must contain S = {x' P x <= beta}, i.e.
+    half_i^2 >= beta (P^-1)_ii exactly. Before the fix the box came from numpy's inverse with a 2 %
+    margin: an inverse routine 10 % off gave a box that misses part of S. Now it comes from proven
+    bounds of (P^-1)_ii, sound for any approximate inverse."""
+    from nldpc.certificates import local
+
+    _, _, cl = _loop("relu", seed=0)
+    Mc = torch.tensor([[0.5, 0.1], [0.0, 0.6]], dtype=F64)
+    Mr = torch.zeros(2, 2, dtype=F64)
+    kw = dict(rho=1e-6, ball=0.05, t0=0.0, time_limit=None, rtol=1e-3, seed=0, max_cells=2000)
+    real_inv, real_search = torch.linalg.inv, local.search_level
+    monkeypatch.setattr(torch.linalg, "inv", lambda A: 0.9 * real_inv(A))
+    monkeypatch.setattr(np.linalg, "inv", lambda A: 0.9 * np.asarray(real_inv(torch.as_tensor(A))))
+    boxes = []
+
+    def spy(cl, V, lo, hi, **kw):
+        boxes.append(hi.clone())
+        return real_search(cl, V, lo, hi, **kw)
+
+    monkeypatch.setattr(local, "search_level", spy)
+    res = local.close_with_matrix(cl, Mc, Mr, **kw)
+    assert res.verified and res.beta > 0 and len(boxes) == 1
+    Pinv = _inverse_exact(_mat(torch.tensor(res.P, dtype=F64)))
+    for i in range(2):
+        assert _fr(boxes[0][i]) ** 2 >= Fr(res.beta) * Pinv[i][i], i
+
+
+@pytest.mark.parametrize("lie", [0.9, 1.1])
+def test_inverse_diagonal_bound_is_sound_for_an_inaccurate_inverse(monkeypatch, lie):
+    from nldpc.certificates.local import _inverse_diagonal_upper
+
+    P = _spd(3, 1e3, seed=5)
+    real = torch.linalg.inv
+    monkeypatch.setattr(torch.linalg, "inv", lambda A: lie * real(A))
+    w = _inverse_diagonal_upper(P)
+    exact = _inverse_exact(_mat(P))
+    assert all(_fr(w[i]) >= exact[i][i] for i in range(3))

@@ -154,6 +154,23 @@ def _robust_decrease(Mc: torch.Tensor, Mr: torch.Tensor, P: torch.Tensor) -> flo
     return -worst - 1e-9 * abs(worst)
 
 
+def _inverse_diagonal_upper(P: torch.Tensor) -> torch.Tensor:
+    """Rigorous upper bounds of ``(P^-1)_ii`` for a symmetric positive-definite ``P``.
+
+    With ``X`` the computed inverse and ``E = I - P X`` (its rounding bounded a priori),
+    ``P^-1 = X (I - E)^-1``, so ``|P^-1 - X|_2 <= |X|_F |E|_F / (1 - |E|_F)``.
+    """
+    n = P.shape[0]
+    X = torch.linalg.inv(P)
+    X = 0.5 * (X + X.T)
+    E = torch.eye(n, dtype=F64) - P @ X
+    e = float(up(torch.linalg.norm(E) + gamma(n + 2) * torch.linalg.norm(P.abs() @ X.abs()) + ROUND))
+    if not e < 0.5:
+        raise ValueError("P is too ill-conditioned for a rigorous inverse bound")
+    delta = float(up(torch.tensor(float(torch.linalg.norm(X)) * e / (1 - e) * (1 + 8 * ROUND), dtype=F64)))
+    return up(torch.diagonal(X) + delta)
+
+
 def _perturbation_matrix(Mc: torch.Tensor, Mr: torch.Tensor, P: torch.Tensor) -> torch.Tensor | None:
     """An entrywise upper bound of ``Mr' G + G' Mr + Mr' |P| Mr``, ``G = |P Mc|``.
 
@@ -239,8 +256,13 @@ def close_with_matrix(cl, Mc: torch.Tensor, Mr: torch.Tensor, *, rho: float, bal
     _, vhi = Vloc.bounds(_point(corners)).concretize()
     beta = float(up(vhi.max() * (1 + 1e-9)))
     base["beta"] = beta
-    Pinv = np.linalg.inv(P.numpy())
-    half = np.sqrt(beta * np.diag(Pinv)) * 1.02 + 1e-12
+    # S lies in the box |x_i| <= sqrt(beta (P^-1)_ii): proven bounds, not numpy's inverse.
+    try:
+        half_t = up(torch.sqrt(up(beta * _inverse_diagonal_upper(P))) * (1 + 4 * ROUND))
+    except ValueError as exc:
+        return LocalStability(False, f"the box around S = {{V_loc <= beta}} is not proven: {exc}",
+                              seconds=time.perf_counter() - t0, **base)
+    half = half_t.numpy()
     if np.all(half <= rho):
         return LocalStability(True, "S lies inside the box |x|_inf <= rho", seconds=time.perf_counter() - t0, **base)
     lo = torch.as_tensor(-half, dtype=F64)

@@ -41,7 +41,7 @@ from ..lqr import discrete_lyapunov
 from .bounds import ROUND, down, gamma, up
 from .eigen import lambda_max_upper
 from .jacobian import NotDifferentiable, step_jacobian
-from .local import _robust_decrease
+from .local import _inverse_diagonal_upper, _robust_decrease
 from .local_nonlinear import closed_loop_jacobian_enclosure
 from .networks import QuadraticModel, UnsupportedModelError, cross_check, probe_states
 
@@ -115,23 +115,6 @@ class LocalROA:
         d["half_widths"] = list(self.half_widths)
         d["statement"] = self.statement()
         return d
-
-
-def _inverse_diagonal_upper(P: torch.Tensor) -> torch.Tensor:
-    """Rigorous upper bounds of ``(P^-1)_ii`` for a symmetric positive-definite ``P``.
-
-    With ``X`` the computed inverse and ``E = I - P X`` (its rounding bounded a priori),
-    ``P^-1 = X (I - E)^-1``, so ``|P^-1 - X|_2 <= |X|_F |E|_F / (1 - |E|_F)``.
-    """
-    n = P.shape[0]
-    X = torch.linalg.inv(P)
-    X = 0.5 * (X + X.T)
-    E = torch.eye(n, dtype=F64) - P @ X
-    e = float(up(torch.linalg.norm(E) + gamma(n + 2) * torch.linalg.norm(P.abs() @ X.abs()) + ROUND))
-    if not e < 0.5:
-        raise ValueError("P is too ill-conditioned for a rigorous inverse bound")
-    delta = float(up(torch.tensor(float(torch.linalg.norm(X)) * e / (1 - e) * (1 + 8 * ROUND), dtype=F64)))
-    return up(torch.diagonal(X) + delta)
 
 
 def _zero_fixed(cl) -> str | None:
