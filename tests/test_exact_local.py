@@ -199,3 +199,65 @@ def test_inverse_diagonal_bound_is_sound_for_an_inaccurate_inverse(monkeypatch, 
     w = _inverse_diagonal_upper(P)
     exact = _inverse_exact(_mat(P))
     assert all(_fr(w[i]) >= exact[i][i] for i in range(3))
+
+
+def _small_loop(*, bias: float = 0.5, sat: str = "none", zero: bool = True, act: str = "relu"):
+    """x+ = A x + B pi(x) with pi(x) = w2' act(W1 x + b) + K x (one hidden layer of 2 units);
+    the first unit's kink is at x1 = -bias, the second is on at 0."""
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=2, activation_name=act, zero_at_origin=zero, saturation=sat,
+                          u_lower=[-5.0], u_upper=[5.0], base_gains=np.array([[[-4.0, -3.0]]]))
+    with torch.no_grad():
+        lin1, lin2 = pol.net[0], pol.net[2]
+        lin1.weight.copy_(torch.tensor([[1.0, 0.0], [0.0, 1.0]]))
+        lin1.bias.copy_(torch.tensor([bias, 0.25]))
+        lin2.weight.copy_(torch.tensor([[0.01, -0.02]]))
+        lin2.bias.zero_()
+    plant = nldpc.LinearPlant([[1.0, 0.1], [0.0, 1.0]], [[0.005], [0.1]])
+    return closed_loop_model(plant, pol.eval())
+
+
+def _timed(f, **kw):
+    import time
+
+    t = time.perf_counter()
+    res = f(**kw)
+    return res, time.perf_counter() - t
+
+
+@pytest.mark.parametrize(("case", "reason"), [
+    ("tanh units", "the closed loop is not piecewise linear (needs relu/leaky_relu hidden units and clamp or no "
+                   "saturation)"),
+    ("tanh saturation", "the closed loop is not piecewise linear (needs relu/leaky_relu hidden units and clamp or "
+                        "no saturation)"),
+    ("biases, no zero_at_origin", "pi(0) = 0 is not guaranteed: the policy has biases but no zero_at_origin"),
+    ("kink at 0", "no box around the origin with a fixed activation pattern (a unit is exactly at its kink at x = 0?)"),
+])
+def test_local_stability_refusals_are_exact(case, reason):
+    """Every path that cannot close the ball says why, verbatim, and claims nothing."""
+    from nldpc.certificates.local import local_stability
+
+    cl = {"tanh units": lambda: _small_loop(act="tanh"), "tanh saturation": lambda: _small_loop(sat="tanh"),
+          "biases, no zero_at_origin": lambda: _small_loop(zero=False),
+          "kink at 0": lambda: _small_loop(bias=0.0)}[case]()
+    res, wall = _timed(local_stability, cl=cl, ball=0.1, time_limit=None, max_cells=1000)
+    assert res.verified is False and res.reason == reason
+    assert isinstance(res.seconds, float) and 0.0 <= res.seconds <= wall
+
+
+@pytest.mark.parametrize("sat", ["none", "clamp"])
+def test_local_stability_halves_the_box_until_the_pattern_is_fixed(sat):
+    """The first unit's kink lies at x1 = -0.01, inside the ball 0.1: the closure must shrink the box to
+    rho = 0.05 / 2^3 = 0.00625 (the first half-width with a fixed pattern) and then close the ball with
+    the exact local matrix A + B (w2' D W1 + K); no saturation and a clamp are both piecewise linear."""
+    from nldpc.certificates.local import local_stability
+
+    cl = _small_loop(bias=0.01, sat=sat)
+    res, wall = _timed(local_stability, cl=cl, ball=0.05, time_limit=None, max_cells=200_000)
+    assert res.rho == 0.05 / 8
+    A = np.array([[1.0, 0.1], [0.0, 1.0]])
+    B = np.array([[0.005], [0.1]])
+    gain = np.array([[0.01 * 1.0, -0.02 * 1.0]]) + np.array([[-4.0, -3.0]])  # both units on at 0
+    np.testing.assert_allclose(np.asarray(res.M), A + B @ gain, rtol=0, atol=1e-7)
+    assert res.verified, res.reason
+    assert res.kind == "linear" and res.mu > 0 and res.beta > 0 and 0.0 <= res.seconds <= wall
+    assert res.P is not None and np.all(np.linalg.eigvalsh(np.asarray(res.P)) > 0)

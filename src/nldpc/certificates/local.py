@@ -256,9 +256,10 @@ def close_with_matrix(cl, Mc: torch.Tensor, Mr: torch.Tensor, *, rho: float, bal
     _, vhi = Vloc.bounds(_point(corners)).concretize()
     beta = float(up(vhi.max() * (1 + 1e-9)))
     base["beta"] = beta
-    # S lies in the box |x_i| <= sqrt(beta (P^-1)_ii): proven bounds, not numpy's inverse.
+    # S lies in the box |x_i| <= sqrt(beta (P^-1)_ii) (proven bounds, not numpy's inverse); the search
+    # gets 2 % more, so that it can prove V_loc > beta on the box's faces (S touches the proven box).
     try:
-        half_t = up(torch.sqrt(up(beta * _inverse_diagonal_upper(P))) * (1 + 4 * ROUND))
+        half_t = up(torch.sqrt(up(beta * _inverse_diagonal_upper(P))) * 1.02)
     except ValueError as exc:
         return LocalStability(False, f"the box around S = {{V_loc <= beta}} is not proven: {exc}",
                               seconds=time.perf_counter() - t0, **base)
