@@ -261,3 +261,43 @@ def test_local_stability_halves_the_box_until_the_pattern_is_fixed(sat):
     assert res.verified, res.reason
     assert res.kind == "linear" and res.mu > 0 and res.beta > 0 and 0.0 <= res.seconds <= wall
     assert res.P is not None and np.all(np.linalg.eigvalsh(np.asarray(res.P)) > 0)
+
+
+def _close(cl, Mc, Mr=None, **kw):
+    from nldpc.certificates.local import close_with_matrix
+
+    Mc = torch.as_tensor(Mc, dtype=F64)
+    Mr = torch.zeros_like(Mc) if Mr is None else torch.as_tensor(Mr, dtype=F64)
+    opts = dict(rho=1e-3, ball=0.02, t0=0.0, time_limit=None, rtol=1e-3, seed=0, max_cells=100_000)
+    opts.update(kw)
+    return close_with_matrix(cl, Mc, Mr, **opts)
+
+
+def test_close_with_matrix_every_outcome_with_its_reason_and_record():
+    cl = _small_loop(bias=0.5)
+    M = np.asarray(cl.A, dtype=float) + np.asarray(cl.B, dtype=float) @ np.array([[0.01 - 4.0, -0.02 - 3.0]])
+    # spectral radius exactly 1 is not Schur (a strict inequality)
+    r = _close(cl, [[1.0, 0.0], [0.0, 0.5]])
+    assert not r.verified and r.reason == "the local closed-loop matrix is not Schur (spectral radius 1)"
+    assert r.spectral_radius == 1.0 and r.P == () and r.M == ((1.0, 0.0), (0.0, 0.5))
+    # an enclosure too wide for a robust decrease
+    r = _close(cl, 0.5 * np.eye(2), 0.6 * np.ones((2, 2)))
+    assert not r.verified and r.reason == "the local decrease could not be proven robustly (mu <= 0)"
+    assert r.mu <= 0 and len(r.P) == 2 and r.M_radius == pytest.approx(1.2, rel=1e-12)
+    # the exact matrix: V_loc decreases on S outside N (the search), kind passed through
+    r = _close(cl, M, kind="jacobian")
+    assert r.verified and r.reason.startswith("V_loc decreases on S outside the box |x|_inf <= rho (")
+    assert r.kind == "jacobian" and r.rho == 1e-3 and r.mu > 0 and r.beta > 0
+    P = np.asarray(r.P)
+    np.testing.assert_allclose(M.T @ P @ M - P, -np.eye(2), atol=1e-9)  # the local Lyapunov equation, Q = I
+    corners = np.array(list(itertools.product((-0.02, 0.02), repeat=2)))
+    assert r.beta >= max(c @ P @ c for c in corners)  # S contains the ball
+    # a cell limit too small to cover S
+    r = _close(cl, M, max_cells=3)
+    assert not r.verified and r.reason == "cell limit reached before S was covered"
+    # N so large that S lies inside it: no search
+    r = _close(cl, M, rho=10.0)
+    assert r.verified and r.reason == "S lies inside the box |x|_inf <= rho"
+    # a claimed matrix that is not the loop's: V_loc of the claimed matrix fails on the real loop
+    fast = _close(_small_loop(bias=0.5), 0.1 * np.eye(2), ball=0.05)
+    assert not fast.verified and fast.reason == "V_loc does not decrease on all of S (counterexample found)"
