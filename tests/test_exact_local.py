@@ -301,3 +301,28 @@ def test_close_with_matrix_every_outcome_with_its_reason_and_record():
     # a claimed matrix that is not the loop's: V_loc of the claimed matrix fails on the real loop
     fast = _close(_small_loop(bias=0.5), 0.1 * np.eye(2), ball=0.05)
     assert not fast.verified and fast.reason == "V_loc does not decrease on all of S (counterexample found)"
+
+
+def test_robust_decrease_is_as_tight_as_its_best_bound():
+    """_robust_decrease returns the best of three sound bounds. With a perturbation in one entry the
+    entrywise bound is exact: M = diag(0.5 + d, 0.5), |d| <= 0.1, P = I gives max lambda(M'M - I) =
+    0.6^2 - 1, so mu = 0.64, while the norm bound alone gives 0.536. A second case checks the value
+    against the sign-pattern formula computed here (numpy, with a small allowance for the rounding
+    pads)."""
+    from nldpc.certificates.local import _robust_decrease
+
+    P = torch.eye(2, dtype=F64)
+    mu = _robust_decrease(torch.diag(torch.tensor([0.5, 0.5], dtype=F64)),
+                          torch.tensor([[0.1, 0.0], [0.0, 0.0]], dtype=F64), P)
+    assert 0.64 * (1 - 2e-9) <= mu <= 0.64  # the result keeps a relative 1e-9 of room
+    Mc = np.array([[0.6, 0.3], [-0.2, 0.4]])
+    Mr = np.array([[0.0, 0.05], [0.02, 0.0]])
+    Pn = np.array([[2.0, 0.5], [0.5, 1.0]])
+    S = Mc.T @ Pn @ Mc - Pn
+    G = np.abs(Pn @ Mc)
+    N = Mr.T @ G + G.T @ Mr + Mr.T @ np.abs(Pn) @ Mr
+    sign = max(np.linalg.eigvalsh(S + np.outer(s, s) * N).max() for s in ([1, 1], [1, -1]))
+    perron = np.linalg.eigvalsh(S).max() + np.linalg.eigvalsh(N).max()
+    assert sign < perron - 1e-3  # the case separates the two bounds
+    got = _robust_decrease(torch.tensor(Mc, dtype=F64), torch.tensor(Mr, dtype=F64), torch.tensor(Pn, dtype=F64))
+    assert -sign * (1 - 2e-9) - 1e-12 <= got <= -sign + 1e-12
