@@ -56,6 +56,7 @@ def _rank(rank: int, size: int, ports: tuple[int, int], cfg_path: str, out: str,
     from nldpc.cli.distributed import join_group, leave_group
 
     group = join_group("cpu")
+    _check_broadcast(rank, group)
     epochs = iter(range(1, 10**6))
     try:  # only rank 1 asks to stop: every rank must stop after the same epoch
         run = nldpc.train_run(nldpc.load_config(cfg_path), out, progress=False, group=group,
@@ -66,6 +67,27 @@ def _rank(rank: int, size: int, ports: tuple[int, int], cfg_path: str, out: str,
     os.environ["MASTER_PORT"] = str(ports[1])
     rc = main(["train", "--resume", out, "--quiet"])
     assert rc == 0, f"rank {rank}: nldpc train --resume exit status {rc}"
+
+
+def _seeded_modules(seed: int) -> tuple[torch.nn.Module, torch.nn.Module]:
+    """Two modules of rank-dependent weights: float64 and float32 parameters, an int64 buffer."""
+    torch.manual_seed(seed)
+    a = torch.nn.Linear(3, 4).double()
+    b = torch.nn.Linear(2, 5)
+    b.register_buffer("count", torch.randint(0, 1000, (3,)))
+    return a, b
+
+
+def _check_broadcast(rank: int, group) -> None:
+    """``broadcast_modules`` (one flat message per dtype) gives every rank rank 0's tensors, bit for bit."""
+    from nldpc.training.distributed import broadcast_modules
+
+    mine = _seeded_modules(rank)
+    broadcast_modules(group, *mine)
+    ref = _seeded_modules(0)
+    got = [t for m in mine for t in [*m.parameters(), *m.buffers()]]
+    want = [t for m in ref for t in [*m.parameters(), *m.buffers()]]
+    assert all(g.dtype == w.dtype and torch.equal(g, w) for g, w in zip(got, want, strict=True)), rank
 
 
 def _weights(run_dir) -> dict[str, torch.Tensor]:

@@ -105,14 +105,25 @@ def reduce_values(values: torch.Tensor, group) -> torch.Tensor:
 
 
 def broadcast_modules(group, *modules: torch.nn.Module, src: int = 0) -> None:
-    """Give every rank the parameters and buffers of rank ``src`` (as DDP does at construction)."""
+    """Give every rank the parameters and buffers of rank ``src`` (as DDP does at construction).
+
+    One ``broadcast`` per dtype (the tensors of a dtype flattened into one message, copied
+    back bit for bit), not one per tensor.
+    """
     root = dist.get_global_rank(group, src)
+    by_dtype: dict[torch.dtype, list[torch.Tensor]] = {}
+    for m in modules:
+        for t in [*m.parameters(), *m.buffers()]:
+            by_dtype.setdefault(t.dtype, []).append(t)
     with torch.no_grad():
-        for m in modules:
-            for t in [*m.parameters(), *m.buffers()]:
-                tmp = t.detach().to(_device(group, t.device)).clone()
-                dist.broadcast(tmp, src=root, group=group)
-                t.copy_(tmp)
+        for tensors in by_dtype.values():
+            dev = _device(group, tensors[0].device)
+            flat = torch.cat([t.detach().reshape(-1).to(dev) for t in tensors])
+            dist.broadcast(flat, src=root, group=group)
+            offset = 0
+            for t in tensors:
+                t.copy_(flat[offset:offset + t.numel()].view(t.shape))
+                offset += t.numel()
 
 
 def agreed_stop(stop: Callable[[], bool] | None, group) -> Callable[[], bool]:

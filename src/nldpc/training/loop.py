@@ -216,14 +216,16 @@ def train(
     problem.plant.to(device)
     X = train_states.to(device)
     Xdev = dev_states.to(device)
-    if group is not None:  # DDP semantics: every rank starts from rank 0's weights
-        from .distributed import broadcast_modules
-
-        broadcast_modules(group, policy, lyapunov)
     params = list(policy.parameters()) + list(lyapunov.parameters())
     opt = adamw(params, lr=lr, weight_decay=weight_decay)
     if optimizer_state is not None:
         opt.load_state_dict(optimizer_state)
+    if group is not None:  # DDP semantics: every rank starts from rank 0's weights
+        from .distributed import broadcast_modules
+
+        # After the optimizer: its construction imports torch._dynamo (seconds, varying by rank), and
+        # this collective is then the last point where the ranks wait for each other before the epochs.
+        broadcast_modules(group, policy, lyapunov)
     gen = torch.Generator().manual_seed(int(seed))
     for _ in range(start_epoch):  # keep the shuffling sequence of an uninterrupted run
         torch.randperm(X.shape[0], generator=gen)

@@ -89,6 +89,9 @@ def refine_lyapunov(
     policy.to(device)
     lyapunov.to(device)
     problem.plant.to(device)
+    opt = adamw(lyapunov.parameters(), lr=lr, weight_decay=0.0)  # before the broadcast, as in train()
+    if optimizer_state is not None:
+        opt.load_state_dict(optimizer_state)
     states, weights = (train_states, dev_states), (1.0, 1.0)
     if group is not None:  # each rank its share of both splits, its penalty weighted by that share
         from .distributed import broadcast_modules, share, world
@@ -120,9 +123,6 @@ def refine_lyapunov(
             with torch.no_grad():
                 return float(reduce_values(local(1).double().reshape(1), group)[0])
 
-    opt = adamw(lyapunov.parameters(), lr=lr, weight_decay=0.0)
-    if optimizer_state is not None:
-        opt.load_state_dict(optimizer_state)
     bar = Callbacks(callbacks, progress=progress, stream=progress_stream, phase="lyapunov", total=epochs,
                     start_epoch=start_epoch)
     if best is None:
