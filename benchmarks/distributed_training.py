@@ -12,7 +12,8 @@ Both runs are the command line as a user launches it::
 
 Reported: median and total epoch wall time (from ``train_log.jsonl``), the training seconds, the
 wall time of the whole command (imports and process start included) and the CPU time of all its
-processes (``RUSAGE_CHILDREN``: the sum over the ranks and torchrun's agent), the best dev loss, the
+processes (``RUSAGE_CHILDREN``: the sum over the ranks and torchrun's agent) and of each rank (sampled
+from ``/proc`` every 0.1 s; the agent's is the rest), the best dev loss, the
 largest weight difference between the two runs, and the quality of each on held-out states
 (``nldpc.evaluate_run``). The load average (``/proc/loadavg``) is recorded before and after each
 run: on a shared machine the speed-up is only as good as the cores that were free.
@@ -36,6 +37,7 @@ import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
+import threading  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -65,21 +67,61 @@ def bench_config(args) -> nldpc.ExperimentConfig:
     )
 
 
+def _cpu_of(pid: int) -> tuple[float, str | None]:
+    """CPU seconds (user + system) so far of process ``pid`` and its ``RANK`` (``None`` if not a rank)."""
+    stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    env = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+    rank = next((e[5:].decode() for e in env if e.startswith(b"RANK=")), None)
+    return (int(stat[11]) + int(stat[12])) / os.sysconf("SC_CLK_TCK"), rank
+
+
+class RankSampler(threading.Thread):
+    """Samples the CPU seconds of every process below ``root`` that has a ``RANK`` (every 0.1 s).
+
+    A process's last sample is at most 0.1 s before it exits, so a rank's figure misses at most
+    that much of its exit; the agent's is the command's total less the ranks'.
+    """
+
+    def __init__(self, root: int) -> None:
+        super().__init__(daemon=True)
+        self.root, self.cpu, self.done = root, {}, threading.Event()
+
+    def run(self) -> None:
+        while not self.done.wait(0.1):
+            for d in Path("/proc").iterdir():
+                if not d.name.isdigit():
+                    continue
+                try:
+                    ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+                    if ppid == self.root:
+                        secs, rank = _cpu_of(int(d.name))
+                        if rank is not None:
+                            self.cpu[rank] = secs
+                except (OSError, ValueError, IndexError):  # gone, or not ours to read
+                    continue
+
+
 def run(cmd: list[str], out: Path) -> dict:
-    """Run a training command; its timings and the run folder's summary."""
+    """Run a training command; its timings, the CPU seconds of each rank, and the run folder's summary."""
     before = load_average()
     cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=_bench.ROOT)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=_bench.ROOT)
+    sampler = RankSampler(proc.pid)
+    sampler.start()
+    stdout, stderr = proc.communicate()
     wall = time.perf_counter() - t0
+    sampler.done.set()
+    sampler.join()
     cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime)
     if proc.returncode:
-        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{stderr[-3000:]}")
     log = [json.loads(s) for s in (out / "train_log.jsonl").read_text().splitlines()]
     info = json.loads((out / "model.json").read_text())["training"]
     secs = [r["seconds"] for r in log]
     return {"wall": wall, "cpu": cpu, "epoch_median": statistics.median(secs[1:] or secs), "epochs_total": sum(secs),
+            "epochs": secs, "rank_cpu": dict(sorted(sampler.cpu.items())),
             "train_seconds": info["train_seconds"], "best_epoch": info["best_epoch"],
             "best_dev": info["best_dev_loss"], "dev": [r["dev"]["total"] for r in log],
             "load": (before, load_average())}
@@ -128,8 +170,12 @@ def main(argv: list[str] | None = None) -> None:
     for name, r, q in (("1 process", r1, q1), (f"torchrun, {args.ranks} ranks (gloo)", rk, qk)):
         qual = "; ".join(f"{reg}: reach {100 * v.reach_rate:.1f} %, viol. {v.input_violations}/{v.state_violations}, "
                          f"cost ratio {v.cost_ratio:.3f}" for reg, v in q.items())
-        rows.append([name, f"{r['epoch_median']:.2f}", f"{r['epochs_total']:.1f}", f"{r['train_seconds']:.1f}",
-                     f"{r['wall']:.1f}", f"{r['cpu']:.1f}", f"{r['best_dev']:.6g} (epoch {r['best_epoch']})", qual,
+        ranks = r["rank_cpu"]
+        split = (" (" + ", ".join(f"rank {k}: {v:.1f}" for k, v in ranks.items())
+                 + f", agent: {r['cpu'] - sum(ranks.values()):.1f})" if ranks else "")
+        rows.append([name, " / ".join(f"{v:.2f}" for v in r["epochs"]), f"{r['epoch_median']:.2f}",
+                     f"{r['epochs_total']:.1f}", f"{r['train_seconds']:.1f}", f"{r['wall']:.1f}",
+                     f"{r['cpu']:.1f}{split}", f"{r['best_dev']:.6g} (epoch {r['best_epoch']})", qual,
                      f"{r['load'][0]} -> {r['load'][1]}"])
     speed = r1["epochs_total"] / rk["epochs_total"]
     notes = (f"Config: `configs/double_integrator.toml` with {args.states} training and {args.dev} dev states "
@@ -137,9 +183,9 @@ def main(argv: list[str] | None = None) -> None:
              f"{args.lyapunov_epochs} epochs; float32. Quality: `nldpc.evaluate_run` ({args.eval_count} held-out "
              "states per box, rates on the stabilizable ones).")
     text = _bench.header("Data-parallel training: one process against torchrun", argv, notes=notes) + "\n"
-    text += _bench.table(["run", "epoch s (median)", "epochs s (sum)", "training s", "command wall s",
-                          "command CPU s (all processes)", "best dev loss", "quality (held-out)",
-                          "load average before -> after"], rows)
+    text += _bench.table(["run", "epoch s (each)", "epoch s (median of 2nd on)", "epochs s (sum)", "training s",
+                          "command wall s", "command CPU s (all processes; per rank, sampled)", "best dev loss",
+                          "quality (held-out)", "load average before -> after"], rows)
     text += (f"\nSpeed-up of the epochs (sum of epoch seconds): {speed:.2f} x on {args.ranks} ranks. "
              f"Largest weight difference between the runs: {diff:.3g} (largest weight {scale:.3g}); dev loss "
              f"per epoch, 1 process: {', '.join(f'{v:.6g}' for v in r1['dev'])}; {args.ranks} ranks: "
