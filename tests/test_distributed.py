@@ -32,8 +32,11 @@ from nldpc.training.distributed import share
 
 EPOCHS = 4
 # Batches of 32, 32 and 1 states: shards of 16 and, in the last batch, 1 and none (a rank without
-# states adds nothing to that step); the V-only phase over the ranks too.
-CONFIG = tiny_config_dict(initial_states={"n_train": 65, "n_dev": 21, "n_test": 4},
+# states adds nothing to that step); the V-only phase over the ranks too. The states are filtered by
+# the stabilizability QPs (2 % of this box's are not stabilizable), which the two ranks share out: the
+# 246 states come from both halves of the 256 candidates, rank 0's and rank 1's.
+CONFIG = tiny_config_dict(initial_states={"n_train": 65, "n_dev": 21, "n_test": 160, "low": -2.5, "high": 2.5,
+                                          "stabilizable_only": True},
                           training={"epochs": EPOCHS, "batch_size": 32, "checkpoint_every": 1,
                                     "lyapunov_epochs": 2, "lyapunov_steps": 10})
 
@@ -57,6 +60,7 @@ def _rank(rank: int, size: int, ports: tuple[int, int], cfg_path: str, out: str,
 
     group = join_group("cpu")
     _check_broadcast(rank, group)
+    _check_failed_qp(rank, group, cfg_path)
     epochs = iter(range(1, 10**6))
     try:  # only rank 1 asks to stop: every rank must stop after the same epoch
         run = nldpc.train_run(nldpc.load_config(cfg_path), out, progress=False, group=group,
@@ -88,6 +92,29 @@ def _check_broadcast(rank: int, group) -> None:
     got = [t for m in mine for t in [*m.parameters(), *m.buffers()]]
     want = [t for m in ref for t in [*m.parameters(), *m.buffers()]]
     assert all(g.dtype == w.dtype and torch.equal(g, w) for g, w in zip(got, want, strict=True)), rank
+
+
+def _check_failed_qp(rank: int, group, cfg_path: str) -> None:
+    """A stabilizability QP that fails on rank 1 only makes every rank raise (none waits for ever)."""
+    import nldpc.baselines as baselines
+    from nldpc.run.build import _stabilizable, build_problem
+
+    problem = build_problem(nldpc.load_config(cfg_path))
+    cand = problem.initial_states.sample(8, generator=torch.Generator().manual_seed(0))
+    real = baselines.optimal_costs
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("Clarabel could not decide the QP (injected)")
+
+    baselines.optimal_costs = broken if rank == 1 else real
+    try:
+        with pytest.raises(RuntimeError, match="injected" if rank == 1 else "failed on another rank"):
+            _stabilizable(problem.linear_box_data(), cand, group)
+    finally:
+        baselines.optimal_costs = real
+    # ... and the group still works: the next sharded check gives every rank the one-process verdicts.
+    assert torch.equal(_stabilizable(problem.linear_box_data(), cand, group),
+                       _stabilizable(problem.linear_box_data(), cand, None))
 
 
 def _weights(run_dir) -> dict[str, torch.Tensor]:
@@ -126,6 +153,9 @@ def test_two_gloo_ranks_stopped_and_resumed_train_the_one_process_weights(tmp_pa
     assert [json.loads(s)["epoch"] for s in lines] == list(range(1, EPOCHS + 1))
     dev_ref = [json.loads(s)["dev"]["total"] for s in (one / "train_log.jsonl").read_text().splitlines()]
     assert [json.loads(s)["dev"]["total"] for s in lines] == pytest.approx(dev_ref, rel=1e-12)
+    # The splits the two ranks filtered (each QP on one rank) are the one process's, bit for bit.
+    s_one, s_cut = load_tensors(one / "splits.safetensors")[0], load_tensors(cut / "splits.safetensors")[0]
+    assert all(torch.equal(s_one[k], s_cut[k]) for k in ("train", "dev", "test"))
     ref = _weights(one)
     res = _weights(cut)
     assert set(res) == set(ref) and all(t.dtype == torch.float64 for t in res.values())

@@ -190,12 +190,15 @@ class Splits:
     test: torch.Tensor
 
 
-def make_splits(cfg: ExperimentConfig, problem: ControlProblem) -> Splits:
+def make_splits(cfg: ExperimentConfig, problem: ControlProblem, *, group=None) -> Splits:
     """Sample the train/dev/test initial states from the config's distribution and seed.
 
     With ``initial_states.stabilizable_only`` states that no admissible input sequence
     can bring to the origin (a QP per state, :func:`nldpc.baselines.optimal_costs`)
-    are rejected and resampled.
+    are rejected and resampled. With a process ``group`` (every rank calls this with the same
+    arguments) the QPs are shared out: each rank solves a contiguous share of rank 0's
+    candidates and the verdicts are summed, so every rank returns the one-process splits
+    (each QP depends on its own state only).
     """
     s = cfg.initial_states
     n = s.n_train + s.n_dev + s.n_test
@@ -203,8 +206,6 @@ def make_splits(cfg: ExperimentConfig, problem: ControlProblem) -> Splits:
     if not s.stabilizable_only:
         X = problem.initial_states.sample(n, generator=gen)
     else:
-        from ..baselines import optimal_costs
-
         try:
             data = problem.linear_box_data()
         except ValueError as exc:
@@ -213,9 +214,7 @@ def make_splits(cfg: ExperimentConfig, problem: ControlProblem) -> Splits:
         total = 0
         for _ in range(50):
             cand = problem.initial_states.sample(max(n, 256), generator=gen)
-            res = optimal_costs(data["A"], data["B"], cand.double().numpy(), steps=50,
-                                **{k: data[k] for k in ("Q_x", "Q_u", "x_lb", "x_ub", "u_lb", "u_ub")})
-            good = cand[torch.as_tensor(res.feasible)]
+            good = cand[_stabilizable(data, cand, group)]
             kept.append(good)
             total += good.shape[0]
             if total >= n:
@@ -224,3 +223,39 @@ def make_splits(cfg: ExperimentConfig, problem: ControlProblem) -> Splits:
             raise ConfigError("initial_states.stabilizable_only: too few stabilizable states in the distribution")
         X = torch.cat(kept)[:n]
     return Splits(X[: s.n_train], X[s.n_train: s.n_train + s.n_dev], X[s.n_train + s.n_dev:])
+
+
+def _stabilizable(data: dict, cand: torch.Tensor, group) -> torch.Tensor:
+    """Which rows of ``cand (m, nx)`` are stabilizable (bool, shape ``(m,)``); with ``group``, each rank its share.
+
+    Every rank reaches the one reduction even when its QPs fail, and all of them raise then,
+    so that no rank waits for one that gave up.
+    """
+    from ..baselines import optimal_costs
+
+    def solve(x: torch.Tensor) -> torch.Tensor:
+        res = optimal_costs(data["A"], data["B"], x.double().numpy(), steps=50,
+                            **{k: data[k] for k in ("Q_x", "Q_u", "x_lb", "x_ub", "u_lb", "u_ub")})
+        return torch.as_tensor(res.feasible)
+
+    if group is None:
+        return solve(cand)
+    from ..training.distributed import broadcast_object, reduce_values, share, world
+
+    cand = broadcast_object(cand, group)  # rank 0's candidates, whatever another rank's sampler gives
+    rank, size = world(group)
+    lo, hi = share(cand.shape[0], rank, size)
+    flags = torch.zeros(cand.shape[0] + 1, dtype=torch.float64)  # the last entry counts failed ranks
+    error = None
+    try:
+        if hi > lo:
+            flags[lo:hi] = solve(cand[lo:hi]).to(torch.float64)
+    except Exception as exc:  # noqa: BLE001 - re-raised below, after the reduction every rank takes part in
+        flags[-1], error = 1.0, exc
+    flags = reduce_values(flags, group)
+    if error is not None:
+        raise error
+    if flags[-1] > 0:
+        raise RuntimeError("initial_states.stabilizable_only: the stabilizability QPs failed on another rank "
+                           "(its error is in that rank's output)")
+    return flags[:-1] > 0.5

@@ -14,6 +14,7 @@ epochs (and at the end), then the model, committed by ``model.json`` (see
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import shutil
 import time
@@ -56,6 +57,8 @@ from .parallel import (
     FollowerLog,
     Session,
     agreed_stop,
+    all_ready,
+    ask_for_splits,
     broadcast_object,
     is_lead,
     receive_session,
@@ -177,7 +180,7 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
         return _follow(run_dir, group, stop)
     try:
         build_cfg, cfg, splits, built, tb = _prepare_new(cfg, run_dir, source=source, overwrite=overwrite,
-                                                         tensorboard=tensorboard)
+                                                         tensorboard=tensorboard, group=group)
     except BaseException as exc:
         send_failure(exc, group)
         raise
@@ -187,7 +190,7 @@ def train_run(cfg: ExperimentConfig, run_dir: str | Path, *, progress: bool = Tr
 
 def _follow(run_dir: Path, group, stop: Callable[[], bool] | None) -> TrainedRun:
     """A follower's part of a run that rank 0 prepared (:func:`train_run`, :func:`resume_run`)."""
-    spec = receive_session(group)
+    spec = receive_session(group, on_splits=lambda build_cfg: _help_with_splits(build_cfg, group))
     if spec.finished is not None:
         return spec.finished
     built = _build(spec.build_config, None)
@@ -195,9 +198,34 @@ def _follow(run_dir: Path, group, stop: Callable[[], bool] | None) -> TrainedRun
                     group=group)
 
 
+def _help_with_splits(build_cfg: ExperimentConfig, group) -> None:
+    """A follower's share of the lead's :func:`make_splits` (its QPs); errors are left to the lead to send."""
+    try:
+        split_problem = _split_problem(build_cfg, _build(build_cfg, None).problem)
+        ok = True
+    except Exception:  # noqa: BLE001 - then the lead checks the states alone
+        ok = False
+    if not all_ready(ok, group):
+        return
+    # The lead meets the same error (or the reduction's) and sends it next.
+    with contextlib.suppress(Exception):
+        make_splits(build_cfg, split_problem, group=group)
+
+
+def _split_problem(cfg: ExperimentConfig, problem: ControlProblem) -> ControlProblem:
+    """The problem whose states the splits are drawn from (see :func:`_prepare_new`)."""
+    # The derived recipe keeps the states stabilizable inside the box trained on (less the
+    # margin); the fixed recipe keeps those of the real box, as it always has.
+    return training_problem(problem, cfg.constraints.training_margin) if cfg.recipe == "derived" else problem
+
+
 def _prepare_new(cfg: ExperimentConfig, run_dir: Path, *, source: str | None, overwrite: bool,
-                 tensorboard: str | Path | None):
-    """:func:`train_run` up to the session: every check, then the folder's config and splits."""
+                 tensorboard: str | Path | None, group=None):
+    """:func:`train_run` up to the session: every check, then the folder's config and splits.
+
+    With a process ``group`` and ``initial_states.stabilizable_only``, the followers solve
+    their share of the splits' QPs (:func:`make_splits`), which is most of the time here.
+    """
     _check_target(run_dir, overwrite)
     tb = _tensorboard_dir(cfg, run_dir, tensorboard)
     try:
@@ -211,11 +239,12 @@ def _prepare_new(cfg: ExperimentConfig, run_dir: Path, *, source: str | None, ov
     built = _build(cfg, source)
     try:
         check_regions(cfg, built.problem.nx)  # and the evaluation's files of states, before training
-        # The derived recipe keeps the states stabilizable inside the box trained on (less the
-        # margin); the fixed recipe keeps those of the real box, as it always has.
-        split_problem = (training_problem(built.problem, cfg.constraints.training_margin)
-                         if cfg.recipe == "derived" else built.problem)
-        splits = make_splits(cfg, split_problem)
+        split_problem = _split_problem(cfg, built.problem)
+        shard = None
+        if group is not None and cfg.initial_states.stabilizable_only:
+            ask_for_splits(cfg, group)
+            shard = group if all_ready(True, group) else None
+        splits = make_splits(cfg, split_problem, group=shard)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
     run_dir.mkdir(parents=True, exist_ok=True)

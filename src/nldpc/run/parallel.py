@@ -16,11 +16,11 @@ from dataclasses import dataclass
 
 import torch
 
-from ..training.distributed import agreed_stop, broadcast_object, world
+from ..training.distributed import agreed_stop, broadcast_object, reduce_values, world
 from ..training.loop import BestSoFar, EpochRecord
 
-__all__ = ["Session", "is_lead", "send_session", "send_failure", "receive_session", "FollowerLog", "to_cpu",
-           "agreed_stop", "broadcast_object"]
+__all__ = ["Session", "is_lead", "send_session", "send_failure", "receive_session", "ask_for_splits",
+           "all_ready", "FollowerLog", "to_cpu", "agreed_stop", "broadcast_object"]
 
 
 def is_lead(group) -> bool:
@@ -67,12 +67,32 @@ def send_failure(exc: BaseException, group) -> None:
             broadcast_object(("error", RuntimeError(f"rank 0: {type(exc).__name__}: {exc}")), group)
 
 
-def receive_session(group) -> Session:
-    """The session rank 0 prepared; re-raises rank 0's error if preparing failed."""
+def receive_session(group, *, on_splits: Callable[[object], None] | None = None) -> Session:
+    """The session rank 0 prepared; re-raises rank 0's error if preparing failed.
+
+    Before it, rank 0 may ask for help with the splits (:func:`ask_for_splits`): then
+    ``on_splits(build_config)`` takes this rank's part in :func:`~nldpc.run.build.make_splits`
+    (it must not raise: rank 0 sends its error next).
+    """
     kind, payload = broadcast_object(None, group)
+    while kind == "splits":
+        if on_splits is None:
+            raise RuntimeError("rank 0 asked for help with the splits, but this session cannot give it")
+        on_splits(payload)
+        kind, payload = broadcast_object(None, group)
     if kind == "error":
         raise payload
     return payload
+
+
+def ask_for_splits(build_config, group) -> None:
+    """The lead's request to every follower to share out the splits' QPs of ``build_config`` (see above)."""
+    broadcast_object(("splits", build_config), group)
+
+
+def all_ready(ok: bool, group) -> bool:
+    """Whether ``ok`` is true on every rank (a collective call)."""
+    return float(reduce_values(torch.tensor([0.0 if ok else 1.0]), group)[0]) == 0.0
 
 
 class FollowerLog:
