@@ -4,7 +4,8 @@ The shipped double-integrator config (``configs/double_integrator.toml``) scaled
 training states (default 100 000) and ``--dev`` dev states, mini-batches of ``--batch-size``,
 ``--epochs`` epochs; the ``V``-only phase is off by default (``--lyapunov-epochs``) so that the
 numbers are of the joint loop that the ranks share, and the states are not filtered by the
-stabilizability QP (``stabilizable_only = false``: a QP per state for 10^5 states would dominate).
+stabilizability QP (``stabilizable_only = false``: a QP per state for 10^5 states would dominate;
+``--stabilizable-only`` turns it on, to time that phase, which the ranks share out).
 Both runs are the command line as a user launches it::
 
     python -m nldpc --threads 1 train CFG --out ONE
@@ -60,7 +61,8 @@ def bench_config(args) -> nldpc.ExperimentConfig:
     base = nldpc.load_config(_bench.ROOT / "configs" / "double_integrator.toml")
     return with_overrides(
         base,
-        initial_states={"n_train": args.states, "n_dev": args.dev, "n_test": 100, "stabilizable_only": False},
+        initial_states={"n_train": args.states, "n_dev": args.dev, "n_test": 100,
+                        "stabilizable_only": args.stabilizable_only},
         training={"epochs": args.epochs, "batch_size": args.batch_size, "lyapunov_epochs": args.lyapunov_epochs,
                   "checkpoint_every": max(1, args.epochs)},
         evaluation={"count": args.eval_count},
@@ -140,6 +142,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--batch-size", type=int, default=10_000)
     p.add_argument("--lyapunov-epochs", type=int, default=0)
     p.add_argument("--ranks", type=int, default=2)
+    p.add_argument("--stabilizable-only", action="store_true",
+                   help="filter the states by the stabilizability QP (the shipped config's setting; the ranks "
+                        "share the QPs out)")
     p.add_argument("--eval-count", type=int, default=1000)
     p.add_argument("--workdir", default=None, help="keep the run folders here (default: a temporary folder)")
     p.add_argument("--tiny", action="store_true", help="a smoke-test size (no meaningful timing)")
@@ -179,7 +184,8 @@ def main(argv: list[str] | None = None) -> None:
                      f"{r['load'][0]} -> {r['load'][1]}"])
     speed = r1["epochs_total"] / rk["epochs_total"]
     notes = (f"Config: `configs/double_integrator.toml` with {args.states} training and {args.dev} dev states "
-             f"(uniform, not filtered), mini-batches of {args.batch_size}, {args.epochs} epochs, V-only phase "
+             f"(uniform, {'filtered by the stabilizability QP' if args.stabilizable_only else 'not filtered'}), "
+             f"mini-batches of {args.batch_size}, {args.epochs} epochs, V-only phase "
              f"{args.lyapunov_epochs} epochs; float32. Quality: `nldpc.evaluate_run` ({args.eval_count} held-out "
              "states per box, rates on the stabilizable ones).")
     text = _bench.header("Data-parallel training: one process against torchrun", argv, notes=notes) + "\n"
