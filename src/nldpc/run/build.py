@@ -214,9 +214,16 @@ def make_splits(cfg: ExperimentConfig, problem: ControlProblem, *, group=None) -
         total = 0
         for _ in range(50):
             cand = problem.initial_states.sample(max(n, 256), generator=gen)
-            good = cand[_stabilizable(data, cand, group)]
-            kept.append(good)
-            total += good.shape[0]
+            # Only as many candidates as may still be needed are checked, in order (the rest of the
+            # round would be cut off below): the first n stabilizable ones, and so the splits, are
+            # those of checking the whole round, for fewer QPs (2/3 of them at a 75 % rate).
+            start = 0
+            while start < cand.shape[0] and total < n:
+                chunk = cand[start:start + max(n - total, 256)]
+                good = chunk[_stabilizable(data, chunk, group)]
+                kept.append(good)
+                total += good.shape[0]
+                start += chunk.shape[0]
             if total >= n:
                 break
         else:
