@@ -90,8 +90,29 @@ class SearchResult:
     worker_cpu: float = 0.0
 
 
+SPLIT_RULES = ("smear", "widest")
+_SLIVER = 2.0  # the smear's side is used only while it is at least 1/_SLIVER of the widest (relative)
+
+
+def _kink_maps(cl, V) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:
+    """The first affine maps ``z = W x + b`` of the policy and of an ICNN ``V`` whose sign changes
+    are kinks of the bounded functions (the split heuristic's view; empty for other models)."""
+    maps = []
+    layers = getattr(getattr(cl, "policy", None), "layers", None)
+    if layers:
+        maps.append(layers[0])
+    vw = getattr(V, "W", None)
+    if vw:
+        maps.append(vw[0])
+    return tuple((W.to(F64), b.to(F64)) for W, b in maps)
+
+
 class _Search:
-    def __init__(self, cl, V, lo, hi, *, exempt, margin, input_box, state_box):
+    def __init__(self, cl, V, lo, hi, *, exempt, margin, input_box, state_box, split_rule: str = "smear"):
+        if split_rule not in SPLIT_RULES:
+            raise ValueError(f"split: expected one of {SPLIT_RULES}, got {split_rule!r}")
+        self.split_rule = split_rule
+        self.kinks = _kink_maps(cl, V) if split_rule == "smear" else ()
         self.cl, self.V = cl, V
         self.lo, self.hi = lo, hi
         self.r = float(exempt)
@@ -206,12 +227,33 @@ class _Search:
         x = torch.where(at_hi & ~at_lo, up(shi).expand_as(x), x)
         return x[(at_lo | at_hi).any(1)]
 
+    def smear(self, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        """``(M, n)``: how much each side of each cell widens the first-layer pre-activations that
+        cross their kink there, ``sum_j [unit j crosses] |W_ji| (hi_i - lo_i)`` (0 where none crosses)."""
+        centre, width = 0.5 * (lo + hi), hi - lo
+        out = torch.zeros_like(lo)
+        for W, b in self.kinks:
+            zc = centre @ W.T + b
+            zr = (0.5 * width) @ W.abs().T
+            out += ((zc.abs() < zr).to(F64) @ W.abs()) * width
+        return out
+
     def split(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Two children per cell: at the exempt box's faces where a cell straddles them, else at the
-        midpoint of the widest coordinate (relative to the search box)."""
+        midpoint of one coordinate. ``split_rule = "widest"``: the widest (relative to the search box).
+        ``"smear"`` (default): where first-layer units of the policy (or of an ICNN ``V``) cross their
+        kink on the cell, the side that widens those pre-activations most (:meth:`smear`): halving it
+        shrinks the ReLU relaxations' gaps most, and those gaps, not the cell's size, decide the bound
+        there; unless that side is under half the widest (relative), then the widest."""
         r = self.r
         width = (hi - lo) / self.scale
         dim = width.argmax(1)
+        if self.kinks:
+            sm = self.smear(lo, hi)
+            sdim = sm.argmax(1)
+            rows0 = torch.arange(lo.shape[0])
+            use = (sm.amax(1) > 0) & (_SLIVER * width[rows0, sdim] >= width[rows0, dim])
+            dim = torch.where(use, sdim, dim)
         point = 0.5 * (lo + hi)
         cross_lo = (lo < -r) & (hi > -r)
         cross_hi = (lo < r) & (hi > r)
@@ -394,7 +436,7 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
                  target: float | None = None, rtol: float = 1e-3, time_limit: float | None = 60.0,
                  max_cells: int = 20_000_000, batch: int = 4096, probes: int = 4096, seed: int = 0,
                  check_inner: bool = True, inner_time: float | None = None, progress=None,
-                 candidates: torch.Tensor | None = None) -> SearchResult:
+                 candidates: torch.Tensor | None = None, split: str = "smear") -> SearchResult:
     """Branch and bound for the largest level (or for ``target``); see the module docstring.
 
     Parameters
@@ -431,19 +473,23 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         Suspected counterexamples (e.g. from :func:`~nldpc.certificates.falsify.falsify`), checked
         with the same rigorous point enclosures as the random probes before the search: those
         confirmed bound the refuted level from the start; the others are ignored.
+    split : {"smear", "widest"}
+        Which side of a cell to halve (:meth:`_Search.split`): ``"smear"`` (default) follows the
+        policy's crossing first-layer units, ``"widest"`` the widest side. Either partition is sound.
 
     The search on several processes: :func:`~nldpc.certificates.parallel_search.sharded_search_level`.
     """
     S, fr, t0, opts, inner_time = _start(cl, V, lo, hi, exempt=exempt, margin=margin, input_box=input_box,
                                          state_box=state_box, target=target, rtol=rtol, time_limit=time_limit,
                                          max_cells=max_cells, batch=batch, probes=probes, seed=seed,
-                                         check_inner=check_inner, inner_time=inner_time, candidates=candidates)
+                                         check_inner=check_inner, inner_time=inner_time, candidates=candidates,
+                                         split=split)
     status = _refine(S, fr, t0=t0, progress=progress, **opts)
     return _finish(S, fr, status, t0=t0, inner_time=inner_time, **opts)
 
 
 def _start(cl, V, lo, hi, *, exempt, margin, input_box, state_box, target, rtol, time_limit, max_cells, batch, probes,
-           seed, check_inner, inner_time, candidates) -> tuple[_Search, _Frontier, float, dict, float]:
+           seed, check_inner, inner_time, candidates, split="smear") -> tuple[_Search, _Frontier, float, dict, float]:
     """The search's first steps (probes, candidates, the root cell): ``(S, fr, t0, opts, inner_time)``."""
     if time_limit is None:
         time_limit = INF
@@ -451,7 +497,8 @@ def _start(cl, V, lo, hi, *, exempt, margin, input_box, state_box, target, rtol,
         inner_time = min(20.0, 0.2 * time_limit) if time_limit < INF else INF
     t0 = time.perf_counter()
     lo, hi = lo.to(F64), hi.to(F64)
-    S = _Search(cl, V, lo, hi, exempt=exempt, margin=margin, input_box=input_box, state_box=state_box)
+    S = _Search(cl, V, lo, hi, exempt=exempt, margin=margin, input_box=input_box, state_box=state_box,
+                split_rule=split)
     n = lo.numel()
     cexs: list[Counterexample] = []
     gen = torch.Generator().manual_seed(seed)
