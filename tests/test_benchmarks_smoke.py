@@ -1,8 +1,9 @@
 """Every benchmark script runs end to end on a tiny size (no timing is asserted).
 
 ``benchmarks/evaluate_pvtol.py`` (trains the PVTOL configs), ``benchmarks/verify_roa.py`` and
-``benchmarks/verify_nonlinear.py`` and ``benchmarks/cegis.py`` (need trained runs) have no tiny size and are
-left out.
+``benchmarks/verify_nonlinear.py``, ``benchmarks/cegis.py``, ``benchmarks/split_rule.py``,
+``benchmarks/pvtol_diagnosis.py`` and ``benchmarks/pvtol_retrain.py`` (need trained runs) have no tiny size
+and are left out.
 
 NeuroMANCER itself runs only where its benchmark venv exists (``.bench-venvs/neuromancer``,
 created by ``benchmarks/training_vs_neuromancer.py``; its import alone takes 30-60 s); the
