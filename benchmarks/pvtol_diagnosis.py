@@ -157,6 +157,27 @@ def open_cells(run, V, r: float, level: float, max_cells: int) -> list[str]:
             f"{q(dmax / vx.reshape(m, K).min(1).values.clamp(min=1e-300))}"]
 
 
+def sampled_in_level_set(run, V, P: np.ndarray, c: float, r: float, count: int = 2_000_000) -> str:
+    """Uniform samples of the ellipsoid ``{V <= c}`` outside the ball: the largest ``(V(F(x)) - V(x)) / V(x)``."""
+    F, _, _ = step_fn(run)
+    Vd = V.double().eval()
+    L = torch.linalg.cholesky(torch.linalg.inv(torch.as_tensor(P)))
+    g = torch.Generator().manual_seed(0)
+    worst, kept, bad = -np.inf, 0, 0
+    for _ in range(count // 200_000):
+        z = torch.randn(200_000, P.shape[0], generator=g, dtype=F64)
+        z = z / z.norm(dim=1, keepdim=True) * torch.rand(200_000, 1, generator=g, dtype=F64) ** (1 / P.shape[0])
+        x = (z * c ** 0.5) @ L.T
+        with torch.no_grad():
+            v = Vd(x)
+            dv = Vd(F(x)) - v
+        keep = (v <= c) & (x.abs().amax(1) >= r)
+        kept, bad = kept + int(keep.sum()), bad + int((keep & (dv >= 0)).sum())
+        worst = max(worst, float((dv[keep] / v[keep]).max()))
+    return (f"Uniform samples of {{V <= {c:.4g}}} outside the ball: {kept}, with V(F(x)) - V(x) >= 0: {bad}; "
+            f"largest (V(F(x)) - V(x)) / V(x): {worst:.4g}.")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", required=True)
@@ -165,16 +186,23 @@ def main(argv: list[str] | None = None) -> int:
                     "its open cells")
     ap.add_argument("--max-cells", type=int, default=100_000)
     ap.add_argument("--falsify-seconds", type=float, default=40.0)
+    ap.add_argument("--state", default=None, help="a state_dict for the run's V (e.g. from pvtol_retrain.py --save)")
+    ap.add_argument("--box", type=float, default=0.25,
+                    help="also falsify the learned V at the level this box needs (4096 restarts x 80 steps)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     run = nldpc.load(args.run)
-    V = run.lyapunov.eval()
+    V = run.lyapunov
+    if args.state:
+        V.load_state_dict(torch.load(args.state))
+    V = V.eval()
     if not isinstance(V, nldpc.QuadraticLyapunov):
         ap.error(f"--run: needs a quadratic learned V, got {type(V).__name__}")
     *_, cl, Vm, _, r, _, _, _ = _setup(run.problem, run.policy.eval(), V, args.ball, None, 0, 0.0)
     P = Vm.P.numpy()
-    text = _bench.header(f"Diagnosis of the verification of `{run.config.name}`", argv,
+    what = f" (V from `{args.state}`)" if args.state else ""
+    text = _bench.header(f"Diagnosis of the verification of `{run.config.name}`{what}", argv,
                          notes="Counterexamples are direct float64 evaluations (the falsifier's); proven "
                                "numbers come from the sound search.")
     lines, M0 = local_part(run, cl, P, r)
@@ -188,6 +216,14 @@ def main(argv: list[str] | None = None) -> int:
              "state |\n|---|---|---|---|---|---|---|\n")
     for name, Pm in comps:
         text += falsified(run, np.asarray(Pm, float), r, name, args.falsify_seconds) + "\n"
+    box_c = corner_level(P, args.box)
+    t0 = time.perf_counter()
+    strong = falsify(run.problem, run.policy.eval(), V, ball=r, level=box_c, restarts=4096, steps=80, seed=5,
+                     conditions=("decrease", "input", "ball_image"))
+    found = f"refuted ({', '.join(sorted(set(strong.conditions)))})" if strong.refuted else "no counterexample"
+    text += (f"\nLearned V at the level of the box |x_i| <= {args.box:g} (c = {box_c:.4g}), 4096 restarts x 80 "
+             f"steps, conditions (b)-(d): {found} ({time.perf_counter() - t0:.0f} s).\n")
+    text += sampled_in_level_set(run, V, P, box_c, r) + "\n"
     if args.level is not None:
         text += "\n### Open cells of the search\n\n" + "\n".join(open_cells(run, V, r, args.level, args.max_cells))
         text += "\n"
