@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .bounds import LinBounds, down, up
+from .split_rule import SLIVER, SPLIT_RULES, kink_maps, smear
 
 __all__ = ["SearchResult", "Counterexample", "OpenBox", "search_level"]
 
@@ -90,47 +91,12 @@ class SearchResult:
     worker_cpu: float = 0.0
 
 
-SPLIT_RULES = ("smear", "widest")
-_SLIVER = 2.0  # the smear's side is used only while it is at least 1/_SLIVER of the widest (relative)
-
-
-def _influence(mats) -> torch.Tensor | None:
-    """``1' |M_L| ... |M_1|``: how strongly each first-layer unit can move the output (``None`` if the
-    shapes do not chain)."""
-    v = None
-    for M in reversed(mats):
-        M = M.to(F64).abs()
-        v = M.sum(0) if v is None else (v @ M if v.numel() == M.shape[0] else None)
-        if v is None:
-            return None
-    return v
-
-
-def _kink_maps(cl, V) -> tuple[tuple[torch.Tensor, torch.Tensor, torch.Tensor], ...]:
-    """The first affine maps ``z = W x + b`` of the policy and of an ICNN ``V`` whose sign changes
-    are kinks of the bounded functions, with each unit's influence on the output (``(W, b, w)``;
-    the split heuristic's view; empty for other models). A unit of influence 0 (e.g. behind a zero
-    output layer) is no kink at all."""
-    maps = []
-    layers = getattr(getattr(cl, "policy", None), "layers", None)
-    if layers:
-        maps.append((*layers[0], _influence([W for W, _ in layers[1:]])))
-    vw, vu = getattr(V, "W", None), getattr(V, "U", None)
-    if vw:
-        maps.append((*vw[0], _influence([U for U, _ in vu]) if vu else None))
-    out = []
-    for W, b, w in maps:
-        w = torch.ones(W.shape[0], dtype=F64) if w is None or w.numel() != W.shape[0] else w
-        out.append((W.to(F64), b.to(F64), w))
-    return tuple(out)
-
-
 class _Search:
     def __init__(self, cl, V, lo, hi, *, exempt, margin, input_box, state_box, split_rule: str = "smear"):
         if split_rule not in SPLIT_RULES:
             raise ValueError(f"split: expected one of {SPLIT_RULES}, got {split_rule!r}")
         self.split_rule = split_rule
-        self.kinks = _kink_maps(cl, V) if split_rule == "smear" else ()
+        self.kinks = kink_maps(cl, V) if split_rule == "smear" else ()
         self.cl, self.V = cl, V
         self.lo, self.hi = lo, hi
         self.r = float(exempt)
@@ -245,33 +211,21 @@ class _Search:
         x = torch.where(at_hi & ~at_lo, up(shi).expand_as(x), x)
         return x[(at_lo | at_hi).any(1)]
 
-    def smear(self, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-        """``(M, n)``: how much each side of each cell widens the first-layer pre-activations that
-        cross their kink there, weighted by each unit's influence ``w_j`` on the output:
-        ``sum_j [unit j crosses] w_j |W_ji| (hi_i - lo_i)`` (0 where none crosses)."""
-        centre, width = 0.5 * (lo + hi), hi - lo
-        out = torch.zeros_like(lo)
-        for W, b, w in self.kinks:
-            zc = centre @ W.T + b
-            zr = (0.5 * width) @ W.abs().T
-            out += (((zc.abs() < zr).to(F64) * w) @ W.abs()) * width
-        return out
-
     def split(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Two children per cell: at the exempt box's faces where a cell straddles them, else at the
         midpoint of one coordinate. ``split_rule = "widest"``: the widest (relative to the search box).
         ``"smear"`` (default): where first-layer units of the policy (or of an ICNN ``V``) cross their
-        kink on the cell, the side that widens those pre-activations most (:meth:`smear`): halving it
+        kink on the cell, the side that widens those pre-activations most (:func:`.split_rule.smear`): halving it
         shrinks the ReLU relaxations' gaps most, and those gaps, not the cell's size, decide the bound
         there; unless that side is under half the widest (relative), then the widest."""
         r = self.r
         width = (hi - lo) / self.scale
         dim = width.argmax(1)
         if self.kinks:
-            sm = self.smear(lo, hi)
+            sm = smear(self.kinks, lo, hi)
             sdim = sm.argmax(1)
             rows0 = torch.arange(lo.shape[0])
-            use = (sm.amax(1) > 0) & (_SLIVER * width[rows0, sdim] >= width[rows0, dim])
+            use = (sm.amax(1) > 0) & (SLIVER * width[rows0, sdim] >= width[rows0, dim])
             dim = torch.where(use, sdim, dim)
         point = 0.5 * (lo + hi)
         cross_lo = (lo < -r) & (hi > -r)
@@ -493,7 +447,7 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         with the same rigorous point enclosures as the random probes before the search: those
         confirmed bound the refuted level from the start; the others are ignored.
     split : {"smear", "widest"}
-        Which side of a cell to halve (:meth:`_Search.split`): ``"smear"`` (default) follows the
+        Which side of a cell to halve (:mod:`~nldpc.certificates.split_rule`): ``"smear"`` (default) follows the
         policy's crossing first-layer units, ``"widest"`` the widest side. Either partition is sound.
 
     The search on several processes: :func:`~nldpc.certificates.parallel_search.sharded_search_level`.
