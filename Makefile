@@ -1,6 +1,6 @@
 # Two commands on a fresh machine:
 #   make run    train, evaluate and report the double integrator into runs/double_integrator
-#   make test   the whole test suite
+#   make test   the whole test suite, on every core (pytest-xdist, see TEST_WORKERS below)
 #   make mutate mutation testing of the verifier core (mutmut, tens of minutes; tests/MUTANTS.md)
 # Both create the virtual environment .venv when it is missing. constraints.txt pins
 # torch==2.13.0, the CPU build on local disk (any other version downloads a CUDA build).
@@ -8,6 +8,11 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 RUN_DIR ?= runs/double_integrator
+# make test runs the suite on every core with pytest-xdist: one worker per logical CPU (tests/conftest.py
+# gives each worker its share of torch threads), whole test files per worker so that a module's
+# fixtures (trained runs) are built once. TEST_WORKERS=0: one process, as `python -m pytest` does.
+TEST_WORKERS ?= logical
+XDIST := -n $(TEST_WORKERS) --dist loadfile
 
 .PHONY: run test test-slow lint venv mutate
 
@@ -22,10 +27,10 @@ run: $(VENV)/.installed
 	$(VENV)/bin/nldpc --threads 1 run --out $(RUN_DIR) --overwrite
 
 test: $(VENV)/.installed
-	$(PY) -m pytest
+	$(PY) -m pytest $(XDIST)
 
 test-slow: $(VENV)/.installed
-	$(PY) -m pytest -m slow
+	$(PY) -m pytest $(XDIST) -m slow
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check src tests benchmarks

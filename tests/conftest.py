@@ -2,11 +2,25 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
 
 import nldpc
+
+
+def pytest_configure(config):
+    """Under pytest-xdist (``make test`` runs ``-n logical``) each worker process gets its share of
+    the cores for torch's intra-op threads, so that the workers do not oversubscribe them (two
+    workers of two threads each on two cores would contend for them). A serial run keeps torch's
+    default; tests that need one thread ask for it (``one_thread``)."""
+    workers = os.environ.get("PYTEST_XDIST_WORKER_COUNT")
+    if workers:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        torch.set_num_threads(max(1, cores // int(workers)))
+
 
 DI_A = [[1.2, 1.0], [0.0, 1.0]]
 DI_B = [[1.0], [0.5]]
