@@ -9,10 +9,12 @@ VENV := .venv
 PY := $(VENV)/bin/python
 RUN_DIR ?= runs/double_integrator
 # make test runs the suite on every core with pytest-xdist: one worker per logical CPU (tests/conftest.py
-# gives each worker its share of torch threads), whole test files per worker so that a module's
-# fixtures (trained runs) are built once. TEST_WORKERS=0: one process, as `python -m pytest` does.
+# gives each worker its share of torch threads); tests go to whichever worker is free, except those
+# marked @pytest.mark.xdist_group(name) (one worker each; none needed so far). A module's fixtures
+# are then built once per worker that runs its tests: measured, that costs no more CPU time than
+# whole files per worker (--dist loadfile) and balances better. TEST_WORKERS=0: one process.
 TEST_WORKERS ?= logical
-XDIST := -n $(TEST_WORKERS) --dist loadfile
+XDIST := -n $(TEST_WORKERS) --dist loadgroup
 
 .PHONY: run test test-slow lint venv mutate
 
