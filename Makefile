@@ -13,6 +13,7 @@ RUN_DIR ?= runs/double_integrator
 # marked @pytest.mark.xdist_group(name) (one worker each; none needed so far). A module's fixtures
 # are then built once per worker that runs its tests: measured, that costs no more CPU time than
 # whole files per worker (--dist loadfile) and balances better. TEST_WORKERS=0: one process.
+# test-slow stays in one process: its benchmark scripts time themselves and start processes of their own.
 TEST_WORKERS ?= logical
 XDIST := -n $(TEST_WORKERS) --dist loadgroup
 
@@ -32,7 +33,7 @@ test: $(VENV)/.installed
 	$(PY) -m pytest $(XDIST)
 
 test-slow: $(VENV)/.installed
-	$(PY) -m pytest $(XDIST) -m slow
+	$(PY) -m pytest -m slow
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check src tests benchmarks
