@@ -11,8 +11,9 @@ RUN_DIR ?= runs/double_integrator
 # make test runs the suite on every core with pytest-xdist: one worker per logical CPU (tests/conftest.py
 # gives each worker its share of torch threads); tests go to whichever worker is free, except those
 # marked @pytest.mark.xdist_group(name) (one worker each; none needed so far). A module's fixtures
-# are then built once per worker that runs its tests: measured, that costs no more CPU time than
-# whole files per worker (--dist loadfile) and balances better. TEST_WORKERS=0: one process.
+# are then built once per worker that runs its tests; on a loaded 2-core machine the CPU time was
+# within the run-to-run noise of whole files per worker (--dist loadfile: 657 s; loadgroup: 649 s
+# and 704 s) and the two workers' busy times within 1 % of each other. TEST_WORKERS=0: one process.
 # test-slow stays in one process: its benchmark scripts time themselves and start processes of their own.
 TEST_WORKERS ?= logical
 XDIST := -n $(TEST_WORKERS) --dist loadgroup
