@@ -43,6 +43,13 @@ def main(argv: list[str]) -> int:
     import pytest
     import torch
 
+    # Imported once here, not in every child (the trampolines read the mutant at call time).
+    import hypothesis  # noqa: F401
+    import mpmath  # noqa: F401
+
+    import nldpc  # noqa: F401
+    import nldpc.certificates  # noqa: F401
+
     torch.set_num_threads(1)
     args = shlex.split(argv[0]) + ["-x", "-q", "-p", "no:cacheprovider", "-o", "addopts="]
     names = argv[1:]
