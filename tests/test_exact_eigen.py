@@ -136,3 +136,34 @@ def test_robust_decrease_does_not_trust_the_eigensolver(monkeypatch):
     assert 0.18 < local._robust_decrease(Mc, Mr, P) <= 0.19
     _lying_eigvalsh(monkeypatch, 0.5)
     assert local._robust_decrease(Mc, Mr, P) <= 0.19
+
+
+def _gershgorin(H: np.ndarray) -> float:
+    return max(H[i, i] + sum(abs(H[i, j]) for j in range(H.shape[0]) if j != i) for i in range(H.shape[0]))
+
+
+def test_fallback_is_gershgorin_where_the_factorisation_fails(monkeypatch):
+    """With an eigensolver far too low, t I - H is indefinite, the Cholesky factorisation fails and the
+    bound is Gershgorin's, computed here independently (up to its rounding pad), cell by cell."""
+    g = torch.Generator().manual_seed(11)
+    H = torch.stack([_sym(torch.randn(3, 3, generator=g, dtype=F64)) + k * torch.eye(3, dtype=F64)
+                     for k in (0.0, 5.0, -5.0)])
+    _lying_eigvalsh(monkeypatch, 10.0)
+    b = lambda_max_upper(H)
+    for m in range(3):
+        ref = _gershgorin(H[m].numpy())
+        assert _is_upper_bound(float(b[m]), H[m].numpy())
+        assert ref <= float(b[m]) <= ref + 16 * 2.0**-53 * float(H[m].abs().sum(1).max()), (m, float(b[m]), ref)
+
+
+def test_batches_of_any_shape_and_the_exact_refusal():
+    g = torch.Generator().manual_seed(12)
+    H = _sym(torch.randn(2, 3, 4, 4, generator=g, dtype=F64))
+    b = lambda_max_upper(H)
+    assert b.shape == (2, 3)
+    for i in range(2):
+        for j in range(3):
+            assert float(b[i, j]) == float(lambda_max_upper(H[i, j]))
+            assert _is_upper_bound(float(b[i, j]), H[i, j].numpy())
+    with pytest.raises(ValueError, match=r"^lambda_max_upper: the matrices must be exactly symmetric$"):
+        lambda_max_upper(torch.tensor([[0.0, 1.0], [0.0, 0.0]], dtype=F64))
