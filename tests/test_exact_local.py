@@ -326,3 +326,47 @@ def test_robust_decrease_is_as_tight_as_its_best_bound():
     assert sign < perron - 1e-3  # the case separates the two bounds
     got = _robust_decrease(torch.tensor(Mc, dtype=F64), torch.tensor(Mr, dtype=F64), torch.tensor(Pn, dtype=F64))
     assert -sign * (1 - 2e-9) - 1e-12 <= got <= -sign + 1e-12
+
+
+def _psd_exact(M: list[list[Fr]]) -> bool:
+    A = [row[:] for row in M]
+    n = len(A)
+    for k in range(n):
+        p = A[k][k]
+        if p < 0:
+            return False
+        if p == 0:
+            if any(A[k][j] != 0 for j in range(k + 1, n)):
+                return False
+            continue
+        for i in range(k + 1, n):
+            f = A[i][k] / p
+            for j in range(k + 1, n):
+                A[i][j] -= f * A[k][j]
+    return True
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_robust_decrease_covers_the_rounding_of_a_nearly_cancelling_s(seed):
+    """M = c I with c = 1 - 2^-40: S = M'PM - P = (c^2 - 1) P cancels all but ~2^-39 of P, so the
+    float S errs by about 2^-14 of itself, far beyond the result's relative 1e-9 room. mu must still
+    satisfy P - M'PM - mu I >= 0 in exact arithmetic (the error term of S is what covers it)."""
+    from nldpc.certificates.local import _robust_decrease
+
+    P = _spd(3, 50.0, seed=seed) * 1e3
+    c = 1.0 - 2.0**-40
+    Mc = c * torch.eye(3, dtype=F64)
+    mu = _robust_decrease(Mc, torch.zeros(3, 3, dtype=F64), P)
+    Pe, ce = _mat(P), _fr(c)
+    D = [[Pe[i][j] * (1 - ce * ce) - (Fr(mu) if i == j else 0) for j in range(3)] for i in range(3)]
+    assert _psd_exact(D), (seed, mu)
+    assert mu > 0
+
+
+def test_robust_decrease_sign_patterns_in_four_dimensions():
+    from nldpc.certificates.local import _robust_decrease
+
+    Mr = torch.zeros(4, 4, dtype=F64)
+    Mr[0, 0] = 0.1
+    mu = _robust_decrease(0.5 * torch.eye(4, dtype=F64), Mr, torch.eye(4, dtype=F64))
+    assert 0.64 * (1 - 2e-9) <= mu <= 0.64
