@@ -103,6 +103,8 @@ def test_non_finite_and_refused_inputs():
         lambda_max_upper(torch.eye(2))
     with pytest.raises(ValueError, match=r"\(\.\.\., n, n\)"):
         lambda_max_upper(torch.zeros(2, 3, dtype=F64))
+    with pytest.raises(ValueError, match=r"\(\.\.\., n, n\), got \(2, 3, 4\)"):
+        lambda_max_upper(torch.zeros(2, 3, 4, dtype=F64))
 
 
 def _lying_eigvalsh(monkeypatch, lie: float):
