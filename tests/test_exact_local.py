@@ -370,3 +370,22 @@ def test_robust_decrease_sign_patterns_in_four_dimensions():
     Mr[0, 0] = 0.1
     mu = _robust_decrease(0.5 * torch.eye(4, dtype=F64), Mr, torch.eye(4, dtype=F64))
     assert 0.64 * (1 - 2e-9) <= mu <= 0.64
+
+
+def test_local_stability_accepts_a_policy_whose_biases_are_all_zero():
+    """No zero_at_origin is needed when every bias is exactly 0 (pi(0) = 0 holds by construction): a
+    linear policy without hidden layers closes the ball; only a non-zero bias is refused."""
+    from nldpc.certificates.local import local_stability
+
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=0, zero_at_origin=False, saturation="none",
+                          u_lower=[-5.0], u_upper=[5.0], base_gains=np.array([[[-4.0, -3.0]]]))
+    with torch.no_grad():
+        pol.net[0].weight.copy_(torch.tensor([[0.01, -0.02]]))
+        pol.net[0].bias.zero_()
+    plant = nldpc.LinearPlant([[1.0, 0.1], [0.0, 1.0]], [[0.005], [0.1]])
+    res = local_stability(closed_loop_model(plant, pol.eval()), ball=0.05, time_limit=None, max_cells=200_000)
+    assert res.verified, res.reason
+    with torch.no_grad():
+        pol.net[0].bias.fill_(1e-3)
+    res = local_stability(closed_loop_model(plant, pol.eval()), ball=0.05, time_limit=None, max_cells=200_000)
+    assert not res.verified and res.reason.startswith("pi(0) = 0 is not guaranteed")
