@@ -389,3 +389,19 @@ def test_local_stability_accepts_a_policy_whose_biases_are_all_zero():
         pol.net[0].bias.fill_(1e-3)
     res = local_stability(closed_loop_model(plant, pol.eval()), ball=0.05, time_limit=None, max_cells=200_000)
     assert not res.verified and res.reason.startswith("pi(0) = 0 is not guaranteed")
+
+
+def test_inverse_diagonal_bound_with_a_poor_inverse_is_sound_or_refused(monkeypatch):
+    """P = diag(1, 100), so |P^-1|_F is about (P^-1)_11: the radius |X|_F e / (1 - e) decides the bound
+    alone. An inverse 30 % low (e = 0.42) still gives a bound above the exact diagonal; one 60 % low
+    (e = 1.04 > 1/2) is refused with the exact message."""
+    from nldpc.certificates.local import _inverse_diagonal_upper
+
+    P = torch.diag(torch.tensor([1.0, 100.0], dtype=F64))
+    real = torch.linalg.inv
+    monkeypatch.setattr(torch.linalg, "inv", lambda A: 0.7 * real(A))
+    w = _inverse_diagonal_upper(P)
+    assert float(w[0]) >= 1.0 and float(w[1]) >= 0.01
+    monkeypatch.setattr(torch.linalg, "inv", lambda A: 0.4 * real(A))
+    with pytest.raises(ValueError, match=r"^P is too ill-conditioned for a rigorous inverse bound$"):
+        _inverse_diagonal_upper(P)
