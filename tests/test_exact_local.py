@@ -201,7 +201,8 @@ def test_inverse_diagonal_bound_is_sound_for_an_inaccurate_inverse(monkeypatch, 
     assert all(_fr(w[i]) >= exact[i][i] for i in range(3))
 
 
-def _small_loop(*, bias: float = 0.5, sat: str = "none", zero: bool = True, act: str = "relu"):
+def _small_loop(*, bias: float = 0.5, sat: str = "none", zero: bool = True, act: str = "relu",
+                with_policy: bool = False):
     """x+ = A x + B pi(x) with pi(x) = w2' act(W1 x + b) + K x (one hidden layer of 2 units);
     the first unit's kink is at x1 = -bias, the second is on at 0."""
     pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=2, activation_name=act, zero_at_origin=zero, saturation=sat,
@@ -213,7 +214,8 @@ def _small_loop(*, bias: float = 0.5, sat: str = "none", zero: bool = True, act:
         lin2.weight.copy_(torch.tensor([[0.01, -0.02]]))
         lin2.bias.zero_()
     plant = nldpc.LinearPlant([[1.0, 0.1], [0.0, 1.0]], [[0.005], [0.1]])
-    return closed_loop_model(plant, pol.eval())
+    cl = closed_loop_model(plant, pol.eval())
+    return (cl, pol) if with_policy else cl
 
 
 def _timed(f, **kw):
@@ -405,3 +407,60 @@ def test_inverse_diagonal_bound_with_a_poor_inverse_is_sound_or_refused(monkeypa
     monkeypatch.setattr(torch.linalg, "inv", lambda A: 0.4 * real(A))
     with pytest.raises(ValueError, match=r"^P is too ill-conditioned for a rigorous inverse bound$"):
         _inverse_diagonal_upper(P)
+
+
+@pytest.mark.parametrize("act", ["relu", "leaky_relu"])
+def test_closed_loop_matrix_with_a_unit_that_is_off_at_the_origin(act):
+    """The first unit's pre-activation at 0 is -0.5 (off), the second's +0.25 (on): the local matrix
+    is A + B (w2' D W1 + K) with D = diag(slope_off, 1), slope_off = 0 for ReLU and the stored
+    negative slope for LeakyReLU; the enclosure must contain it exactly."""
+    cl, pol = _small_loop(bias=-0.5, act=act, with_policy=True)
+    ok, masks = _linear_box(cl, 0.1)
+    assert ok and [float(v) for v in masks[0]] == [0.0, 1.0]
+    Mc, Mr = _closed_loop_matrix(cl, masks)
+    slope = Fr(float(describe_policy(pol).activation["slope"])) if act == "leaky_relu" else Fr(0)
+    w2 = [_fr(torch.tensor(v, dtype=torch.float32)) for v in (0.01, -0.02)]
+    J = [w2[0] * slope, w2[1]]  # W1 = I, unit 1 off (slope), unit 2 on (1)
+    K = [Fr(-4), Fr(-3)]
+    A, B = _mat(cl.A), _mat(cl.B)
+    C, R = _mat(Mc), _mat(Mr)
+    for i in range(2):
+        for j in range(2):
+            exact = A[i][j] + B[i][0] * (J[j] + K[j])
+            assert abs(exact - C[i][j]) <= R[i][j], (act, i, j)
+
+
+def test_linear_box_refuses_a_box_where_only_the_upper_clamp_is_reached():
+    """u_upper = 1e-6, u_lower = -5: on |x| <= 1e-4 the action reaches the upper clamp only."""
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=2, zero_at_origin=True, saturation="clamp",
+                          u_lower=[-5.0], u_upper=[1e-6], base_gains=np.array([[[-4.0, -3.0]]]))
+    plant = nldpc.LinearPlant([[1.0, 0.1], [0.0, 1.0]], [[0.005], [0.1]])
+    cl = closed_loop_model(plant, pol.eval())
+    assert _linear_box(cl, 1e-9)[0]
+    assert not _linear_box(cl, 1e-4)[0]  # |K x| reaches 7e-4 > 1e-6 at a vertex, -7e-4 > -5 at the other
+
+
+def test_linear_box_uses_the_half_width_in_float64():
+    """A kink at x1 = -0.69999999 (w, s, b found by a search over float32 values) lies between the
+    float32 rounding of 0.7 (0.699999988) and 0.7: the box |x| <= 0.7 crosses it."""
+    w, s, b = 4.1597161293029785, 2.7644400596618652, 1.053305983543396
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=1, zero_at_origin=True, saturation="none",
+                          u_lower=[-5.0], u_upper=[5.0], input_scale=[s, 1.0])
+    with torch.no_grad():
+        pol.net[0].weight.copy_(torch.tensor([[w, 0.0]]))
+        pol.net[0].bias.fill_(b)
+        pol.net[2].weight.fill_(0.1)
+    cl = closed_loop_model(nldpc.LinearPlant([[1.0, 0.1], [0.0, 1.0]], [[0.005], [0.1]]), pol.eval())
+    kink = Fr(b) * Fr(s) / Fr(w)
+    assert Fr(float(np.float32(0.7))) < kink < Fr(0.7)
+    assert not _linear_box(cl, 0.7)[0]
+    assert _linear_box(cl, 0.69999998)[0]
+
+
+def test_perron_bound_of_a_matrix_whose_largest_entry_is_one():
+    from nldpc.certificates.local import _perron_upper
+
+    N = torch.tensor([[1.0, 0.5], [0.5, 0.25]], dtype=F64)  # lambda_max = 1.25 exactly
+    b = _perron_upper(N)
+    assert 1.25 <= b <= 1.25 * (1 + 1e-5)
+    assert _perron_upper(torch.zeros(3, 3, dtype=F64)) == 0.0
