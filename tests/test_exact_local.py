@@ -374,12 +374,13 @@ def test_robust_decrease_sign_patterns_in_four_dimensions():
     assert 0.64 * (1 - 2e-9) <= mu <= 0.64
 
 
-def test_local_stability_accepts_a_policy_whose_biases_are_all_zero():
+@pytest.mark.parametrize("sat", ["none", "clamp"])
+def test_local_stability_accepts_a_policy_whose_biases_are_all_zero(sat):
     """No zero_at_origin is needed when every bias is exactly 0 (pi(0) = 0 holds by construction): a
     linear policy without hidden layers closes the ball; only a non-zero bias is refused."""
     from nldpc.certificates.local import local_stability
 
-    pol = nldpc.MLPPolicy(2, 1, 1, layers=0, zero_at_origin=False, saturation="none",
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=0, zero_at_origin=False, saturation=sat,
                           u_lower=[-5.0], u_upper=[5.0], base_gains=np.array([[[-4.0, -3.0]]]))
     with torch.no_grad():
         pol.net[0].weight.copy_(torch.tensor([[0.01, -0.02]]))
