@@ -280,11 +280,11 @@ def test_close_with_matrix_every_outcome_with_its_reason_and_record():
     M = np.asarray(cl.A, dtype=float) + np.asarray(cl.B, dtype=float) @ np.array([[0.01 - 4.0, -0.02 - 3.0]])
     # spectral radius exactly 1 is not Schur (a strict inequality)
     r = _close(cl, [[1.0, 0.0], [0.0, 0.5]])
-    assert not r.verified and r.reason == "the local closed-loop matrix is not Schur (spectral radius 1)"
+    assert r.verified is False and r.reason == "the local closed-loop matrix is not Schur (spectral radius 1)"
     assert r.spectral_radius == 1.0 and r.P == () and r.M == ((1.0, 0.0), (0.0, 0.5))
     # an enclosure too wide for a robust decrease
     r = _close(cl, 0.5 * np.eye(2), 0.6 * np.ones((2, 2)))
-    assert not r.verified and r.reason == "the local decrease could not be proven robustly (mu <= 0)"
+    assert r.verified is False and r.reason == "the local decrease could not be proven robustly (mu <= 0)"
     assert r.mu <= 0 and len(r.P) == 2 and r.M_radius == pytest.approx(1.2, rel=1e-12)
     # the exact matrix: V_loc decreases on S outside N (the search), kind passed through
     r = _close(cl, M, kind="jacobian")
@@ -465,3 +465,27 @@ def test_perron_bound_of_a_matrix_whose_largest_entry_is_one():
     b = _perron_upper(N)
     assert 1.25 <= b <= 1.25 * (1 + 1e-5)
     assert _perron_upper(torch.zeros(3, 3, dtype=F64)) == 0.0
+
+
+def test_close_with_matrix_refuses_when_the_box_of_s_is_not_proven(monkeypatch):
+    """An inverse routine 60 % off leaves (P^-1)_ii unproven: the closure refuses, verbatim, claims nothing."""
+    cl = _small_loop(bias=0.5)
+    real = torch.linalg.inv
+    monkeypatch.setattr(torch.linalg, "inv", lambda A: 0.4 * real(A))
+    r = _close(cl, [[0.5, 0.1], [0.0, 0.6]])
+    assert r.verified is False
+    assert r.reason == ("the box around S = {V_loc <= beta} is not proven: P is too ill-conditioned for a "
+                        "rigorous inverse bound")
+
+
+@pytest.mark.parametrize("off", [0.3, -0.3])
+def test_local_sublevel_set_contains_every_corner_of_the_ball(off):
+    """beta is V_loc's maximum over all 2^n corners of the ball (V_loc is convex): with a coupled M the
+    largest corner has mixed signs for one sign of the coupling and equal signs for the other."""
+    cl = _small_loop(bias=0.5)
+    r = _close(cl, [[0.5, off], [0.0, 0.5]], ball=0.02)
+    P = [[Fr(v) for v in row] for row in r.P]
+    corners = [[Fr(a) * _fr(0.02), Fr(b) * _fr(0.02)] for a, b in itertools.product((-1, 1), repeat=2)]
+    worst = max(sum(c[i] * P[i][j] * c[j] for i in range(2) for j in range(2)) for c in corners)
+    assert Fr(r.beta) >= worst
+    assert r.beta <= float(worst) * (1 + 1e-6)
