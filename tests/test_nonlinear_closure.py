@@ -157,3 +157,16 @@ def test_origin_stays_exact_through_matmul_and_constants():
     assert bool((J.value_lo == 0).all() and (J.value_hi == 0).all())
     J = step_jacobian(ts, z2, z2, z1 + 1e-3, z1 + 1e-3)  # u != 0: not zero, and enclosed
     assert float(J.value_hi[1]) >= 1e-3 >= float(J.value_lo[1]) > 0
+
+
+def test_policy_without_zero_at_origin_but_zero_biases_closes_a_nonlinear_loop():
+    """pi(x) = K x with every bias exactly 0 and no zero_at_origin: the nonlinear closed loop is built
+    (the policy's dimensions read from its description) and its ball is closed."""
+    plant = nldpc.FunctionPlant(lambda x, u: 0.5 * x + 0.1 * torch.sin(x) + 0.1 * u, nx=1, nu=1)
+    pol = nldpc.MLPPolicy(1, 1, 1, layers=0, zero_at_origin=False, saturation="none",
+                          u_lower=[-5.0], u_upper=[5.0])
+    with torch.no_grad():
+        pol.net[0].weight.fill_(-1.0)
+        pol.net[0].bias.zero_()
+    loc = nonlinear_local_stability(nldpc.certificates.closed_loop_model(plant, pol.eval()), ball=0.1)
+    assert loc.verified, loc.reason
