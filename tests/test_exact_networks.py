@@ -123,6 +123,10 @@ def _make_policy(act: str, sat: str, seed: int) -> nldpc.MLPPolicy:
     with torch.no_grad():  # decimal-like float32 weights, biases that move the kinks into the cells
         for p in pol.net.parameters():
             p.mul_(3.0).add_(0.1)
+    if act == "leaky_relu":  # a slope other than torch's default, so that the verifier must read it
+        for i, mod in enumerate(pol.net):
+            if isinstance(mod, torch.nn.LeakyReLU):
+                pol.net[i] = torch.nn.LeakyReLU(0.2)
     return pol.eval()
 
 
