@@ -296,13 +296,14 @@ def test_close_with_matrix_every_outcome_with_its_reason_and_record():
     assert r.beta >= max(c @ P @ c for c in corners)  # S contains the ball
     # a cell limit too small to cover S
     r = _close(cl, M, max_cells=3)
-    assert not r.verified and r.reason == "cell limit reached before S was covered"
+    assert r.verified is False and r.reason == "cell limit reached before S was covered"
+    assert len(r.P) == 2 and r.beta > 0 and r.mu > 0  # the record of what was tried
     # N so large that S lies inside it: no search
     r = _close(cl, M, rho=10.0)
     assert r.verified and r.reason == "S lies inside the box |x|_inf <= rho"
     # a claimed matrix that is not the loop's: V_loc of the claimed matrix fails on the real loop
     fast = _close(_small_loop(bias=0.5), 0.1 * np.eye(2), ball=0.05)
-    assert not fast.verified and fast.reason == "V_loc does not decrease on all of S (counterexample found)"
+    assert fast.verified is False and fast.reason == "V_loc does not decrease on all of S (counterexample found)"
 
 
 def test_robust_decrease_is_as_tight_as_its_best_bound():
