@@ -40,12 +40,11 @@ def main(argv: list[str]) -> int:
         return 2
     sys.path.insert(0, os.path.abspath("mutants/src"))
     os.environ["MUTANT_UNDER_TEST"] = ""
-    import pytest
-    import torch
-
     # Imported once here, not in every child (the trampolines read the mutant at call time).
     import hypothesis  # noqa: F401
     import mpmath  # noqa: F401
+    import pytest
+    import torch
 
     import nldpc  # noqa: F401
     import nldpc.certificates  # noqa: F401

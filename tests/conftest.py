@@ -26,6 +26,28 @@ DI_A = [[1.2, 1.0], [0.0, 1.0]]
 DI_B = [[1.0], [0.5]]
 
 
+def psd_exact(M) -> bool:
+    """Is the exact symmetric matrix ``M`` (a list of rows of ``fractions.Fraction``) positive semidefinite?
+
+    LDL' without pivoting in exact arithmetic: a negative pivot, or a zero pivot with a non-zero rest
+    of its row, means it is not."""
+    A = [row[:] for row in M]
+    n = len(A)
+    for k in range(n):
+        p = A[k][k]
+        if p < 0:
+            return False
+        if p == 0:
+            if any(A[k][j] != 0 for j in range(k + 1, n)):
+                return False
+            continue
+        for i in range(k + 1, n):
+            f = A[i][k] / p
+            for j in range(k + 1, n):
+                A[i][j] -= f * A[k][j]
+    return True
+
+
 def tiny_config_dict(**sections) -> dict:
     """A double-integrator config small enough to train in well under a second."""
     base = {

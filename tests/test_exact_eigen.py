@@ -14,31 +14,13 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import psd_exact as _psd_exact
 from nldpc.certificates import bounds as bounds_mod
 from nldpc.certificates import eigen, local
 from nldpc.certificates.bounds import LinBounds, quad_diff_upper
 from nldpc.certificates.eigen import lambda_max_upper
 
 F64 = torch.float64
-
-
-def _psd_exact(M: list[list[Fraction]]) -> bool:
-    """Is the exact symmetric matrix positive semidefinite? (LDL' without pivoting, exact)."""
-    A = [row[:] for row in M]
-    n = len(A)
-    for k in range(n):
-        p = A[k][k]
-        if p < 0:
-            return False
-        if p == 0:
-            if any(A[k][j] != 0 for j in range(k + 1, n)):
-                return False
-            continue
-        for i in range(k + 1, n):
-            f = A[i][k] / p
-            for j in range(k + 1, n):
-                A[i][j] -= f * A[k][j]
-    return True
 
 
 def _is_upper_bound(b: float, H: np.ndarray) -> bool:

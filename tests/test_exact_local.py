@@ -17,6 +17,7 @@ import pytest
 import torch
 
 import nldpc
+from conftest import psd_exact as _psd_exact
 from nldpc.certificates.local import _closed_loop_matrix, _linear_box
 from nldpc.certificates.networks import closed_loop_model
 from nldpc.nn.policy import describe_policy
@@ -329,24 +330,6 @@ def test_robust_decrease_is_as_tight_as_its_best_bound():
     assert sign < perron - 1e-3  # the case separates the two bounds
     got = _robust_decrease(torch.tensor(Mc, dtype=F64), torch.tensor(Mr, dtype=F64), torch.tensor(Pn, dtype=F64))
     assert -sign * (1 - 2e-9) - 1e-12 <= got <= -sign + 1e-12
-
-
-def _psd_exact(M: list[list[Fr]]) -> bool:
-    A = [row[:] for row in M]
-    n = len(A)
-    for k in range(n):
-        p = A[k][k]
-        if p < 0:
-            return False
-        if p == 0:
-            if any(A[k][j] != 0 for j in range(k + 1, n)):
-                return False
-            continue
-        for i in range(k + 1, n):
-            f = A[i][k] / p
-            for j in range(k + 1, n):
-                A[i][j] -= f * A[k][j]
-    return True
 
 
 @pytest.mark.parametrize("seed", range(6))
