@@ -9,13 +9,17 @@ written after a recorded run are checked (tests/MUTANTS.md)::
     PYTHONPATH=src python benchmarks/mutant_check.py "tests/test_exact_bounds.py -k quad" \\
         nldpc.certificates.bounds.x_quad_diff_upper__mutmut_255 ...       # or @file with names
 
-Run from the repository root, with the ``mutation`` extra installed.
+Run from the repository root, with the ``mutation`` extra installed. A child that runs longer than
+``MUTANT_TIMEOUT`` seconds (default 300) is stopped and reported as ``timeout`` (mutmut counts a
+timeout as caught, since the unmutated tests finish).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shlex
+import signal
 import sys
 
 
@@ -29,6 +33,11 @@ def _generate() -> None:
     copy_also_copy_files()
     setup_source_paths()
     print(create_mutants(1))
+
+
+def _read_names(path: str) -> list[str]:
+    with open(path) as f:
+        return f.read().split()
 
 
 def main(argv: list[str]) -> int:
@@ -46,15 +55,17 @@ def main(argv: list[str]) -> int:
     import pytest
     import torch
 
+    with contextlib.suppress(ImportError):  # the binomial-bound tests compare with scipy's beta quantiles
+        import scipy.stats  # noqa: F401
+
     import nldpc  # noqa: F401
     import nldpc.certificates  # noqa: F401
 
     torch.set_num_threads(1)
     args = shlex.split(argv[0]) + ["-x", "-q", "-p", "no:cacheprovider", "-o", "addopts="]
     names = argv[1:]
-    if names[0].startswith("@"):
-        with open(names[0][1:]) as f:
-            names = f.read().split()
+    timeout = int(os.environ.get("MUTANT_TIMEOUT", "300"))
+    names = [n for arg in names for n in (_read_names(arg[1:]) if arg.startswith("@") else [arg])]
     survived = 0
     for name in names:
         pid = os.fork()
@@ -65,11 +76,13 @@ def main(argv: list[str]) -> int:
             from mutmut.mutation.trampoline import set_mutant_under_test
 
             set_mutant_under_test(name)
+            signal.alarm(timeout)  # a mutant that loops forever (a search that never ends) is a timeout
             os._exit(int(pytest.main(args)))
         _, status = os.waitpid(pid, 0)
         code = os.waitstatus_to_exitcode(status)
         survived += code == 0
-        print(("killed  " if code != 0 else "SURVIVED ") + name, flush=True)
+        verdict = "timeout " if code == -signal.SIGALRM else "killed  " if code != 0 else "SURVIVED "
+        print(verdict + name, flush=True)
     return 1 if survived else 0
 
 

@@ -5,7 +5,8 @@ hand in float64; every term of the loss (paper eq. DPC, see ``loss.py`` and DESI
 is computed from that hand-made trajectory and compared with the library's output. The
 inputs are chosen so that every branch matters: some steps decrease and some do not, some
 states lie inside the relative penalty's ball and some outside, ``T > 1`` (so ``1/(m T)`` and
-``1/m`` differ), and the state, input and terminal sets are all violated somewhere.
+``1/m`` differ), and the state and terminal sets are violated somewhere (the input box in a
+variant with a smaller box, where the input penalty's sign in the total matters).
 
 Also here: the config refuses ``decrease_rate = 1`` at the field, and the training problem
 really is the state box shrunk by ``training_margin``.
@@ -63,8 +64,8 @@ def _problem(**kw) -> nldpc.ControlProblem:
     return nldpc.ControlProblem(**args)
 
 
-def _policy() -> nldpc.MLPPolicy:
-    pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=3, base_gains=np.array([K]))
+def _policy(horizon: int = 1) -> nldpc.MLPPolicy:
+    pol = nldpc.MLPPolicy(2, 1, horizon, layers=1, width=3, base_gains=np.array([K] * horizon))
     with torch.no_grad():
         for p in pol.net.parameters():
             p.zero_()
@@ -92,7 +93,7 @@ def _quad(z, P):
     return np.einsum("...i,ij,...j->...", z, np.array(P), z)
 
 
-def _expected(rate: float, penalty: str, ball: float) -> dict:
+def _expected(rate: float, penalty: str, ball: float, u_half: float = 0.3) -> dict:
     x, u = _by_hand()
     m = x.shape[0]
     stage = 2.0 * (x[:, :-1] ** 2).sum(-1) + 0.5 * (u ** 2).sum(-1)  # Q_x = 2 I, Q_u = 0.5
@@ -106,7 +107,7 @@ def _expected(rate: float, penalty: str, ball: float) -> dict:
         outside = np.linalg.norm(x[:, :-1], axis=-1) >= ball
         lyap = np.where(outside, excess / np.where(outside, v_now, 1.0), 0.0).mean()
     state = _box_violation(x[:, 1:], 1.5).mean()
-    inp = _box_violation(u, 0.3).mean()
+    inp = _box_violation(u, u_half).mean()
     terminal = _box_violation(x[:, -1], 0.2).mean()
     total = objective + 3.0 * lyap + 5.0 * state + 7.0 * inp + 11.0 * terminal
     return dict(total=total, objective=objective, lyapunov=lyap, state=state, input=inp, terminal=terminal,
@@ -140,6 +141,49 @@ def test_loss_absolute_penalty_matches_the_formulas(f64):
         _close(getattr(terms, name), exp[name])
     # The rate matters here: (1 - rate) and (1 + rate) give different penalties.
     assert abs(_expected(0.3, "absolute", 0.0)["lyapunov"] - _expected(-0.3, "absolute", 0.0)["lyapunov"]) > 1e-3
+
+
+def test_loss_input_penalty_enters_the_total_with_its_weight(f64):
+    """With an input box of +-0.1 the inputs of the rollout violate it: Q_g * input is added."""
+    exp = _expected(0.3, "absolute", 0.0, u_half=0.1)
+    assert exp["input"] > 1e-3
+    terms, _ = _library(_problem(input_set=nldpc.Box.symmetric(0.1, 1)))
+    _close(terms.input, exp["input"])
+    _close(terms.total, exp["total"])
+
+
+def test_loss_default_rollout_is_the_papers_open_loop(f64):
+    """Called without ``rollout``: the open-loop rollout over the horizon, as the paper trains."""
+    pb = _problem(horizon=3)
+    x0 = torch.tensor(X0, dtype=F64)
+    default, traj = nldpc_loss(pb, _policy(3), _QuadV(P_V), x0)
+    explicit, _ = nldpc_loss(pb, _policy(3), _QuadV(P_V), x0, rollout="open_loop")
+    assert traj.steps == 3
+    assert default.items() == explicit.items()
+    closed, _ = nldpc_loss(pb, _policy(3), _QuadV(P_V), x0, rollout="closed_loop")
+    assert closed.items() != default.items()  # the two rollouts differ, so the default is decided
+
+
+def test_loss_refuses_an_unknown_rollout_by_name(f64):
+    with pytest.raises(ValueError, match=r"training\.rollout: expected one of \('closed_loop', 'open_loop'\), "
+                                         r"got 'closed'"):
+        nldpc_loss(_problem(), _policy(), _QuadV(P_V), torch.tensor(X0, dtype=F64), rollout="closed")
+
+
+def test_first_nonfinite_names_the_first_bad_component_before_the_total():
+    from nldpc.training.loss import LossTerms
+
+    def terms(**bad):
+        vals = dict(total=1.0, objective=2.0, lyapunov=3.0, state=4.0, input=5.0, terminal=6.0)
+        vals.update(bad)
+        return LossTerms(**{k: torch.tensor(v) for k, v in vals.items()})
+
+    assert terms().first_nonfinite() is None
+    assert terms(total=math.nan).first_nonfinite() == "total"
+    assert terms(total=math.inf, objective=math.nan).first_nonfinite() == "objective"
+    assert terms(state=math.inf, terminal=-math.inf, total=math.nan).first_nonfinite() == "state"
+    assert terms(terminal=math.nan).first_nonfinite() == "terminal"
+    assert terms(lyapunov=-math.inf).items()["lyapunov"] == -math.inf
 
 
 def test_loss_objective_is_normalised_by_m_times_T(f64):

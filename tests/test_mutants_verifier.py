@@ -124,6 +124,19 @@ def test_statistical_certificate_counts_ties_as_not_decreasing():
     assert c.clopper_pearson_lower == st.clopper_pearson_lower(s, m, 1e-3)
 
 
+def test_binomial_log_tail_against_exact_sums_and_at_its_ends():
+    """log P(Binomial(m, p) >= k) against the exact rational sum of the binomial terms."""
+    from fractions import Fraction
+
+    cases = [(1, 7, Fraction(1, 20)), (3, 10, Fraction(3, 10)), (9, 9, Fraction(1, 2)), (40, 50, Fraction(7, 8))]
+    for k, m, p in cases:
+        exact = sum(math.comb(m, j) * p ** j * (1 - p) ** (m - j) for j in range(k, m + 1))
+        assert st._log_tail(k, m, float(p)) == pytest.approx(math.log(exact), rel=1e-12, abs=1e-13)
+    assert st._log_tail(0, 10, 0.3) == 0.0 and st._log_tail(-2, 10, 0.3) == 0.0  # certain events
+    assert st._log_tail(3, 10, 1.0) == 0.0
+    assert st._log_tail(3, 10, 0.0) == -math.inf  # impossible: no success can happen
+
+
 @pytest.mark.parametrize(("s", "m", "delta"), [(20, 40, 1e-3), (1, 7, 0.05), (990, 1000, 1e-6), (5, 5, 0.1)])
 def test_binomial_bounds_against_independent_formulas(s, m, delta):
     beta = pytest.importorskip("scipy.stats").beta

@@ -93,16 +93,6 @@ class _HorizonQP:
     def n_eq(self) -> int:
         return self.A_eq.shape[0]
 
-    @property
-    def n_box(self) -> int:
-        return self.lb.shape[0]
-
-    def b_eq(self, x0: np.ndarray) -> np.ndarray:
-        """Right-hand side of the equalities, shape ``(n_eq,)``: ``A x0`` in the first block."""
-        b = np.zeros(self.n_eq)
-        b[: self.nx] = self.A @ x0
-        return b
-
     def split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Inputs ``(N, nu)`` and states ``x_1..x_N`` ``(N, nx)`` of a solution vector."""
         n_u = self.steps * self.nu

@@ -1,0 +1,230 @@
+"""The statistical certificate's counts, defaults and statement against a rollout written here.
+
+A 3-state linear loop (a contracting mode, an unstable one, a neutral one) with a linear policy
+and ``V(x) = |x|^2`` is rolled out by hand in numpy from known initial states; every failure
+cause (state box at any step, input box, non-strict decrease outside the ball, terminal set),
+the first failing states, the success count and both lower bounds are recomputed from that
+rollout and compared with the library's. Also: the defaults (ball, terminal set), the
+descriptions in the statement, sampling of ``{V <= c}``, batching, and every bad argument.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import nldpc
+from nldpc.certificates import statistical as st
+from nldpc.problem import InitialStates
+
+F64 = torch.float64
+A = np.diag([0.9, 1.05, 1.0])
+B = np.array([[1.0], [0.0], [0.0]])
+K = np.array([[-0.6, 0.0, 0.0]])
+U_MAX = 0.5
+T = 10
+
+
+@pytest.fixture(autouse=True)
+def _f64():
+    """Plant, boxes and policy in float64, so ties of the neutral mode are exact."""
+    before = torch.get_default_dtype()
+    torch.set_default_dtype(F64)
+    yield
+    torch.set_default_dtype(before)
+
+
+class _Pool(InitialStates):
+    """The given states in order, continuing where the last call stopped (so batches differ)."""
+
+    def __init__(self, states: np.ndarray):
+        self.states = torch.as_tensor(states, dtype=F64)
+        self.next = 0
+
+    def sample(self, n, *, generator):
+        out = self.states[self.next:self.next + n]
+        self.next += n
+        return out
+
+
+class _SqNorm(torch.nn.Module):
+    def forward(self, x):
+        return (x * x).sum(-1)
+
+
+def _states(m: int = 240) -> np.ndarray:
+    x = np.random.default_rng(11).uniform(-1.1, 1.1, size=(m, 3))
+    x[::7, :2] = 0.0  # only the neutral mode: V(x_{k+1}) == V(x_k) exactly, a tie, so a failure
+    x[3::11] = [0.004, 0.0, 0.003]  # inside the ball (|x|_inf < 0.01) from the start: exempt
+    return x
+
+
+def _problem(**kw) -> nldpc.ControlProblem:
+    args = dict(plant=nldpc.LinearPlant(A, B), horizon=1, Q_x=1.0, Q_u=1.0,
+                state_set=nldpc.Box.symmetric(1.0, 3), input_set=nldpc.Box.symmetric(U_MAX, 1),
+                initial_states=nldpc.UniformStates(torch.full((3,), -1.0), torch.full((3,), 1.0)))
+    args.update(kw)
+    return nldpc.ControlProblem(**args)
+
+
+def _policy() -> nldpc.MLPPolicy:
+    pol = nldpc.MLPPolicy(3, 1, 1, layers=1, width=2, base_gains=K[None]).double()
+    with torch.no_grad():
+        for p in pol.net.parameters():
+            p.zero_()
+    return pol.eval()
+
+
+def _by_hand(x0: np.ndarray, ball: float, term_half: float | None):
+    """Failure flags per cause, each of shape (m,), from a numpy rollout."""
+    xs, us = [x0], []
+    for _ in range(T):
+        us.append(xs[-1] @ K.T)
+        xs.append(xs[-1] @ A.T + us[-1] @ B.T)
+    X, U = np.stack(xs, 1), np.stack(us, 1)
+    V = (X * X).sum(-1)
+    bad = {
+        "state": (np.abs(X) > 1.0).any(-1).any(-1),
+        "input": (np.abs(U) > U_MAX).any(-1).any(-1),
+        "decrease": ((V[:, 1:] >= V[:, :-1]) & (np.abs(X[:, :-1]).max(-1) >= ball)).any(-1),
+        "terminal": (np.zeros(len(x0), bool) if term_half is None else (np.abs(X[:, -1]) > term_half).any(-1)),
+    }
+    return bad
+
+
+@pytest.mark.parametrize("batch", [240, 17])
+def test_counts_and_bounds_match_the_hand_rollout(batch):
+    x0 = _states()
+    m, delta = len(x0), 1e-3
+    c = st.statistical_certificate(_problem(), _policy(), _SqNorm(), m=m, delta=delta, steps=T,
+                                   distribution=_Pool(x0), batch_size=batch, failing_examples=4)
+    assert c.ball == 0.01  # default: 1 % of the smallest half-width of the state box
+    bad = _by_hand(x0, 0.01, 0.01)  # default terminal set: the ball |x|_inf <= 0.01
+    anyb = bad["state"] | bad["input"] | bad["decrease"] | bad["terminal"]
+    for cause in ("state", "input", "decrease", "terminal"):
+        assert 0 < bad[cause].sum() < m, cause  # every cause is decided on some states and not on others
+        assert c.failures[cause] == int(bad[cause].sum()), cause
+    assert c.failures["any"] == int(anyb.sum())
+    s = m - int(anyb.sum())
+    assert 0 < s < m
+    assert (c.m, c.steps, c.successes, c.sigma_tilde) == (m, T, s, s / m)
+    assert c.hoeffding_lower == pytest.approx(s / m - math.sqrt(math.log(2 / delta) / (2 * m)), rel=1e-12)
+    assert c.clopper_pearson_lower == st.clopper_pearson_lower(s, m, delta)
+    first = np.flatnonzero(anyb)[:4]
+    want = [(tuple(x0[i].tolist()), tuple(k for k in ("state", "input", "decrease", "terminal") if bad[k][i]))
+            for i in first]
+    assert list(c.failing_states) == want
+    assert c.dtype == "float64" and c.delta == delta
+
+
+def test_terminal_requirement_can_be_the_problems_own_set_or_none():
+    x0 = _states()
+    m = len(x0)
+    pb = _problem(terminal_set=nldpc.Box.symmetric(0.5, 3))
+    c = st.statistical_certificate(pb, _policy(), _SqNorm(), m=m, delta=0.1, steps=T, distribution=_Pool(x0))
+    assert c.failures["terminal"] == int(_by_hand(x0, 0.01, 0.5)["terminal"].sum())
+    assert c.terminal == "the terminal box [-0.5, 0.5], [-0.5, 0.5], [-0.5, 0.5]"
+    none = st.statistical_certificate(_problem(), _policy(), _SqNorm(), m=m, delta=0.1, steps=T,
+                                      distribution=_Pool(x0), terminal=None)
+    bad = _by_hand(x0, 0.01, None)
+    assert none.failures["terminal"] == 0 and none.terminal == "no terminal requirement"
+    assert none.failures["any"] == int((bad["state"] | bad["input"] | bad["decrease"]).sum())
+    given = st.statistical_certificate(_problem(), _policy(), _SqNorm(), m=m, delta=0.1, steps=T,
+                                       distribution=_Pool(x0), terminal=nldpc.Box.symmetric(0.2, 3), ball=0.05)
+    assert given.failures["terminal"] == int(_by_hand(x0, 0.05, 0.2)["terminal"].sum())
+    assert given.failures["decrease"] == int(_by_hand(x0, 0.05, 0.2)["decrease"].sum()) and given.ball == 0.05
+
+
+def test_default_ball_is_one_percent_of_the_smallest_half_width():
+    x0 = _states(8)
+    box = nldpc.Box(torch.tensor([-1.0, -0.5, -3.0]), torch.tensor([2.0, 0.5, 3.0]))  # half-widths 1.5, 0.5, 3
+    c = st.statistical_certificate(_problem(state_set=box), _policy(), _SqNorm(), m=8, delta=0.1, steps=2,
+                                   distribution=_Pool(x0))
+    assert c.ball == pytest.approx(0.005, rel=1e-12)
+    inf = nldpc.Box(torch.tensor([-1.0, -math.inf, -1.0]), torch.tensor([1.0, math.inf, 1.0]))
+    c = st.statistical_certificate(_problem(state_set=inf), _policy(), _SqNorm(), m=8, delta=0.1, steps=2,
+                                   distribution=_Pool(x0))
+    assert c.ball == 0.01
+
+
+def test_statement_names_every_number_it_rests_on():
+    x0 = _states()
+    c = st.statistical_certificate(_problem(), _policy(), _SqNorm(), m=len(x0), delta=1e-3, steps=T,
+                                   distribution=_Pool(x0), seed=99)
+    f = c.failures
+    text = c.statement()
+    for part in (f"m = {len(x0)} i.i.d. initial states drawn from _Pool (seed 99)",
+                 f"{c.successes} closed-loop trajectories of {T} steps",
+                 "every step with |x_k|_inf >= 0.01", "ended in the terminal box [-0.01, 0.01]",
+                 f"(sigma~ = {c.sigma_tilde:.6f})", "1 - delta = 1 - 0.001",
+                 f"at least {c.clopper_pearson_lower:.6f} (exact Clopper-Pearson)",
+                 f"at least {c.hoeffding_lower:.6f} (Hoeffding, as in the paper)",
+                 f"Failures by cause: state: {f['state']}, input: {f['input']}, decrease: {f['decrease']}, "
+                 f"terminal: {f['terminal']}."):
+        assert part in text, part
+    assert text.startswith("STATISTICAL (Theorem 1 of the paper; sampled, not a proof)")
+    d = c.to_dict()
+    assert d["statement"] == text and d["failures"] == f and d["successes"] == c.successes and d["seed"] == 99
+
+
+def test_distributions_are_described_and_sampled_where_they_say():
+    pb = _problem()
+    V = _SqNorm()
+    c = st.statistical_certificate(pb, _policy(), V, m=50, delta=0.1, steps=2, distribution="box",
+                                   box=nldpc.Box.symmetric(0.5, 3))
+    assert c.distribution == "the uniform distribution on the box [-0.5, 0.5], [-0.5, 0.5], [-0.5, 0.5]"
+    c = st.statistical_certificate(pb, _policy(), V, m=50, delta=0.1, steps=2)
+    assert c.distribution == "the uniform distribution on the box [-1, 1], [-1, 1], [-1, 1]"
+    c = st.statistical_certificate(pb, _policy(), V, m=50, delta=0.1, steps=2, distribution="training")
+    assert c.distribution == "the training distribution (UniformStates)"
+    c = st.statistical_certificate(pb, _policy(), V, m=50, delta=0.1, steps=2, distribution="sublevel", level=0.3)
+    assert c.distribution == "the uniform distribution on {V <= 0.3} within that box"
+    # Same seed, same states, same result; another seed gives other states.
+    again = st.statistical_certificate(pb, _policy(), V, m=50, delta=0.1, steps=2, distribution="sublevel",
+                                       level=0.3)
+    assert again.failing_states == c.failing_states and again.failures == c.failures
+
+
+def test_sublevel_samples_are_uniform_on_the_set_inside_the_box():
+    box = nldpc.Box(torch.tensor([-1.0, -0.4]), torch.tensor([1.0, 1.0]))
+    gen = torch.Generator().manual_seed(3)
+    x = st._sublevel_sample(box, _SqNorm(), 0.5, 20_000, gen, F64)
+    assert x.shape == (20_000, 2) and x.dtype == F64
+    assert bool(((x * x).sum(-1) <= 0.5).all())
+    assert bool((x >= box.lower).all() and (x <= box.upper).all())
+    # Uniform on {|x|^2 <= 0.5, x_2 >= -0.4}: the share of the half x_1 >= 0 is 1/2 by symmetry and
+    # the share of the inner disc |x|^2 <= 0.125 (all inside the box) is its area over the set's.
+    r2 = 0.5
+    h = 0.4
+    seg = r2 * math.acos(h / math.sqrt(r2)) - h * math.sqrt(r2 - h * h)  # the disc's part below x_2 = -0.4
+    area = math.pi * r2 - seg
+    inner = math.pi * 0.125 / area
+    sd = math.sqrt(0.25 / 20_000)
+    assert abs(float((x[:, 0] >= 0).double().mean()) - 0.5) < 4 * sd
+    assert abs(float(((x * x).sum(-1) <= 0.125).double().mean()) - inner) < 4 * sd
+    same = st._sublevel_sample(box, _SqNorm(), 0.5, 20_000, torch.Generator().manual_seed(3), F64)
+    assert torch.equal(same, x)
+    with pytest.raises(ValueError, match=r"distribution 'sublevel': \{V <= 1e-30\} is too small to sample"):
+        st._sublevel_sample(box, _SqNorm(), 1e-30, 10, gen, F64)
+
+
+@pytest.mark.parametrize(("kw", "msg"), [
+    (dict(steps=0), r"steps: expected an integer >= 1, got 0"),
+    (dict(steps=2.0), r"steps: expected an integer >= 1, got 2.0"),
+    (dict(m=0), r"m: expected an integer number of samples >= 1, got 0"),
+    (dict(delta=1.0), r"delta: expected a confidence parameter in the open interval \(0, 1\), got 1.0"),
+    (dict(distribution="sublevel"), r"distribution 'sublevel' needs level > 0"),
+    (dict(distribution="sublevel", level=0.0), r"distribution 'sublevel' needs level > 0"),
+    (dict(distribution="grid"), r"distribution: expected 'box', 'training', 'sublevel' or an InitialStates, "
+                                r"got 'grid'"),
+    (dict(box=nldpc.Box(torch.tensor([-1.0, -1.0, -math.inf]), torch.tensor([1.0, 1.0, 1.0]))),
+     r"distribution 'box' / 'sublevel' needs a finite box \(state constraints or box=\)"),
+])
+def test_bad_arguments_are_refused_by_name(kw, msg):
+    args = dict(m=10, delta=0.1, steps=3)
+    args.update(kw)
+    with pytest.raises(ValueError, match=msg):
+        st.statistical_certificate(_problem(), _policy(), _SqNorm(), **args)
