@@ -134,6 +134,8 @@ def test_policy_graph_computes_the_policy(act, zero, scale, gains, bias, sat):
         np.testing.assert_allclose(_policy_np(g, x_e[None]), u_e[None, None].repeat(2, 1), atol=1e-13)
     if sat != "none":
         assert (got >= g.u_lower + u_e - 1e-15).all() and (got <= g.u_upper + u_e + 1e-15).all()
+    else:  # no box to write: the emitters skip the saturation on None
+        assert g.u_lower is None and g.u_upper is None
 
 
 def test_policy_graph_defaults_the_operating_point_to_zero_and_broadcasts_a_scalar():

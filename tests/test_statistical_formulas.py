@@ -212,19 +212,26 @@ def test_sublevel_samples_are_uniform_on_the_set_inside_the_box():
 
 
 @pytest.mark.parametrize(("kw", "msg"), [
-    (dict(steps=0), r"steps: expected an integer >= 1, got 0"),
-    (dict(steps=2.0), r"steps: expected an integer >= 1, got 2.0"),
-    (dict(m=0), r"m: expected an integer number of samples >= 1, got 0"),
-    (dict(delta=1.0), r"delta: expected a confidence parameter in the open interval \(0, 1\), got 1.0"),
-    (dict(distribution="sublevel"), r"distribution 'sublevel' needs level > 0"),
-    (dict(distribution="sublevel", level=0.0), r"distribution 'sublevel' needs level > 0"),
-    (dict(distribution="grid"), r"distribution: expected 'box', 'training', 'sublevel' or an InitialStates, "
-                                r"got 'grid'"),
+    (dict(steps=0), r"^steps: expected an integer >= 1, got 0$"),
+    (dict(steps=2.0), r"^steps: expected an integer >= 1, got 2.0$"),
+    (dict(m=0), r"^m: expected an integer number of samples >= 1, got 0$"),
+    (dict(delta=1.0), r"^delta: expected a confidence parameter in the open interval \(0, 1\), got 1.0$"),
+    (dict(distribution="sublevel"), r"^distribution 'sublevel' needs level > 0 \(e\.g\. the verified level c\)$"),
+    (dict(distribution="sublevel", level=0.0), r"^distribution 'sublevel' needs level > 0"),
+    (dict(distribution="grid"), r"^distribution: expected 'box', 'training', 'sublevel' or an InitialStates, "
+                                r"got 'grid'$"),
     (dict(box=nldpc.Box(torch.tensor([-1.0, -1.0, -math.inf]), torch.tensor([1.0, 1.0, 1.0]))),
-     r"distribution 'box' / 'sublevel' needs a finite box \(state constraints or box=\)"),
+     r"^distribution 'box' / 'sublevel' needs a finite box \(state constraints or box=\)$"),
 ])
 def test_bad_arguments_are_refused_by_name(kw, msg):
     args = dict(m=10, delta=0.1, steps=3)
     args.update(kw)
     with pytest.raises(ValueError, match=msg):
         st.statistical_certificate(_problem(), _policy(), _SqNorm(), **args)
+
+
+def test_clopper_pearson_refuses_more_successes_than_samples():
+    with pytest.raises(ValueError, match=r"^successes: expected an integer in \[0, m = 10\], got 11$"):
+        st.clopper_pearson_lower(11, 10, 0.1)
+    with pytest.raises(ValueError, match=r"^successes: expected an integer in \[0, m = 10\], got -1$"):
+        st.clopper_pearson_lower(-1, 10, 0.1)
