@@ -132,7 +132,8 @@ def test_binomial_log_tail_against_exact_sums_and_at_its_ends():
     for k, m, p in cases:
         exact = sum(math.comb(m, j) * p ** j * (1 - p) ** (m - j) for j in range(k, m + 1))
         assert st._log_tail(k, m, float(p)) == pytest.approx(math.log(exact), rel=1e-12, abs=1e-13)
-    assert st._log_tail(0, 10, 0.3) == 0.0 and st._log_tail(-2, 10, 0.3) == 0.0  # certain events
+    # Certain events, exactly 0 (summing the terms gives +2.2e-16 at (0, 10, 0.5): a log-probability > 0).
+    assert st._log_tail(0, 10, 0.5) == 0.0 and st._log_tail(0, 1000, 0.3) == 0.0 and st._log_tail(-2, 10, 0.3) == 0.0
     assert st._log_tail(3, 10, 1.0) == 0.0
     assert st._log_tail(3, 10, 0.0) == -math.inf  # impossible: no success can happen
 
