@@ -1,13 +1,16 @@
-"""The sharded branch and bound (process pool and Ray): the serial verdict and levels up to ``rtol``.
+"""The branch and bound with its cells bounded on worker processes (pool and Ray): the serial search, bit for bit.
 
 Every search here runs with ``time_limit=None`` and a cell cap, so no outcome depends on the
-machine's speed. The first pool of the session starts the forkserver (a few seconds).
+machine's speed. The searches bound their cells in chunks of 32 (``_Search.chunk``, 1024 by
+default), so that the children of a round of 64 cells go to the workers in shares of whole chunks
+(``worker_cpu > 0``), as 8192 children do in the default chunks. The first pool of the session starts the
+forkserver (a few seconds).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
-import multiprocessing as mp
 import warnings
 
 import numpy as np
@@ -16,10 +19,10 @@ import torch
 
 import nldpc
 from conftest import tiny_config_dict
-from nldpc.certificates import closed_loop_model, verify_level
+from nldpc.certificates import closed_loop_model, search, verify_level
 from nldpc.certificates.networks import QuadraticModel
-from nldpc.certificates.parallel_search import _records, _Shared, ray_session, sharded_search_level
-from nldpc.certificates.search import _Frontier, _refine, _Search, search_level
+from nldpc.certificates.parallel_search import _farm, _shares, ray_session, sharded_search_level
+from nldpc.certificates.search import _CHUNK, _Search, _tighten_inner, search_level
 from test_verifier_soundness import DI_A, DI_B, linear_policy, lqr, problem
 
 F64 = torch.float64
@@ -27,7 +30,12 @@ RTOL = 1e-3
 LO, HI = torch.full((2,), -10.0, dtype=F64), torch.full((2,), 10.0, dtype=F64)
 KW = dict(exempt=0.1, margin=0.0, state_box=(LO, HI), time_limit=None, probes=256, max_cells=200_000, batch=64,
           rtol=RTOL)
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = pytest.mark.usefixtures("one_thread", "small_chunks")
+
+
+@pytest.fixture
+def small_chunks(monkeypatch):
+    monkeypatch.setattr(search, "_CHUNK", 32)  # read by _Search(): the chunks the farm deals out
 
 
 def _lqr_loop():
@@ -43,29 +51,70 @@ def _broken_loop():
     return cl, QuadraticModel.from_matrix(torch.eye(2, dtype=F64))
 
 
-def _agree(r, ref):
-    """Same verdict, proven and refuted levels within ``rtol`` of each other."""
-    assert r.status == ref.status
-    assert r.bound == pytest.approx(ref.bound, rel=RTOL)
-    assert r.refuted == pytest.approx(ref.refuted, rel=RTOL)
-    assert r.bound <= r.refuted * (1 + 1e-9)
-    assert (r.inner_level <= r.bound) == (ref.inner_level <= ref.bound)  # condition (d): the same verdict
-    assert r.counterexamples and [c.level for c in r.counterexamples] == sorted(c.level for c in r.counterexamples)
+def _same(r, ref):
+    """The serial search's result, bit for bit: levels, cells, status, ball image, counterexamples, open boxes."""
+    fields = ("status", "bound", "refuted", "inner_level", "worst_decrease", "cells", "counterexamples", "open_boxes")
+    assert {f: getattr(r, f) for f in fields} == {f: getattr(ref, f) for f in fields}
+    assert r.counterexamples and r.bound <= r.refuted * (1 + 1e-9)
 
 
-def test_process_pool_gives_the_serial_level_for_any_worker_count():
+def test_shares_are_whole_chunks_in_order():
+    assert _shares(10, 2) == [(0, 10)]  # one chunk: bounded here
+    assert _shares(2 * _CHUNK, 2) == [(0, _CHUNK), (_CHUNK, 2 * _CHUNK)]
+    assert _shares(8 * _CHUNK + 5, 2) == [(0, 4 * _CHUNK), (4 * _CHUNK, 8 * _CHUNK + 5)]
+    assert _shares(3 * _CHUNK, 5) == [(0, _CHUNK), (_CHUNK, 2 * _CHUNK), (2 * _CHUNK, 3 * _CHUNK)]
+    for rows, k in ((7 * _CHUNK + 1, 3), (12 * _CHUNK, 4), (5000, 2)):
+        sh = _shares(rows, k)
+        assert sh[0][0] == 0 and sh[-1][1] == rows and len(sh) == k
+        assert all(b == c and a % _CHUNK == 0 for (a, b), (c, _) in zip(sh, sh[1:], strict=False))
+
+
+def test_process_pool_gives_the_serial_search_for_any_worker_count():
     cl, V, _ = _lqr_loop()
     serial = search_level(cl, V, LO, HI, **KW)
     assert serial.backend == "serial" and serial.workers == 1 and serial.status == "converged"
-    one = sharded_search_level(cl, V, LO, HI, workers=1, **KW)  # one worker: the serial search, bit for bit
-    assert (one.bound, one.refuted, one.cells, one.inner_level, one.backend) == (
-        serial.bound, serial.refuted, serial.cells, serial.inner_level, "serial")
+    one = sharded_search_level(cl, V, LO, HI, workers=1, **KW)  # one worker: the serial search itself
+    assert one.backend == "serial"
+    _same(one, serial)
     for k in (2, 3):
         r = sharded_search_level(cl, V, LO, HI, workers=k, **KW)
         assert r.backend == "process pool" and r.workers == k and r.worker_cpu > 0
-        _agree(r, serial)
-        assert r.worst_decrease == pytest.approx(serial.worst_decrease, rel=1e-2)
-        assert r.cells > 8 * k
+        _same(r, serial)
+    # Stopped by a cell limit: still the serial search's partial result (no timing in it).
+    kw = {**KW, "max_cells": 900}
+    part = search_level(cl, V, LO, HI, **kw)
+    assert part.status == "cell_limit"
+    _same(sharded_search_level(cl, V, LO, HI, workers=2, **kw), part)
+
+
+def test_ball_tightening_is_the_same_with_one_and_two_workers():
+    """Condition (d): the ball's cells refined with their bounds computed on 2 processes give the
+    serial partition and bounds, bit for bit (chunks of 4 cells here: every round goes to the workers)."""
+    cl, Vm, _ = _lqr_loop()
+    g = torch.linspace(-1.0, 1.0, 9, dtype=F64)  # the ball |x| <= 1 in 8 x 8 cells
+    lo = torch.cartesian_prod(g[:-1], g[:-1])
+    hi = lo + 0.25
+    runs = []
+    for workers in (1, 2):
+        with _farm(cl, Vm, workers, None) if workers > 1 else _no_farm() as (farm, _, _):
+            S = _Search(cl, Vm, LO, HI, exempt=1.0, margin=0.0, input_box=None, state_box=None)
+            S.farm, S.chunk = farm, 4
+            ev = S.evaluate(lo, hi)
+            assert float(ev["VF_hi"][ev["V_lo"] < 9.0].max()) > 11.0  # the unrefined image exceeds the level
+            out = _tighten_inner(S, ev["V_lo"], ev["VF_hi"], lo, hi, 9.0, deadline=float("inf"), batch=64)
+            runs.append((out, S.cells, farm.batches if farm else 0, farm.cpu if farm else 0.0))
+    (serial, cells1, _, _), (sharded, cells2, batches, cpu) = runs
+    assert cells1 == cells2 > lo.shape[0]  # it refined
+    assert batches >= 3 and cpu > 0
+    for a, b in zip(serial, sharded, strict=True):
+        assert torch.equal(a, b)
+    meet = serial[0] < 9.0
+    assert float(serial[1][meet].max()) <= 9.0  # tightened until the image fits the level
+
+
+@contextlib.contextmanager
+def _no_farm():
+    yield None, "serial", 1
 
 
 def test_process_pool_proves_a_target_level():
@@ -85,60 +134,11 @@ def test_destabilizing_policy_is_refuted_with_every_worker_count():
     assert serial.refuted < 0.02 and serial.status == "converged"
     for k in (2, 3):
         r = sharded_search_level(cl, V, LO, HI, workers=k, **kw)
-        assert r.backend == "process pool"
-        _agree(r, serial)
+        assert r.backend == "process pool" and r.worker_cpu > 0
+        _same(r, serial)
         x = np.array(r.counterexamples[0].x)  # a true violation of the decrease, checked directly
         xn = np.array(DI_A) @ x + np.array(DI_B)[:, 0] * np.clip(0.3 * x.sum(), -1, 1)
         assert xn @ xn >= x @ x and np.abs(x).max() >= 0.1
-
-
-class _Link:
-    """A stand-in for the other shards: they refuted ``level`` and bounded ``cells``."""
-
-    def __init__(self, level: float, cells: int = 0):
-        self.level, self.cells, self.posted = level, cells, []
-
-    def exchange(self, level: float, cells: int):
-        self.posted.append(level)
-        return self.level, cells + self.cells
-
-
-def _shard_search(cl, V):
-    S = _Search(cl, V, LO, HI, exempt=0.1, margin=0.0, input_box=None, state_box=(LO, HI))
-    key, _ = S.keys(LO[None], HI[None], S.evaluate(LO[None], HI[None]))
-    return S, _Frontier.of(LO[None].clone(), HI[None].clone(), key)
-
-
-def test_a_level_refuted_by_another_shard_stops_this_one():
-    cl, V, _ = _lqr_loop()
-    opts = dict(target=13.0, rtol=RTOL, time_limit=float("inf"), max_cells=200_000, batch=64, check_inner=True)
-    S, fr = _shard_search(cl, V)
-    assert _refine(S, fr, t0=0.0, shared=_Link(2.0), **opts) == "target_refuted"  # before any refinement
-    assert S.cells == 1 and fr.c_hi == 2.0
-    S, fr = _shard_search(cl, V)
-    # Without a target the goal falls to 2 (1 - rtol): the search converges there, far short of 13.
-    status = _refine(S, fr, t0=0.0, shared=_Link(2.0), **{**opts, "target": None})
-    assert status == "converged" and 2.0 * (1 - RTOL) <= fr.bound() < 13.0 and fr.c_hi == 2.0
-    S, fr = _shard_search(cl, V)
-    assert _refine(S, fr, t0=0.0, shared=_Link(float("inf"), cells=199_990), **opts) == "cell_limit"
-
-
-def test_shared_array_keeps_the_smallest_level_and_sums_the_cells():
-    sh = _Shared(mp.get_context("spawn").Array("d", [float("inf"), 0.0, 0.0]), base=5)
-    assert sh.post(0, 3.0, 10) == (3.0, 15)
-    assert sh.post(1, 4.0, 7) == (3.0, 22)
-    assert sh.post(1, 1.5, 8) == (1.5, 23) == sh.view()
-
-
-def test_settled_records_give_the_same_worst_decrease_below_every_level():
-    g = torch.Generator().manual_seed(0)
-    v = [torch.rand(500, generator=g, dtype=F64) * 10, torch.rand(300, generator=g, dtype=F64) * 10]
-    d = [-torch.rand(500, generator=g, dtype=F64), -torch.rand(300, generator=g, dtype=F64)]
-    rv, rd = _records(v, d)
-    sv, sd = torch.cat(v), torch.cat(d)
-    assert rv.numel() < 50
-    for c in (0.05, 0.5, 2.0, 7.3, 11.0):
-        assert float(rd[rv < c].max()) == float(sd[sv < c].max())
 
 
 class _Unpicklable:
@@ -188,8 +188,8 @@ def test_local_ray_cluster_gives_the_serial_level():
         warnings.simplefilter("ignore", DeprecationWarning)
         r = sharded_search_level(cl, V, LO, HI, workers=2, ray="local", **KW)
     assert not ray.is_initialized()  # the cluster it started is shut down
-    assert r.backend == "ray" and r.workers == 2
-    _agree(r, serial)
+    assert r.backend == "ray" and r.workers == 2 and r.worker_cpu > 0
+    _same(r, serial)
 
 
 def test_certify_cli_with_two_workers(tmp_path, capsys):

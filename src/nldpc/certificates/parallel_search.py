@@ -1,32 +1,30 @@
-"""The verifier's branch and bound sharded over worker processes: a process pool or a Ray cluster.
+"""The verifier's branch and bound with its cell bounds computed on worker processes: a process pool or Ray.
 
-:func:`sharded_search_level` runs the serial refinement
-(:func:`~nldpc.certificates.search._refine`) until ``8 * workers`` cells are open, deals them
-round-robin in key order into one shard per worker (so that each shard gets a like share of low
-and high keys; all shards run at once, so that under a cell or time limit every one of them is
-refined lowest key first, as the serial search would) and runs the same loop on each shard in a
-worker, from the refuted level known at the split. The shards share two numbers through a small
-shared object, polled once a round: the smallest refuted level (a counterexample in one shard
-lowers every shard's goal: early refutation) and the cells bounded by all of them (for
-``max_cells``). The merge is exact bookkeeping: the proven bound is the minimum of the shards'
-bounds and of what the warm-up dropped, the refuted level the minimum, counterexamples and the
-ball's cells are gathered; then the same workers tighten the ball's image on shares of the ball's
-cells to the merged level (each cell is refined on its own, so this is the serial tightening's
-work dealt out), and this process finishes what a share's budget left. Every shard's bound is
-sound for its cells, the shards partition the open cells, so the merged bound is sound; the search
-stops on the same rules, so the verdict and the levels of a search that converges (or settles its
-target) agree with the serial search's up to its ``rtol`` (which cells are refined in which order
-differs, hence not bit for bit); one stopped by the cell or time limit has a sound bound that can
-differ by more.
+:func:`sharded_search_level` runs the serial search (:func:`~nldpc.certificates.search.search_level`:
+the same rounds, the same frontier, the same ball tightening for condition (d)) in this process,
+and hands every large batch of cells it bounds (the children of a round, the ball's cells split by
+the tightening, the probes) to a :class:`_Farm`: the batch is cut into contiguous shares of whole
+``_CHUNK``-row chunks, ``workers - 1`` long-lived workers bound one share each while this process
+bounds the last, and the shares are joined in order. :func:`~nldpc.certificates.search.bound_cells`
+bounds every chunk on its own, so each cell gets the very bits the serial search gives it: the
+sharded search *is* the serial search (cells, levels, counterexamples, ball image, status under a
+cell limit), whatever the number of workers; only a wall-clock ``time_limit`` can stop it at
+another round. Soundness is the serial search's.
 
-Backends: a :class:`concurrent.futures.ProcessPoolExecutor` with the ``"forkserver"`` start method
-(``"spawn"`` where there is none; never a fork of a process holding torch's thread pools; as with
-any of these, a script that searches needs the ``if __name__ == "__main__":`` guard) and a
-``multiprocessing`` array as the shared object; or Ray (``ray`` extra), the shards as tasks and
-the shared object an actor. The models travel pickled (the pool) or with Ray's serializer; a
-closed loop that the standard pickle cannot carry (a traced nonlinear plant) makes the pool run
-the search serially instead, with the reason recorded in ``backend``: the serial search is the
-one-worker case of the same search, so nothing about the result changes but the time.
+Why this split of the work: bounding cells is nearly all of a verification's time (the frontier's
+bookkeeping, splitting and the counterexample checks stay here and are cheap), a round of the
+default ``batch`` has 8192 children (8 chunks: 4 per worker with 2), and what travels per round is
+the cells' corners and their bounds (a few hundred kB), never the models: each worker gets the
+closed loop and ``V`` once, when it starts. Batches of one chunk or less (early rounds, the
+counterexample checks) are bounded here.
+
+Backends: a :class:`concurrent.futures.ProcessPoolExecutor` of ``workers - 1`` processes with the
+``"forkserver"`` start method (``"spawn"`` where there is none; never a fork of a process holding
+torch's thread pools; as with any of these, a script that searches needs the
+``if __name__ == "__main__":`` guard), the models pickled once into its initializer; or Ray
+(``ray`` extra): ``workers - 1`` actors of one CPU each, the models put once in the object store.
+A closed loop that the standard pickle cannot carry (a traced nonlinear plant) makes the pool run
+the search serially instead, with the reason recorded in ``backend``; Ray's serializer carries it.
 """
 
 from __future__ import annotations
@@ -38,140 +36,83 @@ import multiprocessing as mp
 import pickle
 import time
 import warnings
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
 
+import numpy as np
 import torch
 
-from .search import INF, SearchResult, _finish, _Frontier, _refine, _Search, _start, _tighten_inner, search_level
+from .search import _CHUNK, SearchResult, _finish, _refine, _start, bound_cells, search_level
 
 __all__ = ["sharded_search_level", "ray_session"]
 
-_PER_WORKER = 1  # shards per worker: more would queue, and a queued shard gets no cells under a limit
-_WORKER: dict = {}  # a pool worker's models and shared array, set once by its initializer
+_WORKER: dict = {}  # a pool worker's models, set once by its initializer
 _RAY_HINT = "the ray backend needs Ray: pip install 'nldpc[ray]'"
 
 
-@dataclass(frozen=True)
-class _Problem:
-    """What a worker needs to rebuild the search (:class:`~nldpc.certificates.search._Search`)."""
-
-    cl: object
-    V: object
-    lo: torch.Tensor
-    hi: torch.Tensor
-    exempt: float
-    margin: float
-    input_box: tuple | None
-    state_box: tuple | None
-
-    @classmethod
-    def of(cls, S: _Search) -> _Problem:
-        return cls(S.cl, S.V, S.lo, S.hi, S.r, S.margin, S.input_box, S.state_box)
-
-    def search(self) -> _Search:
-        return _Search(self.cl, self.V, self.lo, self.hi, exempt=self.exempt, margin=self.margin,
-                       input_box=self.input_box, state_box=self.state_box)
+def _shares(rows: int, parts: int, chunk: int = _CHUNK) -> list[tuple[int, int]]:
+    """``[a, b)`` row ranges of at most ``parts`` contiguous shares of whole ``chunk``-row chunks
+    (the last one takes the partial chunk), as even in chunks as they can be."""
+    chunks = -(-rows // chunk)
+    k = max(1, min(parts, chunks))
+    cuts = [min(rows, (i * chunks // k) * chunk) for i in range(k + 1)]
+    return [(cuts[i], cuts[i + 1]) for i in range(k)]
 
 
-@dataclass(frozen=True)
-class _ShardResult:
-    status: str
-    frontier: _Frontier  # the shard's 20 lowest open cells; ``dropped`` carries its whole bound
-    settled_V: torch.Tensor  # the records of the running max of sup dV, in increasing V_lo
-    settled_dV: torch.Tensor
-    cells: int
-    cpu: float  # the shard's CPU seconds in its worker
-
-
-class _Shared:
-    """Best refuted level and cells per shard: ``[level, cells_0, ..., cells_{K-1}]``."""
-
-    def __init__(self, arr, base: int):
-        self.arr, self.base = arr, base
-
-    def post(self, shard: int, level: float, cells: int) -> tuple[float, int]:
-        with self.arr.get_lock():
-            a = self.arr
-            if level < a[0]:
-                a[0] = level
-            a[1 + shard] = cells
-            return a[0], self.base + int(sum(a[1:]))
-
-    def view(self) -> tuple[float, int]:
-        with self.arr.get_lock():
-            return self.arr[0], self.base + int(sum(self.arr[1:]))
-
-
-class _RayShared:
-    """The Ray actor behind the shared numbers (created with ``num_cpus=0``: it takes no worker's CPU)."""
-
-    def __init__(self, level: float, shards: int, base: int):
-        self.level, self.cells, self.base = level, [0] * shards, base
-
-    def post(self, shard: int, level: float, cells: int) -> tuple[float, int]:
-        self.level = min(self.level, level)
-        self.cells[shard] = cells
-        return self.view()
-
-    def view(self) -> tuple[float, int]:
-        return self.level, self.base + sum(self.cells)
-
-
-class _Link:
-    """A shard's view of the shared numbers (the ``shared`` of :func:`_refine`)."""
-
-    def __init__(self, shard: int, post):
-        self.shard, self._post = shard, post
-
-    def exchange(self, level: float, cells: int) -> tuple[float, int]:
-        return self._post(self.shard, level, cells)
-
-
-def _records(v: list, d: list) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(V_lo, sup dV)`` of the settled cells where the running max of ``sup dV`` (in increasing
-    ``V_lo``) grows: ``max{dV : V_lo < c}`` is the same over these as over all of them."""
-    if not v:
-        return torch.zeros(0, dtype=torch.float64), torch.zeros(0, dtype=torch.float64)
-    sv, sd = torch.cat(v), torch.cat(d)
-    order = torch.argsort(sv, stable=True)
-    sv, sd = sv[order], sd[order]
-    run = torch.cummax(sd, 0).values
-    grow = torch.ones_like(run, dtype=torch.bool)
-    grow[1:] = run[1:] > run[:-1]
-    return sv[grow], sd[grow]
-
-
-def _run_shard(problem: _Problem, fr: _Frontier, link: _Link, opts: dict, deadline: float) -> _ShardResult:
-    """One shard: the serial loop on its cells; ``deadline`` is wall-clock (``time.time``) seconds."""
-    torch.set_num_threads(1)
+def _bound_share(cl, V, lo: np.ndarray, hi: np.ndarray, points: bool, chunk: int) -> tuple[dict, float]:
+    """A worker's share: its bounds (numpy arrays: what travels) and the CPU seconds they took."""
     cpu = time.process_time()
-    S = problem.search()
-    left = deadline - time.time() if deadline < INF else INF
-    status = _refine(S, fr, t0=time.perf_counter(), shared=link, **{**opts, "time_limit": max(left, 0.0)})
-    link.exchange(fr.c_hi, S.cells)
-    allk = torch.cat([fr.key, fr.stuck_key])
-    order = torch.argsort(allk)[:20]
-    top = _Frontier.of(torch.cat([fr.lo, fr.stuck_lo])[order], torch.cat([fr.hi, fr.stuck_hi])[order], allk[order],
-                       c_hi=fr.c_hi, cexs=sorted(fr.cexs, key=lambda c: c.level)[:10])
-    top.dropped, top.inner = fr.bound(), fr.inner
-    sv, sd = _records(S.settled_V, S.settled_dV)
-    return _ShardResult(status, top, sv, sd, S.cells, time.process_time() - cpu)
+    ev = bound_cells(cl, V, torch.from_numpy(lo), torch.from_numpy(hi), points=points, chunk=chunk)
+    return {k: v.numpy() for k, v in ev.items()}, time.process_time() - cpu
 
 
-def _pool_init(payload: bytes, arr, base: int) -> None:
+class _Farm:
+    """Bounds a batch of cells in shares: ``submit(j, lo, hi, points, chunk)`` starts share ``j`` on
+    remote worker ``j`` and returns a handle, ``collect(handle) -> (bounds, cpu)`` waits for it;
+    the last share is bounded here, while the others run. ``cpu``: the workers' CPU seconds."""
+
+    def __init__(self, cl, V, remote: int, submit: Callable, collect: Callable):
+        self.cl, self.V, self.remote = cl, V, remote
+        self.submit, self.collect = submit, collect
+        self.cpu = 0.0
+        self.batches = 0  # batches dealt out to the workers
+
+    def __call__(self, lo: torch.Tensor, hi: torch.Tensor, points: bool, chunk: int = _CHUNK
+                 ) -> dict[str, torch.Tensor]:
+        shares = _shares(lo.shape[0], self.remote + 1, chunk)
+        if len(shares) == 1:
+            return bound_cells(self.cl, self.V, lo, hi, points=points, chunk=chunk)
+        self.batches += 1
+        lo_np, hi_np = lo.contiguous().numpy(), hi.contiguous().numpy()
+        handles = [self.submit(j, lo_np[a:b], hi_np[a:b], points, chunk) for j, (a, b) in enumerate(shares[:-1])]
+        a, b = shares[-1]
+        here = bound_cells(self.cl, self.V, lo[a:b], hi[a:b], points=points, chunk=chunk)
+        parts = []
+        for h in handles:
+            ev, cpu = self.collect(h)
+            self.cpu += cpu
+            parts.append({k: torch.as_tensor(np.array(v)) for k, v in ev.items()})  # Ray's arrays are read-only
+        parts.append(here)
+        return {k: torch.cat([p[k] for p in parts]) for k in here}
+
+
+def _pool_init(payload: bytes) -> None:
     torch.set_num_threads(1)
-    _WORKER["problem"] = pickle.loads(payload)
-    _WORKER["shared"] = _Shared(arr, base)
+    _WORKER["models"] = pickle.loads(payload)
 
 
-def _pool_shard(index: int, fr: _Frontier, opts: dict, deadline: float) -> _ShardResult:
-    return _run_shard(_WORKER["problem"], fr, _Link(index, _WORKER["shared"].post), opts, deadline)
+def _pool_share(lo: np.ndarray, hi: np.ndarray, points: bool, chunk: int) -> tuple[dict, float]:
+    return _bound_share(*_WORKER["models"], lo, hi, points, chunk)
 
 
-def _ray_shard(problem: _Problem, index: int, fr: _Frontier, opts: dict, deadline: float, actor) -> _ShardResult:
-    import ray
+class _RayBounder:
+    """A Ray actor holding the models: bounds the shares sent to it."""
 
-    return _run_shard(problem, fr, _Link(index, lambda *a: ray.get(actor.post.remote(*a))), opts, deadline)
+    def __init__(self, models: tuple):
+        torch.set_num_threads(1)
+        self.cl, self.V = models
+
+    def bound(self, lo: np.ndarray, hi: np.ndarray, points: bool, chunk: int) -> tuple[dict, float]:
+        return _bound_share(self.cl, self.V, lo, hi, points, chunk)
 
 
 @contextlib.contextmanager
@@ -209,201 +150,77 @@ def check_workers(workers, ray) -> None:
         raise ValueError(f"ray: expected None, 'auto', 'local' or a cluster address, got {ray!r}")
 
 
+_SEARCH_DEFAULTS = {k: v.default for k, v in inspect.signature(search_level).parameters.items()
+                    if v.kind is v.KEYWORD_ONLY and v.default is not inspect.Parameter.empty and k != "progress"}
+
+
 def sharded_search_level(cl, V, lo, hi, *, workers: int = 1, ray: str | None = None, progress=None,
                          **kwargs) -> SearchResult:
-    """:func:`~nldpc.certificates.search.search_level` over ``workers`` shards (see the module docstring).
+    """:func:`~nldpc.certificates.search.search_level` with its cells bounded on ``workers`` processes
+    (see the module docstring): the same result, cell for cell.
 
     Parameters
     ----------
     cl, V, lo, hi, progress, **kwargs
         As for :func:`~nldpc.certificates.search.search_level` (keyword-only options).
     workers : int, keyword-only
-        Worker processes; ``1`` (default) without ``ray``: exactly the serial ``search_level``. With
-        ``ray``, ``1`` means one shard per CPU of the cluster.
+        Processes that bound cells, this one included (``workers - 1`` are started); ``1``
+        (default) without ``ray``: exactly the serial ``search_level``. With ``ray``, ``1`` means
+        one per CPU of the cluster.
     ray : str, optional, keyword-only
-        Run the shards as Ray tasks: ``"auto"`` (a running cluster, else a new local one),
+        The workers as Ray actors: ``"auto"`` (a running cluster, else a new local one),
         ``"local"`` (a new local cluster with ``workers`` CPUs) or a cluster address. Needs the
         ``ray`` extra.
 
     Returns
     -------
     SearchResult
-        With ``backend`` and ``workers`` saying how it ran.
+        With ``backend`` and ``workers`` saying how it ran, ``worker_cpu`` the other processes' CPU seconds.
     """
     check_workers(workers, ray)
     if workers == 1 and ray is None:
         return search_level(cl, V, lo, hi, progress=progress, **kwargs)
-    S, fr, t0, opts, inner_time = _start(cl, V, lo, hi, **{"input_box": None, "state_box": None,
-                                                           **_SEARCH_DEFAULTS, **kwargs})
-    status, backend, used = sharded_refine(S, fr, t0=t0, progress=progress, workers=workers, ray=ray,
-                                           inner_time=inner_time, **opts)
-    return _finish(S, fr, status, t0=t0, inner_time=inner_time, backend=backend, workers=used, **opts)
+    with _farm(cl, V, workers, ray) as (farm, backend, used):
+        S, fr, t0, opts, inner_time = _start(cl, V, lo, hi, **{"input_box": None, "state_box": None,
+                                                               **_SEARCH_DEFAULTS, **kwargs}, farm=farm)
+        status = _refine(S, fr, t0=t0, progress=progress, **opts)
+        result = _finish(S, fr, status, t0=t0, inner_time=inner_time, backend=backend, workers=used, **opts)
+    cpu = farm.cpu if farm is not None else 0.0
+    return SearchResult(**{**result.__dict__, "worker_cpu": cpu})
 
 
-_SEARCH_DEFAULTS = {k: v.default for k, v in inspect.signature(search_level).parameters.items()
-                    if v.kind is v.KEYWORD_ONLY and v.default is not inspect.Parameter.empty and k != "progress"}
-
-
-def _deal(fr: _Frontier, shards: int, c_hi: float) -> list[_Frontier]:
-    """The open cells of ``fr``, round-robin in key order: shards with like key distributions."""
-    order = torch.argsort(fr.key, stable=True)
-    return [_Frontier.of(fr.lo[order[j::shards]], fr.hi[order[j::shards]], fr.key[order[j::shards]], c_hi=c_hi)
-            for j in range(shards)]
-
-
-def _merge(S: _Search, fr: _Frontier, results: list[_ShardResult], target) -> str:
-    """Fold the shards' results into ``fr`` and ``S``; the status of the whole search."""
-    parts = [r.frontier for r in results]
-    fr.lo, fr.hi, fr.key = (torch.cat([getattr(p, a) for p in parts]) for a in ("lo", "hi", "key"))
-    fr.dropped = min([fr.dropped] + [p.dropped for p in parts])
-    fr.c_hi = min([fr.c_hi] + [p.c_hi for p in parts])
-    for p in parts:
-        fr.cexs += p.cexs
-        fr.inner += p.inner
-    for r in results:
-        S.cells += r.cells
-        S.worker_cpu += r.cpu
-        S.settled_V.append(r.settled_V)
-        S.settled_dV.append(r.settled_dV)
-    c_lo = fr.bound()
-    statuses = {r.status for r in results}
-    if target is not None and c_lo > target:
-        return "target_verified"
-    if target is not None and fr.c_hi <= target:
-        return "target_refuted"
-    for s in ("time_limit", "cell_limit"):
-        if s in statuses:
-            return s
-    return "converged"
-
-
-def _payload(S: _Search) -> bytes | str:
-    """The pickled search problem, or why the standard pickle cannot carry it."""
-    try:
-        return pickle.dumps(_Problem.of(S))
-    except (pickle.PicklingError, AttributeError, TypeError) as exc:
-        return f"the closed loop does not pickle for worker processes ({exc})"
-
-
-def sharded_refine(S: _Search, fr: _Frontier, *, t0: float, workers: int, ray: str | None, progress=None,
-                   inner_time: float = INF, **opts) -> tuple[str, str, int]:
-    """The refinement of :func:`~nldpc.certificates.search.search_level` over ``workers`` shards.
-
-    Returns ``(status, backend, workers)``; ``fr`` and ``S`` hold the merged result. A search that
-    ends before ``8 * workers`` cells are open never starts a worker. After the merge the same
-    workers tighten the ball's image (:func:`~nldpc.certificates.search._tighten_inner`) on their
-    share of the ball's cells, to the merged level: the cells are refined each on its own, so this
-    is the serial tightening's work dealt out; the parent's pass in ``_finish`` then finds them
-    done (or goes on where a share stopped at its time or cell budget).
-    """
+@contextlib.contextmanager
+def _farm(cl, V, workers: int, ray: str | None) -> Iterator[tuple[_Farm | None, str, int]]:
+    """``(farm, backend, workers)`` for the block: the workers started, and stopped after it."""
     if ray is not None:
         with ray_session(ray, workers) as rt:
             if workers == 1:
                 workers = max(1, int(rt.cluster_resources().get("CPU", 1)))
-            status = _refine(S, fr, t0=t0, progress=progress, split_at=8 * workers, **opts)
-            if status != "split":
-                return status, "ray (ended before the split)", workers
-            status = _run_ray(rt, S, fr, t0=t0, shards=_PER_WORKER * workers, progress=progress, opts=opts,
-                              inner_time=inner_time)
-            return status, "ray", workers
-    status = _refine(S, fr, t0=t0, progress=progress, split_at=8 * workers, **opts)
-    if status != "split":
-        return status, "process pool (ended before the split)", workers
-    payload = _payload(S)
-    if isinstance(payload, str):
-        warnings.warn(f"workers={workers}: {payload}; running the search serially (the same search, one "
-                      "worker; the ray backend's serializer can carry it)", RuntimeWarning, stacklevel=3)
-        return _refine(S, fr, t0=t0, progress=progress, **opts), f"serial ({payload})", 1
-    status = _run_pool(payload, S, fr, t0=t0, workers=workers, progress=progress, opts=opts, inner_time=inner_time)
-    return status, "process pool", workers
-
-
-def _deadline(t0: float, time_limit: float) -> float:
-    return time.time() + (time_limit - (time.perf_counter() - t0)) if time_limit < INF else INF
-
-
-def _report(progress, t0: float, bound: float, shared_view, shards: list[_Frontier]):
-    """Progress while the shards run: the bound at the split (sound, if stale), the shared numbers."""
-    if progress is not None:
-        level, cells = shared_view()
-        progress(time.perf_counter() - t0, bound, level, sum(int(s.key.numel()) for s in shards), cells)
-
-
-def _run_pool(payload: bytes, S: _Search, fr: _Frontier, *, t0: float, workers: int, progress, opts: dict,
-              inner_time: float) -> str:
+            if workers == 1:
+                yield None, "serial (a Ray cluster of one CPU)", 1
+                return
+            models = rt.put((cl, V))  # once: every actor gets it from the object store
+            actors = [rt.remote(num_cpus=1)(_RayBounder).remote(models) for _ in range(workers - 1)]
+            try:
+                yield (_Farm(cl, V, workers - 1, lambda j, *a: actors[j].bound.remote(*a), rt.get), "ray", workers)
+            finally:
+                for a in actors:
+                    rt.kill(a)
+        return
+    try:
+        payload = pickle.dumps((cl, V))
+    except (pickle.PicklingError, AttributeError, TypeError) as exc:
+        reason = f"the closed loop does not pickle for worker processes ({exc})"
+        warnings.warn(f"workers={workers}: {reason}; running the search serially (the same search, one "
+                      "worker; the ray backend's serializer can carry it)", RuntimeWarning, stacklevel=4)
+        yield None, f"serial ({reason})", 1
+        return
     if "forkserver" in mp.get_all_start_methods():
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload([__name__])  # the server imports torch once; each worker forks from it
     else:
         ctx = mp.get_context("spawn")
-    arr = ctx.Array("d", [fr.c_hi] + [0.0] * (_PER_WORKER * workers))
-    shared = _Shared(arr, S.cells)
-    shards, bound = _deal(fr, _PER_WORKER * workers, fr.c_hi), fr.bound()
-    fr.lo, fr.hi, fr.key = fr.lo[:0], fr.hi[:0], fr.key[:0]  # all dealt out; stuck and dropped stay here
-    deadline, every = _deadline(t0, opts["time_limit"]), float(getattr(progress, "every", 10.0))
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_pool_init,
-                                initargs=(payload, arr, S.cells)) as pool:
-        futs = [pool.submit(_pool_shard, j, s, opts, deadline) for j, s in enumerate(shards)]
-        while cf.wait(futs, timeout=every).not_done:
-            _report(progress, t0, bound, shared.view, shards)
-        status = _merge(S, fr, [f.result() for f in futs], opts["target"])
-        jobs = _inner_jobs(fr, workers, inner_time, opts)
-        if jobs:
-            _gather_inner(S, fr, [f.result() for f in [pool.submit(_pool_tighten, *job) for job in jobs]])
-    return status
-
-
-def _run_ray(rt, S: _Search, fr: _Frontier, *, t0: float, shards: int, progress, opts: dict, inner_time: float) -> str:
-    actor = rt.remote(num_cpus=0)(_RayShared).remote(fr.c_hi, shards, S.cells)
-    task = rt.remote(num_cpus=1)(_ray_shard)
-    problem = rt.put(_Problem.of(S))
-    parts, bound = _deal(fr, shards, fr.c_hi), fr.bound()
-    fr.lo, fr.hi, fr.key = fr.lo[:0], fr.hi[:0], fr.key[:0]
-    deadline, every = _deadline(t0, opts["time_limit"]), float(getattr(progress, "every", 10.0))
-    refs = [task.remote(problem, j, s, opts, deadline, actor) for j, s in enumerate(parts)]
-    while rt.wait(refs, num_returns=len(refs), timeout=every)[1]:
-        _report(progress, t0, bound, lambda: rt.get(actor.view.remote()), parts)
-    results = rt.get(refs)
-    rt.kill(actor)
-    status = _merge(S, fr, results, opts["target"])
-    jobs = _inner_jobs(fr, shards, inner_time, opts)
-    if jobs:
-        tighten = rt.remote(num_cpus=1)(_tighten_part)
-        _gather_inner(S, fr, rt.get([tighten.remote(problem, *job) for job in jobs]))
-    return status
-
-
-def _inner_jobs(fr: _Frontier, parts: int, inner_time: float, opts: dict) -> list[tuple]:
-    """The ball's settled cells in ``parts`` shares (round-robin by their bound of ``V(F(x))``,
-    highest first) with the merged level, the deadline and a share of ``max_cells``."""
-    level = fr.bound()
-    if not (opts["check_inner"] and fr.inner and level < INF):
-        return []
-    v, vf, lo, hi = (torch.cat(c) for c in zip(*fr.inner, strict=True))
-    order = torch.argsort(vf, descending=True, stable=True)
-    deadline = time.time() + inner_time if inner_time < INF else INF
-    return [(tuple(t[order[j::parts]] for t in (v, vf, lo, hi)), level, deadline, opts["batch"],
-             max(1, opts["max_cells"] // parts)) for j in range(parts)]
-
-
-def _tighten_part(problem: _Problem, part: tuple, level: float, deadline: float, batch: int, max_cells: int):
-    """A worker's share of the ball's tightening: ``((V_lo, VF_hi, lo, hi), cells, CPU seconds)``."""
-    torch.set_num_threads(1)
-    cpu = time.process_time()
-    S = problem.search()
-    left = deadline - time.time() if deadline < INF else INF
-    out = _tighten_inner(S, *part, level, deadline=time.perf_counter() + max(left, 0.0), batch=batch,
-                         max_cells=max_cells)
-    return out, S.cells, time.process_time() - cpu
-
-
-def _pool_tighten(part: tuple, level: float, deadline: float, batch: int, max_cells: int):
-    return _tighten_part(_WORKER["problem"], part, level, deadline, batch, max_cells)
-
-
-def _gather_inner(S: _Search, fr: _Frontier, results: list) -> None:
-    fr.inner = [r[0] for r in results]
-    for _, cells, cpu in results:
-        S.cells += cells
-        S.tightened += cells  # the parent's pass gets only what is left of max_cells
-        S.worker_cpu += cpu
+    with cf.ProcessPoolExecutor(max_workers=workers - 1, mp_context=ctx, initializer=_pool_init,
+                                initargs=(payload,)) as pool:
+        yield (_Farm(cl, V, workers - 1, lambda j, *a: pool.submit(_pool_share, *a), lambda f: f.result()),
+               "process pool", workers)

@@ -22,9 +22,10 @@ and the search stops when the two meet within ``rtol``, at the time limit, or at
 limit. A stop for time never turns into a claim: the level proven so far is returned with
 the open boxes that block a higher one.
 
-The same search over worker processes, its open cells sharded once there are enough of them, is
-:func:`~nldpc.certificates.parallel_search.sharded_search_level`: every shard runs this module's
-refinement loop (:func:`_refine`) and they share the refuted level.
+The same search over worker processes is
+:func:`~nldpc.certificates.parallel_search.sharded_search_level`: this module's loop, with every
+large batch of cells (:meth:`_Search.evaluate`, in the search and in the ball's tightening) bounded
+in chunk-aligned shares on the workers (``_Search.farm``), hence the same cells, bits and verdict.
 """
 
 from __future__ import annotations
@@ -73,8 +74,9 @@ class SearchResult:
     """Raw outcome of :func:`search_level` (see :class:`~nldpc.certificates.RegionCertificate`).
 
     ``backend`` is ``"serial"``, ``"process pool"`` or ``"ray"`` (with the reason where a sharded
-    search ran serially after all), ``workers`` the shards it ran with and ``worker_cpu`` the CPU
-    seconds the shards took in the workers (not in this process's ``time.process_time``).
+    search ran serially after all), ``workers`` the processes that bounded cells (this one
+    included) and ``worker_cpu`` the CPU seconds the other ones took (not in this process's
+    ``time.process_time``).
     """
 
     bound: float
@@ -91,6 +93,44 @@ class SearchResult:
     worker_cpu: float = 0.0
 
 
+def bound_cells(cl, V, lo: torch.Tensor, hi: torch.Tensor, *, points: bool = False, chunk: int = _CHUNK
+                ) -> dict[str, torch.Tensor]:
+    """Sound bounds of ``V``, ``V(F(x))``, the decrease and the inputs on the cells ``lo <= x <= hi``
+    (shape ``(m, n)``), or at the points ``lo`` when ``points``; ``chunk`` cells at a time.
+
+    Every cell's bounds come from its own chunk, the chunks start at row 0: a worker that bounds
+    rows ``[a, b)`` with ``a`` a multiple of ``chunk`` gives the bits the whole call gives for them.
+    Returns ``V_lo, V_hi, dV_lo, dV_hi, VF_lo, VF_hi`` (shape ``(m,)``) and ``u_lo, u_hi`` (``(m, nu)``).
+    """
+    if lo.shape[0] <= chunk:
+        return _bound_chunk(cl, V, lo, hi, points)
+    parts = [_bound_chunk(cl, V, lo[i:i + chunk], hi[i:i + chunk], points) for i in range(0, lo.shape[0], chunk)]
+    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+
+
+def _bound_chunk(cl, V, lo: torch.Tensor, hi: torch.Tensor, points: bool) -> dict[str, torch.Tensor]:
+    if points:
+        centre, rad = lo, torch.zeros_like(lo)
+    else:
+        centre = 0.5 * (lo + hi)
+        rad = up(torch.maximum(hi - centre, centre - lo))
+    xb = LinBounds.cells(centre, rad)
+    _, u, fx = cl.step(xb)
+    if points:
+        vx, vf = V.bounds(xb), V.bounds(fx)
+        dlo, dhi = vf.sub(vx).concretize()
+        dlo, dhi = dlo[0], dhi[0]
+    else:
+        vx, vf, dhi = V.pair(xb, fx)
+        dlo = torch.full_like(dhi, -INF)
+    vlo, vhi = vx.concretize()
+    vlo = V.lower(xb, vx) if not points else vlo[0]
+    vflo, vfhi = vf.concretize()
+    ulo, uhi = u.concretize()
+    return {"V_lo": vlo, "V_hi": vhi[0], "dV_lo": dlo, "dV_hi": dhi, "VF_lo": vflo[0], "VF_hi": vfhi[0],
+            "u_lo": ulo.T, "u_hi": uhi.T}
+
+
 class _Search:
     def __init__(self, cl, V, lo, hi, *, exempt, margin, input_box, state_box, split_rule: str = "smear"):
         if split_rule not in SPLIT_RULES:
@@ -105,41 +145,20 @@ class _Search:
         self.state_box = state_box
         self.scale = (hi - lo).clamp(min=1e-300)
         self.cells = 0
-        self.worker_cpu = 0.0  # CPU seconds of a sharded search's shards, in their workers
-        self.tightened = 0  # cells the workers already bounded for the ball's tightening (of max_cells)
+        self.chunk = _CHUNK  # cells bounded together (read here, so that a test can make it small)
+        self.farm = None  # bounds batches of cells on worker processes (parallel_search), else None
+        self.worker_cpu = 0.0  # CPU seconds the farm's workers spent on this search
         self.settled_V: list[torch.Tensor] = []  # V_lo and sup dV of the cells settled as decreasing
         self.settled_dV: list[torch.Tensor] = []
 
     def evaluate(self, lo: torch.Tensor, hi: torch.Tensor, *, points: bool = False) -> dict[str, torch.Tensor]:
-        """Sound bounds on the cells ``lo <= x <= hi`` (or at the points ``lo`` when ``points``)."""
-        if lo.shape[0] <= _CHUNK:
-            return self._evaluate(lo, hi, points=points)
-        parts = [self._evaluate(lo[i:i + _CHUNK], hi[i:i + _CHUNK], points=points)
-                 for i in range(0, lo.shape[0], _CHUNK)]
-        return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
-
-    def _evaluate(self, lo: torch.Tensor, hi: torch.Tensor, *, points: bool) -> dict[str, torch.Tensor]:
-        if points:
-            centre, rad = lo, torch.zeros_like(lo)
-        else:
-            centre = 0.5 * (lo + hi)
-            rad = up(torch.maximum(hi - centre, centre - lo))
+        """Sound bounds on the cells ``lo <= x <= hi`` (or at the points ``lo`` when ``points``):
+        :func:`bound_cells`, on the workers of ``farm`` where one is set (the same chunks, the same bits)."""
+        if not points:
             self.cells += lo.shape[0]
-        xb = LinBounds.cells(centre, rad)
-        _, u, fx = self.cl.step(xb)
-        if points:
-            vx, vf = self.V.bounds(xb), self.V.bounds(fx)
-            dlo, dhi = vf.sub(vx).concretize()
-            dlo, dhi = dlo[0], dhi[0]
-        else:
-            vx, vf, dhi = self.V.pair(xb, fx)
-            dlo = torch.full_like(dhi, -INF)
-        vlo, vhi = vx.concretize()
-        vlo = self.V.lower(xb, vx) if not points else vlo[0]
-        vflo, vfhi = vf.concretize()
-        ulo, uhi = u.concretize()
-        return {"V_lo": vlo, "V_hi": vhi[0], "dV_lo": dlo, "dV_hi": dhi, "VF_lo": vflo[0], "VF_hi": vfhi[0],
-                "u_lo": ulo.T, "u_hi": uhi.T}
+        if self.farm is not None and lo.shape[0] > self.chunk:
+            return self.farm(lo, hi, points, self.chunk)
+        return bound_cells(self.cl, self.V, lo, hi, points=points, chunk=self.chunk)
 
     def keys(self, lo, hi, ev, floor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``(key, inner)`` of each cell (see the module docstring).
@@ -320,22 +339,11 @@ class _Frontier:
 
 
 def _refine(S: _Search, fr: _Frontier, *, t0: float, target, rtol, time_limit, max_cells, batch, check_inner,
-            progress=None, shared=None, split_at: int | None = None) -> str:
-    """Refine ``fr`` lowest key first until a stop rule holds; returns the status.
-
-    The one copy of the loop, for the serial search and for each shard of the sharded one.
-    ``shared`` (a shard's link to the others, :mod:`~nldpc.certificates.parallel_search`) is polled
-    every round: ``shared.exchange(c_hi, cells) -> (best refuted level, cells of all shards)``.
-    ``split_at``: return ``"split"`` once that many cells are open (before refining them).
-    """
-    cells = S.cells
+            progress=None) -> str:
+    """Refine ``fr`` lowest key first until a stop rule holds; returns the status."""
     last_report, report_every = t0, float(getattr(progress, "every", 10.0))
     while True:
-        if shared is not None:
-            best, cells = shared.exchange(fr.c_hi, S.cells)
-            fr.c_hi = min(fr.c_hi, best)
-        else:
-            cells = S.cells
+        cells = S.cells
         c_lo, c_hi = fr.bound(), fr.c_hi
         if progress is not None and time.perf_counter() - last_report > report_every:
             last_report = time.perf_counter()
@@ -354,8 +362,6 @@ def _refine(S: _Search, fr: _Frontier, *, t0: float, target, rtol, time_limit, m
             return "time_limit"
         if cells >= max_cells:
             return "cell_limit"
-        if split_at is not None and fr.key.numel() >= split_at:
-            return "split"
         _round(S, fr, goal=goal, batch=batch, check_inner=check_inner)
 
 
@@ -462,8 +468,10 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
 
 
 def _start(cl, V, lo, hi, *, exempt, margin, input_box, state_box, target, rtol, time_limit, max_cells, batch, probes,
-           seed, check_inner, inner_time, candidates, split="smear") -> tuple[_Search, _Frontier, float, dict, float]:
-    """The search's first steps (probes, candidates, the root cell): ``(S, fr, t0, opts, inner_time)``."""
+           seed, check_inner, inner_time, candidates, split="smear", farm=None
+           ) -> tuple[_Search, _Frontier, float, dict, float]:
+    """The search's first steps (probes, candidates, the root cell): ``(S, fr, t0, opts, inner_time)``;
+    ``farm``: where ``S`` bounds its large batches (``None``: here)."""
     if time_limit is None:
         time_limit = INF
     if inner_time is None:
@@ -472,6 +480,7 @@ def _start(cl, V, lo, hi, *, exempt, margin, input_box, state_box, target, rtol,
     lo, hi = lo.to(F64), hi.to(F64)
     S = _Search(cl, V, lo, hi, exempt=exempt, margin=margin, input_box=input_box, state_box=state_box,
                 split_rule=split)
+    S.farm = farm
     n = lo.numel()
     cexs: list[Counterexample] = []
     gen = torch.Generator().manual_seed(seed)
@@ -504,7 +513,7 @@ def _finish(S: _Search, fr: _Frontier, status: str, *, t0: float, check_inner: b
     if check_inner and fr.inner:
         deadline = time.perf_counter() + inner_time
         v, vf, blo, bhi = _tighten_inner(S, *(torch.cat(part) for part in zip(*fr.inner, strict=True)), c_lo,
-                                         deadline=deadline, batch=batch, max_cells=max_cells - S.tightened)
+                                         deadline=deadline, batch=batch, max_cells=max_cells)
         meet = v < c_lo  # only cells that can meet {V <= c} for c below the bound matter
         inner_level = float(vf[meet].max()) if bool(meet.any()) else 0.0
     allk = torch.cat([fr.key, fr.stuck_key])
