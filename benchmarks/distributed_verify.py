@@ -4,12 +4,24 @@ For each trained run (``--run``, or trained here from ``configs/double_integrato
 ``configs/pvtol.toml`` with ``--train-epochs``): the ball is chosen once (the sampled ``"auto"``
 heuristic, or ``--ball``), then the same search (:func:`nldpc.certificates.parallel_search.sharded_search_level`
 on the learned ``V``, the same models :func:`~nldpc.certificates.verify_region` builds, no wall-clock
-limit, ``--max-cells`` cap; the largest level, or ``--level``) runs on each backend. Reported:
-status, proven and refuted level, cells, wall seconds, CPU seconds (this process plus the shards
-in the workers; worker start-up not included), speed-up in wall time against one process. The
-Ray cluster's start is timed apart (column "start s"); the process pool's start (the forkserver,
-paid once per process, and the workers) is inside its wall time. Prints Markdown (and writes it
-with ``--out``).
+limit, ``--max-cells`` cap; the largest level, or ``--level``) runs on each backend. With ``workers
+= K`` the search runs in this process and bounds every large batch of cells (the search's rounds,
+the ball's tightening for condition (d)) in K shares, K - 1 of them on long-lived workers; the
+result is the serial one bit for bit, which the column "same" checks (status, levels, ball image,
+cells). Reported: status, proven and refuted level, the ball image, cells, wall seconds, CPU
+seconds (this process plus the workers'; their start-up not included), speed-up in wall time
+against one process. The Ray cluster's start is timed apart (column "start s"; its actor's start
+is inside the wall time); the process pool's start (the forkserver, paid once per process, and
+the workers) is inside its wall time. Prints Markdown (and writes it with ``--out``).
+
+The PVTOL workload (``--workload pvtol``): ``configs/pvtol.toml`` trained for 20 epochs (training
+is deterministic: the same weights on every run of this command with the same torch), then level
+PVTOL_LEVEL proven with at most PVTOL_CELLS cells: a bounded problem whose result (status,
+levels, ball image, cell count) is the same on every backend and does not depend on the machine's
+speed; most of its time is the ball's tightening for condition (d), in rounds of 8192 cells::
+
+    .venv/bin/python benchmarks/distributed_verify.py --workload pvtol --workdir /tmp/dv_pvtol \
+        --out benchmarks/results/distributed_verify_pvtol.md
 
 Run (on a quiet machine, with fully trained runs)::
 
@@ -43,6 +55,7 @@ from nldpc.run.config import with_overrides  # noqa: E402
 
 INF = float("inf")
 CONFIGS = ("double_integrator.toml", "pvtol.toml")
+PVTOL_EPOCHS, PVTOL_LEVEL, PVTOL_CELLS = 20, 0.02, 1_000_000  # --workload pvtol (see the docstring)
 
 
 def train(config: Path, out: Path, epochs: int, tiny: bool) -> Path:
@@ -71,7 +84,7 @@ def bench_run(run_dir: str, level: float | None, args) -> str:
     xlo, xhi, ulo, uhi, cl, Vm, _, r, _, source, _ = _setup(problem, policy, V, ball, None, 0, 0.0)
     in_box, _ = _input_mode(cl, ulo, uhi)
     setup = dict(cl=cl, Vm=Vm, xlo=xlo, xhi=xhi, r=r, in_box=in_box)
-    rows, base = [], None
+    rows, base, ref = [], None, None
     k = args.workers
     for name, opts in (("1 process", {}), (f"process pool, {k} workers", {"workers": k}),
                        (f"Ray local, {k} workers", {"workers": k, "ray": "local"})):
@@ -84,15 +97,17 @@ def bench_run(run_dir: str, level: float | None, args) -> str:
         else:
             res, wall, cpu = timed_search(setup, level, args.max_cells, **opts)
         base = base or wall
+        key = (res.status, res.bound, res.refuted, res.inner_level, res.worst_decrease, res.cells)
+        ref = ref or key
         ball = "holds" if res.inner_level <= min(res.bound, level or INF) else f"fails ({res.inner_level:.4g})"
         rows.append([name, res.backend, res.status, f"{res.bound:.6g}", f"{res.refuted:.6g}", ball, res.cells,
-                     f"{wall:.1f}", f"{cpu:.1f}", start, f"{base / wall:.2f}"])
+                     "yes" if key == ref else "NO", f"{wall:.1f}", f"{cpu:.1f}", start, f"{base / wall:.2f}"])
         print(f"  {run.config.name}: {name}: {res.status}, bound {res.bound:.6g}, {wall:.1f} s", file=sys.stderr)
     what = f"level {level:g}" if level is not None else "the largest level"
     text = (f"\n### {run.config.name} (`{run_dir}`)\n\n{problem.nx} states; ball r = {r:.4g} ({source}); "
             f"{what}, no time limit, at most {args.max_cells} cells.\n\n")
     return text + _bench.table(["backend", "ran as", "status", "proven bound", "refuted", "ball image (d)", "cells",
-                                "wall s", "CPU s", "start s", "speed-up"], rows)
+                                "same", "wall s", "CPU s", "start s", "speed-up"], rows)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -108,13 +123,25 @@ def main(argv: list[str] | None = None) -> int:
                          "(the double integrator, then PVTOL with --train-epochs)")
     ap.add_argument("--max-cells", type=int, default=2_000_000)
     ap.add_argument("--tiny", action="store_true", help="a smoke run: tiny training sets, few cells")
+    ap.add_argument("--workload", choices=("pvtol",), default=None,
+                    help=f"pvtol: configs/pvtol.toml trained {PVTOL_EPOCHS} epochs (into --workdir, reused if there), "
+                         f"level {PVTOL_LEVEL:g} with at most {PVTOL_CELLS} cells (see the docstring)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     if args.tiny:
         args.train_epochs, args.max_cells = args.train_epochs or 3, min(args.max_cells, 20_000)
     runs = list(args.run or [])
+    if args.workload == "pvtol":
+        if args.run or args.train_epochs is not None or args.level:
+            ap.error("--workload pvtol sets the run, the level and the cells: no --run, --train-epochs, --level")
+        args.level, args.max_cells = [PVTOL_LEVEL], PVTOL_CELLS
     with tempfile.TemporaryDirectory() as tmp:
+        if args.workload == "pvtol":
+            out = Path(args.workdir or tmp) / "pvtol"
+            if not (out / "model.json").exists():
+                train(_bench.ROOT / "configs" / "pvtol.toml", out, PVTOL_EPOCHS, False)
+            runs.append(str(out))
         if args.train_epochs is not None:
             work = Path(args.workdir or tmp)
             runs += [str(train(_bench.ROOT / "configs" / c, work / Path(c).stem, args.train_epochs, args.tiny))
@@ -125,8 +152,9 @@ def main(argv: list[str] | None = None) -> int:
                              extra_versions=("ray",),
                              notes=f"One torch thread per process; {args.workers} workers. Wall time includes "
                                    "the process pool's start; the Ray cluster's start is the column 'start s'. "
-                                   "The levels are proven (sound bound propagation); the results agree "
-                                   "within the search's rtol = 1e-3 whatever the backend.")
+                                   "The levels are proven (sound bound propagation); with several workers the "
+                                   "search is the serial one with its cells bounded in shares on the workers, "
+                                   "so the results are the same bit for bit (column 'same').")
         levels = args.level or [None]
         if len(levels) not in (1, len(runs)):
             ap.error(f"--level: expected one value or one per run ({len(runs)}), got {len(levels)}")

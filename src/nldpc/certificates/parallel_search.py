@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
+import dataclasses
 import inspect
 import multiprocessing as mp
 import pickle
@@ -185,8 +186,7 @@ def sharded_search_level(cl, V, lo, hi, *, workers: int = 1, ray: str | None = N
                                                                **_SEARCH_DEFAULTS, **kwargs}, farm=farm)
         status = _refine(S, fr, t0=t0, progress=progress, **opts)
         result = _finish(S, fr, status, t0=t0, inner_time=inner_time, backend=backend, workers=used, **opts)
-    cpu = farm.cpu if farm is not None else 0.0
-    return SearchResult(**{**result.__dict__, "worker_cpu": cpu})
+    return dataclasses.replace(result, worker_cpu=farm.cpu if farm is not None else 0.0)
 
 
 @contextlib.contextmanager

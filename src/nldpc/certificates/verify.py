@@ -128,7 +128,7 @@ class RegionCertificate:
         (the worst bound over the cells settled as decreasing; at least ``margin``).
     backend, workers : str, int
         How the branch and bound ran (``"serial"``, ``"process pool"``, ``"ray"``; see ``workers``
-        and ``ray`` of :func:`verify_region`) and on how many shards.
+        and ``ray`` of :func:`verify_region`) and on how many processes (this one included).
     """
 
     lyapunov: str
@@ -435,12 +435,12 @@ def verify_region(
     falsify_seeds : Tensor, shape (m, nx), optional, keyword-only
         Extra starting states of the falsifier (e.g. centres of open cells of an earlier search).
     workers : int, keyword-only
-        Worker processes of the branch and bound (default 1: this process; see
-        :mod:`~nldpc.certificates.parallel_search`). The verdict and levels do not depend on it
-        beyond ``rtol``; each worker runs one torch thread.
+        Processes that bound the branch and bound's cells, this one included (default 1: this
+        process; see :mod:`~nldpc.certificates.parallel_search`). The search's result is the
+        same, bit for bit, whatever the number; each worker runs one torch thread.
     ray : str, optional, keyword-only
-        Run the branch and bound's shards on Ray: ``"auto"``, ``"local"`` (a new local cluster
-        with ``workers`` CPUs) or a cluster address (needs ``pip install 'nldpc[ray]'``).
+        The workers as Ray actors: ``"auto"``, ``"local"`` (a new local cluster with ``workers``
+        CPUs) or a cluster address (needs ``pip install 'nldpc[ray]'``).
 
     Before the search, the verifier's models are cross-checked against the real modules at a
     few dozen probe states (:func:`~nldpc.certificates.networks.cross_check`): a module the

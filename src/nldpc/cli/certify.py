@@ -75,10 +75,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="torch device of the statistical certificate's rollouts, e.g. cuda (the formal "
                              "verification always runs on the CPU in float64, where its outward rounding holds)")
     parser.add_argument("--workers", type=_positive_int, default=1, metavar="N",
-                        help="worker processes of the verifier's branch and bound (default 1; the verdict and "
-                             "levels do not depend on N beyond the search's rtol)")
+                        help="processes that bound the verifier's cells, this one included (default 1; the "
+                             "search's result is the same, bit for bit, for every N)")
     parser.add_argument("--ray", nargs="?", const="auto", default=None, metavar="ADDRESS",
-                        help="run the branch and bound's shards on Ray: 'auto' (the default with no ADDRESS: a "
+                        help="the verifier's workers as Ray actors: 'auto' (the default with no ADDRESS: a "
                              "running cluster, else a local one), 'local' (a new local cluster with --workers CPUs) "
                              "or a cluster address; needs pip install 'nldpc[ray]'")
     add_trust_argument(parser)
