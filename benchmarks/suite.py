@@ -71,11 +71,27 @@ def reference(problem, x0: torch.Tensor, steps: int):
     return res.feasible, (res.cost if linear else None), linear
 
 
+def parse_sets(items: list[str] | None) -> dict:
+    """``["training.epochs=60", ...]`` -> ``{"training": {"epochs": 60}}`` (values parsed as TOML)."""
+    import tomllib
+
+    out: dict = {}
+    for item in items or ():
+        key, _, value = item.partition("=")
+        sec, _, name = key.strip().partition(".")
+        if not (sec and name and value):
+            raise SystemExit(f"--set: expected section.key=value, got {item!r}")
+        out.setdefault(sec, {})[name] = tomllib.loads(f"v = {value}")["v"]
+    return out
+
+
 def run_one(name: str, out_dir: Path, *, count: int, epochs: int | None, reuse: bool = False,
-            mpc_horizon: int = 10) -> dict:
+            mpc_horizon: int = 10, sets: dict | None = None) -> dict:
     cfg = nldpc.load_config(ROOT / "configs" / "suite" / f"{name}.toml")
     if epochs:
         cfg = with_overrides(cfg, training={"epochs": epochs})
+    if sets:  # ablations: these keys count as given, the recipe derives the rest
+        cfg = with_overrides(cfg, **sets)
     t0, c0 = time.perf_counter(), time.process_time()
     if reuse and (out_dir / name / "model.json").is_file():
         run = nldpc.load(out_dir / name, trust_code=True)
@@ -100,7 +116,8 @@ def run_one(name: str, out_dir: Path, *, count: int, epochs: int | None, reuse: 
     return {"name": name, "nx": problem.nx, "nu": problem.nu, "linear": linear, "n": count,
             "n_ref": int(np.sum(feasible)), "reach": r.reach_rate, "ref_notes": notes, "state_viol": r.state_violations,
             "input_viol": r.input_violations, "decrease": r.decrease_rate, "cost": r.cost_ratio,
-            "seconds": float(t["train_seconds"]), "wall": wall, "cpu": cpu, "epochs": cfg.training.epochs,
+            "seconds": float(t["train_seconds"]), "v_seconds": float(t.get("lyapunov_seconds", float("nan"))),
+            "best_epoch": t.get("best_epoch"), "wall": wall, "cpu": cpu, "epochs": cfg.training.epochs,
             "horizon": cfg.objective.horizon, "rollout": cfg.training.rollout_steps,
             "weights": _final_weights(out_dir / name)}
 
@@ -143,6 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reuse", action="store_true", help="evaluate the runs already in --runs instead of training")
     p.add_argument("--out", default=None, help="write the Markdown table here")
     p.add_argument("--json", default=None)
+    p.add_argument("--set", nargs="*", default=None, metavar="SECTION.KEY=VALUE",
+                   help="give these knobs (TOML values) instead of the recipe's, e.g. training.epochs=60 (ablations)")
     p.add_argument("--mpc-horizon", type=int, default=10, help="horizon of the nonlinear MPC reference")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -153,13 +172,14 @@ def main(argv: list[str] | None = None) -> int:
         for name in names:
             try:
                 rows.append(run_one(name, runs, count=args.count, epochs=args.epochs, reuse=args.reuse,
-                                    mpc_horizon=args.mpc_horizon))
+                                    mpc_horizon=args.mpc_horizon, sets=parse_sets(args.set)))
             except Exception as exc:  # noqa: BLE001 - a failing problem is reported, not dropped
                 print(f"{name}: FAILED: {type(exc).__name__}: {exc}", flush=True)
                 continue
             print(json.dumps(rows[-1]), flush=True)
     failed = [n for n in names if n not in {r["name"] for r in rows}]
     notes = (f"Joint-phase epochs overridden to {args.epochs} (the recipe's are 300). " if args.epochs else "")
+    notes += f"Knobs given on the command line (--set): {' '.join(args.set)}. " if args.set else ""
     notes += f"Failed to train: {', '.join(failed)}." if failed else ""
     text = _bench.header("Problem suite, default recipe (issue 15)", argv, notes=notes) + "\n" + table(rows) + "\n"
     _bench.write(args.out, text)

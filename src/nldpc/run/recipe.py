@@ -20,7 +20,17 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
 3. **Horizon and rollout.** ``horizon N = clip(ceil(2 t_s), 10, 20)`` (the policy's
    sequence spans the transient), ``rollout_steps T = clip(ceil(6 t_s), 20, 60)`` (a
    closed-loop rollout long enough that ``exp(-6) < 0.3 %`` of the transient is left;
-   the rest is priced by the DARE terminal cost ``x_T' P x_T``).
+   the rest is priced by the DARE terminal cost ``x_T' P x_T``), but for an open-loop
+   unstable plant at most ``T_lost = floor(ln(100) / ln(lambda))`` and never below ``N``,
+   with ``lambda > 1`` the spectral radius of ``A``. Why: a trajectory the policy loses
+   (it leaves the box; with bounded inputs the unstable mode then runs free) grows like
+   ``lambda^k``, so its stage costs and violations like ``lambda^(2k)``; over a longer
+   rollout these few lost trajectories dominate the mean loss and its gradient, and
+   training stalls with the dev violations constant instead of saving the states that can
+   still be saved. ``lambda^T <= 100`` bounds a lost trajectory's growth over the rollout
+   at 100 x (cost 10^4 x). Measured on the double integrator (``lambda = 1.2``, same
+   seed, 70-100 epochs): ``T = 30`` stalls at a mean dev state violation of 0.11 whatever
+   the multipliers, margin or ``Q_h``; ``T = 25 = T_lost`` falls to 0.004 by epoch 70.
 4. **Cost scale.** ``c0 = mean x0' P x0`` over the region: the LQR cost-to-go of a typical
    initial state; the loss's objective term is about ``c0 / T`` per step.
 5. **Penalty weights** (starting values; dual ascent adapts them, see
@@ -60,6 +70,9 @@ from .config import ConfigError, ExperimentConfig, config_data, config_from_dict
 
 __all__ = ["Derivation", "derive", "derive_config", "PROBLEM_KEYS"]
 
+# Step 3: how much a trajectory the policy loses may grow over the rollout.
+_LOST_GROWTH = 100.0
+
 # Keys that state the problem, never derived.
 PROBLEM_KEYS = ("plant", "constraints.x_min", "constraints.x_max", "constraints.u_min", "constraints.u_max",
                 "constraints.terminal_min", "constraints.terminal_max", "objective.Q_x", "objective.Q_u",
@@ -74,6 +87,8 @@ class Derivation:
     ----------
     rho, tau, kappa, settle, cost_scale, state_scale, input_scale : float
         Spectral radius, time constant (steps), saturation ratio, ``t_s``, ``c0``, ``s_x``, ``s_u``.
+    open_loop_rho : float
+        ``lambda``, the spectral radius of the linearization's ``A`` (step 3's cap when ``> 1``).
     values : dict
         ``{"section.key": value}`` for every derivable knob.
     """
@@ -85,6 +100,7 @@ class Derivation:
     cost_scale: float
     state_scale: float
     input_scale: float
+    open_loop_rho: float
     values: dict
 
 
@@ -153,6 +169,9 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
     settle = max(tau, 1.0) * math.sqrt(kappa)
     horizon = int(min(max(math.ceil(2 * settle), 10), 20))
     steps = int(min(max(math.ceil(6 * settle), 20), 60))
+    lam = float(np.abs(np.linalg.eigvals(A)).max())
+    if lam > 1:  # step 3: a lost trajectory grows at most 100 x over the rollout
+        steps = max(min(steps, int(math.floor(math.log(_LOST_GROWTH) / math.log(lam)))), horizon)
     cost = float(np.mean(np.einsum("bi,ij,bj->b", pts, P, pts)))
     s_x = _finite_half_width(problem.state_set)
     s_u = _finite_half_width(problem.input_set)
@@ -195,7 +214,7 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "training.lyapunov_steps": ec.steps,
         "training.multiplier_max": 100.0,
     }
-    return Derivation(rho, tau, kappa, settle, cost, s_x, s_u, values)
+    return Derivation(rho, tau, kappa, settle, cost, s_x, s_u, lam, values)
 
 
 def _round(v: float) -> float:
