@@ -52,9 +52,13 @@ def test_derivation_on_the_double_integrator_matches_an_independent_computation(
     assert d.rho == pytest.approx(rho, rel=1e-4)
     assert d.tau == pytest.approx(tau, rel=1e-3)
     assert d.kappa == pytest.approx(kappa, rel=1e-4)  # the corners give the maximum
-    T = min(max(math.ceil(6 * settle), 20), 60)
+    # A has the eigenvalues 1.2 and 1: the rollout is capped where 1.2^T <= 100 (ln 100 / ln 1.2 = 25.26).
+    lam = np.abs(np.linalg.eigvals(np.array(DI_A))).max()
+    assert lam == pytest.approx(1.2)
+    T = min(min(max(math.ceil(6 * settle), 20), 60), math.floor(math.log(100) / math.log(lam)))
     assert d.values["objective.horizon"] == min(max(math.ceil(2 * settle), 10), 20) == 10
-    assert d.values["training.rollout_steps"] == T == 30
+    assert d.values["training.rollout_steps"] == T == 25 and 1.2**25 <= 100 < 1.2**26
+    assert d.open_loop_rho == pytest.approx(1.2)
     # c0 = mean x0' P x0 over the uniform region |x_i| <= 4: 16/3 trace(P) exactly; 2048 samples + corners.
     c0 = 16 / 3 * np.trace(P)
     assert d.cost_scale == pytest.approx(c0, rel=0.08)
@@ -65,12 +69,52 @@ def test_derivation_on_the_double_integrator_matches_an_independent_computation(
     assert d.values["policy.saturation"] == "clamp" and d.values["policy.base"] == "lqr"
 
 
+def _scalar_problem(a: float, b: float = 1.0, u_max: float = 1.0, x0: float = 4.0) -> dict:
+    return {"name": "scalar", "plant": {"type": "linear", "A": [[a]], "B": [[b]]},
+            "constraints": {"x_min": -10.0, "x_max": 10.0, "u_min": -u_max, "u_max": u_max},
+            "objective": {"Q_x": 1.0, "Q_u": 1.0}, "initial_states": {"low": -x0, "high": x0}}
+
+
+def _scalar_lqr(a: float, b: float, q: float = 1.0, r: float = 1.0) -> tuple[float, float]:
+    """Scalar DARE p = q + a^2 p - (a b p)^2 / (r + b^2 p), solved in closed form; gain k."""
+    # b^2 p^2 + (r (1 - a^2) - q b^2) p - q r = 0, the positive root
+    c1 = r * (1 - a * a) - q * b * b
+    p = (-c1 + math.sqrt(c1 * c1 + 4 * b * b * q * r)) / (2 * b * b)
+    return p, -a * b * p / (r + b * b * p)
+
+
+@pytest.mark.parametrize("a", [1.3, 1.5, 2.0])
+def test_rollout_of_an_unstable_plant_is_capped_by_the_growth_of_a_lost_trajectory(a):
+    # x+ = a x + u, |u| <= 1, region |x| <= 4: the LQR asks 4 |k| > 1, so kappa > 1 and the
+    # uncapped rollout would be clip(ceil(6 t_s), 20, 60) >= 20; a^T <= 100 caps it lower.
+    p, k = _scalar_lqr(a, 1.0)
+    rho = abs(a + k)
+    kappa = max(1.0, 4 * abs(k))
+    settle = max(-1 / math.log(rho), 1.0) * math.sqrt(kappa)
+    N = min(max(math.ceil(2 * settle), 10), 20)
+    uncapped = min(max(math.ceil(6 * settle), 20), 60)
+    cap = math.floor(math.log(100) / math.log(a))  # 1.3: 17, 1.5: 11, 2.0: 6 (< N = 10: T = N)
+    d = derive(config_from_dict(_scalar_problem(a)))
+    assert d.rho == pytest.approx(rho, rel=1e-6) and d.kappa == pytest.approx(kappa, rel=1e-6)
+    assert d.values["objective.horizon"] == N
+    assert d.values["training.rollout_steps"] == max(min(uncapped, cap), N) < uncapped
+    assert a ** d.values["training.rollout_steps"] <= 100 or d.values["training.rollout_steps"] == N
+
+
+def test_rollout_of_a_stable_plant_is_not_capped():
+    p, k = _scalar_lqr(0.9, 1.0)
+    settle = max(-1 / math.log(abs(0.9 + k)), 1.0) * math.sqrt(max(1.0, 4 * abs(k)))
+    d = derive(config_from_dict(_scalar_problem(0.9)))
+    assert d.open_loop_rho == pytest.approx(0.9)
+    assert d.values["training.rollout_steps"] == min(max(math.ceil(6 * settle), 20), 60)
+
+
 def test_explicit_values_win_and_the_rest_is_derived():
     data = {**PROBLEM_ONLY, "objective": {**PROBLEM_ONLY["objective"], "horizon": 7},
             "training": {"epochs": 11, "multipliers": "none"}}
     cfg = derive_config(config_from_dict(data))
     assert cfg.objective.horizon == 7 and cfg.training.epochs == 11 and cfg.training.multipliers == "none"
-    assert cfg.training.rollout_steps == 30 and cfg.policy.zero_at_origin and cfg.objective.terminal_cost == "dare"
+    assert cfg.training.rollout_steps == 25 and cfg.policy.zero_at_origin and cfg.objective.terminal_cost == "dare"
     assert cfg.initial_states.distribution == "uniform" and cfg.initial_states.low == -4.0
     # Deriving again changes nothing; the TOML text reads back to the same completed config.
     assert derive_config(cfg) == cfg

@@ -47,8 +47,15 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    ``pi(0) = 0``, clamped to the input box, inputs scaled by the region (``input_scale``);
    ``width = max(20, 4 nx)``. ``V`` an ICNN of 4 layers of ``max(32, 8 nx)`` with the tangent
    offset (a quadratic ``V`` cannot decrease along the saturated transients: 63 % on the
-   double integrator), fitted again in a second phase on the closed loop (500 epochs, lr 3e-3,
-   over the evaluation's number of steps).
+   double integrator), fitted again in a second phase on the closed loop (300 epochs, lr 3e-3,
+   over the evaluation's number of steps). That phase also fits on the converging closed
+   loops of ``2 n_train`` states drawn in the whole state box (``lyapunov_region`` = the
+   box, when it is finite): the trajectories from the region overshoot it (on the double
+   integrator from ``|x_i| <= 4`` out to ``|x| ~ 7``), and a ``V`` fitted only on the
+   region's own trajectories is flat out there -- 29 of the 725 held-out trajectories broke
+   the decrease at ``|x_k| = 3-7``, none of them near the ball. 300 epochs: with 500, the
+   dev penalty was within 2-4 x of its best from epoch ~100 on and only oscillated (full
+   batch, lr 3e-3); the phase took 54 % of the training time.
 9. **Data and optimiser.** Uniform initial states in the region, only those the QP of the
    linearization brings to the origin (``stabilizable_only``), 1000 train + 1000 dev;
    closed-loop rollouts, AdamW lr ``1e-3`` on scaled inputs, 300 epochs,
@@ -177,6 +184,10 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
     s_u = _finite_half_width(problem.input_set)
     per_step = cost / steps
     finite_u = math.isfinite(s_u)
+    box = problem.state_set
+    box_lo, box_hi = box.lower.double().numpy(), box.upper.double().numpy()
+    finite_box = bool(np.all(np.isfinite(box_lo)) and np.all(np.isfinite(box_hi)))
+    n_train = 1000
     ec = cfg.evaluation
     values = {
         "objective.horizon": horizon,
@@ -192,7 +203,7 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "initial_states.low": [float(v) for v in lo],
         "initial_states.high": [float(v) for v in hi],
         "initial_states.stabilizable_only": True,
-        "initial_states.n_train": 1000,
+        "initial_states.n_train": n_train,
         "initial_states.n_dev": 1000,
         "initial_states.n_test": 200,
         "policy.width": max(20, 4 * nx),
@@ -209,7 +220,10 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "training.rollout": "closed_loop",
         "training.rollout_steps": steps,
         "training.multipliers": "dual_ascent",
-        "training.lyapunov_epochs": 500,
+        "training.lyapunov_epochs": 300,
+        "training.lyapunov_region": ({"lower": [float(v) for v in box_lo], "upper": [float(v) for v in box_hi]}
+                                     if finite_box else 0.0),
+        "training.lyapunov_samples": 2 * n_train if finite_box else 0,
         "training.lyapunov_lr": 3e-3,
         "training.lyapunov_steps": ec.steps,
         "training.multiplier_max": 100.0,
