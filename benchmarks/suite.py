@@ -107,11 +107,17 @@ def run_one(name: str, out_dir: Path, *, count: int, epochs: int | None, reuse: 
                      reach_tol=cfg.evaluation.reach_tol, ball=cfg.evaluation.ball,
                      stabilizable=feasible, optimal_cost=opt_cost)
         notes = ""
+        mpc_ok = mpc_reached(problem, x0, feasible, steps=cfg.evaluation.steps, horizon=cfg.objective.horizon,
+                             reach_tol=cfg.evaluation.reach_tol)
+        r_mpc = evaluate(problem, run.policy, run.lyapunov, x0, steps=cfg.evaluation.steps,
+                         reach_tol=cfg.evaluation.reach_tol, ball=cfg.evaluation.ball, stabilizable=mpc_ok)
+        extra = {"n_mpc": int(mpc_ok.sum()), "reach_mpc": r_mpc.reach_rate, "decrease_mpc": r_mpc.decrease_rate}
     else:  # the nonlinear MPC is the reference: its stabilized states, its closed-loop cost
         comp = compare(problem, run.policy, run.lyapunov, x0, against=("mpc",), steps=cfg.evaluation.steps,
                        reach_tol=cfg.evaluation.reach_tol, ball=cfg.evaluation.ball, mpc_horizon=mpc_horizon,
                        timed_states=0)
         r, feasible, notes = comp["policy"], np.array([comp.n_stabilizable]), comp["mpc"].notes
+        extra = {}
     t = run.info["training"]
     return {"name": name, "nx": problem.nx, "nu": problem.nu, "linear": linear, "n": count,
             "n_ref": int(np.sum(feasible)), "reach": r.reach_rate, "ref_notes": notes, "state_viol": r.state_violations,
@@ -119,7 +125,26 @@ def run_one(name: str, out_dir: Path, *, count: int, epochs: int | None, reuse: 
             "seconds": float(t["train_seconds"]), "v_seconds": float(t.get("lyapunov_seconds", float("nan"))),
             "best_epoch": t.get("best_epoch"), "wall": wall, "cpu": cpu, "epochs": cfg.training.epochs,
             "horizon": cfg.objective.horizon, "rollout": cfg.training.rollout_steps,
-            "weights": _final_weights(out_dir / name)}
+            "weights": _final_weights(out_dir / name), **extra}
+
+
+def mpc_reached(problem, x0: torch.Tensor, feasible: np.ndarray, *, steps: int, horizon: int,
+                reach_tol: float) -> np.ndarray:
+    """Which of the ``feasible`` states implicit linear MPC (horizon ``horizon``, DARE terminal
+    weight) brings to ``||x_steps|| < reach_tol`` without a violation: the exact optimum's
+    ``x_50 = 0`` is stricter than what a receding-horizon controller does in 50 steps."""
+    from nldpc.baselines import LinearMPC
+
+    d = problem.linear_box_data()
+    keys = ("Q_x", "Q_u", "x_lb", "x_ub", "u_lb", "u_ub")
+    mpc = LinearMPC(d["A"], d["B"], horizon=horizon, **{k: d[k] for k in keys})
+    ok = np.zeros(x0.shape[0], dtype=bool)
+    tol = 1e-6
+    for i in np.nonzero(feasible)[0]:
+        X, U, _ = mpc.rollout(x0[i].double().numpy(), steps)
+        inside = np.all((X[1:] >= d["x_lb"] - tol) & (X[1:] <= d["x_ub"] + tol))
+        ok[i] = bool(inside and np.linalg.norm(X[-1]) < reach_tol)
+    return ok
 
 
 def _final_weights(run_dir: Path) -> dict:
@@ -132,10 +157,17 @@ def _mark(ok: bool, text: str) -> str:
     return text if ok else f"**{text}** (miss)"
 
 
+def _mpc_cell(r: dict) -> str:
+    if "n_mpc" not in r:
+        return "n/a" if r["linear"] else "(NMPC is the reference)"
+    return (f"{r['n_mpc']}/{r['n']}: " + _mark(r["reach_mpc"] >= FLOORS["reach"], f"{100 * r['reach_mpc']:.1f} %")
+            + ", " + _mark(r["decrease_mpc"] >= FLOORS["decrease"], f"{100 * r['decrease_mpc']:.1f} %"))
+
+
 def table(rows: list[dict]) -> str:
     head = ("| problem | nx/nu | N / T | ref. states | reach | state viol. | input viol. | V decrease | "
-            "cost / reference | train s (wall / CPU) |")
-    lines = [head, "|" + "---|" * 10]
+            "cost / reference | train s (wall / CPU) | MPC-reached states: policy reach, V decrease |")
+    lines = [head, "|" + "---|" * 11]
     for r in rows:
         cost = _mark(r["cost"] <= FLOORS["cost"], f"{r['cost']:.3f}")
         ref = f"{r['n_ref']}/{r['n']}" + ("" if r["linear"] else " NMPC")
@@ -145,7 +177,7 @@ def table(rows: list[dict]) -> str:
         iv = _mark(r["input_viol"] == 0, str(r["input_viol"]))
         secs = _mark(r["seconds"] <= FLOORS["seconds"], f"{r['seconds']:.0f}") + f" / {r['cpu']:.0f}"
         lines.append(f"| {r['name']} | {r['nx']}/{r['nu']} | {r['horizon']} / {r['rollout']} | {ref} | {reach} | "
-                     f"{sv} | {iv} | {dec} | {cost} | {secs} |")
+                     f"{sv} | {iv} | {dec} | {cost} | {secs} | {_mpc_cell(r)} |")
     notes = [f"* {r['name']}: nonlinear MPC reference: {r['ref_notes']}" for r in rows if r.get("ref_notes")]
     lines += ["", *notes] if notes else []
     return "\n".join(lines)

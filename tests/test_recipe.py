@@ -109,6 +109,21 @@ def test_rollout_of_a_stable_plant_is_not_capped():
     assert d.values["training.rollout_steps"] == min(max(math.ceil(6 * settle), 20), 60)
 
 
+def test_v_phase_fits_also_on_the_whole_state_box():
+    # Per-state box: the V phase's extra states are drawn in exactly that box, 2 n_train of them.
+    data = {**PROBLEM_ONLY, "constraints": {"x_min": [-10.0, -6.0], "x_max": [8.0, 6.0], "u_min": -1.0, "u_max": 1.0},
+            "initial_states": {"low": -4.0, "high": 4.0, "n_train": 64}}
+    cfg = derive_config(config_from_dict(data))
+    assert cfg.training.lyapunov_region == {"lower": (-10.0, -6.0), "upper": (8.0, 6.0)}
+    assert cfg.training.lyapunov_samples == 128 and cfg.training.lyapunov_epochs == 300
+    assert derive_config(config_from_dict(tomllib.loads(config_to_toml(cfg)))) == cfg
+    assert derive(config_from_dict(PROBLEM_ONLY)).values["training.lyapunov_samples"] == 2000
+    # No finite state box: nothing to draw in, the phase keeps the splits' states only.
+    free = {**PROBLEM_ONLY, "constraints": {"u_min": -1.0, "u_max": 1.0}}
+    cfg = derive_config(config_from_dict(free))
+    assert cfg.training.lyapunov_region == 0.0 and cfg.training.lyapunov_samples == 0
+
+
 def test_explicit_values_win_and_the_rest_is_derived():
     data = {**PROBLEM_ONLY, "objective": {**PROBLEM_ONLY["objective"], "horizon": 7},
             "training": {"epochs": 11, "multipliers": "none"}}

@@ -187,7 +187,8 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
     box = problem.state_set
     box_lo, box_hi = box.lower.double().numpy(), box.upper.double().numpy()
     finite_box = bool(np.all(np.isfinite(box_lo)) and np.all(np.isfinite(box_hi)))
-    n_train = 1000
+    given = cfg.given or frozenset()
+    n_train = int(cfg.initial_states.n_train) if "initial_states.n_train" in given else 1000
     ec = cfg.evaluation
     values = {
         "objective.horizon": horizon,
