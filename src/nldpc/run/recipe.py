@@ -20,7 +20,17 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
 3. **Horizon and rollout.** ``horizon N = clip(ceil(2 t_s), 10, 20)`` (the policy's
    sequence spans the transient), ``rollout_steps T = clip(ceil(6 t_s), 20, 60)`` (a
    closed-loop rollout long enough that ``exp(-6) < 0.3 %`` of the transient is left;
-   the rest is priced by the DARE terminal cost ``x_T' P x_T``).
+   the rest is priced by the DARE terminal cost ``x_T' P x_T``), but for an open-loop
+   unstable plant at most ``T_lost = floor(ln(100) / ln(lambda))`` and never below ``N``,
+   with ``lambda > 1`` the spectral radius of ``A``. Why: a trajectory the policy loses
+   (it leaves the box; with bounded inputs the unstable mode then runs free) grows like
+   ``lambda^k``, so its stage costs and violations like ``lambda^(2k)``; over a longer
+   rollout these few lost trajectories dominate the mean loss and its gradient, and
+   training stalls with the dev violations constant instead of saving the states that can
+   still be saved. ``lambda^T <= 100`` bounds a lost trajectory's growth over the rollout
+   at 100 x (cost 10^4 x). Measured on the double integrator (``lambda = 1.2``, same
+   seed, 70-100 epochs): ``T = 30`` stalls at a mean dev state violation of 0.11 whatever
+   the multipliers, margin or ``Q_h``; ``T = 25 = T_lost`` falls to 0.004 by epoch 70.
 4. **Cost scale.** ``c0 = mean x0' P x0`` over the region: the LQR cost-to-go of a typical
    initial state; the loss's objective term is about ``c0 / T`` per step.
 5. **Penalty weights** (starting values; dual ascent adapts them, see
@@ -37,8 +47,15 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    ``pi(0) = 0``, clamped to the input box, inputs scaled by the region (``input_scale``);
    ``width = max(20, 4 nx)``. ``V`` an ICNN of 4 layers of ``max(32, 8 nx)`` with the tangent
    offset (a quadratic ``V`` cannot decrease along the saturated transients: 63 % on the
-   double integrator), fitted again in a second phase on the closed loop (500 epochs, lr 3e-3,
-   over the evaluation's number of steps).
+   double integrator), fitted again in a second phase on the closed loop (300 epochs, lr 3e-3,
+   over the evaluation's number of steps). That phase also fits on the converging closed
+   loops of ``2 n_train`` states drawn in the whole state box (``lyapunov_region`` = the
+   box, when it is finite): the trajectories from the region overshoot it (on the double
+   integrator from ``|x_i| <= 4`` out to ``|x| ~ 7``), and a ``V`` fitted only on the
+   region's own trajectories is flat out there -- 29 of the 725 held-out trajectories broke
+   the decrease at ``|x_k| = 3-7``, none of them near the ball. 300 epochs: with 500, the
+   dev penalty was within 2-4 x of its best from epoch ~100 on and only oscillated (full
+   batch, lr 3e-3); the phase took 54 % of the training time.
 9. **Data and optimiser.** Uniform initial states in the region, only those the QP of the
    linearization brings to the origin (``stabilizable_only``), 1000 train + 1000 dev;
    closed-loop rollouts, AdamW lr ``1e-3`` on scaled inputs, 300 epochs,
@@ -60,6 +77,9 @@ from .config import ConfigError, ExperimentConfig, config_data, config_from_dict
 
 __all__ = ["Derivation", "derive", "derive_config", "PROBLEM_KEYS"]
 
+# Step 3: how much a trajectory the policy loses may grow over the rollout.
+_LOST_GROWTH = 100.0
+
 # Keys that state the problem, never derived.
 PROBLEM_KEYS = ("plant", "constraints.x_min", "constraints.x_max", "constraints.u_min", "constraints.u_max",
                 "constraints.terminal_min", "constraints.terminal_max", "objective.Q_x", "objective.Q_u",
@@ -74,6 +94,8 @@ class Derivation:
     ----------
     rho, tau, kappa, settle, cost_scale, state_scale, input_scale : float
         Spectral radius, time constant (steps), saturation ratio, ``t_s``, ``c0``, ``s_x``, ``s_u``.
+    open_loop_rho : float
+        ``lambda``, the spectral radius of the linearization's ``A`` (step 3's cap when ``> 1``).
     values : dict
         ``{"section.key": value}`` for every derivable knob.
     """
@@ -85,6 +107,7 @@ class Derivation:
     cost_scale: float
     state_scale: float
     input_scale: float
+    open_loop_rho: float
     values: dict
 
 
@@ -153,11 +176,19 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
     settle = max(tau, 1.0) * math.sqrt(kappa)
     horizon = int(min(max(math.ceil(2 * settle), 10), 20))
     steps = int(min(max(math.ceil(6 * settle), 20), 60))
+    lam = float(np.abs(np.linalg.eigvals(A)).max())
+    if lam > 1:  # step 3: a lost trajectory grows at most 100 x over the rollout
+        steps = max(min(steps, int(math.floor(math.log(_LOST_GROWTH) / math.log(lam)))), horizon)
     cost = float(np.mean(np.einsum("bi,ij,bj->b", pts, P, pts)))
     s_x = _finite_half_width(problem.state_set)
     s_u = _finite_half_width(problem.input_set)
     per_step = cost / steps
     finite_u = math.isfinite(s_u)
+    box = problem.state_set
+    box_lo, box_hi = box.lower.double().numpy(), box.upper.double().numpy()
+    finite_box = bool(np.all(np.isfinite(box_lo)) and np.all(np.isfinite(box_hi)))
+    given = cfg.given or frozenset()
+    n_train = int(cfg.initial_states.n_train) if "initial_states.n_train" in given else 1000
     ec = cfg.evaluation
     values = {
         "objective.horizon": horizon,
@@ -173,7 +204,7 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "initial_states.low": [float(v) for v in lo],
         "initial_states.high": [float(v) for v in hi],
         "initial_states.stabilizable_only": True,
-        "initial_states.n_train": 1000,
+        "initial_states.n_train": n_train,
         "initial_states.n_dev": 1000,
         "initial_states.n_test": 200,
         "policy.width": max(20, 4 * nx),
@@ -190,12 +221,15 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "training.rollout": "closed_loop",
         "training.rollout_steps": steps,
         "training.multipliers": "dual_ascent",
-        "training.lyapunov_epochs": 500,
+        "training.lyapunov_epochs": 300,
+        "training.lyapunov_region": ({"lower": [float(v) for v in box_lo], "upper": [float(v) for v in box_hi]}
+                                     if finite_box else 0.0),
+        "training.lyapunov_samples": 2 * n_train if finite_box else 0,
         "training.lyapunov_lr": 3e-3,
         "training.lyapunov_steps": ec.steps,
         "training.multiplier_max": 100.0,
     }
-    return Derivation(rho, tau, kappa, settle, cost, s_x, s_u, values)
+    return Derivation(rho, tau, kappa, settle, cost, s_x, s_u, lam, values)
 
 
 def _round(v: float) -> float:
