@@ -37,6 +37,7 @@ from .run.folder import TrainedRun, TrainingSummary, load
 from .run.storage import CorruptFileError
 from .sets import Box, InequalitySet
 from .training.local_decrease import repair_local_decrease
+from .training.local_lyapunov import LocalLyapunov, local_lyapunov_check, local_lyapunov_penalty
 from .training.loop import TrainingDiverged, TrainingResult, train
 from .training.loss import LossTerms, nldpc_loss
 from .training.lyapunov_phase import refine_lyapunov
@@ -57,6 +58,7 @@ __all__ = [
     "LossTerms", "nldpc_loss",
     "train", "refine_lyapunov", "TrainingResult", "TrainingDiverged",
     "converging_states", "repair_local_decrease", "closed_loop_jacobian",
+    "LocalLyapunov", "local_lyapunov_check", "local_lyapunov_penalty",
     "evaluate", "EvaluationResult", "rollout_metrics", "uniform_box_states",
     "ExperimentConfig", "ConfigError", "load_config", "config_from_dict", "default_config_path",
     "build_plant", "build_problem", "build_policy", "build_lyapunov", "make_splits",

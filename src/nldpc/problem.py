@@ -7,6 +7,7 @@ training starts, with errors that name the offending field.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -109,6 +110,11 @@ class ControlProblem:
         ``"absolute"`` is the paper's penalty; ``"relative"`` divides it by ``V(x)``.
     decrease_ball : float
         With ``"relative"``, states with ``||x|| < decrease_ball`` are not penalised.
+    Q_local : float
+        Weight of the local Lyapunov term ``ReLU(e(M, P) + local_margin)`` at the equilibrium
+        (:mod:`nldpc.training.local_lyapunov`); ``0`` (default here) leaves it out.
+    local_margin : float
+        ``M' P M <= (1 - local_margin) P`` is asked of the linearized closed loop; in ``[0, 1)``.
     initial_states : InitialStates
     """
 
@@ -128,6 +134,8 @@ class ControlProblem:
     decrease_rate: float = 0.0
     decrease_penalty: str = "absolute"
     decrease_ball: float = 0.0
+    Q_local: float = 0.0
+    local_margin: float = 0.05
 
     def __post_init__(self) -> None:
         nx, nu = self.plant.nx, self.plant.nu
@@ -137,7 +145,7 @@ class ControlProblem:
         object.__setattr__(self, "Q_u", _as_weight("objective.Q_u", self.Q_u, nu))
         if self.terminal_cost is not None:
             object.__setattr__(self, "terminal_cost", _as_weight("objective.terminal_cost", self.terminal_cost, nx))
-        for name in ("Q_V", "Q_h", "Q_g", "Q_terminal", "decrease_rate"):
+        for name in ("Q_V", "Q_h", "Q_g", "Q_terminal", "decrease_rate", "Q_local", "local_margin"):
             v = getattr(self, name)
             if not isinstance(v, int | float) or not np.isfinite(v) or v < 0:
                 raise ValueError(f"objective.{name}: expected a finite number >= 0, got {v!r}")
@@ -149,6 +157,8 @@ class ControlProblem:
             raise ValueError(f"objective.decrease_ball: expected a number >= 0, got {self.decrease_ball!r}")
         if self.decrease_rate >= 1:
             raise ValueError(f"objective.decrease_rate: expected a number in [0, 1), got {self.decrease_rate}")
+        if self.local_margin >= 1:
+            raise ValueError(f"objective.local_margin: expected a number in [0, 1), got {self.local_margin}")
         for name, s, n in (("state", self.state_set, nx), ("input", self.input_set, nu),
                            ("terminal", self.terminal_set, nx)):
             if s is not None and s.dim != n:
@@ -164,6 +174,12 @@ class ControlProblem:
         for name, s, n in (("state", self.state_set, nx), ("input", self.input_set, nu)):
             if not bool(s.contains(torch.zeros(1, n, dtype=dtype))[0]):
                 raise ValueError(f"constraints: the {name} set must contain the origin")
+
+    @functools.cached_property
+    def local_linearization(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``plant.linearization()`` as float64 tensors ``(A, B)``, computed once (the local term's)."""
+        A, B = self.plant.linearization()
+        return torch.as_tensor(A, dtype=torch.float64), torch.as_tensor(B, dtype=torch.float64)
 
     @property
     def nx(self) -> int:

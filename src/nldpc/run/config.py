@@ -98,7 +98,16 @@ class ConstraintsConfig:
 
 @dataclass(frozen=True)
 class ObjectiveConfig:
-    """Horizon, stage weights, penalty weights (paper eq. DPC) and the terminal cost."""
+    """Horizon, stage weights, penalty weights (paper eq. DPC) and the terminal cost.
+
+    ``Q_local`` weighs the Lyapunov condition at the equilibrium, ``ReLU(e + local_margin)``
+    with ``e`` the worst relative change of ``V``'s local quadratic form per step on the closed
+    loop's linearization (:mod:`nldpc.training.local_lyapunov`), in both training phases. Not
+    given: ``10`` for a quadratic ``V`` and an ICNN with ``offset = "tangent"`` and softplus
+    hidden units, ``0`` otherwise (the local form of a ReLU, leaky-ReLU or smoothed-ReLU ICNN
+    is ``eps |x|^2`` whatever its weights: the term would bend the policy alone, so it is
+    opt-in there; an ICNN with ``offset = "value"`` has no local form and refuses ``Q_local > 0``).
+    """
 
     horizon: int = 1
     Q_x: Vector | Matrix = 1.0
@@ -111,6 +120,8 @@ class ObjectiveConfig:
     decrease_rate: float = 0.0
     decrease_penalty: Literal["absolute", "relative"] = "absolute"
     decrease_ball: float = 0.0
+    Q_local: float | None = None
+    local_margin: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -313,6 +324,11 @@ class ExperimentConfig:
     given: frozenset[str] | None = field(default=None, compare=False, repr=False, metadata={"internal": True})
 
     def __post_init__(self) -> None:
+        v = self.lyapunov
+        if (self.objective.Q_local or 0) > 0 and v.type == "icnn" and v.offset != "tangent":
+            raise ConfigError("objective.Q_local: the local Lyapunov term needs lyapunov.offset = 'tangent' for an "
+                              f"ICNN (with {v.offset!r}, V has no local quadratic form at the origin); "
+                              f"got Q_local = {self.objective.Q_local!r}")
         if self.training.lyapunov_local_decrease and self.lyapunov.type != "quadratic":
             raise ConfigError("training.lyapunov_local_decrease: needs lyapunov.type = 'quadratic', "
                               f"got {self.lyapunov.type!r}")
@@ -345,6 +361,8 @@ _RULES: dict[str, _Rule] = {
     **{f"objective.{k}": _NONNEG for k in ("Q_V", "Q_h", "Q_g", "Q_terminal")},
     "objective.decrease_rate": (lambda v: 0 <= v < 1, "a number in [0, 1)", True),
     "objective.decrease_ball": _NONNEG,
+    "objective.Q_local": _NONNEG,
+    "objective.local_margin": (lambda v: 0 <= v < 1, "a number in [0, 1)", True),
     "constraints.training_margin": _NONNEG,
     "initial_states.scale": _NONNEG,
     "initial_states.low": _ANY_FINITE,

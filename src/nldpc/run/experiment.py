@@ -27,6 +27,7 @@ import torch
 from ..problem import ControlProblem
 from ..sets import Box
 from ..training.local_decrease import repair_local_decrease
+from ..training.local_lyapunov import local_lyapunov_check
 from ..training.loop import BestSoFar, TrainingDiverged, adamw, train
 from ..training.lyapunov_phase import refine_lyapunov
 from ..training.lyapunov_states import converging_states
@@ -558,6 +559,10 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
             if lg is not None:
                 lg.close()
     summary.update({"status": status, "message": message})
+    # The pair's condition at the equilibrium, as trained (M' P M - P < 0 for a local certificate); left out
+    # where V has no local form (an ICNN with offset 'value') or the weights are not finite (diverged).
+    with contextlib.suppress(ValueError, RuntimeError):
+        summary.update(local_lyapunov_check(problem, policy, lyapunov).items())
     if lead:
         run = _save(cfg, run_dir, problem, policy, lyapunov, summary, t0)
     else:

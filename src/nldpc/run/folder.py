@@ -216,6 +216,10 @@ class TrainingSummary:
         States sampled for the V-only phase beyond the training split.
     lyapunov_local_mu, lyapunov_local_error : float, str or None
         Outcome of ``training.lyapunov_local_decrease``.
+    local_lambda_max, local_excess, local_spectral_radius : float or None
+        The trained pair's Lyapunov condition at the equilibrium (:mod:`nldpc.training.local_lyapunov`):
+        ``lambda_max(M' P M - P)``, the worst relative change of ``x' P x`` per step on ``M``, and
+        ``M``'s spectral radius (``None`` where ``V`` has no local quadratic form).
     resumed_from_epoch, resumed_from_lyapunov_epoch, stopped_at_epoch, stopped_at_lyapunov_epoch : int or None
     diverged_epoch, diverged_term, diverged_phase : int, str or None
     cegis_status : str or None
@@ -249,6 +253,9 @@ class TrainingSummary:
     lyapunov_extra_states: int | None = None
     lyapunov_local_mu: float | None = None
     lyapunov_local_error: str | None = None
+    local_lambda_max: float | None = None
+    local_excess: float | None = None
+    local_spectral_radius: float | None = None
     resumed_from_epoch: int | None = None
     resumed_from_lyapunov_epoch: int | None = None
     stopped_at_epoch: int | None = None

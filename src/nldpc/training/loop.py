@@ -400,7 +400,7 @@ class _EpochStep:
         return items
 
 
-_TERM_NAMES = ("total", "objective", "lyapunov", "state", "input", "terminal")  # LossTerms' fields
+_TERM_NAMES = ("total", "objective", "lyapunov", "state", "input", "terminal", "local")  # LossTerms' fields
 
 
 def _first_nonfinite(items: dict[str, float]) -> str | None:

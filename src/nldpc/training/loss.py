@@ -9,6 +9,10 @@ For ``m`` initial states and a rollout of ``T`` steps::
       + Q_h * mean_{i,k} ||ReLU(h(x_k))||_2,  k = 1..T             (state constraints)
       + Q_g * mean_{i,k} ||ReLU(g(u_k))||_2,  k = 0..T-1           (input constraints)
       + Q_f * mean_i ||ReLU(h_f(x_T))||_2                          (terminal set)
+      + Q_local * ReLU(e(M, P) + margin)                          (local Lyapunov condition)
+
+The last term is the Lyapunov condition on the closed loop's linearization at the equilibrium
+(:mod:`nldpc.training.local_lyapunov`); it does not depend on the batch.
 
 The decrease penalty is always taken on the closed-loop map ``F(x) = f(x, [pi(x)]_0)``
 at the visited states: for a closed-loop rollout ``F(x_k) = x_{k+1}``; for the paper's
@@ -39,6 +43,7 @@ class LossTerms:
     state: torch.Tensor
     input: torch.Tensor
     terminal: torch.Tensor
+    local: torch.Tensor
 
     def items(self) -> dict[str, float]:
         """Plain floats by term name, for logs."""
@@ -148,11 +153,19 @@ def nldpc_loss(
     else:
         terminal = torch.zeros((), dtype=x0.dtype, device=x0.device)
 
+    if problem.Q_local > 0:
+        from .local_lyapunov import local_lyapunov_penalty
+
+        local = local_lyapunov_penalty(problem, policy, lyapunov).to(dtype=x0.dtype, device=x0.device)
+    else:
+        local = torch.zeros((), dtype=x0.dtype, device=x0.device)
+
     total = (
         objective
         + problem.Q_V * lyap
         + problem.Q_h * state
         + problem.Q_g * inp
         + problem.Q_terminal * terminal
+        + problem.Q_local * local
     )
-    return LossTerms(total, objective, lyap, state, inp, terminal), traj
+    return LossTerms(total, objective, lyap, state, inp, terminal, local), traj

@@ -43,6 +43,8 @@ def refine_lyapunov(
     The closed-loop trajectories of the frozen policy are rolled out once; ``V`` is then
     fitted to decrease along them with the problem's decrease penalty. The policy, and
     so the control performance, is untouched; the dev split selects the returned ``V``.
+    With ``problem.Q_local > 0`` the local Lyapunov term on the frozen policy's linearization
+    (:mod:`nldpc.training.local_lyapunov`) is added to the penalty of both splits.
 
     Parameters
     ----------
@@ -78,7 +80,7 @@ def refine_lyapunov(
     Returns
     -------
     TrainingResult
-        ``history`` holds the decrease penalty under ``"lyapunov"``.
+        ``history`` holds the decrease penalty (plus ``Q_local`` times the local term) under ``"lyapunov"``.
     """
     from ..rollout import closed_loop
     from .loss import decrease_penalty
@@ -104,10 +106,19 @@ def refine_lyapunov(
     with torch.no_grad():
         trajs = [closed_loop(problem.plant, policy, X.to(device), steps).x for X in states]
     nx = problem.nx
+    M = None
+    if problem.Q_local > 0:  # the policy is frozen: its linearized closed loop once
+        from .local_lyapunov import closed_loop_matrix, local_lyapunov_penalty
+
+        with torch.no_grad():
+            M = closed_loop_matrix(problem, policy)
 
     def penalty(x: torch.Tensor) -> torch.Tensor:
         v = lyapunov(x.reshape(-1, nx)).reshape(x.shape[:2])
-        return decrease_penalty(problem, v[:, :-1], v[:, 1:], x[:, :-1])
+        out = decrease_penalty(problem, v[:, :-1], v[:, 1:], x[:, :-1])
+        if M is not None:
+            out = out + problem.Q_local * local_lyapunov_penalty(problem, policy, lyapunov, M=M).to(out)
+        return out
 
     if group is not None:
         from .distributed import reduce_step, reduce_values

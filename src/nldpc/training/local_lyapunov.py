@@ -1,0 +1,172 @@
+"""The Lyapunov condition at the equilibrium, as a differentiable training penalty.
+
+Near the equilibrium (the origin of the deviation coordinates training works in) the closed
+loop is ``x+ = M x + o(|x|)`` with ``M = A + B J``: ``A, B`` the plant's Jacobians at
+``(x_e, u_e)`` (:meth:`~nldpc.plants.base.Plant.linearization`, the origin of the shifted model)
+and ``J = d[pi(x)]_0/dx (0)`` the policy's. A ``V`` with ``V(x) = x' P x + o(|x|^2)`` decreases
+on every direction near the origin iff ``M' P M - P < 0``; a local certificate
+(:mod:`nldpc.certificates.local_roa`) needs it with a margin. Trajectories never show ``V`` that
+condition (the decrease penalty leaves out the ball around the origin), so it is added as
+
+    Q_local * [ ReLU(e(M, P) + margin) + ReLU(rho(M)^2 - (1 - margin)) ]
+    e(M, P) = lambda_max(P^-1/2 (M' P M - P) P^-1/2) = ||L' M L^-T||_2^2 - 1,  P = L L'
+
+``e`` is the worst relative change of ``x' P x`` per step on the linearized loop (``e <= -margin``
+iff ``M' P M <= (1 - margin) P``), scale-free as the relative decrease penalty is. The first
+hinge shapes ``V`` only (``M`` enters it detached); the second asks of the policy what no ``V``
+can give, a spectral radius ``rho(M) <= sqrt(1 - margin)`` (differentiable through ``J``, the
+policy's Jacobian at the origin by autograd), and is zero for a policy that has it. Together they
+are what a local certificate needs: ``rho(M)^2 < 1 - margin`` iff some ``P`` has ``e < -margin``.
+Letting the first hinge bend the policy too would push it towards contracting in whatever
+``P`` the first epochs have (``P = I`` at the start), against the control objective.
+``P``, the local quadratic form of ``V``:
+
+* :class:`~nldpc.nn.lyapunov.QuadraticLyapunov`: its ``P``;
+* :class:`~nldpc.nn.lyapunov.ICNNLyapunov` with ``offset = "tangent"``: half its Hessian at 0,
+  ``eps I + (1/2) Hess g(0)`` with the ReLU output (``g(x) - g(0) - grad g(0)' x >= 0``, so the
+  output ReLU is the identity on it), ``eps I`` with the smoothed ReLU output (``O(|x|^4)``).
+  For piecewise-linear hidden units (ReLU, leaky ReLU) ``Hess g(0) = 0``: the local form is
+  ``eps |x|^2`` whatever the weights, and the term constrains the policy alone (``|M|_2 < 1``);
+* an ICNN with ``offset = "value"`` is refused: it is ``ReLU(grad g(0)' x) + ...`` near 0,
+  not differentiable there, and has no local quadratic form.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..nn.lyapunov import ICNNLyapunov, QuadraticLyapunov
+
+__all__ = ["LocalLyapunov", "local_form", "closed_loop_matrix", "local_excess", "local_lyapunov_penalty",
+           "local_lyapunov_check"]
+
+
+def local_form(lyapunov: torch.nn.Module) -> torch.Tensor:
+    """``P`` with ``V(x) = x' P x + o(|x|^2)`` at the origin, float64, shape ``(nx, nx)``.
+
+    Differentiable in ``V``'s parameters when grad mode is on.
+
+    Raises
+    ------
+    ValueError
+        For an ICNN with ``offset = "value"`` or a ``V`` of another type.
+    """
+    if isinstance(lyapunov, QuadraticLyapunov):
+        return lyapunov.P.double()
+    if not isinstance(lyapunov, ICNNLyapunov):
+        raise ValueError(f"the local Lyapunov term needs a QuadraticLyapunov or an ICNNLyapunov, "
+                         f"got {type(lyapunov).__name__}")
+    if lyapunov.offset != "tangent":
+        raise ValueError("the local Lyapunov term needs lyapunov.offset = 'tangent' for an ICNN: with 'value', "
+                         "V = ReLU(grad g(0)' x) + ... near the origin has no local quadratic form")
+    nx = lyapunov.nx
+    p = next(lyapunov.parameters())
+    eye = torch.eye(nx, dtype=torch.float64, device=p.device)
+    P = lyapunov.eps * eye
+    if lyapunov.activation_name == "smooth_relu":  # ReHU(h) = h^2 / 2d with h = O(|x|^2): no curvature
+        return P
+    outer = torch.is_grad_enabled()
+    with torch.enable_grad():
+        H = torch.autograd.functional.hessian(lambda x: lyapunov.g_layers(x[None])[0],
+                                              torch.zeros(nx, dtype=p.dtype, device=p.device),
+                                              create_graph=outer)
+    H = H.double()
+    return P + 0.25 * (H + H.T)
+
+
+def closed_loop_matrix(problem, policy: torch.nn.Module) -> torch.Tensor:
+    """``M = A + B d[pi(x)]_0/dx (0)``, float64, shape ``(nx, nx)``; differentiable in the policy.
+
+    ``A, B`` are ``problem.plant.linearization()`` (the Jacobians at the equilibrium of the
+    deviation coordinates), computed once per problem.
+    """
+    A, B = problem.local_linearization
+    nx, nu = problem.nx, problem.nu
+    p = next(policy.parameters(), None)
+    dtype = p.dtype if p is not None else torch.get_default_dtype()
+    outer = torch.is_grad_enabled()
+    with torch.enable_grad():
+        x0 = torch.zeros(1, nx, dtype=dtype, device=A.device if p is None else p.device, requires_grad=True)
+        u = policy.first_action(x0)[0]
+        rows = [torch.autograd.grad(u[j], x0, create_graph=outer, retain_graph=True, allow_unused=True)[0]
+                for j in range(nu)]
+    J = torch.stack([torch.zeros(nx, dtype=dtype, device=x0.device) if r is None else r[0] for r in rows])
+    return A.to(J.device) + B.to(J.device) @ J.double()
+
+
+def local_excess(M: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
+    """``lambda_max(P^-1/2 (M' P M - P) P^-1/2) = ||L' M L^-T||_2^2 - 1`` with ``P = L L'``; 0-d.
+
+    Parameters
+    ----------
+    M, P : Tensor, shape (nx, nx)
+        ``P`` symmetric positive definite.
+    """
+    L = torch.linalg.cholesky(0.5 * (P + P.T))
+    Nt = torch.linalg.solve_triangular(L, (L.T @ M).T, upper=False)  # (L' M L^-T)'
+    return torch.linalg.eigvalsh(Nt @ Nt.T).max() - 1.0
+
+
+def local_lyapunov_penalty(problem, policy: torch.nn.Module, lyapunov: torch.nn.Module, *,
+                           margin: float | None = None, M: torch.Tensor | None = None) -> torch.Tensor:
+    """``ReLU(e(M, P) + margin) + ReLU(rho(M)^2 - 1 + margin)`` (module docstring), 0-d float64.
+
+    The second hinge is left out when ``M`` carries no gradient (a frozen policy: no ``V`` can
+    change it).
+
+    Parameters
+    ----------
+    problem : ControlProblem
+        Its plant's linearization; ``problem.local_margin`` unless ``margin`` is given.
+    policy, lyapunov : torch.nn.Module
+    margin : float, optional, keyword-only
+    M : Tensor, shape (nx, nx), optional, keyword-only
+        The closed-loop matrix, when the policy is fixed (computed once by the caller).
+    """
+    margin = problem.local_margin if margin is None else float(margin)
+    M = closed_loop_matrix(problem, policy) if M is None else M
+    out = torch.relu(local_excess(M.detach(), local_form(lyapunov)) + margin)
+    if M.requires_grad:
+        rho2 = torch.linalg.eigvals(M).abs().max() ** 2
+        # Only when active: eigvals' backward is singular at repeated eigenvalues, even times 0.
+        if float(rho2.detach()) > 1 - margin:
+            out = out + (rho2 - (1 - margin))
+    return out
+
+
+@dataclass(frozen=True)
+class LocalLyapunov:
+    """The local condition of a trained pair.
+
+    Attributes
+    ----------
+    lambda_max : float
+        ``lambda_max(M' P M - P)`` (unnormalized; ``< 0`` iff the condition holds).
+    excess : float
+        ``e(M, P)``: the worst relative change of ``x' P x`` per step on the linearized loop.
+    spectral_radius : float
+        Of ``M`` (``< 1`` is necessary for any ``P``).
+    """
+
+    lambda_max: float
+    excess: float
+    spectral_radius: float
+
+    def items(self) -> dict[str, float]:
+        return {"local_lambda_max": self.lambda_max, "local_excess": self.excess,
+                "local_spectral_radius": self.spectral_radius}
+
+
+def local_lyapunov_check(problem, policy: torch.nn.Module, lyapunov: torch.nn.Module) -> LocalLyapunov:
+    """:class:`LocalLyapunov` of ``policy`` and ``V`` (no gradient)."""
+    with torch.no_grad():
+        M = closed_loop_matrix(problem, policy)
+        P = local_form(lyapunov)
+        e = float(local_excess(M, P))
+    Mn, Pn = M.cpu().numpy(), P.cpu().numpy()
+    S = Mn.T @ Pn @ Mn - Pn
+    return LocalLyapunov(float(np.linalg.eigvalsh(0.5 * (S + S.T)).max()), e,
+                         float(np.abs(np.linalg.eigvals(Mn)).max()))
