@@ -12,7 +12,13 @@ import torch
 import nldpc
 from conftest import tiny_config_dict
 from nldpc.run.config import config_to_toml
-from nldpc.training.local_lyapunov import closed_loop_matrix, local_excess, local_form, local_lyapunov_penalty
+from nldpc.training.local_lyapunov import (
+    closed_loop_matrix,
+    feasible_start,
+    local_excess,
+    local_form,
+    local_lyapunov_penalty,
+)
 from test_local_decrease import _lqr_policy
 
 
@@ -76,6 +82,26 @@ def test_training_with_the_term_satisfies_the_local_condition_where_without_it_f
         out[q] = nldpc.local_lyapunov_check(prob, pol, V)
     assert out[0.0].lambda_max > 0 and out[0.0].excess > 0
     assert out[10.0].lambda_max < 0 and out[10.0].excess <= -0.05 + 1e-3
+
+
+def test_feasible_start_meets_the_margin_and_leaves_a_good_v(di_problem):
+    pol, M = _lqr_policy()
+    prob = _problem(di_problem, Q_local=1.0, local_margin=0.2)
+    Mt = torch.as_tensor(M)
+    V = nldpc.QuadraticLyapunov(2, eps=1e-3)
+    with torch.no_grad():  # stretched along a direction M expands: e > 0
+        V.L.copy_(torch.tensor([[1.0, 0.0], [0.0, 20.0]]))
+    assert float(local_excess(Mt, local_form(V))) > 0
+    assert feasible_start(prob, V, Mt) > 0
+    assert float(local_excess(Mt, local_form(V))) <= -0.2
+    before = V.L.detach().clone()
+    assert feasible_start(prob, V, Mt) == 0.0  # already met: untouched
+    assert torch.equal(V.L, before)
+    fixed = nldpc.QuadraticLyapunov(2, P=np.eye(2))
+    assert feasible_start(prob, fixed, Mt) == 0.0  # a fixed P is not moved
+    # No P meets a margin beyond 1 - rho(M)^2: nothing is done.
+    rho2 = np.abs(np.linalg.eigvals(M)).max() ** 2
+    assert feasible_start(_problem(di_problem, local_margin=1 - rho2 / 2), nldpc.QuadraticLyapunov(2), Mt) == 0.0
 
 
 def test_joint_training_records_the_term_and_the_run_its_local_condition(tmp_path, one_thread):

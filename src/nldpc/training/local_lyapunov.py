@@ -38,10 +38,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..lqr import discrete_lyapunov
 from ..nn.lyapunov import ICNNLyapunov, QuadraticLyapunov
 
 __all__ = ["LocalLyapunov", "local_form", "closed_loop_matrix", "local_excess", "local_lyapunov_penalty",
-           "local_lyapunov_check"]
+           "local_lyapunov_check", "feasible_start"]
 
 
 def local_form(lyapunov: torch.nn.Module) -> torch.Tensor:
@@ -170,3 +171,48 @@ def local_lyapunov_check(problem, policy: torch.nn.Module, lyapunov: torch.nn.Mo
     S = Mn.T @ Pn @ Mn - Pn
     return LocalLyapunov(float(np.linalg.eigvalsh(0.5 * (S + S.T)).max()), e,
                          float(np.abs(np.linalg.eigvals(Mn)).max()))
+
+
+def feasible_start(problem, lyapunov: torch.nn.Module, M: torch.Tensor, *, tol: float = 1e-3) -> float:
+    """Move a learned quadratic ``V`` that misses the local condition to ``P + mu P_m``, which meets it.
+
+    ``P_m`` solves ``M_s' P_m M_s - P_m = -I`` for ``M_s = M / sqrt(1 - margin - tol)``, so
+    ``M' P_m M <= (1 - margin - tol) P_m`` strictly, and the smallest ``mu`` (up to a factor 1.5,
+    ``P_m`` scaled to ``P``'s trace) is taken: a conic combination, ``e(M, .) <= -margin - tol/2``.
+    The ``V``-only phase starts from it, so that its hinge starts inactive and is touched only by
+    small violations: a large active hinge (``P = I`` has ``e = 30`` on PVTOL) fills AdamW's
+    second moments with gradients four orders above the decrease penalty's, and the fit of the
+    decrease then stalls for thousands of epochs after the hinge is met.
+
+    Returns
+    -------
+    float
+        ``mu`` (0: ``V`` already met the condition, is not a learned quadratic, or no ``P`` can:
+        ``rho(M)^2 >= 1 - margin - tol``).
+    """
+    if not (isinstance(lyapunov, QuadraticLyapunov) and lyapunov.L is not None):
+        return 0.0
+    margin = problem.local_margin
+    Mn = M.detach().cpu().double().numpy()
+    with torch.no_grad():
+        P = lyapunov.P.double().cpu().numpy()
+
+    def e(Q: np.ndarray) -> float:
+        return float(local_excess(torch.as_tensor(Mn), torch.as_tensor(Q)))
+
+    if e(P) + margin + tol / 2 <= 0:
+        return 0.0
+    Ms = Mn / np.sqrt(1.0 - margin - tol)
+    if not np.abs(np.linalg.eigvals(Ms)).max() < 1:
+        return 0.0
+    Pm = discrete_lyapunov(Ms, np.eye(Mn.shape[0]))
+    Pm = Pm * (np.trace(P) / np.trace(Pm))
+    mu = 1e-3
+    while e(P + mu * Pm) + margin + tol / 2 > 0:
+        mu *= 1.5
+        if mu > 1e9:  # pragma: no cover - P_m alone meets it by tol
+            return 0.0
+    Pn = P + mu * Pm - lyapunov.eps * np.eye(Mn.shape[0])
+    with torch.no_grad():
+        lyapunov.L.copy_(torch.as_tensor(np.linalg.cholesky(Pn), dtype=lyapunov.L.dtype))
+    return float(mu)

@@ -108,10 +108,12 @@ def refine_lyapunov(
     nx = problem.nx
     M = None
     if problem.Q_local > 0:  # the policy is frozen: its linearized closed loop once
-        from .local_lyapunov import closed_loop_matrix, local_lyapunov_penalty
+        from .local_lyapunov import closed_loop_matrix, feasible_start, local_lyapunov_penalty
 
         with torch.no_grad():
             M = closed_loop_matrix(problem, policy)
+        if start_epoch == 0 and best is None:  # a fresh phase (a resumed one has V mid-phase)
+            feasible_start(problem, lyapunov, M)
 
     def penalty(x: torch.Tensor) -> torch.Tensor:
         v = lyapunov(x.reshape(-1, nx)).reshape(x.shape[:2])
