@@ -105,9 +105,8 @@ def test_feasible_start_meets_the_margin_and_leaves_a_good_v(di_problem):
 
 
 def test_joint_training_records_the_term_and_the_run_its_local_condition(tmp_path, one_thread):
-    cfg = nldpc.config_from_dict(tiny_config_dict(lyapunov={"type": "quadratic"},
+    cfg = nldpc.config_from_dict(tiny_config_dict(lyapunov={"type": "quadratic"}, objective={"Q_local": 10.0},
                                                   training={"epochs": 3, "lyapunov_epochs": 5}))
-    assert nldpc.build_problem(cfg).Q_local == 10.0  # the default for a quadratic V
     run = nldpc.train_run(cfg, tmp_path / "run", progress=False)
     log = (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()
     assert '"local"' in log[0]
@@ -138,13 +137,9 @@ def test_spectral_hinge_reaches_the_policy_only_when_its_radius_lacks_the_margin
 
 def test_config_key_defaults_and_validation():
     quad = nldpc.config_from_dict(tiny_config_dict(lyapunov={"type": "quadratic"}))
-    assert quad.objective.Q_local is None and nldpc.build_problem(quad).Q_local == 10.0
-    relu_icnn = nldpc.config_from_dict(tiny_config_dict(lyapunov={"offset": "tangent"}))
-    assert nldpc.build_problem(relu_icnn).Q_local == 0.0  # eps |x|^2 locally: opt-in
-    soft = nldpc.config_from_dict(tiny_config_dict(lyapunov={"offset": "tangent", "activation": "softplus"}))
-    assert nldpc.build_problem(soft).Q_local == 10.0
-    off = nldpc.config_from_dict(tiny_config_dict(objective={"Q_local": 0.0}, lyapunov={"type": "quadratic"}))
-    assert nldpc.build_problem(off).Q_local == 0.0
+    assert quad.objective.Q_local == 0.0 and nldpc.build_problem(quad).Q_local == 0.0  # off unless asked for
+    on = nldpc.config_from_dict(tiny_config_dict(objective={"Q_local": 10.0}, lyapunov={"type": "quadratic"}))
+    assert nldpc.build_problem(on).Q_local == 10.0
     given = nldpc.config_from_dict(tiny_config_dict(objective={"Q_local": 2.5, "local_margin": 0.1},
                                                     lyapunov={"offset": "tangent"}))
     p = nldpc.build_problem(given)

@@ -90,7 +90,7 @@ def build_problem(cfg: ExperimentConfig, plant: Plant | None = None) -> ControlP
             state_set=state_set, input_set=input_set, terminal_set=terminal, initial_states=dist,
             Q_V=o.Q_V, Q_h=o.Q_h, Q_g=o.Q_g, Q_terminal=o.Q_terminal, decrease_rate=o.decrease_rate,
             decrease_penalty=o.decrease_penalty, decrease_ball=o.decrease_ball,
-            Q_local=local_weight(cfg), local_margin=o.local_margin,
+            Q_local=o.Q_local, local_margin=o.local_margin,
         )
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
@@ -98,15 +98,6 @@ def build_problem(cfg: ExperimentConfig, plant: Plant | None = None) -> ControlP
         _, P = _lqr(problem, "objective.terminal_cost = 'dare'")
         object.__setattr__(problem, "terminal_cost", torch.as_tensor(P, dtype=torch.get_default_dtype()))
     return problem
-
-
-def local_weight(cfg: ExperimentConfig) -> float:
-    """``objective.Q_local``, or its default: 10 where ``V`` has a local form the term can shape, else 0."""
-    if cfg.objective.Q_local is not None:
-        return float(cfg.objective.Q_local)
-    v = cfg.lyapunov
-    shapeable = v.type == "quadratic" or (v.type == "icnn" and v.offset == "tangent" and v.activation == "softplus")
-    return 10.0 if shapeable else 0.0
 
 
 def _weight(q):

@@ -102,11 +102,12 @@ class ObjectiveConfig:
 
     ``Q_local`` weighs the Lyapunov condition at the equilibrium, ``ReLU(e + local_margin)``
     with ``e`` the worst relative change of ``V``'s local quadratic form per step on the closed
-    loop's linearization (:mod:`nldpc.training.local_lyapunov`), in both training phases. Not
-    given: ``10`` for a quadratic ``V`` and an ICNN with ``offset = "tangent"`` and softplus
-    hidden units, ``0`` otherwise (the local form of a ReLU, leaky-ReLU or smoothed-ReLU ICNN
-    is ``eps |x|^2`` whatever its weights: the term would bend the policy alone, so it is
-    opt-in there; an ICNN with ``offset = "value"`` has no local form and refuses ``Q_local > 0``).
+    loop's linearization (:mod:`nldpc.training.local_lyapunov`), in both training phases. Default ``0``
+    (off): the shipped configs' closed-loop floors have not been measured with it. It shapes
+    the local form of a quadratic ``V`` and of an ICNN with ``offset = "tangent"`` and softplus
+    hidden units; that of a ReLU, leaky-ReLU or smoothed-ReLU ICNN is ``eps |x|^2`` whatever
+    its weights (the term then bends the policy alone); an ICNN with ``offset = "value"`` has
+    no local form and refuses ``Q_local > 0``.
     """
 
     horizon: int = 1
@@ -120,7 +121,7 @@ class ObjectiveConfig:
     decrease_rate: float = 0.0
     decrease_penalty: Literal["absolute", "relative"] = "absolute"
     decrease_ball: float = 0.0
-    Q_local: float | None = None
+    Q_local: float = 0.0
     local_margin: float = 0.05
 
 
@@ -325,7 +326,7 @@ class ExperimentConfig:
 
     def __post_init__(self) -> None:
         v = self.lyapunov
-        if (self.objective.Q_local or 0) > 0 and v.type == "icnn" and v.offset != "tangent":
+        if self.objective.Q_local > 0 and v.type == "icnn" and v.offset != "tangent":
             raise ConfigError("objective.Q_local: the local Lyapunov term needs lyapunov.offset = 'tangent' for an "
                               f"ICNN (with {v.offset!r}, V has no local quadratic form at the origin); "
                               f"got Q_local = {self.objective.Q_local!r}")
