@@ -160,6 +160,9 @@ def test_graphs_of_float32_modules_are_float64_arrays_holding_the_same_numbers()
     V = nldpc.ICNNLyapunov(3, layers=2, width=4, offset="tangent")
     gv = lyapunov_graph(V)
     assert all(a.dtype == np.float64 for a in (*gv.weights, *gv.biases, *gv.U[1:], gv.x_e))
+    # U = softplus(U_raw) formed in float64 from the stored float32 numbers (as P is), not rounded to float32.
+    exact_U = torch.nn.functional.softplus(V.U_raw[0].detach().double()).numpy()
+    np.testing.assert_allclose(gv.U[1], exact_U, rtol=1e-15, atol=0)
     gq = lyapunov_graph(nldpc.QuadraticLyapunov(3))
     assert gq.P.dtype == np.float64
 
@@ -205,6 +208,10 @@ def test_lyapunov_graph_computes_the_icnn(act, offset):
     g = lyapunov_graph(V, x_e=x_e)
     assert g.kind == "icnn" and g.nx == 3 and g.eps == 0.05 and g.U[0] is None
     assert len(g.U) == len(g.weights) == 4  # 3 hidden layers and the output
+    # Every array has its layer's shape (a folding that broadcasts g(0) over extra rows would not).
+    assert [w.shape for w in g.weights] == [(lin.out_features, 3) for lin in V.W]
+    assert [b.shape for b in g.biases] == [(lin.out_features,) for lin in V.W]
+    assert [u.shape for u in g.U[1:]] == [(lin.out_features, prev.out_features) for prev, lin in zip(V.W, V.W[1:])]
     assert g.out_activation.name == ("smooth_relu" if act == "smooth_relu" else "relu")
     x = np.random.default_rng(2).uniform(-2, 2, size=(200, 3)) + x_e
     with torch.no_grad():
@@ -216,6 +223,18 @@ def test_lyapunov_graph_computes_the_icnn(act, offset):
         assert (got >= 0.05 * ((x - x_e) ** 2).sum(-1) - 1e-12).all()
 
 
+def test_lyapunov_graph_of_an_icnn_layer_without_bias_reads_a_zero_bias():
+    torch.manual_seed(3)
+    V = nldpc.ICNNLyapunov(2, layers=2, width=4, offset="tangent").double()
+    V.W[1].bias = None  # a layer without bias: the description gives None, the graph zeros
+    g = lyapunov_graph(V)
+    assert g.biases[1].shape == (4,) and not g.biases[1].any()
+    x = np.random.default_rng(1).uniform(-1, 1, size=(50, 2))
+    with torch.no_grad():
+        want = V(torch.as_tensor(x, dtype=F64)).numpy()
+    np.testing.assert_allclose(_lyapunov_np(g, x), want, rtol=1e-11, atol=1e-12)
+
+
 def test_lyapunov_graph_of_a_quadratic_is_its_matrix():
     torch.manual_seed(0)
     V = nldpc.QuadraticLyapunov(3, eps=0.2)
@@ -223,7 +242,8 @@ def test_lyapunov_graph_of_a_quadratic_is_its_matrix():
         for p in V.parameters():
             p.normal_()
     g = lyapunov_graph(V, x_e=[0.5, 0.0, -1.0])
-    assert g.kind == "quadratic" and g.weights == () and g.activation is None and g.eps == 0.0
+    assert g.kind == "quadratic" and g.nx == 3 and g.weights == () and g.biases == () and g.U == ()
+    assert g.activation is None and g.out_activation is None and g.eps == 0.0
     x = np.random.default_rng(0).normal(size=(50, 3))
     with torch.no_grad():
         want = V(torch.as_tensor(x, dtype=torch.float32)).double().numpy()
