@@ -235,3 +235,40 @@ def test_clopper_pearson_refuses_more_successes_than_samples():
         st.clopper_pearson_lower(11, 10, 0.1)
     with pytest.raises(ValueError, match=r"^successes: expected an integer in \[0, m = 10\], got -1$"):
         st.clopper_pearson_lower(-1, 10, 0.1)
+
+
+def _hoeffding_ok(m: int, failures: int, delta: float, kappa: float) -> bool:
+    """The paper's bound written out: (m - f) / m - sqrt(ln(2 / delta) / (2 m)) >= kappa."""
+    return (m - failures) / m - math.sqrt(math.log(2.0 / delta) / (2.0 * m)) >= kappa
+
+
+@pytest.mark.parametrize("kappa", [0.1, 0.5, 0.9, 0.99])
+@pytest.mark.parametrize("delta", [0.5, 0.05, 1e-4])
+@pytest.mark.parametrize("failures", [0, 1, 4])
+def test_samples_needed_is_the_smallest_sufficient_number(kappa, delta, failures):
+    """Both sample sizes suffice and one sample fewer does not (both bounds grow with m at fixed failures)."""
+    s = st.samples_needed(kappa, delta, failures=failures)
+    assert (s.kappa, s.delta, s.failures) == (kappa, delta, failures)
+
+    def cp_ok(m: int) -> bool:
+        return m > failures and st.clopper_pearson_lower(m - failures, m, delta) >= kappa
+
+    assert cp_ok(s.clopper_pearson) and not cp_ok(s.clopper_pearson - 1)
+    h = s.hoeffding
+    assert _hoeffding_ok(h, failures, delta, kappa)
+    assert h == 1 or not _hoeffding_ok(h - 1, failures, delta, kappa)
+
+
+@pytest.mark.parametrize(("kw", "msg"), [
+    (dict(kappa=0.0), r"^kappa: expected a probability in \(0, 1\), got 0.0$"),
+    (dict(kappa=1.0), r"^kappa: expected a probability in \(0, 1\), got 1.0$"),
+    (dict(kappa=1.5), r"^kappa: expected a probability in \(0, 1\), got 1.5$"),
+    (dict(failures=-1), r"^failures: expected an integer >= 0, got -1$"),
+    (dict(failures=1.0), r"^failures: expected an integer >= 0, got 1.0$"),
+    (dict(delta=0.0), r"^delta: expected a confidence parameter in the open interval \(0, 1\), got 0.0$"),
+])
+def test_samples_needed_refuses_bad_arguments_by_name(kw, msg):
+    args = dict(kappa=0.9, delta=0.1, failures=0)
+    args.update(kw)
+    with pytest.raises(ValueError, match=msg):
+        st.samples_needed(args["kappa"], args["delta"], failures=args["failures"])
