@@ -211,7 +211,8 @@ def test_lyapunov_graph_computes_the_icnn(act, offset):
     # Every array has its layer's shape (a folding that broadcasts g(0) over extra rows would not).
     assert [w.shape for w in g.weights] == [(lin.out_features, 3) for lin in V.W]
     assert [b.shape for b in g.biases] == [(lin.out_features,) for lin in V.W]
-    assert [u.shape for u in g.U[1:]] == [(lin.out_features, prev.out_features) for prev, lin in zip(V.W, V.W[1:])]
+    pairs = zip(V.W[:-1], V.W[1:], strict=True)
+    assert [u.shape for u in g.U[1:]] == [(lin.out_features, prev.out_features) for prev, lin in pairs]
     assert g.out_activation.name == ("smooth_relu" if act == "smooth_relu" else "relu")
     x = np.random.default_rng(2).uniform(-2, 2, size=(200, 3)) + x_e
     with torch.no_grad():
