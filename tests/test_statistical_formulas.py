@@ -211,6 +211,16 @@ def test_sublevel_samples_are_uniform_on_the_set_inside_the_box():
         st._sublevel_sample(box, _SqNorm(), 1e-30, 10, gen, F64)
 
 
+def test_sublevel_sampling_of_a_tiny_set_returns_exactly_n_states_in_the_policys_dtype():
+    """Rejection over several batches (about one accepted state per batch here): exactly n rows, where
+    the batches' running count passes through n - 1 (seed 0: 1, 2, 2, 3, 4, 6); a float64 box, float32 states."""
+    box = nldpc.Box(torch.tensor([-1.0, -1.0], dtype=F64), torch.tensor([1.0, 1.0], dtype=F64))
+    level = 4 / (4096 * math.pi)  # the disc is 1/4096 of the box
+    x = st._sublevel_sample(box, _SqNorm(), level, 5, torch.Generator().manual_seed(0), torch.float32)
+    assert x.shape == (5, 2) and x.dtype == torch.float32
+    assert bool(((x * x).sum(-1) <= level).all())
+
+
 @pytest.mark.parametrize(("kw", "msg"), [
     (dict(steps=0), r"^steps: expected an integer >= 1, got 0$"),
     (dict(steps=2.0), r"^steps: expected an integer >= 1, got 2.0$"),
