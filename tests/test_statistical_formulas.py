@@ -219,6 +219,11 @@ def test_sublevel_sampling_of_a_tiny_set_returns_exactly_n_states_in_the_policys
     x = st._sublevel_sample(box, _SqNorm(), level, 5, torch.Generator().manual_seed(0), torch.float32)
     assert x.shape == (5, 2) and x.dtype == torch.float32
     assert bool(((x * x).sum(-1) <= level).all())
+    # 1/80000 of the box (0.05 accepted states per batch): the accepted states of all batches count
+    # towards n, so about 60 batches suffice, well inside the limit of 1000.
+    level = 4 / (80_000 * math.pi)
+    x = st._sublevel_sample(box, _SqNorm(), level, 3, torch.Generator().manual_seed(0), F64)
+    assert x.shape == (3, 2) and bool(((x * x).sum(-1) <= level).all())
 
 
 @pytest.mark.parametrize(("kw", "msg"), [
