@@ -59,6 +59,9 @@ def _states(m: int = 240) -> np.ndarray:
     x = np.random.default_rng(11).uniform(-1.1, 1.1, size=(m, 3))
     x[::7, :2] = 0.0  # only the neutral mode: V(x_{k+1}) == V(x_k) exactly, a tie, so a failure
     x[3::11] = [0.004, 0.0, 0.003]  # inside the ball (|x|_inf < 0.01) from the start: exempt
+    if m > 2:
+        x[1] = [0.5, 0.0, 1.05]  # only the state box fails: |x_3| > 1 throughout, |u| <= 0.3, V strictly decreasing
+        x[2] = [0.0, 0.0, 0.01]  # on the ball's boundary, |x|_inf == ball exactly, V tied: a decrease failure
     return x
 
 
@@ -132,6 +135,8 @@ def test_terminal_requirement_can_be_the_problems_own_set_or_none():
     bad = _by_hand(x0, 0.01, None)
     assert none.failures["terminal"] == 0 and none.terminal == "no terminal requirement"
     assert none.failures["any"] == int((bad["state"] | bad["input"] | bad["decrease"]).sum())
+    assert bad["state"][1] and not (bad["input"][1] or bad["decrease"][1])  # counted in "any" by its state failure
+    assert bad["decrease"][2]  # the tie at |x|_inf == ball is not exempt
     given = st.statistical_certificate(_problem(), _policy(), _SqNorm(), m=m, delta=0.1, steps=T,
                                        distribution=_Pool(x0), terminal=nldpc.Box.symmetric(0.2, 3), ball=0.05)
     assert given.failures["terminal"] == int(_by_hand(x0, 0.05, 0.2)["terminal"].sum())
@@ -209,6 +214,27 @@ def test_sublevel_samples_are_uniform_on_the_set_inside_the_box():
     assert torch.equal(same, x)
     with pytest.raises(ValueError, match=r"distribution 'sublevel': \{V <= 1e-30\} is too small to sample"):
         st._sublevel_sample(box, _SqNorm(), 1e-30, 10, gen, F64)
+
+
+def test_sublevel_distribution_samples_inside_the_given_box_not_the_state_box():
+    """box= bounds the sublevel samples: {|x|^2 <= 0.5} covers the box [-0.3, 0.3]^3, so the samples are uniform
+    in that box (every one of them fails the decrease here, so all show up as failing states)."""
+    box = nldpc.Box.symmetric(0.3, 3)
+    c = st.statistical_certificate(_problem(), _policy(), _SqNorm(), m=60, delta=0.1, steps=T, distribution="sublevel",
+                                   level=0.5, box=box, failing_examples=60)
+    x = np.array([f[0] for f in c.failing_states])
+    assert len(x) > 50 and (np.abs(x) <= 0.3).all()
+    assert np.abs(x).max() > 0.25  # the whole box, not a smaller set
+
+
+def test_states_sampled_in_another_dtype_are_cast_to_the_policys():
+    """With float32 the default dtype, the box sampler draws float32 states; the float64 loop gets them as float64."""
+    problem, policy = _problem(), _policy()
+    torch.set_default_dtype(torch.float32)  # restored by the autouse fixture
+    c = st.statistical_certificate(problem, policy, _SqNorm(), m=50, delta=0.1, steps=3, failing_examples=50)
+    assert c.dtype == "float64" and c.failures["any"] == 50 and len(c.failing_states) == 50
+    x = np.array([f[0] for f in c.failing_states])
+    assert np.array_equal(x, x.astype(np.float32).astype(np.float64))  # float32 draws, exactly representable
 
 
 def test_sublevel_sampling_of_a_tiny_set_returns_exactly_n_states_in_the_policys_dtype():
