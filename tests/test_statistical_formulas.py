@@ -62,6 +62,9 @@ def _states(m: int = 240) -> np.ndarray:
     if m > 2:
         x[1] = [0.5, 0.0, 1.05]  # only the state box fails: |x_3| > 1 throughout, |u| <= 0.3, V strictly decreasing
         x[2] = [0.0, 0.0, 0.01]  # on the ball's boundary, |x|_inf == ball exactly, V tied: a decrease failure
+    if m > 5:
+        x[4] = [0.5, 0.001, 0.0]  # enters the ball at k = 4, V grows from k ~ 6 on inside it: exempt, a success
+        x[5] = [0.0, 0.0063, 0.0]  # unstable mode: |x_9| = 0.0098 inside the terminal ball, |x_10| = 0.0103 not
     return x
 
 
@@ -121,6 +124,8 @@ def test_counts_and_bounds_match_the_hand_rollout(batch):
             for i in first]
     assert list(c.failing_states) == want
     assert c.dtype == "float64" and c.delta == delta
+    # The two states that tell the per-step ball and the last step apart (see _states).
+    assert not any(bad[k][4] for k in bad) and [k for k in bad if bad[k][5]] == ["terminal"]
 
 
 def test_terminal_requirement_can_be_the_problems_own_set_or_none():
@@ -130,6 +135,9 @@ def test_terminal_requirement_can_be_the_problems_own_set_or_none():
     c = st.statistical_certificate(pb, _policy(), _SqNorm(), m=m, delta=0.1, steps=T, distribution=_Pool(x0))
     assert c.failures["terminal"] == int(_by_hand(x0, 0.01, 0.5)["terminal"].sum())
     assert c.terminal == "the terminal box [-0.5, 0.5], [-0.5, 0.5], [-0.5, 0.5]"
+    default = st.statistical_certificate(_problem(), _policy(), _SqNorm(), m=m, delta=0.1, steps=T,
+                                         distribution=_Pool(x0))
+    assert default.terminal == "the terminal box [-0.01, 0.01], [-0.01, 0.01], [-0.01, 0.01]"  # the ball, per state
     none = st.statistical_certificate(_problem(), _policy(), _SqNorm(), m=m, delta=0.1, steps=T,
                                       distribution=_Pool(x0), terminal=None)
     bad = _by_hand(x0, 0.01, None)
@@ -141,6 +149,32 @@ def test_terminal_requirement_can_be_the_problems_own_set_or_none():
                                        distribution=_Pool(x0), terminal=nldpc.Box.symmetric(0.2, 3), ball=0.05)
     assert given.failures["terminal"] == int(_by_hand(x0, 0.05, 0.2)["terminal"].sum())
     assert given.failures["decrease"] == int(_by_hand(x0, 0.05, 0.2)["decrease"].sum()) and given.ball == 0.05
+
+
+def test_defaults_timing_and_sets_that_are_not_boxes():
+    """The documented defaults (m = 100000, delta = 1e-6, 50 steps, seed 20240617), the timing fields, a
+    single step, and state and terminal sets given as inequalities (ball 0.01, 'the terminal set')."""
+    import time
+
+    t0 = time.perf_counter()
+    c = st.statistical_certificate(_problem(), _policy(), _SqNorm())
+    wall = time.perf_counter() - t0
+    assert (c.m, c.delta, c.steps, c.seed) == (100_000, 1e-6, 50, 20240617)
+    assert 0 < c.seconds <= wall and c.steps_per_second == pytest.approx(100_000 * 50 / c.seconds, rel=1e-12)
+    one = st.statistical_certificate(_problem(), _policy(), _SqNorm(), m=20, delta=0.1, steps=1)
+    assert one.steps == 1
+    ineq = nldpc.InequalitySet(lambda z: z.abs() - 1.0, 3)  # the unit box, as inequalities
+    x0 = _states()
+    term = nldpc.InequalitySet(lambda z: z.abs() - 0.5, 3)
+    c = st.statistical_certificate(_problem(state_set=ineq, terminal_set=term), _policy(), _SqNorm(), m=len(x0),
+                                   delta=0.1, steps=T, distribution=_Pool(x0))
+    assert c.ball == 0.01 and c.terminal == "the terminal set"
+    bad = _by_hand(x0, 0.01, 0.5)
+    assert [c.failures[k] for k in bad] == [int(v.sum()) for v in bad.values()]
+    free = nldpc.Box(torch.full((3,), -math.inf), torch.full((3,), math.inf))
+    c = st.statistical_certificate(_problem(state_set=free), _policy(), _SqNorm(), m=8, delta=0.1, steps=2,
+                                   distribution=_Pool(_states(8)))
+    assert c.ball == 0.01  # no finite side: the absolute default
 
 
 def test_default_ball_is_one_percent_of_the_smallest_half_width():

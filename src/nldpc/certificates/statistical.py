@@ -187,7 +187,7 @@ class StatisticalCertificate:
         return d
 
 
-def _distribution(problem: ControlProblem, lyapunov, distribution, box, level) -> tuple[InitialStates | None, str]:
+def _distribution(problem: ControlProblem, distribution, box, level) -> tuple[InitialStates | None, str]:
     if isinstance(distribution, InitialStates):
         return distribution, type(distribution).__name__
     if distribution == "training":
@@ -278,7 +278,7 @@ def statistical_certificate(
         sb = problem.state_set
         half = 0.5 * (sb.upper - sb.lower) if isinstance(sb, Box) else torch.ones(problem.nx)
         ball = 0.01 * float(half.min()) if bool(torch.isfinite(half).all()) else 0.01
-    dist, desc = _distribution(problem, lyapunov, distribution, box, level)
+    dist, desc = _distribution(problem, distribution, box, level)
     if terminal == "problem":
         terminal = problem.terminal_set if problem.terminal_set is not None else Box.symmetric(ball, problem.nx)
     term_desc = "no terminal requirement" if terminal is None else (
