@@ -271,6 +271,20 @@ def test_states_sampled_in_another_dtype_are_cast_to_the_policys():
     assert np.array_equal(x, x.astype(np.float32).astype(np.float64))  # float32 draws, exactly representable
 
 
+@pytest.mark.parametrize(("n", "batch"), [(10, 4096), (2000, 8000)])
+def test_sublevel_sampling_of_an_empty_set_gives_up_after_1001_batches(n, batch):
+    """The rejection budget: batches of max(4 (n - have), 4096) states, refused after the 1001st. The generator's
+    state afterwards tells how many states were drawn."""
+    box = nldpc.Box.symmetric(1.0, 2)
+    gen = torch.Generator().manual_seed(5)
+    with pytest.raises(ValueError, match=r"\{V <= -1\} is too small to sample by rejection"):
+        st._sublevel_sample(box, _SqNorm(), -1.0, n, gen, F64)  # V >= 0: nothing is ever accepted
+    ref = torch.Generator().manual_seed(5)
+    for _ in range(1001):
+        torch.rand(batch, 2, generator=ref, dtype=F64)
+    assert torch.equal(torch.rand(3, generator=gen), torch.rand(3, generator=ref))
+
+
 def test_sublevel_sampling_of_a_tiny_set_returns_exactly_n_states_in_the_policys_dtype():
     """Rejection over several batches (about one accepted state per batch here): exactly n rows, where
     the batches' running count passes through n - 1 (seed 0: 1, 2, 2, 3, 4, 6); a float64 box, float32 states."""
@@ -279,6 +293,13 @@ def test_sublevel_sampling_of_a_tiny_set_returns_exactly_n_states_in_the_policys
     x = st._sublevel_sample(box, _SqNorm(), level, 5, torch.Generator().manual_seed(0), torch.float32)
     assert x.shape == (5, 2) and x.dtype == torch.float32
     assert bool(((x * x).sum(-1) <= level).all())
+    # n = 4 is met exactly by the fifth batch: no sixth one is drawn (the generator goes on from there).
+    gen = torch.Generator().manual_seed(0)
+    st._sublevel_sample(box, _SqNorm(), level, 4, gen, torch.float32)
+    ref = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        torch.rand(4096, 2, generator=ref, dtype=torch.float32)
+    assert torch.equal(torch.rand(3, generator=gen), torch.rand(3, generator=ref))
     # 1/80000 of the box (0.05 accepted states per batch): the accepted states of all batches count
     # towards n, so about 60 batches suffice, well inside the limit of 1000.
     level = 4 / (80_000 * math.pi)
