@@ -153,17 +153,24 @@ def test_batches_of_any_shape_and_the_exact_refusal():
         lambda_max_upper(torch.tensor([[0.0, 1.0], [0.0, 0.0]], dtype=F64))
 
 
-@pytest.mark.parametrize(("seed", "j"), [(52, 6), (54, 1), (68, 3)])
-def test_error_term_covers_a_shift_at_the_eigenvalue(monkeypatch, seed, j):
+def test_error_term_covers_a_shift_at_the_eigenvalue(monkeypatch):
     """An eigensolver low by just the shift puts t at (or a hair below) lambda_max: the factorisation of
-    t I - H still succeeds in floating point, t alone is *not* an upper bound (found by a search over
-    seeds), and only the factorisation's error term makes the result sound."""
-    H = _sym(torch.randn(3, 3, generator=torch.Generator().manual_seed(seed), dtype=F64))
+    t I - H still succeeds in floating point, t alone is *not* an upper bound, and only the factorisation's
+    error term makes the result sound. Which (seed, shift) pairs are such witnesses depends on the CPU's
+    LAPACK rounding (seeds 52, 54, 68 on one Intel Xeon; 11 pairs, others among them, on an AMD EPYC), so
+    they are searched here, over 100 seeds and 8 shifts, and every one found must be covered."""
     real = torch.linalg.eigvalsh
-    nrm = float(torch.linalg.matrix_norm(H))
-    lie = (4 * 4 + 0.5 * j) * 2.0**-53 * nrm
-    monkeypatch.setattr(torch.linalg, "eigvalsh", lambda A: real(A) - lie)
-    t = float(torch.nextafter(real(H)[-1] - lie + 16 * 2.0**-53 * nrm, torch.tensor(float("inf"), dtype=F64)))
-    assert not _is_upper_bound(t, H.numpy())  # the case needs the error term
-    assert int(torch.linalg.cholesky_ex(t * torch.eye(3, dtype=F64) - H)[1]) == 0
-    assert _is_upper_bound(float(lambda_max_upper(H)), H.numpy())
+    witnesses = 0
+    for seed in range(100):
+        H = _sym(torch.randn(3, 3, generator=torch.Generator().manual_seed(seed), dtype=F64))
+        nrm = float(torch.linalg.matrix_norm(H))
+        for j in range(8):
+            lie = (4 * 4 + 0.5 * j) * 2.0**-53 * nrm
+            t = float(torch.nextafter(real(H)[-1] - lie + 16 * 2.0**-53 * nrm, torch.tensor(float("inf"), dtype=F64)))
+            if int(torch.linalg.cholesky_ex(t * torch.eye(3, dtype=F64) - H)[1]) != 0 or _is_upper_bound(t, H.numpy()):
+                continue  # not a case that needs the error term
+            witnesses += 1
+            monkeypatch.setattr(torch.linalg, "eigvalsh", lambda A, lie=lie: real(A) - lie)
+            assert _is_upper_bound(float(lambda_max_upper(H)), H.numpy()), (seed, j)
+            monkeypatch.setattr(torch.linalg, "eigvalsh", real)
+    assert witnesses >= 1  # the search must find cases, or the test checks nothing

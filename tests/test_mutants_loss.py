@@ -174,7 +174,7 @@ def test_first_nonfinite_names_the_first_bad_component_before_the_total():
     from nldpc.training.loss import LossTerms
 
     def terms(**bad):
-        vals = dict(total=1.0, objective=2.0, lyapunov=3.0, state=4.0, input=5.0, terminal=6.0)
+        vals = dict(total=1.0, objective=2.0, lyapunov=3.0, state=4.0, input=5.0, terminal=6.0, local=7.0)
         vals.update(bad)
         return LossTerms(**{k: torch.tensor(v) for k, v in vals.items()})
 
@@ -183,6 +183,8 @@ def test_first_nonfinite_names_the_first_bad_component_before_the_total():
     assert terms(total=math.inf, objective=math.nan).first_nonfinite() == "objective"
     assert terms(state=math.inf, terminal=-math.inf, total=math.nan).first_nonfinite() == "state"
     assert terms(terminal=math.nan).first_nonfinite() == "terminal"
+    assert terms(local=math.inf).first_nonfinite() == "local"
+    assert terms(local=math.nan, terminal=math.inf).first_nonfinite() == "terminal"
     assert terms(lyapunov=-math.inf).items()["lyapunov"] == -math.inf
 
 

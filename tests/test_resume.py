@@ -6,6 +6,7 @@ config, seed and thread count), with one log line per epoch.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -176,7 +177,7 @@ def test_divergence_names_epoch_and_term_and_keeps_the_last_good_checkpoint(tmp_
         calls["n"] += 1
         if calls["n"] == 11:  # full batch: one training and one dev call per epoch
             nan = terms.lyapunov * float("nan")
-            terms = type(terms)(terms.total + nan, terms.objective, nan, terms.state, terms.input, terms.terminal)
+            terms = dataclasses.replace(terms, total=terms.total + nan, lyapunov=nan)
         return terms, traj
 
     monkeypatch.setattr(training, "nldpc_loss", poisoned)
