@@ -112,7 +112,8 @@ def samples_needed(kappa: float, delta: float, *, failures: int = 0) -> SampleSi
 
     With zero failures Clopper-Pearson needs ``m >= ln(1 / delta) / ln(1 / kappa)`` (1,375 for
     ``kappa = 0.99``, ``delta = 1e-6``) and Hoeffding ``m >= ln(2 / delta) / (2 (1 - kappa)^2)``
-    (72,544). ``hoeffding`` is ``None`` when no ``m`` suffices (too many failures).
+    (72,544). Both exist for any number of failures (both bounds tend to 1 as ``m`` grows), so
+    ``hoeffding`` is always an integer.
     """
     if not 0 < kappa < 1:
         raise ValueError(f"kappa: expected a probability in (0, 1), got {kappa!r}")
