@@ -12,12 +12,12 @@ import copy
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import torch
 
 from ..problem import ControlProblem
-from .loss import ROLLOUTS, nldpc_loss
+from .loss import ROLLOUTS, LossTerms, nldpc_loss
 from .progress import Callbacks, TrainingCallback
 
 __all__ = ["train", "TrainingResult", "TrainingDiverged", "EpochRecord", "BestSoFar"]
@@ -400,7 +400,7 @@ class _EpochStep:
         return items
 
 
-_TERM_NAMES = ("total", "objective", "lyapunov", "state", "input", "terminal", "local")  # LossTerms' fields
+_TERM_NAMES = tuple(f.name for f in fields(LossTerms))  # derived: a new loss term is logged and reduced everywhere
 
 
 def _first_nonfinite(items: dict[str, float]) -> str | None:
