@@ -10,9 +10,10 @@ the ball's tightening for condition (d)) in K shares, K - 1 of them on long-live
 result is the serial one bit for bit, which the column "same" checks (status, levels, ball image,
 cells). Reported: status, proven and refuted level, the ball image, cells, wall seconds, CPU
 seconds (this process plus the workers'; their start-up not included), speed-up in wall time
-against one process. The Ray cluster's start is timed apart (column "start s"; its actor's start
-is inside the wall time); the process pool's start (the forkserver, paid once per process, and
-the workers) is inside its wall time. Prints Markdown (and writes it with ``--out``).
+against one process (``--repeat R``: every backend R times, interleaved, medians). The Ray
+cluster's start is timed apart (column "start s"; its actor's start is inside the wall time); the
+process pool's start (the forkserver, paid once per process, and the workers) is inside its wall
+time. Prints Markdown (and writes it with ``--out``).
 
 The PVTOL workload (``--workload pvtol``): ``configs/pvtol.toml`` trained for 20 epochs (training
 is deterministic: the same weights on every run of this command with the same torch), then level
@@ -38,6 +39,7 @@ below the largest ones found (``--train-epochs N`` trains both configs here inst
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import tempfile
 import time
@@ -84,30 +86,43 @@ def bench_run(run_dir: str, level: float | None, args) -> str:
     xlo, xhi, ulo, uhi, cl, Vm, _, r, _, source, _ = _setup(problem, policy, V, ball, None, 0, 0.0)
     in_box, _ = _input_mode(cl, ulo, uhi)
     setup = dict(cl=cl, Vm=Vm, xlo=xlo, xhi=xhi, r=r, in_box=in_box)
-    rows, base, ref = [], None, None
     k = args.workers
-    for name, opts in (("1 process", {}), (f"process pool, {k} workers", {"workers": k}),
-                       (f"Ray local, {k} workers", {"workers": k, "ray": "local"})):
-        start = "-"
-        if "ray" in opts:
-            s0 = time.perf_counter()
-            with ray_session("local", k):
-                start = f"{time.perf_counter() - s0:.1f}"
+    backends = (("1 process", {}), (f"process pool, {k} workers", {"workers": k}),
+                (f"Ray local, {k} workers", {"workers": k, "ray": "local"}))
+    runs: dict[str, list] = {name: [] for name, _ in backends}
+    for rep in range(args.repeat):  # interleaved: the machine's drift hits every backend alike
+        for name, opts in backends:
+            start = None
+            if "ray" in opts:
+                s0 = time.perf_counter()
+                with ray_session("local", k):
+                    start = time.perf_counter() - s0
+                    res, wall, cpu = timed_search(setup, level, args.max_cells, **opts)
+            else:
                 res, wall, cpu = timed_search(setup, level, args.max_cells, **opts)
-        else:
-            res, wall, cpu = timed_search(setup, level, args.max_cells, **opts)
-        base = base or wall
-        key = (res.status, res.bound, res.refuted, res.inner_level, res.worst_decrease, res.cells)
-        ref = ref or key
+            runs[name].append((res, wall, cpu, start))
+            print(f"  {run.config.name}: {name} (repeat {rep + 1}): {res.status}, bound {res.bound:.6g}, {wall:.1f} s",
+                  file=sys.stderr)
+    rows, ref = [], None
+    base = statistics.median(w for _, w, _, _ in runs["1 process"])
+    for name, _ in backends:
+        res = runs[name][0][0]
+        keys = {(r.status, r.bound, r.refuted, r.inner_level, r.worst_decrease, r.cells) for r, *_ in runs[name]}
+        ref = ref or next(iter(keys))
+        wall = statistics.median(w for _, w, _, _ in runs[name])
+        cpu = statistics.median(c for _, _, c, _ in runs[name])
+        starts = [s for *_, s in runs[name] if s is not None]
         ball = "holds" if res.inner_level <= min(res.bound, level or INF) else f"fails ({res.inner_level:.4g})"
+        each = " / ".join(f"{w:.1f}" for _, w, _, _ in runs[name])
         rows.append([name, res.backend, res.status, f"{res.bound:.6g}", f"{res.refuted:.6g}", ball, res.cells,
-                     "yes" if key == ref else "NO", f"{wall:.1f}", f"{cpu:.1f}", start, f"{base / wall:.2f}"])
-        print(f"  {run.config.name}: {name}: {res.status}, bound {res.bound:.6g}, {wall:.1f} s", file=sys.stderr)
+                     "yes" if keys == {ref} else "NO", f"{wall:.1f}", each,
+                     f"{cpu:.1f}", f"{statistics.median(starts):.1f}" if starts else "-", f"{base / wall:.2f}"])
     what = f"level {level:g}" if level is not None else "the largest level"
     text = (f"\n### {run.config.name} (`{run_dir}`)\n\n{problem.nx} states; ball r = {r:.4g} ({source}); "
             f"{what}, no time limit, at most {args.max_cells} cells.\n\n")
-    return text + _bench.table(["backend", "ran as", "status", "proven bound", "refuted", "ball image (d)", "cells",
-                                "same", "wall s", "CPU s", "start s", "speed-up"], rows)
+    cols = ["backend", "ran as", "status", "proven bound", "refuted", "ball image (d)", "cells", "same",
+            "wall s (median)", "wall s (each repeat)", "CPU s", "start s", "speed-up"]
+    return text + _bench.table(cols, rows)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -122,6 +137,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="prove this level instead of the largest: one for every run, or one per run in order "
                          "(the double integrator, then PVTOL with --train-epochs)")
     ap.add_argument("--max-cells", type=int, default=2_000_000)
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="run every backend this many times, interleaved; the table gives the medians")
     ap.add_argument("--tiny", action="store_true", help="a smoke run: tiny training sets, few cells")
     ap.add_argument("--workload", choices=("pvtol",), default=None,
                     help=f"pvtol: configs/pvtol.toml trained {PVTOL_EPOCHS} epochs (into --workdir, reused if there), "

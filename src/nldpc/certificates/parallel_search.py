@@ -35,6 +35,7 @@ import dataclasses
 import inspect
 import multiprocessing as mp
 import pickle
+import threading
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -50,59 +51,128 @@ _WORKER: dict = {}  # a pool worker's models, set once by its initializer
 _RAY_HINT = "the ray backend needs Ray: pip install 'nldpc[ray]'"
 
 
-def _shares(rows: int, parts: int, chunk: int = _CHUNK) -> list[tuple[int, int]]:
+def _shares(rows: int, parts: int, chunk: int = _CHUNK, weights: list[float] | None = None) -> list[tuple[int, int]]:
     """``[a, b)`` row ranges of at most ``parts`` contiguous shares of whole ``chunk``-row chunks
-    (the last one takes the partial chunk), as even in chunks as they can be."""
+    (the last one takes the partial chunk), sized in proportion to ``weights`` (default: as even in
+    chunks as they can be); every share has at least one chunk."""
     chunks = -(-rows // chunk)
     k = max(1, min(parts, chunks))
-    cuts = [min(rows, (i * chunks // k) * chunk) for i in range(k + 1)]
+    if weights is None or k < parts:
+        cuts = [i * chunks // k for i in range(k + 1)]
+    else:
+        total, acc, cuts = float(sum(weights)), 0.0, [0]
+        for i, w in enumerate(weights[:-1], start=1):
+            acc += w
+            cuts.append(min(max(round(acc / total * chunks), cuts[-1] + 1), chunks - (k - i)))
+        cuts.append(chunks)
+    cuts = [min(rows, c * chunk) for c in cuts]
     return [(cuts[i], cuts[i + 1]) for i in range(k)]
 
 
-def _bound_share(cl, V, lo: np.ndarray, hi: np.ndarray, points: bool, chunk: int) -> tuple[dict, float]:
-    """A worker's share: its bounds (numpy arrays: what travels) and the CPU seconds they took."""
+def _bound_shares(cl, V, shares: list[tuple[np.ndarray, np.ndarray, bool]], chunk: int) -> tuple[list[dict], float]:
+    """A worker's task: the bounds of each of its shares (numpy arrays: what travels) and the CPU
+    seconds they took."""
     cpu = time.process_time()
-    ev = bound_cells(cl, V, torch.from_numpy(lo), torch.from_numpy(hi), points=points, chunk=chunk)
-    return {k: v.numpy() for k, v in ev.items()}, time.process_time() - cpu
+    out = [{k: v.numpy() for k, v in bound_cells(cl, V, torch.from_numpy(lo), torch.from_numpy(hi), points=points,
+                                                  chunk=chunk).items()} for lo, hi, points in shares]
+    return out, time.process_time() - cpu
 
 
 class _Farm:
-    """Bounds a batch of cells in shares: ``submit(j, lo, hi, points, chunk)`` starts share ``j`` on
-    remote worker ``j`` and returns a handle, ``collect(handle) -> (bounds, cpu)`` waits for it;
-    the last share is bounded here, while the others run. ``cpu``: the workers' CPU seconds."""
+    """Bounds batches of cells in shares: ``submit(j, shares, chunk)`` starts remote worker ``j`` on
+    its list of ``(lo, hi, points)`` shares (one task) and returns a handle, ``collect(handle) ->
+    (bounds, cpu)`` waits for it; the last share of every batch is bounded here, while the others
+    run. ``cpu``: the workers' CPU seconds."""
 
     def __init__(self, cl, V, remote: int, submit: Callable, collect: Callable):
         self.cl, self.V, self.remote = cl, V, remote
         self.submit, self.collect = submit, collect
         self.cpu = 0.0
-        self.batches = 0  # batches dealt out to the workers
+        self.batches = 0  # farm calls dealt out to the workers
+        self.speed = [1.0] * (remote + 1)  # rows per second of each worker and of this process (last)
 
-    def __call__(self, lo: torch.Tensor, hi: torch.Tensor, points: bool, chunk: int = _CHUNK
-                 ) -> dict[str, torch.Tensor]:
-        shares = _shares(lo.shape[0], self.remote + 1, chunk)
-        if len(shares) == 1:
-            return bound_cells(self.cl, self.V, lo, hi, points=points, chunk=chunk)
+    def _learn(self, rows: list[int], seconds: list[float]) -> None:
+        """Update the speeds from one call (a moving average): the next shares are sized by them,
+        so that a worker slowed by its transport or this process by its bookkeeping gets fewer
+        chunks. Only the timing depends on it: every chunk gets the same bits wherever it is bounded."""
+        for j, (r, t) in enumerate(zip(rows, seconds, strict=True)):
+            if r > 0 and t > 0:
+                self.speed[j] = r / t if self.batches == 1 else 0.7 * self.speed[j] + 0.3 * r / t
+
+    def __call__(self, batches: list[tuple[torch.Tensor, torch.Tensor, bool]], chunk: int = _CHUNK
+                 ) -> list[dict[str, torch.Tensor]]:
+        """The bounds of every ``(lo, hi, points)`` batch, as :func:`bound_cells` gives them: each
+        batch cut in chunk-aligned shares, one task per worker for all its shares (one round trip
+        for the lot: the ball's tightening bounds its probe points and its children together)."""
+        cut = [_shares(lo.shape[0], self.remote + 1, chunk, self.speed) for lo, _, _ in batches]
+        if all(len(c) == 1 for c in cut):
+            return [bound_cells(self.cl, self.V, lo, hi, points=pts, chunk=chunk) for lo, hi, pts in batches]
         self.batches += 1
-        lo_np, hi_np = lo.contiguous().numpy(), hi.contiguous().numpy()
-        handles = [self.submit(j, lo_np[a:b], hi_np[a:b], points, chunk) for j, (a, b) in enumerate(shares[:-1])]
-        a, b = shares[-1]
-        here = bound_cells(self.cl, self.V, lo[a:b], hi[a:b], points=points, chunk=chunk)
-        parts = []
-        for h in handles:
-            ev, cpu = self.collect(h)
+        t0 = time.perf_counter()
+        arrays = [(lo.contiguous().numpy(), hi.contiguous().numpy(), pts) for lo, hi, pts in batches]
+        tasks: list[list[tuple[int, tuple]]] = [[] for _ in range(self.remote)]  # worker j: (batch, share)
+        for i, ((lo, hi, pts), c) in enumerate(zip(arrays, cut, strict=True)):
+            for j, (a, b) in enumerate(c[:-1]):
+                tasks[j].append((i, (lo[a:b], hi[a:b], pts)))
+        handles = [(j, self.submit(j, [sh for _, sh in t], chunk)) for j, t in enumerate(tasks) if t]
+        here = [bound_cells(self.cl, self.V, lo[c[-1][0]:c[-1][1]], hi[c[-1][0]:c[-1][1]], points=pts, chunk=chunk)
+                for (lo, hi, pts), c in zip(batches, cut, strict=True)]
+        t_here = time.perf_counter() - t0
+        parts: list[list[dict]] = [[] for _ in batches]
+        took = [0.0] * self.remote
+        for j, h in handles:
+            evs, cpu = self.collect(h)
             self.cpu += cpu
-            parts.append({k: torch.as_tensor(np.array(v)) for k, v in ev.items()})  # Ray's arrays are read-only
-        parts.append(here)
-        return {k: torch.cat([p[k] for p in parts]) for k in here}
+            waited = time.perf_counter() - t0
+            took[j] = waited if waited > t_here + 1e-3 else cpu  # done before this process: its own time
+            for (i, _), ev in zip(tasks[j], evs, strict=True):
+                parts[i].append({k: torch.as_tensor(np.array(v)) for k, v in ev.items()})  # Ray's arrays are read-only
+        rows = [0] * (self.remote + 1)
+        for c in cut:
+            for j, (a, b) in enumerate(c):
+                rows[self.remote if j == len(c) - 1 else j] += b - a
+        self._learn(rows, [*took, t_here])
+        out = []
+        for p, h in zip(parts, here, strict=True):
+            p.append(h)
+            out.append({k: torch.cat([q[k] for q in p]) for k in h})
+        return out
+
+
+def _keep_freed_memory() -> bool:
+    """Have glibc's malloc keep freed memory in this worker process instead of giving it back.
+
+    Bounding a chunk allocates and frees intermediates of a few MB each; a fresh process's malloc
+    serves them with ``mmap`` or trims them off the heap's top on ``free``, so every chunk faults
+    its pages in again: measured on PVTOL, ~25 000 page faults and 0.04-0.08 s of system time per
+    4096 cells, a worker ~1.7 x slower than the calling process whose heap had grown. A fixed mmap
+    threshold (32 MiB, glibc's maximum) and a 1 GiB trim threshold keep them. Worker processes only
+    (this library does not change malloc in the user's process); a no-op off glibc. Returns whether
+    it applied."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+        libc.gnu_get_libc_version  # noqa: B018  (an AttributeError off glibc)
+    except (OSError, AttributeError):
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    return bool(mallopt(M_MMAP_THRESHOLD, 32 * 2**20)) and bool(mallopt(M_TRIM_THRESHOLD, 2**30))
 
 
 def _pool_init(payload: bytes) -> None:
     torch.set_num_threads(1)
+    _keep_freed_memory()
     _WORKER["models"] = pickle.loads(payload)
 
 
-def _pool_share(lo: np.ndarray, hi: np.ndarray, points: bool, chunk: int) -> tuple[dict, float]:
-    return _bound_share(*_WORKER["models"], lo, hi, points, chunk)
+def _ready() -> None:
+    """A no-op task: submitted at the start, it makes the pool start its processes."""
+
+
+def _pool_shares(shares: list, chunk: int) -> tuple[list[dict], float]:
+    return _bound_shares(*_WORKER["models"], shares, chunk)
 
 
 class _RayBounder:
@@ -110,10 +180,11 @@ class _RayBounder:
 
     def __init__(self, models: tuple):
         torch.set_num_threads(1)
+        _keep_freed_memory()
         self.cl, self.V = models
 
-    def bound(self, lo: np.ndarray, hi: np.ndarray, points: bool, chunk: int) -> tuple[dict, float]:
-        return _bound_share(self.cl, self.V, lo, hi, points, chunk)
+    def bound(self, shares: list, chunk: int) -> tuple[list[dict], float]:
+        return _bound_shares(self.cl, self.V, shares, chunk)
 
 
 @contextlib.contextmanager
@@ -222,5 +293,13 @@ def _farm(cl, V, workers: int, ray: str | None) -> Iterator[tuple[_Farm | None, 
         ctx = mp.get_context("spawn")
     with cf.ProcessPoolExecutor(max_workers=workers - 1, mp_context=ctx, initializer=_pool_init,
                                 initargs=(payload,)) as pool:
-        yield (_Farm(cl, V, workers - 1, lambda j, *a: pool.submit(_pool_share, *a), lambda f: f.result()),
-               "process pool", workers)
+        # The pool starts its processes (the forkserver's torch import, ~1.5 s) on a first submit,
+        # which blocks: done on a thread, it overlaps the search's serial start.
+        warm = threading.Thread(target=lambda: [pool.submit(_ready) for _ in range(workers - 1)], daemon=True)
+        warm.start()
+        try:
+            yield (_Farm(cl, V, workers - 1, lambda j, *a: pool.submit(_pool_shares, *a), lambda f: f.result()),
+                   "process pool", workers)
+        finally:
+            warm.join()
+

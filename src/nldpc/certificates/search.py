@@ -156,9 +156,14 @@ class _Search:
         :func:`bound_cells`, on the workers of ``farm`` where one is set (the same chunks, the same bits)."""
         if not points:
             self.cells += lo.shape[0]
-        if self.farm is not None and lo.shape[0] > self.chunk:
-            return self.farm(lo, hi, points, self.chunk)
-        return bound_cells(self.cl, self.V, lo, hi, points=points, chunk=self.chunk)
+        return self.evaluate_many([(lo, hi, points)])[0]
+
+    def evaluate_many(self, batches: list[tuple[torch.Tensor, torch.Tensor, bool]]) -> list[dict[str, torch.Tensor]]:
+        """:meth:`evaluate` of several ``(lo, hi, points)`` batches in one round trip to the farm's
+        workers, each batch bounded as on its own; counts no cells (the caller does)."""
+        if self.farm is not None and any(lo.shape[0] > self.chunk for lo, _, _ in batches):
+            return self.farm(batches, self.chunk)
+        return [bound_cells(self.cl, self.V, lo, hi, points=pts, chunk=self.chunk) for lo, hi, pts in batches]
 
     def keys(self, lo, hi, ev, floor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``(key, inner)`` of each cell (see the module docstring).
@@ -279,33 +284,45 @@ def _tighten_inner(S: _Search, v: torch.Tensor, vf: torch.Tensor, lo: torch.Tens
     """
     if not level < INF:
         return v, vf, lo, hi
+    # The partition lives in buffers with room to grow: each parent is overwritten by its first
+    # child and the second children are appended, so a round costs O(batch), not a copy of all
+    # (up to 10^6 x n) cells as deleting the parents and concatenating did.
+    n = v.numel()
+    buf = [torch.cat([b, b.new_empty(b.shape)]) for b in (v, vf, lo, hi)]  # the caller's tensors stay as they are
     start = S.cells
     while time.perf_counter() < deadline and S.cells - start < max_cells:
+        v, vf, lo, hi = (b[:n] for b in buf)
         bad = (v < level) & (vf > level)
         if not bool(bad.any()):
             break
         idx = torch.nonzero(bad).flatten()
         idx = idx[torch.topk(vf[idx], min(batch, idx.numel())).indices]
-        # Hopeless if some centre has V(x) < level and V(F(x)) > level for certain: no partition helps.
-        centre = 0.5 * (lo[idx] + hi[idx])
-        pt = S.evaluate(centre, centre, points=True)
-        if bool(((pt["V_hi"] < level) & (pt["VF_lo"] > level)).any()):
-            break
         clo, chi, ok = S.split(lo[idx], hi[idx])
         if not bool(ok.any()):
             break
         okk = torch.cat([ok, ok])
         parents = idx[ok]
+        k = parents.numel()
         clo, chi = clo[okk], chi[okk]
-        ev = S.evaluate(clo, chi)
+        # The centres' point bounds and the children's bounds in one round trip to the workers;
+        # the children count only when used.
+        centre = 0.5 * (lo[idx] + hi[idx])
+        pt, ev = S.evaluate_many([(centre, centre, True), (clo, chi, False)])
+        # Hopeless if some centre has V(x) < level and V(F(x)) > level for certain: no partition helps.
+        if bool(((pt["V_hi"] < level) & (pt["VF_lo"] > level)).any()):
+            break
+        S.cells += clo.shape[0]
         # A parent's bounds hold on each child too: keep the tighter of the two.
         cv = torch.maximum(ev["V_lo"], torch.cat([v[parents], v[parents]]))
         cvf = torch.minimum(ev["VF_hi"], torch.cat([vf[parents], vf[parents]]))
-        keep = torch.ones(v.numel(), dtype=torch.bool)
-        keep[parents] = False
-        v, vf = torch.cat([v[keep], cv]), torch.cat([vf[keep], cvf])
-        lo, hi = torch.cat([lo[keep], clo]), torch.cat([hi[keep], chi])
-    return v, vf, lo, hi
+        if n + k > buf[0].shape[0]:
+            cap = max(2 * buf[0].shape[0], n + k)
+            buf = [torch.cat([b[:n], b.new_empty((cap - n, *b.shape[1:]))]) for b in buf]
+        for b, c in zip(buf, (cv, cvf, clo, chi), strict=True):
+            b[parents] = c[:k]
+            b[n:n + k] = c[k:]
+        n += k
+    return tuple(b[:n] for b in buf)
 
 
 @dataclass(eq=False)
