@@ -69,6 +69,59 @@ def test_shares_are_whole_chunks_in_order():
         assert all(b == c and a % _CHUNK == 0 for (a, b), (c, _) in zip(sh, sh[1:], strict=False))
 
 
+def test_weighted_shares_follow_the_speeds_in_whole_chunks():
+    """The farm sizes the shares by each process's measured speed: still whole chunks in order,
+    every share at least one chunk, the weights' proportions up to a chunk."""
+    assert _shares(16 * _CHUNK, 2, weights=[1.0, 1.0]) == _shares(16 * _CHUNK, 2)
+    assert _shares(16 * _CHUNK, 2, weights=[1.0, 3.0]) == [(0, 4 * _CHUNK), (4 * _CHUNK, 16 * _CHUNK)]
+    assert _shares(16 * _CHUNK + 7, 2, weights=[3.0, 1.0]) == [(0, 13 * _CHUNK), (13 * _CHUNK, 16 * _CHUNK + 7)]
+    assert _shares(4 * _CHUNK, 2, weights=[1e-9, 1.0]) == [(0, _CHUNK), (_CHUNK, 4 * _CHUNK)]  # never empty
+    assert _shares(4 * _CHUNK, 2, weights=[1.0, 1e-9]) == [(0, 3 * _CHUNK), (3 * _CHUNK, 4 * _CHUNK)]
+    sh = _shares(9 * _CHUNK, 3, weights=[1.0, 1e-9, 1.0])
+    assert [b - a for a, b in sh] == [4 * _CHUNK, _CHUNK, 4 * _CHUNK]
+    assert _shares(_CHUNK, 2, weights=[1.0, 5.0]) == [(0, _CHUNK)]  # one chunk: bounded here
+
+
+def test_uneven_shares_give_the_same_bits():
+    """Whatever the speeds make of the shares, every chunk is bounded as the serial search bounds it."""
+    cl, Vm, _ = _lqr_loop()
+    g = torch.linspace(-1.0, 1.0, 9, dtype=F64)
+    lo = torch.cartesian_prod(g[:-1], g[:-1])
+    hi = lo + 0.25
+    S = _Search(cl, Vm, LO, HI, exempt=1.0, margin=0.0, input_box=None, state_box=None)
+    S.chunk = 4
+    ref = S.evaluate_many([(lo, hi, False), (lo, lo, True)])
+    with _farm(cl, Vm, 2, None, wait=True) as (farm, _, _):
+        S.farm = farm
+        for speed in ([1.0, 1.0], [1.0, 7.0], [7.0, 1.0]):
+            farm.speed = list(speed)
+            got = S.evaluate_many([(lo, hi, False), (lo, lo, True)])
+            for a, b in zip(ref, got, strict=True):
+                assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+        assert farm.batches == 3 and farm.speed != [7.0, 1.0]  # it measured, and the speeds moved
+
+
+def test_a_worker_still_starting_gets_no_share():
+    """Until ``ready(j)`` says so, the farm bounds everything here (same bits), never waits on worker j."""
+    from nldpc.certificates.parallel_search import _Farm
+
+    cl, Vm, _ = _lqr_loop()
+    lo = torch.rand(40, 2, dtype=F64, generator=torch.Generator().manual_seed(0)) - 0.5
+    hi = lo + 0.01
+    started = []
+
+    def submit(j, *a):
+        raise AssertionError("a share went to a worker that had not started")
+
+    farm = _Farm(cl, Vm, 1, submit, None, ready=lambda j: bool(started))
+    got = farm([(lo, hi, False)], chunk=4)[0]
+    ref = search.bound_cells(cl, Vm, lo, hi, chunk=4)
+    assert farm.batches == 0 and all(torch.equal(got[k], ref[k]) for k in ref)
+    started.append(True)
+    with pytest.raises(AssertionError, match="had not started"):
+        farm([(lo, hi, False)], chunk=4)  # once started, it gets its share
+
+
 def test_process_pool_gives_the_serial_search_for_any_worker_count():
     cl, V, _ = _lqr_loop()
     serial = search_level(cl, V, LO, HI, **KW)
@@ -77,14 +130,14 @@ def test_process_pool_gives_the_serial_search_for_any_worker_count():
     assert one.backend == "serial"
     _same(one, serial)
     for k in (2, 3):
-        r = sharded_search_level(cl, V, LO, HI, workers=k, **KW)
+        r = sharded_search_level(cl, V, LO, HI, workers=k, wait_for_workers=True, **KW)
         assert r.backend == "process pool" and r.workers == k and r.worker_cpu > 0
         _same(r, serial)
     # Stopped by a cell limit: still the serial search's partial result (no timing in it).
     kw = {**KW, "max_cells": 900}
     part = search_level(cl, V, LO, HI, **kw)
     assert part.status == "cell_limit"
-    _same(sharded_search_level(cl, V, LO, HI, workers=2, **kw), part)
+    _same(sharded_search_level(cl, V, LO, HI, workers=2, wait_for_workers=True, **kw), part)
 
 
 def test_ball_tightening_is_the_same_with_one_and_two_workers():
@@ -96,7 +149,7 @@ def test_ball_tightening_is_the_same_with_one_and_two_workers():
     hi = lo + 0.25
     runs = []
     for workers in (1, 2):
-        with _farm(cl, Vm, workers, None) if workers > 1 else _no_farm() as (farm, _, _):
+        with _farm(cl, Vm, workers, None, wait=True) if workers > 1 else _no_farm() as (farm, _, _):
             S = _Search(cl, Vm, LO, HI, exempt=1.0, margin=0.0, input_box=None, state_box=None)
             S.farm, S.chunk = farm, 4
             ev = S.evaluate(lo, hi)
@@ -133,7 +186,7 @@ def test_destabilizing_policy_is_refuted_with_every_worker_count():
     serial = search_level(cl, V, LO, HI, **kw)
     assert serial.refuted < 0.02 and serial.status == "converged"
     for k in (2, 3):
-        r = sharded_search_level(cl, V, LO, HI, workers=k, **kw)
+        r = sharded_search_level(cl, V, LO, HI, workers=k, wait_for_workers=True, **kw)
         assert r.backend == "process pool" and r.worker_cpu > 0
         _same(r, serial)
         x = np.array(r.counterexamples[0].x)  # a true violation of the decrease, checked directly
@@ -186,7 +239,7 @@ def test_local_ray_cluster_gives_the_serial_level():
     serial = search_level(cl, V, LO, HI, **KW)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
-        r = sharded_search_level(cl, V, LO, HI, workers=2, ray="local", **KW)
+        r = sharded_search_level(cl, V, LO, HI, workers=2, ray="local", wait_for_workers=True, **KW)
     assert not ray.is_initialized()  # the cluster it started is shut down
     assert r.backend == "ray" and r.workers == 2 and r.worker_cpu > 0
     _same(r, serial)

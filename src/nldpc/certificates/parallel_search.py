@@ -3,9 +3,10 @@
 :func:`sharded_search_level` runs the serial search (:func:`~nldpc.certificates.search.search_level`:
 the same rounds, the same frontier, the same ball tightening for condition (d)) in this process,
 and hands every large batch of cells it bounds (the children of a round, the ball's cells split by
-the tightening, the probes) to a :class:`_Farm`: the batch is cut into contiguous shares of whole
-``_CHUNK``-row chunks, ``workers - 1`` long-lived workers bound one share each while this process
-bounds the last, and the shares are joined in order. :func:`~nldpc.certificates.search.bound_cells`
+the tightening together with their probe points, the probes) to a :class:`_Farm`: the batch is cut
+into contiguous shares of whole ``_CHUNK``-row chunks, sized by each process's measured speed,
+``workers - 1`` long-lived workers bound one share each while this process bounds the last, and
+the shares are joined in order. :func:`~nldpc.certificates.search.bound_cells`
 bounds every chunk on its own, so each cell gets the very bits the serial search gives it: the
 sharded search *is* the serial search (cells, levels, counterexamples, ball image, status under a
 cell limit), whatever the number of workers; only a wall-clock ``time_limit`` can stop it at
@@ -84,9 +85,11 @@ class _Farm:
     (bounds, cpu)`` waits for it; the last share of every batch is bounded here, while the others
     run. ``cpu``: the workers' CPU seconds."""
 
-    def __init__(self, cl, V, remote: int, submit: Callable, collect: Callable):
+    def __init__(self, cl, V, remote: int, submit: Callable, collect: Callable, ready: Callable | None = None):
         self.cl, self.V, self.remote = cl, V, remote
         self.submit, self.collect = submit, collect
+        self._ready = ready  # ready(j): has worker j started (non-blocking); None: all have
+        self.started = [ready is None] * remote
         self.cpu = 0.0
         self.batches = 0  # farm calls dealt out to the workers
         self.speed = [1.0] * (remote + 1)  # rows per second of each worker and of this process (last)
@@ -104,7 +107,12 @@ class _Farm:
         """The bounds of every ``(lo, hi, points)`` batch, as :func:`bound_cells` gives them: each
         batch cut in chunk-aligned shares, one task per worker for all its shares (one round trip
         for the lot: the ball's tightening bounds its probe points and its children together)."""
-        cut = [_shares(lo.shape[0], self.remote + 1, chunk, self.speed) for lo, _, _ in batches]
+        # A worker still starting (its torch import, the models) gets no share yet: this process
+        # bounds its chunks meanwhile, to the same bits.
+        self.started = [ok or bool(self._ready(j)) for j, ok in enumerate(self.started)]
+        up = [j for j, ok in enumerate(self.started) if ok]
+        speed = [self.speed[j] for j in up] + [self.speed[-1]]
+        cut = [_shares(lo.shape[0], len(up) + 1, chunk, speed) for lo, _, _ in batches]
         if all(len(c) == 1 for c in cut):
             return [bound_cells(self.cl, self.V, lo, hi, points=pts, chunk=chunk) for lo, hi, pts in batches]
         self.batches += 1
@@ -112,7 +120,7 @@ class _Farm:
         arrays = [(lo.contiguous().numpy(), hi.contiguous().numpy(), pts) for lo, hi, pts in batches]
         tasks: list[list[tuple[int, tuple]]] = [[] for _ in range(self.remote)]  # worker j: (batch, share)
         for i, ((lo, hi, pts), c) in enumerate(zip(arrays, cut, strict=True)):
-            for j, (a, b) in enumerate(c[:-1]):
+            for j, (a, b) in zip(up, c[:-1], strict=False):
                 tasks[j].append((i, (lo[a:b], hi[a:b], pts)))
         handles = [(j, self.submit(j, [sh for _, sh in t], chunk)) for j, t in enumerate(tasks) if t]
         here = [bound_cells(self.cl, self.V, lo[c[-1][0]:c[-1][1]], hi[c[-1][0]:c[-1][1]], points=pts, chunk=chunk)
@@ -129,8 +137,8 @@ class _Farm:
                 parts[i].append({k: torch.as_tensor(np.array(v)) for k, v in ev.items()})  # Ray's arrays are read-only
         rows = [0] * (self.remote + 1)
         for c in cut:
-            for j, (a, b) in enumerate(c):
-                rows[self.remote if j == len(c) - 1 else j] += b - a
+            for j, (a, b) in zip([*up[:len(c) - 1], self.remote], c, strict=True):
+                rows[j] += b - a
         self._learn(rows, [*took, t_here])
         out = []
         for p, h in zip(parts, here, strict=True):
@@ -183,6 +191,9 @@ class _RayBounder:
         _keep_freed_memory()
         self.cl, self.V = models
 
+    def ready(self) -> None:
+        """Returns once the actor has started (its models loaded)."""
+
     def bound(self, shares: list, chunk: int) -> tuple[list[dict], float]:
         return _bound_shares(self.cl, self.V, shares, chunk)
 
@@ -227,7 +238,7 @@ _SEARCH_DEFAULTS = {k: v.default for k, v in inspect.signature(search_level).par
 
 
 def sharded_search_level(cl, V, lo, hi, *, workers: int = 1, ray: str | None = None, progress=None,
-                         **kwargs) -> SearchResult:
+                         wait_for_workers: bool = False, **kwargs) -> SearchResult:
     """:func:`~nldpc.certificates.search.search_level` with its cells bounded on ``workers`` processes
     (see the module docstring): the same result, cell for cell.
 
@@ -243,6 +254,10 @@ def sharded_search_level(cl, V, lo, hi, *, workers: int = 1, ray: str | None = N
         The workers as Ray actors: ``"auto"`` (a running cluster, else a new local one),
         ``"local"`` (a new local cluster with ``workers`` CPUs) or a cluster address. Needs the
         ``ray`` extra.
+    wait_for_workers : bool, keyword-only
+        ``False`` (default): until a worker has started (its torch import and models, a second or
+        more), this process bounds its shares itself; ``True``: every batch waits for the workers
+        (tests use it so that a small search reaches them). The result is the same either way.
 
     Returns
     -------
@@ -252,7 +267,7 @@ def sharded_search_level(cl, V, lo, hi, *, workers: int = 1, ray: str | None = N
     check_workers(workers, ray)
     if workers == 1 and ray is None:
         return search_level(cl, V, lo, hi, progress=progress, **kwargs)
-    with _farm(cl, V, workers, ray) as (farm, backend, used):
+    with _farm(cl, V, workers, ray, wait=wait_for_workers) as (farm, backend, used):
         S, fr, t0, opts, inner_time = _start(cl, V, lo, hi, **{"input_box": None, "state_box": None,
                                                                **_SEARCH_DEFAULTS, **kwargs}, farm=farm)
         status = _refine(S, fr, t0=t0, progress=progress, **opts)
@@ -261,8 +276,9 @@ def sharded_search_level(cl, V, lo, hi, *, workers: int = 1, ray: str | None = N
 
 
 @contextlib.contextmanager
-def _farm(cl, V, workers: int, ray: str | None) -> Iterator[tuple[_Farm | None, str, int]]:
-    """``(farm, backend, workers)`` for the block: the workers started, and stopped after it."""
+def _farm(cl, V, workers: int, ray: str | None, *, wait: bool = False) -> Iterator[tuple[_Farm | None, str, int]]:
+    """``(farm, backend, workers)`` for the block: the workers started, and stopped after it; with
+    ``wait``, the farm's first batch waits for them to start instead of bounding without them."""
     if ray is not None:
         with ray_session(ray, workers) as rt:
             if workers == 1:
@@ -272,8 +288,11 @@ def _farm(cl, V, workers: int, ray: str | None) -> Iterator[tuple[_Farm | None, 
                 return
             models = rt.put((cl, V))  # once: every actor gets it from the object store
             actors = [rt.remote(num_cpus=1)(_RayBounder).remote(models) for _ in range(workers - 1)]
+            pings = [a.ready.remote() for a in actors]
             try:
-                yield (_Farm(cl, V, workers - 1, lambda j, *a: actors[j].bound.remote(*a), rt.get), "ray", workers)
+                yield (_Farm(cl, V, workers - 1, lambda j, *a: actors[j].bound.remote(*a), rt.get,
+                             ready=None if wait else lambda j: bool(rt.wait([pings[j]], timeout=0)[0])), "ray",
+                       workers)
             finally:
                 for a in actors:
                     rt.kill(a)
@@ -295,11 +314,14 @@ def _farm(cl, V, workers: int, ray: str | None) -> Iterator[tuple[_Farm | None, 
                                 initargs=(payload,)) as pool:
         # The pool starts its processes (the forkserver's torch import, ~1.5 s) on a first submit,
         # which blocks: done on a thread, it overlaps the search's serial start.
-        warm = threading.Thread(target=lambda: [pool.submit(_ready) for _ in range(workers - 1)], daemon=True)
+        pings: list[cf.Future] = []
+        warm = threading.Thread(target=lambda: pings.extend(pool.submit(_ready) for _ in range(workers - 1)),
+                                daemon=True)
         warm.start()
         try:
-            yield (_Farm(cl, V, workers - 1, lambda j, *a: pool.submit(_pool_shares, *a), lambda f: f.result()),
-                   "process pool", workers)
+            yield (_Farm(cl, V, workers - 1, lambda j, *a: pool.submit(_pool_shares, *a), lambda f: f.result(),
+                         ready=None if wait else lambda j: len(pings) > j and pings[j].done()), "process pool",
+                   workers)
         finally:
             warm.join()
 
