@@ -51,7 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench  # noqa: E402
 
 import nldpc  # noqa: E402
-from nldpc.certificates.parallel_search import ray_session, sharded_search_level  # noqa: E402
+from nldpc.certificates.parallel_search import keep_freed_memory, ray_session, sharded_search_level  # noqa: E402
 from nldpc.certificates.verify import _input_mode, _setup  # noqa: E402
 from nldpc.run.config import with_overrides  # noqa: E402
 
@@ -146,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    keep_freed_memory()  # as `nldpc certify` does: the workers do it too
     if args.tiny:
         args.train_epochs, args.max_cells = args.train_epochs or 3, min(args.max_cells, 20_000)
     runs = list(args.run or [])

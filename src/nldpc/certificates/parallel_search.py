@@ -147,16 +147,16 @@ class _Farm:
         return out
 
 
-def _keep_freed_memory() -> bool:
+def keep_freed_memory() -> bool:
     """Have glibc's malloc keep freed memory in this worker process instead of giving it back.
 
     Bounding a chunk allocates and frees intermediates of a few MB each; a fresh process's malloc
     serves them with ``mmap`` or trims them off the heap's top on ``free``, so every chunk faults
     its pages in again: measured on PVTOL, ~25 000 page faults and 0.04-0.08 s of system time per
     4096 cells, a worker ~1.7 x slower than the calling process whose heap had grown. A fixed mmap
-    threshold (32 MiB, glibc's maximum) and a 1 GiB trim threshold keep them. Worker processes only
-    (this library does not change malloc in the user's process); a no-op off glibc. Returns whether
-    it applied."""
+    threshold (32 MiB, glibc's maximum) and a 1 GiB trim threshold keep them. Called in the worker
+    processes and by the command line (``nldpc certify``), which own their processes; the library
+    never calls it in the user's process. A no-op off glibc. Returns whether it applied."""
     try:
         import ctypes
 
@@ -171,7 +171,7 @@ def _keep_freed_memory() -> bool:
 
 def _pool_init(payload: bytes) -> None:
     torch.set_num_threads(1)
-    _keep_freed_memory()
+    keep_freed_memory()
     _WORKER["models"] = pickle.loads(payload)
 
 
@@ -188,7 +188,7 @@ class _RayBounder:
 
     def __init__(self, models: tuple):
         torch.set_num_threads(1)
-        _keep_freed_memory()
+        keep_freed_memory()
         self.cl, self.V = models
 
     def ready(self) -> None:

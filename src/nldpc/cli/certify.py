@@ -89,8 +89,10 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from ..certificates.certify import certify_run
+    from ..certificates.parallel_search import keep_freed_memory
     from ..training.progress import SearchProgress
 
+    keep_freed_memory()  # this process is ours: no page faults per bounded chunk (see its docstring)
     try:
         report = certify_run(
             load_run(args), m=args.m, delta=args.delta, steps=args.steps, distribution=args.distribution,
