@@ -165,6 +165,30 @@ def test_ball_tightening_is_the_same_with_one_and_two_workers():
     assert float(serial[1][meet].max()) <= 9.0  # tightened until the image fits the level
 
 
+def test_ball_tightening_partitions_its_cells_and_leaves_the_callers_tensors():
+    """The tightening refines in place (parents overwritten by a child, the other appended): the result
+    is still a partition of the cells it was given (same total volume, every cell inside one of them,
+    bounds no looser than the parent's), and the tensors passed in are not modified."""
+    cl, Vm, _ = _lqr_loop()
+    g = torch.linspace(-1.0, 1.0, 5, dtype=F64)
+    lo = torch.cartesian_prod(g[:-1], g[:-1])
+    hi = lo + 0.5
+    S = _Search(cl, Vm, LO, HI, exempt=1.0, margin=0.0, input_box=None, state_box=None)
+    S.chunk = 4
+    ev = S.evaluate(lo, hi)
+    args = (ev["V_lo"], ev["VF_hi"], lo, hi)
+    before = [a.clone() for a in args]
+    v, vf, clo, chi = _tighten_inner(S, *args, 9.0, deadline=float("inf"), batch=5)
+    assert all(torch.equal(a, b) for a, b in zip(args, before, strict=True))
+    assert clo.shape[0] > 2 * lo.shape[0]  # it refined past the buffer first allocated (2 n rows): it grew
+    assert torch.isclose((chi - clo).prod(1).sum(), (hi - lo).prod(1).sum(), rtol=1e-12)
+    inside = ((clo[:, None, :] >= lo[None]) & (chi[:, None, :] <= hi[None])).all(2)
+    assert bool((inside.sum(1) == 1).all())
+    parent = inside.float().argmax(1)
+    assert bool((v >= ev["V_lo"][parent]).all()) and bool((vf <= ev["VF_hi"][parent]).all())
+    assert float(vf[v < 9.0].max()) <= 9.0
+
+
 @contextlib.contextmanager
 def _no_farm():
     yield None, "serial", 1

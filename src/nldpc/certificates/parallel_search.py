@@ -93,6 +93,7 @@ class _Farm:
         self.cpu = 0.0
         self.batches = 0  # farm calls dealt out to the workers
         self.speed = [1.0] * (remote + 1)  # rows per second of each worker and of this process (last)
+        self._measured = [False] * (remote + 1)
 
     def _learn(self, rows: list[int], seconds: list[float]) -> None:
         """Update the speeds from one call (a moving average): the next shares are sized by them,
@@ -100,7 +101,8 @@ class _Farm:
         chunks. Only the timing depends on it: every chunk gets the same bits wherever it is bounded."""
         for j, (r, t) in enumerate(zip(rows, seconds, strict=True)):
             if r > 0 and t > 0:
-                self.speed[j] = r / t if self.batches == 1 else 0.7 * self.speed[j] + 0.3 * r / t
+                self.speed[j] = 0.7 * self.speed[j] + 0.3 * r / t if self._measured[j] else r / t
+                self._measured[j] = True
 
     def __call__(self, batches: list[tuple[torch.Tensor, torch.Tensor, bool]], chunk: int = _CHUNK
                  ) -> list[dict[str, torch.Tensor]]:
