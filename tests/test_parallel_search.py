@@ -82,14 +82,20 @@ def test_weighted_shares_follow_the_speeds_in_whole_chunks():
     assert _shares(_CHUNK, 2, weights=[1.0, 5.0]) == [(0, _CHUNK)]  # one chunk: bounded here
 
 
-def test_uneven_shares_give_the_same_bits():
-    """Whatever the speeds make of the shares, every chunk is bounded as the serial search bounds it."""
+def _ball_grid(k: int):
+    """A search on the clipped LQR loop (chunks of 4 cells) and the ball |x| <= 1 in k x k cells."""
     cl, Vm, _ = _lqr_loop()
-    g = torch.linspace(-1.0, 1.0, 9, dtype=F64)
+    g = torch.linspace(-1.0, 1.0, k + 1, dtype=F64)
     lo = torch.cartesian_prod(g[:-1], g[:-1])
-    hi = lo + 0.25
     S = _Search(cl, Vm, LO, HI, exempt=1.0, margin=0.0, input_box=None, state_box=None)
     S.chunk = 4
+    return S, lo, lo + 2.0 / k
+
+
+def test_uneven_shares_give_the_same_bits():
+    """Whatever the speeds make of the shares, every chunk is bounded as the serial search bounds it."""
+    S, lo, hi = _ball_grid(8)
+    cl, Vm = S.cl, S.V
     ref = S.evaluate_many([(lo, hi, False), (lo, lo, True)])
     with _farm(cl, Vm, 2, None, wait=True) as (farm, _, _):
         S.farm = farm
@@ -169,12 +175,7 @@ def test_ball_tightening_partitions_its_cells_and_leaves_the_callers_tensors():
     """The tightening refines in place (parents overwritten by a child, the other appended): the result
     is still a partition of the cells it was given (same total volume, every cell inside one of them,
     bounds no looser than the parent's), and the tensors passed in are not modified."""
-    cl, Vm, _ = _lqr_loop()
-    g = torch.linspace(-1.0, 1.0, 5, dtype=F64)
-    lo = torch.cartesian_prod(g[:-1], g[:-1])
-    hi = lo + 0.5
-    S = _Search(cl, Vm, LO, HI, exempt=1.0, margin=0.0, input_box=None, state_box=None)
-    S.chunk = 4
+    S, lo, hi = _ball_grid(4)
     ev = S.evaluate(lo, hi)
     args = (ev["V_lo"], ev["VF_hi"], lo, hi)
     before = [a.clone() for a in args]
