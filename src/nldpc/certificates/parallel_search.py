@@ -121,9 +121,12 @@ class _Farm:
         t0 = time.perf_counter()
         arrays = [(lo.contiguous().numpy(), hi.contiguous().numpy(), pts) for lo, hi, pts in batches]
         tasks: list[list[tuple[int, tuple]]] = [[] for _ in range(self.remote)]  # worker j: (batch, share)
+        rows = [0] * (self.remote + 1)  # rows of each worker and of this process (last), for the speeds
         for i, ((lo, hi, pts), c) in enumerate(zip(arrays, cut, strict=True)):
             for j, (a, b) in zip(up, c[:-1], strict=False):
                 tasks[j].append((i, (lo[a:b], hi[a:b], pts)))
+                rows[j] += b - a
+            rows[-1] += c[-1][1] - c[-1][0]
         handles = [(j, self.submit(j, [sh for _, sh in t], chunk)) for j, t in enumerate(tasks) if t]
         here = [bound_cells(self.cl, self.V, lo[c[-1][0]:c[-1][1]], hi[c[-1][0]:c[-1][1]], points=pts, chunk=chunk)
                 for (lo, hi, pts), c in zip(batches, cut, strict=True)]
@@ -137,10 +140,6 @@ class _Farm:
             took[j] = waited if waited > t_here + 1e-3 else cpu  # done before this process: its own time
             for (i, _), ev in zip(tasks[j], evs, strict=True):
                 parts[i].append({k: torch.as_tensor(np.array(v)) for k, v in ev.items()})  # Ray's arrays are read-only
-        rows = [0] * (self.remote + 1)
-        for c in cut:
-            for j, (a, b) in zip([*up[:len(c) - 1], self.remote], c, strict=True):
-                rows[j] += b - a
         self._learn(rows, [*took, t_here])
         out = []
         for p, h in zip(parts, here, strict=True):
