@@ -104,16 +104,15 @@ def bench_run(run_dir: str, level: float | None, args) -> str:
             print(f"  {run.config.name}: {name} (repeat {rep + 1}): {res.status}, bound {res.bound:.6g}, {wall:.1f} s",
                   file=sys.stderr)
     rows, ref = [], None
-    base = statistics.median(w for _, w, _, _ in runs["1 process"])
+    base = statistics.median(w for _, w, _, _ in runs["1 process"])  # the speed-ups' reference
     for name, _ in backends:
         res = runs[name][0][0]
         keys = {(r.status, r.bound, r.refuted, r.inner_level, r.worst_decrease, r.cells) for r, *_ in runs[name]}
         ref = ref or next(iter(keys))
-        wall = statistics.median(w for _, w, _, _ in runs[name])
-        cpu = statistics.median(c for _, _, c, _ in runs[name])
-        starts = [s for *_, s in runs[name] if s is not None]
+        _, walls, cpus, starts = zip(*runs[name], strict=True)
+        wall, cpu, each = statistics.median(walls), statistics.median(cpus), " / ".join(f"{w:.1f}" for w in walls)
+        starts = [s for s in starts if s is not None]
         ball = "holds" if res.inner_level <= min(res.bound, level or INF) else f"fails ({res.inner_level:.4g})"
-        each = " / ".join(f"{w:.1f}" for _, w, _, _ in runs[name])
         rows.append([name, res.backend, res.status, f"{res.bound:.6g}", f"{res.refuted:.6g}", ball, res.cells,
                      "yes" if keys == {ref} else "NO", f"{wall:.1f}", each,
                      f"{cpu:.1f}", f"{statistics.median(starts):.1f}" if starts else "-", f"{base / wall:.2f}"])
