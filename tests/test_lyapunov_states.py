@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -58,3 +60,15 @@ def test_run_with_a_refinement_region_records_the_extra_states(tmp_path):
     run = nldpc.train_run(cfg, tmp_path / "run", progress=False)
     extra = run.info["training"]["lyapunov_extra_states"]
     assert 0 < extra <= 200
+
+
+def test_converging_states_of_a_float64_policy(di_problem):
+    """A policy trained in float64 (``torch.set_default_dtype``) gets float64 states: the draw
+    used to be rounded to float32 whatever the policy, and its rollout then failed (dtype mismatch)."""
+    pol = _lqr_policy(di_problem).double()
+    plant = nldpc.LinearPlant(DI_A, DI_B).double()
+    problem = dataclasses.replace(di_problem, plant=plant)
+    kept = converging_states(problem, pol, region=10.0, count=500, steps=60, seed=1)
+    assert kept.dtype == torch.float64 and 0 < kept.shape[0] < 500
+    single = converging_states(di_problem, _lqr_policy(di_problem), region=10.0, count=500, steps=60, seed=1)
+    assert single.dtype == torch.float32 and torch.equal(single, kept.float())  # the same draw, the same verdicts

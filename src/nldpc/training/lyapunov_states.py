@@ -51,7 +51,8 @@ def converging_states(
     Returns
     -------
     Tensor, shape (kept, nx)
-        ``kept <= count``; dtype of the plant's matrices (float32 by default).
+        ``kept <= count``; drawn in float64 and rounded to the dtype of the policy's parameters
+        (float32 by default).
     """
     nx = problem.nx
     if isinstance(region, Box):
@@ -71,8 +72,9 @@ def converging_states(
         lo = torch.maximum(lo, box.lower.double().cpu())
         hi = torch.minimum(hi, box.upper.double().cpu())
     gen = torch.Generator().manual_seed(int(seed))
-    x0 = (lo + (hi - lo) * torch.rand(count, nx, generator=gen, dtype=torch.float64)).float()
-    device = next(iter(policy.parameters()), x0).device
+    x0 = lo + (hi - lo) * torch.rand(count, nx, generator=gen, dtype=torch.float64)
+    like = next(iter(policy.parameters()), x0.float())  # a float64 policy (trained in float64) gets float64 states
+    x0, device = x0.to(like.dtype), like.device
     with torch.no_grad():
         traj = closed_loop(problem.plant, policy, x0.to(device), steps)
         ok = problem.state_set.contains(traj.x, tol=0.0).all(1) & (traj.x[:, -1].norm(dim=-1) < tol)
