@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -79,3 +81,45 @@ def test_quadratic_lyapunov():
         nldpc.QuadraticLyapunov(2, P=-P)
     learned = nldpc.QuadraticLyapunov(3)
     assert torch.linalg.eigvalsh(learned.P.detach()).min() > 0
+
+
+def test_init_scale_starts_the_kinks_inside_a_small_region():
+    """On a region of maglev's size (|x_1| <= 0.003, |x_2| <= 0.05) the default draw puts the
+    first layer's kinks at |x| ~ 1, outside it; drawn for that scale, most of them cross it
+    (a unit's kink W x + b = 0 meets the box iff |b| < sum_j |W_j| s_j)."""
+    s = torch.tensor([0.003, 0.05])
+    torch.manual_seed(3)
+    plain = nldpc.ICNNLyapunov(2, layers=4, width=32, offset="tangent")
+    torch.manual_seed(3)
+    scaled = nldpc.ICNNLyapunov(2, layers=4, width=32, offset="tangent", init_scale=s.tolist())
+    for a, b in zip(plain.W, scaled.W, strict=True):  # the same draw, the weights of x divided by the scale
+        assert torch.allclose(b.weight, a.weight / s[None, :]) and torch.equal(a.bias, b.bias)
+
+    def crossing(V):
+        lin = V.W[0]
+        return float((lin.bias.abs() < (lin.weight.abs() * s).sum(1)).float().mean())
+
+    assert crossing(plain) < 0.1 and crossing(scaled) > 0.5, (crossing(plain), crossing(scaled))
+    nldpc.describe_lyapunov(scaled)  # an ordinary ICNN for the verifier and the exporters
+    with pytest.raises(ValueError, match="lyapunov.init_scale"):
+        nldpc.ICNNLyapunov(2, init_scale=[1.0, 0.0])
+    with pytest.raises(ValueError, match="lyapunov.init_scale"):
+        nldpc.ICNNLyapunov(2, init_scale=[1.0])
+
+
+def test_config_init_scale_region_scales_the_draw_by_the_region():
+    from conftest import tiny_config_dict
+    from nldpc.run.build import build_lyapunov, build_problem
+
+    cfg = nldpc.config_from_dict(tiny_config_dict(lyapunov={"type": "icnn", "init_scale": "region"}))
+    problem = build_problem(cfg)
+    torch.manual_seed(0)
+    V = build_lyapunov(cfg, problem)
+    torch.manual_seed(0)
+    ref = build_lyapunov(dataclasses.replace(cfg, lyapunov=dataclasses.replace(cfg.lyapunov, init_scale="none")),
+                         problem)
+    half = torch.maximum(torch.as_tensor(problem.initial_states.low).abs(),
+                         torch.as_tensor(problem.initial_states.high).abs())
+    assert torch.allclose(V.W[0].weight, ref.W[0].weight / half[None, :].to(ref.W[0].weight))
+    with pytest.raises(nldpc.ConfigError, match="lyapunov.init_scale"):
+        nldpc.config_from_dict(tiny_config_dict(lyapunov={"init_scale": "box"}))

@@ -42,7 +42,20 @@ def test_selection_prices_every_epoch_the_same_and_restore_resumes(di_problem):
     assert other.restore(m.log_items()).Q_h == pytest.approx(m.problem().Q_h)
 
 
+def test_only_the_chosen_terms_adapt(di_problem):
+    m = DualAscent(di_problem, rate=0.1, max_factor=10.0, terms=("state", "input"))
+    for _ in range(5):
+        p = m.update(_dev(state=1e-3, lyapunov=0.5, inp=1e-3))
+    assert p.Q_h == pytest.approx(10.0 * math.exp(0.5)) and p.Q_g == pytest.approx(100.0 * math.exp(0.5))
+    assert p.Q_V == 2.0  # violated on every epoch, yet fixed
+    assert m.log_items()["w_Q_V"] == 2.0
+    # Model selection still prices every term at the ceiling.
+    assert m.score(_dev(lyapunov=0.1)) == pytest.approx(1.0 + 10.0 * 2.0 * 0.1)
+
+
 def test_bad_options_are_refused(di_problem):
+    with pytest.raises(ValueError, match="DualAscent terms"):
+        DualAscent(di_problem, terms=("state", "decrease"))
     with pytest.raises(ValueError, match="multiplier_rate"):
         DualAscent(di_problem, rate=0.0)
     with pytest.raises(ValueError, match="multiplier_max"):
@@ -77,3 +90,19 @@ def test_a_resumed_run_continues_with_the_adapted_weights(tmp_path, one_thread):
         [r["dev"]["w_Q_h"] for r in log_whole]
     for a, b in zip(whole.policy.state_dict().values(), resumed.policy.state_dict().values(), strict=True):
         assert torch.equal(a, b)
+
+
+def test_constraints_mode_keeps_q_v_through_a_run(tmp_path, one_thread):
+    """``training.multipliers = "constraints"``: Q_h adapts during the run, Q_V stays as configured."""
+    import nldpc
+    from conftest import tiny_config_dict
+    from nldpc.run.checkpoint import read_log
+
+    data = tiny_config_dict(constraints={"x_min": -2.2, "x_max": 2.2},
+                            training={"epochs": 6, "multipliers": "constraints", "multiplier_rate": 0.3})
+    cfg = nldpc.config_from_dict(data)
+    nldpc.train_run(cfg, tmp_path / "run", progress=False)
+    log = read_log(tmp_path / "run" / "train_log.jsonl")
+    assert log[-1]["dev"]["w_Q_h"] > cfg.objective.Q_h  # it did adapt
+    assert {r["dev"]["w_Q_V"] for r in log} == {cfg.objective.Q_V}
+    assert any(r["dev"]["lyapunov"] > 1e-2 for r in log)  # though violated (dual ascent would have grown it)

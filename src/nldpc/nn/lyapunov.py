@@ -64,6 +64,14 @@ class ICNNLyapunov(torch.nn.Module):
         at the origin as well, ``g(x) - g(0) - grad g(0)' x``: still convex, and ``>= 0`` by
         convexity, so the origin is the minimum of the learned part too; without it, ``V``
         near the origin is ``eps ||x||^2`` on a half-space and the decrease fails there.
+    init_scale : array_like, shape (nx,), optional, keyword-only
+        Typical size of each state: the weights of ``x`` in every layer are drawn for inputs of
+        that size (divided by it), so that the units' kinks start inside the region the states
+        live in instead of at ``|x| ~ 1``. Initialisation only; the function class, and what
+        the verifier and the exporters read, are unchanged. Without it, on a problem whose
+        states are small (the maglev gap, ``|x_1| <= 0.003``) the whole region lies in the one
+        cell around the origin where the learned part vanishes (tangent offset) and
+        ``V = eps ||x||^2``, which decreases only if the closed loop contracts ``||x||``.
 
     Notes
     -----
@@ -81,6 +89,7 @@ class ICNNLyapunov(torch.nn.Module):
         eps: float = 1e-3,
         smooth_d: float = 0.1,
         offset: str = "value",
+        init_scale=None,
     ) -> None:
         super().__init__()
         if offset not in ("value", "tangent"):
@@ -112,6 +121,14 @@ class ICNNLyapunov(torch.nn.Module):
             bound = 1.0 / math.sqrt(self.nx)
             torch.nn.init.uniform_(lin.weight, -bound, bound)
             torch.nn.init.uniform_(lin.bias, -bound, bound)
+        if init_scale is not None:  # initialisation only: the weights are what they are afterwards
+            scale = torch.as_tensor(np.asarray(init_scale, float))
+            if scale.shape != (self.nx,) or not bool(torch.isfinite(scale).all() and (scale > 0).all()):
+                raise ValueError(f"lyapunov.init_scale: expected {self.nx} finite positive numbers, got "
+                                 f"{np.asarray(init_scale).tolist()!r}")
+            with torch.no_grad():
+                for lin in self.W:
+                    lin.weight.div_(scale.to(lin.weight)[None, :])
 
     def U(self, i: int) -> torch.Tensor:
         """Non-negative weight ``U_{i+1}`` from hidden layer ``i`` to ``i+1``."""

@@ -153,14 +153,7 @@ def build_policy(cfg: ExperimentConfig, problem: ControlProblem) -> MLPPolicy:
         if not torch.isfinite(scale).all():
             raise ConfigError("policy.input_scale = 'state_box' needs finite state bounds")
     elif pc.input_scale == "region":
-        dist = problem.initial_states
-        if isinstance(dist, UniformStates):
-            scale = torch.maximum(torch.as_tensor(dist.low).abs(), torch.as_tensor(dist.high).abs())
-        else:
-            scale = 3 * torch.as_tensor(dist.scale).abs()
-        if not bool((scale > 0).all()):
-            raise ConfigError("policy.input_scale = 'region': the region of initial states must have a "
-                              f"non-zero extent in every state, got {scale.tolist()}")
+        scale = _region_scale(problem, "policy.input_scale = 'region'")
     sat_box = problem.input_set if pc.saturation != "none" else None
     try:
         return MLPPolicy(
@@ -173,12 +166,26 @@ def build_policy(cfg: ExperimentConfig, problem: ControlProblem) -> MLPPolicy:
         raise ConfigError(str(exc)) from None
 
 
+def _region_scale(problem: ControlProblem, where: str) -> torch.Tensor:
+    """Half-widths of the region of initial states (``3 sigma`` of a normal one), shape ``(nx,)``."""
+    dist = problem.initial_states
+    if isinstance(dist, UniformStates):
+        scale = torch.maximum(torch.as_tensor(dist.low).abs(), torch.as_tensor(dist.high).abs())
+    else:
+        scale = 3 * torch.as_tensor(dist.scale).abs()
+    if not bool((scale > 0).all()):
+        raise ConfigError(f"{where}: the region of initial states must have a non-zero extent in every state, "
+                          f"got {scale.tolist()}")
+    return scale
+
+
 def build_lyapunov(cfg: ExperimentConfig, problem: ControlProblem) -> torch.nn.Module:
     """The Lyapunov candidate of a config."""
     lc = cfg.lyapunov
     if lc.type == "icnn":
+        scale = _region_scale(problem, "lyapunov.init_scale = 'region'") if lc.init_scale == "region" else None
         return ICNNLyapunov(problem.nx, layers=lc.layers, width=lc.width, activation_name=lc.activation,
-                            eps=lc.eps, smooth_d=lc.smooth_d, offset=lc.offset)
+                            eps=lc.eps, smooth_d=lc.smooth_d, offset=lc.offset, init_scale=scale)
     return QuadraticLyapunov(problem.nx, eps=lc.eps)
 
 

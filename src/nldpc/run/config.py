@@ -159,7 +159,11 @@ class PolicyConfig:
 
 @dataclass(frozen=True)
 class LyapunovConfig:
-    """ICNN (paper eq. ICNN) or quadratic Lyapunov candidate."""
+    """ICNN (paper eq. ICNN) or quadratic Lyapunov candidate.
+
+    ``init_scale = "region"`` draws the ICNN's initial weights for states of the size of the
+    region of initial states (:class:`nldpc.ICNNLyapunov`'s ``init_scale``); initialisation only.
+    """
 
     type: Literal["icnn", "quadratic"] = "icnn"
     layers: int = 8
@@ -168,6 +172,7 @@ class LyapunovConfig:
     eps: float = 1e-3
     smooth_d: float = 0.1
     offset: Literal["value", "tangent"] = "value"
+    init_scale: Literal["none", "region"] = "none"
 
 
 @dataclass(frozen=True)
@@ -185,7 +190,8 @@ class TrainingConfig:
     ``multipliers = "dual_ascent"`` adapts ``Q_h``, ``Q_g`` and ``Q_V`` during the joint phase
     from the dev split's violations (:mod:`nldpc.training.multipliers`): each weight grows by
     ``exp(multiplier_rate)`` after an epoch whose dev term is violated and shrinks back towards
-    its configured value otherwise, never beyond ``multiplier_max`` times that value.
+    its configured value otherwise, never beyond ``multiplier_max`` times that value;
+    ``multipliers = "constraints"`` adapts ``Q_h`` and ``Q_g`` only (``Q_V`` keeps its value).
     """
 
     epochs: int = 300
@@ -204,7 +210,7 @@ class TrainingConfig:
     lyapunov_region: Region = 0.0
     lyapunov_samples: int = 0
     lyapunov_local_decrease: bool = False
-    multipliers: Literal["none", "dual_ascent"] = "none"
+    multipliers: Literal["none", "dual_ascent", "constraints"] = "none"
     multiplier_rate: float = 0.05
     multiplier_max: float = 1000.0
 

@@ -586,7 +586,8 @@ def _multipliers(cfg: ExperimentConfig, problem: ControlProblem, run_dir: Path, 
     from ..training.multipliers import DualAscent
     from .checkpoint import read_log
 
-    mult = DualAscent(problem, rate=t.multiplier_rate, max_factor=t.multiplier_max)
+    mult = DualAscent(problem, rate=t.multiplier_rate, max_factor=t.multiplier_max,
+                      terms=("state", "input") if t.multipliers == "constraints" else None)
     if start:
         record = read_log(run_dir / LOG, upto=start)[-1]["dev"] if is_lead(group) else None
         if group is not None:

@@ -47,7 +47,11 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    ``pi(0) = 0``, clamped to the input box, inputs scaled by the region (``input_scale``);
    ``width = max(20, 4 nx)``. ``V`` an ICNN of 4 layers of ``max(32, 8 nx)`` with the tangent
    offset (a quadratic ``V`` cannot decrease along the saturated transients: 63 % on the
-   double integrator), fitted again in a second phase on the closed loop (300 epochs, lr 3e-3,
+   double integrator), its weights drawn for states of the region's size (``init_scale =
+   "region"``: the states of the maglev plant are millimetres, and with the default draw its
+   ``V`` decreased along 73.6 % of the held-out trajectories, and the joint phase's dual ascent
+   raised ``Q_V`` to its ceiling, costing 36 % over the nonlinear MPC; drawn at scale, 100 %
+   and 0.996), fitted again in a second phase on the closed loop (300 epochs, lr 3e-3,
    over the evaluation's number of steps). That phase also fits on the converging closed
    loops of ``2 n_train`` states drawn in the whole state box (``lyapunov_region`` = the
    box, when it is finite): the trajectories from the region overshoot it (on the double
@@ -216,6 +220,7 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "lyapunov.layers": 4,
         "lyapunov.width": max(32, 8 * nx),
         "lyapunov.offset": "tangent",
+        "lyapunov.init_scale": "region",
         "training.epochs": 300,
         "training.lr": 1e-3,
         "training.rollout": "closed_loop",

@@ -57,10 +57,13 @@ class DualAscent:
         Ceiling of every weight, as a multiple of its starting value (``>= 1``).
     tol : mapping, optional, keyword-only
         Dev level below which a term counts as satisfied, by term name.
+    terms : sequence of str, optional, keyword-only
+        The terms whose weights adapt (default all of :data:`TERMS`); the others keep their
+        configured weight (model selection still prices them at the ceiling).
     """
 
     def __init__(self, problem: ControlProblem, *, rate: float = 0.05, max_factor: float = 1000.0,
-                 tol: Mapping[str, float] | None = None) -> None:
+                 tol: Mapping[str, float] | None = None, terms=None) -> None:
         if not (rate > 0 and math.isfinite(rate)):
             raise ValueError(f"training.multiplier_rate: expected a finite number > 0, got {rate!r}")
         if not (max_factor >= 1 and math.isfinite(max_factor)):
@@ -70,6 +73,10 @@ class DualAscent:
         self.tol = {**_DEFAULT_TOL, **(tol or {})}
         self.base = {t: float(getattr(problem, w)) for t, w in TERMS.items()}
         self.weights = dict(self.base)
+        self.terms = tuple(TERMS) if terms is None else tuple(terms)
+        unknown = [t for t in self.terms if t not in TERMS]
+        if unknown:
+            raise ValueError(f"DualAscent terms: expected a subset of {sorted(TERMS)}, got {unknown!r}")
 
     def problem(self) -> ControlProblem:
         """The problem with the current weights."""
@@ -78,7 +85,7 @@ class DualAscent:
     def update(self, dev: Mapping[str, float]) -> ControlProblem:
         """One ascent step from an epoch's unweighted dev terms; the problem for the next epoch."""
         for t, w0 in self.base.items():
-            if w0 == 0:  # a term switched off stays off
+            if w0 == 0 or t not in self.terms:  # a term switched off stays off; a fixed one fixed
                 continue
             step = self.rate if dev.get(t, 0.0) > self.tol[t] else -self.rate / 4
             self.weights[t] = min(max(self.weights[t] * math.exp(step), w0), self.max_factor * w0)
