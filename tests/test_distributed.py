@@ -34,11 +34,12 @@ EPOCHS = 4
 # Batches of 32, 32 and 1 states: shards of 16 and, in the last batch, 1 and none (a rank without
 # states adds nothing to that step); the V-only phase over the ranks too. The states are filtered by
 # the stabilizability QPs (2 % of this box's are not stabilizable), which the two ranks share out: the
-# 246 states come from both halves of the 256 candidates, rank 0's and rank 1's.
+# 246 states come from both halves of the 256 candidates, rank 0's and rank 1's. The V phase's
+# mini-batches of 16 trajectories are shared out the same way (the last, of 1, by one rank).
 CONFIG = tiny_config_dict(initial_states={"n_train": 65, "n_dev": 21, "n_test": 160, "low": -2.5, "high": 2.5,
                                           "stabilizable_only": True},
                           training={"epochs": EPOCHS, "batch_size": 32, "checkpoint_every": 1,
-                                    "lyapunov_epochs": 2, "lyapunov_steps": 10})
+                                    "lyapunov_epochs": 2, "lyapunov_steps": 10, "lyapunov_batch_size": 16})
 
 
 def _free_port() -> int:

@@ -256,11 +256,12 @@ def test_a_cut_last_log_line_is_dropped_on_resume(tmp_path, one_thread, referenc
 
 
 # The V-only phase (refine_lyapunov) after the joint one, checkpointed too: interrupted in it,
-# a run resumes inside it and ends with the weights of an uninterrupted run.
+# a run resumes inside it and ends with the weights of an uninterrupted run (its mini-batches'
+# shuffles replayed).
 JOINT, V_EPOCHS = 6, 8
 CONFIG_V = tiny_config_dict(training={"epochs": JOINT, "checkpoint_every": 3, "batch_size": 32,
                                       "lyapunov_epochs": V_EPOCHS, "lyapunov_steps": 10, "lyapunov_region": 4.0,
-                                      "lyapunov_samples": 40},
+                                      "lyapunov_samples": 40, "lyapunov_batch_size": 24},
                             initial_states={"n_train": 64, "n_dev": 16, "n_test": 8})
 
 

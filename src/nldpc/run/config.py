@@ -185,6 +185,8 @@ class TrainingConfig:
     those per-state bounds), intersected with the state box, of which those the trained policy brings to the origin
     inside the state constraints are kept (half train, half dev): ``V`` then learns to
     decrease on the policy's region of attraction beyond the training distribution.
+    ``lyapunov_batch_size > 0`` takes that phase's AdamW steps on mini-batches of that many
+    trajectories (shuffled with the run's seed) instead of one full-batch step per epoch.
     ``lyapunov_local_decrease`` (quadratic ``V``) then makes ``V`` decrease on the closed
     loop's linearization at the origin as well (:func:`nldpc.training.local_decrease.repair_local_decrease`).
     ``multipliers = "dual_ascent"`` adapts ``Q_h``, ``Q_g`` and ``Q_V`` during the joint phase
@@ -210,6 +212,7 @@ class TrainingConfig:
     lyapunov_region: Region = 0.0
     lyapunov_samples: int = 0
     lyapunov_local_decrease: bool = False
+    lyapunov_batch_size: int = 0
     multipliers: Literal["none", "dual_ascent", "constraints"] = "none"
     multiplier_rate: float = 0.05
     multiplier_max: float = 1000.0
@@ -397,6 +400,7 @@ _RULES: dict[str, _Rule] = {
     "training.lyapunov_region": (lambda v: isinstance(v, dict) or v >= 0,
                                  "a number >= 0 (0 = only the train/dev splits) or a table {lower, upper}", True),
     "training.lyapunov_samples": _NONNEG_INT,
+    "training.lyapunov_batch_size": (lambda v: v >= 0, "an integer >= 0 (0 = full batch)", True),
     "training.multiplier_rate": _POSITIVE,
     "training.multiplier_max": (lambda v: v >= 1, "a number >= 1", True),
     "evaluation.count": _POSITIVE_INT,

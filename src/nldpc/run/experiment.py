@@ -510,7 +510,8 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
             ref = refine_lyapunov(fit_problem, policy, lyapunov, tr, dv, epochs=t.lyapunov_epochs,
                                   lr=t.lyapunov_lr, steps=t.lyapunov_steps, device=t.device, progress=False,
                                   on_epoch=vlog, start_epoch=v_start, optimizer_state=v_opt_state, best=v_best,
-                                  stop=lambda: vlog.stopped, callbacks=callbacks, group=group)
+                                  stop=lambda: vlog.stopped, callbacks=callbacks, group=group,
+                                  batch_size=t.lyapunov_batch_size or None, seed=cfg.seed)
             summary.update({"lyapunov_best_epoch": ref.best_epoch, "lyapunov_dev_penalty": ref.best_dev_loss,
                             "lyapunov_seconds": v_before + ref.seconds, **extra})
             summary["train_seconds"] = joint["train_seconds"] + v_before + ref.seconds

@@ -7,6 +7,7 @@ optimizer and divergence error it shares.
 from __future__ import annotations
 
 import copy
+import math
 import time
 from collections.abc import Callable, Sequence
 
@@ -37,6 +38,8 @@ def refine_lyapunov(
     stop: Callable[[], bool] | None = None,
     callbacks: Sequence[TrainingCallback] = (),
     group=None,
+    batch_size: int | None = None,
+    seed: int = 0,
 ) -> TrainingResult:
     """Train ``V`` alone on the closed loop of a fixed policy (a second phase after :func:`~nldpc.training.loop.train`).
 
@@ -75,7 +78,14 @@ def refine_lyapunov(
     callbacks : sequence of TrainingCallback, keyword-only
         As in :func:`~nldpc.training.loop.train`, with ``phase="lyapunov"``.
     group : ProcessGroup, optional, keyword-only
-        As in :func:`~nldpc.training.loop.train`: each rank rolls out its share of the train and dev states.
+        As in :func:`~nldpc.training.loop.train`: each rank rolls out its share of the train and dev states
+        (with ``batch_size``, every train state, and takes its share of every batch).
+    batch_size : int, optional, keyword-only
+        Trajectories per AdamW step (``None``, or at least the train states: full batch, one step
+        per epoch). Mini-batches give more steps for the same work: the phase's cost is the
+        penalty's forward and backward over every visited state, whatever the batching.
+    seed : int, keyword-only
+        Seeds the mini-batches' shuffling (a resumed phase replays the earlier epochs' draws).
 
     Returns
     -------
@@ -94,6 +104,10 @@ def refine_lyapunov(
     opt = adamw(lyapunov.parameters(), lr=lr, weight_decay=0.0)  # before the broadcast, as in train()
     if optimizer_state is not None:
         opt.load_state_dict(optimizer_state)
+    if batch_size is not None and not (isinstance(batch_size, int) and batch_size >= 1):
+        raise ValueError(f"training.lyapunov_batch_size: expected an integer >= 1, got {batch_size!r}")
+    m = int(train_states.shape[0])
+    batch = batch_size if batch_size is not None and batch_size < m else None
     states, weights = (train_states, dev_states), (1.0, 1.0)
     if group is not None:  # each rank its share of both splits, its penalty weighted by that share
         from .distributed import broadcast_modules, share, world
@@ -101,6 +115,8 @@ def refine_lyapunov(
         broadcast_modules(group, policy, lyapunov)
         rank, size = world(group)
         bounds = [share(X.shape[0], rank, size) for X in states]
+        if batch:  # every rank rolls out every train state and takes its share of each batch
+            bounds[0] = (0, m)
         weights = tuple((hi - lo) / X.shape[0] for (lo, hi), X in zip(bounds, states, strict=True))
         states = tuple(X[lo:hi] for (lo, hi), X in zip(bounds, states, strict=True))
     with torch.no_grad():
@@ -148,33 +164,56 @@ def refine_lyapunov(
         best_epoch = start_epoch
     else:
         best_epoch, best_dev, best_weights = best.epoch, best.dev_loss, copy.deepcopy(best.weights["lyapunov"])
+    gen = None
+    if batch:  # the same permutations on every rank; a resumed phase replays the epochs done
+        gen = torch.Generator().manual_seed(int(seed))
+        for _ in range(start_epoch):
+            torch.randperm(m, generator=gen)
+
+    def train_epoch(epoch: int) -> float:
+        """One epoch of AdamW steps on the train trajectories; the epoch's penalty (batch-weighted)."""
+        batches: list[torch.Tensor | None] = [None]
+        if batch:
+            perm = torch.randperm(m, generator=gen).to(trajs[0].device)
+            batches = [perm[k:k + batch] for k in range(0, m, batch)]
+        total = 0.0
+        for idx in batches:
+            n = m if idx is None else int(idx.shape[0])
+            opt.zero_grad(set_to_none=True)
+            if group is None:
+                loss = penalty(trajs[0] if idx is None else trajs[0][idx])
+                value = float(loss.detach())
+                if math.isfinite(value):
+                    loss.backward()
+            else:
+                if idx is None:  # full batch: this rank's rollouts are its share
+                    part = local(0)
+                else:
+                    lo, hi = share(n, rank, size)
+                    part = (penalty(trajs[0][idx[lo:hi]]) * ((hi - lo) / n) if hi > lo
+                            else torch.zeros((), dtype=torch.float64))
+                if part.requires_grad:
+                    part.backward()
+                value = float(reduce_step(v_params, part.detach().double().reshape(1), group)[0])
+            if not math.isfinite(value):
+                lyapunov.load_state_dict(best_weights)
+                raise TrainingDiverged(epoch, "lyapunov")
+            opt.step()
+            total += value * (n / m)
+        return total
+
     stopped_at, history, t0 = None, [], time.perf_counter()
     for epoch in range(start_epoch + 1, epochs + 1):
         te = time.perf_counter()
+        loss = train_epoch(epoch)
         if group is not None:
-            opt.zero_grad(set_to_none=True)
-            part = local(0)
-            if part.requires_grad:
-                part.backward()
-            loss = reduce_step(v_params, part.detach().double().reshape(1), group)[0]
-            if not torch.isfinite(loss):
-                lyapunov.load_state_dict(best_weights)
-                raise TrainingDiverged(epoch, "lyapunov")
-            opt.step()
             dev = dev_penalty()
         else:
-            loss = penalty(trajs[0])
-            if not torch.isfinite(loss):
-                lyapunov.load_state_dict(best_weights)
-                raise TrainingDiverged(epoch, "lyapunov")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
             with torch.no_grad():
                 dev = float(penalty(trajs[1]))
         if dev < best_dev:
             best_dev, best_epoch, best_weights = dev, epoch, copy.deepcopy(lyapunov.state_dict())
-        record = EpochRecord(epoch, {"lyapunov": float(loss.detach())}, {"lyapunov": dev},
+        record = EpochRecord(epoch, {"lyapunov": loss}, {"lyapunov": dev},
                              time.perf_counter() - te, opt.param_groups[0]["lr"])
         history.append(record)
         if on_epoch is not None:

@@ -1,0 +1,46 @@
+"""The V-only phase's mini-batches (``training.lyapunov_batch_size``)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import nldpc
+from conftest import tiny_config_dict
+
+
+def _fit(problem, *, batch_size=None, seed=0, epochs=6):
+    torch.manual_seed(0)
+    policy = nldpc.MLPPolicy(2, 1, 3, layers=2, width=8, saturation="clamp", u_lower=[-1.0], u_upper=[1.0])
+    V = nldpc.ICNNLyapunov(2, layers=2, width=8, offset="tangent")
+    gen = torch.Generator().manual_seed(1)
+    X, Xdev = 4 * torch.rand(50, 2, generator=gen) - 2, 4 * torch.rand(20, 2, generator=gen) - 2
+    r = nldpc.refine_lyapunov(problem, policy, V, X, Xdev, epochs=epochs, lr=1e-2, steps=8, progress=False,
+                              batch_size=batch_size, seed=seed)
+    return r, [p.detach().clone() for p in V.parameters()]
+
+
+def test_batches_of_all_the_states_are_the_full_batch_bits(di_problem):
+    _, full = _fit(di_problem)
+    for b in (50, 80):
+        _, same = _fit(di_problem, batch_size=b)
+        assert all(torch.equal(a, c) for a, c in zip(full, same, strict=True))
+
+
+def test_mini_batches_take_more_steps_seeded(di_problem):
+    r_full, full = _fit(di_problem)
+    r_a, a = _fit(di_problem, batch_size=16)  # 16, 16, 16, 2: four steps an epoch
+    r_b, b = _fit(di_problem, batch_size=16)
+    _, c = _fit(di_problem, batch_size=16, seed=1)
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))  # deterministic in the seed
+    assert not all(torch.equal(x, y) for x, y in zip(a, c, strict=True))  # the seed shuffles
+    assert not all(torch.equal(x, y) for x, y in zip(a, full, strict=True))
+    # Four AdamW steps an epoch move V further than one: the dev penalty falls faster.
+    assert r_a.history[-1].dev["lyapunov"] < r_full.history[-1].dev["lyapunov"]
+    with pytest.raises(ValueError, match="lyapunov_batch_size"):
+        _fit(di_problem, batch_size=0)
+
+
+def test_config_refuses_a_negative_batch_size():
+    with pytest.raises(nldpc.ConfigError, match="training.lyapunov_batch_size: expected an integer >= 0"):
+        nldpc.config_from_dict(tiny_config_dict(training={"lyapunov_batch_size": -1}))
