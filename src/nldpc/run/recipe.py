@@ -59,11 +59,11 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    region's own trajectories is flat out there -- 29 of the 725 held-out trajectories broke
    the decrease at ``|x_k| = 3-7``, none of them near the ball. 300 epochs: with 500, the
    dev penalty was within 2-4 x of its best from epoch ~100 on and only oscillated (full
-   batch, lr 3e-3); the phase took 54 % of the training time. Its AdamW steps are on
-   mini-batches of ``max(64, n_train / 4)`` trajectories (about 9 steps per epoch for the
-   same work as one full-batch step): on the double integrator `V` then decreases along
-   98.8 % of the held-out trajectories instead of 97.9 % (batches of 128-512: 98.5-98.8 %;
-   1000 full-batch epochs: 99.2 %, at 2.7 x the time).
+   batch, lr 3e-3); the phase took 54 % of the training time. (Mini-batches,
+   ``training.lyapunov_batch_size``, were measured and not adopted: on the double integrator
+   batches of 64-512 trajectories gave 98.5-98.8 % decrease but 250 gave 97.9 %, the full
+   batch's number: within the spread of the shuffle; 1000 full-batch epochs gave 99.2 % at
+   2.7 x the time.)
 9. **Data and optimiser.** Uniform initial states in the region, only those the QP of the
    linearization brings to the origin (``stabilizable_only``), 1000 train + 1000 dev;
    closed-loop rollouts, AdamW lr ``1e-3`` on scaled inputs, 300 epochs,
@@ -235,7 +235,6 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
                                      if finite_box else 0.0),
         "training.lyapunov_samples": 2 * n_train if finite_box else 0,
         "training.lyapunov_lr": 3e-3,
-        "training.lyapunov_batch_size": max(64, n_train // 4),
         "training.lyapunov_steps": ec.steps,
         "training.multiplier_max": 100.0,
     }
