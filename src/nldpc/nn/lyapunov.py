@@ -13,6 +13,7 @@ for ``x != 0`` and ``V`` is convex. :class:`QuadraticLyapunov` is ``x' P x``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,9 +70,10 @@ class ICNNLyapunov(torch.nn.Module):
         that size (divided by it), so that the units' kinks start inside the region the states
         live in instead of at ``|x| ~ 1``. Initialisation only; the function class, and what
         the verifier and the exporters read, are unchanged. Without it, on a problem whose
-        states are small (the maglev gap, ``|x_1| <= 0.003``) the whole region lies in the one
-        cell around the origin where the learned part vanishes (tangent offset) and
-        ``V = eps ||x||^2``, which decreases only if the closed loop contracts ``||x||``.
+        states are small (the maglev gap, ``|x_1| <= 0.003``, ``|x_2| <= 0.05``) 3 % of the
+        first layer's kinks cross the region (72 % with it): the network is nearly one affine
+        piece there, and the trained ``V`` was of the order of ``eps ||x||^2`` where its
+        decrease failed (``benchmarks/RESULTS.md``, "Problem suite").
 
     Notes
     -----
@@ -89,7 +91,7 @@ class ICNNLyapunov(torch.nn.Module):
         eps: float = 1e-3,
         smooth_d: float = 0.1,
         offset: str = "value",
-        init_scale=None,
+        init_scale: Sequence[float] | torch.Tensor | None = None,
     ) -> None:
         super().__init__()
         if offset not in ("value", "tangent"):

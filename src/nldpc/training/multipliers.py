@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 from ..problem import ControlProblem
 
@@ -63,7 +63,7 @@ class DualAscent:
     """
 
     def __init__(self, problem: ControlProblem, *, rate: float = 0.05, max_factor: float = 1000.0,
-                 tol: Mapping[str, float] | None = None, terms=None) -> None:
+                 tol: Mapping[str, float] | None = None, terms: Sequence[str] | None = None) -> None:
         if not (rate > 0 and math.isfinite(rate)):
             raise ValueError(f"training.multiplier_rate: expected a finite number > 0, got {rate!r}")
         if not (max_factor >= 1 and math.isfinite(max_factor)):
