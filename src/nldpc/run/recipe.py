@@ -67,9 +67,7 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
 9. **Data and optimiser.** Uniform initial states in the region, only those the QP of the
    linearization brings to the origin (``stabilizable_only``), 1000 train + 1000 dev;
    closed-loop rollouts, AdamW lr ``1e-3`` on scaled inputs, 300 epochs,
-   ``multipliers = "dual_ascent"`` with ceiling ``multiplier_max = 10`` (with 100, the double
-   integrator's ``Q_h`` rose to 47 x in the first 90 epochs while its dev violation fell on its
-   own, and relaxed only slowly: cost 1.061 x the optimum against 1.043 with 10). With the derived
+   ``multipliers = "dual_ascent"`` with ceiling ``multiplier_max = 100``. With the derived
    recipe the splits keep the states the QP brings to the origin inside the *training* box
    (the box less the margin), so the dev violations the multipliers chase are avoidable.
 """
@@ -238,7 +236,7 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "training.lyapunov_samples": 2 * n_train if finite_box else 0,
         "training.lyapunov_lr": 3e-3,
         "training.lyapunov_steps": ec.steps,
-        "training.multiplier_max": 10.0,
+        "training.multiplier_max": 100.0,
     }
     return Derivation(rho, tau, kappa, settle, cost, s_x, s_u, lam, values)
 
