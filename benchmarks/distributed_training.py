@@ -64,7 +64,7 @@ def bench_config(args) -> nldpc.ExperimentConfig:
         initial_states={"n_train": args.states, "n_dev": args.dev, "n_test": 100,
                         "stabilizable_only": args.stabilizable_only},
         training={"epochs": args.epochs, "batch_size": args.batch_size, "lyapunov_epochs": args.lyapunov_epochs,
-                  "checkpoint_every": max(1, args.epochs)},
+                  "lyapunov_batch_size": args.lyapunov_batch_size, "checkpoint_every": max(1, args.epochs)},
         evaluation={"count": args.eval_count},
     )
 
@@ -141,6 +141,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--epochs", type=int, default=3)
     p.add_argument("--batch-size", type=int, default=10_000)
     p.add_argument("--lyapunov-epochs", type=int, default=0)
+    p.add_argument("--lyapunov-batch-size", type=int, default=0,
+                   help="trajectories per AdamW step of the V-only phase (0: full batch)")
     p.add_argument("--ranks", type=int, default=2)
     p.add_argument("--stabilizable-only", action="store_true",
                    help="filter the states by the stabilizability QP (the shipped config's setting; the ranks "
@@ -174,7 +176,8 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     for name, r, q in (("1 process", r1, q1), (f"torchrun, {args.ranks} ranks (gloo)", rk, qk)):
         qual = "; ".join(f"{reg}: reach {100 * v.reach_rate:.1f} %, viol. {v.input_violations}/{v.state_violations}, "
-                         f"cost ratio {v.cost_ratio:.3f}" for reg, v in q.items())
+                         f"cost ratio {v.cost_ratio:.3f}, V decreasing {100 * v.decrease_rate:.1f} %"
+                         for reg, v in q.items())
         ranks = r["rank_cpu"]
         split = (" (" + ", ".join(f"rank {k}: {v:.1f}" for k, v in ranks.items())
                  + f", agent: {r['cpu'] - sum(ranks.values()):.1f})" if ranks else "")
@@ -186,7 +189,9 @@ def main(argv: list[str] | None = None) -> None:
     notes = (f"Config: `configs/double_integrator.toml` with {args.states} training and {args.dev} dev states "
              f"(uniform, {'filtered by the stabilizability QP' if args.stabilizable_only else 'not filtered'}), "
              f"mini-batches of {args.batch_size}, {args.epochs} epochs, V-only phase "
-             f"{args.lyapunov_epochs} epochs; float32. Quality: `nldpc.evaluate_run` ({args.eval_count} held-out "
+             f"{args.lyapunov_epochs} epochs"
+             f"{f' on mini-batches of {args.lyapunov_batch_size}' if args.lyapunov_batch_size else ''}; "
+             f"float32. Quality: `nldpc.evaluate_run` ({args.eval_count} held-out "
              "states per box, rates on the stabilizable ones).")
     text = _bench.header("Data-parallel training: one process against torchrun", argv, notes=notes) + "\n"
     text += _bench.table(["run", "epoch s (each)", "epoch s (median of 2nd on)", "epochs s (sum)", "training s",
