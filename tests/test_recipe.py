@@ -124,6 +124,13 @@ def test_v_phase_fits_also_on_the_whole_state_box():
     assert cfg.training.lyapunov_region == 0.0 and cfg.training.lyapunov_samples == 0
 
 
+def test_v_is_drawn_for_the_regions_size_unless_the_config_says_otherwise():
+    cfg = derive_config(config_from_dict(PROBLEM_ONLY))
+    assert cfg.lyapunov.init_scale == "region"
+    data = {**PROBLEM_ONLY, "lyapunov": {"init_scale": "none"}}
+    assert derive_config(config_from_dict(data)).lyapunov.init_scale == "none"
+
+
 def test_explicit_values_win_and_the_rest_is_derived():
     data = {**PROBLEM_ONLY, "objective": {**PROBLEM_ONLY["objective"], "horizon": 7},
             "training": {"epochs": 11, "multipliers": "none"}}
