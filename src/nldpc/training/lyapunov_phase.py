@@ -143,10 +143,16 @@ def refine_lyapunov(
 
         v_params = list(lyapunov.parameters())
 
-        def local(i: int) -> torch.Tensor:  # this rank's weighted share of the penalty (0 without states)
-            if trajs[i].shape[0] == 0:
+        def local(i: int, idx: torch.Tensor | None = None) -> torch.Tensor:
+            """This rank's weighted share of the penalty of split ``i`` (0 without states): its rollouts, or
+            with ``idx`` (a mini-batch of the train split, held whole by every rank) its share of that batch."""
+            x, w = trajs[i], weights[i]
+            if idx is not None:
+                lo, hi = share(idx.shape[0], rank, size)
+                x, w = x[idx[lo:hi]], (hi - lo) / idx.shape[0]
+            if x.shape[0] == 0:
                 return torch.zeros((), dtype=torch.float64)
-            return penalty(trajs[i]) * weights[i]
+            return penalty(x) * w
 
         def dev_penalty() -> float:
             with torch.no_grad():
@@ -186,12 +192,7 @@ def refine_lyapunov(
                 if math.isfinite(value):
                     loss.backward()
             else:
-                if idx is None:  # full batch: this rank's rollouts are its share
-                    part = local(0)
-                else:
-                    lo, hi = share(n, rank, size)
-                    part = (penalty(trajs[0][idx[lo:hi]]) * ((hi - lo) / n) if hi > lo
-                            else torch.zeros((), dtype=torch.float64))
+                part = local(0, idx)
                 if part.requires_grad:
                     part.backward()
                 value = float(reduce_step(v_params, part.detach().double().reshape(1), group)[0])
