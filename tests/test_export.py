@@ -173,6 +173,7 @@ CASES = [
     ("elu", "tanh", "softplus", "value"),
     ("gelu", "none", "leaky_relu", "tangent"),
     ("gelu_tanh", "clamp", "relu", "tangent"),
+    ("relu", "clamp", "relu+R", "tangent"),  # the learned quadratic term ||R x||^2
     ("softplus", "tanh", "smooth_relu", "value"),
     ("leaky_relu", "clamp", "softplus", "tangent"),
     ("smooth_relu", "tanh", "quadratic", "value"),
@@ -195,7 +196,12 @@ def random_models(act: str, sat: str, v_act: str, offset: str, nx: int = 3, nu: 
     if v_act == "quadratic":
         lyap = nldpc.QuadraticLyapunov(nx)
     else:
-        lyap = nldpc.ICNNLyapunov(nx, layers=2, width=6, activation_name=v_act, offset=offset, eps=0.01)
+        rank = 2 if v_act.endswith("+R") else 0
+        lyap = nldpc.ICNNLyapunov(nx, layers=2, width=6, activation_name=v_act.removesuffix("+R"), offset=offset,
+                                  eps=0.01, quadratic_rank=rank)
+        if rank:
+            with torch.no_grad():
+                lyap.R.copy_(torch.randn(rank, nx))
     return policy.eval(), lyap.eval()
 
 

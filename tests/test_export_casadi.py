@@ -95,14 +95,19 @@ def random_models(act: str, sat: str, v_act: str):
     with torch.no_grad():  # larger weights than the default init, so every branch is visited
         for p in policy.parameters():
             p.mul_(3.0)
+    rank = 2 if v_act.endswith("+R") else 0
     lyap = (nldpc.QuadraticLyapunov(3) if v_act == "quadratic"
-            else nldpc.ICNNLyapunov(3, layers=2, width=6, activation_name=v_act, offset="tangent", eps=0.01))
+            else nldpc.ICNNLyapunov(3, layers=2, width=6, activation_name=v_act.removesuffix("+R"), offset="tangent",
+                                    eps=0.01, quadratic_rank=rank))
+    if rank:  # the learned quadratic term ||R x||^2
+        with torch.no_grad():
+            lyap.R.copy_(torch.randn(rank, 3))
     return policy.eval(), lyap.eval()
 
 
 CASES = [("relu", "none", "relu"), ("tanh", "clamp", "smooth_relu"), ("elu", "tanh", "softplus"),
          ("gelu", "none", "leaky_relu"), ("gelu_tanh", "clamp", "relu"), ("softplus", "tanh", "quadratic"),
-         ("leaky_relu", "clamp", "softplus"), ("smooth_relu", "tanh", "relu")]
+         ("leaky_relu", "clamp", "softplus"), ("smooth_relu", "tanh", "relu"), ("relu", "clamp", "relu+R")]
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])

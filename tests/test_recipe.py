@@ -131,6 +131,19 @@ def test_v_is_drawn_for_the_regions_size_unless_the_config_says_otherwise():
     assert derive_config(config_from_dict(data)).lyapunov.init_scale == "none"
 
 
+def test_the_local_term_alone_is_accepted_where_the_recipe_derives_the_tangent_offset():
+    """Bug: a problem-only config adding ``objective.Q_local`` was refused (the offset's library default
+    'value' was checked before the recipe set 'tangent')."""
+    data = {**PROBLEM_ONLY, "objective": {**PROBLEM_ONLY["objective"], "Q_local": 3.0},
+            "lyapunov": {"quadratic_rank": 2}}
+    cfg = derive_config(config_from_dict(data))
+    assert cfg.lyapunov.offset == "tangent" and cfg.objective.Q_local == 3.0 and cfg.lyapunov.quadratic_rank == 2
+    with pytest.raises(nldpc.ConfigError, match="needs lyapunov.offset = 'tangent'"):
+        config_from_dict({**data, "lyapunov": {"offset": "value"}})
+    with pytest.raises(nldpc.ConfigError, match="needs lyapunov.offset = 'tangent'"):
+        config_from_dict({**data, "recipe": "fixed"})
+
+
 def test_explicit_values_win_and_the_rest_is_derived():
     data = {**PROBLEM_ONLY, "objective": {**PROBLEM_ONLY["objective"], "horizon": 7},
             "training": {"epochs": 11, "multipliers": "none"}}

@@ -44,6 +44,12 @@ def _point(x: torch.Tensor) -> LinBounds:
     return LinBounds.cells(x, torch.zeros_like(x))
 
 
+def _absmax(b: LinBounds) -> torch.Tensor:
+    """``max |y_i|`` over each cell, ``(n, M)``."""
+    lo, hi = b.concretize()
+    return torch.maximum(lo.abs(), hi.abs())
+
+
 def _activate(z: LinBounds, fn: Monotone) -> LinBounds:
     lo, hi = z.concretize()
     return z.lines(*relax(fn, lo, hi))
@@ -179,7 +185,10 @@ class PolicyModel:
 
 @dataclass(frozen=True, eq=False)
 class ICNNModel:
-    """``V(y) = s(g(y) - g(0) [- grad g(0)' y]) + eps ||y||^2`` of an :class:`~nldpc.ICNNLyapunov`."""
+    """``V(y) = s(g(y) - g(0) [- grad g(0)' y]) + eps ||y||^2 [+ ||R y||^2]`` of an :class:`~nldpc.ICNNLyapunov`.
+
+    ``R`` (float64, exact: the stored weights) is the learned quadratic term, if any.
+    """
 
     W: tuple[tuple[torch.Tensor, torch.Tensor], ...]
     U: tuple[tuple[torch.Tensor, torch.Tensor], ...]
@@ -189,6 +198,7 @@ class ICNNModel:
     g0: tuple[torch.Tensor, torch.Tensor]
     grad0: tuple[torch.Tensor, torch.Tensor] | None
     nx: int
+    R: torch.Tensor | None = None
     convex = True
 
     @classmethod
@@ -203,11 +213,12 @@ class ICNNModel:
         for raw in d.U_raw:
             U = F.softplus(raw.detach().to(F64))
             Us.append((U, up(8 * ROUND * U)))
-        model = cls(Ws, tuple(Us), act, act_out, d.eps, (torch.zeros(1), torch.zeros(1)), None, d.nx)
+        R = None if d.R is None else d.R.detach().to(F64).clone()
+        model = cls(Ws, tuple(Us), act, act_out, d.eps, (torch.zeros(1), torch.zeros(1)), None, d.nx, R)
         lo, hi = model.g_bounds(_point(torch.zeros(1, d.nx))).concretize()
         g0 = (lo[0], hi[0])
         grad0 = model._grad_at_zero() if d.offset == "tangent" else None
-        return cls(Ws, tuple(Us), act, act_out, d.eps, g0, grad0, d.nx)
+        return cls(Ws, tuple(Us), act, act_out, d.eps, g0, grad0, d.nx, R)
 
     def g_bounds(self, yb: LinBounds) -> LinBounds:
         """The convex network ``g(y)``, ``(1, M)``."""
@@ -272,10 +283,16 @@ class ICNNModel:
         return _activate(h, self.act_out)
 
     def quadratic(self, yb: LinBounds) -> LinBounds:
-        """``eps ||y||^2``, ``(1, M)``."""
+        """``eps ||y||^2 [+ ||R y||^2]``, ``(1, M)``."""
         lo, hi = yb.concretize()
         sq = yb.lines(*square_lines(lo, hi))
-        return sq.affine(torch.full((1, self.nx), self.eps, dtype=F64), nonneg=True)
+        out = sq.affine(torch.full((1, self.nx), self.eps, dtype=F64), nonneg=True)
+        if self.R is not None:
+            w = yb.affine(self.R)
+            wlo, whi = w.concretize()
+            out = out.add(w.lines(*square_lines(wlo, whi)).affine(torch.ones(1, self.R.shape[0], dtype=F64),
+                                                                 nonneg=True))
+        return out
 
     def bounds(self, yb: LinBounds) -> LinBounds:
         """``V(y)``, ``(1, M)``."""
@@ -283,10 +300,15 @@ class ICNNModel:
 
     def lower(self, yb: LinBounds, vb: LinBounds) -> torch.Tensor:
         """``inf V`` over each cell, ``(M,)``: the better of the linear bound ``vb`` and
-        ``eps sum_i min y_i^2`` (the learned part is ``>= 0``)."""
-        lo, hi = yb.concretize()
-        sqmin = torch.where((lo <= 0) & (hi >= 0), torch.zeros_like(lo), torch.minimum(lo * lo, hi * hi))
-        floor = down(self.eps * sqmin.sum(0) * (1 - gamma(self.nx + 4)))
+        ``eps sum_i min y_i^2 [+ sum_k min (R y)_k^2]`` (the learned part is ``>= 0``)."""
+
+        def sqmin(b: LinBounds) -> torch.Tensor:
+            lo, hi = b.concretize()
+            return torch.where((lo <= 0) & (hi >= 0), torch.zeros_like(lo), torch.minimum(lo * lo, hi * hi))
+
+        floor = down(self.eps * sqmin(yb).sum(0) * (1 - gamma(self.nx + 4)))
+        if self.R is not None:
+            floor = down(floor + sqmin(yb.affine(self.R)).sum(0) * (1 - gamma(self.R.shape[0] + 4)))
         return torch.maximum(vb.concretize()[0][0], floor)
 
     def pair(self, xb: LinBounds, fb: LinBounds) -> tuple[LinBounds, LinBounds, torch.Tensor]:
@@ -295,9 +317,22 @@ class ICNNModel:
         qx, qf = self.quadratic(xb), self.quadratic(fb)
         vx, vf = lx.add(qx), lf.add(qf)
         diff = vf.sub(vx)
-        eps_I = torch.eye(self.nx, dtype=F64) * self.eps
-        split = up(lf.sub(lx).concretize()[1][0] + quad_diff_upper(eps_I, xb, fb))
+        P, err = self.quadratic_matrix()
+        qd = quad_diff_upper(P, xb, fb)
+        if err is not None:  # x' P x is the float64 P within err entrywise: both forms move by <= |x|' err |x|
+            qd = up(qd + sum(((err @ m) * m).sum(0) for m in (_absmax(xb), _absmax(fb))) * (1 + gamma(2 * self.nx)))
+        split = up(lf.sub(lx).concretize()[1][0] + qd)
         return vx, vf, torch.minimum(diff.concretize()[1][0], split)
+
+    def quadratic_matrix(self) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``P = eps I + R'R`` formed in float64 and an entrywise bound of its rounding (``None``: exact)."""
+        P = torch.eye(self.nx, dtype=F64) * self.eps
+        if self.R is None:
+            return P, None
+        Ra = self.R.abs()
+        P = P + self.R.T @ self.R
+        err = up(gamma(self.R.shape[0] + 3) * (Ra.T @ Ra + torch.eye(self.nx, dtype=F64) * self.eps))
+        return P, err
 
 
 @dataclass(frozen=True, eq=False)

@@ -163,7 +163,8 @@ def _metadata(run, graph: PolicyGraph, lyap: LyapunovGraph | None, op: Operating
         "policy": {"layers": graph.sizes, "activation": graph.activation.name, "saturation": graph.saturation,
                    "zero_at_origin": bool(run.policy.zero_at_origin), "base_gain": graph.gain is not None},
         "lyapunov": None if lyap is None else {"type": lyap.kind, "eps": lyap.eps,
-                                               "offset": getattr(run.lyapunov, "offset", None)},
+                                               "offset": getattr(run.lyapunov, "offset", None),
+                                               "quadratic_rank": 0 if lyap.R is None else int(lyap.R.shape[0])},
         "versions": {"nldpc": __version__, "torch": torch.__version__, "numpy": np.__version__},
         **extra,
     }

@@ -208,8 +208,16 @@ def _lyapunov_body(e: _Emitter, v: LyapunovGraph, NX: str, act: str, act_out: st
         if not last:
             lines.append(f"    {p}_{act}_all({W.shape[0]}, {dst});")
         prev = dst
-    lines += [f"    for (i = 0; i < {NX}; ++i) r += xs[i] * xs[i];",
-              f"    return {p}_{act_out}({prev}[0]) + {e.lit(v.eps)} * r;"]
+    lines += [f"    for (i = 0; i < {NX}; ++i) r += xs[i] * xs[i];"]
+    q = ""
+    if v.R is not None:
+        Rn = e.array("V_R", v.R, f"learned quadratic term ||R x||^2, R ({v.R.shape[0]} x {v.nx})")
+        lines += [f"    {T} q = {e.lit(0.0)};", f"    for (i = 0; i < {v.R.shape[0]}; ++i) {{",
+                  f"        {T} t = {e.lit(0.0)};", "        int j;",
+                  f"        for (j = 0; j < {NX}; ++j) t += {Rn}[i * {NX} + j] * xs[j];",
+                  "        q += t * t;", "    }"]
+        q = " + q"
+    lines += [f"    return {p}_{act_out}({prev}[0]) + {e.lit(v.eps)} * r{q};"]
     return "\n".join(ln for ln in lines if ln) + "\n}\n"
 
 

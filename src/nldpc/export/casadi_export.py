@@ -129,6 +129,9 @@ def lyapunov_function(graph: LyapunovGraph, *, name: str = "lyapunov"):
                 pre = pre + ca.mtimes(_dm(ca, U), z)
             z = pre if k == last else _activation(ca, graph.activation, pre)
         V = _activation(ca, graph.out_activation, z[0]) + graph.eps * ca.dot(y, y)
+        if graph.R is not None:
+            Ry = ca.mtimes(_dm(ca, graph.R), y)
+            V = V + ca.dot(Ry, Ry)
     else:
         raise ValueError(f"CasADi export: unknown Lyapunov graph kind {graph.kind!r}")
     return ca.Function(name, [x], [V], ["x"], ["V"])

@@ -86,7 +86,7 @@ class LyapunovGraph:
 
     ``kind = "icnn"``: ``z_1 = s(W_0 x + b_0)``, ``z_{i+1} = s(U_i z_i + W_i x + b_i)``, the last
     layer without ``s``, already centred (``g(0)`` and, for ``offset = "tangent"``, the tangent
-    plane folded in); ``V = s_out(g) + eps ||x||^2``. ``kind = "quadratic"``: ``V = x' P x``.
+    plane folded in); ``V = s_out(g) + eps ||x||^2 [+ ||R x||^2]``. ``kind = "quadratic"``: ``V = x' P x``.
     ``x`` is ``x_phys - x_e`` in both.
 
     Attributes
@@ -102,6 +102,8 @@ class LyapunovGraph:
     eps : float
     P : ndarray, shape (nx, nx), or None
     x_e : ndarray, shape (nx,)
+    R : ndarray, shape (r, nx), or None
+        The ICNN's learned quadratic term (``quadratic_rank``).
     """
 
     kind: str
@@ -114,6 +116,7 @@ class LyapunovGraph:
     eps: float
     P: np.ndarray | None
     x_e: np.ndarray
+    R: np.ndarray | None = None
 
 
 def _refused(exc: UndescribableModuleError, where: str) -> UnsupportedActivationError:
@@ -190,5 +193,6 @@ def lyapunov_graph(lyapunov: torch.nn.Module, *, x_e=None) -> LyapunovGraph:
     b[-1] = b[-1] - g0.detach().numpy()
     if d.offset == "tangent":
         W[-1] = W[-1] - grad0.numpy()
+    R = None if d.R is None else _np(d.R, ())
     return LyapunovGraph("icnn", nx, tuple(W), tuple(b), tuple(U), d.activation, d.out_activation, d.eps, None,
-                         shift)
+                         shift, R)

@@ -139,7 +139,12 @@ def _lyapunov(g: _Builder, v: LyapunovGraph, x: str) -> str:
         z = pre if k == len(v.weights) - 1 else _act(g, v.activation, pre)
     g_out = g.op("Squeeze", z, g.const(np.array([1]), "axis", np.int64))
     sq = g.op("ReduceSum", g.op("Mul", xs, xs), g.const(np.array([1]), "axis", np.int64), keepdims=0)
-    return g.op("Add", _act(g, v.out_activation, g_out), g.op("Mul", sq, g.scalar(v.eps)))
+    out = g.op("Add", _act(g, v.out_activation, g_out), g.op("Mul", sq, g.scalar(v.eps)))
+    if v.R is not None:
+        Rx = g.op("MatMul", xs, g.const(v.R.T, "V_R"))
+        out = g.op("Add", out, g.op("ReduceSum", g.op("Mul", Rx, Rx), g.const(np.array([1]), "axis", np.int64),
+                                    keepdims=0))
+    return out
 
 
 def onnx_model(graph: PolicyGraph, *, lyapunov: LyapunovGraph | None = None, sequence: bool = False,

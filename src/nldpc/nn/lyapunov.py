@@ -4,10 +4,12 @@
 Manek (2019) used by the paper (eq. ICNN)::
 
     z_1 = s(W_0 x + b_0),  z_{i+1} = s(U_i z_i + W_i x + b_i),  g(x) = U_k z_k + W_k x + b_k
-    V(x) = s_out(g(x) - g(0)) + eps ||x||^2,   U_i >= 0 elementwise
+    V(x) = s_out(g(x) - g(0)) + eps ||x||^2 [+ ||R x||^2],   U_i >= 0 elementwise
 
 With ``s`` convex and non-decreasing, ``g`` is convex; ``V(0) = 0``, ``V(x) >= eps ||x||^2 > 0``
-for ``x != 0`` and ``V`` is convex. :class:`QuadraticLyapunov` is ``x' P x``.
+for ``x != 0`` and ``V`` is convex. The optional learned quadratic ``||R x||^2`` (``quadratic_rank``)
+makes the family ``x' (eps I + R'R) x + ICNN part`` of Yang et al. (ICML 2024).
+:class:`QuadraticLyapunov` is ``x' P x``.
 """
 
 from __future__ import annotations
@@ -74,6 +76,13 @@ class ICNNLyapunov(torch.nn.Module):
         first layer's kinks cross the region (72 % with it): the network is nearly one affine
         piece there, and the trained ``V`` was of the order of ``eps ||x||^2`` where its
         decrease failed (``benchmarks/RESULTS.md``, "Problem suite").
+    quadratic_rank : int, keyword-only
+        Rows ``r <= nx`` of a learned matrix ``R (r, nx)`` adding ``||R x||^2`` to ``V`` (0: none). With
+        ReLU hidden units and the tangent offset the ICNN part vanishes on the linear piece
+        around the origin, so ``V = eps ||x||^2`` there whatever its weights and decreases only
+        where the closed loop contracts the Euclidean norm; ``R`` gives ``V`` a learned local
+        form ``eps I + R'R`` that the local Lyapunov term (``objective.Q_local``) shapes into a
+        Lyapunov matrix of the linearized loop. ``R`` starts at ``0.1 [I 0] / init_scale``.
 
     Notes
     -----
@@ -92,8 +101,11 @@ class ICNNLyapunov(torch.nn.Module):
         smooth_d: float = 0.1,
         offset: str = "value",
         init_scale: Sequence[float] | torch.Tensor | None = None,
+        quadratic_rank: int = 0,
     ) -> None:
         super().__init__()
+        if isinstance(quadratic_rank, bool) or not isinstance(quadratic_rank, int) or not 0 <= quadratic_rank <= nx:
+            raise ValueError(f"lyapunov.quadratic_rank: expected an integer in [0, nx = {nx}], got {quadratic_rank!r}")
         if offset not in ("value", "tangent"):
             raise ValueError(f"lyapunov.offset: expected 'value' or 'tangent', got {offset!r}")
         self.offset = offset
@@ -123,6 +135,7 @@ class ICNNLyapunov(torch.nn.Module):
             bound = 1.0 / math.sqrt(self.nx)
             torch.nn.init.uniform_(lin.weight, -bound, bound)
             torch.nn.init.uniform_(lin.bias, -bound, bound)
+        scale = torch.ones(self.nx)
         if init_scale is not None:  # initialisation only: the weights are what they are afterwards
             scale = torch.as_tensor(np.asarray(init_scale, float))
             if scale.shape != (self.nx,) or not bool(torch.isfinite(scale).all() and (scale > 0).all()):
@@ -131,6 +144,11 @@ class ICNNLyapunov(torch.nn.Module):
             with torch.no_grad():
                 for lin in self.W:
                     lin.weight.div_(scale.to(lin.weight)[None, :])
+        self.register_parameter("R", None)
+        if quadratic_rank > 0:
+            # Not zero: R = 0 is a stationary point of ||R x||^2 (its gradient 2 R x x' vanishes).
+            R0 = 0.1 * torch.eye(int(quadratic_rank), self.nx) / scale.to(torch.get_default_dtype())[None, :]
+            self.R = torch.nn.Parameter(R0)
 
     def U(self, i: int) -> torch.Tensor:
         """Non-negative weight ``U_{i+1}`` from hidden layer ``i`` to ``i+1``."""
@@ -169,7 +187,11 @@ class ICNNLyapunov(torch.nn.Module):
         -------
         Tensor, shape (batch,)
         """
-        return self.act_out(self.centered(x)) + self.eps * (x * x).sum(-1)
+        v = self.act_out(self.centered(x)) + self.eps * (x * x).sum(-1)
+        if self.R is not None:
+            Rx = x @ self.R.T
+            v = v + (Rx * Rx).sum(-1)
+        return v
 
     def centered(self, x: torch.Tensor) -> torch.Tensor:
         """``g(x) - g(0)`` (or minus the tangent plane too), shape ``(batch,)``."""
@@ -238,7 +260,7 @@ class ICNNDescription:
     """What an :class:`ICNNLyapunov` computes, exactly (see :mod:`nldpc.nn.describe`)::
 
         z_1 = act(W_0 x + b_0),  z_{i+1} = act(U_i z_i + W_i x + b_i),  g(x) = U_k z_k + W_k x + b_k
-        V(x) = act_out(g(x) - g(0) [- grad g(0)' x]) + eps ||x||^2,   U_i = softplus(U_raw_i)
+        V(x) = act_out(g(x) - g(0) [- grad g(0)' x]) + eps ||x||^2 [+ ||R x||^2],   U_i = softplus(U_raw_i)
 
     Attributes
     ----------
@@ -252,6 +274,8 @@ class ICNNDescription:
     eps : float
     offset : {"value", "tangent"}
         ``"tangent"`` subtracts ``grad g(0)' x`` too.
+    R : Tensor, shape (r, nx), or None
+        The learned quadratic term ``||R x||^2`` (``quadratic_rank``), if any.
     """
 
     nx: int
@@ -261,6 +285,7 @@ class ICNNDescription:
     out_activation: Activation | None
     eps: float
     offset: str
+    R: torch.Tensor | None = None
 
     def U(self, i: int, dtype: torch.dtype | None = None) -> torch.Tensor:
         """``U_{i+1} = softplus(U_raw_i)``, formed in ``dtype`` (default: the stored one, as the module does)."""
@@ -284,7 +309,11 @@ class ICNNDescription:
             if self.offset == "tangent":
                 (grad0,) = torch.autograd.grad(g0.sum(), zero, create_graph=torch.is_grad_enabled())
                 h = h - x @ grad0[0]
-        return apply_activation(self.out_activation, h) + self.eps * (x * x).sum(-1)
+        v = apply_activation(self.out_activation, h) + self.eps * (x * x).sum(-1)
+        if self.R is not None:
+            Rx = x @ self.R.to(x.dtype).T
+            v = v + (Rx * Rx).sum(-1)
+        return v
 
 
 @dataclass(frozen=True, eq=False)
@@ -365,4 +394,9 @@ def describe_lyapunov(V: torch.nn.Module) -> ICNNDescription | QuadraticDescript
     if V.offset not in ("value", "tangent"):
         raise UndescribableModuleError(f"lyapunov.offset: expected 'value' or 'tangent', found {V.offset!r}")
     out = describe_activation(V.act_out, "lyapunov.act_out")
-    return ICNNDescription(d.nx, d.W, d.U_raw, d.activation, out, d.eps, d.offset)
+    R = V.R
+    if R is not None and (type(R) not in (torch.Tensor, torch.nn.Parameter) or R.dim() != 2 or R.shape[1] != d.nx):
+        raise UndescribableModuleError(
+            f"lyapunov.R: expected a plain tensor of shape (r, {d.nx}), found {type(R).__qualname__} of shape "
+            f"{tuple(getattr(R, 'shape', ()))}")
+    return ICNNDescription(d.nx, d.W, d.U_raw, d.activation, out, d.eps, d.offset, R)

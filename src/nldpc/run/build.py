@@ -184,8 +184,12 @@ def build_lyapunov(cfg: ExperimentConfig, problem: ControlProblem) -> torch.nn.M
     lc = cfg.lyapunov
     if lc.type == "icnn":
         scale = _region_scale(problem, "lyapunov.init_scale = 'region'") if lc.init_scale == "region" else None
+        if lc.quadratic_rank > problem.nx:
+            raise ConfigError(f"lyapunov.quadratic_rank: expected an integer in [0, nx = {problem.nx}], "
+                              f"got {lc.quadratic_rank}")
         return ICNNLyapunov(problem.nx, layers=lc.layers, width=lc.width, activation_name=lc.activation,
-                            eps=lc.eps, smooth_d=lc.smooth_d, offset=lc.offset, init_scale=scale)
+                            eps=lc.eps, smooth_d=lc.smooth_d, offset=lc.offset, init_scale=scale,
+                            quadratic_rank=lc.quadratic_rank)
     return QuadraticLyapunov(problem.nx, eps=lc.eps)
 
 

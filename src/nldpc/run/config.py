@@ -163,6 +163,8 @@ class LyapunovConfig:
 
     ``init_scale = "region"`` draws the ICNN's initial weights for states of the size of the
     region of initial states (:class:`nldpc.ICNNLyapunov`'s ``init_scale``); initialisation only.
+    ``quadratic_rank = r > 0`` adds a learned ``||R x||^2``, ``R`` of ``r <= nx`` rows, to the ICNN:
+    ``V = x' (eps I + R'R) x + ICNN part``, whose local form ``objective.Q_local`` can shape.
     """
 
     type: Literal["icnn", "quadratic"] = "icnn"
@@ -173,6 +175,7 @@ class LyapunovConfig:
     smooth_d: float = 0.1
     offset: Literal["value", "tangent"] = "value"
     init_scale: Literal["none", "region"] = "none"
+    quadratic_rank: int = 0
 
 
 @dataclass(frozen=True)
@@ -335,10 +338,15 @@ class ExperimentConfig:
 
     def __post_init__(self) -> None:
         v = self.lyapunov
-        if self.objective.Q_local > 0 and v.type == "icnn" and v.offset != "tangent":
+        # The default recipe derives the tangent offset when the config leaves it out.
+        derived_offset = self.recipe == "derived" and self.given is not None and "lyapunov.offset" not in self.given
+        if self.objective.Q_local > 0 and v.type == "icnn" and v.offset != "tangent" and not derived_offset:
             raise ConfigError("objective.Q_local: the local Lyapunov term needs lyapunov.offset = 'tangent' for an "
                               f"ICNN (with {v.offset!r}, V has no local quadratic form at the origin); "
                               f"got Q_local = {self.objective.Q_local!r}")
+        if v.quadratic_rank > 0 and v.type != "icnn":
+            raise ConfigError(f"lyapunov.quadratic_rank: the learned quadratic term is part of an ICNN V "
+                              f"(lyapunov.type = 'icnn'), got type {v.type!r} with quadratic_rank = {v.quadratic_rank}")
         if self.training.lyapunov_local_decrease and self.lyapunov.type != "quadratic":
             raise ConfigError("training.lyapunov_local_decrease: needs lyapunov.type = 'quadratic', "
                               f"got {self.lyapunov.type!r}")
@@ -386,6 +394,7 @@ _RULES: dict[str, _Rule] = {
     "lyapunov.width": _POSITIVE_INT,
     "lyapunov.eps": _POSITIVE,
     "lyapunov.smooth_d": _POSITIVE,
+    "lyapunov.quadratic_rank": _NONNEG_INT,
     "training.epochs": _POSITIVE_INT,
     "training.lr": _POSITIVE,
     "training.weight_decay": _NONNEG,
@@ -580,7 +589,7 @@ def _convert(tp, value, where: str):
     raise ConfigError(f"{where}: unsupported annotation {tp}")  # pragma: no cover
 
 
-def _from_dict(cls, data: dict, where: str):
+def _from_dict(cls, data: dict, where: str, extra: dict | None = None):
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a table, got {data!r}")
     hints = typing.get_type_hints(cls)
@@ -610,7 +619,7 @@ def _from_dict(cls, data: dict, where: str):
             if rule is not None and value is not None:
                 _check_rule(rule, value, sub)
             kwargs[f.name] = value
-    return cls(**kwargs)
+    return cls(**kwargs, **(extra or {}))
 
 
 def config_from_dict(data: dict, *, source: str = "config") -> ExperimentConfig:
@@ -622,13 +631,13 @@ def config_from_dict(data: dict, *, source: str = "config") -> ExperimentConfig:
         Naming ``source``, the field, what was expected and what was given.
     """
     try:
-        cfg = _from_dict(ExperimentConfig, data, "")
         given = given_keys(data)
+        cfg = _from_dict(ExperimentConfig, data, "", {"given": given})
         if {"evaluation.boxes", "evaluation.regions"} <= given:
             raise ConfigError("evaluation: give regions or boxes (the older spelling, cubes only), not both")
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
-    return replace(cfg, given=given)
+    return cfg
 
 
 def given_keys(data: dict) -> frozenset[str]:

@@ -23,10 +23,11 @@ Letting the first hinge bend the policy too would push it towards contracting in
 
 * :class:`~nldpc.nn.lyapunov.QuadraticLyapunov`: its ``P``;
 * :class:`~nldpc.nn.lyapunov.ICNNLyapunov` with ``offset = "tangent"``: half its Hessian at 0,
-  ``eps I + (1/2) Hess g(0)`` with the ReLU output (``g(x) - g(0) - grad g(0)' x >= 0``, so the
-  output ReLU is the identity on it), ``eps I`` with the smoothed ReLU output (``O(|x|^4)``).
-  For piecewise-linear hidden units (ReLU, leaky ReLU) ``Hess g(0) = 0``: the local form is
-  ``eps |x|^2`` whatever the weights, and the term constrains the policy alone (``|M|_2 < 1``);
+  ``eps I + R'R + (1/2) Hess g(0)`` with the ReLU output (``g(x) - g(0) - grad g(0)' x >= 0``, so the
+  output ReLU is the identity on it), ``eps I + R'R`` with the smoothed ReLU output (``O(|x|^4)``),
+  ``R`` the learned quadratic term (``quadratic_rank``; none: ``R = 0``).
+  For piecewise-linear hidden units (ReLU, leaky ReLU) ``Hess g(0) = 0``: without ``R`` the local
+  form is ``eps |x|^2`` whatever the weights, and the term constrains the policy alone (``|M|_2 < 1``);
 * an ICNN with ``offset = "value"`` is refused: it is ``ReLU(grad g(0)' x) + ...`` near 0,
   not differentiable there, and has no local quadratic form.
 """
@@ -67,6 +68,9 @@ def local_form(lyapunov: torch.nn.Module) -> torch.Tensor:
     p = next(lyapunov.parameters())
     eye = torch.eye(nx, dtype=torch.float64, device=p.device)
     P = lyapunov.eps * eye
+    if lyapunov.R is not None:
+        R = lyapunov.R.double()
+        P = P + R.T @ R
     if lyapunov.activation_name == "smooth_relu":  # ReHU(h) = h^2 / 2d with h = O(|x|^2): no curvature
         return P
     outer = torch.is_grad_enabled()
@@ -174,7 +178,7 @@ def local_lyapunov_check(problem, policy: torch.nn.Module, lyapunov: torch.nn.Mo
 
 
 def feasible_start(problem, lyapunov: torch.nn.Module, M: torch.Tensor, *, tol: float = 1e-3) -> float:
-    """Move a learned quadratic ``V`` that misses the local condition to ``P + mu P_m``, which meets it.
+    """Move a ``V`` whose local form ``P`` misses the local condition to ``P + mu P_m``, which meets it.
 
     ``P_m`` solves ``M_s' P_m M_s - P_m = -I`` for ``M_s = M / sqrt(1 - margin - tol)``, so
     ``M' P_m M <= (1 - margin - tol) P_m`` strictly, and the smallest ``mu`` (up to a factor 1.5,
@@ -184,18 +188,25 @@ def feasible_start(problem, lyapunov: torch.nn.Module, M: torch.Tensor, *, tol: 
     second moments with gradients four orders above the decrease penalty's, and the fit of the
     decrease then stalls for thousands of epochs after the hinge is met.
 
+    Applies to a learned quadratic ``V`` (``L`` is moved) and to an ICNN with a full-rank
+    quadratic term (``quadratic_rank = nx``, tangent offset; ``R`` is moved so that ``R'R``
+    gains ``mu P_m``, which adds ``mu x' P_m x`` to ``V`` everywhere).
+
     Returns
     -------
     float
-        ``mu`` (0: ``V`` already met the condition, is not a learned quadratic, or no ``P`` can:
+        ``mu`` (0: ``V`` already met the condition, is neither of those, or no ``P`` can:
         ``rho(M)^2 >= 1 - margin - tol``).
     """
-    if not (isinstance(lyapunov, QuadraticLyapunov) and lyapunov.L is not None):
+    quadratic = isinstance(lyapunov, QuadraticLyapunov) and lyapunov.L is not None
+    icnn = (isinstance(lyapunov, ICNNLyapunov) and lyapunov.offset == "tangent" and lyapunov.R is not None
+            and lyapunov.R.shape[0] == lyapunov.nx)
+    if not (quadratic or icnn):
         return 0.0
     margin = problem.local_margin
     Mn = M.detach().cpu().double().numpy()
     with torch.no_grad():
-        P = lyapunov.P.double().cpu().numpy()
+        P = local_form(lyapunov).cpu().numpy()
 
     def e(Q: np.ndarray) -> float:
         return float(local_excess(torch.as_tensor(Mn), torch.as_tensor(Q)))
@@ -212,7 +223,13 @@ def feasible_start(problem, lyapunov: torch.nn.Module, M: torch.Tensor, *, tol: 
         mu *= 1.5
         if mu > 1e9:  # pragma: no cover - P_m alone meets it by tol
             return 0.0
-    Pn = P + mu * Pm - lyapunov.eps * np.eye(Mn.shape[0])
     with torch.no_grad():
-        lyapunov.L.copy_(torch.as_tensor(np.linalg.cholesky(Pn), dtype=lyapunov.L.dtype))
+        if quadratic:
+            Pn = P + mu * Pm - lyapunov.eps * np.eye(Mn.shape[0])
+            lyapunov.L.copy_(torch.as_tensor(np.linalg.cholesky(Pn), dtype=lyapunov.L.dtype))
+        else:
+            R = lyapunov.R.detach().double().cpu().numpy()
+            G = R.T @ R + mu * Pm
+            # R_new' R_new = G: the transposed Cholesky factor.
+            lyapunov.R.copy_(torch.as_tensor(np.linalg.cholesky(0.5 * (G + G.T)).T, dtype=lyapunov.R.dtype))
     return float(mu)

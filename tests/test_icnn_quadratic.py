@@ -1,0 +1,204 @@
+"""The ICNN's learned quadratic term ``||R x||^2`` (``quadratic_rank``, issue 17): the module, its
+description, the verifier's bounds, the local form, the ``V`` phase's feasible start and the config."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import conftest
+import nldpc
+from conftest import tiny_config_dict
+from nldpc.certificates import verify_region
+from nldpc.certificates.bounds import LinBounds
+from nldpc.certificates.networks import closed_loop_model, lyapunov_model
+from nldpc.nn.lyapunov import describe_lyapunov
+from nldpc.run.config import ConfigError, config_from_dict
+from nldpc.training.local_lyapunov import feasible_start, local_excess, local_form
+
+F64 = torch.float64
+DI_A, DI_B = np.array(conftest.DI_A), np.array(conftest.DI_B)
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def icnn(nx=3, rank=3, seed=0, act="relu", scale=1.0):
+    torch.manual_seed(seed)
+    V = nldpc.ICNNLyapunov(nx, layers=2, width=8, activation_name=act, offset="tangent", eps=0.01,
+                           quadratic_rank=rank)
+    if rank:
+        with torch.no_grad():
+            V.R.copy_(scale * torch.randn(rank, nx))
+    return V.double().eval()
+
+
+def test_module_adds_the_squared_norm_of_R_x():
+    V = icnn(rank=2)
+    plain = nldpc.ICNNLyapunov(3, layers=2, width=8, offset="tangent", eps=0.01).double()
+    plain.load_state_dict({k: v for k, v in V.state_dict().items() if k != "R"})
+    x = torch.randn(50, 3, dtype=F64)
+    with torch.no_grad():
+        want = plain(x) + ((x @ V.R.T) ** 2).sum(1)
+        torch.testing.assert_close(V(x), want, rtol=1e-13, atol=1e-13)
+        torch.testing.assert_close(describe_lyapunov(V)(x), V(x), rtol=1e-13, atol=1e-13)
+    assert describe_lyapunov(V).R.shape == (2, 3)
+    assert describe_lyapunov(plain).R is None and "R" not in plain.state_dict()
+
+
+def test_R_starts_scaled_and_nonzero():
+    V = nldpc.ICNNLyapunov(2, layers=1, width=4, quadratic_rank=2, init_scale=[4.0, 0.5])
+    torch.testing.assert_close(V.R.detach(), torch.tensor([[0.025, 0.0], [0.0, 0.2]]))
+
+
+@pytest.mark.parametrize("rank", [-1, 4, 1.5, True])
+def test_bad_rank_is_refused_by_name(rank):
+    with pytest.raises(ValueError, match="quadratic_rank"):
+        nldpc.ICNNLyapunov(3, layers=1, width=4, quadratic_rank=rank)
+
+
+@pytest.mark.parametrize("act", ["relu", "smooth_relu"])
+def test_verifier_bounds_contain_sampled_values(act):
+    V = icnn(act=act, seed=1)
+    m = lyapunov_model(V)
+    g = torch.Generator().manual_seed(2)
+    c = torch.randn(40, 3, generator=g, dtype=F64) * 2
+    r = torch.rand(40, 3, generator=g, dtype=F64) * 0.5
+    pts = c[:, None] + r[:, None] * (2 * torch.rand(40, 300, 3, generator=g, dtype=F64) - 1)
+    xb = LinBounds.cells(c, r)
+    vb = m.bounds(xb)
+    lo, hi = vb.concretize()
+    with torch.no_grad():
+        v = V(pts.reshape(-1, 3)).reshape(40, 300)
+    assert torch.all(v >= lo[0][:, None] - 1e-11) and torch.all(v <= hi[0][:, None] + 1e-11)
+    assert torch.all(v.min(1).values >= m.lower(xb, vb) - 1e-11)
+    # zero-width cells: tight, so a model that dropped or doubled ||R x||^2 would fail
+    plo, phi = m.bounds(LinBounds.cells(c, torch.zeros_like(c))).concretize()
+    with torch.no_grad():
+        vc = V(c)
+    assert torch.all(plo[0] <= vc + 1e-12) and torch.all(vc <= phi[0] + 1e-12)
+    assert float((phi - plo).max()) < 1e-9
+
+
+def test_decrease_bound_contains_sampled_differences():
+    K, _ = nldpc.lqr_gain(DI_A, DI_B, 5 * np.eye(2), 0.5 * np.eye(1))
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=2, width=8, saturation="clamp", u_lower=[-1.0], u_upper=[1.0],
+                          zero_at_origin=True, base_gains=np.asarray(K).reshape(1, 1, 2)).double().eval()
+    plant = nldpc.LinearPlant(DI_A, DI_B).double()
+    cl = closed_loop_model(plant, pol)
+    V = icnn(nx=2, rank=2, seed=3)
+    m = lyapunov_model(V)
+    g = torch.Generator().manual_seed(4)
+    c = torch.randn(60, 2, generator=g, dtype=F64) * 3
+    r = torch.rand(60, 2, generator=g, dtype=F64) * 0.4
+    pts = c[:, None] + r[:, None] * (2 * torch.rand(60, 300, 2, generator=g, dtype=F64) - 1)
+    xb = LinBounds.cells(c, r)
+    _, _, fb = cl.step(xb)
+    _, _, dhi = m.pair(xb, fb)
+    flat = pts.reshape(-1, 2)
+    with torch.no_grad():
+        d = (V(plant.step(flat, pol.first_action(flat))) - V(flat)).reshape(60, 300)
+    assert torch.all(d.max(1).values <= dhi + 1e-10)
+    # zero-width cells: the bound is the difference itself, to rounding
+    _, _, f0 = cl.step(LinBounds.cells(c, torch.zeros_like(c)))
+    _, _, d0 = m.pair(LinBounds.cells(c, torch.zeros_like(c)), f0)
+    with torch.no_grad():
+        dc = V(plant.step(c, pol.first_action(c))) - V(c)
+    assert torch.all(d0 >= dc - 1e-10) and float((d0 - dc).max()) < 1e-8
+
+
+def _di_problem():
+    return nldpc.ControlProblem(
+        plant=nldpc.LinearPlant(DI_A, DI_B), horizon=1, Q_x=1.0, Q_u=1.0,
+        state_set=nldpc.Box.symmetric(10.0, 2), input_set=nldpc.Box.symmetric(1.0, 1),
+        initial_states=nldpc.UniformStates(torch.full((2,), -1.0), torch.full((2,), 1.0)))
+
+
+def _lqr_policy():
+    K, _ = nldpc.lqr_gain(DI_A, DI_B, 5 * np.eye(2), 0.5 * np.eye(1))
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=4, saturation="clamp", u_lower=[-1.0], u_upper=[1.0],
+                          zero_at_origin=True, base_gains=np.asarray(K).reshape(1, 1, 2))
+    with torch.no_grad():
+        pol.net[-1].weight.zero_()
+        pol.net[-1].bias.zero_()
+    return pol.eval()
+
+
+def test_verifier_reasons_about_R_a_broken_pair_is_refused():
+    """The same ICNN verifies with a Lyapunov R and is refused with an R along which the loop expands:
+    a verifier that left ``||R x||^2`` out would give both the same verdict."""
+    prob, pol = _di_problem(), _lqr_policy()
+    with torch.no_grad():
+        M = (closed_loop_model(prob.plant, pol).A + closed_loop_model(prob.plant, pol).B
+             @ pol.first_action(torch.eye(2, dtype=torch.float32)).T.double()).numpy()
+    P = nldpc.lqr.discrete_lyapunov(M, np.eye(2))
+    good = nldpc.ICNNLyapunov(2, layers=1, width=4, offset="tangent", eps=1e-3, quadratic_rank=2)
+    with torch.no_grad():
+        for p in good.parameters():
+            p.zero_()
+        good.U_raw[0].fill_(-30.0)  # the ICNN part ~ 0: V ~ x'(eps I + R'R) x
+        good.R.copy_(torch.as_tensor(np.linalg.cholesky(P).T, dtype=torch.float32))
+    cert = verify_region(prob, pol, good, time_limit=60, rtol=1e-2, volume_samples=0, close_ball=False, ball=0.05)
+    assert cert.verified, cert.statement()
+    bad = nldpc.ICNNLyapunov(2, layers=1, width=4, offset="tangent", eps=1e-3, quadratic_rank=1)
+    bad.load_state_dict({k: v for k, v in good.state_dict().items() if k != "R"}, strict=False)
+    with torch.no_grad():  # a direction that M stretches in this norm: V grows along some trajectories
+        w, vec = np.linalg.eig(M.T @ M)
+        bad.R.copy_(10 * torch.as_tensor(vec[:, np.argmax(w.real)].real[None, :], dtype=torch.float32))
+    x = torch.randn(4000, 2, dtype=torch.float64)
+    with torch.no_grad():
+        Vb = bad.double()
+        grows = Vb(prob.plant.double().step(x, pol.double().first_action(x))) > Vb(x)
+    assert bool(grows.any())  # the pair is truly broken near the origin
+    cert = verify_region(prob, pol.float(), bad.float(), time_limit=30, rtol=1e-2, volume_samples=0,
+                         close_ball=False, ball=0.05)
+    assert not cert.verified
+
+
+def test_local_form_includes_R_and_feasible_start_meets_the_condition():
+    V = icnn(nx=2, rank=2, seed=5, scale=0.1)
+    R = V.R.detach()
+    torch.testing.assert_close(local_form(V), 0.01 * torch.eye(2, dtype=F64) + R.T @ R)
+    prob = _di_problem()
+    M = torch.as_tensor(np.array([[1.0, 0.8], [-0.3, 0.6]]))  # Schur, far from contracting |x|
+    assert float(local_excess(M, local_form(V))) + prob.local_margin > 0
+    before = V.state_dict()["W.0.weight"].clone()
+    mu = feasible_start(prob, V, M)
+    assert mu > 0 and float(local_excess(M, local_form(V))) + prob.local_margin < 0
+    torch.testing.assert_close(V.state_dict()["W.0.weight"], before)  # only R moved
+    low = icnn(nx=2, rank=1, seed=5)
+    assert feasible_start(prob, low, M) == 0.0  # rank < nx: not moved
+
+
+def test_config_key_builds_the_term_and_is_checked():
+    from nldpc.run.build import build_lyapunov, build_problem
+
+    base = tiny_config_dict(lyapunov={"offset": "tangent", "quadratic_rank": 2})
+    cfg = config_from_dict(base)
+    V = build_lyapunov(cfg, build_problem(cfg))
+    assert V.R is not None and V.R.shape == (2, 2)
+    with pytest.raises(ConfigError, match="lyapunov.quadratic_rank"):
+        config_from_dict(tiny_config_dict(lyapunov={"type": "quadratic", "quadratic_rank": 2}))
+    with pytest.raises(ConfigError, match="lyapunov.quadratic_rank"):
+        config_from_dict(tiny_config_dict(lyapunov={"quadratic_rank": -1}))
+    big = config_from_dict(tiny_config_dict(lyapunov={"quadratic_rank": 3}))
+    with pytest.raises(ConfigError, match=r"lyapunov.quadratic_rank.*\[0, nx = 2\].*3"):
+        build_lyapunov(big, build_problem(big))
+
+
+def test_trained_run_with_the_term_meets_the_local_condition_and_round_trips(tmp_path):
+    """With ReLU hidden units the local form is ``eps I + R'R``: the local term can shape it only through
+    ``R``; without ``R`` it stays ``eps I`` and the condition fails on the double integrator's loop."""
+    out = {}
+    for rank in (0, 2):
+        cfg = config_from_dict(tiny_config_dict(lyapunov={"offset": "tangent", "quadratic_rank": rank},
+                                                objective={"Q_local": 10.0, "Q_x": 1.0, "Q_u": 50.0},
+                                                training={"epochs": 3, "lyapunov_epochs": 30, "lyapunov_lr": 0.01}))
+        run = nldpc.train_run(cfg, tmp_path / f"run{rank}", progress=False)
+        out[rank] = nldpc.local_lyapunov_check(run.problem, run.policy, run.lyapunov)
+        back = nldpc.load(tmp_path / f"run{rank}")
+        x = torch.randn(20, 2)
+        with torch.no_grad():
+            assert torch.equal(back.lyapunov(x), run.lyapunov(x))
+        assert (back.lyapunov.R is None) == (rank == 0)
+    assert out[0].excess > 0, out
+    assert out[2].excess <= -0.05 + 1e-3
