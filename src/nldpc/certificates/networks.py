@@ -25,7 +25,7 @@ from ..nn.lyapunov import ICNNDescription, ICNNLyapunov, QuadraticDescription, Q
 from ..nn.policy import MLPPolicy, describe_policy
 from ..plants.base import LinearPlant, Plant
 from .bounds import ROUND, LinBounds, down, gamma, imatmul, interval_mul, quad_diff_upper, to_centre_radius, up
-from .relax import Clamp, Monotone, ReLU, SmoothReLU, TanhSaturation, relax, scalar_function, square_lines
+from .relax import Clamp, LeakyReLU, Monotone, ReLU, SmoothReLU, TanhSaturation, relax, scalar_function, square_lines
 
 __all__ = ["PolicyModel", "ICNNModel", "QuadraticModel", "ClosedLoopModel", "lyapunov_model",
            "closed_loop_model", "UnsupportedModelError", "check_linear_plant", "cross_check",
@@ -199,6 +199,7 @@ class ICNNModel:
     grad0: tuple[torch.Tensor, torch.Tensor] | None
     nx: int
     R: torch.Tensor | None = None
+    pattern0: tuple[torch.Tensor, ...] | None = None
     convex = True
 
     @classmethod
@@ -218,19 +219,59 @@ class ICNNModel:
         lo, hi = model.g_bounds(_point(torch.zeros(1, d.nx))).concretize()
         g0 = (lo[0], hi[0])
         grad0 = model._grad_at_zero() if d.offset == "tangent" else None
-        return cls(Ws, tuple(Us), act, act_out, d.eps, g0, grad0, d.nx, R)
+        pattern0 = model._pattern_at_zero() if grad0 is not None else None
+        return cls(Ws, tuple(Us), act, act_out, d.eps, g0, grad0, d.nx, R, pattern0)
 
-    def g_bounds(self, yb: LinBounds) -> LinBounds:
-        """The convex network ``g(y)``, ``(1, M)``."""
-        W0, b0 = self.W[0]
-        z = _activate(yb.affine(W0, b0, b0), self.act)
+    def g_bounds(self, yb: LinBounds, pres: list | None = None) -> LinBounds:
+        """The convex network ``g(y)``, ``(1, M)``; the hidden pre-activations' intervals are appended
+        to ``pres`` when it is given."""
         last = len(self.W) - 1
-        for i in range(1, len(self.W)):
+        z = None
+        for i in range(len(self.W)):
             Wi, bi = self.W[i]
-            Ui, Ur = self.U[i - 1]
-            pre = yb.affine(Wi, bi, bi).add(z.affine(Ui, W_rad=Ur, nonneg=True))
-            z = pre if i == last else _activate(pre, self.act)
-        return z
+            pre = yb.affine(Wi, bi, bi)
+            if i > 0:
+                Ui, Ur = self.U[i - 1]
+                pre = pre.add(z.affine(Ui, W_rad=Ur, nonneg=True))
+            if i == last:
+                return pre
+            lo, hi = pre.concretize()
+            if pres is not None:
+                pres.append((lo, hi))
+            z = pre.lines(*relax(self.act, lo, hi))
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def _pattern_at_zero(self) -> tuple[torch.Tensor, ...] | None:
+        """Each hidden unit's side of its kink at ``y = 0`` (``+1`` / ``-1``), for piecewise-linear units
+        with none exactly at its kink there; ``None`` otherwise."""
+        if not isinstance(self.act, ReLU | LeakyReLU):
+            return None
+        pres: list = []
+        self.g_bounds(_point(torch.zeros(1, self.nx)), pres)
+        signs = []
+        for lo, hi in pres:
+            if not bool(((lo > 0) | (hi < 0)).all()):
+                return None
+            signs.append(torch.where(lo[:, 0] > 0, 1.0, -1.0).to(F64))
+        return tuple(signs)
+
+    def zero_piece(self, yb: LinBounds) -> tuple[LinBounds, torch.Tensor | None]:
+        """``g(y)`` and, with the tangent offset, the cells where every hidden unit stays on the side of
+        its kink it has at 0, shape ``(M,)`` (``None``: no such test for this ``V``).
+
+        On such a cell ``g`` is the affine piece of the origin, ``g(0) + grad g(0)' y`` exactly (a
+        network of piecewise-linear units is affine on each activation pattern), so the learned part
+        ``g(y) - g(0) - grad g(0)' y`` is exactly 0 there in real arithmetic. Propagating the cell's
+        deviations through ``g`` and through ``grad g(0)' y`` separately would not see them cancel.
+        """
+        if self.pattern0 is None:
+            return self.g_bounds(yb), None
+        pres: list = []
+        g = self.g_bounds(yb, pres)
+        same = torch.ones(yb.M, dtype=torch.bool)
+        for (lo, hi), sign in zip(pres, self.pattern0, strict=True):
+            same &= torch.where(sign[:, None] > 0, lo >= 0, hi <= 0).all(0)
+        return g, same
 
     def _grad_at_zero(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Interval of ``grad g(0)``, shape ``(nx,)`` each (the activation pattern at 0, enclosed)."""
@@ -272,15 +313,20 @@ class ICNNModel:
         return torch.where(lo > 0, one, neg), torch.where(hi < 0, neg, one)
 
     def learned(self, yb: LinBounds) -> LinBounds:
-        """The convex part ``s_out(g(y) - g(0) [- grad g(0)' y])``, ``(1, M)``."""
-        h = self.g_bounds(yb)
+        """The convex part ``s_out(g(y) - g(0) [- grad g(0)' y])``, ``(1, M)``; exactly 0 on the cells
+        of the origin's affine piece (:meth:`zero_piece`)."""
+        h, zero = self.zero_piece(yb)
         if self.grad0 is None:
             h = h.shift(-self.g0[1], -self.g0[0])
         else:
             dc, dr = self.grad0
             lin = yb.affine(-dc[None, :], -self.g0[1], -self.g0[0], W_rad=dr[None, :])
             h = h.add(lin)
-        return _activate(h, self.act_out)
+        out = _activate(h, self.act_out)
+        if zero is not None and bool(zero.any()):
+            keep = (~zero).to(F64)
+            out = LinBounds(out.C * keep, out.D * keep)  # s_out(0) = 0
+        return out
 
     def quadratic(self, yb: LinBounds) -> LinBounds:
         """``eps ||y||^2 [+ ||R y||^2]``, ``(1, M)``."""
