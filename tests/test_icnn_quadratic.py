@@ -3,6 +3,8 @@ description, the verifier's bounds, the local form, the ``V`` phase's feasible s
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -47,7 +49,7 @@ def test_module_adds_the_squared_norm_of_R_x():
 
 def test_R_starts_scaled_and_nonzero():
     V = nldpc.ICNNLyapunov(2, layers=1, width=4, quadratic_rank=2, init_scale=[4.0, 0.5])
-    torch.testing.assert_close(V.R.detach(), torch.tensor([[0.025, 0.0], [0.0, 0.2]]))
+    torch.testing.assert_close(V.R.detach(), torch.tensor([[0.25, 0.0], [0.0, 2.0]]))
 
 
 @pytest.mark.parametrize("rank", [-1, 4, 1.5, True])
@@ -202,3 +204,38 @@ def test_trained_run_with_the_term_meets_the_local_condition_and_round_trips(tmp
         assert (back.lyapunov.R is None) == (rank == 0)
     assert out[0].excess > 0, out
     assert out[2].excess <= -0.05 + 1e-3
+
+
+@pytest.mark.parametrize("act", ["relu", "leaky_relu"])
+def test_learned_part_is_exactly_zero_on_the_origins_affine_piece_and_bounds_still_contain(act):
+    """Tangent offset, piecewise-linear units: on cells where every unit keeps its side at 0 the learned
+    part is 0 exactly; the bound must say so there (it did not: the deviations of a cell went through
+    ``g`` and ``grad g(0)' y`` without cancelling), and still contain the sampled values everywhere."""
+    from nldpc.certificates.bounds import LinBounds as LB
+
+    V = icnn(nx=3, rank=0, seed=6, act=act)
+    m = lyapunov_model(V)
+    assert m.pattern0 is not None
+    g = torch.Generator().manual_seed(7)
+    c = (2 * torch.rand(400, 3, generator=g, dtype=F64) - 1) * 0.6
+    r = torch.rand(400, 3, generator=g, dtype=F64) * 0.05
+    pts = c[:, None] + r[:, None] * (2 * torch.rand(400, 200, 3, generator=g, dtype=F64) - 1)
+    # a cell with a deviation (as a policy's kink gives F(x)): y = centre + radius s + [-d, d]
+    xb = LB.cells(c, r)
+    dev = xb.D.clone()
+    dev[:, -1] = 1e-3
+    yb = LB(xb.C, dev)
+    _, zero = m.zero_piece(yb)
+    assert 0 < int(zero.sum()) < 400  # both kinds of cells occur
+    lo, hi = m.learned(yb).concretize()
+    assert torch.all(lo[0, zero] == 0) and torch.all(hi[0, zero] == 0)
+    with torch.no_grad():
+        h = V.act_out(V.centered(pts.reshape(-1, 3))).reshape(400, 200)
+    assert torch.all(h[zero].abs() <= 1e-12)  # the truth, by direct evaluation
+    assert torch.all(h >= lo[0][:, None] - 1e-12) and torch.all(h <= hi[0][:, None] + 1e-12)
+    # without the test, the same cells' bounds are wider than the deviation
+    plain = dataclasses.replace(m, pattern0=None)
+    assert float(plain.learned(yb).concretize()[1][0, zero].max()) > 1e-4
+    value = lyapunov_model(nldpc.ICNNLyapunov(3, layers=2, width=8, activation_name=act).double())
+    assert value.pattern0 is None  # the value offset has no zero piece
+    assert lyapunov_model(icnn(nx=3, rank=0, act="smooth_relu")).pattern0 is None

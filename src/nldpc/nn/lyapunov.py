@@ -82,7 +82,8 @@ class ICNNLyapunov(torch.nn.Module):
         around the origin, so ``V = eps ||x||^2`` there whatever its weights and decreases only
         where the closed loop contracts the Euclidean norm; ``R`` gives ``V`` a learned local
         form ``eps I + R'R`` that the local Lyapunov term (``objective.Q_local``) shapes into a
-        Lyapunov matrix of the linearized loop. ``R`` starts at ``0.1 [I 0] / init_scale``.
+        Lyapunov matrix of the linearized loop. ``R`` starts at ``[I 0] / init_scale``
+        (``||R x||^2 ~ 1`` at the region's edge, as the ICNN part).
 
     Notes
     -----
@@ -147,7 +148,7 @@ class ICNNLyapunov(torch.nn.Module):
         self.register_parameter("R", None)
         if quadratic_rank > 0:
             # Not zero: R = 0 is a stationary point of ||R x||^2 (its gradient 2 R x x' vanishes).
-            R0 = 0.1 * torch.eye(int(quadratic_rank), self.nx) / scale.to(torch.get_default_dtype())[None, :]
+            R0 = torch.eye(int(quadratic_rank), self.nx) / scale.to(torch.get_default_dtype())[None, :]
             self.R = torch.nn.Parameter(R0)
 
     def U(self, i: int) -> torch.Tensor:
