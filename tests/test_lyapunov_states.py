@@ -10,7 +10,7 @@ import torch
 
 import nldpc
 from conftest import DI_A, DI_B, tiny_config_dict
-from nldpc.training.lyapunov_states import converging_states
+from nldpc.training.lyapunov_states import converging_states, near_origin_states
 
 
 def _lqr_policy(problem):
@@ -72,3 +72,37 @@ def test_converging_states_of_a_float64_policy(di_problem):
     assert kept.dtype == torch.float64 and 0 < kept.shape[0] < 500
     single = converging_states(di_problem, _lqr_policy(di_problem), region=10.0, count=500, steps=60, seed=1)
     assert single.dtype == torch.float32 and torch.equal(single, kept.float())  # the same draw, the same verdicts
+
+
+def test_near_origin_states_span_every_direction_and_the_decades(di_problem):
+    pol = _lqr_policy(di_problem)
+    scale = torch.tensor([4.0, 1.0])
+    x = near_origin_states(di_problem, pol, scale=scale, count=3000, steps=60, seed=3).double()
+    assert x.shape[0] == 3000  # this close to the origin the clipped LQR law brings every state home
+    r = (x / scale).norm(dim=1)
+    assert float(r.min()) >= 10 ** -2.5 * (1 - 1e-6) and float(r.max()) <= 1 + 1e-6
+    # log-uniform: about a fifth of the states in each half decade
+    counts = torch.histc(torch.log10(r), bins=5, min=-2.5, max=0.0)
+    assert bool((counts > 450).all()), counts
+    angle = torch.atan2(x[:, 1] / scale[1], x[:, 0] / scale[0])
+    assert bool((torch.histc(angle, bins=8, min=-np.pi, max=np.pi) > 250).all())  # every direction
+    assert torch.equal(near_origin_states(di_problem, pol, scale=scale, count=3000, steps=60, seed=3).double(), x)
+    with pytest.raises(ValueError, match="near_origin_states"):
+        near_origin_states(di_problem, pol, scale=torch.tensor([1.0, 0.0]), count=10, steps=5, seed=0)
+    # Only converging states are kept: a scale reaching beyond the stabilizable set drops some.
+    far = near_origin_states(di_problem, pol, scale=torch.tensor([10.0, 10.0]), count=2000, steps=60, seed=4)
+    assert 0 < far.shape[0] < 2000
+    traj = nldpc.closed_loop(di_problem.plant, pol, far, 60)
+    assert (traj.x.abs() <= 10).all() and (traj.x[:, -1].norm(dim=-1) < 0.01).all()
+
+
+def test_run_with_near_origin_states_records_them(tmp_path):
+    cfg = nldpc.config_from_dict(tiny_config_dict(training={
+        "lyapunov_epochs": 3, "lyapunov_steps": 20, "lyapunov_near_origin": 100}))
+    run = nldpc.train_run(cfg, tmp_path / "run", progress=False)
+    assert run.info["training"]["lyapunov_near_origin_states"] == 100
+    assert "lyapunov_extra_states" not in run.info["training"]
+    from nldpc.run.experiment import lyapunov_training_states
+
+    tr, dv = lyapunov_training_states(nldpc.load(tmp_path / "run"))
+    assert (tr.shape[0], dv.shape[0]) == (64 + 50, 32 + 50)

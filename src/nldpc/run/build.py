@@ -153,7 +153,7 @@ def build_policy(cfg: ExperimentConfig, problem: ControlProblem) -> MLPPolicy:
         if not torch.isfinite(scale).all():
             raise ConfigError("policy.input_scale = 'state_box' needs finite state bounds")
     elif pc.input_scale == "region":
-        scale = _region_scale(problem, "policy.input_scale = 'region'")
+        scale = region_scale(problem, "policy.input_scale = 'region'")
     sat_box = problem.input_set if pc.saturation != "none" else None
     try:
         return MLPPolicy(
@@ -166,7 +166,7 @@ def build_policy(cfg: ExperimentConfig, problem: ControlProblem) -> MLPPolicy:
         raise ConfigError(str(exc)) from None
 
 
-def _region_scale(problem: ControlProblem, where: str) -> torch.Tensor:
+def region_scale(problem: ControlProblem, where: str) -> torch.Tensor:
     """Half-widths of the region of initial states (``3 sigma`` of a normal one), shape ``(nx,)``."""
     dist = problem.initial_states
     if isinstance(dist, UniformStates):
@@ -183,7 +183,7 @@ def build_lyapunov(cfg: ExperimentConfig, problem: ControlProblem) -> torch.nn.M
     """The Lyapunov candidate of a config."""
     lc = cfg.lyapunov
     if lc.type == "icnn":
-        scale = _region_scale(problem, "lyapunov.init_scale = 'region'") if lc.init_scale == "region" else None
+        scale = region_scale(problem, "lyapunov.init_scale = 'region'") if lc.init_scale == "region" else None
         if lc.quadratic_rank > problem.nx:
             raise ConfigError(f"lyapunov.quadratic_rank: expected an integer in [0, nx = {problem.nx}], "
                               f"got {lc.quadratic_rank}")

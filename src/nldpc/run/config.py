@@ -188,6 +188,10 @@ class TrainingConfig:
     those per-state bounds), intersected with the state box, of which those the trained policy brings to the origin
     inside the state constraints are kept (half train, half dev): ``V`` then learns to
     decrease on the policy's region of attraction beyond the training distribution.
+    ``lyapunov_near_origin > 0`` adds that many states drawn in every direction at log-uniform
+    distances (10^-2.5 to 1 times the region of initial states' half-widths) from the origin, the
+    converging ones kept likewise (:func:`nldpc.training.lyapunov_states.near_origin_states`):
+    trajectories approach the origin along the slow directions only.
     ``lyapunov_batch_size > 0`` takes that phase's AdamW steps on mini-batches of that many
     trajectories (shuffled with the run's seed) instead of one full-batch step per epoch.
     ``lyapunov_local_decrease`` (quadratic ``V``) then makes ``V`` decrease on the closed
@@ -214,6 +218,7 @@ class TrainingConfig:
     lyapunov_steps: int = 50
     lyapunov_region: Region = 0.0
     lyapunov_samples: int = 0
+    lyapunov_near_origin: int = 0
     lyapunov_local_decrease: bool = False
     lyapunov_batch_size: int = 0
     multipliers: Literal["none", "dual_ascent", "constraints"] = "none"
@@ -409,6 +414,7 @@ _RULES: dict[str, _Rule] = {
     "training.lyapunov_region": (lambda v: isinstance(v, dict) or v >= 0,
                                  "a number >= 0 (0 = only the train/dev splits) or a table {lower, upper}", True),
     "training.lyapunov_samples": _NONNEG_INT,
+    "training.lyapunov_near_origin": _NONNEG_INT,
     "training.lyapunov_batch_size": (lambda v: v >= 0, "an integer >= 0 (0 = full batch)", True),
     "training.multiplier_rate": _POSITIVE,
     "training.multiplier_max": (lambda v: v >= 1, "a number >= 1", True),

@@ -30,9 +30,9 @@ from ..training.local_decrease import repair_local_decrease
 from ..training.local_lyapunov import local_lyapunov_check
 from ..training.loop import BestSoFar, TrainingDiverged, adamw, train
 from ..training.lyapunov_phase import refine_lyapunov
-from ..training.lyapunov_states import converging_states
+from ..training.lyapunov_states import converging_states, near_origin_states
 from ..training.progress import TrainingCallback, TrainingProgress
-from .build import Splits, build_lyapunov, build_policy, build_problem, make_splits
+from .build import Splits, build_lyapunov, build_policy, build_problem, make_splits, region_scale
 from .checkpoint import (
     CHECKPOINT,
     LOG,
@@ -607,18 +607,29 @@ def _restore_best_lyapunov(lyapunov, best: BestSoFar | None, summary: dict) -> b
 
 
 def _refinement_states(cfg: ExperimentConfig, problem: ControlProblem, policy, splits: Splits):
-    """Train and dev states of the ``V``-only phase: the splits, plus converging states of a wider box."""
+    """Train and dev states of the ``V``-only phase: the splits, plus converging states of a wider
+    box and near the origin (each split half train, half dev)."""
     t = cfg.training
-    if not isinstance(t.lyapunov_region, dict) and not t.lyapunov_region:
-        return splits.train, splits.dev, {}
-    region = (region_box(t.lyapunov_region, problem.nx, where="training.lyapunov_region")
-              if isinstance(t.lyapunov_region, dict) else t.lyapunov_region)
-    wide = converging_states(problem, policy, region=region, count=t.lyapunov_samples,
-                             steps=t.lyapunov_steps, seed=cfg.seed + 7919, tol=cfg.evaluation.reach_tol)
-    half = wide.shape[0] // 2
-    train_x = torch.cat([splits.train, wide[:half].to(splits.train)])
-    dev_x = torch.cat([splits.dev, wide[half:].to(splits.dev)])
-    return train_x, dev_x, {"lyapunov_extra_states": int(wide.shape[0])}
+    extra, info = [], {}
+    if isinstance(t.lyapunov_region, dict) or t.lyapunov_region:
+        region = (region_box(t.lyapunov_region, problem.nx, where="training.lyapunov_region")
+                  if isinstance(t.lyapunov_region, dict) else t.lyapunov_region)
+        wide = converging_states(problem, policy, region=region, count=t.lyapunov_samples,
+                                 steps=t.lyapunov_steps, seed=cfg.seed + 7919, tol=cfg.evaluation.reach_tol)
+        extra.append(wide)
+        info["lyapunov_extra_states"] = int(wide.shape[0])
+    if t.lyapunov_near_origin:
+        near = near_origin_states(problem, policy, scale=region_scale(problem, "training.lyapunov_near_origin"),
+                                  count=t.lyapunov_near_origin, steps=t.lyapunov_steps, seed=cfg.seed + 104729,
+                                  tol=cfg.evaluation.reach_tol)
+        extra.append(near)
+        info["lyapunov_near_origin_states"] = int(near.shape[0])
+    train_x, dev_x = splits.train, splits.dev
+    for X in extra:
+        half = X.shape[0] // 2
+        train_x = torch.cat([train_x, X[:half].to(train_x)])
+        dev_x = torch.cat([dev_x, X[half:].to(dev_x)])
+    return train_x, dev_x, info
 
 
 def lyapunov_training_states(run: TrainedRun) -> tuple[torch.Tensor, torch.Tensor]:
