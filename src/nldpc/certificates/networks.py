@@ -368,7 +368,10 @@ class ICNNModel:
         if err is not None:  # x' P x is the float64 P within err entrywise: both forms move by <= |x|' err |x|
             qd = up(qd + sum(((err @ m) * m).sum(0) for m in (_absmax(xb), _absmax(fb))) * (1 + gamma(2 * self.nx)))
         split = up(lf.sub(lx).concretize()[1][0] + qd)
-        return vx, vf, torch.minimum(diff.concretize()[1][0], split)
+        # The learned parts bounded apart: sup lf - inf lx with inf lx >= 0 (s_out >= 0). Tighter where
+        # lx's lower line dips below 0 (a kink in the cell) and lf is small, as next to the origin.
+        apart = up(up(lf.concretize()[1][0] - lx.concretize()[0][0].clamp(min=0.0)) + qd)
+        return vx, vf, torch.minimum(diff.concretize()[1][0], torch.minimum(split, apart))
 
     def quadratic_matrix(self) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``P = eps I + R'R`` formed in float64 and an entrywise bound of its rounding (``None``: exact)."""
