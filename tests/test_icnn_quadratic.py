@@ -239,3 +239,33 @@ def test_learned_part_is_exactly_zero_on_the_origins_affine_piece_and_bounds_sti
     value = lyapunov_model(nldpc.ICNNLyapunov(3, layers=2, width=8, activation_name=act).double())
     assert value.pattern0 is None  # the value offset has no zero piece
     assert lyapunov_model(icnn(nx=3, rank=0, act="smooth_relu")).pattern0 is None
+
+
+def test_quadratic_init_starts_R_from_a_matrix_and_is_checked():
+    P = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 0.5], [0.0, 0.5, 1.0]])
+    V = nldpc.ICNNLyapunov(3, layers=1, width=4, quadratic_rank=3, quadratic_init=P).double()
+    np.testing.assert_allclose((V.R.T @ V.R).detach().numpy(), P, rtol=1e-6, atol=1e-6)
+    low = nldpc.ICNNLyapunov(3, layers=1, width=4, quadratic_rank=1, quadratic_init=P).double()
+    lam, Q = np.linalg.eigh(P)
+    np.testing.assert_allclose((low.R.T @ low.R).detach().numpy(), lam[-1] * np.outer(Q[:, -1], Q[:, -1]),
+                               rtol=1e-5, atol=1e-6)  # the largest eigenpair
+    skew = np.eye(3)
+    skew[0, 1] = 2.0
+    for bad, match in ((np.eye(2), "shape"), (skew, "symmetric"), (-np.eye(3), "semidefinite")):
+        with pytest.raises(ValueError, match=f"quadratic_init.*{match}"):
+            nldpc.ICNNLyapunov(3, layers=1, width=4, quadratic_rank=2, quadratic_init=bad)
+    with pytest.raises(ValueError, match="quadratic_rank >= 1"):
+        nldpc.ICNNLyapunov(3, layers=1, width=4, quadratic_init=P)
+
+
+def test_config_lqr_start_is_the_cost_to_go_over_its_mean_on_the_region():
+    from nldpc.run.build import _lqr, build_lyapunov, build_problem
+
+    cfg = config_from_dict(tiny_config_dict(lyapunov={"offset": "tangent", "quadratic_rank": 2,
+                                                      "quadratic_init": "lqr"}))
+    prob = build_problem(cfg)
+    V = build_lyapunov(cfg, prob)
+    _, P = _lqr(prob, "test")
+    x = (torch.rand(200_000, 2, generator=torch.Generator().manual_seed(0), dtype=F64) * 2 - 1) * 2.0  # |x_i| <= 2
+    c0 = float(((x @ torch.as_tensor(P)) * x).sum(1).mean())
+    np.testing.assert_allclose((V.R.T @ V.R).detach().double().numpy(), P / c0, rtol=1e-2)

@@ -44,6 +44,20 @@ def _inverse_softplus(y: torch.Tensor) -> torch.Tensor:
     return y + torch.log(-torch.expm1(-y))
 
 
+def _factor(P, nx: int, rank: int) -> torch.Tensor:
+    """``sqrt(L_r) Q_r'`` of the ``rank`` largest eigenpairs of a symmetric PSD ``P (nx, nx)``."""
+    P = np.asarray(P, dtype=float)
+    if P.shape != (nx, nx) or not np.all(np.isfinite(P)) or not np.allclose(P, P.T, rtol=1e-9, atol=0.0):
+        raise ValueError(f"lyapunov.quadratic_init: expected a finite symmetric ({nx}, {nx}) matrix, got shape "
+                         f"{P.shape}")
+    lam, Q = np.linalg.eigh(0.5 * (P + P.T))
+    if lam.min() < -1e-12 * max(1.0, abs(lam).max()):
+        raise ValueError(f"lyapunov.quadratic_init: expected a positive semidefinite matrix, eigenvalues "
+                         f"{lam.tolist()}")
+    top = np.argsort(lam)[::-1][:rank]
+    return torch.as_tensor(np.sqrt(lam[top].clip(min=0.0))[:, None] * Q[:, top].T)
+
+
 class ICNNLyapunov(torch.nn.Module):
     """Positive-definite convex Lyapunov candidate from an input-convex network.
 
@@ -83,7 +97,13 @@ class ICNNLyapunov(torch.nn.Module):
         where the closed loop contracts the Euclidean norm; ``R`` gives ``V`` a learned local
         form ``eps I + R'R`` that the local Lyapunov term (``objective.Q_local``) shapes into a
         Lyapunov matrix of the linearized loop. ``R`` starts at ``[I 0] / init_scale``
-        (``||R x||^2 ~ 1`` at the region's edge, as the ICNN part).
+        (``||R x||^2 ~ 1`` at the region's edge, as the ICNN part), or from ``quadratic_init``.
+    quadratic_init : array_like, shape (nx, nx), optional, keyword-only
+        Symmetric positive semidefinite ``P``: ``R`` starts at ``sqrt(L_r) Q_r'`` of its ``r``
+        largest eigenpairs (``R'R = P`` for ``r = nx``), e.g. the LQR's cost-to-go, which a policy
+        near the LQR law decreases; with ``[I 0] / init_scale`` instead, the joint phase's
+        decrease penalty pushed the PVTOL policy to contract a scaled Euclidean norm (cost 1.098 of
+        the optimum, against 1.014). Initialisation only.
 
     Notes
     -----
@@ -103,6 +123,7 @@ class ICNNLyapunov(torch.nn.Module):
         offset: str = "value",
         init_scale: Sequence[float] | torch.Tensor | None = None,
         quadratic_rank: int = 0,
+        quadratic_init: Sequence[Sequence[float]] | np.ndarray | torch.Tensor | None = None,
     ) -> None:
         super().__init__()
         if isinstance(quadratic_rank, bool) or not isinstance(quadratic_rank, int) or not 0 <= quadratic_rank <= nx:
@@ -149,7 +170,11 @@ class ICNNLyapunov(torch.nn.Module):
         if quadratic_rank > 0:
             # Not zero: R = 0 is a stationary point of ||R x||^2 (its gradient 2 R x x' vanishes).
             R0 = torch.eye(int(quadratic_rank), self.nx) / scale.to(torch.get_default_dtype())[None, :]
+            if quadratic_init is not None:
+                R0 = _factor(quadratic_init, self.nx, int(quadratic_rank)).to(R0.dtype)
             self.R = torch.nn.Parameter(R0)
+        elif quadratic_init is not None:
+            raise ValueError("lyapunov.quadratic_init: needs quadratic_rank >= 1 (there is no R to start)")
 
     def U(self, i: int) -> torch.Tensor:
         """Non-negative weight ``U_{i+1}`` from hidden layer ``i`` to ``i+1``."""

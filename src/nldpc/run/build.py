@@ -179,6 +179,22 @@ def region_scale(problem: ControlProblem, where: str) -> torch.Tensor:
     return scale
 
 
+def _mean_quadratic(problem: ControlProblem, P: np.ndarray) -> float:
+    """``E[x0' P x0]`` over the region of initial states (uniform box or normal), exactly."""
+    dist = problem.initial_states
+    if isinstance(dist, UniformStates):
+        lo, hi = torch.as_tensor(dist.low).double().numpy(), torch.as_tensor(dist.high).double().numpy()
+        mu = np.broadcast_to(0.5 * (lo + hi), (problem.nx,))
+        var = np.broadcast_to((hi - lo) ** 2 / 12.0, (problem.nx,))
+    else:
+        mu = np.zeros(problem.nx)
+        var = np.broadcast_to(torch.as_tensor(dist.scale).double().numpy() ** 2, (problem.nx,))
+    mean = float(np.trace(P * var[None, :]) + mu @ P @ mu)
+    if not mean > 0:
+        raise ConfigError(f"lyapunov.quadratic_init = 'lqr': the region of initial states gives E[x' P x] = {mean}")
+    return mean
+
+
 def build_lyapunov(cfg: ExperimentConfig, problem: ControlProblem) -> torch.nn.Module:
     """The Lyapunov candidate of a config."""
     lc = cfg.lyapunov
@@ -187,9 +203,13 @@ def build_lyapunov(cfg: ExperimentConfig, problem: ControlProblem) -> torch.nn.M
         if lc.quadratic_rank > problem.nx:
             raise ConfigError(f"lyapunov.quadratic_rank: expected an integer in [0, nx = {problem.nx}], "
                               f"got {lc.quadratic_rank}")
+        start = None
+        if lc.quadratic_rank and lc.quadratic_init == "lqr":
+            _, P = _lqr(problem, "lyapunov.quadratic_init = 'lqr'")
+            start = P / _mean_quadratic(problem, P)
         return ICNNLyapunov(problem.nx, layers=lc.layers, width=lc.width, activation_name=lc.activation,
                             eps=lc.eps, smooth_d=lc.smooth_d, offset=lc.offset, init_scale=scale,
-                            quadratic_rank=lc.quadratic_rank)
+                            quadratic_rank=lc.quadratic_rank, quadratic_init=start)
     return QuadraticLyapunov(problem.nx, eps=lc.eps)
 
 

@@ -165,6 +165,8 @@ class LyapunovConfig:
     region of initial states (:class:`nldpc.ICNNLyapunov`'s ``init_scale``); initialisation only.
     ``quadratic_rank = r > 0`` adds a learned ``||R x||^2``, ``R`` of ``r <= nx`` rows, to the ICNN:
     ``V = x' (eps I + R'R) x + ICNN part``, whose local form ``objective.Q_local`` can shape.
+    ``quadratic_init = "lqr"`` starts ``R'R`` at the LQR's cost-to-go ``P / c0`` (``c0`` its mean
+    over the region of initial states), ``"scale"`` at ``diag(1 / s^2)`` (``s`` the region's scale).
     """
 
     type: Literal["icnn", "quadratic"] = "icnn"
@@ -176,6 +178,7 @@ class LyapunovConfig:
     offset: Literal["value", "tangent"] = "value"
     init_scale: Literal["none", "region"] = "none"
     quadratic_rank: int = 0
+    quadratic_init: Literal["scale", "lqr"] = "scale"
 
 
 @dataclass(frozen=True)

@@ -54,7 +54,9 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    double integrator) plus a learned ``||R x||^2`` with ``R`` of ``nx`` rows
    (``quadratic_rank``: with ReLU units the ICNN part is 0 next to the origin, so without it
    ``V = eps |x|^2`` there and the verifier refuted the 4-state problem's ``V`` at ``|x| ~
-   0.2``), its weights drawn for states of the region's size (``init_scale =
+   0.2``), started at the LQR's cost-to-go ``R'R = P / c0`` (``quadratic_init = "lqr"``: from
+   ``diag(1 / s^2)`` the joint phase pushed PVTOL's policy to contract that norm, cost 1.098 of
+   the optimum against 1.014), its weights drawn for states of the region's size (``init_scale =
    "region"``: the states of the maglev plant are millimetres, and with the default draw its
    ``V`` decreased along 73.6 % of the held-out trajectories, and the joint phase's dual ascent
    raised ``Q_V`` to its ceiling, costing 36 % over the nonlinear MPC; drawn at scale, 100 %
@@ -65,7 +67,7 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    integrator from ``|x_i| <= 4`` out to ``|x| ~ 7``), and a ``V`` fitted only on the
    region's own trajectories is flat out there -- 29 of the 725 held-out trajectories broke
    the decrease at ``|x_k| = 3-7``, none of them near the ball. And on the converging closed
-   loops of ``2 n_train`` states in every direction at log-uniform distances from the origin
+   loops of ``n_train`` states in every direction at log-uniform distances from the origin
    (``lyapunov_near_origin``): trajectories approach the origin along the slow directions only,
    and where ``V`` was never fitted its ICNN part grew faster than its quadratic part fell. 300 epochs: with 500, the
    dev penalty was within 2-4 x of its best from epoch ~100 on and only oscillated (full
@@ -238,6 +240,7 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "lyapunov.offset": "tangent",
         "lyapunov.init_scale": "region",
         "lyapunov.quadratic_rank": nx,
+        "lyapunov.quadratic_init": "lqr",
         "training.epochs": 300,
         "training.lr": 1e-3,
         "training.rollout": "closed_loop",
@@ -247,7 +250,7 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "training.lyapunov_region": ({"lower": [float(v) for v in box_lo], "upper": [float(v) for v in box_hi]}
                                      if finite_box else 0.0),
         "training.lyapunov_samples": 2 * n_train if finite_box else 0,
-        "training.lyapunov_near_origin": 2 * n_train,
+        "training.lyapunov_near_origin": n_train,
         "training.lyapunov_lr": 3e-3,
         "training.lyapunov_steps": ec.steps,
         "training.multiplier_max": 100.0,

@@ -73,6 +73,8 @@ def local_form(lyapunov: torch.nn.Module) -> torch.Tensor:
         P = P + R.T @ R
     if lyapunov.activation_name == "smooth_relu":  # ReHU(h) = h^2 / 2d with h = O(|x|^2): no curvature
         return P
+    if lyapunov.activation_name in ("relu", "leaky_relu"):  # g piecewise linear: Hess g(0) = 0 exactly
+        return P
     outer = torch.is_grad_enabled()
     with torch.enable_grad():
         H = torch.autograd.functional.hessian(lambda x: lyapunov.g_layers(x[None])[0],
