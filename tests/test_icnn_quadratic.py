@@ -269,3 +269,41 @@ def test_config_lqr_start_is_the_cost_to_go_over_its_mean_on_the_region():
     x = (torch.rand(200_000, 2, generator=torch.Generator().manual_seed(0), dtype=F64) * 2 - 1) * 2.0  # |x_i| <= 2
     c0 = float(((x @ torch.as_tensor(P)) * x).sum(1).mean())
     np.testing.assert_allclose((V.R.T @ V.R).detach().double().numpy(), P / c0, rtol=1e-2)
+
+
+def test_zero_start_leaves_the_joint_phase_alone_and_the_V_phase_starts_R_at_a_lyapunov_matrix(tmp_path):
+    """``quadratic_init = "zero"``: through the joint phase R stays 0 and the policy is bit for bit the one
+    trained without the term; the V phase then starts R at a Lyapunov matrix of the policy's linearization."""
+    base = {"objective": {"Q_local": 10.0, "Q_x": 1.0, "Q_u": 50.0}, "training": {"epochs": 3, "lyapunov_epochs": 0}}
+    runs = {}
+    for rank in (0, 2):
+        cfg = config_from_dict(tiny_config_dict(lyapunov={"offset": "tangent", "quadratic_rank": rank,
+                                                          "quadratic_init": "zero"}, **base))
+        runs[rank] = nldpc.train_run(cfg, tmp_path / f"joint{rank}", progress=False)
+    assert torch.equal(runs[2].lyapunov.R.detach(), torch.zeros(2, 2))
+    for (k, a), b in zip(runs[0].policy.state_dict().items(), runs[2].policy.state_dict().values(), strict=True):
+        assert torch.equal(a, b), k
+    cfg = config_from_dict(tiny_config_dict(lyapunov={"offset": "tangent", "quadratic_rank": 2,
+                                                      "quadratic_init": "zero"},
+                                            **{**base, "training": {"epochs": 3, "lyapunov_epochs": 1,
+                                                                    "lyapunov_lr": 1e-9}}))
+    run = nldpc.train_run(cfg, tmp_path / "both", progress=False)
+    assert bool((run.lyapunov.R != 0).any())
+    check = nldpc.local_lyapunov_check(run.problem, run.policy, run.lyapunov)
+    assert check.excess <= -run.problem.local_margin + 1e-3
+
+
+def test_quadratic_start_normalises_on_the_states_and_skips_a_nonzero_R():
+    from nldpc.training.local_lyapunov import quadratic_start
+
+    prob = _di_problem()
+    M = torch.as_tensor(np.array([[1.0, 0.8], [-0.3, 0.6]]))
+    V = nldpc.ICNNLyapunov(2, layers=1, width=4, offset="tangent", quadratic_rank=2,
+                           quadratic_init=np.zeros((2, 2))).double()
+    X = torch.randn(500, 2, dtype=F64)
+    assert quadratic_start(prob, V, M, X)
+    with torch.no_grad():
+        assert float(((X @ V.R.T) ** 2).sum(1).mean()) == pytest.approx(1.0, rel=1e-9)
+    assert float(local_excess(M, local_form(V))) <= -prob.local_margin
+    before = V.R.detach().clone()
+    assert not quadratic_start(prob, V, M, X) and torch.equal(V.R.detach(), before)

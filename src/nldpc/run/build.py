@@ -207,6 +207,8 @@ def build_lyapunov(cfg: ExperimentConfig, problem: ControlProblem) -> torch.nn.M
         if lc.quadratic_rank and lc.quadratic_init == "lqr":
             _, P = _lqr(problem, "lyapunov.quadratic_init = 'lqr'")
             start = P / _mean_quadratic(problem, P)
+        elif lc.quadratic_rank and lc.quadratic_init == "zero":
+            start = np.zeros((problem.nx, problem.nx))
         return ICNNLyapunov(problem.nx, layers=lc.layers, width=lc.width, activation_name=lc.activation,
                             eps=lc.eps, smooth_d=lc.smooth_d, offset=lc.offset, init_scale=scale,
                             quadratic_rank=lc.quadratic_rank, quadratic_init=start)

@@ -166,7 +166,10 @@ class LyapunovConfig:
     ``quadratic_rank = r > 0`` adds a learned ``||R x||^2``, ``R`` of ``r <= nx`` rows, to the ICNN:
     ``V = x' (eps I + R'R) x + ICNN part``, whose local form ``objective.Q_local`` can shape.
     ``quadratic_init = "lqr"`` starts ``R'R`` at the LQR's cost-to-go ``P / c0`` (``c0`` its mean
-    over the region of initial states), ``"scale"`` at ``diag(1 / s^2)`` (``s`` the region's scale).
+    over the region of initial states), ``"scale"`` at ``diag(1 / s^2)`` (``s`` the region's scale),
+    ``"zero"`` at 0: the term then stays 0 through the joint phase and the ``V`` phase starts it at a
+    Lyapunov matrix of the trained policy's linearized loop
+    (:func:`nldpc.training.local_lyapunov.quadratic_start`).
     """
 
     type: Literal["icnn", "quadratic"] = "icnn"
@@ -178,7 +181,7 @@ class LyapunovConfig:
     offset: Literal["value", "tangent"] = "value"
     init_scale: Literal["none", "region"] = "none"
     quadratic_rank: int = 0
-    quadratic_init: Literal["scale", "lqr"] = "scale"
+    quadratic_init: Literal["scale", "lqr", "zero"] = "scale"
 
 
 @dataclass(frozen=True)

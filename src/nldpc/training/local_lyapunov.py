@@ -43,7 +43,7 @@ from ..lqr import discrete_lyapunov
 from ..nn.lyapunov import ICNNLyapunov, QuadraticLyapunov
 
 __all__ = ["LocalLyapunov", "local_form", "closed_loop_matrix", "local_excess", "local_lyapunov_penalty",
-           "local_lyapunov_check", "feasible_start"]
+           "local_lyapunov_check", "feasible_start", "quadratic_start"]
 
 
 def local_form(lyapunov: torch.nn.Module) -> torch.Tensor:
@@ -235,3 +235,37 @@ def feasible_start(problem, lyapunov: torch.nn.Module, M: torch.Tensor, *, tol: 
             # R_new' R_new = G: the transposed Cholesky factor.
             lyapunov.R.copy_(torch.as_tensor(np.linalg.cholesky(0.5 * (G + G.T)).T, dtype=lyapunov.R.dtype))
     return float(mu)
+
+
+def quadratic_start(problem, lyapunov: torch.nn.Module, M: torch.Tensor, states: torch.Tensor, *,
+                    tol: float = 1e-3) -> bool:
+    """Start an ICNN's all-zero quadratic term at a Lyapunov matrix of the frozen policy's linearized loop.
+
+    With ``lyapunov.quadratic_init = "zero"`` the term ``||R x||^2`` is 0 through the joint phase
+    (``R = 0`` is a stationary point: its gradient ``2 R x x'`` vanishes), so it does not shape
+    the policy there: started at ``diag(1 / s^2)`` it pushed PVTOL's policy to contract that norm
+    (cost 1.098 of the optimum against 1.014), at the LQR's cost-to-go the double integrator's
+    saturated policy (cost 4.96). At the start of the ``V`` phase ``R`` (``r`` rows) is set to the
+    ``r`` largest eigenpairs of ``P_m / mean(x' P_m x)``, ``P_m`` solving
+    ``M_s' P_m M_s - P_m = -I`` for ``M_s = M / sqrt(1 - margin - tol)`` and the mean over
+    ``states (m, nx)``: ``x' R'R x`` decreases by the local margin on the linearized loop and is
+    about 1 on the states the phase fits.
+
+    Returns
+    -------
+    bool
+        Whether ``R`` was set (not for another ``V``, a non-zero ``R``, or ``rho(M_s) >= 1``).
+    """
+    if not (isinstance(lyapunov, ICNNLyapunov) and lyapunov.R is not None) or bool((lyapunov.R != 0).any()):
+        return False
+    Ms = M.detach().cpu().double().numpy() / np.sqrt(1.0 - problem.local_margin - tol)
+    if not np.abs(np.linalg.eigvals(Ms)).max() < 1:
+        return False
+    Pm = discrete_lyapunov(Ms, np.eye(Ms.shape[0]))
+    X = states.detach().cpu().double().numpy()
+    Pm = Pm / float(np.mean(np.einsum("bi,ij,bj->b", X, Pm, X)))
+    lam, Q = np.linalg.eigh(0.5 * (Pm + Pm.T))
+    top = np.argsort(lam)[::-1][: lyapunov.R.shape[0]]
+    with torch.no_grad():
+        lyapunov.R.copy_(torch.as_tensor(np.sqrt(lam[top].clip(min=0.0))[:, None] * Q[:, top].T))
+    return True

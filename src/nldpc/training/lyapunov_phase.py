@@ -123,13 +123,20 @@ def refine_lyapunov(
         trajs = [closed_loop(problem.plant, policy, X.to(device), steps).x for X in states]
     nx = problem.nx
     M = None
-    if problem.Q_local > 0:  # the policy is frozen: its linearized closed loop once
-        from .local_lyapunov import closed_loop_matrix, feasible_start, local_lyapunov_penalty
+    fresh = start_epoch == 0 and best is None  # (a resumed phase has V mid-phase)
+    R = getattr(lyapunov, "R", None)
+    zero_R = isinstance(R, torch.Tensor) and not bool((R != 0).any())
+    if problem.Q_local > 0 or (fresh and zero_R):  # the policy is frozen: its linearized closed loop once
+        from .local_lyapunov import closed_loop_matrix, feasible_start, local_lyapunov_penalty, quadratic_start
 
         with torch.no_grad():
-            M = closed_loop_matrix(problem, policy)
-        if start_epoch == 0 and best is None:  # a fresh phase (a resumed one has V mid-phase)
-            feasible_start(problem, lyapunov, M)
+            M0 = closed_loop_matrix(problem, policy)
+        if fresh and zero_R:
+            quadratic_start(problem, lyapunov, M0, train_states)
+        if problem.Q_local > 0:
+            M = M0
+            if fresh:
+                feasible_start(problem, lyapunov, M)
 
     def penalty(x: torch.Tensor) -> torch.Tensor:
         v = lyapunov(x.reshape(-1, nx)).reshape(x.shape[:2])
