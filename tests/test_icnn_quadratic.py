@@ -301,9 +301,12 @@ def test_quadratic_start_normalises_on_the_states_and_skips_a_nonzero_R():
     V = nldpc.ICNNLyapunov(2, layers=1, width=4, offset="tangent", quadratic_rank=2,
                            quadratic_init=np.zeros((2, 2))).double()
     X = torch.randn(500, 2, dtype=F64)
-    assert quadratic_start(prob, V, M, X)
     with torch.no_grad():
-        assert float(((X @ V.R.T) ** 2).sum(1).mean()) == pytest.approx(1.0, rel=1e-9)
+        v0 = float(V(X).mean())
+    assert quadratic_start(prob, V, M, X)
+    with torch.no_grad():  # a tenth of V's mean on the states
+        assert float(((X @ V.R.T) ** 2).sum(1).mean()) == pytest.approx(0.1 * v0, rel=1e-9)
+    feasible_start(prob, V, M)  # what the V phase does next (eps I is not small beside so small an R'R)
     assert float(local_excess(M, local_form(V))) <= -prob.local_margin
     before = V.R.detach().clone()
     assert not quadratic_start(prob, V, M, X) and torch.equal(V.R.detach(), before)

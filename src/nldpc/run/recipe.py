@@ -42,40 +42,28 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    away from the state box, room for the overshoot of states between the training samples.
 7. **Decrease.** ``decrease_penalty = "relative"``, ``decrease_ball`` = the evaluation's
    ball, ``decrease_rate = min(0.02, (1 - rho^2) / 4)``: a quarter of the per-step decrease
-   of the LQR's own ``x' P x``, at most 2 %. At the equilibrium: ``Q_local = 10 Q_V`` and
-   ``local_margin = min(0.05, (1 - rho^2) / 2)`` (half of what the LQR's linearized loop
-   allows, so the term's spectral hinge does not bend a policy near the LQR law): ``V``'s
-   local form must be a Lyapunov matrix of the linearized closed loop with that margin, the
-   condition a certificate needs next to the origin, which the trajectories never show ``V``.
-8. **Structure.** Policy: residual on the LQR predictive law (``base = "lqr"``), ``pi(0) = 0``,
-   clamped to the input box, inputs scaled by the region (``input_scale``); ``width = max(20, 4
-   nx)``. ``V`` an ICNN of 4 layers of ``max(32, 8 nx)`` with the tangent offset (a quadratic
-   ``V`` cannot decrease along the saturated transients: 63 % on the double integrator) plus a
-   learned ``||R x||^2`` with ``R`` of ``nx`` rows (``quadratic_rank``: with ReLU units the ICNN
-   part is 0 next to the origin, so without it ``V = eps |x|^2`` there and the verifier refuted
-   the 4-state problem's ``V`` at ``|x| ~ 0.2``), 0 through the joint phase and started by the
-   ``V`` phase at a Lyapunov matrix of the trained policy's linearized loop (``quadratic_init =
-   "zero"``: started at ``diag(1 / s^2)`` it pushed PVTOL's policy to contract that norm in the
-   joint phase, cost 1.098 of the optimum against 1.014; at the LQR's cost-to-go the double
-   integrator's, cost 4.96), its weights drawn for states of the region's size (``init_scale =
+   of the LQR's own ``x' P x``, at most 2 %.
+8. **Structure.** Policy: residual on the LQR predictive law (``base = "lqr"``),
+   ``pi(0) = 0``, clamped to the input box, inputs scaled by the region (``input_scale``);
+   ``width = max(20, 4 nx)``. ``V`` an ICNN of 4 layers of ``max(32, 8 nx)`` with the tangent
+   offset (a quadratic ``V`` cannot decrease along the saturated transients: 63 % on the
+   double integrator), its weights drawn for states of the region's size (``init_scale =
    "region"``: the states of the maglev plant are millimetres, and with the default draw its
    ``V`` decreased along 73.6 % of the held-out trajectories, and the joint phase's dual ascent
-   raised ``Q_V`` to its ceiling, costing 36 % over the nonlinear MPC; drawn at scale, 100 % and
-   0.996), fitted again in a second phase on the closed loop (300 epochs, lr 3e-3, over the
-   evaluation's number of steps). That phase also fits on the converging closed loops of ``2
-   n_train`` states drawn in the whole state box (``lyapunov_region`` = the box, when it is
-   finite): the trajectories from the region overshoot it (on the double integrator from ``|x_i|
-   <= 4`` out to ``|x| ~ 7``), and a ``V`` fitted only on the region's own trajectories is flat
-   out there -- 29 of the 725 held-out trajectories broke the decrease at ``|x_k| = 3-7``, none
-   of them near the ball. And on the converging closed loops of ``n_train`` states in every
-   direction at log-uniform distances from the origin (``lyapunov_near_origin``): trajectories
-   approach the origin along the slow directions only, and where ``V`` was never fitted its ICNN
-   part grew faster than its quadratic part fell. 300 epochs: with 500, the dev penalty was
-   within 2-4 x of its best from epoch ~100 on and only oscillated (full batch, lr 3e-3); the
-   phase took 54 % of the training time. (Mini-batches, ``training.lyapunov_batch_size``, were
-   measured and not adopted: on the double integrator batches of 64-512 trajectories gave
-   98.5-98.8 % decrease but 250 gave 97.9 %, the full batch's number: within the spread of the
-   shuffle; 1000 full-batch epochs gave 99.2 % at 2.7 x the time.)
+   raised ``Q_V`` to its ceiling, costing 36 % over the nonlinear MPC; drawn at scale, 100 %
+   and 0.996), fitted again in a second phase on the closed loop (300 epochs, lr 3e-3,
+   over the evaluation's number of steps). That phase also fits on the converging closed
+   loops of ``2 n_train`` states drawn in the whole state box (``lyapunov_region`` = the
+   box, when it is finite): the trajectories from the region overshoot it (on the double
+   integrator from ``|x_i| <= 4`` out to ``|x| ~ 7``), and a ``V`` fitted only on the
+   region's own trajectories is flat out there -- 29 of the 725 held-out trajectories broke
+   the decrease at ``|x_k| = 3-7``, none of them near the ball. 300 epochs: with 500, the
+   dev penalty was within 2-4 x of its best from epoch ~100 on and only oscillated (full
+   batch, lr 3e-3); the phase took 54 % of the training time. (Mini-batches,
+   ``training.lyapunov_batch_size``, were measured and not adopted: on the double integrator
+   batches of 64-512 trajectories gave 98.5-98.8 % decrease but 250 gave 97.9 %, the full
+   batch's number: within the spread of the shuffle; 1000 full-batch epochs gave 99.2 % at
+   2.7 x the time.)
 9. **Data and optimiser.** Uniform initial states in the region, only those the QP of the
    linearization brings to the origin (``stabilizable_only``), 1000 train + 1000 dev;
    closed-loop rollouts, AdamW lr ``1e-3`` on scaled inputs, 300 epochs,
@@ -219,8 +207,6 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "objective.decrease_penalty": "relative",
         "objective.decrease_rate": _round(min(0.02, (1 - rho**2) / 4)),
         "objective.decrease_ball": ec.ball,
-        "objective.Q_local": _round(10 * per_step),
-        "objective.local_margin": _round(min(0.05, (1 - rho**2) / 2)),
         "constraints.training_margin": _round(0.03 * s_x) if math.isfinite(s_x) else 0.0,
         "initial_states.distribution": "uniform",
         "initial_states.low": [float(v) for v in lo],
@@ -239,8 +225,6 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "lyapunov.width": max(32, 8 * nx),
         "lyapunov.offset": "tangent",
         "lyapunov.init_scale": "region",
-        "lyapunov.quadratic_rank": nx,
-        "lyapunov.quadratic_init": "zero",
         "training.epochs": 300,
         "training.lr": 1e-3,
         "training.rollout": "closed_loop",
@@ -250,7 +234,6 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "training.lyapunov_region": ({"lower": [float(v) for v in box_lo], "upper": [float(v) for v in box_hi]}
                                      if finite_box else 0.0),
         "training.lyapunov_samples": 2 * n_train if finite_box else 0,
-        "training.lyapunov_near_origin": n_train,
         "training.lyapunov_lr": 3e-3,
         "training.lyapunov_steps": ec.steps,
         "training.multiplier_max": 100.0,

@@ -238,7 +238,7 @@ def feasible_start(problem, lyapunov: torch.nn.Module, M: torch.Tensor, *, tol: 
 
 
 def quadratic_start(problem, lyapunov: torch.nn.Module, M: torch.Tensor, states: torch.Tensor, *,
-                    tol: float = 1e-3) -> bool:
+                    tol: float = 1e-3, fraction: float = 0.1) -> bool:
     """Start an ICNN's all-zero quadratic term at a Lyapunov matrix of the frozen policy's linearized loop.
 
     With ``lyapunov.quadratic_init = "zero"`` the term ``||R x||^2`` is 0 through the joint phase
@@ -246,10 +246,13 @@ def quadratic_start(problem, lyapunov: torch.nn.Module, M: torch.Tensor, states:
     the policy there: started at ``diag(1 / s^2)`` it pushed PVTOL's policy to contract that norm
     (cost 1.098 of the optimum against 1.014), at the LQR's cost-to-go the double integrator's
     saturated policy (cost 4.96). At the start of the ``V`` phase ``R`` (``r`` rows) is set to the
-    ``r`` largest eigenpairs of ``P_m / mean(x' P_m x)``, ``P_m`` solving
-    ``M_s' P_m M_s - P_m = -I`` for ``M_s = M / sqrt(1 - margin - tol)`` and the mean over
-    ``states (m, nx)``: ``x' R'R x`` decreases by the local margin on the linearized loop and is
-    about 1 on the states the phase fits.
+    ``r`` largest eigenpairs of ``P_m`` scaled so that the mean of ``x' R'R x`` over
+    ``states (m, nx)`` is ``fraction`` times the mean of ``V`` there, ``P_m`` solving
+    ``M_s' P_m M_s - P_m = -I`` for ``M_s = M / sqrt(1 - margin - tol)``: ``x' R'R x``
+    decreases by the local margin on the linearized loop and leaves the far states to the ICNN
+    part (normalised to the mean of ``V`` itself, the double integrator's ``V`` decreased along
+    88.4 % of the held-out trajectories: a quadratic cannot decrease along its saturated
+    transients).
 
     Returns
     -------
@@ -263,7 +266,9 @@ def quadratic_start(problem, lyapunov: torch.nn.Module, M: torch.Tensor, states:
         return False
     Pm = discrete_lyapunov(Ms, np.eye(Ms.shape[0]))
     X = states.detach().cpu().double().numpy()
-    Pm = Pm / float(np.mean(np.einsum("bi,ij,bj->b", X, Pm, X)))
+    with torch.no_grad():
+        v = float(lyapunov(states.to(lyapunov.R)).double().mean())
+    Pm = Pm * (fraction * v / float(np.mean(np.einsum("bi,ij,bj->b", X, Pm, X))))
     lam, Q = np.linalg.eigh(0.5 * (Pm + Pm.T))
     top = np.argsort(lam)[::-1][: lyapunov.R.shape[0]]
     with torch.no_grad():
