@@ -3,7 +3,7 @@
 ``benchmarks/evaluate_pvtol.py`` (trains the PVTOL configs), ``benchmarks/verify_roa.py`` and
 ``benchmarks/verify_nonlinear.py``, ``benchmarks/cegis.py``, ``benchmarks/split_rule.py``,
 ``benchmarks/pvtol_diagnosis.py`` and ``benchmarks/pvtol_retrain.py`` (need trained runs) have no tiny size
-and are left out.
+and are left out; ``benchmarks/verify_family.py`` runs on a tiny run trained here.
 
 NeuroMANCER itself runs only where its benchmark venv exists (``.bench-venvs/neuromancer``,
 created by ``benchmarks/training_vs_neuromancer.py``; its import alone takes 30-60 s); the
@@ -196,3 +196,19 @@ def test_distributed_verify(tmp_path):
     for row in ("| 1 process | serial |", "| process pool, 2 workers |", "| Ray local, 2 workers |"):
         assert row in text
     assert "### double_integrator" in text and "### pvtol" in text
+
+
+def test_verify_family_on_a_tiny_run(tmp_path):
+    import nldpc
+    from conftest import tiny_config_dict
+
+    cfg = nldpc.config_from_dict(tiny_config_dict(lyapunov={"offset": "tangent", "quadratic_rank": 2},
+                                                  training={"epochs": 3, "lyapunov_epochs": 3}))
+    nldpc.train_run(cfg, tmp_path / "run", progress=False)
+    out = tmp_path / "vf.md"
+    proc = subprocess.run([sys.executable, str(BENCH / "verify_family.py"), "--run", str(tmp_path / "run"),
+                           "--time-limit", "20", "--out", str(out)], capture_output=True, text=True, timeout=300,
+                          cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    text = out.read_text()
+    assert text.startswith("## ") and "Command: `" in text and "| icnn, rank 2 |" in text
