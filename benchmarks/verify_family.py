@@ -59,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     for run_dir in args.run:
         run = nldpc.load(run_dir, trust_code=args.trust_plant_code)
         lc, tc = run.config.lyapunov, run.config.training
+        rank, near = getattr(lc, "quadratic_rank", 0), getattr(tc, "lyapunov_near_origin", 0)  # older code too
         t0 = time.perf_counter()
         c = verify_region(run.problem, run.policy.eval(), run.lyapunov.eval(), time_limit=args.time_limit,
                           volume_samples=0, workers=args.workers)
@@ -66,8 +67,8 @@ def main(argv: list[str] | None = None) -> int:
         box = run.problem.state_set
         half = float((0.5 * (box.upper - box.lower)).min())
         cube = largest_cube(run.lyapunov, c.level, run.problem, hi=half) if c.verified and c.level > 0 else 0.0
-        family = f"{lc.type}, rank {lc.quadratic_rank}" if lc.type == "icnn" else lc.type
-        rows.append([f"`{run_dir}`", family, tc.lyapunov_near_origin, c.verified,
+        family = f"{lc.type}, rank {rank}" if lc.type == "icnn" else lc.type
+        rows.append([f"`{run_dir}`", family, near, c.verified,
                      "yes" if c.asymptotically_stable else "no", f"{c.level:.4g}", f"{c.refuted_level:.4g}",
                      f"{c.ball:.3g}", f"{cube:.3g}", c.status, f"{wall:.0f}"])
         print(rows[-1], file=sys.stderr)

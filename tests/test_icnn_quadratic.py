@@ -34,6 +34,14 @@ def icnn(nx=3, rank=3, seed=0, act="relu", scale=1.0):
     return V.double().eval()
 
 
+def _cells(count: int, n: int, *, seed: int, scale: float, width: float):
+    """``count`` random cells (centres ~ N(0, scale^2), radii U(0, width)) and 300 points in each."""
+    g = torch.Generator().manual_seed(seed)
+    c = torch.randn(count, n, generator=g, dtype=F64) * scale
+    r = torch.rand(count, n, generator=g, dtype=F64) * width
+    return c, r, c[:, None] + r[:, None] * (2 * torch.rand(count, 300, n, generator=g, dtype=F64) - 1)
+
+
 def test_module_adds_the_squared_norm_of_R_x():
     V = icnn(rank=2)
     plain = nldpc.ICNNLyapunov(3, layers=2, width=8, offset="tangent", eps=0.01).double()
@@ -62,10 +70,7 @@ def test_bad_rank_is_refused_by_name(rank):
 def test_verifier_bounds_contain_sampled_values(act):
     V = icnn(act=act, seed=1)
     m = lyapunov_model(V)
-    g = torch.Generator().manual_seed(2)
-    c = torch.randn(40, 3, generator=g, dtype=F64) * 2
-    r = torch.rand(40, 3, generator=g, dtype=F64) * 0.5
-    pts = c[:, None] + r[:, None] * (2 * torch.rand(40, 300, 3, generator=g, dtype=F64) - 1)
+    c, r, pts = _cells(40, 3, seed=2, scale=2.0, width=0.5)
     xb = LinBounds.cells(c, r)
     vb = m.bounds(xb)
     lo, hi = vb.concretize()
@@ -89,10 +94,7 @@ def test_decrease_bound_contains_sampled_differences():
     cl = closed_loop_model(plant, pol)
     V = icnn(nx=2, rank=2, seed=3)
     m = lyapunov_model(V)
-    g = torch.Generator().manual_seed(4)
-    c = torch.randn(60, 2, generator=g, dtype=F64) * 3
-    r = torch.rand(60, 2, generator=g, dtype=F64) * 0.4
-    pts = c[:, None] + r[:, None] * (2 * torch.rand(60, 300, 2, generator=g, dtype=F64) - 1)
+    c, r, pts = _cells(60, 2, seed=4, scale=3.0, width=0.4)
     xb = LinBounds.cells(c, r)
     _, _, fb = cl.step(xb)
     _, _, dhi = m.pair(xb, fb)
