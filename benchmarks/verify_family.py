@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
         family = f"{lc.type}, rank {rank}" if lc.type == "icnn" else lc.type
         rows.append([f"`{run_dir}`", family, near, c.verified,
                      "yes" if c.asymptotically_stable else "no", f"{c.level:.4g}", f"{c.refuted_level:.4g}",
-                     f"{c.ball:.3g}", f"{cube:.3g}", c.status, f"{wall:.0f}"])
+                     f"{c.ball:.3g}", f"{cube:.3g}", c.status, f"{wall:.2f}"])
         print(rows[-1], file=sys.stderr)
     text += "\n" + _bench.table(["run", "V", "near-origin states", "verified", "ball closed", "level c",
                                  "refuted above", "ball r", "largest cube inside", "status", "wall s"], rows)
