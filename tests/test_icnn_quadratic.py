@@ -110,6 +110,11 @@ def test_decrease_bound_contains_sampled_differences():
     assert torch.all(d0 >= dc - 1e-10) and float((d0 - dc).max()) < 1e-8
 
 
+def _excess(M: torch.Tensor, V) -> float:
+    with torch.no_grad():
+        return float(local_excess(M, local_form(V)))
+
+
 def _di_problem():
     return nldpc.ControlProblem(
         plant=nldpc.LinearPlant(DI_A, DI_B), horizon=1, Q_x=1.0, Q_u=1.0,
@@ -164,10 +169,10 @@ def test_local_form_includes_R_and_feasible_start_meets_the_condition():
     torch.testing.assert_close(local_form(V), 0.01 * torch.eye(2, dtype=F64) + R.T @ R)
     prob = _di_problem()
     M = torch.as_tensor(np.array([[1.0, 0.8], [-0.3, 0.6]]))  # Schur, far from contracting |x|
-    assert float(local_excess(M, local_form(V))) + prob.local_margin > 0
+    assert _excess(M, V) + prob.local_margin > 0
     before = V.state_dict()["W.0.weight"].clone()
     mu = feasible_start(prob, V, M)
-    assert mu > 0 and float(local_excess(M, local_form(V))) + prob.local_margin < 0
+    assert mu > 0 and _excess(M, V) + prob.local_margin < 0
     torch.testing.assert_close(V.state_dict()["W.0.weight"], before)  # only R moved
     low = icnn(nx=2, rank=1, seed=5)
     assert feasible_start(prob, low, M) == 0.0  # rank < nx: not moved
@@ -309,6 +314,6 @@ def test_quadratic_start_normalises_on_the_states_and_skips_a_nonzero_R():
     with torch.no_grad():  # a tenth of V's mean on the states
         assert float(((X @ V.R.T) ** 2).sum(1).mean()) == pytest.approx(0.1 * v0, rel=1e-9)
     feasible_start(prob, V, M)  # what the V phase does next (eps I is not small beside so small an R'R)
-    assert float(local_excess(M, local_form(V))) <= -prob.local_margin
+    assert _excess(M, V) <= -prob.local_margin
     before = V.R.detach().clone()
     assert not quadratic_start(prob, V, M, X) and torch.equal(V.R.detach(), before)
