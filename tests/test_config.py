@@ -8,7 +8,7 @@ import nldpc
 from conftest import tiny_config_dict
 from nldpc.run.config import ConfigError, config_to_toml, load_config
 
-SHIPPED = ["double_integrator_paper", "double_integrator"]
+SHIPPED = ["double_integrator_paper", "double_integrator", "double_integrator_certified"]
 
 
 @pytest.mark.parametrize("name", SHIPPED)
