@@ -50,6 +50,11 @@ def _absmax(b: LinBounds) -> torch.Tensor:
     return torch.maximum(lo.abs(), hi.abs())
 
 
+def _sqmin(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """``min y^2`` over ``[lo, hi]``, elementwise."""
+    return torch.where((lo <= 0) & (hi >= 0), torch.zeros_like(lo), torch.minimum(lo * lo, hi * hi))
+
+
 def _activate(z: LinBounds, fn: Monotone) -> LinBounds:
     lo, hi = z.concretize()
     return z.lines(*relax(fn, lo, hi))
@@ -347,14 +352,9 @@ class ICNNModel:
     def lower(self, yb: LinBounds, vb: LinBounds) -> torch.Tensor:
         """``inf V`` over each cell, ``(M,)``: the better of the linear bound ``vb`` and
         ``eps sum_i min y_i^2 [+ sum_k min (R y)_k^2]`` (the learned part is ``>= 0``)."""
-
-        def sqmin(b: LinBounds) -> torch.Tensor:
-            lo, hi = b.concretize()
-            return torch.where((lo <= 0) & (hi >= 0), torch.zeros_like(lo), torch.minimum(lo * lo, hi * hi))
-
-        floor = down(self.eps * sqmin(yb).sum(0) * (1 - gamma(self.nx + 4)))
+        floor = down(self.eps * _sqmin(*yb.concretize()).sum(0) * (1 - gamma(self.nx + 4)))
         if self.R is not None:
-            floor = down(floor + sqmin(yb.affine(self.R)).sum(0) * (1 - gamma(self.R.shape[0] + 4)))
+            floor = down(floor + _sqmin(*yb.affine(self.R).concretize()).sum(0) * (1 - gamma(self.R.shape[0] + 4)))
         return torch.maximum(vb.concretize()[0][0], floor)
 
     def pair(self, xb: LinBounds, fb: LinBounds) -> tuple[LinBounds, LinBounds, torch.Tensor]:
@@ -433,7 +433,7 @@ class QuadraticModel:
         interval bound ``sum_k lam_k min (q_k' y)^2`` minus the remainder."""
         w = yb.affine(self.Q.T.contiguous())
         lo, hi = w.concretize()
-        sqmin = torch.where((lo <= 0) & (hi >= 0), torch.zeros_like(lo), torch.minimum(lo * lo, hi * hi))
+        sqmin = _sqmin(lo, hi)
         ylo, yhi = yb.concretize()
         r2 = torch.maximum(ylo * ylo, yhi * yhi).sum(0)
         floor = down((self.lam @ sqmin) * (1 - gamma(self.nx + 4)) - up(self.err * r2 * (1 + gamma(self.nx + 2))))

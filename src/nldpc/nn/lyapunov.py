@@ -44,7 +44,7 @@ def _inverse_softplus(y: torch.Tensor) -> torch.Tensor:
     return y + torch.log(-torch.expm1(-y))
 
 
-def _factor(P, nx: int, rank: int) -> torch.Tensor:
+def top_factor(P, nx: int, rank: int) -> torch.Tensor:
     """``sqrt(L_r) Q_r'`` of the ``rank`` largest eigenpairs of a symmetric PSD ``P (nx, nx)``."""
     P = np.asarray(P, dtype=float)
     if P.shape != (nx, nx) or not np.all(np.isfinite(P)) or not np.allclose(P, P.T, rtol=1e-9, atol=0.0):
@@ -171,7 +171,7 @@ class ICNNLyapunov(torch.nn.Module):
             # Not zero: R = 0 is a stationary point of ||R x||^2 (its gradient 2 R x x' vanishes).
             R0 = torch.eye(int(quadratic_rank), self.nx) / scale.to(torch.get_default_dtype())[None, :]
             if quadratic_init is not None:
-                R0 = _factor(quadratic_init, self.nx, int(quadratic_rank)).to(R0.dtype)
+                R0 = top_factor(quadratic_init, self.nx, int(quadratic_rank)).to(R0.dtype)
             self.R = torch.nn.Parameter(R0)
         elif quadratic_init is not None:
             raise ValueError("lyapunov.quadratic_init: needs quadratic_rank >= 1 (there is no R to start)")

@@ -200,18 +200,18 @@ def build_lyapunov(cfg: ExperimentConfig, problem: ControlProblem) -> torch.nn.M
     lc = cfg.lyapunov
     if lc.type == "icnn":
         scale = region_scale(problem, "lyapunov.init_scale = 'region'") if lc.init_scale == "region" else None
-        if lc.quadratic_rank > problem.nx:
-            raise ConfigError(f"lyapunov.quadratic_rank: expected an integer in [0, nx = {problem.nx}], "
-                              f"got {lc.quadratic_rank}")
         start = None
         if lc.quadratic_rank and lc.quadratic_init == "lqr":
             _, P = _lqr(problem, "lyapunov.quadratic_init = 'lqr'")
             start = P / _mean_quadratic(problem, P)
         elif lc.quadratic_rank and lc.quadratic_init == "zero":
             start = np.zeros((problem.nx, problem.nx))
-        return ICNNLyapunov(problem.nx, layers=lc.layers, width=lc.width, activation_name=lc.activation,
-                            eps=lc.eps, smooth_d=lc.smooth_d, offset=lc.offset, init_scale=scale,
-                            quadratic_rank=lc.quadratic_rank, quadratic_init=start)
+        try:  # the module checks what only the problem decides (quadratic_rank <= nx), as build_policy's does
+            return ICNNLyapunov(problem.nx, layers=lc.layers, width=lc.width, activation_name=lc.activation,
+                                eps=lc.eps, smooth_d=lc.smooth_d, offset=lc.offset, init_scale=scale,
+                                quadratic_rank=lc.quadratic_rank, quadratic_init=start)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
     return QuadraticLyapunov(problem.nx, eps=lc.eps)
 
 

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from ..lqr import discrete_lyapunov
-from ..nn.lyapunov import ICNNLyapunov, QuadraticLyapunov
+from ..nn.lyapunov import ICNNLyapunov, QuadraticLyapunov, top_factor
 
 __all__ = ["LocalLyapunov", "local_form", "closed_loop_matrix", "local_excess", "local_lyapunov_penalty",
            "local_lyapunov_check", "feasible_start", "quadratic_start"]
@@ -71,9 +71,8 @@ def local_form(lyapunov: torch.nn.Module) -> torch.Tensor:
     if lyapunov.R is not None:
         R = lyapunov.R.double()
         P = P + R.T @ R
-    if lyapunov.activation_name == "smooth_relu":  # ReHU(h) = h^2 / 2d with h = O(|x|^2): no curvature
-        return P
-    if lyapunov.activation_name in ("relu", "leaky_relu"):  # g piecewise linear: Hess g(0) = 0 exactly
+    # ReHU(h) = h^2 / 2d with h = O(|x|^2): no curvature; piecewise-linear g: Hess g(0) = 0 exactly.
+    if lyapunov.activation_name in ("smooth_relu", "relu", "leaky_relu"):
         return P
     outer = torch.is_grad_enabled()
     with torch.enable_grad():
@@ -269,8 +268,6 @@ def quadratic_start(problem, lyapunov: torch.nn.Module, M: torch.Tensor, states:
     with torch.no_grad():
         v = float(lyapunov(states.to(lyapunov.R)).double().mean())
     Pm = Pm * (fraction * v / float(np.mean(np.einsum("bi,ij,bj->b", X, Pm, X))))
-    lam, Q = np.linalg.eigh(0.5 * (Pm + Pm.T))
-    top = np.argsort(lam)[::-1][: lyapunov.R.shape[0]]
     with torch.no_grad():
-        lyapunov.R.copy_(torch.as_tensor(np.sqrt(lam[top].clip(min=0.0))[:, None] * Q[:, top].T))
+        lyapunov.R.copy_(top_factor(0.5 * (Pm + Pm.T), Pm.shape[0], lyapunov.R.shape[0]))
     return True
