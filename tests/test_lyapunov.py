@@ -123,3 +123,11 @@ def test_config_init_scale_region_scales_the_draw_by_the_region():
     assert torch.allclose(V.W[0].weight, ref.W[0].weight / half[None, :].to(ref.W[0].weight))
     with pytest.raises(nldpc.ConfigError, match="lyapunov.init_scale"):
         nldpc.config_from_dict(tiny_config_dict(lyapunov={"init_scale": "box"}))
+
+
+@pytest.mark.parametrize("offset", ["tangent", "value"])
+def test_icnn_on_an_empty_batch(offset):
+    """Bug: the tangent offset read V's gradient at 0 from ``x[:1]``, which an empty batch lacks."""
+    V = nldpc.ICNNLyapunov(3, layers=2, width=4, offset=offset, quadratic_rank=1)
+    v = V(torch.zeros(0, 3))
+    assert v.shape == (0,)

@@ -221,7 +221,7 @@ class ICNNLyapunov(torch.nn.Module):
 
     def centered(self, x: torch.Tensor) -> torch.Tensor:
         """``g(x) - g(0)`` (or minus the tangent plane too), shape ``(batch,)``."""
-        zero = torch.zeros_like(x[:1])
+        zero = x.new_zeros((1, x.shape[-1]))  # (not x[:1]: an empty batch has no row)
         if self.offset == "value":
             # g(0) rides along in the same batch: one pass through the network, not two.
             both = self.g(torch.cat([x, zero]))
