@@ -44,3 +44,31 @@ def test_mini_batches_take_more_steps_seeded(di_problem):
 def test_config_refuses_a_negative_batch_size():
     with pytest.raises(nldpc.ConfigError, match="training.lyapunov_batch_size: expected an integer >= 0"):
         nldpc.config_from_dict(tiny_config_dict(training={"lyapunov_batch_size": -1}))
+
+
+@pytest.mark.parametrize("mode", ["relative", "absolute"])
+@pytest.mark.parametrize("ball", [0.0, 0.3, 100.0])
+def test_trajectory_penalty_is_the_full_penalty_value_and_gradient(di_problem, mode, ball):
+    """V evaluated only where a pair counts gives the penalty (and gradient) of V on every state,
+    including trajectories that enter the ball and a ball holding every state."""
+    from dataclasses import replace
+
+    from nldpc.training.loss import decrease_penalty, trajectory_decrease_penalty
+
+    problem = replace(di_problem, decrease_penalty=mode, decrease_ball=ball)
+    torch.manual_seed(3)
+    V = nldpc.ICNNLyapunov(2, layers=2, width=8, offset="tangent").double()
+    x = torch.randn(7, 6, 2, dtype=torch.float64)
+    x[:, 3:] *= 0.05  # the last states of each trajectory near the origin
+    got = trajectory_decrease_penalty(problem, V, x)
+    g_got = torch.autograd.grad(got, list(V.parameters()), allow_unused=True)
+    v = V(x.reshape(-1, 2)).reshape(7, 6)
+    want = decrease_penalty(problem, v[:, :-1], v[:, 1:], x[:, :-1])
+    g_want = torch.autograd.grad(want, list(V.parameters()), allow_unused=True)
+    assert float(want.detach()) > 0 or ball == 100.0
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-15)
+    for a, b in zip(g_got, g_want, strict=True):
+        if b is None or a is None:
+            assert (a is None or not a.any()) and (b is None or not b.any())
+        else:
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-13)

@@ -200,6 +200,10 @@ class TrainingConfig:
     trajectories approach the origin along the slow directions only.
     ``lyapunov_batch_size > 0`` takes that phase's AdamW steps on mini-batches of that many
     trajectories (shuffled with the run's seed) instead of one full-batch step per epoch.
+    ``lyapunov_lr_schedule = "cosine"`` decays that phase's learning rate to 0 over its epochs.
+    ``lyapunov_adversarial > 0`` runs that many restarts of a gradient-ascent search for states
+    where ``V`` fails to decrease at four points of that phase and adds their converging
+    trajectories (:mod:`nldpc.training.adversarial`).
     ``lyapunov_local_decrease`` (quadratic ``V``) then makes ``V`` decrease on the closed
     loop's linearization at the origin as well (:func:`nldpc.training.local_decrease.repair_local_decrease`).
     ``multipliers = "dual_ascent"`` adapts ``Q_h``, ``Q_g`` and ``Q_V`` during the joint phase
@@ -227,6 +231,8 @@ class TrainingConfig:
     lyapunov_near_origin: int = 0
     lyapunov_local_decrease: bool = False
     lyapunov_batch_size: int = 0
+    lyapunov_lr_schedule: Literal["constant", "cosine"] = "constant"
+    lyapunov_adversarial: int = 0
     multipliers: Literal["none", "dual_ascent", "constraints"] = "none"
     multiplier_rate: float = 0.05
     multiplier_max: float = 1000.0
@@ -422,6 +428,7 @@ _RULES: dict[str, _Rule] = {
     "training.lyapunov_samples": _NONNEG_INT,
     "training.lyapunov_near_origin": _NONNEG_INT,
     "training.lyapunov_batch_size": (lambda v: v >= 0, "an integer >= 0 (0 = full batch)", True),
+    "training.lyapunov_adversarial": _NONNEG_INT,
     "training.multiplier_rate": _POSITIVE,
     "training.multiplier_max": (lambda v: v >= 1, "a number >= 1", True),
     "evaluation.count": _POSITIVE_INT,

@@ -228,6 +228,9 @@ def _prepare_new(cfg: ExperimentConfig, run_dir: Path, *, source: str | None, ov
     their share of the splits' QPs (:func:`make_splits`), which is most of the time here.
     """
     _check_target(run_dir, overwrite)
+    if group is not None and cfg.training.lyapunov_epochs and cfg.training.lyapunov_adversarial:
+        raise ConfigError("training.lyapunov_adversarial: not supported with distributed training (torchrun); "
+                          f"got {cfg.training.lyapunov_adversarial}, expected 0 there")
     tb = _tensorboard_dir(cfg, run_dir, tensorboard)
     try:
         cfg = pin_plant_code(cfg)
@@ -511,7 +514,9 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
                                   lr=t.lyapunov_lr, steps=t.lyapunov_steps, device=t.device, progress=False,
                                   on_epoch=vlog, start_epoch=v_start, optimizer_state=v_opt_state, best=v_best,
                                   stop=lambda: vlog.stopped, callbacks=callbacks, group=group,
-                                  batch_size=t.lyapunov_batch_size or None, seed=cfg.seed)
+                                  batch_size=t.lyapunov_batch_size or None, seed=cfg.seed,
+                                  reach_tol=cfg.evaluation.reach_tol,
+                                  lr_schedule=t.lyapunov_lr_schedule, adversarial=t.lyapunov_adversarial)
             summary.update({"lyapunov_best_epoch": ref.best_epoch, "lyapunov_dev_penalty": ref.best_dev_loss,
                             "lyapunov_seconds": v_before + ref.seconds, **extra})
             summary["train_seconds"] = joint["train_seconds"] + v_before + ref.seconds

@@ -14,7 +14,7 @@ from collections.abc import Callable, Sequence
 import torch
 
 from ..problem import ControlProblem
-from .loop import BestSoFar, EpochRecord, TrainingDiverged, TrainingResult, adamw
+from .loop import BestSoFar, EpochRecord, TrainingDiverged, TrainingResult, _schedule, adamw
 from .progress import Callbacks, TrainingCallback
 
 
@@ -40,6 +40,9 @@ def refine_lyapunov(
     group=None,
     batch_size: int | None = None,
     seed: int = 0,
+    reach_tol: float = 0.01,
+    lr_schedule: str = "constant",
+    adversarial: int = 0,
 ) -> TrainingResult:
     """Train ``V`` alone on the closed loop of a fixed policy (a second phase after :func:`~nldpc.training.loop.train`).
 
@@ -85,7 +88,19 @@ def refine_lyapunov(
         per epoch). Mini-batches give more steps for the same work: the phase's cost is the
         penalty's forward and backward over every visited state, whatever the batching.
     seed : int, keyword-only
-        Seeds the mini-batches' shuffling (a resumed phase replays the earlier epochs' draws).
+        Seeds the mini-batches' shuffling (a resumed phase replays the earlier epochs' draws) and the
+        searches of ``adversarial``.
+    reach_tol : float, keyword-only
+        A state found by ``adversarial`` is kept when its rollout stays in the state box and ends
+        within ``reach_tol`` of the origin.
+    adversarial : int, keyword-only
+        Restarts of the search for states where ``V`` fails to decrease
+        (:mod:`nldpc.training.adversarial`), in each of its four rounds; 0: off. Their converging
+        trajectories join the train and dev trajectories; the best dev epoch is chosen anew after
+        each round (on the larger dev set). Not with ``group`` and not resumable mid-phase.
+    lr_schedule : {"constant", "cosine"}, keyword-only
+        As in :func:`~nldpc.training.loop.train`: cosine decays ``lr`` to 0 over the ``epochs``
+        (a resumed phase continues the schedule).
 
     Returns
     -------
@@ -93,7 +108,7 @@ def refine_lyapunov(
         ``history`` holds the decrease penalty (plus ``Q_local`` times the local term) under ``"lyapunov"``.
     """
     from ..rollout import closed_loop
-    from .loss import decrease_penalty
+    from .loss import trajectory_decrease_penalty
 
     if not (isinstance(start_epoch, int) and 0 <= start_epoch <= epochs):
         raise ValueError(f"start_epoch: expected an integer in [0, epochs = {epochs}], got {start_epoch!r}")
@@ -106,6 +121,13 @@ def refine_lyapunov(
         opt.load_state_dict(optimizer_state)
     if batch_size is not None and not (isinstance(batch_size, int) and batch_size >= 1):
         raise ValueError(f"training.lyapunov_batch_size: expected an integer >= 1, got {batch_size!r}")
+    if not (isinstance(adversarial, int) and adversarial >= 0):
+        raise ValueError(f"training.lyapunov_adversarial: expected an integer >= 0, got {adversarial!r}")
+    if adversarial and (group is not None or start_epoch or best is not None):
+        raise ValueError("training.lyapunov_adversarial: not with distributed training or a resumed V phase (the "
+                         "states it adds depend on V at its rounds); set it to 0 or restart the phase")
+    if lr_schedule not in ("constant", "cosine"):
+        raise ValueError(f"training.lyapunov_lr_schedule: expected 'constant' or 'cosine', got {lr_schedule!r}")
     m = int(train_states.shape[0])
     batch = batch_size if batch_size is not None and batch_size < m else None
     states, weights = (train_states, dev_states), (1.0, 1.0)
@@ -121,7 +143,6 @@ def refine_lyapunov(
         states = tuple(X[lo:hi] for (lo, hi), X in zip(bounds, states, strict=True))
     with torch.no_grad():
         trajs = [closed_loop(problem.plant, policy, X.to(device), steps).x for X in states]
-    nx = problem.nx
     M = None
     fresh = start_epoch == 0 and best is None  # (a resumed phase has V mid-phase)
     R = getattr(lyapunov, "R", None)
@@ -139,8 +160,7 @@ def refine_lyapunov(
                 feasible_start(problem, lyapunov, M)
 
     def penalty(x: torch.Tensor) -> torch.Tensor:
-        v = lyapunov(x.reshape(-1, nx)).reshape(x.shape[:2])
-        out = decrease_penalty(problem, v[:, :-1], v[:, 1:], x[:, :-1])
+        out = trajectory_decrease_penalty(problem, lyapunov, x)
         if M is not None:
             out = out + problem.Q_local * local_lyapunov_penalty(problem, policy, lyapunov, M=M).to(out)
         return out
@@ -185,6 +205,7 @@ def refine_lyapunov(
 
     def train_epoch(epoch: int) -> float:
         """One epoch of AdamW steps on the train trajectories; the epoch's penalty (batch-weighted)."""
+        m = int(trajs[0].shape[0])  # (grows with the adversarial rounds)
         batches: list[torch.Tensor | None] = [None]
         if batch:
             perm = torch.randperm(m, generator=gen).to(trajs[0].device)
@@ -210,10 +231,23 @@ def refine_lyapunov(
             total += value * (n / m)
         return total
 
+    rounds, added, scale = set(), 0, None
+    if adversarial:
+        from .adversarial import ADVERSARIAL_ROUNDS, adversarial_trajectories
+
+        rounds = {k * epochs // (ADVERSARIAL_ROUNDS + 1) for k in range(1, ADVERSARIAL_ROUNDS + 1)} - {0}
+        scale = train_states.abs().amax(0).clamp_min(torch.finfo(torch.float32).tiny)
     stopped_at, history, t0 = None, [], time.perf_counter()
     for epoch in range(start_epoch + 1, epochs + 1):
         te = time.perf_counter()
+        _schedule(opt, lr, lr_schedule, epoch, epochs)
         loss = train_epoch(epoch)
+        if epoch in rounds:
+            found = adversarial_trajectories(problem, policy, lyapunov, trajs[0], count=adversarial, steps=steps,
+                                             seed=seed + 11 * epoch, reach_tol=reach_tol, scale=scale)
+            trajs[0], trajs[1] = torch.cat([trajs[0], found[0::2]]), torch.cat([trajs[1], found[1::2]])
+            added += int(found.shape[0])
+            best_dev = math.inf  # the dev set changed: this epoch's V is the first on it
         if group is not None:
             dev = dev_penalty()
         else:
@@ -221,7 +255,8 @@ def refine_lyapunov(
                 dev = float(penalty(trajs[1]))
         if dev < best_dev:
             best_dev, best_epoch, best_weights = dev, epoch, copy.deepcopy(lyapunov.state_dict())
-        record = EpochRecord(epoch, {"lyapunov": loss}, {"lyapunov": dev},
+        record = EpochRecord(epoch, {"lyapunov": loss, **({"added_states": added} if adversarial else {})},
+                             {"lyapunov": dev},
                              time.perf_counter() - te, opt.param_groups[0]["lr"])
         history.append(record)
         if on_epoch is not None:

@@ -79,12 +79,25 @@ def converging_states(
 def _converging(problem: ControlProblem, policy: torch.nn.Module, x0: torch.Tensor, steps: int,
                 tol: float) -> torch.Tensor:
     """The rows of ``x0`` (float64) whose closed loop stays in the state box and ends within ``tol``."""
+    x0, ok = converging_mask(problem, policy, x0, steps=steps, tol=tol)
+    return x0[ok]
+
+
+def converging_mask(problem: ControlProblem, policy: torch.nn.Module, x0: torch.Tensor, *, steps: int,
+                    tol: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``x0`` in the policy's dtype and which rows' closed loop stays in the state box and ends within ``tol``.
+
+    Returns
+    -------
+    (Tensor, Tensor)
+        Shapes ``(m, nx)`` (on the CPU) and ``(m,)`` (bool).
+    """
     like = next(iter(policy.parameters()), x0.float())  # a float64 policy (trained in float64) gets float64 states
     x0, device = x0.to(like.dtype), like.device
     with torch.no_grad():
         traj = closed_loop(problem.plant, policy, x0.to(device), steps)
         ok = problem.state_set.contains(traj.x, tol=0.0).all(1) & (traj.x[:, -1].norm(dim=-1) < tol)
-    return x0[ok.cpu()]
+    return x0, ok.cpu()
 
 
 #: Distances of :func:`near_origin_states` from the origin, as fractions of the scale: 10^-2.5 .. 1.
