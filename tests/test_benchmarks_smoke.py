@@ -3,7 +3,8 @@
 ``benchmarks/evaluate_pvtol.py`` (trains the PVTOL configs), ``benchmarks/verify_roa.py`` and
 ``benchmarks/verify_nonlinear.py``, ``benchmarks/cegis.py``, ``benchmarks/split_rule.py``,
 ``benchmarks/pvtol_diagnosis.py`` and ``benchmarks/pvtol_retrain.py`` (need trained runs) have no tiny size
-and are left out; ``benchmarks/verify_family.py`` runs on a tiny run trained here.
+and are left out; ``benchmarks/verify_family.py`` and ``benchmarks/v_phase_step.py`` run on a tiny run trained
+here, ``benchmarks/time_to_verified.py`` on a tiny config.
 
 NeuroMANCER itself runs only where its benchmark venv exists (``.bench-venvs/neuromancer``,
 created by ``benchmarks/training_vs_neuromancer.py``; its import alone takes 30-60 s); the
@@ -212,3 +213,38 @@ def test_verify_family_on_a_tiny_run(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     text = out.read_text()
     assert text.startswith("## ") and "Command: `" in text and "| icnn, rank 2 |" in text
+
+
+def _tiny_relative(tmp_path):
+    import nldpc
+    from conftest import tiny_config_dict
+
+    return nldpc.config_from_dict(tiny_config_dict(objective={"decrease_penalty": "relative", "decrease_ball": 0.01},
+                                                   training={"epochs": 3, "lyapunov_epochs": 3}))
+
+
+def test_v_phase_step_on_a_tiny_run(tmp_path):
+    import nldpc
+
+    nldpc.train_run(_tiny_relative(tmp_path), tmp_path / "run", progress=False)
+    out = tmp_path / "vps.md"
+    proc = subprocess.run([sys.executable, str(BENCH / "v_phase_step.py"), "--run", str(tmp_path / "run"),
+                           "--repeat", "2", "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    row = [ln for ln in out.read_text().splitlines() if ln.startswith("| ") and "speed-up" not in ln][-1]
+    assert float(row.split("|")[-2]) < 1e-5  # same penalty and gradient both ways
+
+
+def test_time_to_verified_on_a_tiny_config(tmp_path):
+    from nldpc.run.config import config_to_toml
+
+    cfg_path = tmp_path / "tiny.toml"
+    cfg_path.write_text(config_to_toml(_tiny_relative(tmp_path)))
+    out = tmp_path / "ttv.md"
+    proc = subprocess.run([sys.executable, str(BENCH / "time_to_verified.py"), "--config", str(cfg_path),
+                           "--seeds", "0", "--runs", str(tmp_path / "runs"), "--time-limit", "5", "--samples", "200",
+                           "--set", "training.lyapunov_adversarial=8", "--out", str(out)],
+                           capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    text = out.read_text()
+    assert "| 0 |" in text and "Total time: median" in text and "lyapunov_adversarial=8" in text
