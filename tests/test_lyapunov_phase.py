@@ -59,8 +59,23 @@ def test_trajectory_penalty_is_the_full_penalty_value_and_gradient(di_problem, m
     torch.manual_seed(3)
     V = nldpc.ICNNLyapunov(2, layers=2, width=8, offset="tangent").double()
     x = torch.randn(7, 6, 2, dtype=torch.float64)
-    x[:, 3:] *= 0.05  # the last states of each trajectory near the origin
-    got = trajectory_decrease_penalty(problem, V, x)
+    x[:, 2:] *= 0.01  # the last states of each trajectory near the origin
+    rows = []
+
+    class Counted(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.V = V
+
+        def forward(self, y):
+            rows.append(y.shape[0])
+            return self.V(y)
+
+    got = trajectory_decrease_penalty(problem, Counted(), x)
+    # With ball 0.3 in the relative mode V sees x_0, x_1, x_2 only (half the states), else all
+    # (ball 0: every pair counts; absolute: every pair counts; ball 100: a single state).
+    assert rows == ([21] if (mode, ball) == ("relative", 0.3) else [1] if (mode, ball) == ("relative", 100.0)
+                    else [42])
     g_got = torch.autograd.grad(got, list(V.parameters()), allow_unused=True)
     v = V(x.reshape(-1, 2)).reshape(7, 6)
     want = decrease_penalty(problem, v[:, :-1], v[:, 1:], x[:, :-1])

@@ -91,8 +91,8 @@ def trajectory_decrease_penalty(problem: ControlProblem, lyapunov: torch.nn.Modu
 
     With the relative penalty a pair ``(x_k, x_{k+1})`` with ``||x_k|| < decrease_ball`` contributes
     exactly 0, so ``V`` is evaluated only at the ``x_k`` outside the ball and their successors
-    (on a converged trajectory most states lie inside it: 58 % on the double integrator's ``V``
-    phase); the mean is still over every pair. The value is that of
+    when those are at most half the states (on a converged trajectory most states lie inside it:
+    58 % on the double integrator's ``V`` phase); the mean is still over every pair. The value is that of
     ``decrease_penalty(problem, V(x[:, :-1]), V(x[:, 1:]), x[:, :-1])``.
 
     Parameters
@@ -108,13 +108,15 @@ def trajectory_decrease_penalty(problem: ControlProblem, lyapunov: torch.nn.Modu
     Tensor, 0-d
     """
     m, t1, nx = x.shape
-    if problem.decrease_penalty == "absolute":  # every pair counts
-        v = lyapunov(x.reshape(-1, nx)).reshape(m, t1)
-        return decrease_penalty(problem, v[:, :-1], v[:, 1:], x[:, :-1])
     outside = x[:, :-1].norm(dim=-1) >= problem.decrease_ball
     need = torch.zeros((m, t1), dtype=torch.bool, device=x.device)
     need[:, :-1] = outside
     need[:, 1:] |= outside
+    # Every pair counts with the absolute penalty; with more than half the states needed the
+    # gather and scatter cost more than they save (a quadratic V: 0.86 x on PVTOL's V phase).
+    if problem.decrease_penalty == "absolute" or 2 * int(need.sum()) > need.numel():
+        v = lyapunov(x.reshape(-1, nx)).reshape(m, t1)
+        return decrease_penalty(problem, v[:, :-1], v[:, 1:], x[:, :-1])
     if not need.any():  # every state in the ball: the penalty is 0, still a function of V's weights
         need[0, 0] = True
     vals = lyapunov(x[need])
