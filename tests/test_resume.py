@@ -460,3 +460,20 @@ def test_training_summary_keeps_unknown_keys_and_refuses_a_non_object():
     assert TrainingSummary.from_json(None).status == "-"
     with pytest.raises(ValueError, match="'training' must be an object"):
         TrainingSummary.from_json(["complete"])
+
+
+def test_a_v_phase_with_the_search_refuses_to_resume_mid_phase(tmp_path, one_thread):
+    """The states ``training.lyapunov_adversarial`` adds are not saved: resuming inside that phase
+    would train another V than the uninterrupted run, so it is refused with the reason."""
+    import copy
+
+    def ctrl_c():
+        raise KeyboardInterrupt
+
+    cfg = copy.deepcopy(CONFIG_V)
+    cfg["training"].update(lyapunov_adversarial=16, lyapunov_batch_size=0)
+    run_dir = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        nldpc.train_run(nldpc.config_from_dict(cfg), run_dir, progress=False, stop=_at_call(JOINT + 5, ctrl_c))
+    with pytest.raises(nldpc.ConfigError, match="lyapunov_adversarial.*cannot resume"):
+        resume_run(run_dir, progress=False)

@@ -510,6 +510,10 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
             vlog = RunLog(run_dir, every=t.checkpoint_every, total=t.lyapunov_epochs, **hashes,
                           seconds_before=joint["train_seconds"] + v_before, stop_requested=stop, append=in_v,
                           phase="lyapunov", joint=joint) if lead else FollowerLog(stop)
+            if t.lyapunov_adversarial and (v_start or v_best is not None):
+                raise ConfigError(f"{run_dir}: its V phase stopped at epoch {v_start} and "
+                                  f"training.lyapunov_adversarial = {t.lyapunov_adversarial}: the states that search "
+                                  "added are not saved, so the phase cannot resume; train afresh (or without it)")
             ref = refine_lyapunov(fit_problem, policy, lyapunov, tr, dv, epochs=t.lyapunov_epochs,
                                   lr=t.lyapunov_lr, steps=t.lyapunov_steps, device=t.device, progress=False,
                                   on_epoch=vlog, start_epoch=v_start, optimizer_state=v_opt_state, best=v_best,
