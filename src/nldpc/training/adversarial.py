@@ -20,7 +20,7 @@ import torch
 
 from ..problem import ControlProblem
 
-__all__ = ["decrease_adversaries", "ADVERSARIAL_ROUNDS"]
+__all__ = ["decrease_adversaries", "adversarial_trajectories", "ADVERSARIAL_ROUNDS"]
 
 #: Rounds of the search in a ``V`` phase of ``E`` epochs: after epochs ``E k / 5``, ``k = 1..4``.
 ADVERSARIAL_ROUNDS = 4
