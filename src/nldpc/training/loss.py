@@ -108,15 +108,19 @@ def trajectory_decrease_penalty(problem: ControlProblem, lyapunov: torch.nn.Modu
     Tensor, 0-d
     """
     m, t1, nx = x.shape
+
+    def everywhere() -> torch.Tensor:
+        v = lyapunov(x.reshape(-1, nx)).reshape(m, t1)
+        return decrease_penalty(problem, v[:, :-1], v[:, 1:], x[:, :-1])
+
+    if problem.decrease_penalty == "absolute":  # every pair counts
+        return everywhere()
     outside = x[:, :-1].norm(dim=-1) >= problem.decrease_ball
     need = torch.zeros((m, t1), dtype=torch.bool, device=x.device)
     need[:, :-1] = outside
     need[:, 1:] |= outside
-    # Every pair counts with the absolute penalty; with more than half the states needed the
-    # gather and scatter cost more than they save (a quadratic V: 0.86 x on PVTOL's V phase).
-    if problem.decrease_penalty == "absolute" or 2 * int(need.sum()) > need.numel():
-        v = lyapunov(x.reshape(-1, nx)).reshape(m, t1)
-        return decrease_penalty(problem, v[:, :-1], v[:, 1:], x[:, :-1])
+    if 2 * int(need.sum()) > need.numel():  # the gather would cost more than it saves (PVTOL's quadratic V)
+        return everywhere()
     if not need.any():  # every state in the ball: the penalty is 0, still a function of V's weights
         need[0, 0] = True
     vals = lyapunov(x[need])
