@@ -51,7 +51,6 @@ def decrease_adversaries(problem: ControlProblem, policy: torch.nn.Module, lyapu
         Detached, in the dtype of ``starts``.
     """
     box = problem.state_set
-    lo, hi = box.lower.to(starts), box.upper.to(starts)
     scale = scale.to(starts)
     rate, ball = problem.decrease_rate, problem.decrease_ball
 
@@ -66,7 +65,7 @@ def decrease_adversaries(problem: ControlProblem, policy: torch.nn.Module, lyapu
         with torch.enable_grad():
             (grad,) = torch.autograd.grad(excess(x).sum(), x)
         size = step * (1.0 - 0.9 * k / max(steps - 1, 1))
-        x = torch.minimum(torch.maximum(x.detach() + size * scale * grad.sign(), lo), hi)
+        x = box.clamp(x.detach() + size * scale * grad.sign())
     with torch.no_grad():
         ok = (excess(x) > 0) & (x.norm(dim=-1) >= ball)
     return x[ok].detach()
@@ -108,8 +107,7 @@ def adversarial_trajectories(problem: ControlProblem, policy: torch.nn.Module, l
     gen = torch.Generator().manual_seed(int(seed))
     idx = torch.randint(pool.shape[0], (count,), generator=gen)
     jitter = 0.01 * scale.to(pool) * torch.randn(count, nx, generator=gen).to(pool)
-    box = problem.state_set
-    starts = torch.minimum(torch.maximum(pool[idx] + jitter, box.lower.to(pool)), box.upper.to(pool))
+    starts = problem.state_set.clamp(pool[idx] + jitter)
     found = decrease_adversaries(problem, policy, lyapunov, starts, scale=scale)
     if found.shape[0] == 0:
         return visited[:0]
