@@ -9,6 +9,11 @@ equation, then ``V_loc(x) = x' P x`` strictly decreases on ``N \\ {0}``. A branc
 run proves ``V_loc(F(x)) < V_loc(x)`` on ``S = {V_loc <= beta} \\ N`` as well, with ``beta`` at
 least ``V_loc`` on the ball ``B_r`` of the main certificate. Then ``S`` is forward invariant,
 every trajectory in it converges to the origin, and the origin is locally exponentially stable.
+
+When the main certificate's ``V`` is itself quadratic, :func:`close_with_own_quadratic` tries first
+to close the ball with that ``V``: ``M' P M - P <= -mu I`` for ``V``'s ``P`` on ``N``, and a branch
+and bound over the ball ``B_r`` itself (not an ellipsoid around it) proves the strict decrease on
+``B_r \\ N``; with the main certificate ``V`` then decreases on all of ``Omega_c`` minus the origin.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from .networks import ClosedLoopModel, QuadraticModel, _point
 from .relax import Clamp, LeakyReLU, ReLU, relax
 from .search import search_level
 
-__all__ = ["LocalStability", "local_stability"]
+__all__ = ["LocalStability", "local_stability", "close_with_own_quadratic"]
 
 F64 = torch.float64
 
@@ -58,7 +63,12 @@ class LocalStability:
     seconds : float
     kind : str
         ``"linear"``: ``F`` is exactly linear on the box ``|x|_inf <= rho``; ``"jacobian"``: ``F`` is
-        smooth there with ``F(0) = 0`` proven and its Jacobian enclosed (nonlinear plants).
+        smooth there with ``F(0) = 0`` proven and its Jacobian enclosed (nonlinear plants); ``"own"``:
+        the main certificate's quadratic ``V`` itself decreases on the ball minus the origin
+        (:func:`close_with_own_quadratic`; ``P`` is ``V``'s, ``beta`` its maximum on the ball).
+    counterexample : tuple of float
+        A state of the ball where the decrease fails (confirmed with rigorous point enclosures),
+        when that is why the ball was not closed; else empty.
     """
 
     verified: bool
@@ -72,6 +82,7 @@ class LocalStability:
     beta: float = float("nan")
     seconds: float = 0.0
     kind: str = "linear"
+    counterexample: tuple = ()
 
 
 def _linear_box(cl: ClosedLoopModel, rho: float) -> tuple[bool, list[torch.Tensor]]:
@@ -194,6 +205,32 @@ def _perron_upper(N: torch.Tensor) -> float:
     return float(up((Nv / v).max() * (1 + 4 * ROUND)))
 
 
+def _pwl_check(cl: ClosedLoopModel) -> str | None:
+    """Why the closed loop is not piecewise linear with ``pi(0) = 0`` guaranteed, or ``None``."""
+    pol = cl.policy
+    if not isinstance(pol.act, ReLU | LeakyReLU) or not (pol.saturation is None or isinstance(pol.saturation, Clamp)):
+        return ("the closed loop is not piecewise linear (needs relu/leaky_relu hidden units and clamp or no "
+                "saturation)")
+    if pol.offset is None and any(float(b.abs().max()) > 0 for _, b in pol.layers):
+        return "pi(0) = 0 is not guaranteed: the policy has biases but no zero_at_origin"
+    return None
+
+
+def _linear_piece(cl: ClosedLoopModel, ball: float) -> tuple[float, list[torch.Tensor]] | None:
+    """The largest ``rho = ball / 2^k`` whose box ``|x|_inf <= rho`` has a fixed activation pattern
+    and no saturated input, with that pattern; ``None`` when none down to ``ball / 2^59``."""
+    rho = float(ball)
+    for _ in range(60):
+        ok, masks = _linear_box(cl, rho)
+        if ok:
+            return rho, masks
+        rho *= 0.5
+    return None
+
+
+_NO_PIECE = "no box around the origin with a fixed activation pattern (a unit is exactly at its kink at x = 0?)"
+
+
 def local_stability(cl: ClosedLoopModel, *, ball: float, time_limit: float | None = 30.0, rtol: float = 1e-3,
                     seed: int = 0, max_cells: int = 20_000_000) -> LocalStability:
     """Prove that every trajectory entering ``{|x|_inf <= ball}`` converges to the origin.
@@ -209,25 +246,98 @@ def local_stability(cl: ClosedLoopModel, *, ball: float, time_limit: float | Non
         Cells that branch and bound may bound.
     """
     t0 = time.perf_counter()
-    pol = cl.policy
-    if not isinstance(pol.act, ReLU | LeakyReLU) or not (pol.saturation is None or isinstance(pol.saturation, Clamp)):
-        return LocalStability(False, "the closed loop is not piecewise linear (needs relu/leaky_relu hidden units "
-                              "and clamp or no saturation)", seconds=time.perf_counter() - t0)
-    if pol.offset is None and any(float(b.abs().max()) > 0 for _, b in pol.layers):
-        return LocalStability(False, "pi(0) = 0 is not guaranteed: the policy has biases but no zero_at_origin",
-                              seconds=time.perf_counter() - t0)
-    rho = float(ball)
-    for _ in range(60):
-        ok, masks = _linear_box(cl, rho)
-        if ok:
-            break
-        rho *= 0.5
-    else:
-        return LocalStability(False, "no box around the origin with a fixed activation pattern (a unit is exactly "
-                              "at its kink at x = 0?)", seconds=time.perf_counter() - t0)
+    why = _pwl_check(cl)
+    if why is not None:
+        return LocalStability(False, why, seconds=time.perf_counter() - t0)
+    piece = _linear_piece(cl, ball)
+    if piece is None:
+        return LocalStability(False, _NO_PIECE, seconds=time.perf_counter() - t0)
+    rho, masks = piece
     Mc, Mr = _closed_loop_matrix(cl, masks)
     return close_with_matrix(cl, Mc, Mr, rho=rho, ball=ball, t0=t0, time_limit=time_limit, rtol=rtol, seed=seed,
                              max_cells=max_cells)
+
+
+def close_with_own_quadratic(cl: ClosedLoopModel, V: QuadraticModel, *, ball: float,
+                             time_limit: float | None = 30.0, seed: int = 0,
+                             max_cells: int = 20_000_000) -> LocalStability:
+    """Close the ball with the certificate's own quadratic ``V(x) = x' P x``: prove that ``V``
+    decreases strictly on all of ``B_r \\ {0}``, ``B_r = {|x|_inf <= ball}``.
+
+    On the linear box ``N = {|x|_inf <= rho}`` (:func:`local_stability`'s) ``F(x) = M x`` with ``M``
+    in an interval enclosure, and ``M' P M - P <= -mu I`` is proven for every such ``M`` and the
+    exact ``P`` of the stored weights (``V``'s float ``P`` is within ``V.err`` of it in spectral norm,
+    which costs ``err (1 + |M|^2)`` of ``mu``); on ``B_r \\ N`` a branch and bound whose search box
+    is ``B_r`` itself and whose faces cap nothing proves ``sup (V(F(x)) - V(x)) < 0`` cell by cell.
+
+    This is a closure **of a main certificate for the same V** (not a certificate of its own): with
+    conditions (a)-(d) for ``Omega_c = {V <= c}`` (decrease on ``Omega_c`` outside ``B_r``, ``F(B_r)``
+    inside ``Omega_c``) ``V`` then strictly decreases on ``Omega_c \\ {0}``, which is compact and
+    forward invariant, and ``V`` and ``F`` are continuous, so every trajectory from ``Omega_c`` (and
+    every one entering ``B_r``) converges to the origin; ``V`` positive definite makes it stable.
+
+    Parameters
+    ----------
+    cl : ClosedLoopModel
+    V : QuadraticModel
+        The main certificate's ``V``.
+    ball : float, keyword-only
+        Half-width ``r`` of the main certificate's ball.
+    time_limit : float or None, keyword-only
+        Seconds for the branch and bound on ``B_r \\ N`` (``None``: only ``max_cells``).
+    max_cells : int, keyword-only
+
+    Returns
+    -------
+    LocalStability
+        ``kind = "own"``, ``P`` = ``V``'s, ``beta`` = ``max V`` on ``B_r`` (an upper bound).
+    """
+    t0 = time.perf_counter()
+    why = _pwl_check(cl)
+    if why is not None:
+        return LocalStability(False, why, seconds=time.perf_counter() - t0, kind="own")
+    piece = _linear_piece(cl, ball)
+    if piece is None:
+        return LocalStability(False, _NO_PIECE, seconds=time.perf_counter() - t0, kind="own")
+    rho, masks = piece
+    Mc, Mr = _closed_loop_matrix(cl, masks)
+    Mn = Mc.numpy()
+    P = V.P.to(F64)
+    n = cl.nx
+    corners = torch.tensor(np.array(np.meshgrid(*[[-ball, ball]] * n, indexing="ij")).reshape(n, -1).T, dtype=F64)
+    _, vhi = V.bounds(_point(corners)).concretize()
+    beta = float(up(vhi.max() * (1 + 1e-9)))  # V convex: its maximum on the box is at a corner
+    base = {"rho": rho, "M": tuple(map(tuple, Mn.tolist())), "M_radius": float(torch.linalg.norm(Mr)),
+            "spectral_radius": float(np.abs(np.linalg.eigvals(Mn)).max()), "kind": "own",
+            "P": tuple(map(tuple, P.tolist())), "beta": beta}
+    # |M|_2 <= |Mc|_F + |Mr|_F for every M in the enclosure (the factor covers the norms' rounding);
+    # x' (M' E M - E) x <= err (|M|_2^2 + 1) |x|^2 for the exact P = V.P + E, |E|_2 <= V.err.
+    mnorm = (float(torch.linalg.norm(Mc)) + float(torch.linalg.norm(Mr))) * (1 + 1e-10)
+    mu = _robust_decrease(Mc, Mr, P) - V.err * (1.0 + mnorm * mnorm) * (1 + 1e-10)
+    mu -= 1e-12 * abs(mu)  # the subtraction's rounding
+    base["mu"] = mu
+    if not mu > 0:
+        return LocalStability(False, f"V's own P: M' P M - P <= -mu I could not be proven on the linear box "
+                              f"|x|_inf <= {rho:.6g} (mu = {mu:.6g} <= 0)", seconds=time.perf_counter() - t0, **base)
+    if rho >= ball:
+        return LocalStability(True, "the closed loop is linear on the whole ball and V's P decreases on it",
+                              seconds=time.perf_counter() - t0, **base)
+    lo = torch.full((n,), -float(ball), dtype=F64)
+    # target above max V on B_r: every cell outside N must be proven decreasing (faces cap nothing).
+    res = search_level(cl, V, lo, -lo, exempt=rho, margin=0.0, target=2.0 * beta + 1.0, rtol=1e-3,
+                       time_limit=time_limit, max_cells=max_cells, check_inner=False, seed=seed, faces=False)
+    if res.status == "target_verified":
+        return LocalStability(True, f"V itself decreases strictly on the ball outside |x|_inf <= {rho:.6g} "
+                              f"({res.cells} cells) and on that box by M' P M - P <= -{mu:.6g} I",
+                              seconds=time.perf_counter() - t0, **base)
+    if res.status == "target_refuted" and res.counterexamples:
+        c = res.counterexamples[0]
+        base["counterexample"] = c.x
+        why = f"V does not decrease everywhere on the ball: {c.message} at x = {list(c.x)}"
+    else:
+        why = {"time_limit": "time limit reached before the ball was covered",
+               "cell_limit": "cell limit reached before the ball was covered"}.get(res.status, res.status)
+    return LocalStability(False, f"with V itself: {why}", seconds=time.perf_counter() - t0, **base)
 
 
 def close_with_matrix(cl, Mc: torch.Tensor, Mr: torch.Tensor, *, rho: float, ball: float, t0: float,

@@ -132,7 +132,8 @@ def _bound_chunk(cl, V, lo: torch.Tensor, hi: torch.Tensor, points: bool) -> dic
 
 
 class _Search:
-    def __init__(self, cl, V, lo, hi, *, exempt, margin, input_box, state_box, split_rule: str = "smear"):
+    def __init__(self, cl, V, lo, hi, *, exempt, margin, input_box, state_box, split_rule: str = "smear",
+                 faces: bool = True):
         if split_rule not in SPLIT_RULES:
             raise ValueError(f"split: expected one of {SPLIT_RULES}, got {split_rule!r}")
         self.split_rule = split_rule
@@ -143,6 +144,7 @@ class _Search:
         self.margin = float(margin)
         self.input_box = input_box
         self.state_box = state_box
+        self.faces = faces  # False: the search box's faces cap no key (every cell must decrease)
         self.scale = (hi - lo).clamp(min=1e-300)
         self.cells = 0
         self.chunk = _CHUNK  # cells bounded together (read here, so that a test can make it small)
@@ -181,6 +183,8 @@ class _Search:
         ok &= inputs_ok
         key = torch.where(ok, torch.full_like(ev["V_lo"], INF), ev["V_lo"])
         boundary = ((lo <= self.lo) | (hi >= self.hi)).any(1)
+        if not self.faces:
+            boundary = torch.zeros_like(boundary)
         key = torch.where(boundary, torch.minimum(key, ev["V_lo"]), key)
         settled = ok & ~boundary & ~inner
         if bool(settled.any()):
@@ -432,7 +436,7 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
                  target: float | None = None, rtol: float = 1e-3, time_limit: float | None = 60.0,
                  max_cells: int = 20_000_000, batch: int = 4096, probes: int = 4096, seed: int = 0,
                  check_inner: bool = True, inner_time: float | None = None, progress=None,
-                 candidates: torch.Tensor | None = None, split: str = "smear") -> SearchResult:
+                 candidates: torch.Tensor | None = None, split: str = "smear", faces: bool = True) -> SearchResult:
     """Branch and bound for the largest level (or for ``target``); see the module docstring.
 
     Parameters
@@ -472,6 +476,11 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
     split : {"smear", "widest"}
         Which side of a cell to halve (:mod:`~nldpc.certificates.split_rule`): ``"smear"`` (default) follows the
         policy's crossing first-layer units, ``"widest"`` the widest side. Either partition is sound.
+    faces : bool
+        ``True`` (default): a cell touching the faces of ``R`` has key at most ``V_lo`` (the
+        sublevel set must lie inside ``R``). ``False``: the faces cap nothing, so that with a
+        ``target`` above ``max V`` on ``R`` the search proves the decrease on **every** cell of ``R``
+        outside the exempt box (the ball closure with ``V`` itself, :mod:`~nldpc.certificates.local`).
 
     The search on several processes: :func:`~nldpc.certificates.parallel_search.sharded_search_level`.
     """
@@ -479,13 +488,13 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
                                          state_box=state_box, target=target, rtol=rtol, time_limit=time_limit,
                                          max_cells=max_cells, batch=batch, probes=probes, seed=seed,
                                          check_inner=check_inner, inner_time=inner_time, candidates=candidates,
-                                         split=split)
+                                         split=split, faces=faces)
     status = _refine(S, fr, t0=t0, progress=progress, **opts)
     return _finish(S, fr, status, t0=t0, inner_time=inner_time, **opts)
 
 
 def _start(cl, V, lo, hi, *, exempt, margin, input_box, state_box, target, rtol, time_limit, max_cells, batch, probes,
-           seed, check_inner, inner_time, candidates, split="smear", farm=None
+           seed, check_inner, inner_time, candidates, split="smear", farm=None, faces=True
            ) -> tuple[_Search, _Frontier, float, dict, float]:
     """The search's first steps (probes, candidates, the root cell): ``(S, fr, t0, opts, inner_time)``;
     ``farm``: where ``S`` bounds its large batches (``None``: here)."""
@@ -496,7 +505,7 @@ def _start(cl, V, lo, hi, *, exempt, margin, input_box, state_box, target, rtol,
     t0 = time.perf_counter()
     lo, hi = lo.to(F64), hi.to(F64)
     S = _Search(cl, V, lo, hi, exempt=exempt, margin=margin, input_box=input_box, state_box=state_box,
-                split_rule=split)
+                split_rule=split, faces=faces)
     S.farm = farm
     n = lo.numel()
     cexs: list[Counterexample] = []

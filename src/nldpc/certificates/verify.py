@@ -35,7 +35,7 @@ from .bounds import up
 from .falsify import CONDITIONS as CONDITIONS_ALL
 from .falsify import Falsification
 from .falsify import falsify as _falsify
-from .local import LocalStability, local_stability
+from .local import LocalStability, close_with_own_quadratic, local_stability
 from .local_nonlinear import nonlinear_local_stability
 from .networks import (
     ClosedLoopModel,
@@ -235,11 +235,16 @@ def region_statement(c: RegionCertificate) -> str:
         else:
             near = (f"on |x|_inf <= {_fmt(c.local.rho)} the closed loop is exactly linear with a Schur "
                     f"matrix (spectral radius {_fmt(c.local.spectral_radius)})")
-        s += (f" Closing the ball: {near}, and S = {{x' P x <= {_fmt(c.local.beta)}}},"
-              f" which contains the ball |x|_inf <= {_fmt(c.ball)}, is forward invariant with x' P x strictly"
-              f" decreasing on S minus the origin."
-              f" Therefore every trajectory from Omega converges to the origin, which is locally exponentially "
-              f"stable: Omega lies in its region of attraction.")
+        if c.local.kind == "own":
+            s += (f" Closing the ball with V itself: {near}, on which V's own P satisfies M' P M - P <= "
+                  f"-{_fmt(c.local.mu)} I, and V(F(x)) < V(x) is proven by branch and bound on the rest of the "
+                  f"ball |x|_inf <= {_fmt(c.ball)}; so V strictly decreases on Omega minus the origin.")
+        else:
+            s += (f" Closing the ball: {near}, and S = {{x' P x <= {_fmt(c.local.beta)}}},"
+                  f" which contains the ball |x|_inf <= {_fmt(c.ball)}, is forward invariant with x' P x strictly"
+                  f" decreasing on S minus the origin.")
+        s += (" Therefore every trajectory from Omega converges to the origin, which is locally exponentially "
+              "stable: Omega lies in its region of attraction.")
     elif c.local is not None:
         s += f" The ball was not closed ({c.local.reason}): convergence to the origin itself is not claimed."
     if c.plant_model == "linear":
@@ -515,8 +520,14 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
         local = nonlinear_local_stability(cl, ball=r, seed=seed, max_cells=max_cells,
                                           **({"time_limit": None} if time_limit is None else {}))
     elif close_ball and verified:
-        local = local_stability(cl, ball=r, seed=seed, max_cells=max_cells,
-                                **({"time_limit": None} if time_limit is None else {}))
+        limit = {"time_limit": None} if time_limit is None else {}
+        if isinstance(Vm, QuadraticModel):  # V's own P on the ball first (module local)
+            local = close_with_own_quadratic(cl, Vm, ball=r, seed=seed, max_cells=max_cells, **limit)
+        if local is None or not local.verified:
+            other = local_stability(cl, ball=r, seed=seed, max_cells=max_cells, **limit)
+            if local is not None and not other.verified:
+                other = dataclasses.replace(other, reason=f"{other.reason}; {local.reason}")
+            local = other
     vol, err, vol_method = _volume(Vm, Vfun, level if verified else proven, xlo, xhi, volume_samples, seed)
     seen, unique = set(), []
     for c in res.counterexamples:
