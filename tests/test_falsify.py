@@ -8,9 +8,12 @@ refutes: the verdicts stay those of the search.
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import json
 import math
 import shutil
+import sys
 
 import numpy as np
 import pytest
@@ -188,3 +191,39 @@ def test_cegis_section_round_trips_through_toml(tmp_path):
     p = tmp_path / "c.toml"
     p.write_text(config_to_toml(cfg))
     assert load_config(p).cegis == cfg.cegis
+
+
+def test_cegis_refute_time_adds_the_verifiers_confirmed_counterexamples(tmp_path, one_thread, monkeypatch):
+    """With a falsifier that finds nothing, ``refute_time`` still continues the round with the branch
+    and bound's counterexamples below the target (each a real violation), and without it the rounds stop."""
+    from nldpc.run.experiment import lyapunov_training_states, train_run
+
+    cegis_mod = sys.modules["nldpc.certificates.cegis"]  # the package exports the function under that name
+    cfg = nldpc.config_from_dict(_cegis_dict(target_level=1e6, refute_time=math.inf))
+    run = train_run(cfg, tmp_path / "run", progress=False)
+    real = cegis_mod.falsify
+
+    def blind(*args, **kwargs):  # the same call, with every counterexample dropped
+        f = real(*args, **kwargs)
+        empty = f.counterexamples[:0]
+        return dataclasses.replace(f, counterexamples=empty, violations=f.violations[:0], values=f.values[:0],
+                                   conditions=(), level=math.inf)
+
+    monkeypatch.setattr(cegis_mod, "falsify", blind)
+    tr, dv = lyapunov_training_states(run)
+    V0 = copy.deepcopy(run.lyapunov)
+    res = cegis_mod.cegis(run.problem, run.policy, run.lyapunov, tr, dv, config=cfg.cegis)
+    first = res.rounds[0]
+    assert first.verifier_counterexamples > 0 and first.states_added > first.verifier_counterexamples
+    states = cegis_mod._refuting_states(run.problem, run.policy, V0, 1e6, ball=0.2, seed=0, time_limit=math.inf,
+                                        max_cells=20_000)
+    assert states.shape[0] > 0
+    box = run.problem.state_set
+    Vd, pol, plant = V0.double(), copy.deepcopy(run.policy).double(), copy.deepcopy(run.problem.plant).double()
+    with torch.no_grad():
+        v, vn = Vd(states), Vd(plant.step(states, pol.first_action(states)))
+    outside = ((states < box.lower.double()) | (states > box.upper.double())).any(1)
+    assert torch.all(outside | (vn - v >= 0))  # each one violates (a) or (c), by direct evaluation
+    off = dataclasses.replace(cfg.cegis, refute_time=0.0)
+    stopped = cegis_mod.cegis(run.problem, run.policy, copy.deepcopy(V0), tr, dv, config=off)
+    assert stopped.status == "no_counterexample" and stopped.rounds[0].verifier_counterexamples == -1

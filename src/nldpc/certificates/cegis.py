@@ -5,7 +5,9 @@ After the training phases, :func:`cegis` runs rounds of
 1. verify (:func:`~nldpc.certificates.verify_region`, with its time limit) and stop if the target
    level is proven with the ball closed;
 2. falsify (:func:`~nldpc.certificates.falsify.falsify`) at the target level (or for the smallest
-   refuted level), seeded by the centres and corners of the verifier's open cells;
+   refuted level), seeded by the centres and corners of the verifier's open cells; with
+   ``refute_time > 0`` and a target, also the branch and bound at the target level, whose
+   confirmed counterexamples below it join the falsifier's;
 3. add the counterexamples and states around them to ``V``'s training states (half of the
    neighbours to its dev states, so that model selection sees them too);
 4. retrain ``V`` alone on the frozen policy's closed loop (:func:`nldpc.refine_lyapunov`).
@@ -59,6 +61,7 @@ class CegisRound:
     falsify_seconds: float
     train_seconds: float
     seconds: float
+    verifier_counterexamples: int = -1
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -123,6 +126,17 @@ def _score(c: RegionCertificate, target: float | None) -> tuple:
     return (c.asymptotically_stable, met, c.level if c.verified else 0.0)
 
 
+def _refuting_states(problem, policy, lyapunov, target: float, *, ball: float, seed: int, time_limit: float,
+                     max_cells: int) -> torch.Tensor:
+    """States below ``target`` that the branch and bound at the target level confirms as violations
+    (rigorous point enclosures), shape ``(m, nx)``; empty when it finds none."""
+    ref = verify_region(problem, policy, lyapunov, target=target, ball=ball, seed=seed, volume_samples=0,
+                        close_ball=False, time_limit=None if math.isinf(time_limit) else time_limit,
+                        max_cells=max_cells)
+    xs = [c.x for c in ref.counterexamples if c.level <= target]
+    return torch.tensor(xs, dtype=F64) if xs else torch.zeros(0, problem.nx, dtype=F64)
+
+
 def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: torch.Tensor, *, config,
           fit_problem=None, lr: float = 1e-2, steps: int = 50, seed: int = 0, on_round=None,
           say=None) -> CegisResult:
@@ -175,7 +189,7 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
             best, best_cert, best_round = copy.deepcopy(lyapunov.state_dict()), cert, k
         met = cert.asymptotically_stable and target is not None and cert.level >= target
         fals: Falsification | None = None
-        n_add, tf, tt = -1, math.nan, math.nan
+        n_add, n_ver, tf, tt = -1, -1, math.nan, math.nan
         stop = None
         if met:
             stop = "target_proven"
@@ -188,12 +202,17 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
             fals = falsify(problem, policy, lyapunov, ball=cert.ball, level=target, restarts=config.restarts,
                            seeds=_open_cell_seeds(cert), seed=seed + k, keep=config.per_round,
                            time_limit=None if math.isinf(left) else max(1.0, min(10.0, left / 4)))
+            found = [fals.counterexamples[torch.argsort(fals.values)[:config.per_round]]] if fals.refuted else []
+            if config.refute_time > 0 and target is not None:
+                found.append(_refuting_states(problem, policy, lyapunov, target, ball=cert.ball, seed=seed,
+                                              time_limit=min(config.refute_time, max(1.0, left)),
+                                              max_cells=config.verify_cells))
+                n_ver = int(found[-1].shape[0])
             tf = time.perf_counter() - tf0
-            if not fals.refuted:
+            cex = torch.cat(found) if found else torch.zeros(0, problem.nx, dtype=F64)
+            if cex.shape[0] == 0:
                 stop = "no_counterexample"
             else:
-                order = torch.argsort(fals.values)[:config.per_round]
-                cex = fals.counterexamples[order]
                 box = problem.state_set
                 cex = torch.maximum(torch.minimum(cex, box.upper.to(F64)), box.lower.to(F64))
                 near = _neighbours(cex, problem, config.neighbourhood, config.samples, gen)
@@ -210,7 +229,7 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
                          target_met=bool(met), counterexamples=-1 if fals is None else len(fals.conditions),
                          refuted_level=math.inf if fals is None else fals.refuted_level, states_added=n_add,
                          verify_seconds=tv, falsify_seconds=tf, train_seconds=tt,
-                         seconds=time.perf_counter() - tr0)
+                         seconds=time.perf_counter() - tr0, verifier_counterexamples=n_ver)
         rounds.append(rec)
         if on_round is not None:
             on_round(rec)

@@ -303,6 +303,10 @@ class CegisConfig:
     containing the box ``|x_i| <= target_box``; or (both 0) as large a level as the rounds reach.
     The ``V`` kept is the best verified one of all rounds; the policy is never changed. ``ball``:
     half-width of the verifier's exempt box ``|x|_inf <= r`` (0: its sampled ``"auto"`` choice, each round).
+    ``refute_time`` (seconds, default 0 = off; ``inf``: ``verify_cells`` only): with a target that the
+    round did not prove, the branch and bound is also run at the target level itself for that long,
+    and the counterexamples it confirms below the target join the falsifier's (in 6-D it finds
+    violations that gradient ascent misses; they are rigorous point enclosures, not samples).
     The rounds need the verifier, which sits above the training layer: ``nldpc train`` and ``nldpc run``
     run them after :func:`nldpc.train_run`; in Python call :func:`nldpc.certificates.cegis_run` on the run.
     """
@@ -320,6 +324,7 @@ class CegisConfig:
     time_budget: float = 600.0
     verify_cells: int = 20_000_000
     ball: float = 0.0
+    refute_time: float = 0.0
 
     def __post_init__(self) -> None:
         if self.target_level > 0 and self.target_box > 0:
@@ -453,6 +458,8 @@ _RULES: dict[str, _Rule] = {
     "cegis.time_budget": (lambda v: v > 0, "a number > 0 or inf (seconds; inf: no clock)", False),
     "cegis.verify_cells": _POSITIVE_INT,
     "cegis.ball": (lambda v: v >= 0, "a number >= 0 (0 = the verifier's 'auto' choice)", True),
+    "cegis.refute_time": (lambda v: v >= 0, "a number >= 0 or inf (seconds; 0: off, inf: verify_cells only)",
+                          False),
 }
 
 
