@@ -3,8 +3,9 @@
 ``benchmarks/evaluate_pvtol.py`` (trains the PVTOL configs), ``benchmarks/verify_roa.py`` and
 ``benchmarks/verify_nonlinear.py``, ``benchmarks/cegis.py``, ``benchmarks/split_rule.py``,
 ``benchmarks/pvtol_diagnosis.py`` and ``benchmarks/pvtol_retrain.py`` (need trained runs) have no tiny size
-and are left out; ``benchmarks/verify_family.py`` and ``benchmarks/v_phase_step.py`` run on a tiny run trained
-here, ``benchmarks/time_to_verified.py`` on a tiny config.
+and are left out; ``benchmarks/verify_family.py``, ``benchmarks/ball_closure.py`` and
+``benchmarks/v_phase_step.py`` run on a tiny run trained here, ``benchmarks/time_to_verified.py`` on a
+tiny config.
 
 NeuroMANCER itself runs only where its benchmark venv exists (``.bench-venvs/neuromancer``,
 created by ``benchmarks/training_vs_neuromancer.py``; its import alone takes 30-60 s); the
@@ -248,3 +249,19 @@ def test_time_to_verified_on_a_tiny_config(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     text = out.read_text()
     assert "| 0 |" in text and "Total time: median" in text and "lyapunov_adversarial=8" in text
+
+
+def test_ball_closure_on_a_tiny_run(tmp_path):
+    import nldpc
+    from conftest import tiny_config_dict
+
+    cfg = nldpc.config_from_dict(tiny_config_dict(lyapunov={"type": "quadratic"},
+                                                  training={"epochs": 3, "lyapunov_epochs": 3}))
+    nldpc.train_run(cfg, tmp_path / "run", progress=False)
+    out = tmp_path / "bc.md"
+    proc = subprocess.run([sys.executable, str(BENCH / "ball_closure.py"), "--run", str(tmp_path / "run"),
+                           "--time-limit", "10", "--ball", "0.2", "--out", str(out)], capture_output=True, text=True,
+                          timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    text = out.read_text()
+    assert "| V itself (close_with_own_quadratic) | 0.2 |" in text and "| linear piece's Lyapunov P" in text

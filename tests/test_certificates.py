@@ -337,3 +337,37 @@ def test_certify_cli_exits_0_and_prints_why_the_formal_part_is_missing(tiny_run,
            "torch.atan" in out
     assert "STATISTICAL" in out
     assert json.loads((run_dir / "certificate.json").read_text())["formal"]["available"] is False
+
+
+def test_certify_box_proves_the_level_that_contains_the_box_and_samples_agree(tiny_run, capsys):
+    """``target_box``: the level is a sound bound of V at the box's vertices; the proof is of that level;
+    every sampled state of the box lies in the proven set; a box too large is refuted, not claimed."""
+    import dataclasses
+
+    from nldpc.certificates.certify import box_vertex_level
+
+    K, P = nldpc.lqr_gain(DI_A, DI_B, 5 * np.eye(2), 0.5 * np.eye(1))
+    run = dataclasses.replace(nldpc.load(tiny_run), run_dir=None, problem=di_problem(), policy=clipped(K),
+                              lyapunov=nldpc.QuadraticLyapunov(2, P=P))
+    rep = certify_run(run, time_limit=None, compare=False, write=False, statistical=False, target_box=0.5)
+    c = rep.region.level
+    assert rep.region.verified and rep.parameters["target_level"] == c == box_vertex_level(run.lyapunov, 0.5,
+                                                                                          run.problem)
+    corners = torch.tensor([[0.5, 0.5], [0.5, -0.5], [-0.5, 0.5], [-0.5, -0.5]], dtype=torch.float64)
+    assert float((((corners @ torch.as_tensor(P)) * corners).sum(1)).max()) <= c
+    x = (torch.rand(20_000, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 2 - 1) * 0.5
+    assert float(((x @ torch.as_tensor(P)) * x).sum(1).max()) <= c
+    assert "contains the box |x_i| <= 0.5" in rep.statement()
+    big = certify_run(run, time_limit=None, compare=False, write=False, statistical=False, target_box=9.0)
+    assert not big.region.verified and "contains the box" not in big.statement()
+    with pytest.raises(ValueError, match="give at most one"):
+        certify_run(run, write=False, target_box=0.5, target_level=1.0)
+    with pytest.raises(ValueError, match=r"target_box: expected a number > 0 or None, got -1"):
+        certify_run(run, write=False, target_box=-1)
+    with pytest.raises(SystemExit) as exc:
+        main(["certify", str(tiny_run), "--box", "0.5", "--level", "1"])
+    assert exc.value.code == 2
+    assert main(["--threads", "1", "certify", str(tiny_run), "--level", "1e-3", "--no-statistical", "--no-compare",
+                 "--time-limit", "none", "--max-cells", "200000", "--ball", "0.1", "--quiet"]) == 0
+    cert = json.loads((tiny_run / "certificate.json").read_text())
+    assert cert["parameters"]["target_level"] == 1e-3 and cert["formal"]["learned"]["level"] == 1e-3

@@ -22,8 +22,9 @@ from ..nn.lyapunov import QuadraticLyapunov
 from ..rollout import closed_loop_jacobian
 from ..run.folder import TrainedRun, load, made_from, versions, write_json
 from .ball import suggest_ball
+from .bounds import up
 from .local_roa import LocalROA, local_roa_candidates
-from .networks import QuadraticModel, UnsupportedModelError
+from .networks import QuadraticModel, UnsupportedModelError, _point, lyapunov_model
 from .parallel_search import check_workers, ray_session
 from .statistical import StatisticalCertificate, samples_needed, statistical_certificate
 from .verify import RegionCertificate, verify_region
@@ -75,6 +76,11 @@ class CertificateReport:
         parts = []
         if self.region is not None:
             parts.append(self.region.statement())
+            b = self.parameters.get("target_box")
+            if b is not None and self.region.verified:
+                parts.append(f"Omega contains the box |x_i| <= {b:.6g} (clipped to the state box): V is convex, so "
+                             f"its maximum over the box is at a vertex, and every vertex has V <= "
+                             f"{self.region.level:.6g} by the verifier's sound bounds.")
             best = next((r for r in self.local_roa if r.verified), None)
             if best is not None:
                 parts.append(best.statement())
@@ -129,6 +135,34 @@ def _limit(seconds: float | None) -> str:
     return "no time limit" if seconds is None else f"time limit {seconds:g} s"
 
 
+def box_vertex_level(lyapunov, half_width: float, problem) -> float:
+    """A sound upper bound of ``max V`` over the box ``|x_i| <= half_width`` clipped to the state box:
+    the verifier's enclosure of ``V`` at the box's ``2^nx`` vertices (``V`` convex: its maximum over
+    a box is at a vertex), so ``{V <= c}`` with ``c`` at least this contains the box."""
+    n = problem.nx
+    if n > 16:
+        raise ValueError(f"target_box: the box has 2^{n} vertices (nx = {n}); give target_level instead")
+    box = problem.state_set
+    lo = torch.maximum(torch.full((n,), -float(half_width), dtype=torch.float64), box.lower.to(torch.float64))
+    hi = torch.minimum(torch.full((n,), float(half_width), dtype=torch.float64), box.upper.to(torch.float64))
+    bits = torch.tensor(np.array(np.meshgrid(*[[0, 1]] * n, indexing="ij")).reshape(n, -1).T, dtype=torch.float64)
+    corners = torch.where(bits > 0, hi, lo)  # exact: each coordinate is one of the two bounds
+    Vm = lyapunov_model(lyapunov)
+    _, vhi = Vm.bounds(_point(corners)).concretize()
+    return float(up(vhi.max()))
+
+
+def _target(run: TrainedRun, level: float | None, box: float | None) -> float | None:
+    for name, v in (("target_level", level), ("target_box", box)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or not v > 0):
+            raise ValueError(f"{name}: expected a number > 0 or None, got {v!r}")
+    if level is not None and box is not None:
+        raise ValueError(f"target_level and target_box: give at most one, got {level!r} and {box!r}")
+    if box is not None:
+        return box_vertex_level(run.lyapunov, float(box), run.problem)
+    return None if level is None else float(level)
+
+
 def certify_run(
     run: TrainedRun | str | Path,
     *,
@@ -155,6 +189,8 @@ def certify_run(
     local_roa: bool = True,
     workers: int = 1,
     ray: str | None = None,
+    target_level: float | None = None,
+    target_box: float | None = None,
 ) -> CertificateReport:
     """Compute both certificates of a run folder and write ``RUN_DIR/certificate.json``.
 
@@ -201,6 +237,11 @@ def certify_run(
         Worker processes of each branch and bound, and the Ray cluster to run them on (``workers``
         and ``ray`` of :func:`~nldpc.certificates.verify_region`); recorded as ``verifier_backend``
         and ``verifier_workers``.
+    target_level, target_box : float, optional, keyword-only
+        Prove this level of the learned ``V`` instead of searching for the largest one
+        (:func:`~nldpc.certificates.verify_level`), or the level that makes ``{V <= c}`` contain the
+        box ``|x_i| <= target_box`` (clipped to the state box; ``c`` a sound upper bound of ``V`` at
+        the box's vertices, which bounds it on the box since ``V`` is convex). At most one.
 
     When the formal part cannot run (:class:`~nldpc.certificates.UnsupportedModelError`, e.g. a
     nonlinear plant), the statistical part is still computed and written, and the formal part is
@@ -219,6 +260,7 @@ def certify_run(
     if isinstance(max_cells, bool) or not isinstance(max_cells, int) or max_cells < 1:
         raise ValueError(f"max_cells: expected an integer >= 1, got {max_cells!r}")
     check_workers(workers, ray)
+    target = _target(run, target_level, target_box)
     say = progress or (lambda s: None)
 
     def tick(sec, proven, refuted, open_cells, cells):
@@ -246,14 +288,16 @@ def certify_run(
               "run_dir": str(run.run_dir) if run.run_dir else None,
               "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
               "versions": versions(), "threads": torch.get_num_threads(),
-              "device": str(device or "cpu"), "verifier_device": "cpu", "workers": workers, "ray": ray}
+              "device": str(device or "cpu"), "verifier_device": "cpu", "workers": workers, "ray": ray,
+              "target_level": target, "target_box": target_box}
     region, comp, unavailable = None, [], None
     with ray_session(ray if formal else None, workers):  # one Ray session for all the searches
         if formal:
-            say(f"formal: largest verified sublevel set of the learned V ({_limit(time_limit)})")
+            what = "largest verified sublevel set" if target is None else f"the level {target:.6g}"
+            say(f"formal: {what} of the learned V ({_limit(time_limit)})")
             try:
                 region = follow(f"learned {type(V).__name__}", time_limit, V=V, ball=ball, margin=margin, rtol=rtol,
-                                seed=seed, threads=threads, falsify=falsify)
+                                seed=seed, threads=threads, falsify=falsify, target=target)
             except UnsupportedModelError as exc:
                 unavailable = str(exc)
                 say(f"formal: not available: {unavailable}")

@@ -28,6 +28,13 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _positive(text: str) -> float:
+    v = float(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
+    return v
+
+
 def _seconds(text: str) -> float | None:
     if text == "none":
         return None
@@ -59,6 +66,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="half-width r of the exempt box |x|_inf <= r, or 'auto' (default: chosen by sampling)")
     parser.add_argument("--margin", type=float, default=0.0,
                         help="required decrease V(F(x)) - V(x) < -margin (default 0: strict decrease)")
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument("--level", type=_positive, default=None, metavar="C",
+                       help="prove the level c of the learned V instead of searching for the largest one")
+    which.add_argument("--box", type=_positive, default=None, metavar="B",
+                       help="prove the level whose sublevel set contains the box |x_i| <= B (clipped to the state "
+                            "box)")
     parser.add_argument("--time-limit", type=_seconds, default=90.0,
                         help="seconds for the learned V's verification, or 'none' (only --max-cells limits it)")
     parser.add_argument("--compare-time-limit", type=_seconds, default=30.0,
@@ -99,7 +112,8 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed, ball=args.ball, margin=args.margin, time_limit=args.time_limit,
             compare_time_limit=args.compare_time_limit, max_cells=args.max_cells, statistical=not args.no_statistical,
             formal=not args.no_formal, compare=not args.no_compare, device=args.device,
-            falsify=not args.no_falsify, workers=args.workers, ray=args.ray,
+            falsify=not args.no_falsify, workers=args.workers, ray=args.ray, target_level=args.level,
+            target_box=args.box,
             progress=None if args.quiet else (lambda s: print(s, file=sys.stderr)),
             search_progress=None if args.quiet else SearchProgress(stream=sys.stderr))
     except ValueError as exc:  # includes CorruptFileError and UnsupportedModelError
