@@ -205,9 +205,8 @@ def test_cegis_refute_time_adds_the_verifiers_confirmed_counterexamples(tmp_path
 
     def blind(*args, **kwargs):  # the same call, with every counterexample dropped
         f = real(*args, **kwargs)
-        empty = f.counterexamples[:0]
-        return dataclasses.replace(f, counterexamples=empty, violations=f.violations[:0], values=f.values[:0],
-                                   conditions=(), level=math.inf)
+        return dataclasses.replace(f, counterexamples=f.counterexamples[:0], violations=f.violations[:0],
+                                   values=f.values[:0], conditions=(), level=math.inf)
 
     monkeypatch.setattr(cegis_mod, "falsify", blind)
     tr, dv = lyapunov_training_states(run)
@@ -215,15 +214,44 @@ def test_cegis_refute_time_adds_the_verifiers_confirmed_counterexamples(tmp_path
     res = cegis_mod.cegis(run.problem, run.policy, run.lyapunov, tr, dv, config=cfg.cegis)
     first = res.rounds[0]
     assert first.verifier_counterexamples > 0 and first.states_added > first.verifier_counterexamples
-    states = cegis_mod._refuting_states(run.problem, run.policy, V0, 1e6, ball=0.2, seed=0, time_limit=math.inf,
-                                        max_cells=20_000)
-    assert states.shape[0] > 0
+    # the states it adds: the target-level search's counterexamples, each a real violation of (a) or (c)
+    at = verify_region(run.problem, run.policy, V0, target=1e6, ball=0.2, seed=0, volume_samples=0,
+                       time_limit=None, max_cells=20_000)
+    states = torch.tensor([c.x for c in at.counterexamples if c.level <= 1e6], dtype=torch.float64)
+    assert states.shape[0] == first.verifier_counterexamples
     box = run.problem.state_set
     Vd, pol, plant = V0.double(), copy.deepcopy(run.policy).double(), copy.deepcopy(run.problem.plant).double()
     with torch.no_grad():
         v, vn = Vd(states), Vd(plant.step(states, pol.first_action(states)))
     outside = ((states < box.lower.double()) | (states > box.upper.double())).any(1)
-    assert torch.all(outside | (vn - v >= 0))  # each one violates (a) or (c), by direct evaluation
+    assert torch.all(outside | (vn - v >= 0))
     off = dataclasses.replace(cfg.cegis, refute_time=0.0)
     stopped = cegis_mod.cegis(run.problem, run.policy, copy.deepcopy(V0), tr, dv, config=off)
     assert stopped.status == "no_counterexample" and stopped.rounds[0].verifier_counterexamples == -1
+
+
+def test_cegis_refute_time_proves_the_target_the_largest_level_search_did_not_reach(monkeypatch, one_thread):
+    """The largest-level search is starved (5 cells); the search at the target level proves it, ball closed."""
+    cegis_mod = sys.modules["nldpc.certificates.cegis"]
+    real = cegis_mod.verify_region
+
+    def starved(*args, **kwargs):
+        if kwargs.get("target") is None:
+            kwargs["max_cells"] = 5
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(cegis_mod, "verify_region", starved)
+    pb = _problem()
+    pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=2, saturation="clamp", u_lower=[-1.0], u_upper=[1.0],
+                          base_gains=np.asarray(K)[None], zero_at_origin=True)
+    with torch.no_grad():
+        for p in pol.net.parameters():
+            p.zero_()
+        pol.net[0].bias.fill_(-1.0)
+    V = nldpc.QuadraticLyapunov(2, P=P_DARE)
+    cfg = nldpc.config_from_dict(_cegis_dict(target_level=5.0)).cegis
+    assert cegis_mod.cegis(pb, pol, V, torch.zeros(4, 2), torch.zeros(4, 2), config=cfg).status != "target_proven"
+    on = dataclasses.replace(cfg, refute_time=math.inf)
+    res = cegis_mod.cegis(pb, pol, V, torch.zeros(4, 2), torch.zeros(4, 2), config=on)
+    assert res.status == "target_proven" and len(res.rounds) == 1 and res.rounds[0].target_met
+    assert res.certificate.asymptotically_stable and res.certificate.level == 5.0

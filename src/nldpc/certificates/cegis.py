@@ -6,8 +6,9 @@ After the training phases, :func:`cegis` runs rounds of
    level is proven with the ball closed;
 2. falsify (:func:`~nldpc.certificates.falsify.falsify`) at the target level (or for the smallest
    refuted level), seeded by the centres and corners of the verifier's open cells; with
-   ``refute_time > 0`` and a target, also the branch and bound at the target level, whose
-   confirmed counterexamples below it join the falsifier's;
+   ``refute_time > 0`` and a target, step 1 also runs the branch and bound at the target level
+   itself: if it proves the target with the ball closed that is the round's certificate, else its
+   confirmed counterexamples below the target join the falsifier's;
 3. add the counterexamples and states around them to ``V``'s training states (half of the
    neighbours to its dev states, so that model selection sees them too);
 4. retrain ``V`` alone on the frozen policy's closed loop (:func:`nldpc.refine_lyapunov`).
@@ -126,15 +127,13 @@ def _score(c: RegionCertificate, target: float | None) -> tuple:
     return (c.asymptotically_stable, met, c.level if c.verified else 0.0)
 
 
-def _refuting_states(problem, policy, lyapunov, target: float, *, ball: float, seed: int, time_limit: float,
-                     max_cells: int) -> torch.Tensor:
-    """States below ``target`` that the branch and bound at the target level confirms as violations
-    (rigorous point enclosures), shape ``(m, nx)``; empty when it finds none."""
-    ref = verify_region(problem, policy, lyapunov, target=target, ball=ball, seed=seed, volume_samples=0,
-                        close_ball=False, time_limit=None if math.isinf(time_limit) else time_limit,
-                        max_cells=max_cells)
-    xs = [c.x for c in ref.counterexamples if c.level <= target]
-    return torch.tensor(xs, dtype=F64) if xs else torch.zeros(0, problem.nx, dtype=F64)
+def _met(cert: RegionCertificate, target: float | None) -> bool:
+    """The target level is proven with the ball closed."""
+    return target is not None and cert.asymptotically_stable and cert.level >= target
+
+
+def _seconds(limit: float) -> float | None:
+    return None if math.isinf(limit) else limit
 
 
 def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: torch.Tensor, *, config,
@@ -181,15 +180,28 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
                   box_level(lyapunov, config.target_box, problem) if config.target_box > 0 else None)
         left = config.time_budget - (time.perf_counter() - t0)
         limit = min(config.verify_time, left)
-        cert = verify_region(problem, policy, lyapunov, name=f"learned {type(lyapunov).__name__} (CEGIS round {k})",
+        name = f"learned {type(lyapunov).__name__} (CEGIS round {k})"
+        cert = verify_region(problem, policy, lyapunov, name=name,
                              time_limit=None if math.isinf(limit) else max(1.0, limit), max_cells=config.verify_cells,
                              seed=seed, volume_samples=0, ball=config.ball if config.ball > 0 else "auto")
+        n_add, n_ver, tf, tt = -1, -1, math.nan, math.nan
+        ver_states = torch.zeros(0, problem.nx, dtype=F64)
+        if config.refute_time > 0 and target is not None and not _met(cert, target):
+            left = config.time_budget - (time.perf_counter() - t0)
+            at = verify_region(problem, policy, lyapunov, name=name, target=target, ball=cert.ball, seed=seed,
+                               volume_samples=0, max_cells=config.verify_cells,
+                               time_limit=_seconds(min(config.refute_time, max(1.0, left))))
+            if _met(at, target):  # the target level itself proven, ball closed
+                cert = at
+            else:  # its confirmed counterexamples below the target join the falsifier's
+                xs = [c.x for c in at.counterexamples if c.level <= target]
+                ver_states = torch.tensor(xs, dtype=F64) if xs else ver_states
+                n_ver = int(ver_states.shape[0])
         tv = time.perf_counter() - tr0
         if best is None or _score(cert, target) > _score(best_cert, target):  # a tie keeps the earlier V
             best, best_cert, best_round = copy.deepcopy(lyapunov.state_dict()), cert, k
-        met = cert.asymptotically_stable and target is not None and cert.level >= target
+        met = _met(cert, target)
         fals: Falsification | None = None
-        n_add, n_ver, tf, tt = -1, -1, math.nan, math.nan
         stop = None
         if met:
             stop = "target_proven"
@@ -203,13 +215,8 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
                            seeds=_open_cell_seeds(cert), seed=seed + k, keep=config.per_round,
                            time_limit=None if math.isinf(left) else max(1.0, min(10.0, left / 4)))
             found = [fals.counterexamples[torch.argsort(fals.values)[:config.per_round]]] if fals.refuted else []
-            if config.refute_time > 0 and target is not None:
-                found.append(_refuting_states(problem, policy, lyapunov, target, ball=cert.ball, seed=seed,
-                                              time_limit=min(config.refute_time, max(1.0, left)),
-                                              max_cells=config.verify_cells))
-                n_ver = int(found[-1].shape[0])
             tf = time.perf_counter() - tf0
-            cex = torch.cat(found) if found else torch.zeros(0, problem.nx, dtype=F64)
+            cex = torch.cat([*found, ver_states])
             if cex.shape[0] == 0:
                 stop = "no_counterexample"
             else:
