@@ -84,3 +84,17 @@ def test_config_errors_name_the_file(tmp_path):
         load_config(p)
     with pytest.raises(ConfigError, match="config file not found"):
         load_config(tmp_path / "missing.toml")
+
+
+def test_pvtol_certified_is_pvtol_plus_its_cegis_rounds(tmp_path):
+    """The shipped claim "the same training as pvtol.toml": every section but [cegis] (and the name) equal."""
+    import dataclasses
+
+    base = load_config(nldpc.default_config_path("pvtol"))
+    cert = load_config(nldpc.default_config_path("pvtol_certified"))
+    p = tmp_path / "c.toml"
+    p.write_text(config_to_toml(cert))
+    assert load_config(p) == cert
+    assert cert.cegis.enabled and cert.cegis.target_box == 0.25 and cert.cegis.refute_time > 0
+    same = dataclasses.replace(cert, name=base.name, cegis=base.cegis, given=base.given)
+    assert same == base

@@ -242,6 +242,8 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
             on_round(rec)
         if say is not None:
             found = "not searched (last round)" if fals is None else f"{rec.counterexamples} counterexamples"
+            if n_ver >= 0:
+                found += f" (+ {n_ver} from the search at the target level)"
             say(f"cegis round {k}: level {rec.level:.6g} ({'ball closed' if rec.ball_closed else 'ball open'}, "
                 f"{cert.status}), target {target if target is not None else '-'}; {found}, "
                 f"{max(n_add, 0)} states added, {rec.seconds:.1f} s")
