@@ -241,7 +241,8 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
         if on_round is not None:
             on_round(rec)
         if say is not None:
-            found = "not searched (last round)" if fals is None else f"{rec.counterexamples} counterexamples"
+            found = ("target proven" if met else "not searched (last round)") if fals is None else \
+                f"{rec.counterexamples} counterexamples"
             if n_ver >= 0:
                 found += f" (+ {n_ver} from the search at the target level)"
             say(f"cegis round {k}: level {rec.level:.6g} ({'ball closed' if rec.ball_closed else 'ball open'}, "
