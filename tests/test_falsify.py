@@ -150,17 +150,21 @@ def test_cegis_rounds_run_log_and_keep_the_best_verified_V(tmp_path, one_thread)
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
-def test_cegis_stops_when_the_target_is_proven(tmp_path, one_thread):
-    from nldpc.certificates.cegis import cegis
-
-    pb = _problem()
+def _linear_lqr_pair():
+    """Clipped LQR with every hidden unit off near the origin (the loop is linear there) and its DARE ``V``."""
     pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=2, saturation="clamp", u_lower=[-1.0], u_upper=[1.0],
                           base_gains=np.asarray(K)[None], zero_at_origin=True)
     with torch.no_grad():
         for p in pol.net.parameters():
             p.zero_()
-        pol.net[0].bias.fill_(-1.0)  # every hidden unit off near the origin: the loop is linear there
-    V = nldpc.QuadraticLyapunov(2, P=P_DARE)
+        pol.net[0].bias.fill_(-1.0)
+    return _problem(), pol, nldpc.QuadraticLyapunov(2, P=P_DARE)
+
+
+def test_cegis_stops_when_the_target_is_proven(tmp_path, one_thread):
+    from nldpc.certificates.cegis import cegis
+
+    pb, pol, V = _linear_lqr_pair()
     cfg = nldpc.config_from_dict(_cegis_dict(target_level=1e-3)).cegis
     res = cegis(pb, pol, V, torch.zeros(4, 2), torch.zeros(4, 2), config=cfg)
     assert res.status == "target_proven" and len(res.rounds) == 1 and res.states_added == 0
@@ -241,14 +245,7 @@ def test_cegis_refute_time_proves_the_target_the_largest_level_search_did_not_re
         return real(*args, **kwargs)
 
     monkeypatch.setattr(cegis_mod, "verify_region", starved)
-    pb = _problem()
-    pol = nldpc.MLPPolicy(2, 1, 1, layers=1, width=2, saturation="clamp", u_lower=[-1.0], u_upper=[1.0],
-                          base_gains=np.asarray(K)[None], zero_at_origin=True)
-    with torch.no_grad():
-        for p in pol.net.parameters():
-            p.zero_()
-        pol.net[0].bias.fill_(-1.0)
-    V = nldpc.QuadraticLyapunov(2, P=P_DARE)
+    pb, pol, V = _linear_lqr_pair()
     cfg = nldpc.config_from_dict(_cegis_dict(target_level=5.0)).cegis
     assert cegis_mod.cegis(pb, pol, V, torch.zeros(4, 2), torch.zeros(4, 2), config=cfg).status != "target_proven"
     on = dataclasses.replace(cfg, refute_time=math.inf)
