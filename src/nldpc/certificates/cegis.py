@@ -36,6 +36,7 @@ import torch
 from ..sets import Box
 from ..training.lyapunov_phase import refine_lyapunov
 from .falsify import Falsification, falsify
+from .networks import box_vertices
 from .verify import RegionCertificate, verify_region
 
 __all__ = ["CegisRound", "CegisResult", "cegis", "cegis_run", "box_level"]
@@ -93,8 +94,7 @@ def box_level(lyapunov, half_width: float, problem) -> float:
     hi = -lo
     if isinstance(box, Box):
         lo, hi = torch.maximum(lo, box.lower.to(F64)), torch.minimum(hi, box.upper.to(F64))
-    corners = torch.tensor(np.array(np.meshgrid(*[[0, 1]] * n, indexing="ij")).reshape(n, -1).T, dtype=F64)
-    x = lo + (hi - lo) * corners
+    x = box_vertices(lo, hi)
     with torch.no_grad():
         if isinstance(lyapunov, torch.nn.Module):
             v = copy.deepcopy(lyapunov).double()(x)

@@ -24,7 +24,7 @@ from ..run.folder import TrainedRun, load, made_from, versions, write_json
 from .ball import suggest_ball
 from .bounds import up
 from .local_roa import LocalROA, local_roa_candidates
-from .networks import QuadraticModel, UnsupportedModelError, _point, lyapunov_model
+from .networks import QuadraticModel, UnsupportedModelError, lyapunov_model, vertex_upper
 from .parallel_search import check_workers, ray_session
 from .statistical import StatisticalCertificate, samples_needed, statistical_certificate
 from .verify import RegionCertificate, verify_region
@@ -145,11 +145,7 @@ def box_vertex_level(lyapunov, half_width: float, problem) -> float:
     box = problem.state_set
     lo = torch.maximum(torch.full((n,), -float(half_width), dtype=torch.float64), box.lower.to(torch.float64))
     hi = torch.minimum(torch.full((n,), float(half_width), dtype=torch.float64), box.upper.to(torch.float64))
-    bits = torch.tensor(np.array(np.meshgrid(*[[0, 1]] * n, indexing="ij")).reshape(n, -1).T, dtype=torch.float64)
-    corners = torch.where(bits > 0, hi, lo)  # exact: each coordinate is one of the two bounds
-    Vm = lyapunov_model(lyapunov)
-    _, vhi = Vm.bounds(_point(corners)).concretize()
-    return float(up(vhi.max()))
+    return float(up(torch.tensor(vertex_upper(lyapunov_model(lyapunov), lo, hi), dtype=torch.float64)))
 
 
 def _target(run: TrainedRun, level: float | None, box: float | None) -> float | None:

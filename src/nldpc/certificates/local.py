@@ -28,7 +28,7 @@ import torch
 from ..lqr import discrete_lyapunov
 from .bounds import ROUND, LinBounds, gamma, imatmul, up
 from .eigen import lambda_max_upper
-from .networks import ClosedLoopModel, QuadraticModel, _point
+from .networks import ClosedLoopModel, QuadraticModel, vertex_upper
 from .relax import Clamp, LeakyReLU, ReLU, relax
 from .search import search_level
 
@@ -228,6 +228,12 @@ def _linear_piece(cl: ClosedLoopModel, ball: float) -> tuple[float, list[torch.T
     return None
 
 
+def _ball_upper(V, ball: float, n: int) -> float:
+    """Slightly above ``max V`` on ``|x|_inf <= ball`` (``V`` convex: the maximum is at a vertex)."""
+    r = torch.full((n,), float(ball), dtype=F64)
+    return float(up(torch.tensor(vertex_upper(V, -r, r) * (1 + 1e-9), dtype=F64)))
+
+
 _NO_PIECE = "no box around the origin with a fixed activation pattern (a unit is exactly at its kink at x = 0?)"
 
 
@@ -304,9 +310,7 @@ def close_with_own_quadratic(cl: ClosedLoopModel, V: QuadraticModel, *, ball: fl
     Mn = Mc.numpy()
     P = V.P.to(F64)
     n = cl.nx
-    corners = torch.tensor(np.array(np.meshgrid(*[[-ball, ball]] * n, indexing="ij")).reshape(n, -1).T, dtype=F64)
-    _, vhi = V.bounds(_point(corners)).concretize()
-    beta = float(up(vhi.max() * (1 + 1e-9)))  # V convex: its maximum on the box is at a corner
+    beta = _ball_upper(V, ball, n)
     base = {"rho": rho, "M": tuple(map(tuple, Mn.tolist())), "M_radius": float(torch.linalg.norm(Mr)),
             "spectral_radius": float(np.abs(np.linalg.eigvals(Mn)).max()), "kind": "own",
             "P": tuple(map(tuple, P.tolist())), "beta": beta}
@@ -362,9 +366,7 @@ def close_with_matrix(cl, Mc: torch.Tensor, Mr: torch.Tensor, *, rho: float, bal
                               seconds=time.perf_counter() - t0, **base)
     Vloc = QuadraticModel.from_matrix(P)
     n = cl.nx
-    corners = torch.tensor(np.array(np.meshgrid(*[[-ball, ball]] * n, indexing="ij")).reshape(n, -1).T, dtype=F64)
-    _, vhi = Vloc.bounds(_point(corners)).concretize()
-    beta = float(up(vhi.max() * (1 + 1e-9)))
+    beta = _ball_upper(Vloc, ball, n)
     base["beta"] = beta
     # S lies in the box |x_i| <= sqrt(beta (P^-1)_ii) (proven bounds, not numpy's inverse); the search
     # gets 2 % more, so that it can prove V_loc > beta on the box's faces (S touches the proven box).

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -42,6 +43,20 @@ def _point(x: torch.Tensor) -> LinBounds:
     """Zero-radius cells at the rows of ``x (M, n)``: bounds become rigorous enclosures."""
     x = x.to(F64)
     return LinBounds.cells(x, torch.zeros_like(x))
+
+
+def box_vertices(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """The ``2^n`` vertices of the box ``lo <= x <= hi`` (shape ``(n,)`` each), ``(2^n, n)`` float64, exact."""
+    n = lo.numel()
+    bits = torch.tensor(np.array(np.meshgrid(*[[0, 1]] * n, indexing="ij")).reshape(n, -1).T, dtype=F64)
+    return torch.where(bits > 0, hi.to(F64), lo.to(F64))
+
+
+def vertex_upper(V, lo: torch.Tensor, hi: torch.Tensor) -> float:
+    """A rigorous upper bound of ``V`` (a verifier model) at every vertex of the box ``lo <= x <= hi``:
+    for a convex ``V`` an upper bound of ``V`` on the whole box."""
+    _, vhi = V.bounds(_point(box_vertices(lo, hi))).concretize()
+    return float(vhi.max())
 
 
 def _absmax(b: LinBounds) -> torch.Tensor:

@@ -41,10 +41,10 @@ from .networks import (
     ClosedLoopModel,
     QuadraticModel,
     UnsupportedModelError,
-    _point,
     cross_check,
     lyapunov_model,
     probe_states,
+    vertex_upper,
 )
 from .nonlinear import closed_loop_model
 from .parallel_search import check_workers, ray_session, sharded_search_level
@@ -320,9 +320,7 @@ def _setup(problem, policy, lyapunov, ball, plant_rtol, seed, margin):
 
 
 def _ball_level(Vm, r: float, n: int) -> float:
-    corners = torch.tensor(np.array(np.meshgrid(*[[-r, r]] * n, indexing="ij")).reshape(n, -1).T, dtype=F64)
-    _, hi = Vm.bounds(_point(corners)).concretize()
-    return float(hi.max())
+    return vertex_upper(Vm, torch.full((n,), -r, dtype=F64), torch.full((n,), r, dtype=F64))
 
 
 def _direct_check(cex: Counterexample, problem, policy, Vfun) -> Counterexample:
