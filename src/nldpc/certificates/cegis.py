@@ -182,7 +182,7 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
         limit = min(config.verify_time, left)
         name = f"learned {type(lyapunov).__name__} (CEGIS round {k})"
         cert = verify_region(problem, policy, lyapunov, name=name,
-                             time_limit=None if math.isinf(limit) else max(1.0, limit), max_cells=config.verify_cells,
+                             time_limit=_seconds(max(1.0, limit)), max_cells=config.verify_cells,
                              seed=seed, volume_samples=0, ball=config.ball if config.ball > 0 else "auto")
         n_add, n_ver, tf, tt = -1, -1, math.nan, math.nan
         ver_states = torch.zeros(0, problem.nx, dtype=F64)
