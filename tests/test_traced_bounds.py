@@ -265,3 +265,25 @@ def test_operating_point_shift_is_part_of_the_traced_step():
     with torch.no_grad():
         real = copy.deepcopy(plant).double().step(x, u)
     assert bool(((real >= lo - 1e-12) & (real <= hi + 1e-12)).all())
+
+
+@pytest.mark.parametrize(("fn", "centre", "limit"), [
+    (lambda x: torch.sin(x) - x, 0.05, 1e-4),      # sin on a monotone range: x - x^3/6
+    (lambda x: torch.cos(x) + math.sin(0.4) * x, 0.4, 1e-4),  # cos: its slope at 0.4 cancels
+    (lambda x: torch.exp(x) - x, 0.0, 1e-3),       # exp: convex, d/dx (exp(x) - x) = 0 at 0
+    (lambda x: 1.0 / (2.0 + x) + x / 4.0, 0.0, 1e-3),  # 1 / (2 + x): slope -1/4 at 0
+])
+def test_smooth_rules_keep_the_dependence_on_the_state(fn, centre, limit):
+    """A regression test: a monotone range once got the constant interval of its range instead of
+    the line (the constant 'won' by comparing extreme values), so ``sin(x) - x`` over a cell of half-width
+    0.01 was bounded as wide as the cell itself. The lines track the state: only the curvature is left."""
+    r = 0.01
+    z = _input([centre], [r], 0)
+    ts = trace_step(nldpc.FunctionPlant(lambda x, u: fn(x) + 0.0 * u, nx=1, nu=1))
+    zero_u = LinBounds(torch.zeros(1, 3, 1, dtype=F64), torch.zeros(1, 3, 1, dtype=F64))
+    lo, hi = ts.bounds(z, zero_u).concretize()
+    s = _samples(0)
+    x = _at(z, s)[0]
+    v = fn(x)
+    assert float(lo) <= float(v.min()) and float(v.max()) <= float(hi)  # sound
+    assert float(hi - lo) < limit, (float(lo), float(hi))

@@ -14,7 +14,8 @@ the rule's own float64 arithmetic covered (as in :mod:`~nldpc.certificates.bound
   where that enclosure has one sign the function is convex (concave) on the range and the chord
   replaces the upper (lower) line. For ``sin``/``cos`` the range is enclosed exactly (extrema at
   the multiples of ``pi/2`` the interval contains, decided with a safety margin that only ever
-  adds an extremum), and a constant line is used wherever it is tighter.
+  adds an extremum), and a constant line is used where it is tighter on average over the range
+  (at the midpoint; keeping the line elsewhere keeps the result's dependence on the state).
 * ``tanh``, ``relu``, ``clamp``: the monotone relaxations of :mod:`~nldpc.certificates.relax`;
   ``sqrt`` (concave): the tangent above, the chord below; ``abs``: the chord above, ``+-z`` below.
 
@@ -119,10 +120,12 @@ def _finish(lo, hi, lines, f_lo_enc, f_hi_enc, m2lo, m2hi, rng=None):
     kl, ml = torch.where(ccv, kc, kl), torch.where(ccv, mc, ml)
     if rng is not None:
         flo, fhi = rng
-        top = mu + torch.maximum(ku * lo, ku * hi)  # largest value of the upper line on the range
-        bot = ml + torch.minimum(kl * lo, kl * hi)
+        # A constant replaces a line where it is tighter on average over the range, i.e. at the
+        # midpoint (a line's mean over [lo, hi]): not where it only beats the line's extreme value,
+        # which holds on almost every monotone range and would discard the dependence on the state.
+        p = 0.5 * (lo + hi)
         zero = torch.zeros_like(lo)
-        use_u, use_l = fhi <= top, flo >= bot
+        use_u, use_l = fhi <= mu + ku * p, flo >= ml + kl * p
         ku, mu = torch.where(use_u, zero, ku), torch.where(use_u, fhi, mu)
         kl, ml = torch.where(use_l, zero, kl), torch.where(use_l, flo, ml)
     return ku, mu, kl, ml
