@@ -291,3 +291,22 @@ def test_certify_cli_with_two_workers(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["certify", str(run_dir), "--workers", "0"])
     capsys.readouterr()
+
+
+def test_a_traced_plant_from_a_user_file_pickles_and_gives_the_serial_search():
+    """The traced step keeps only the graph and the plant's tensors (not the plant module, whose
+    ``f`` is a local function of a user file): it goes to the workers, with the serial result."""
+    from nldpc.lqr import solve_dare
+    from test_nonlinear_closure import _pendulum_loop, pendulum_problem
+
+    plant, pol, A, B = _pendulum_loop()
+    cl = closed_loop_model(plant, pol)
+    P = torch.as_tensor(solve_dare(A, B, np.eye(2), 0.05 * np.eye(1)), dtype=F64)
+    V = QuadraticModel.from_matrix(P)
+    lo, hi = pendulum_problem(plant).state_set.lower.double(), pendulum_problem(plant).state_set.upper.double()
+    kw = {**KW, "state_box": (lo, hi), "exempt": 0.05, "batch": 256, "target": 2.0, "max_cells": 20_000}
+    serial = search_level(cl, V, lo, hi, **kw)
+    r = sharded_search_level(cl, V, lo, hi, workers=2, wait_for_workers=True, **kw)
+    assert r.backend == "process pool" and r.worker_cpu > 0
+    fields = ("status", "bound", "refuted", "inner_level", "worst_decrease", "cells", "open_boxes")
+    assert {f: getattr(r, f) for f in fields} == {f: getattr(serial, f) for f in fields}

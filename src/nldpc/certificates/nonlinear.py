@@ -47,6 +47,10 @@ class NonlinearClosedLoopModel:
     traced: TracedStep
     policy: PolicyModel
     plant_rtol: float = 0.0
+    #: The branch and bound bounds ``4 x 1024`` cells at once: the traced graph's hundreds of small
+    #: tensor ops cost mostly call overhead, which a larger batch amortizes (PVTOL's RK4 step,
+    #: one thread: 0.24 ms per cell in chunks of 1024, 0.15 ms in chunks of 4096, 0.16 in 8192).
+    chunk_scale: int = 4
 
     @property
     def nx(self) -> int:

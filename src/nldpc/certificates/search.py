@@ -147,7 +147,9 @@ class _Search:
         self.faces = faces  # False: the search box's faces cap no key (every cell must decrease)
         self.scale = (hi - lo).clamp(min=1e-300)
         self.cells = 0
-        self.chunk = _CHUNK  # cells bounded together (read here, so that a test can make it small)
+        # cells bounded together (read here, so that a test can make it small); a traced plant's
+        # graph of hundreds of small ops asks for more at once (``chunk_scale``: its call overhead)
+        self.chunk = _CHUNK * int(getattr(cl, "chunk_scale", 1))
         self.farm = None  # bounds batches of cells on worker processes (parallel_search), else None
         self.worker_cpu = 0.0  # CPU seconds the farm's workers spent on this search
         self.settled_V: list[torch.Tensor] = []  # V_lo and sup dV of the cells settled as decreasing

@@ -133,7 +133,29 @@ def trace_step(plant: torch.nn.Module) -> TracedStep:
             f"plant: the formal verifier could not trace {type(plant).__name__}.step with torch.fx "
             f"({type(exc).__name__}: {exc}); the step must be straight-line torch code on x and u (no Python "
             "control flow on their values, no .item(), numpy or in-place writes)") from None
-    return TracedStep(graph, root, int(plant.nx), int(plant.nu), type(plant).__name__, _common_subexpressions(graph))
+    graph._tracer_cls = None  # a local class: the graph would not pickle for the verifier's worker processes
+    return TracedStep(graph, _attributes(graph, root), int(plant.nx), int(plant.nu), type(plant).__name__,
+                      _common_subexpressions(graph))
+
+
+def _attributes(graph: fx.Graph, root: torch.nn.Module) -> dict[str, object]:
+    """The objects the graph's ``get_attr`` nodes read (the plant's tensors), resolved once: the
+    traced step then needs no reference to the plant's module (which need not pickle)."""
+    out: dict[str, object] = {}
+    for node in graph.nodes:
+        if node.op == "get_attr":
+            obj = root
+            for part in str(node.target).split("."):
+                obj = getattr(obj, part)
+            out[str(node.target)] = obj if isinstance(obj, torch.Tensor) else _NotTensor(type(obj).__name__)
+    return out
+
+
+@dataclass(frozen=True)
+class _NotTensor:
+    """Stands for a ``get_attr`` object that is not a tensor (refused when the graph is evaluated)."""
+
+    type_name: str
 
 
 def _common_subexpressions(graph: fx.Graph) -> dict[fx.Node, fx.Node]:
@@ -428,7 +450,7 @@ class TracedStep:
     """The traced ``step(x, u)`` and its bound propagation."""
 
     graph: fx.Graph
-    root: torch.nn.Module
+    attributes: dict
     nx: int
     nu: int
     plant_name: str
@@ -488,11 +510,9 @@ class TracedStep:
         args = fx.node.map_arg(node.args, env.__getitem__)
         kwargs = dict(fx.node.map_arg(node.kwargs, env.__getitem__))
         if node.op == "get_attr":
-            obj = self.root
-            for part in str(node.target).split("."):
-                obj = getattr(obj, part)
+            obj = self.attributes[str(node.target)]
             if not isinstance(obj, torch.Tensor):
-                raise _Refuse(f"attribute of type {type(obj).__name__}")
+                raise _Refuse(f"attribute of type {obj.type_name}")
             return Const.exact(obj)
         if node.op == "call_function":
             rule = _FUNCTIONS.get(node.target)
