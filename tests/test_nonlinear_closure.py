@@ -104,22 +104,29 @@ def _pendulum_loop(gain_sign: float = 1.0):
     return plant, pol, A, B
 
 
-def test_pendulum_ball_is_closed_and_stated():
-    """The DARE quadratic verified on a small level; the ball closed by the Jacobian enclosure."""
-    plant, pol, A, B = _pendulum_loop()
-    problem = nldpc.ControlProblem(
+def pendulum_problem(plant):
+    return nldpc.ControlProblem(
         plant=plant, horizon=1, Q_x=1.0, Q_u=0.05, state_set=nldpc.Box.symmetric(4.0, 2),
         input_set=nldpc.Box.symmetric(6.0, 1),
         initial_states=nldpc.UniformStates(torch.full((2,), -1.0), torch.full((2,), 1.0)))
+
+
+def test_pendulum_ball_is_closed_and_stated():
+    """The DARE quadratic verified on a small level; the ball closed by the Jacobian enclosure."""
+    plant, pol, A, B = _pendulum_loop()
+    problem = pendulum_problem(plant)
     P = solve_dare(A, B, np.eye(2), 0.05 * np.eye(1))
     cert = verify_level(problem, pol, P, 0.5, ball=0.05, time_limit=None, max_cells=200_000, volume_samples=0)
     assert cert.verified and cert.asymptotically_stable, cert.statement()
-    loc = cert.local
+    assert cert.local.kind == "own_jacobian"  # V's own P first (tests/test_own_closure_nonlinear.py)
+    assert "F(0) = 0 is proven exactly" in cert.statement()
+    loc = nonlinear_local_stability(nldpc.certificates.closed_loop_model(plant, pol), ball=0.05, time_limit=None,
+                                    max_cells=200_000)
+    assert loc.verified, loc.reason
     assert loc.kind == "jacobian" and loc.mu > 0 and loc.spectral_radius < 1 and 0 < loc.rho <= 0.05
     corners = torch.tensor([[a, b] for a in (-0.05, 0.05) for b in (-0.05, 0.05)], dtype=F64)
     Ploc = torch.tensor(loc.P, dtype=F64)
     assert float(((corners @ Ploc) * corners).sum(1).max()) <= loc.beta  # S contains the ball
-    assert "F(0) = 0 is proven exactly" in cert.statement()
     assert "converges to the origin" in cert.statement()
 
 

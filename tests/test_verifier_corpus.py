@@ -307,12 +307,15 @@ def test_pendulum_with_lqr_is_verified_and_the_region_truly_decreases():
     pb, pol = _pendulum_problem(), _gain_policy(K_PEND, saturation="clamp", limit=30.0)
     c = cert.verify_region(pb, pol, P_PEND, ball=0.05, time_limit=None, volume_samples=0)
     assert c.verified and c.level > 0, c.statement()
-    # The ball is closed by the Jacobian enclosure of the nonlinear loop near 0 (F(0) = 0 exactly).
-    assert c.local is not None and c.local.verified and c.local.kind == "jacobian", c.local
+    # The ball is closed by V itself, with the Jacobian enclosure of the nonlinear loop near 0 (F(0) = 0 exactly).
+    assert c.local is not None and c.local.verified and c.local.kind == "own_jacobian", c.local
     assert c.asymptotically_stable and "F(0) = 0 is proven exactly" in c.statement()
     case = Broken("control", pb, pol, P_PEND, nonlinear=True)
     grid = _grid(pb, 1.0, n=201)
     assert not bool(_violations(case, grid, c.level, c.ball).any())
+    # closed by V itself: V decreases inside the ball too (down to |x|_inf = 1e-3, where the
+    # decrease still exceeds the helper's MARGIN)
+    assert not bool(_violations(case, grid, c.level, 1e-3).any())
 
 
 def test_stock_linear_plant_subclasses_are_accepted():

@@ -32,7 +32,7 @@ from .networks import ClosedLoopModel, QuadraticModel, vertex_upper
 from .relax import Clamp, LeakyReLU, ReLU, relax
 from .search import search_level
 
-__all__ = ["LocalStability", "local_stability", "close_with_own_quadratic"]
+__all__ = ["LocalStability", "local_stability", "close_with_own_quadratic", "close_own_with_matrix", "own_decrease"]
 
 F64 = torch.float64
 
@@ -65,7 +65,9 @@ class LocalStability:
         ``"linear"``: ``F`` is exactly linear on the box ``|x|_inf <= rho``; ``"jacobian"``: ``F`` is
         smooth there with ``F(0) = 0`` proven and its Jacobian enclosed (nonlinear plants); ``"own"``:
         the main certificate's quadratic ``V`` itself decreases on the ball minus the origin
-        (:func:`close_with_own_quadratic`; ``P`` is ``V``'s, ``beta`` its maximum on the ball).
+        (:func:`close_with_own_quadratic`; ``P`` is ``V``'s, ``beta`` its maximum on the ball);
+        ``"own_jacobian"``: the same for a nonlinear loop, with the Jacobian enclosure of ``"jacobian"``
+        on the box (:func:`~nldpc.certificates.local_nonlinear.nonlinear_close_with_own_quadratic`).
     counterexample : tuple of float
         A state of the ball where the decrease fails (confirmed with rigorous point enclosures),
         when that is why the ball was not closed; else empty.
@@ -307,24 +309,40 @@ def close_with_own_quadratic(cl: ClosedLoopModel, V: QuadraticModel, *, ball: fl
         return LocalStability(False, _NO_PIECE, seconds=time.perf_counter() - t0, kind="own")
     rho, masks = piece
     Mc, Mr = _closed_loop_matrix(cl, masks)
+    return close_own_with_matrix(cl, V, Mc, Mr, rho=rho, ball=ball, t0=t0, time_limit=time_limit, seed=seed,
+                                 max_cells=max_cells)
+
+
+def own_decrease(Mc: torch.Tensor, Mr: torch.Tensor, V: QuadraticModel) -> float:
+    """A lower bound on ``mu`` with ``M' P M - P <= -mu I`` for every ``M`` in ``Mc +- Mr`` and the
+    exact ``P`` of ``V``'s stored weights (``V.P`` is within ``V.err`` of it in spectral norm)."""
+    # |M|_2 <= |Mc|_F + |Mr|_F for every M in the enclosure (the factor covers the norms' rounding);
+    # x' (M' E M - E) x <= err (|M|_2^2 + 1) |x|^2 for the exact P = V.P + E, |E|_2 <= V.err.
+    mnorm = (float(torch.linalg.norm(Mc)) + float(torch.linalg.norm(Mr))) * (1 + 1e-10)
+    mu = _robust_decrease(Mc, Mr, V.P.to(F64)) - V.err * (1.0 + mnorm * mnorm) * (1 + 1e-10)
+    return mu - 1e-12 * abs(mu)  # the subtraction's rounding
+
+
+def close_own_with_matrix(cl, V: QuadraticModel, Mc: torch.Tensor, Mr: torch.Tensor, *, rho: float, ball: float,
+                          t0: float, time_limit: float | None, seed: int, max_cells: int = 20_000_000,
+                          kind: str = "own") -> LocalStability:
+    """The rest of :func:`close_with_own_quadratic`, given an enclosure ``Mc +- Mr`` of every matrix
+    ``M`` with ``F(x) = M x`` on ``N = {|x|_inf <= rho}`` (the exact matrix of a piecewise-linear
+    loop, or a mean-value matrix of a nonlinear loop's Jacobian enclosure, ``kind = "own_jacobian"``)."""
     Mn = Mc.numpy()
     P = V.P.to(F64)
     n = cl.nx
     beta = _ball_upper(V, ball, n)
     base = {"rho": rho, "M": tuple(map(tuple, Mn.tolist())), "M_radius": float(torch.linalg.norm(Mr)),
-            "spectral_radius": float(np.abs(np.linalg.eigvals(Mn)).max()), "kind": "own",
+            "spectral_radius": float(np.abs(np.linalg.eigvals(Mn)).max()), "kind": kind,
             "P": tuple(map(tuple, P.tolist())), "beta": beta}
-    # |M|_2 <= |Mc|_F + |Mr|_F for every M in the enclosure (the factor covers the norms' rounding);
-    # x' (M' E M - E) x <= err (|M|_2^2 + 1) |x|^2 for the exact P = V.P + E, |E|_2 <= V.err.
-    mnorm = (float(torch.linalg.norm(Mc)) + float(torch.linalg.norm(Mr))) * (1 + 1e-10)
-    mu = _robust_decrease(Mc, Mr, P) - V.err * (1.0 + mnorm * mnorm) * (1 + 1e-10)
-    mu -= 1e-12 * abs(mu)  # the subtraction's rounding
+    mu = own_decrease(Mc, Mr, V)
     base["mu"] = mu
     if not mu > 0:
-        return LocalStability(False, f"V's own P: M' P M - P <= -mu I could not be proven on the linear box "
+        return LocalStability(False, f"V's own P: M' P M - P <= -mu I could not be proven on the box "
                               f"|x|_inf <= {rho:.6g} (mu = {mu:.6g} <= 0)", seconds=time.perf_counter() - t0, **base)
     if rho >= ball:
-        return LocalStability(True, "the closed loop is linear on the whole ball and V's P decreases on it",
+        return LocalStability(True, "F(x) = M x on the whole ball and V's P decreases for every such M",
                               seconds=time.perf_counter() - t0, **base)
     lo = torch.full((n,), -float(ball), dtype=F64)
     # target above max V on B_r: every cell outside N must be proven decreasing (faces cap nothing).

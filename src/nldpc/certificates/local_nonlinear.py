@@ -24,11 +24,11 @@ import torch
 from ..lqr import discrete_lyapunov
 from .bounds import ROUND, LinBounds, down, to_centre_radius, up
 from .jacobian import NotDifferentiable, iadd, imm, imul, step_jacobian
-from .local import LocalStability, _robust_decrease, close_with_matrix
+from .local import LocalStability, _robust_decrease, close_own_with_matrix, close_with_matrix, own_decrease
 from .networks import PolicyModel, UnsupportedModelError, _activate
 from .relax import Clamp, LeakyReLU, ReLU, Tanh, TanhSaturation
 
-__all__ = ["nonlinear_local_stability", "policy_jacobian"]
+__all__ = ["nonlinear_close_with_own_quadratic", "nonlinear_local_stability", "policy_jacobian"]
 
 F64 = torch.float64
 
@@ -137,8 +137,80 @@ def closed_loop_jacobian_enclosure(cl, rho, *, with_inputs: bool = False, kinks:
     return (Mc, Mr, ulo, uhi) if with_inputs else (Mc, Mr)
 
 
-def _refuse(reason: str, t0: float, **kw) -> LocalStability:
-    return LocalStability(False, reason, seconds=time.perf_counter() - t0, kind="jacobian", **kw)
+def _refuse(reason: str, t0: float, kind: str = "jacobian") -> LocalStability:
+    return LocalStability(False, reason, seconds=time.perf_counter() - t0, kind=kind)
+
+
+def _origin_fixed(cl, t0: float, kind: str) -> LocalStability | None:
+    """``None`` when ``pi(0) = 0`` is guaranteed and ``F(0) = 0`` is proven exactly, else the refusal."""
+    pol = cl.policy
+    if pol.offset is None and any(float(b.abs().max()) > 0 for _, b in pol.layers):
+        return _refuse("pi(0) = 0 is not guaranteed: the policy has biases but no zero_at_origin", t0, kind)
+    zx, zu = torch.zeros(cl.nx, dtype=F64), torch.zeros(pol.nu, dtype=F64)
+    try:
+        at0 = step_jacobian(cl.traced, zx, zx, zu, zu)
+    except (NotDifferentiable, UnsupportedModelError) as exc:
+        return _refuse(f"the plant's step at the origin: {exc}", t0, kind)
+    if not bool(((at0.value_lo == 0) & (at0.value_hi == 0)).all()):
+        return _refuse("F(0) = 0 is not proven exactly (an operating point with a round-off residual, or a step "
+                       f"whose value at 0 is only enclosed in [{float(at0.value_lo.min()):.3g}, "
+                       f"{float(at0.value_hi.max()):.3g}]): convergence to the origin itself is not claimed", t0,
+                       kind)
+    return None
+
+
+def nonlinear_close_with_own_quadratic(cl, V, *, ball: float, time_limit: float | None = 30.0, seed: int = 0,
+                                       halvings: int = 30, max_cells: int = 20_000_000) -> LocalStability:
+    """Close the ball of a nonlinear loop with the certificate's own quadratic ``V(x) = x' P x``.
+
+    As :func:`~nldpc.certificates.local.close_with_own_quadratic`, with the box ``N = {|x|_inf <= rho}``
+    of the mean-value argument of :func:`nonlinear_local_stability`: ``F(0) = 0`` proven exactly and
+    ``F(x) = M_x x`` on ``N`` with ``M_x`` in the enclosure of the closed loop's (generalized) Jacobian
+    over ``N`` (for ``x`` in ``N`` the segment ``[0, x]`` lies in ``N``; the average of the directional
+    derivatives along it lies in the convex interval matrix). ``M' P M - P <= -mu I`` is proven for
+    every member and ``V``'s exact ``P``; the branch and bound over the ball ``B_r`` outside ``N``
+    then proves ``V(F(x)) < V(x)``. ``rho`` starts at ``ball`` and is halved (at most ``halvings``
+    times) until ``mu > 0``; at each ``rho`` the classical Jacobian (refused where the loop has a
+    kink on ``N``) is tried before the generalized one (ReLU units changing sign get ``[0, 1]``).
+
+    Parameters
+    ----------
+    cl : NonlinearClosedLoopModel
+    V : QuadraticModel
+    ball : float, keyword-only
+        Half-width ``r`` of the main certificate's ball.
+    time_limit : float or None, keyword-only
+        Seconds for the branch and bound on ``B_r \\ N``.
+    max_cells : int, keyword-only
+    """
+    t0 = time.perf_counter()
+    refused = _origin_fixed(cl, t0, "own_jacobian")
+    if refused is not None:
+        return refused
+    rho, best, why = float(ball), None, "no box around the origin with a finite Jacobian enclosure"
+    for _ in range(halvings + 1):
+        for kinks in (False, True):
+            try:
+                Mc, Mr = closed_loop_jacobian_enclosure(cl, rho, kinks=kinks)
+            except NotDifferentiable as exc:
+                why = str(exc)
+                continue
+            if not bool(torch.isfinite(Mc).all() & torch.isfinite(Mr).all()):
+                continue
+            mu = own_decrease(Mc, Mr, V)
+            if best is None or mu > best[0]:
+                best = (mu, Mc, Mr, rho)
+            if mu > 0:
+                break
+        if best is not None and best[0] > 0:
+            break
+        rho *= 0.5
+    if best is None:
+        return _refuse(f"no box around the origin on which the closed loop's Jacobian is enclosed ({why})", t0,
+                       "own_jacobian")
+    _, Mc, Mr, rho = best  # mu <= 0 here is refused by close_own_with_matrix, with the tightest box found
+    return close_own_with_matrix(cl, V, Mc, Mr, rho=rho, ball=ball, t0=t0, time_limit=time_limit, seed=seed,
+                                 max_cells=max_cells, kind="own_jacobian")
 
 
 def nonlinear_local_stability(cl, *, ball: float, time_limit: float | None = 30.0, rtol: float = 1e-3, seed: int = 0,
@@ -158,18 +230,9 @@ def nonlinear_local_stability(cl, *, ball: float, time_limit: float | None = 30.
         Cells of that branch and bound at most (a deterministic work limit).
     """
     t0 = time.perf_counter()
-    pol = cl.policy
-    if pol.offset is None and any(float(b.abs().max()) > 0 for _, b in pol.layers):
-        return _refuse("pi(0) = 0 is not guaranteed: the policy has biases but no zero_at_origin", t0)
-    zx, zu = torch.zeros(cl.nx, dtype=F64), torch.zeros(pol.nu, dtype=F64)
-    try:
-        at0 = step_jacobian(cl.traced, zx, zx, zu, zu)
-    except (NotDifferentiable, UnsupportedModelError) as exc:
-        return _refuse(f"the plant's step at the origin: {exc}", t0)
-    if not bool(((at0.value_lo == 0) & (at0.value_hi == 0)).all()):
-        return _refuse("F(0) = 0 is not proven exactly (an operating point with a round-off residual, or a step "
-                       f"whose value at 0 is only enclosed in [{float(at0.value_lo.min()):.3g}, "
-                       f"{float(at0.value_hi.max()):.3g}]): convergence to the origin itself is not claimed", t0)
+    refused = _origin_fixed(cl, t0, "jacobian")
+    if refused is not None:
+        return refused
     rho, why, enc = float(ball), "", None
     for _ in range(halvings + 1):
         try:

@@ -36,7 +36,7 @@ from .falsify import CONDITIONS as CONDITIONS_ALL
 from .falsify import Falsification
 from .falsify import falsify as _falsify
 from .local import LocalStability, close_with_own_quadratic, local_stability
-from .local_nonlinear import nonlinear_local_stability
+from .local_nonlinear import nonlinear_close_with_own_quadratic, nonlinear_local_stability
 from .networks import (
     ClosedLoopModel,
     QuadraticModel,
@@ -232,13 +232,19 @@ def region_statement(c: RegionCertificate) -> str:
                     f"continuously differentiable with every Jacobian in an interval matrix enclosure (centre of "
                     f"spectral radius {_fmt(c.local.spectral_radius)}) all of whose members M satisfy "
                     f"M' P M - P <= -{_fmt(c.local.mu)} I, so F(x) = M x there (mean-value theorem)")
+        elif c.local.kind == "own_jacobian":
+            near = (f"F(0) = 0 is proven exactly, and on |x|_inf <= {_fmt(c.local.rho)} every directional "
+                    f"derivative of the closed loop is M d for some M of an interval matrix enclosure (centre of "
+                    f"spectral radius {_fmt(c.local.spectral_radius)}), so F(x) = M x there with M in it (mean "
+                    f"value along [0, x])")
         else:
             near = (f"on |x|_inf <= {_fmt(c.local.rho)} the closed loop is exactly linear with a Schur "
                     f"matrix (spectral radius {_fmt(c.local.spectral_radius)})")
-        if c.local.kind == "own":
-            s += (f" Closing the ball with V itself: {near}, on which V's own P satisfies M' P M - P <= "
-                  f"-{_fmt(c.local.mu)} I, and V(F(x)) < V(x) is proven by branch and bound on the rest of the "
-                  f"ball |x|_inf <= {_fmt(c.ball)}; so V strictly decreases on Omega minus the origin.")
+        if c.local.kind in ("own", "own_jacobian"):
+            s += (f" Closing the ball with V itself: {near}; V's own P satisfies M' P M - P <= "
+                  f"-{_fmt(c.local.mu)} I for every matrix M of that enclosure, and V(F(x)) < V(x) is proven by "
+                  f"branch and bound on the rest of the ball |x|_inf <= {_fmt(c.ball)} (if any); so V strictly "
+                  "decreases on Omega minus the origin.")
         else:
             s += (f" Closing the ball: {near}, and S = {{x' P x <= {_fmt(c.local.beta)}}},"
                   f" which contains the ball |x|_inf <= {_fmt(c.ball)}, is forward invariant with x' P x strictly"
@@ -514,15 +520,15 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
         level = float(target)
         verified = status == "target_verified" and proven >= level and ball_img <= level
     local = None
-    if close_ball and verified and not isinstance(cl, ClosedLoopModel):
-        local = nonlinear_local_stability(cl, ball=r, seed=seed, max_cells=max_cells,
-                                          **({"time_limit": None} if time_limit is None else {}))
-    elif close_ball and verified:
+    if close_ball and verified:
         limit = {"time_limit": None} if time_limit is None else {}
-        if isinstance(Vm, QuadraticModel):  # V's own P on the ball first (module local)
-            local = close_with_own_quadratic(cl, Vm, ball=r, seed=seed, max_cells=max_cells, **limit)
+        linear = isinstance(cl, ClosedLoopModel)
+        if isinstance(Vm, QuadraticModel):  # V's own P on the ball first (modules local, local_nonlinear)
+            own = close_with_own_quadratic if linear else nonlinear_close_with_own_quadratic
+            local = own(cl, Vm, ball=r, seed=seed, max_cells=max_cells, **limit)
         if local is None or not local.verified:
-            other = local_stability(cl, ball=r, seed=seed, max_cells=max_cells, **limit)
+            other = (local_stability if linear else nonlinear_local_stability)(cl, ball=r, seed=seed,
+                                                                               max_cells=max_cells, **limit)
             if local is not None and not other.verified:
                 other = dataclasses.replace(other, reason=f"{other.reason}; {local.reason}")
             local = other
