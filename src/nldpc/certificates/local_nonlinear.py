@@ -170,8 +170,8 @@ def nonlinear_close_with_own_quadratic(cl, V, *, ball: float, time_limit: float 
     derivatives along it lies in the convex interval matrix). ``M' P M - P <= -mu I`` is proven for
     every member and ``V``'s exact ``P``; the branch and bound over the ball ``B_r`` outside ``N``
     then proves ``V(F(x)) < V(x)``. ``rho`` starts at ``ball`` and is halved (at most ``halvings``
-    times) until ``mu > 0``; at each ``rho`` the classical Jacobian (refused where the loop has a
-    kink on ``N``) is tried before the generalized one (ReLU units changing sign get ``[0, 1]``).
+    times) until ``mu > 0``; at each ``rho`` the classical Jacobian is used, or where the loop has a
+    kink on ``N`` the generalized one (ReLU units changing sign get the slopes ``[0, 1]``).
 
     Parameters
     ----------
@@ -189,21 +189,22 @@ def nonlinear_close_with_own_quadratic(cl, V, *, ball: float, time_limit: float 
         return refused
     rho, best, why = float(ball), None, "no box around the origin with a finite Jacobian enclosure"
     for _ in range(halvings + 1):
-        for kinks in (False, True):
+        try:
+            Mc, Mr = closed_loop_jacobian_enclosure(cl, rho)
+        except NotDifferentiable as exc:  # a kink on N: the generalized Jacobian (which contains the other)
+            why = str(exc)
             try:
-                Mc, Mr = closed_loop_jacobian_enclosure(cl, rho, kinks=kinks)
-            except NotDifferentiable as exc:
-                why = str(exc)
+                Mc, Mr = closed_loop_jacobian_enclosure(cl, rho, kinks=True)
+            except NotDifferentiable as exc2:  # undefined on N (sqrt reaching 0, overflow): a smaller box
+                why = str(exc2)
+                rho *= 0.5
                 continue
-            if not bool(torch.isfinite(Mc).all() & torch.isfinite(Mr).all()):
-                continue
+        if bool(torch.isfinite(Mc).all() & torch.isfinite(Mr).all()):
             mu = own_decrease(Mc, Mr, V)
             if best is None or mu > best[0]:
                 best = (mu, Mc, Mr, rho)
             if mu > 0:
                 break
-        if best is not None and best[0] > 0:
-            break
         rho *= 0.5
     if best is None:
         return _refuse(f"no box around the origin on which the closed loop's Jacobian is enclosed ({why})", t0,
