@@ -252,3 +252,37 @@ def test_cegis_refute_time_proves_the_target_the_largest_level_search_did_not_re
     res = cegis_mod.cegis(pb, pol, V, torch.zeros(4, 2), torch.zeros(4, 2), config=on)
     assert res.status == "target_proven" and len(res.rounds) == 1 and res.rounds[0].target_met
     assert res.certificate.asymptotically_stable and res.certificate.level == 5.0
+
+
+def test_cegis_keeps_the_unrefuted_V_when_no_round_verifies_a_level(tmp_path, one_thread, monkeypatch):
+    """No round proves a level (the searches are starved): the tie between the rounds goes to the last
+    one's ``V``, which neither the falsifier nor the search refuted, not to the refuted ``V`` of round 0."""
+    from nldpc.run.experiment import lyapunov_training_states, train_run
+
+    cegis_mod = sys.modules["nldpc.certificates.cegis"]
+    cfg = nldpc.config_from_dict(_cegis_dict(target_level=1e6, rounds=3))
+    run = train_run(cfg, tmp_path / "run", progress=False)
+    real_verify, real_falsify = cegis_mod.verify_region, cegis_mod.falsify
+    calls = []
+
+    def starved(*args, **kwargs):
+        return real_verify(*args, **{**kwargs, "max_cells": 1})
+
+    def once(*args, **kwargs):  # the real falsifier in round 0, then one that finds nothing
+        f = real_falsify(*args, **kwargs)
+        calls.append(f.refuted)
+        if len(calls) == 1:
+            return f
+        return dataclasses.replace(f, counterexamples=f.counterexamples[:0], violations=f.violations[:0],
+                                   values=f.values[:0], conditions=(), level=math.inf)
+
+    monkeypatch.setattr(cegis_mod, "verify_region", starved)
+    monkeypatch.setattr(cegis_mod, "falsify", once)
+    tr, dv = lyapunov_training_states(run)
+    V0 = {k: v.clone() for k, v in run.lyapunov.state_dict().items()}
+    res = cegis_mod.cegis(run.problem, run.policy, run.lyapunov, tr, dv, config=cfg.cegis)
+    assert calls[0] and res.rounds[0].states_added > 0  # round 0's V was refuted and retrained
+    assert not any(r.verified for r in res.rounds)
+    assert res.status == "no_counterexample" and res.best_round == 1
+    now = run.lyapunov.state_dict()
+    assert not all(torch.equal(now[k], V0[k]) for k in V0)  # the retrained V, not round 0's

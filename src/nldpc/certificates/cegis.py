@@ -14,7 +14,9 @@ After the training phases, :func:`cegis` runs rounds of
 4. retrain ``V`` alone on the frozen policy's closed loop (:func:`nldpc.refine_lyapunov`).
 
 The policy is never changed. The ``V`` kept is the best verified one over all rounds (ball closed
-first, then the target met, then the level), so a round that makes things worse costs only time.
+first, then the target met, then the level; a tie keeps the earlier round, except that the round
+whose ``V`` nothing refuted, the one that stops the loop, wins it), so a round that makes things worse
+costs only time.
 Every claim is the verifier's: the falsifier and the training only choose what to try next.
 :func:`cegis_run` does this for a run folder (``[cegis]`` of its config), writing
 ``cegis_log.jsonl`` and the ``cegis_*`` fields of the training record.
@@ -219,6 +221,10 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
             cex = torch.cat([*found, ver_states])
             if cex.shape[0] == 0:
                 stop = "no_counterexample"
+                # a tie goes to this V: nothing refuted it, where every earlier round's V was refuted
+                # (with 6-D traced plants a short search often proves no level at all in any round)
+                if _score(cert, target) >= _score(best_cert, target):
+                    best, best_cert, best_round = copy.deepcopy(lyapunov.state_dict()), cert, k
             else:
                 box = problem.state_set
                 cex = torch.maximum(torch.minimum(cex, box.upper.to(F64)), box.lower.to(F64))
