@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import add_trust_argument, device_name, load_run
+from . import add_trust_argument, device_name, load_run, positive_int
 
 HELP = "stability certificates of a trained run (statistical and formally verified)"
 
@@ -18,13 +18,6 @@ def _unit_interval(text: str) -> float:
     v = float(text)
     if not 0 < v < 1:
         raise argparse.ArgumentTypeError(f"expected a number in the open interval (0, 1), got {text}")
-    return v
-
-
-def _positive_int(text: str) -> int:
-    v = int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
     return v
 
 
@@ -56,9 +49,9 @@ def _ball(text: str):
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``nldpc certify``."""
     parser.add_argument("run_dir", help="run folder written by 'nldpc train'")
-    parser.add_argument("--m", type=_positive_int, default=100_000, help="i.i.d. samples (default 100000)")
+    parser.add_argument("--m", type=positive_int, default=100_000, help="i.i.d. samples (default 100000)")
     parser.add_argument("--delta", type=_unit_interval, default=1e-6, help="confidence parameter (default 1e-6)")
-    parser.add_argument("--steps", type=_positive_int, default=None, help="rollout length (default: evaluation.steps)")
+    parser.add_argument("--steps", type=positive_int, default=None, help="rollout length (default: evaluation.steps)")
     parser.add_argument("--distribution", choices=("box", "training", "sublevel"), default="box",
                         help="initial states: uniform on the state box, the training distribution, or {V <= c}")
     parser.add_argument("--seed", type=int, default=20240617, help="seed of the fresh samples")
@@ -76,7 +69,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds for the learned V's verification, or 'none' (only --max-cells limits it)")
     parser.add_argument("--compare-time-limit", type=_seconds, default=30.0,
                         help="seconds per quadratic V, or 'none'")
-    parser.add_argument("--max-cells", type=_positive_int, default=20_000_000,
+    parser.add_argument("--max-cells", type=positive_int, default=20_000_000,
                         help="cells each verifier search may bound (a limit independent of the machine's speed)")
     parser.add_argument("--no-compare", action="store_true", help="skip the quadratic comparison")
     parser.add_argument("--no-formal", action="store_true", help="skip the formal verification")
@@ -87,7 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", type=device_name, default=None, metavar="DEVICE",
                         help="torch device of the statistical certificate's rollouts, e.g. cuda (the formal "
                              "verification always runs on the CPU in float64, where its outward rounding holds)")
-    parser.add_argument("--workers", type=_positive_int, default=1, metavar="N",
+    parser.add_argument("--workers", type=positive_int, default=1, metavar="N",
                         help="processes that bound the verifier's cells, this one included (default 1; the "
                              "search's result is the same, bit for bit, for every N)")
     parser.add_argument("--ray", nargs="?", const="auto", default=None, metavar="ADDRESS",
