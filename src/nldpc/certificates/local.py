@@ -239,6 +239,19 @@ def _ball_upper(V, ball: float, n: int) -> float:
 _NO_PIECE = "no box around the origin with a fixed activation pattern (a unit is exactly at its kink at x = 0?)"
 
 
+def _piece_matrix(cl: ClosedLoopModel, ball: float) -> tuple[float, torch.Tensor, torch.Tensor] | str:
+    """``(rho, Mc, Mr)``: the linear box of :func:`_linear_piece` and the enclosure of its matrix, or
+    the reason (a string) why the loop has none."""
+    why = _pwl_check(cl)
+    if why is not None:
+        return why
+    piece = _linear_piece(cl, ball)
+    if piece is None:
+        return _NO_PIECE
+    rho, masks = piece
+    return (rho, *_closed_loop_matrix(cl, masks))
+
+
 def local_stability(cl: ClosedLoopModel, *, ball: float, time_limit: float | None = 30.0, rtol: float = 1e-3,
                     seed: int = 0, max_cells: int = 20_000_000) -> LocalStability:
     """Prove that every trajectory entering ``{|x|_inf <= ball}`` converges to the origin.
@@ -254,14 +267,10 @@ def local_stability(cl: ClosedLoopModel, *, ball: float, time_limit: float | Non
         Cells that branch and bound may bound.
     """
     t0 = time.perf_counter()
-    why = _pwl_check(cl)
-    if why is not None:
-        return LocalStability(False, why, seconds=time.perf_counter() - t0)
-    piece = _linear_piece(cl, ball)
-    if piece is None:
-        return LocalStability(False, _NO_PIECE, seconds=time.perf_counter() - t0)
-    rho, masks = piece
-    Mc, Mr = _closed_loop_matrix(cl, masks)
+    piece = _piece_matrix(cl, ball)
+    if isinstance(piece, str):
+        return LocalStability(False, piece, seconds=time.perf_counter() - t0)
+    rho, Mc, Mr = piece
     return close_with_matrix(cl, Mc, Mr, rho=rho, ball=ball, t0=t0, time_limit=time_limit, rtol=rtol, seed=seed,
                              max_cells=max_cells)
 
@@ -301,14 +310,10 @@ def close_with_own_quadratic(cl: ClosedLoopModel, V: QuadraticModel, *, ball: fl
         ``kind = "own"``, ``P`` = ``V``'s, ``beta`` = ``max V`` on ``B_r`` (an upper bound).
     """
     t0 = time.perf_counter()
-    why = _pwl_check(cl)
-    if why is not None:
-        return LocalStability(False, why, seconds=time.perf_counter() - t0, kind="own")
-    piece = _linear_piece(cl, ball)
-    if piece is None:
-        return LocalStability(False, _NO_PIECE, seconds=time.perf_counter() - t0, kind="own")
-    rho, masks = piece
-    Mc, Mr = _closed_loop_matrix(cl, masks)
+    piece = _piece_matrix(cl, ball)
+    if isinstance(piece, str):
+        return LocalStability(False, piece, seconds=time.perf_counter() - t0, kind="own")
+    rho, Mc, Mr = piece
     return close_own_with_matrix(cl, V, Mc, Mr, rho=rho, ball=ball, t0=t0, time_limit=time_limit, seed=seed,
                                  max_cells=max_cells)
 
