@@ -6,7 +6,10 @@ rollouts), as ``nldpc --threads 1 certify RUN --no-compare --no-statistical`` do
 two training phases' seconds, the certificate's seconds, the verdict, the level, whether the ball
 is closed, and the verified set as a fraction of the state box and of its stabilizable part
 (uniform samples, one QP per sample: some admissible input sequence brings the state to the
-origin within 50 steps inside the box; linear plants only). With ``[cegis]`` enabled its rounds run
+origin within 50 steps inside the box; linear plants only). With ``--basin`` the certificate also
+proves the basin (``certify_run(basin=True)``: cells proven to enter the verified set) and the
+table adds the share of the stabilizable samples in the verified set or the basin and the basin's
+seconds (part of certify's). With ``[cegis]`` enabled its rounds run
 after ``train_run`` (as ``nldpc train`` runs them) and count as training. Levels are proven, fractions are
 sampled estimates, times are wall clock on one thread.
 
@@ -39,7 +42,8 @@ from nldpc.certificates.cegis import cegis_run  # noqa: E402
 from nldpc.run.config import with_overrides  # noqa: E402
 
 
-def one_seed(cfg, seed: int, run_dir: Path, *, x: np.ndarray, feasible, time_limit: float) -> dict:
+def one_seed(cfg, seed: int, run_dir: Path, *, x: np.ndarray, feasible, time_limit: float, basin: bool = False
+             ) -> dict:
     """Train and certify one seed; the row of the table."""
     cfg = dataclasses.replace(cfg, seed=seed)
     t0 = time.perf_counter()
@@ -48,7 +52,8 @@ def one_seed(cfg, seed: int, run_dir: Path, *, x: np.ndarray, feasible, time_lim
         run = cegis_run(run)
     train_s = time.perf_counter() - t0
     t1 = time.perf_counter()
-    rep = certify_run(run, compare=False, statistical=False, time_limit=time_limit, threads=1, write=True)
+    rep = certify_run(run, compare=False, statistical=False, time_limit=time_limit, threads=1, write=True,
+                      basin=basin)
     cert_s = time.perf_counter() - t1
     c = rep.region
     info = run.info["training"]
@@ -58,7 +63,8 @@ def one_seed(cfg, seed: int, run_dir: Path, *, x: np.ndarray, feasible, time_lim
            "certify": cert_s, "total": train_s + cert_s, "verified": bool(c is not None and c.verified),
            "level": c.level if c is not None else 0.0, "status": c.status if c is not None else "-",
            "closed": bool(c is not None and c.asymptotically_stable), "ball": c.ball if c is not None else 0.0,
-           "box": float("nan"), "stab": float("nan")}
+           "box": float("nan"), "stab": float("nan"), "basin_stab": float("nan"), "basin_s": float("nan"),
+           "basin_steps": "-"}
     if row["verified"]:
         with torch.no_grad():
             v = run.lyapunov.double().eval()(torch.as_tensor(x, dtype=torch.float64)).numpy()
@@ -66,6 +72,10 @@ def one_seed(cfg, seed: int, run_dir: Path, *, x: np.ndarray, feasible, time_lim
         row["box"] = float(inside.mean())
         if feasible is not None and feasible.any():
             row["stab"] = float((inside & feasible).sum() / feasible.sum())
+        if c.basin is not None and c.basin.verified:
+            row["basin_s"], row["basin_steps"] = c.basin.seconds, c.basin.steps
+            if feasible is not None and feasible.any():
+                row["basin_stab"] = float(((inside | c.basin.in_cells(x)) & feasible).sum() / feasible.sum())
     return row
 
 
@@ -78,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", required=True, help="folder for the run folders (one per seed)")
     ap.add_argument("--time-limit", type=float, default=90.0, help="certify's time limit for the learned V")
     ap.add_argument("--samples", type=int, default=6000, help="uniform samples for the area estimates")
+    ap.add_argument("--basin", action="store_true", help="also prove the basin of the verified set")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -89,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for seed in args.seeds:
         run_dir = Path(args.runs) / f"seed{seed}"
-        r = one_seed(cfg, seed, run_dir, x=x, feasible=feasible, time_limit=args.time_limit)
+        r = one_seed(cfg, seed, run_dir, x=x, feasible=feasible, time_limit=args.time_limit, basin=args.basin)
         print(f"seed {seed}: {r}", file=sys.stderr)
         rows.append(r)
     stab = "n/a" if feasible is None else f"{feasible.mean():.4f}"
@@ -97,12 +108,15 @@ def main(argv: list[str] | None = None) -> int:
                          notes=f"One thread. Config `{args.config}`"
                                + (f" with {' '.join(args.set)}" if args.set else "")
                                + f"; the stabilizable part is {stab} of the state box ({args.samples} samples).")
+    cols = ["seed", "train s (V phase)", "CEGIS rounds (s)", "certify s", "total s", "verified", "level c", "ball r",
+            "ball closed", "status", "of the box", "of the stabilizable set"]
+    extra = ["with the basin: of the stabilizable set", "basin s", "basin steps"] if args.basin else []
     text += _bench.table(
-        ["seed", "train s (V phase)", "CEGIS rounds (s)", "certify s", "total s", "verified", "level c", "ball r",
-         "ball closed", "status", "of the box", "of the stabilizable set"],
+        cols + extra,
         [[r["seed"], f"{r['train']:.1f} ({r['v_phase']:.1f})", r["cegis"], f"{r['certify']:.1f}", f"{r['total']:.1f}",
           r["verified"], f"{r['level']:.6g}", f"{r['ball']:.3g}", "yes" if r["closed"] else "no", r["status"],
-          f"{r['box']:.4f}", f"{r['stab']:.4f}"] for r in rows])
+          f"{r['box']:.4f}", f"{r['stab']:.4f}"]
+         + ([f"{r['basin_stab']:.4f}", f"{r['basin_s']:.1f}", r["basin_steps"]] if args.basin else []) for r in rows])
     tot = [r["total"] for r in rows]
     text += (f"\nTotal time: median {np.median(tot):.1f} s, max {max(tot):.1f} s; verified with the ball "
              f"closed: {sum(r['verified'] and r['closed'] for r in rows)} of {len(rows)}.\n")

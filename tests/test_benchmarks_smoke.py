@@ -244,11 +244,12 @@ def test_time_to_verified_on_a_tiny_config(tmp_path):
     out = tmp_path / "ttv.md"
     proc = subprocess.run([sys.executable, str(BENCH / "time_to_verified.py"), "--config", str(cfg_path),
                            "--seeds", "0", "--runs", str(tmp_path / "runs"), "--time-limit", "5", "--samples", "200",
-                           "--set", "training.lyapunov_adversarial=8", "--out", str(out)],
+                           "--set", "training.lyapunov_adversarial=8", "--basin", "--out", str(out)],
                            capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
     text = out.read_text()
     assert "| 0 |" in text and "Total time: median" in text and "lyapunov_adversarial=8" in text
+    assert "with the basin: of the stabilizable set" in text
 
 
 def test_ball_closure_on_a_tiny_run(tmp_path):

@@ -7,7 +7,8 @@
   to satisfy the input constraints and to have ``V`` decrease along the closed loop outside a
   small box, with the box closed by the local linearization where the loop is piecewise linear
   and by an interval enclosure of the Jacobian near 0 for nonlinear plants;
-  :func:`verify_level` proves or refutes one level.
+  :func:`verify_level` proves or refutes one level; with ``basin=True`` also the cells of the state
+  box proven to enter that set (:class:`BasinCertificate`, backward reachability by bound propagation).
 * :func:`certify_run` -- both for a trained run folder, written to ``certificate.json``.
 * :func:`falsify` -- projected gradient ascent for states violating the verifier's conditions
   (sampled: it refutes, never proves); :func:`cegis` / :func:`cegis_run` -- counterexample-guided
@@ -15,6 +16,7 @@
 """
 
 from .ball import BallChoice, suggest_ball
+from .basin import BasinCertificate
 from .cegis import CegisResult, CegisRound, cegis, cegis_run
 from .certify import CertificateReport, certify_run, comparison_matrices
 from .falsify import Falsification, falsify
@@ -36,6 +38,7 @@ __all__ = [
     "statistical_certificate", "StatisticalCertificate", "samples_needed", "SampleSize",
     "hoeffding_lower", "clopper_pearson_lower",
     "verify_region", "verify_level", "RegionCertificate", "region_statement", "Counterexample", "OpenBox",
+    "BasinCertificate",
     "LocalStability", "local_stability", "BallChoice", "suggest_ball",
     "certify_run", "CertificateReport", "comparison_matrices",
     "falsify", "Falsification", "cegis", "cegis_run", "CegisRound", "CegisResult",

@@ -187,6 +187,8 @@ def certify_run(
     ray: str | None = None,
     target_level: float | None = None,
     target_box: float | None = None,
+    basin: bool = False,
+    basin_raster: int | None = None,
 ) -> CertificateReport:
     """Compute both certificates of a run folder and write ``RUN_DIR/certificate.json``.
 
@@ -238,6 +240,10 @@ def certify_run(
         (:func:`~nldpc.certificates.verify_level`), or the level that makes ``{V <= c}`` contain the
         box ``|x_i| <= target_box`` (clipped to the state box; ``c`` a sound upper bound of ``V`` at
         the box's vertices, which bounds it on the box since ``V`` is convex). At most one.
+    basin, basin_raster : keyword-only
+        Also prove the cells of the state box that the closed loop brings into the learned ``V``'s
+        verified set (``basin`` of :func:`~nldpc.certificates.verify_region`): the verified part of
+        the region of attraction beyond one sublevel set. Off by default.
 
     When the formal part cannot run (:class:`~nldpc.certificates.UnsupportedModelError`, e.g. a
     nonlinear plant), the statistical part is still computed and written, and the formal part is
@@ -285,7 +291,7 @@ def certify_run(
               "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
               "versions": versions(), "threads": torch.get_num_threads(),
               "device": str(device or "cpu"), "verifier_device": "cpu", "workers": workers, "ray": ray,
-              "target_level": target, "target_box": target_box}
+              "target_level": target, "target_box": target_box, "basin": bool(basin), "basin_raster": basin_raster}
     region, comp, unavailable = None, [], None
     with ray_session(ray if formal else None, workers):  # one Ray session for all the searches
         if formal:
@@ -293,7 +299,8 @@ def certify_run(
             say(f"formal: {what} of the learned V ({_limit(time_limit)})")
             try:
                 region = follow(f"learned {type(V).__name__}", time_limit, V=V, ball=ball, margin=margin, rtol=rtol,
-                                seed=seed, threads=threads, falsify=falsify, target=target)
+                                seed=seed, threads=threads, falsify=falsify, target=target, basin=basin,
+                                basin_raster=basin_raster)
             except UnsupportedModelError as exc:
                 unavailable = str(exc)
                 say(f"formal: not available: {unavailable}")

@@ -31,6 +31,7 @@ from ..problem import ControlProblem
 from ..sets import Box
 from ._threads import torch_threads
 from .ball import suggest_ball
+from .basin import BasinCertificate, basin_cells, check_raster, encode_mask, simulated, volume_estimate
 from .bounds import up
 from .falsify import CONDITIONS as CONDITIONS_ALL
 from .falsify import Falsification
@@ -129,6 +130,9 @@ class RegionCertificate:
     backend, workers : str, int
         How the branch and bound ran (``"serial"``, ``"process pool"``, ``"ray"``; see ``workers``
         and ``ray`` of :func:`verify_region`) and on how many processes (this one included).
+    basin : BasinCertificate or None
+        The cells of the state box proven to enter ``Omega_c`` (``basin`` of :func:`verify_region`;
+        :mod:`~nldpc.certificates.basin`): with them, the verified part of the region of attraction.
     """
 
     lyapunov: str
@@ -164,6 +168,7 @@ class RegionCertificate:
     matrix: tuple = ()
     backend: str = "serial"
     workers: int = 1
+    basin: BasinCertificate | None = None
 
     @property
     def ultimate_level(self) -> float:
@@ -182,6 +187,7 @@ class RegionCertificate:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["falsification"] = None if self.falsification is None else self.falsification.to_dict()
+        d["basin"] = None if self.basin is None else self.basin.to_dict()
         d["statement"] = self.statement()
         d["ultimate_level"] = self.ultimate_level
         d["asymptotically_stable"] = self.asymptotically_stable
@@ -261,6 +267,8 @@ def region_statement(c: RegionCertificate) -> str:
     s += (f" The proof concerns the exact real-arithmetic closed loop with the stored weights and {plant}; "
           f"rounding in a deployed float32 evaluation is not covered. Search status: {c.status} "
           f"(refuted above {_fmt(c.refuted_level)}).")
+    if c.basin is not None:
+        s += " " + c.basin.statement()
     return s
 
 
@@ -390,6 +398,9 @@ def verify_region(
     falsify_seeds: torch.Tensor | None = None,
     workers: int = 1,
     ray: str | None = None,
+    basin: bool = False,
+    basin_raster: int | None = None,
+    basin_horizon: int = 8,
 ) -> RegionCertificate:
     """Largest verified sublevel set of ``V`` for the closed loop of ``problem`` and ``policy``.
 
@@ -450,6 +461,15 @@ def verify_region(
     ray : str, optional, keyword-only
         The workers as Ray actors: ``"auto"``, ``"local"`` (a new local cluster with ``workers``
         CPUs) or a cluster address (needs ``pip install 'nldpc[ray]'``).
+    basin : bool, keyword-only
+        When ``Omega_c`` is verified with its ball closed, also prove the cells of the state box
+        that the closed loop brings into it (:mod:`~nldpc.certificates.basin`; its own
+        ``time_limit`` and ``max_cells``), recorded as ``basin``. Off by default.
+    basin_raster : int, optional, keyword-only
+        Cells per dimension of the basin's finest grid (default: at most ``2^20`` cells in all).
+    basin_horizon : int, keyword-only
+        Closed-loop steps composed per basin cell (default 8; ``horizon`` of
+        :func:`~nldpc.certificates.basin.basin_cells`).
 
     Before the search, the verifier's models are cross-checked against the real modules at a
     few dozen probe states (:func:`~nldpc.certificates.networks.cross_check`): a module the
@@ -472,25 +492,31 @@ def verify_region(
     if isinstance(max_cells, bool) or not isinstance(max_cells, int) or max_cells < 1:
         raise ValueError(f"max_cells: expected an integer >= 1, got {max_cells!r}")
     check_workers(workers, ray)
+    if basin:
+        check_raster(problem.nx, basin_raster)
+        if isinstance(basin_horizon, bool) or not isinstance(basin_horizon, int) or not 1 <= basin_horizon <= 64:
+            raise ValueError(f"basin_horizon: expected an integer from 1 to 64, got {basin_horizon!r}")
     with torch_threads(threads), ray_session(ray, workers):  # one session for all its searches
         return _verify_region(problem, policy, lyapunov, name=name, ball=ball, margin=margin,
                               time_limit=time_limit, max_cells=max_cells, rtol=rtol, close_ball=close_ball,
                               volume_samples=volume_samples, plant_rtol=plant_rtol, seed=seed, target=target,
                               probes=probes, progress=progress, falsify=falsify, falsify_seeds=falsify_seeds,
-                              workers=workers, ray=ray)
+                              workers=workers, ray=ray, basin=basin, basin_raster=basin_raster,
+                              basin_horizon=basin_horizon)
 
 
 def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit, max_cells, rtol, close_ball,
                    volume_samples,
-                   plant_rtol, seed, target, probes, progress, falsify=False, falsify_seeds=None, workers=1, ray=None
-                   ) -> RegionCertificate:
+                   plant_rtol, seed, target, probes, progress, falsify=False, falsify_seeds=None, workers=1, ray=None,
+                   basin=False, basin_raster=None, basin_horizon=8) -> RegionCertificate:
     t0 = time.perf_counter()
     if isinstance(ball, str) and ball == "auto" and target is None:
         return _verify_auto(problem, policy, lyapunov, t0=t0, name=name, margin=margin, time_limit=time_limit,
                             max_cells=max_cells,
                             rtol=rtol, close_ball=close_ball, volume_samples=volume_samples,
                             plant_rtol=plant_rtol, seed=seed, probes=probes, progress=progress,
-                            falsify=falsify, falsify_seeds=falsify_seeds, workers=workers, ray=ray)
+                            falsify=falsify, falsify_seeds=falsify_seeds, workers=workers, ray=ray, basin=basin,
+                            basin_raster=basin_raster, basin_horizon=basin_horizon)
     xlo, xhi, ulo, uhi, cl, Vm, Vfun, r, rt, source, n_probes = _setup(problem, policy, lyapunov, ball, plant_rtol,
                                                                         seed, margin)
     in_box, in_mode = _input_mode(cl, ulo, uhi)
@@ -533,6 +559,12 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
                 other = dataclasses.replace(other, reason=f"{other.reason}; {local.reason}")
             local = other
     vol, err, vol_method = _volume(Vm, Vfun, level if verified else proven, xlo, xhi, volume_samples, seed)
+    basin_cert = None
+    if basin:
+        stable = verified and local is not None and local.verified
+        basin_cert = _basin(problem, policy, lyapunov, cl, Vm, Vfun, level, xlo, xhi, in_box, stable=stable,
+                            raster=basin_raster, horizon=basin_horizon, time_limit=time_limit,
+                            max_cells=max_cells, samples=volume_samples, seed=seed)
     seen, unique = set(), []
     for c in res.counterexamples:
         if (c.x, c.kind) not in seen:
@@ -551,7 +583,26 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
         is_lower_bound=bool(verified and target is None and status in ("time_limit", "cell_limit")),
         threads=torch.get_num_threads(), probes_checked=n_probes,
         plant_model="linear" if isinstance(cl, ClosedLoopModel) else f"traced {cl.traced.plant_name}.step",
-        falsification=fals, matrix=_matrix_of(lyapunov), backend=res.backend, workers=res.workers)
+        falsification=fals, matrix=_matrix_of(lyapunov), backend=res.backend, workers=res.workers, basin=basin_cert)
+
+
+def _basin(problem, policy, lyapunov, cl, Vm, Vfun, level, xlo, xhi, in_box, *, stable, raster, horizon,
+           time_limit, max_cells, samples, seed) -> BasinCertificate:
+    """The basin of a verified ``Omega_c`` over the state box (:mod:`~nldpc.certificates.basin`)."""
+    box = (tuple(xlo.tolist()), tuple(xhi.tolist()))
+    if not stable:
+        return BasinCertificate(False, float(level), *box,
+                                reason="Omega is not verified with its ball closed, so entering it proves nothing")
+    sim = simulated(problem, policy, lyapunov, level, steps=max(200, 4 * problem.nx * 25))
+    r = basin_cells(cl, Vm, float(level), xlo, xhi, input_box=in_box, state_box=(xlo, xhi), horizon=horizon,
+                    raster=raster, time_limit=time_limit, max_cells=max_cells,
+                    chunk=1024 * getattr(cl, "chunk_scale", 4), simulate=sim)
+    cert = BasinCertificate(True, float(level), *box, raster=(r["raster"],) * problem.nx, coarse=r["coarse"],
+                            proven_cells=r["proven"], bounded_cells=r["bounded"], steps=r["steps"], horizon=horizon,
+                            cell_fraction=r["cell_fraction"], seconds=r["seconds"], stop=r["stop"],
+                            mask=encode_mask(r["mask"]))
+    vol, err = volume_estimate(cert.in_cells, Vfun, float(level), xlo, xhi, samples, seed)
+    return dataclasses.replace(cert, volume_fraction=vol, volume_stderr=err)
 
 
 def _matrix_of(lyapunov) -> tuple:

@@ -87,6 +87,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the verifier's workers as Ray actors: 'auto' (the default with no ADDRESS: a "
                              "running cluster, else a local one), 'local' (a new local cluster with --workers CPUs) "
                              "or a cluster address; needs pip install 'nldpc[ray]'")
+    parser.add_argument("--basin", action="store_true",
+                        help="also prove the cells of the state box that the closed loop brings into the verified "
+                             "set (the verified region of attraction beyond one sublevel set of V)")
+    parser.add_argument("--basin-raster", type=positive_int, default=None, metavar="N",
+                        help="cells per dimension of the basin's finest grid (default: 2^20 cells in all)")
     add_trust_argument(parser)
 
 
@@ -106,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
             compare_time_limit=args.compare_time_limit, max_cells=args.max_cells, statistical=not args.no_statistical,
             formal=not args.no_formal, compare=not args.no_compare, device=args.device,
             falsify=not args.no_falsify, workers=args.workers, ray=args.ray, target_level=args.level,
-            target_box=args.box,
+            target_box=args.box, basin=args.basin, basin_raster=args.basin_raster,
             progress=None if args.quiet else (lambda s: print(s, file=sys.stderr)),
             search_progress=None if args.quiet else SearchProgress(stream=sys.stderr))
     except ValueError as exc:  # includes CorruptFileError and UnsupportedModelError
@@ -127,6 +132,14 @@ def run(args: argparse.Namespace) -> int:
             low = "yes" if r["verified"] and r["is_lower_bound"] else "-"
             print(f"{r['V']:<46} {r['verified']!s:>8} {r['level']:>12.6g} {low:>11} {r['volume_fraction']:>14.4g} "
                   f"{r['status']:>16} {r['seconds']:>8.1f}")
+    bas = report.region.basin if report.region is not None else None
+    if bas is not None:
+        if bas.verified:
+            print(f"\nbasin: {bas.proven_cells} cells proven to enter Omega within {bas.steps} steps, "
+                  f"{bas.cell_fraction:.4g} of the state box (exact); with Omega about {bas.volume_fraction:.4g} "
+                  f"(estimate); {bas.bounded_cells} cells bounded in {bas.seconds:.1f} s ({bas.stop})")
+        else:
+            print(f"\nbasin: not computed ({bas.reason})")
     if report.local_roa:
         print("\nlocal ROA {x' P x <= beta} from the Jacobian enclosure (its own certificate, ball closed):")
         print(f"{'P':<46} {'verified':>8} {'beta':>12} {'box |x_i| <=':>13} {'seconds':>8}")

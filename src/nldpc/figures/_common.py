@@ -37,6 +37,7 @@ COLORS: dict[str, str] = {
     "decrease": "#a6d96a",      # V(F(x)) - V(x) < 0
     "increase": "#fdae61",      # V(F(x)) - V(x) >= 0
     "omega": "#7b3294",         # verified sublevel set Omega_c
+    "basin": "#4dac26",         # cells proven to enter Omega_c (the verified basin)
     "stabilizable": "#000000",  # boundary of the stabilizable set
     "box": "#000000",           # state box
     "field": "#9a9a9a",         # closed-loop step directions

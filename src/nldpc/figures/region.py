@@ -4,7 +4,9 @@ Linear and nonlinear runs alike: every verified sublevel set ``{V <= c}`` of the
 learned ``V``, and each quadratic comparison whose matrix the certificate records) over the state
 plane, for ``nx = 2`` the set itself, for ``nx > 2`` 2-D slices through the origin (the other
 coordinates at 0), as the paper's PVTOL figures. The exempt ball ``|x|_inf <= r`` is outlined and
-the legend says whether it was closed (convergence to the origin itself). The figure names the
+the legend says whether it was closed (convergence to the origin itself). A verified basin of the
+learned ``V``'s set (``nldpc certify --basin``: cells proven to enter it) is shaded on the state box
+(on each slice, its cells that meet the plane). The figure names the
 weights it was made from (the certificate is read only when it was made from this run's
 weights and config: :func:`~nldpc.figures.read_certificate`).
 """
@@ -18,7 +20,7 @@ from ..run.folder import made_from
 from ._common import COLORS, Plot, _pretty, batched, new_figure, read_certificate, require_matplotlib, state_labels
 from .plane import PlaneSlice, default_dims, default_plane
 
-__all__ = ["verified_sets", "verified_region", "slice_planes"]
+__all__ = ["verified_sets", "verified_region", "slice_planes", "verified_basin"]
 
 _PALETTE = (COLORS["omega"], "#1b9e77", "#d95f02", "#e7298a")
 
@@ -59,6 +61,18 @@ def verified_sets(run, cert: dict | None = None) -> list[dict]:
         out.append({"name": f"local ROA, x' P x with P: {loc.get('name', '?')}", "level": float(loc["beta"]),
                     "V": lambda x, P=P: ((x @ P) * x).sum(-1), "ball": 0.0, "closed": True})
     return out
+
+
+def verified_basin(cert: dict | None):
+    """The learned ``V``'s verified basin in a certificate (a :class:`~nldpc.certificates.basin.BasinCertificate`),
+    or ``None``."""
+    from ..certificates.basin import BasinCertificate
+
+    d = (((cert or {}).get("formal") or {}).get("learned") or {}).get("basin")
+    if not isinstance(d, dict) or not d.get("verified") or not (cert["formal"]["learned"].get("asymptotically_stable")):
+        return None
+    d = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k != "statement"}
+    return BasinCertificate(**d)
 
 
 def slice_planes(run, *, count: int = 3) -> list[PlaneSlice]:
@@ -122,8 +136,10 @@ def verified_region(run, *, ax=None, planes: list[PlaneSlice] | None = None, res
     """
     mpl = require_matplotlib()
     Line2D, Patch = mpl.lines.Line2D, mpl.patches.Patch
-    sets = verified_sets(run)
-    planes = planes or [_fit(p, sets) for p in slice_planes(run)]
+    cert = read_certificate(run)
+    sets = verified_sets(run, cert)
+    basin = verified_basin(cert)
+    planes = planes or [p if basin is not None else _fit(p, sets) for p in slice_planes(run)]
     fig, axes, owned = new_figure(ax, count=len(planes), figsize=(max(5.2 * len(planes), 7.0), 5.8))
     names, _, labels = state_labels(run)
     notes: list[str] = []
@@ -136,6 +152,14 @@ def verified_region(run, *, ax=None, planes: list[PlaneSlice] | None = None, res
     for plane, a in zip(planes, axes, strict=True):
         i, j = plane.dims
         XX, YY, X = plane.grid(resolution)
+        if basin is not None:  # drawn where Omega is not (the shades would mix)
+            inside = basin.in_cells(X).reshape(XX.shape)
+            if sets and sets[0]["name"].startswith("learned"):
+                inside &= batched(sets[0]["V"], X).reshape(XX.shape) > sets[0]["level"]
+            inside = inside.astype(float)
+            if inside.any():
+                art.setdefault("basin", []).append(
+                    a.contourf(XX, YY, inside, levels=[0.5, 1.5], colors=[COLORS["basin"]], alpha=0.3))
         for k, s in enumerate(sets):
             V = batched(s["V"], X).reshape(XX.shape)
             col = _PALETTE[k % len(_PALETTE)]
@@ -162,6 +186,10 @@ def verified_region(run, *, ax=None, planes: list[PlaneSlice] | None = None, res
         how = "ball closed: converges to 0" if s["closed"] else "ball not closed"
         handles.append(Patch(fc=_PALETTE[k % len(_PALETTE)], alpha=0.5,
                              label=f"{s['name']}: $V \\leq$ {s['level']:.4g} ({how})"))
+    if basin is not None:
+        handles.append(Patch(fc=COLORS["basin"], alpha=0.5,
+                             label=f"basin: cells proven to enter $V \\leq$ {basin.level:.4g} within "
+                                   f"{basin.steps} steps"))
     r = next((s["ball"] for s in sets if s["ball"] > 0), 0.0)
     if r > 0:
         handles.append(Line2D([], [], color="k", ls="--", lw=1.0, label=f"ball $|x|_\\infty \\leq$ {r:.3g}"))
