@@ -83,7 +83,7 @@ def _closed(c) -> str:
 
 def run_one(path: str, *, time_limit: float, box: float | None, steps: int, target: bool = False,
             only: str | None = None, ball: float | str = "auto", close_ball: bool = True,
-            figure: Path | None = None) -> list[list[str]]:
+            figure: Path | None = None, basin: bool = False) -> list[list[str]]:
     run = nldpc.load(path, trust_code=True)
     problem, policy = run.problem, run.policy
     cands = {f"learned {type(run.lyapunov).__name__}": run.lyapunov, **comparison_matrices(problem, policy)}
@@ -97,10 +97,10 @@ def run_one(path: str, *, time_limit: float, box: float | None, steps: int, targ
             level = float(_as_model(V)[0].bounds(_point(torch.tensor(
                 list(itertools.product([-box, box], repeat=problem.nx)), dtype=F64))).concretize()[1].max())
             c = verify_level(problem, policy, V, level * (1 + 1e-6), name=name, ball=ball, time_limit=time_limit,
-                             volume_samples=0, close_ball=close_ball)
+                             volume_samples=0, close_ball=close_ball, basin=basin)
         else:
             c = verify_region(problem, policy, V, name=name, ball=ball, time_limit=time_limit, volume_samples=0,
-                              close_ball=close_ball)
+                              close_ball=close_ball, basin=basin)
         sec, cpu = time.perf_counter() - t0, time.process_time() - c0
         if ball == "auto" and c.verified:
             ball = c.ball  # the comparisons use the learned V's ball, as nldpc certify does
@@ -117,6 +117,14 @@ def run_one(path: str, *, time_limit: float, box: float | None, steps: int, targ
         row.append(f"{float((inside & ok).sum()) / max(int(ok.sum()), 1):.3f} "
                    f"({int(ok.sum())} of {ok.numel()} {what} converge)")
         row.insert(5, _closed(c))
+        if basin:
+            b = c.basin
+            if b is not None and b.verified:
+                tot = inside | torch.as_tensor(b.in_cells(x0.numpy()))
+                row.append(f"{float((tot & ok).sum()) / max(int(ok.sum()), 1):.3f} ({b.steps} steps, "
+                           f"{b.seconds:.1f} s)")
+            else:
+                row.append("-")
         rows.append(row)
         certs.append(c)
     if figure is not None:
@@ -228,6 +236,8 @@ def main(argv=None) -> None:
                     "(S = {x' P x <= beta} around the origin, see run_local)")
     ap.add_argument("--local-roa", action="store_true", help="the stand-alone local region of attraction from the "
                     "Jacobian enclosure (run_local_roa); 'box inside' is then the largest b with |x_i| <= b inside")
+    ap.add_argument("--basin", action="store_true", help="also prove the basin of each verified set (cells proven "
+                    "to enter it) and add the share of the converging states in the set or its basin")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -242,9 +252,11 @@ def main(argv=None) -> None:
             continue
         rows += run_one(path, time_limit=args.time_limit, box=b, steps=args.steps, target=args.target,
                         only=args.only, ball=args.ball if args.ball == "auto" else float(args.ball),
-                        close_ball=not args.no_close_ball, figure=args.figure)
+                        close_ball=not args.no_close_ball, figure=args.figure, basin=args.basin)
     head = ["run", "V", "verified level", "ball r", "status", "ball closed", "wall s (CPU s)", "box inside",
             "evaluation box inside", "converging states of the evaluation box inside"]
+    if args.basin:
+        head.append("with the basin: converging states inside (its steps, s)")
     note = ("Levels are proven (sound bound propagation through the traced plant step); 'ball closed': "
             "convergence to the origin itself proven by the Jacobian enclosure near 0 (else only to the "
             "smallest sublevel set containing the ball). The evaluation box is |x_i| <= evaluation.boxes[-1], "

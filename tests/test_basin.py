@@ -170,7 +170,7 @@ def test_certify_basin_end_to_end_is_printed_recorded_and_drawn(tmp_path, capsys
                  "none", "--max-cells", "200000", "--basin", "--basin-raster", "128", "--quiet"])
     assert code == 0
     out = capsys.readouterr().out
-    assert "Basin VERIFIED" in out and "\nbasin: " in out
+    assert "Basin VERIFIED" in out and "\nbasin of learned QuadraticLyapunov's set: " in out
     learned = json.loads((run_dir / "certificate.json").read_text())["formal"]["learned"]
     assert learned["asymptotically_stable"] and learned["basin"]["verified"]
     run = nldpc.load(run_dir)
@@ -196,3 +196,27 @@ def test_certify_basin_end_to_end_is_printed_recorded_and_drawn(tmp_path, capsys
     assert plot.artists.get("basin") and any("basin" in t.get_text() for t in plot.artists["legend"].get_texts())
     with pytest.raises(SystemExit):
         main(["certify", str(run_dir), "--basin-raster", "0"])
+
+
+def test_a_learned_v_that_anchors_nothing_falls_back_to_a_verified_quadratic_set(tmp_path):
+    """The tiny ICNN run's ``V`` fails its ball image; the basin is anchored on the DARE quadratic's set
+    (verified, ball closed), named as such, recorded, drawn, and its cells hold in simulation."""
+    from conftest import tiny_config_dict
+    from nldpc.certificates import certify_run
+    from nldpc.figures.region import verified_basin
+
+    run = nldpc.train_run(nldpc.config_from_dict(tiny_config_dict()), tmp_path / "run", progress=False)
+    rep = certify_run(run, basin=True, ball=0.1, max_cells=5000, time_limit=None, compare_time_limit=None,
+                      compare=False, statistical=False, falsify=False, basin_raster=128)
+    assert not rep.region.asymptotically_stable and not rep.region.basin.verified
+    anchor, b = rep.basin()
+    assert anchor is rep.basin_anchor and anchor.lyapunov == "quadratic (LQR / DARE)"
+    assert anchor.asymptotically_stable and b.verified and b.cell_fraction > 0.05
+    assert "anchored instead on the verified set of quadratic (LQR / DARE)" in rep.statement()
+    cert = json.loads((tmp_path / "run" / "certificate.json").read_text())
+    assert verified_basin(cert).mask == b.mask
+    P = torch.as_tensor(np.asarray(anchor.matrix), dtype=F64)
+    x = (torch.rand(40_000, 2, generator=torch.Generator().manual_seed(9), dtype=F64) * 2 - 1) * 10
+    x = x[torch.as_tensor(b.in_cells(x.numpy()))]
+    ok, entered = _simulate(run.problem, copy.deepcopy(run.policy), P.numpy(), anchor.level, x, b.steps)
+    assert x.shape[0] > 1000 and bool(ok.all()) and bool(entered.all())

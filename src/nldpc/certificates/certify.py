@@ -22,6 +22,7 @@ from ..nn.lyapunov import QuadraticLyapunov
 from ..rollout import closed_loop_jacobian
 from ..run.folder import TrainedRun, load, made_from, versions, write_json
 from .ball import suggest_ball
+from .basin import BasinCertificate
 from .bounds import up
 from .local_roa import LocalROA, local_roa_candidates
 from .networks import QuadraticModel, UnsupportedModelError, lyapunov_model, vertex_upper
@@ -40,6 +41,11 @@ class CertificateReport:
     does not support), ``None`` when it ran or was not requested; ``certificate.json`` then records
     ``"formal": {"available": false, "reason": ...}`` and the statement says so.
 
+    ``basin_anchor``: with ``basin`` and a learned ``V`` whose set is not verified with its ball
+    closed, the first quadratic comparison (LQR / DARE, then the closed-loop Lyapunov ``P``) verified
+    with its ball closed, and the basin of its set (``formal.basin_anchor``); ``None`` otherwise.
+    :meth:`basin` is the basin of whichever set it was proven for.
+
     ``local_roa``: for a nonlinear plant, the stand-alone local regions of attraction
     ``{x' P x <= beta}`` (:mod:`~nldpc.certificates.local_roa`), one per ``P`` tried, largest verified
     volume first; recorded under ``formal.local_roa``. They are their own certificates (with the
@@ -52,6 +58,14 @@ class CertificateReport:
     comparison: tuple[RegionCertificate, ...]
     formal_unavailable: str | None = None
     local_roa: tuple[LocalROA, ...] = ()
+    basin_anchor: RegionCertificate | None = None
+
+    def basin(self) -> tuple[RegionCertificate | None, BasinCertificate | None]:
+        """``(the verified set, its verified basin)``: the learned ``V``'s, else the anchor's, else ``(None, None)``."""
+        for c in (self.region, self.basin_anchor):
+            if c is not None and c.basin is not None and c.basin.verified:
+                return c, c.basin
+        return None, None
 
     def table(self) -> list[dict]:
         """One row per ``V``: level, estimated volume fraction, status and time."""
@@ -81,6 +95,10 @@ class CertificateReport:
                 parts.append(f"Omega contains the box |x_i| <= {b:.6g} (clipped to the state box): V is convex, so "
                              f"its maximum over the box is at a vertex, and every vertex has V <= "
                              f"{self.region.level:.6g} by the verifier's sound bounds.")
+            if self.basin_anchor is not None:
+                parts.append(f"The learned V's set does not anchor a basin (its ball is not closed or it is not "
+                             f"verified); anchored instead on the verified set of {self.basin_anchor.lyapunov}: "
+                             + self.basin_anchor.statement())
             best = next((r for r in self.local_roa if r.verified), None)
             if best is not None:
                 parts.append(best.statement())
@@ -112,6 +130,7 @@ class CertificateReport:
             return None if self.formal_unavailable is None else {
                 "available": False, "reason": self.formal_unavailable}
         return {"available": True, "learned": self.region.to_dict(),
+                "basin_anchor": None if self.basin_anchor is None else self.basin_anchor.to_dict(),
                 "comparison": [c.to_dict() for c in self.comparison],
                 "table": self.table(), "local_roa": [r.to_dict() for r in self.local_roa],
                 "balls_closed_by_local_roa": self.balls_closed_by_local_roa()}
@@ -243,7 +262,9 @@ def certify_run(
     basin, basin_raster : keyword-only
         Also prove the cells of the state box that the closed loop brings into the learned ``V``'s
         verified set (``basin`` of :func:`~nldpc.certificates.verify_region`): the verified part of
-        the region of attraction beyond one sublevel set. Off by default.
+        the region of attraction beyond one sublevel set. When the learned ``V``'s set is not
+        verified with its ball closed, the basin is anchored on the first quadratic comparison that
+        is (``compare_time_limit`` each; recorded as ``basin_anchor``). Off by default.
 
     When the formal part cannot run (:class:`~nldpc.certificates.UnsupportedModelError`, e.g. a
     nonlinear plant), the statistical part is still computed and written, and the formal part is
@@ -314,6 +335,16 @@ def certify_run(
                     say(f"formal: {name} ({_limit(compare_time_limit)})")
                     comp.append(follow(name, compare_time_limit, V=P, ball=region.ball, margin=margin, rtol=rtol,
                                        seed=seed, close_ball=False, threads=threads))
+    anchor = None
+    if formal and basin and region is not None and not region.asymptotically_stable:
+        with ray_session(ray, workers):
+            for name, P in list(comparison_matrices(problem, policy).items())[:2]:
+                say(f"formal: basin anchored on {name} ({_limit(compare_time_limit)})")
+                cand = follow(name, compare_time_limit, V=P, ball="auto", margin=margin, rtol=rtol, seed=seed,
+                              threads=threads, basin=True, basin_raster=basin_raster)
+                if cand.asymptotically_stable:
+                    anchor = cand
+                    break
     rois: tuple[LocalROA, ...] = ()
     if region is not None and local_roa:
         mats = {f"learned {type(V).__name__}": QuadraticModel.from_module(V).P.numpy()} \
@@ -335,7 +366,7 @@ def certify_run(
                                        distribution=distribution, level=level, seed=seed,
                                        ball=params["ball"], device=device)
         params["ball"] = stat.ball
-    report = CertificateReport(params, stat, region, tuple(comp), unavailable, rois)
+    report = CertificateReport(params, stat, region, tuple(comp), unavailable, rois, anchor)
     if write and run.run_dir is not None:
         write_json(Path(run.run_dir) / "certificate.json", {"made_from": made_from(run.info), **report.to_dict()})
     return report

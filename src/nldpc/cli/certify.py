@@ -132,14 +132,13 @@ def run(args: argparse.Namespace) -> int:
             low = "yes" if r["verified"] and r["is_lower_bound"] else "-"
             print(f"{r['V']:<46} {r['verified']!s:>8} {r['level']:>12.6g} {low:>11} {r['volume_fraction']:>14.4g} "
                   f"{r['status']:>16} {r['seconds']:>8.1f}")
-    bas = report.region.basin if report.region is not None else None
+    anchor, bas = report.basin()
     if bas is not None:
-        if bas.verified:
-            print(f"\nbasin: {bas.proven_cells} cells proven to enter Omega within {bas.steps} steps, "
-                  f"{bas.cell_fraction:.4g} of the state box (exact); with Omega about {bas.volume_fraction:.4g} "
-                  f"(estimate); {bas.bounded_cells} cells bounded in {bas.seconds:.1f} s ({bas.stop})")
-        else:
-            print(f"\nbasin: not computed ({bas.reason})")
+        print(f"\nbasin of {anchor.lyapunov}'s set: {bas.proven_cells} cells proven to enter it within {bas.steps} "
+              f"steps, {bas.cell_fraction:.4g} of the state box (exact); with the set about {bas.volume_fraction:.4g} "
+              f"(estimate); {bas.bounded_cells} cells bounded in {bas.seconds:.1f} s ({bas.stop})")
+    elif report.region is not None and report.region.basin is not None:
+        print(f"\nbasin: not computed ({report.region.basin.reason}; no quadratic comparison anchored one)")
     if report.local_roa:
         print("\nlocal ROA {x' P x <= beta} from the Jacobian enclosure (its own certificate, ball closed):")
         print(f"{'P':<46} {'verified':>8} {'beta':>12} {'box |x_i| <=':>13} {'seconds':>8}")

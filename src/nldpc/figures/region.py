@@ -64,15 +64,18 @@ def verified_sets(run, cert: dict | None = None) -> list[dict]:
 
 
 def verified_basin(cert: dict | None):
-    """The learned ``V``'s verified basin in a certificate (a :class:`~nldpc.certificates.basin.BasinCertificate`),
-    or ``None``."""
+    """The verified basin in a certificate (a :class:`~nldpc.certificates.basin.BasinCertificate`): of the
+    learned ``V``'s set, else of the quadratic set that anchored it (``formal.basin_anchor``), else ``None``."""
     from ..certificates.basin import BasinCertificate
 
-    d = (((cert or {}).get("formal") or {}).get("learned") or {}).get("basin")
-    if not isinstance(d, dict) or not d.get("verified") or not (cert["formal"]["learned"].get("asymptotically_stable")):
-        return None
-    d = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k != "statement"}
-    return BasinCertificate(**d)
+    formal = (cert or {}).get("formal") or {}
+    for key in ("learned", "basin_anchor"):
+        region = formal.get(key)
+        d = region.get("basin") if isinstance(region, dict) else None
+        if isinstance(d, dict) and d.get("verified") and region.get("asymptotically_stable"):
+            return BasinCertificate(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()
+                                       if k != "statement"})
+    return None
 
 
 def slice_planes(run, *, count: int = 3) -> list[PlaneSlice]:
