@@ -220,3 +220,17 @@ def test_a_learned_v_that_anchors_nothing_falls_back_to_a_verified_quadratic_set
     x = x[torch.as_tensor(b.in_cells(x.numpy()))]
     ok, entered = _simulate(run.problem, copy.deepcopy(run.policy), P.numpy(), anchor.level, x, b.steps)
     assert x.shape[0] > 1000 and bool(ok.all()) and bool(entered.all())
+
+
+def test_a_basin_stopped_by_its_cell_or_time_limit_proves_a_subset(di_basin):
+    from nldpc.certificates.basin import basin_cells
+    from nldpc.certificates.networks import QuadraticModel, closed_loop_model
+
+    prob, pol, P, cert = di_basin
+    cl, Vm = closed_loop_model(prob.plant, pol), QuadraticModel.from_matrix(P)
+    lo, hi = prob.state_set.lower.double(), prob.state_set.upper.double()
+    full = cert.basin.raster_mask()
+    for kw, stop in (({"max_cells": 3000}, "cell_limit"), ({"time_limit": 1e-9}, "time_limit")):
+        r = basin_cells(cl, Vm, cert.level, lo, hi, raster=256, horizon=8, chunk=256, **kw)
+        assert r["stop"] == stop and 0 < r["bounded"] < cert.basin.bounded_cells
+        assert not (r["mask"] & ~full).any() and r["mask"].sum() < full.sum()

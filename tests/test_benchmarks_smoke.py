@@ -1,11 +1,11 @@
 """Every benchmark script runs end to end on a tiny size (no timing is asserted).
 
-``benchmarks/evaluate_pvtol.py`` (trains the PVTOL configs), ``benchmarks/verify_roa.py`` and
+``benchmarks/evaluate_pvtol.py`` (trains the PVTOL configs),
 ``benchmarks/verify_nonlinear.py``, ``benchmarks/cegis.py``, ``benchmarks/split_rule.py``,
 ``benchmarks/pvtol_diagnosis.py`` and ``benchmarks/pvtol_retrain.py`` (need trained runs) have no tiny size
-and are left out; ``benchmarks/verify_family.py``, ``benchmarks/ball_closure.py`` and
-``benchmarks/v_phase_step.py`` run on a tiny run trained here, ``benchmarks/time_to_verified.py`` on a
-tiny config.
+and are left out; ``benchmarks/verify_family.py``, ``benchmarks/ball_closure.py``,
+``benchmarks/v_phase_step.py`` and ``benchmarks/verify_roa.py --basin`` run on a tiny run trained here,
+``benchmarks/time_to_verified.py`` on a tiny config.
 
 NeuroMANCER itself runs only where its benchmark venv exists (``.bench-venvs/neuromancer``,
 created by ``benchmarks/training_vs_neuromancer.py``; its import alone takes 30-60 s); the
@@ -266,3 +266,18 @@ def test_ball_closure_on_a_tiny_run(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     text = out.read_text()
     assert "| V itself (close_with_own_quadratic) | 0.2 |" in text and "| linear piece's Lyapunov P" in text
+
+
+def test_verify_roa_with_the_basin_on_a_tiny_run(tmp_path):
+    import nldpc
+    from conftest import tiny_config_dict
+
+    cfg = nldpc.config_from_dict(tiny_config_dict(lyapunov={"type": "quadratic"}))
+    nldpc.train_run(cfg, tmp_path / "run", progress=False)
+    out = tmp_path / "roa.md"
+    proc = subprocess.run([sys.executable, str(BENCH / "verify_roa.py"), "--run", str(tmp_path / "run"),
+                           "--time-limit", "20", "--compare-time-limit", "10", "--samples", "300", "--threads", "1",
+                           "--basin", "--out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    text = out.read_text()
+    assert "with the basin: of stabilizable" in text and "the basin's ceiling" in text

@@ -151,19 +151,22 @@ def _edges(lo: torch.Tensor, hi: torch.Tensor, R: int) -> list[torch.Tensor]:
 
 
 def _bound(cl, Vm, blo: torch.Tensor, bhi: torch.Tensor, *, level: float, horizon: int, input_box, state_box,
-           chunk: int) -> dict[str, torch.Tensor]:
+           chunk: int, deadline: float | None = None) -> dict[str, torch.Tensor]:
     """Sound bounds of ``horizon`` closed-loop steps from the cells ``blo <= x <= bhi`` (shape ``(m, n)``).
 
     Returns ``inside`` (``V <= level`` on the whole cell), ``enters`` (for some ``j <= horizon``,
     ``V(x_j) <= level`` on the whole cell, with the constraints proven before), and for each
     ``j = 1 .. horizon`` (second axis) ``valid`` (the inputs ``u_0 .. u_{j-1}`` and the states
     ``x_1 .. x_{j-1}`` proven inside their boxes) and the box ``F_lo <= x_j <= F_hi``. The steps
-    compose the bounds symbolically in the cell's variable.
+    compose the bounds symbolically in the cell's variable. Past ``deadline`` (``time.perf_counter``)
+    it stops between chunks: the results then cover the first cells only.
     """
     keys = ("inside", "enters", "valid", "F_lo", "F_hi")
     xmin, xmax = state_box
     parts: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
     for s in range(0, blo.shape[0], chunk):
+        if deadline is not None and s > 0 and time.perf_counter() > deadline:
+            break
         a, b = blo[s:s + chunk], bhi[s:s + chunk]
         centre = 0.5 * (a + b)
         xb = LinBounds.cells(centre, up(torch.maximum(b - centre, centre - a)))
@@ -307,16 +310,21 @@ def basin_cells(cl, Vm, level: float, lower: torch.Tensor, upper: torch.Tensor, 
     bounded, proven, steps, stop = 0, 0, 0, "fixed_point"
     new = grid * size
     while True:
-        if time_limit is not None and time.perf_counter() - t0 > time_limit:
+        if bounded and time_limit is not None and time.perf_counter() - t0 > time_limit:
             stop = "time_limit"
             break
-        if bounded + new.shape[0] > max_cells:
-            stop = "cell_limit"
-            break
+        if bounded + new.shape[0] > max_cells:  # the first cells only, then stop
+            stop, new = "cell_limit", new[:max_cells - bounded]
+            if new.shape[0] == 0:
+                break
         blo = torch.stack([edges[d][new[:, d]] for d in range(n)], 1)
         bhi = torch.stack([edges[d][new[:, d] + size] for d in range(n)], 1)
         b = _bound(cl, Vm, blo, bhi, level=level, horizon=horizon, input_box=input_box,
-                   state_box=state_box or (lower, upper), chunk=chunk)
+                   state_box=state_box or (lower, upper), chunk=chunk,
+                   deadline=None if time_limit is None else t0 + time_limit)
+        if b["inside"].shape[0] < new.shape[0]:  # the deadline passed: the bounded cells only
+            stop = "time_limit"
+            new, blo, bhi = new[:b["inside"].shape[0]], blo[:b["inside"].shape[0]], bhi[:b["inside"].shape[0]]
         bounded += new.shape[0]
         first = b["inside"] | b["enters"]
         R.mark(new[first], size)
@@ -328,7 +336,7 @@ def basin_cells(cl, Vm, level: float, lower: torch.Tensor, upper: torch.Tensor, 
         rounds = _fixed_point(R, pending)
         proven += rounds[1]
         steps += horizon * rounds[0]
-        if size == 1:
+        if size == 1 or stop != "fixed_point":
             break
         last = pending[-1]
         split = _converging(simulate, last["centre"]) if last["ilo"].shape[0] else torch.zeros(0, dtype=torch.bool)
