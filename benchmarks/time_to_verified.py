@@ -8,8 +8,9 @@ is closed, and the verified set as a fraction of the state box and of its stabil
 (uniform samples, one QP per sample: some admissible input sequence brings the state to the
 origin within 50 steps inside the box; linear plants only). With ``--basin`` the certificate also
 proves the basin (``certify_run(basin=True)``: cells proven to enter the verified set) and the
-table adds the share of the stabilizable samples in the verified set or the basin and the basin's
-seconds (part of certify's). With ``[cegis]`` enabled its rounds run
+table adds the share of the stabilizable samples in the verified set or the basin (of the learned
+``V``'s set, else of the quadratic one that anchored it), the basin's seconds (part of certify's)
+and which set it is of. With ``[cegis]`` enabled its rounds run
 after ``train_run`` (as ``nldpc train`` runs them) and count as training. Levels are proven, fractions are
 sampled estimates, times are wall clock on one thread.
 
@@ -64,19 +65,28 @@ def one_seed(cfg, seed: int, run_dir: Path, *, x: np.ndarray, feasible, time_lim
            "level": c.level if c is not None else 0.0, "status": c.status if c is not None else "-",
            "closed": bool(c is not None and c.asymptotically_stable), "ball": c.ball if c is not None else 0.0,
            "box": float("nan"), "stab": float("nan"), "basin_stab": float("nan"), "basin_s": float("nan"),
-           "basin_steps": "-"}
+           "basin_steps": "-", "anchor": "-"}
     if row["verified"]:
-        with torch.no_grad():
-            v = run.lyapunov.double().eval()(torch.as_tensor(x, dtype=torch.float64)).numpy()
-        inside = v <= c.level
+        inside = _inside(run.lyapunov, c.level, x)
         row["box"] = float(inside.mean())
         if feasible is not None and feasible.any():
             row["stab"] = float((inside & feasible).sum() / feasible.sum())
-        if c.basin is not None and c.basin.verified:
-            row["basin_s"], row["basin_steps"] = c.basin.seconds, c.basin.steps
-            if feasible is not None and feasible.any():
-                row["basin_stab"] = float(((inside | c.basin.in_cells(x)) & feasible).sum() / feasible.sum())
+    anchor, b = rep.basin()  # the learned V's set, else the quadratic one that anchored the basin
+    if b is not None:
+        row["basin_s"], row["basin_steps"] = b.seconds, b.steps
+        row["anchor"] = "learned" if anchor is c else anchor.lyapunov
+        if feasible is not None and feasible.any():
+            V = run.lyapunov if anchor is c else np.asarray(anchor.matrix)
+            tot = _inside(V, anchor.level, x) | b.in_cells(x)
+            row["basin_stab"] = float((tot & feasible).sum() / feasible.sum())
     return row
+
+
+def _inside(V, level: float, x: np.ndarray) -> np.ndarray:
+    if isinstance(V, np.ndarray):
+        return np.einsum("ki,ij,kj->k", x, V, x) <= level
+    with torch.no_grad():
+        return V.double().eval()(torch.as_tensor(x, dtype=torch.float64)).numpy() <= level
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,13 +120,14 @@ def main(argv: list[str] | None = None) -> int:
                                + f"; the stabilizable part is {stab} of the state box ({args.samples} samples).")
     cols = ["seed", "train s (V phase)", "CEGIS rounds (s)", "certify s", "total s", "verified", "level c", "ball r",
             "ball closed", "status", "of the box", "of the stabilizable set"]
-    extra = ["with the basin: of the stabilizable set", "basin s", "basin steps"] if args.basin else []
+    extra = ["with the basin: of the stabilizable set", "basin s", "basin steps", "basin of"] if args.basin else []
     text += _bench.table(
         cols + extra,
         [[r["seed"], f"{r['train']:.1f} ({r['v_phase']:.1f})", r["cegis"], f"{r['certify']:.1f}", f"{r['total']:.1f}",
           r["verified"], f"{r['level']:.6g}", f"{r['ball']:.3g}", "yes" if r["closed"] else "no", r["status"],
           f"{r['box']:.4f}", f"{r['stab']:.4f}"]
-         + ([f"{r['basin_stab']:.4f}", f"{r['basin_s']:.1f}", r["basin_steps"]] if args.basin else []) for r in rows])
+         + ([f"{r['basin_stab']:.4f}", f"{r['basin_s']:.1f}", r["basin_steps"], r["anchor"]] if args.basin else [])
+         for r in rows])
     tot = [r["total"] for r in rows]
     text += (f"\nTotal time: median {np.median(tot):.1f} s, max {max(tot):.1f} s; verified with the ball "
              f"closed: {sum(r['verified'] and r['closed'] for r in rows)} of {len(rows)}.\n")

@@ -81,6 +81,28 @@ def test_the_basin_is_no_larger_than_the_states_the_closed_loop_brings_home(di_b
     assert not cert.basin.in_cells(x[failing].numpy()).any()
 
 
+def test_states_beyond_a_destabilizing_kink_are_never_in_the_basin():
+    """``sat(K x + 3 relu(x_1 - 1))``: LQR near the origin, pushed away beyond ``x_1 = 1``; Omega is the
+    same as LQR's, but most states of the box now fail, and none of them lies in a proven cell."""
+    K, P = lqr()
+    prob = problem(DI_A, DI_B)
+    pol = linear_policy(DI_A, DI_B, K, residual=1.0, layers=1, width=1)
+    with torch.no_grad():
+        pol.net[0].weight.copy_(torch.tensor([[1.0, 0.0]]))
+        pol.net[0].bias.fill_(-1.0)
+        pol.net[-1].weight.fill_(3.0)
+        pol.net[-1].bias.zero_()
+    cert = verify_region(prob, pol.eval(), P, ball=0.5, time_limit=None, max_cells=400_000, basin=True,
+                         basin_raster=256, volume_samples=0)
+    assert cert.asymptotically_stable and cert.basin.verified and cert.basin.cell_fraction > 0.03
+    x = (torch.rand(30_000, 2, generator=torch.Generator().manual_seed(6), dtype=F64) * 2 - 1) * 10
+    ok, entered = _simulate(prob, pol, P, cert.level, x, 300)
+    home = ok & entered
+    assert float(home.double().mean()) < 0.1
+    assert not cert.basin.in_cells(x[~home].numpy()).any()
+    assert cert.basin.in_cells(x[home].numpy()).mean() > 0.5
+
+
 def test_the_basin_of_a_traced_nonlinear_plant_holds_on_samples():
     """The pendulum of ``examples/pendulum.py`` (its step traced): the same claims, simulated."""
     plant, pol, A, B = _pendulum_loop()
