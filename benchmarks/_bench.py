@@ -56,6 +56,10 @@ def code_version() -> str:
     return f"commit {head}" + (" with uncommitted changes" if dirty else "")
 
 
+#: The code the script runs: the tree when it started (its modules are imported then), not when it writes.
+STARTED = code_version()
+
+
 def command(argv: Sequence[str] | None = None) -> str:
     """The command line that is running, relative to the repository root where possible."""
     exe = Path(sys.executable)
@@ -70,8 +74,10 @@ def command(argv: Sequence[str] | None = None) -> str:
 
 def header(title: str, argv: Sequence[str] | None, *, extra_versions: Sequence[str] = (), notes: str = "") -> str:
     """Markdown section header: title, command, machine, versions, and the shared-machine note."""
+    now = code_version()
+    code = STARTED if now == STARTED else f"{STARTED} when it started (the tree was at {now} when it wrote this)"
     lines = [f"## {title}", "", f"Command: `{command(argv)}`", "", f"Machine: {machine()}", "",
-             f"Versions: {versions(*extra_versions)}; code: {code_version()}", "",
+             f"Versions: {versions(*extra_versions)}; code: {code}", "",
              f"Date: {time.strftime('%Y-%m-%d %H:%M %Z')}. {SHARED_NOTE}"]
     if notes:
         lines += ["", notes]
