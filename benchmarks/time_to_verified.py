@@ -54,7 +54,7 @@ def one_seed(cfg, seed: int, run_dir: Path, *, x: np.ndarray, feasible, time_lim
     train_s = time.perf_counter() - t0
     t1 = time.perf_counter()
     rep = certify_run(run, compare=False, statistical=False, time_limit=time_limit, threads=1, write=True,
-                      basin=basin)
+                      basin=True if basin else None)  # None: the config's certify.basin
     cert_s = time.perf_counter() - t1
     c = rep.region
     info = run.info["training"]
@@ -98,7 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", required=True, help="folder for the run folders (one per seed)")
     ap.add_argument("--time-limit", type=float, default=90.0, help="certify's time limit for the learned V")
     ap.add_argument("--samples", type=int, default=6000, help="uniform samples for the area estimates")
-    ap.add_argument("--basin", action="store_true", help="also prove the basin of the verified set")
+    ap.add_argument("--basin", action="store_true", help="also prove the basin of the verified set (without it: "
+                    "as the config's certify.basin says; the basin columns need the flag)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)

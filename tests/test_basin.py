@@ -256,3 +256,23 @@ def test_a_basin_stopped_by_its_cell_or_time_limit_proves_a_subset(di_basin):
         r = basin_cells(cl, Vm, cert.level, lo, hi, raster=256, horizon=8, chunk=256, **kw)
         assert r["stop"] == stop and 0 < r["bounded"] < cert.basin.bounded_cells
         assert not (r["mask"] & ~full).any() and r["mask"].sum() < full.sum()
+
+
+def test_the_config_turns_the_basin_on_and_the_command_line_overrides_it(tmp_path, capsys):
+    from conftest import tiny_config_dict
+    from nldpc.certificates import certify_run
+    from nldpc.cli import main
+
+    cfg = nldpc.config_from_dict(tiny_config_dict(lyapunov={"type": "quadratic"}, certify={"basin": True}))
+    run = nldpc.train_run(cfg, tmp_path / "run", progress=False)
+    assert "[certify]\nbasin = true" in (tmp_path / "run" / "config.toml").read_text()
+    kw = {"ball": 0.05, "max_cells": 100_000, "time_limit": None, "compare": False, "statistical": False,
+          "falsify": False, "basin_raster": 64, "write": False}
+    assert certify_run(run, **kw).region.basin.verified
+    assert certify_run(run, basin=False, **kw).region.basin is None
+    args = ["--threads", "1", "certify", str(tmp_path / "run"), "--no-statistical", "--no-compare", "--quiet",
+            "--time-limit", "none", "--max-cells", "100000", "--ball", "0.05", "--basin-raster", "64"]
+    assert main([*args, "--no-basin"]) == 0 and "Basin VERIFIED" not in capsys.readouterr().out
+    assert main(args) == 0 and "Basin VERIFIED" in capsys.readouterr().out
+    with pytest.raises(nldpc.ConfigError, match="certify.basin: expected true or false"):
+        nldpc.config_from_dict(tiny_config_dict(certify={"basin": 1}))

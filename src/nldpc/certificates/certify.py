@@ -206,7 +206,7 @@ def certify_run(
     ray: str | None = None,
     target_level: float | None = None,
     target_box: float | None = None,
-    basin: bool = False,
+    basin: bool | None = None,
     basin_raster: int | None = None,
 ) -> CertificateReport:
     """Compute both certificates of a run folder and write ``RUN_DIR/certificate.json``.
@@ -264,7 +264,8 @@ def certify_run(
         verified set (``basin`` of :func:`~nldpc.certificates.verify_region`): the verified part of
         the region of attraction beyond one sublevel set. When the learned ``V``'s set is not
         verified with its ball closed, the basin is anchored on the first quadratic comparison that
-        is (``compare_time_limit`` each; recorded as ``basin_anchor``). Off by default.
+        is (``compare_time_limit`` each; recorded as ``basin_anchor``). ``None`` (default): the run
+        config's ``certify.basin`` (off unless the config turns it on).
 
     When the formal part cannot run (:class:`~nldpc.certificates.UnsupportedModelError`, e.g. a
     nonlinear plant), the statistical part is still computed and written, and the formal part is
@@ -284,6 +285,8 @@ def certify_run(
         raise ValueError(f"max_cells: expected an integer >= 1, got {max_cells!r}")
     check_workers(workers, ray)
     target = _target(run, target_level, target_box)
+    if basin is None:
+        basin = bool(run.config.certify.basin)
     say = progress or (lambda s: None)
 
     def tick(sec, proven, refuted, open_cells, cells):

@@ -87,9 +87,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the verifier's workers as Ray actors: 'auto' (the default with no ADDRESS: a "
                              "running cluster, else a local one), 'local' (a new local cluster with --workers CPUs) "
                              "or a cluster address; needs pip install 'nldpc[ray]'")
-    parser.add_argument("--basin", action="store_true",
+    parser.add_argument("--basin", action=argparse.BooleanOptionalAction, default=None,
                         help="also prove the cells of the state box that the closed loop brings into the verified "
-                             "set (the verified region of attraction beyond one sublevel set of V)")
+                             "set (the verified region of attraction beyond one sublevel set of V); default: the "
+                             "run config's certify.basin")
     parser.add_argument("--basin-raster", type=positive_int, default=None, metavar="N",
                         help="cells per dimension of the basin's finest grid (default: 2^20 cells in all)")
     add_trust_argument(parser)

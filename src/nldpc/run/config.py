@@ -333,6 +333,18 @@ class CegisConfig:
 
 
 @dataclass(frozen=True)
+class CertifyConfig:
+    """Defaults of ``nldpc certify`` (and of ``nldpc run``'s certify step) for this run.
+
+    ``basin``: also prove the verified basin, the cells of the state box that the closed loop
+    brings into the verified set (:mod:`nldpc.certificates.basin`; ``--basin`` / ``--no-basin``
+    override it).
+    """
+
+    basin: bool = False
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """A whole experiment: one TOML file.
 
@@ -356,6 +368,7 @@ class ExperimentConfig:
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     cegis: CegisConfig = field(default_factory=CegisConfig)
+    certify: CertifyConfig = field(default_factory=CertifyConfig)
     given: frozenset[str] | None = field(default=None, compare=False, repr=False, metadata={"internal": True})
 
     def __post_init__(self) -> None:
