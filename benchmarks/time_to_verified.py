@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 import time
 from pathlib import Path
@@ -43,8 +44,8 @@ from nldpc.certificates.cegis import cegis_run  # noqa: E402
 from nldpc.run.config import with_overrides  # noqa: E402
 
 
-def one_seed(cfg, seed: int, run_dir: Path, *, x: np.ndarray, feasible, time_limit: float, basin: bool = False
-             ) -> dict:
+def one_seed(cfg, seed: int, run_dir: Path, *, x: np.ndarray, feasible, time_limit: float | None,
+             basin: bool = False) -> dict:
     """Train and certify one seed; the row of the table."""
     cfg = dataclasses.replace(cfg, seed=seed)
     t0 = time.perf_counter()
@@ -96,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=None, metavar="SECTION.KEY=VALUE",
                     help="override a config key (repeatable; values parsed as TOML)")
     ap.add_argument("--runs", required=True, help="folder for the run folders (one per seed)")
-    ap.add_argument("--time-limit", type=float, default=90.0, help="certify's time limit for the learned V")
+    ap.add_argument("--time-limit", type=float, default=None,
+                    help="certify's time limit for the learned V (default: the config's certify.time_limit)")
     ap.add_argument("--samples", type=int, default=6000, help="uniform samples for the area estimates")
     ap.add_argument("--basin", action="store_true", help="also prove the basin of the verified set (without it: "
                     "as the config's certify.basin says; the basin columns need the flag)")
@@ -108,10 +110,12 @@ def main(argv: list[str] | None = None) -> int:
         cfg = with_overrides(cfg, **parse_sets(args.set))
     # the state box is the config's, whatever the seed
     x, feasible, _ = stabilizable_samples(nldpc.build_problem(cfg), args.samples, seed=7)
+    limit = cfg.certify.time_limit if args.time_limit is None else args.time_limit
+    limit = None if math.isinf(limit) else limit
     rows = []
     for seed in args.seeds:
         run_dir = Path(args.runs) / f"seed{seed}"
-        r = one_seed(cfg, seed, run_dir, x=x, feasible=feasible, time_limit=args.time_limit, basin=args.basin)
+        r = one_seed(cfg, seed, run_dir, x=x, feasible=feasible, time_limit=limit, basin=args.basin)
         print(f"seed {seed}: {r}", file=sys.stderr)
         rows.append(r)
     stab = "n/a" if feasible is None else f"{feasible.mean():.4f}"

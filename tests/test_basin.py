@@ -258,12 +258,13 @@ def test_a_basin_stopped_by_its_cell_or_time_limit_proves_a_subset(di_basin):
         assert not (r["mask"] & ~full).any() and r["mask"].sum() < full.sum()
 
 
-def test_the_config_turns_the_basin_on_and_the_command_line_overrides_it(tmp_path, capsys):
+def test_the_config_sets_certify_defaults_and_the_command_line_overrides_them(tmp_path, capsys):
     from conftest import tiny_config_dict
     from nldpc.certificates import certify_run
     from nldpc.cli import main
 
-    cfg = nldpc.config_from_dict(tiny_config_dict(lyapunov={"type": "quadratic"}, certify={"basin": True}))
+    cfg = nldpc.config_from_dict(tiny_config_dict(lyapunov={"type": "quadratic"},
+                                                  certify={"basin": True, "falsify": False, "time_limit": 7.0}))
     run = nldpc.train_run(cfg, tmp_path / "run", progress=False)
     assert "[certify]\nbasin = true" in (tmp_path / "run" / "config.toml").read_text()
     kw = {"ball": 0.05, "max_cells": 100_000, "time_limit": None, "compare": False, "statistical": False,
@@ -274,5 +275,12 @@ def test_the_config_turns_the_basin_on_and_the_command_line_overrides_it(tmp_pat
             "--time-limit", "none", "--max-cells", "100000", "--ball", "0.05", "--basin-raster", "64"]
     assert main([*args, "--no-basin"]) == 0 and "Basin VERIFIED" not in capsys.readouterr().out
     assert main(args) == 0 and "Basin VERIFIED" in capsys.readouterr().out
+    del args[args.index("--time-limit"):args.index("--time-limit") + 2]  # the config's 7 s and no falsifier
+    assert main(args) == 0
+    params = json.loads((tmp_path / "run" / "certificate.json").read_text())["parameters"]
+    assert params["time_limit"] == 7.0 and params["falsify"] is False and params["basin"] is True
+    assert main([*args, "--time-limit", "3", "--falsify"]) == 0
+    params = json.loads((tmp_path / "run" / "certificate.json").read_text())["parameters"]
+    assert params["time_limit"] == 3.0 and params["falsify"] is True
     with pytest.raises(nldpc.ConfigError, match="certify.basin: expected true or false"):
         nldpc.config_from_dict(tiny_config_dict(certify={"basin": 1}))

@@ -200,7 +200,7 @@ def certify_run(
     search_progress=None,
     threads: int | None = 1,
     device: str | None = None,
-    falsify: bool = True,
+    falsify: bool | None = None,
     local_roa: bool = True,
     workers: int = 1,
     ray: str | None = None,
@@ -244,6 +244,7 @@ def certify_run(
         Run the falsifier (projected gradient ascent) on the learned ``V`` before its branch and
         bound (``falsify`` of :func:`~nldpc.certificates.verify_region`): a cheap refutation whose
         confirmed counterexamples keep the search off the refuted levels. It never proves anything.
+        ``None`` (default): the run config's ``certify.falsify`` (on unless the config turns it off).
     local_roa : bool, keyword-only
         For a nonlinear plant, also compute the stand-alone local region of attraction
         ``{x' P x <= beta}`` from the closed loop's Jacobian enclosure
@@ -287,6 +288,8 @@ def certify_run(
     target = _target(run, target_level, target_box)
     if basin is None:
         basin = bool(run.config.certify.basin)
+    if falsify is None:
+        falsify = bool(run.config.certify.falsify)
     say = progress or (lambda s: None)
 
     def tick(sec, proven, refuted, open_cells, cells):

@@ -463,8 +463,9 @@ def verify_region(
         CPUs) or a cluster address (needs ``pip install 'nldpc[ray]'``).
     basin : bool, keyword-only
         When ``Omega_c`` is verified with its ball closed, also prove the cells of the state box
-        that the closed loop brings into it (:mod:`~nldpc.certificates.basin`; its own
-        ``time_limit`` and ``max_cells``), recorded as ``basin``. Off by default.
+        that the closed loop brings into it (:mod:`~nldpc.certificates.basin`; its own time limit,
+        the larger of ``time_limit`` and 60 s, and its own ``max_cells``), recorded as ``basin``.
+        Off by default.
     basin_raster : int, optional, keyword-only
         Cells per dimension of the basin's finest grid (default: at most ``2^20`` cells in all).
     basin_horizon : int, keyword-only
@@ -563,7 +564,8 @@ def _verify_region(problem, policy, lyapunov, *, name, ball, margin, time_limit,
     if basin:
         stable = verified and local is not None and local.verified
         basin_cert = _basin(problem, policy, lyapunov, cl, Vm, Vfun, level, xlo, xhi, in_box, stable=stable,
-                            raster=basin_raster, horizon=basin_horizon, time_limit=time_limit,
+                            raster=basin_raster, horizon=basin_horizon,
+                            time_limit=None if time_limit is None else max(float(time_limit), 60.0),
                             max_cells=max_cells, samples=volume_samples, seed=seed)
     seen, unique = set(), []
     for c in res.counterexamples:

@@ -7,6 +7,7 @@ plain-language statement of what holds, and prints the statement and the compari
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 from . import add_trust_argument, device_name, load_run, positive_int
@@ -37,6 +38,9 @@ def _seconds(text: str) -> float | None:
     return v
 
 
+_FROM_CONFIG = object()  # not a string: argparse would pass a string default through _seconds
+
+
 def _ball(text: str):
     if text == "auto":
         return text
@@ -65,8 +69,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     which.add_argument("--box", type=_positive, default=None, metavar="B",
                        help="prove the level whose sublevel set contains the box |x_i| <= B (clipped to the state "
                             "box)")
-    parser.add_argument("--time-limit", type=_seconds, default=90.0,
-                        help="seconds for the learned V's verification, or 'none' (only --max-cells limits it)")
+    parser.add_argument("--time-limit", type=_seconds, default=_FROM_CONFIG,
+                        help="seconds for the learned V's verification, or 'none' (only --max-cells limits it); "
+                             "default: the run config's certify.time_limit (90)")
     parser.add_argument("--compare-time-limit", type=_seconds, default=30.0,
                         help="seconds per quadratic V, or 'none'")
     parser.add_argument("--max-cells", type=positive_int, default=20_000_000,
@@ -74,8 +79,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-compare", action="store_true", help="skip the quadratic comparison")
     parser.add_argument("--no-formal", action="store_true", help="skip the formal verification")
     parser.add_argument("--quiet", action="store_true", help="no progress (phases and the verifier's search)")
-    parser.add_argument("--no-falsify", action="store_true",
-                        help="skip the falsifier (projected gradient ascent) before the branch and bound")
+    parser.add_argument("--falsify", action=argparse.BooleanOptionalAction, default=None,
+                        help="run the falsifier (projected gradient ascent) before the branch and bound; default: "
+                             "the run config's certify.falsify (on)")
     parser.add_argument("--no-statistical", action="store_true", help="skip the statistical certificate")
     parser.add_argument("--device", type=device_name, default=None, metavar="DEVICE",
                         help="torch device of the statistical certificate's rollouts, e.g. cuda (the formal "
@@ -106,12 +112,17 @@ def run(args: argparse.Namespace) -> int:
 
     keep_freed_memory()  # this process is ours: no page faults per bounded chunk (see its docstring)
     try:
+        run = load_run(args)
+        limit = args.time_limit
+        if limit is _FROM_CONFIG:
+            limit = run.config.certify.time_limit
+            limit = None if math.isinf(limit) else float(limit)
         report = certify_run(
-            load_run(args), m=args.m, delta=args.delta, steps=args.steps, distribution=args.distribution,
-            seed=args.seed, ball=args.ball, margin=args.margin, time_limit=args.time_limit,
+            run, m=args.m, delta=args.delta, steps=args.steps, distribution=args.distribution,
+            seed=args.seed, ball=args.ball, margin=args.margin, time_limit=limit,
             compare_time_limit=args.compare_time_limit, max_cells=args.max_cells, statistical=not args.no_statistical,
             formal=not args.no_formal, compare=not args.no_compare, device=args.device,
-            falsify=not args.no_falsify, workers=args.workers, ray=args.ray, target_level=args.level,
+            falsify=args.falsify, workers=args.workers, ray=args.ray, target_level=args.level,
             target_box=args.box, basin=args.basin, basin_raster=args.basin_raster,
             progress=None if args.quiet else (lambda s: print(s, file=sys.stderr)),
             search_progress=None if args.quiet else SearchProgress(stream=sys.stderr))

@@ -338,10 +338,14 @@ class CertifyConfig:
 
     ``basin``: also prove the verified basin, the cells of the state box that the closed loop
     brings into the verified set (:mod:`nldpc.certificates.basin`; ``--basin`` / ``--no-basin``
-    override it).
+    override it). ``falsify``: run the falsifier before the learned ``V``'s branch and bound
+    (``--falsify`` / ``--no-falsify``). ``time_limit``: seconds for the learned ``V``'s
+    verification, ``inf`` for none (``--time-limit``).
     """
 
     basin: bool = False
+    falsify: bool = True
+    time_limit: float = 90.0
 
 
 @dataclass(frozen=True)
@@ -471,6 +475,7 @@ _RULES: dict[str, _Rule] = {
     "cegis.time_budget": (lambda v: v > 0, "a number > 0 or inf (seconds; inf: no clock)", False),
     "cegis.verify_cells": _POSITIVE_INT,
     "cegis.ball": (lambda v: v >= 0, "a number >= 0 (0 = the verifier's 'auto' choice)", True),
+    "certify.time_limit": (lambda v: v > 0, "a number > 0 or inf (seconds; inf: no clock)", False),
     "cegis.refute_time": (lambda v: v >= 0, "a number >= 0 or inf (seconds; 0: off, inf: verify_cells only)",
                           False),
 }
