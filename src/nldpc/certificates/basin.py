@@ -3,26 +3,28 @@
 A verified ``Omega_c = {V <= c}`` whose ball is closed lies in the region of attraction, but a
 single sublevel set of ``V`` is rarely the whole region where the policy works: ``Omega_c`` must
 be forward invariant and inside the state box, so its shape follows ``V``'s level sets, not the
-set of states the closed loop brings home. :func:`verify_basin` proves more of that set without a
-new ``V``: it tiles a region of the state box with cells and proves, with the verifier's sound
-bounds on the closed loop ``F``, for a cell ``C``:
+set of states the closed loop brings home. :func:`basin_cells` (``verify_region(basin=True)``)
+proves more of that set without a new ``V``: it tiles the state box with cells and proves a cell
+``C`` when, for some ``j <= horizon``, with the verifier's sound bounds on the closed loop,
 
-(i) the input constraints hold on ``C`` (by construction of the saturation, or bounded);
-(ii) ``F(C)`` lies in ``Omega_c`` (``sup V(F(x)) <= c`` on ``C``) or inside the union of cells
-     proven in an earlier round (the enclosing box of ``F(C)`` is covered by them).
+(i) the inputs ``u_0 .. u_{j-1}`` and the states ``x_1 .. x_{j-1}`` of every trajectory from ``C``
+    lie in their boxes (the inputs by construction of the saturation, or bounded), and
+(ii) ``x_j`` lies in ``Omega_c`` (``sup V(x_j) <= c`` over ``C``), or the enclosing box of ``x_j``
+     over ``C`` is covered by cells proven in earlier rounds.
 
 ``C`` lies in the state box by construction. By induction on the rounds, every trajectory from a
-proven cell of round ``k`` satisfies the state and input constraints and enters ``Omega_c``
-within ``k + 1`` steps; from there ``Omega_c``'s own certificate holds. The rounds are Jacobi
-iterations (each round reads only the cells of earlier ones), so ``k`` is a true bound.
+cell proven in round ``k`` keeps the state and input constraints and enters ``Omega_c`` within
+``(k + 1) horizon`` steps; from there ``Omega_c``'s own certificate holds. The rounds are Jacobi
+iterations (each reads only the cells of earlier rounds), so the step bound is true. The ``j``
+steps compose the linear bounds symbolically in the cell's variable.
 
-Cells are dyadic boxes of a regular raster of the region; the rounds run to a fixed point on
-a coarse grid, then the cells that fail but whose centre's simulated trajectory converges (a
-sampled heuristic that only chooses where to spend work) are split in ``2^n`` and bounded again,
-down to the raster. Whether the enclosing box of ``F(C)`` is covered is a summed-area query on
-the raster. Everything proven is exact arithmetic on outward-rounded float64 bounds, as in
-:func:`~nldpc.certificates.verify_region`; nothing is sampled but the refinement's choice and
-the labelled volume estimate.
+Cells are dyadic boxes of a regular raster; the rounds run to a fixed point on a coarse grid, then
+the cells that fail but whose centre's simulated trajectory converges (a sampled heuristic that
+only chooses where to spend work) are split in ``2^n`` and bounded again, down to the raster.
+Whether a box is covered is a summed-area query on the raster with exact comparisons against its
+float edges. Everything proven rests on the outward-rounded float64 bounds of
+:func:`~nldpc.certificates.verify_region`; nothing is sampled but the refinement's choice and the
+labelled volume estimate.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from __future__ import annotations
 import base64
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -112,11 +114,14 @@ class BasinCertificate:
         x = np.atleast_2d(np.asarray(x, dtype=float))
         if not self.verified or not self.raster:
             return np.zeros(x.shape[0], dtype=bool)
-        lo, hi, R = np.asarray(self.region_lower), np.asarray(self.region_upper), np.asarray(self.raster)
-        inside = ((x >= lo) & (x <= hi)).all(1)
-        idx = np.clip(np.floor((x - lo) / (hi - lo) * R).astype(np.int64), 0, R - 1)
-        hit = self.raster_mask()[tuple(idx.T)]
-        return inside & hit
+        lo, hi = (torch.tensor(b, dtype=F64) for b in (self.region_lower, self.region_upper))
+        edges = _edges(lo, hi, self.raster[0])  # the proof's own edges: the answer is exact
+        xt = torch.as_tensor(x, dtype=F64)
+        inside = ((xt >= lo) & (xt <= hi)).all(1)
+        idx = [(torch.searchsorted(e, xt[:, d].contiguous(), right=True) - 1).clamp(0, self.raster[0] - 1)
+               for d, e in enumerate(edges)]  # e[idx] <= x (< e[idx + 1] inside the region)
+        hit = torch.as_tensor(self.raster_mask())[tuple(idx)]
+        return (inside & hit).numpy()
 
     def statement(self) -> str:
         if not self.verified:
@@ -134,7 +139,6 @@ class BasinCertificate:
                 f"Search: {self.stop}.")
 
     def to_dict(self) -> dict:
-        from dataclasses import asdict
         d = asdict(self)
         d["statement"] = self.statement()
         return d
