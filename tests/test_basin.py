@@ -211,6 +211,15 @@ def test_certify_basin_end_to_end_is_printed_recorded_and_drawn(tmp_path, capsys
             entered |= P(x) <= learned["level"]
             x = plant.step(x, pol.first_action(x))
     assert bool(entered.all())
+    from nldpc.report import write_report
+
+    md = write_report(run_dir, figures=False, html=False).markdown.read_text()
+    summary = next(ln for ln in md.splitlines() if ln.startswith("- certificate: "))
+    assert f"basin VERIFIED (cells proven to enter {{V <= {learned['level']:.4g}}} of learned" in summary
+    with_basin = float(summary.split("with that set ")[1].split(" %")[0])
+    inside = float(summary.split("state box, ")[1].split(" %")[0])
+    assert with_basin > inside  # the basin adds to Omega_c's share of the stabilizable set
+    assert "| formal: verified basin of learned QuadraticLyapunov's set |" in md
     pytest.importorskip("matplotlib")
     from nldpc import figures
 

@@ -303,7 +303,7 @@ def write_report(run: TrainedRun | str | Path, *, formats: Sequence[str] = ("png
         from ._cert import stabilizable_share
 
         say("share of the stabilizable set in Omega_c")
-        share = stabilizable_share(run, level)
+        share = stabilizable_share(run, level, cert=cert)
     figs: dict = {}
     if not figures:
         notes.append("figures: not drawn (asked for a text-only report)")

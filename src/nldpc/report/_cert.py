@@ -24,14 +24,17 @@ class StabilizableShare:
     stabilizable: int = 0
     samples: int = 0
     note: str = ""
+    with_basin: float | None = None
 
 
-def stabilizable_share(run, level: float | None, *, samples: int = 500, seed: int = 0) -> StabilizableShare:
+def stabilizable_share(run, level: float | None, *, samples: int = 500, seed: int = 0,
+                       cert: dict | None = None) -> StabilizableShare:
     """Share of the stabilizable states (uniform in the state box) that lie in ``Omega_c = {V <= level}``.
 
     A state is stabilizable when the constrained optimal-control QP over ``evaluation.steps``
     steps reaching the origin is feasible (:func:`nldpc.figures.maps.stabilizable_mask`); only
-    linear plants with a finite state box qualify.
+    linear plants with a finite state box qualify. With a verified basin in ``cert`` (the
+    certificate's data), ``with_basin`` is the share in that basin or the set it enters.
     """
     from ..figures.maps import stabilizable_mask
 
@@ -53,7 +56,38 @@ def stabilizable_share(run, level: float | None, *, samples: int = 500, seed: in
         v = run.lyapunov(torch.as_tensor(X[mask], dtype=torch.float64).to(next(run.lyapunov.parameters()).dtype))
     inside = (v.double().reshape(-1) <= level).numpy()
     p = float(inside.mean())
-    return StabilizableShare(p, math.sqrt(p * (1 - p) / n), n, samples)
+    return StabilizableShare(p, math.sqrt(p * (1 - p) / n), n, samples, with_basin=_basin_share(run, cert, X[mask]))
+
+
+def _basin_share(run, cert: dict | None, X: np.ndarray) -> float | None:
+    """Share of the states ``X`` in the certificate's verified basin or the set it enters (``None``: no basin)."""
+    from ..figures.region import verified_basin
+
+    basin = verified_basin(cert)
+    if basin is None:
+        return None
+    formal = cert["formal"]
+    region = formal["learned"] if (formal["learned"].get("basin") or {}).get("verified") else formal["basin_anchor"]
+    if region.get("matrix"):
+        P = np.asarray(region["matrix"], dtype=float)
+        v = np.einsum("ki,ij,kj->k", X, P, X)
+    else:
+        with torch.no_grad():
+            v = run.lyapunov(torch.as_tensor(X, dtype=next(run.lyapunov.parameters()).dtype)).double().numpy()
+    return float(((v.reshape(-1) <= region["level"]) | basin.in_cells(X)).mean())
+
+
+def _basin(cert: dict) -> tuple[dict, dict] | None:
+    """``(the verified set's entry, its basin's entry)`` of ``certificate.json``, or ``None``."""
+    formal = cert.get("formal")
+    if not isinstance(formal, dict) or not formal.get("available"):
+        return None
+    for key in ("learned", "basin_anchor"):
+        region = formal.get(key)
+        b = region.get("basin") if isinstance(region, dict) else None
+        if isinstance(b, dict) and b.get("verified") and region.get("asymptotically_stable"):
+            return region, b
+    return None
 
 
 _LEARNED_KEYS = ("lyapunov", "level", "verified")
@@ -104,6 +138,14 @@ def summary_line(cert: dict, share: StabilizableShare | None = None, level: floa
                          f"{learned.get('proven_level', 0):.4g})")
     elif isinstance(formal, dict) and formal.get("available") is False:
         parts.append("formal: not available")
+    found = _basin(cert)
+    if found is not None:
+        region, b = found
+        s = (f"basin VERIFIED (cells proven to enter {{V <= {region['level']:.4g}}} of {region['lyapunov']}): "
+             f"{_pct(b.get('cell_fraction'))} of the state box")
+        if share is not None and share.with_basin is not None:
+            s += f", with that set {_pct(share.with_basin)} of the stabilizable set (sampled)"
+        parts.append(s)
     best = next((r for r in _local_roas(cert) if r.get("verified")), None)
     if best is not None:
         parts.append(f"local ROA VERIFIED ({best['name']}: {{x' P x <= {best.get('beta', math.nan):.4g}}}, "
@@ -151,6 +193,15 @@ def certificate_rows(cert: dict, share: StabilizableShare | None = None) -> list
                          f"{_pct(c.get('volume_fraction'))} of the state box" if c.get("verified") else "-"])
     elif isinstance(formal, dict) and formal.get("available") is False:
         rows.append(["formal", "not available", str(formal.get("reason", ""))])
+    found = _basin(cert)
+    if found is not None:
+        region, b = found
+        rows.append([f"formal: verified basin of {region['lyapunov']}'s set", f"{_pct(b.get('cell_fraction'))} of "
+                     "the state box", f"{b.get('proven_cells')} cells: constraints met, enter {{V <= "
+                     f"{region['level']:.4g}}} within {b.get('steps')} steps (proof, float64)"])
+        if share is not None and share.with_basin is not None:
+            rows.append(["share of the stabilizable set, with the basin", _pct(share.with_basin),
+                         f"{share.stabilizable} of {share.samples} sampled states stabilizable (QP)"])
     rows += local_roa_rows(cert)
     stat = _statistical(cert)
     if stat is not None:
