@@ -8,7 +8,7 @@ import nldpc
 from conftest import tiny_config_dict
 from nldpc.run.config import ConfigError, config_to_toml, load_config
 
-SHIPPED = ["double_integrator_paper", "double_integrator", "double_integrator_certified"]
+SHIPPED = ["double_integrator_paper", "double_integrator", "double_integrator_certified", "double_integrator_fast"]
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -56,6 +56,8 @@ BAD = [
     ({"initial_states": {"n_train": -3}}, r"initial_states.n_train: expected an integer >= 1"),
     ({"evaluation": {"boxes": []}}, r"evaluation.boxes: expected a list of numbers"),
     ({"seed": "zero"}, r"seed: expected an integer, got 'zero'"),
+    ({"certify": {"time_limit": 0.0}}, r"certify.time_limit: expected a number > 0 or inf"),
+    ({"certify": {"basin": "yes"}}, r"certify.basin: expected true or false"),
 ]
 
 
