@@ -20,7 +20,7 @@ from ..run.folder import made_from
 from ._common import COLORS, Plot, _pretty, batched, new_figure, read_certificate, require_matplotlib, state_labels
 from .plane import PlaneSlice, default_dims, default_plane
 
-__all__ = ["verified_sets", "verified_region", "slice_planes", "verified_basin"]
+__all__ = ["verified_sets", "verified_region", "slice_planes", "verified_basin", "basin_entry"]
 
 _PALETTE = (COLORS["omega"], "#1b9e77", "#d95f02", "#e7298a")
 
@@ -63,19 +63,30 @@ def verified_sets(run, cert: dict | None = None) -> list[dict]:
     return out
 
 
-def verified_basin(cert: dict | None):
-    """The verified basin in a certificate (a :class:`~nldpc.certificates.basin.BasinCertificate`): of the
-    learned ``V``'s set, else of the quadratic set that anchored it (``formal.basin_anchor``), else ``None``."""
-    from ..certificates.basin import BasinCertificate
-
-    formal = (cert or {}).get("formal") or {}
+def basin_entry(cert: dict | None) -> tuple[dict, dict] | None:
+    """``(the verified set's entry, its basin's entry)`` in a certificate's data: the learned ``V``'s,
+    else the quadratic set that anchored the basin (``formal.basin_anchor``), else ``None``."""
+    formal = (cert or {}).get("formal")
+    if not isinstance(formal, dict) or not formal.get("available", True):
+        return None
     for key in ("learned", "basin_anchor"):
         region = formal.get(key)
         d = region.get("basin") if isinstance(region, dict) else None
         if isinstance(d, dict) and d.get("verified") and region.get("asymptotically_stable"):
-            return BasinCertificate(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()
-                                       if k != "statement"})
+            return region, d
     return None
+
+
+def verified_basin(cert: dict | None):
+    """The verified basin in a certificate as a :class:`~nldpc.certificates.basin.BasinCertificate`
+    (see :func:`basin_entry`), or ``None``."""
+    from ..certificates.basin import BasinCertificate
+
+    found = basin_entry(cert)
+    if found is None:
+        return None
+    return BasinCertificate(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in found[1].items()
+                               if k != "statement"})
 
 
 def slice_planes(run, *, count: int = 3) -> list[PlaneSlice]:

@@ -66,8 +66,7 @@ def _basin_share(run, cert: dict | None, X: np.ndarray) -> float | None:
     basin = verified_basin(cert)
     if basin is None:
         return None
-    formal = cert["formal"]
-    region = formal["learned"] if (formal["learned"].get("basin") or {}).get("verified") else formal["basin_anchor"]
+    region = _basin(cert)[0]
     if region.get("matrix"):
         P = np.asarray(region["matrix"], dtype=float)
         v = np.einsum("ki,ij,kj->k", X, P, X)
@@ -78,16 +77,9 @@ def _basin_share(run, cert: dict | None, X: np.ndarray) -> float | None:
 
 
 def _basin(cert: dict) -> tuple[dict, dict] | None:
-    """``(the verified set's entry, its basin's entry)`` of ``certificate.json``, or ``None``."""
-    formal = cert.get("formal")
-    if not isinstance(formal, dict) or not formal.get("available"):
-        return None
-    for key in ("learned", "basin_anchor"):
-        region = formal.get(key)
-        b = region.get("basin") if isinstance(region, dict) else None
-        if isinstance(b, dict) and b.get("verified") and region.get("asymptotically_stable"):
-            return region, b
-    return None
+    from ..figures.region import basin_entry
+
+    return basin_entry(cert)
 
 
 _LEARNED_KEYS = ("lyapunov", "level", "verified")
