@@ -292,10 +292,10 @@ def basin_cells(cl, Vm, level: float, lower: torch.Tensor, upper: torch.Tensor, 
     state_box : (Tensor, Tensor), optional
         The state constraints the intermediate states of a macro step must meet (default: the region).
     horizon : int
-        Closed-loop steps per cell (a macro step): a cell is proven when its state after
-        ``horizon`` steps lies in proven cells, or when it enters ``Omega`` on the way, with every
-        input and intermediate state proven inside its box. More steps help where one step moves
-        a state less than a cell's width (a small time step).
+        Closed-loop steps composed per cell: a cell is proven when, for some ``j <= horizon``, its
+        ``j``-th state lies in ``Omega`` or in proven cells, with every input and intermediate state
+        before it proven inside its box. More steps help where one step moves a state less than a
+        cell's width (a small time step).
     raster : int, optional
         Cells per dimension of the finest grid: a power-of-two multiple of the first grid's
         (``256, 64, 16, 8, 4`` cells per dimension for ``n = 1, 2, 3, 4, >= 5``, or ``raster`` if
