@@ -293,3 +293,16 @@ def test_the_config_sets_certify_defaults_and_the_command_line_overrides_them(tm
     assert params["time_limit"] == 3.0 and params["falsify"] is True
     with pytest.raises(nldpc.ConfigError, match="certify.basin: expected true or false"):
         nldpc.config_from_dict(tiny_config_dict(certify={"basin": 1}))
+
+
+def test_the_default_recipe_turns_the_basin_on_up_to_three_states(tmp_path):
+    from pathlib import Path
+
+    from nldpc.run.recipe import derive_config
+
+    suite = Path(__file__).resolve().parents[1] / "configs" / "suite"
+    assert derive_config(nldpc.load_config(suite / "double_integrator.toml")).certify.basin is True
+    assert derive_config(nldpc.load_config(suite / "coupled4.toml")).certify.basin is False  # 4 states
+    own = tmp_path / "di.toml"
+    own.write_text((suite / "double_integrator.toml").read_text() + "\n[certify]\nbasin = false\n")
+    assert derive_config(nldpc.load_config(own)).certify.basin is False  # a given value wins

@@ -70,6 +70,10 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    ``multipliers = "dual_ascent"`` with ceiling ``multiplier_max = 100``. With the derived
    recipe the splits keep the states the QP brings to the origin inside the *training* box
    (the box less the margin), so the dev violations the multipliers chase are avoidable.
+10. **Certificate.** ``certify.basin`` on for a finite state box with ``nx <= 3``: the
+    certificate also proves the verified basin (:mod:`nldpc.certificates.basin`), whose raster
+    of at most ``2^20`` cells is too coarse to prove much in more dimensions (4-D cart-pole:
+    16.8 -> 20.0 % of its converging samples; 6-D PVTOL: nothing).
 """
 
 from __future__ import annotations
@@ -237,6 +241,8 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "training.lyapunov_lr": 3e-3,
         "training.lyapunov_steps": ec.steps,
         "training.multiplier_max": 100.0,
+        # The basin's raster (at most 2^20 cells) is fine enough to prove much up to 3 states.
+        "certify.basin": bool(finite_box and nx <= 3),
     }
     return Derivation(rho, tau, kappa, settle, cost, s_x, s_u, lam, values)
 
