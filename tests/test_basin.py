@@ -171,6 +171,7 @@ def test_the_basin_round_trips_through_json_and_bad_rasters_are_refused(di_basin
     x = np.random.default_rng(0).uniform(-10, 10, size=(5000, 2))
     np.testing.assert_array_equal(back.in_cells(x), cert.basin.in_cells(x))
     assert dataclasses.replace(back, verified=False).in_cells(x).sum() == 0
+    assert "no cell of the region" in dataclasses.replace(back, proven_cells=0).statement()
     for bad, msg in ((100, "times a power of two"), (0, "integer >= 1"), (2 ** 14, "exceed")):
         with pytest.raises(ValueError, match=f"basin_raster: .*{msg}"):
             check_raster(2, bad)

@@ -128,6 +128,10 @@ class BasinCertificate:
             return f"basin: not computed ({self.reason})."
         box = ", ".join(f"[{a:.6g}, {b:.6g}]" for a, b in zip(self.region_lower, self.region_upper, strict=True))
         grid = " x ".join(map(str, self.raster))
+        if self.proven_cells == 0:
+            return (f"Basin: no cell of the region {box} (dyadic blocks of a {grid} raster, {self.bounded_cells} "
+                    f"bounded) was proven to enter Omega = {{V <= {self.level:.6g}}}: the basin adds nothing "
+                    f"to Omega. Search: {self.stop}.")
         return (f"Basin VERIFIED by sound bound propagation (not sampled): U, the union of {self.proven_cells} "
                 f"cells of the region {box} (dyadic blocks of a {grid} raster), each proven to be mapped by the "
                 f"closed loop, within {self.horizon} steps that keep the state and input constraints, into "
