@@ -36,7 +36,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench  # noqa: E402
 from suite import parse_sets  # noqa: E402
-from verify_roa import stabilizable_samples  # noqa: E402
+from verify_roa import lyapunov_values, stabilizable_samples  # noqa: E402
 
 import nldpc  # noqa: E402
 from nldpc.certificates import certify_run  # noqa: E402
@@ -68,7 +68,7 @@ def one_seed(cfg, seed: int, run_dir: Path, *, x: np.ndarray, feasible, time_lim
            "box": float("nan"), "stab": float("nan"), "basin_stab": float("nan"), "basin_s": float("nan"),
            "basin_steps": "-", "anchor": "-"}
     if row["verified"]:
-        inside = _inside(run.lyapunov, c.level, x)
+        inside = lyapunov_values(run.lyapunov, x) <= c.level
         row["box"] = float(inside.mean())
         if feasible is not None and feasible.any():
             row["stab"] = float((inside & feasible).sum() / feasible.sum())
@@ -78,16 +78,10 @@ def one_seed(cfg, seed: int, run_dir: Path, *, x: np.ndarray, feasible, time_lim
         row["anchor"] = "learned" if anchor is c else anchor.lyapunov
         if feasible is not None and feasible.any():
             V = run.lyapunov if anchor is c else np.asarray(anchor.matrix)
-            tot = _inside(V, anchor.level, x) | b.in_cells(x)
+            tot = (lyapunov_values(V, x) <= anchor.level) | b.in_cells(x)
             row["basin_stab"] = float((tot & feasible).sum() / feasible.sum())
     return row
 
-
-def _inside(V, level: float, x: np.ndarray) -> np.ndarray:
-    if isinstance(V, np.ndarray):
-        return np.einsum("ki,ij,kj->k", x, V, x) <= level
-    with torch.no_grad():
-        return V.double().eval()(torch.as_tensor(x, dtype=torch.float64)).numpy() <= level
 
 
 def main(argv: list[str] | None = None) -> int:

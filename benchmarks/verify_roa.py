@@ -55,14 +55,7 @@ def fractions(cert, V, x: np.ndarray, feasible: np.ndarray | None) -> tuple[str,
     """Box fraction, stabilizable fraction and the count of inside-but-not-stabilizable samples."""
     if not cert.verified:
         return "0", "0", "-"
-    xt = torch.as_tensor(x, dtype=torch.float64)
-    with torch.no_grad():
-        if isinstance(V, torch.nn.Module):
-            v = V.double()(xt).numpy()
-        else:
-            P = np.asarray(V, float)
-            v = np.einsum("ki,ij,kj->k", x, P, x)
-    inside = v <= cert.level
+    inside = lyapunov_values(V, x) <= cert.level
     box = f"{inside.mean():.4f}"
     if cert.volume_method.startswith("exact"):
         box = f"{cert.volume_fraction:.4g} (exact)"
@@ -71,7 +64,8 @@ def fractions(cert, V, x: np.ndarray, feasible: np.ndarray | None) -> tuple[str,
     return box, f"{(inside & feasible).sum() / feasible.sum():.4f}", str(int((inside & ~feasible).sum()))
 
 
-def _values(V, x: np.ndarray) -> np.ndarray:
+def lyapunov_values(V, x: np.ndarray) -> np.ndarray:
+    """``V(x)`` in float64 for a module ``V`` or a matrix ``P`` (``x' P x``), shape ``(m,)``."""
     if isinstance(V, torch.nn.Module):
         with torch.no_grad():
             return V.double()(torch.as_tensor(x, dtype=torch.float64)).numpy()
@@ -83,7 +77,7 @@ def basin_columns(cert, V, x: np.ndarray, feasible: np.ndarray | None) -> list[s
     b = cert.basin
     if b is None or not b.verified or feasible is None or not feasible.any():
         return ["-", "-", "-", "-" if b is None else (b.reason or "-")[:40]]
-    tot = (_values(V, x) <= cert.level) | b.in_cells(x)
+    tot = (lyapunov_values(V, x) <= cert.level) | b.in_cells(x)
     return [f"{(tot & feasible).sum() / feasible.sum():.4f}", str(int((tot & ~feasible).sum())), str(b.steps),
             f"{b.seconds:.1f}"]
 
