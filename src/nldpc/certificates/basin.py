@@ -30,7 +30,6 @@ labelled volume estimate.
 from __future__ import annotations
 
 import base64
-import math
 import time
 from dataclasses import asdict, dataclass
 
@@ -412,19 +411,6 @@ def simulated(problem, policy, lyapunov, level: float, *, steps: int = 200):
         return done
 
     return run
-
-
-def volume_estimate(cert_mask_fn, Vfun, level: float, lo: torch.Tensor, hi: torch.Tensor, samples: int,
-                    seed: int) -> tuple[float, float]:
-    """Monte Carlo estimate of the share of the region in ``U`` or in ``{V <= level}``."""
-    if samples <= 0:
-        return 0.0, 0.0
-    g = torch.Generator().manual_seed(seed + 11)
-    x = lo + (hi - lo) * torch.rand(samples, lo.numel(), generator=g, dtype=F64)
-    with torch.no_grad():
-        hit = (Vfun(x) <= level).numpy() | cert_mask_fn(x.numpy())
-    p = float(hit.mean())
-    return p, math.sqrt(max(p * (1 - p), 1e-300) / samples)
 
 
 def encode_mask(mask: np.ndarray) -> str:

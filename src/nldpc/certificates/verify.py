@@ -31,7 +31,7 @@ from ..problem import ControlProblem
 from ..sets import Box
 from ._threads import torch_threads
 from .ball import suggest_ball
-from .basin import BasinCertificate, basin_cells, check_raster, encode_mask, simulated, volume_estimate
+from .basin import BasinCertificate, basin_cells, check_raster, encode_mask, simulated
 from .bounds import up
 from .falsify import CONDITIONS as CONDITIONS_ALL
 from .falsify import Falsification
@@ -362,17 +362,23 @@ def _volume(Vm, Vfun, level: float, xlo, xhi, samples: int, seed: int) -> tuple[
         return math.exp(logv), 0.0, "exact (ellipsoid volume)"
     if samples <= 0:
         return 0.0, 0.0, "none"
-    g = torch.Generator().manual_seed(seed + 7)
-    hits = 0
-    done = 0
+    p, err = _mc_share(lambda x: Vfun(x) <= level, xlo, xhi, samples, seed + 7)
+    return p, err, f"Monte Carlo estimate ({samples} uniform samples)"
+
+
+def _mc_share(member, xlo, xhi, samples: int, seed: int) -> tuple[float, float]:
+    """Share of the box ``[xlo, xhi]`` where ``member(x)`` (a bool tensor of shape ``(m,)``) holds, and its
+    standard error: ``samples`` uniform samples in chunks of 65536 (its own generator, ``seed``)."""
+    g = torch.Generator().manual_seed(seed)
+    hits = done = 0
     while done < samples:
         m = min(65536, samples - done)
         x = xlo + (xhi - xlo) * torch.rand(m, xlo.numel(), generator=g, dtype=F64)
         with torch.no_grad():
-            hits += int((Vfun(x) <= level).sum())
+            hits += int(member(x).sum())
         done += m
     p = hits / samples
-    return p, math.sqrt(max(p * (1 - p), 1e-300) / samples), f"Monte Carlo estimate ({samples} uniform samples)"
+    return p, math.sqrt(max(p * (1 - p), 1e-300) / samples)
 
 
 def verify_region(
@@ -603,7 +609,10 @@ def _basin(problem, policy, lyapunov, cl, Vm, Vfun, level, xlo, xhi, in_box, *, 
                             proven_cells=r["proven"], bounded_cells=r["bounded"], steps=r["steps"], horizon=horizon,
                             cell_fraction=r["cell_fraction"], seconds=r["seconds"], stop=r["stop"],
                             mask=encode_mask(r["mask"]))
-    vol, err = volume_estimate(cert.in_cells, Vfun, float(level), xlo, xhi, samples, seed)
+    if samples <= 0:
+        return cert
+    vol, err = _mc_share(lambda x: (Vfun(x) <= level) | torch.as_tensor(cert.in_cells(x.numpy())), xlo, xhi,
+                         samples, seed + 11)
     return dataclasses.replace(cert, volume_fraction=vol, volume_stderr=err)
 
 
