@@ -165,9 +165,8 @@ def test_the_coverage_query_accepts_only_boxes_inside_marked_blocks():
 
 def test_the_basin_round_trips_through_json_and_bad_rasters_are_refused(di_basin):
     _, _, _, cert = di_basin
-    d = json.loads(json.dumps(cert.to_dict()))["basin"]
-    d.pop("statement")
-    back = BasinCertificate(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    back = BasinCertificate.from_dict(json.loads(json.dumps(cert.to_dict()))["basin"])
+    assert back == cert.basin
     x = np.random.default_rng(0).uniform(-10, 10, size=(5000, 2))
     np.testing.assert_array_equal(back.in_cells(x), cert.basin.in_cells(x))
     assert dataclasses.replace(back, verified=False).in_cells(x).sum() == 0

@@ -141,6 +141,11 @@ class BasinCertificate:
                 f"{self.volume_fraction:.4g} (Monte Carlo estimate, standard error {self.volume_stderr:.2g}). "
                 f"Search: {self.stop}.")
 
+    @classmethod
+    def from_dict(cls, d: dict) -> BasinCertificate:
+        """The certificate back from :meth:`to_dict`'s (JSON) form; the statement is derived, not read."""
+        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k != "statement"})
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["statement"] = self.statement()

@@ -601,7 +601,7 @@ def _basin(problem, policy, lyapunov, cl, Vm, Vfun, level, xlo, xhi, in_box, *, 
     if not stable:
         return BasinCertificate(False, float(level), *box,
                                 reason="Omega is not verified with its ball closed, so entering it proves nothing")
-    sim = simulated(problem, policy, lyapunov, level, steps=max(200, 4 * problem.nx * 25))
+    sim = simulated(problem, policy, lyapunov, level, steps=max(200, 100 * problem.nx))
     r = basin_cells(cl, Vm, float(level), xlo, xhi, input_box=in_box, state_box=(xlo, xhi), horizon=horizon,
                     raster=raster, time_limit=time_limit, max_cells=max_cells,
                     chunk=1024 * getattr(cl, "chunk_scale", 4), simulate=sim)

@@ -4,9 +4,9 @@ Linear and nonlinear runs alike: every verified sublevel set ``{V <= c}`` of the
 learned ``V``, and each quadratic comparison whose matrix the certificate records) over the state
 plane, for ``nx = 2`` the set itself, for ``nx > 2`` 2-D slices through the origin (the other
 coordinates at 0), as the paper's PVTOL figures. The exempt ball ``|x|_inf <= r`` is outlined and
-the legend says whether it was closed (convergence to the origin itself). A verified basin of the
-learned ``V``'s set (``nldpc certify --basin``: cells proven to enter it) is shaded on the state box
-(on each slice, its cells that meet the plane). The figure names the
+the legend says whether it was closed (convergence to the origin itself). A verified basin
+(``nldpc certify --basin``: cells proven to enter the learned ``V``'s set, or the quadratic set that
+anchored it) is shaded on the state box (on each slice, its cells that meet the plane). The figure names the
 weights it was made from (the certificate is read only when it was made from this run's
 weights and config: :func:`~nldpc.figures.read_certificate`).
 """
@@ -83,10 +83,7 @@ def verified_basin(cert: dict | None):
     from ..certificates.basin import BasinCertificate
 
     found = basin_entry(cert)
-    if found is None:
-        return None
-    return BasinCertificate(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in found[1].items()
-                               if k != "statement"})
+    return None if found is None else BasinCertificate.from_dict(found[1])
 
 
 def slice_planes(run, *, count: int = 3) -> list[PlaneSlice]:
