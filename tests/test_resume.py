@@ -53,7 +53,7 @@ def _config_file(tmp_path: Path) -> Path:
 # before that epoch's checkpoint), writes a marker file and waits for a signal: the test kills or
 # interrupts it exactly there, however fast the machine trains.
 _HELD_CLI = """
-import signal, sys
+import sys, time
 from pathlib import Path
 import nldpc.run.experiment as experiment
 from nldpc.cli import main
@@ -64,7 +64,10 @@ def train_run(*args, stop, **kwargs):
         calls[0] += 1
         if calls[0] == n:
             marker.write_text("held")
-            signal.pause()  # until SIGKILL, or SIGINT (the CLI's handler then requests the stop)
+            # Until SIGKILL, or SIGINT (the CLI's handler then requests the stop). Not signal.pause():
+            # a SIGINT that arrives between the marker and the pause would leave it waiting forever.
+            while not stop():
+                time.sleep(0.01)
         return stop()
     return real(*args, stop=held, **kwargs)
 experiment.train_run = train_run
