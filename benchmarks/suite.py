@@ -11,9 +11,10 @@ training splits), and reports, on the held-out states that the reference stabili
 * the closed-loop cost over the reference cost. Linear plants: the reference is the exact
   constrained optimum (a QP with ``x_50 = 0``, Clarabel), which is at most the cost of implicit
   MPC; nonlinear plants: the reference is the nonlinear MPC baseline
-  (:class:`nldpc.baselines.NonlinearMPC`, SQP with OSQP, horizon ``--mpc-horizon``, default 10 as
-  in ``nldpc evaluate``) simulated on the nonlinear plant, and the states kept are those it brings
-  to the origin without a violation (marked "NMPC" in the table);
+  (:class:`nldpc.baselines.NonlinearMPC`, SQP with OSQP, horizon ``--mpc-horizon``, by default the
+  run's own ``N``, as for the linear problems' implicit MPC; the tables before 2026-12-24 used 10,
+  ``nldpc evaluate``'s default) simulated on the nonlinear plant, and the states kept are
+  those it brings to the origin without a violation (marked "NMPC" in the table);
 * the training time (both phases).
 
 Floors (issue 15): reach >= 99.5 %, 0 violations, decrease >= 99 %, cost <= 1.05, time <= 180 s.
@@ -86,7 +87,7 @@ def parse_sets(items: list[str] | None) -> dict:
 
 
 def run_one(name: str, out_dir: Path, *, count: int, epochs: int | None, reuse: bool = False,
-            mpc_horizon: int = 10, sets: dict | None = None) -> dict:
+            mpc_horizon: int | None = None, sets: dict | None = None) -> dict:
     cfg = nldpc.load_config(ROOT / "configs" / "suite" / f"{name}.toml")
     if epochs:
         cfg = with_overrides(cfg, training={"epochs": epochs})
@@ -114,10 +115,10 @@ def run_one(name: str, out_dir: Path, *, count: int, epochs: int | None, reuse: 
         extra = {"n_mpc": int(mpc_ok.sum()), "reach_mpc": r_mpc.reach_rate, "decrease_mpc": r_mpc.decrease_rate}
     else:  # the nonlinear MPC is the reference: its stabilized states, its closed-loop cost
         comp = compare(problem, run.policy, run.lyapunov, x0, against=("mpc",), steps=cfg.evaluation.steps,
-                       reach_tol=cfg.evaluation.reach_tol, ball=cfg.evaluation.ball, mpc_horizon=mpc_horizon,
-                       timed_states=0)
+                       reach_tol=cfg.evaluation.reach_tol, ball=cfg.evaluation.ball,
+                       mpc_horizon=mpc_horizon or cfg.objective.horizon, timed_states=0)
         r, feasible, notes = comp["policy"], np.array([comp.n_stabilizable]), comp["mpc"].notes
-        extra = {}
+        extra = {"mpc_horizon": int(mpc_horizon or cfg.objective.horizon)}
     t = run.info["training"]
     return {"name": name, "nx": problem.nx, "nu": problem.nu, "linear": linear, "n": count,
             "n_ref": int(np.sum(feasible)), "reach": r.reach_rate, "ref_notes": notes, "state_viol": r.state_violations,
@@ -178,7 +179,8 @@ def table(rows: list[dict]) -> str:
         secs = _mark(r["seconds"] <= FLOORS["seconds"], f"{r['seconds']:.0f}") + f" / {r['cpu']:.0f}"
         lines.append(f"| {r['name']} | {r['nx']}/{r['nu']} | {r['horizon']} / {r['rollout']} | {ref} | {reach} | "
                      f"{sv} | {iv} | {dec} | {cost} | {secs} | {_mpc_cell(r)} |")
-    notes = [f"* {r['name']}: nonlinear MPC reference: {r['ref_notes']}" for r in rows if r.get("ref_notes")]
+    notes = [f"* {r['name']}: nonlinear MPC reference (N = {r.get('mpc_horizon', '?')}): {r['ref_notes']}"
+             for r in rows if r.get("ref_notes")]
     lines += ["", *notes] if notes else []
     return "\n".join(lines)
 
@@ -194,7 +196,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default=None)
     p.add_argument("--set", nargs="*", default=None, metavar="SECTION.KEY=VALUE",
                    help="give these knobs (TOML values) instead of the recipe's, e.g. training.epochs=60 (ablations)")
-    p.add_argument("--mpc-horizon", type=int, default=10, help="horizon of the nonlinear MPC reference")
+    p.add_argument("--mpc-horizon", type=int, default=None,
+                   help="horizon of the nonlinear MPC reference (default: the run's own horizon N, as the "
+                        "linear problems' implicit MPC)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     names = args.only or SUITE

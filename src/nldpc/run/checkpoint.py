@@ -72,6 +72,9 @@ class Checkpoint:
     joint : dict or None
         In the ``"lyapunov"`` phase, the completed joint phase's ``best_epoch``,
         ``best_dev_loss`` and ``train_seconds``; ``None`` in the joint phase.
+    added : tuple of (int, Tensor)
+        Training states the joint phase added after the given epochs (``training.mine_states``,
+        :mod:`nldpc.training.mining`), stored as ``added.<i>`` with their epochs in the metadata.
     """
 
     epoch: int
@@ -84,6 +87,7 @@ class Checkpoint:
     splits_sha256: str
     phase: str = "joint"
     joint: dict | None = None
+    added: tuple = ()
 
 
 def save_checkpoint(path: Path, state: dict, *, seconds: float, config_sha256: str, splits_sha256: str,
@@ -112,6 +116,10 @@ def save_checkpoint(path: Path, state: dict, *, seconds: float, config_sha256: s
             "best_dev_loss": repr(float(state["best_dev_loss"])), "train_seconds": repr(float(seconds)),
             "lr": json.dumps([g["lr"] for g in opt["param_groups"]]),
             "config_sha256": config_sha256, "splits_sha256": splits_sha256, "phase": phase}
+    added = state.get("added") or ()
+    if added:
+        meta["added_epochs"] = json.dumps([int(e) for e, _ in added])
+        tensors.update({f"added.{i}": a.detach().cpu().contiguous() for i, (_, a) in enumerate(added)})
     if phase == "lyapunov":
         meta["joint"] = json.dumps({"best_epoch": int(joint["best_epoch"]),
                                     "best_dev_loss": float(joint["best_dev_loss"]),
@@ -141,12 +149,16 @@ def load_checkpoint(path: Path) -> Checkpoint:
             raw = json.loads(meta["joint"])
             joint = {"best_epoch": int(raw["best_epoch"]), "best_dev_loss": float(raw["best_dev_loss"]),
                      "train_seconds": float(raw["train_seconds"])}
+        added_epochs = [int(e) for e in json.loads(meta.get("added_epochs", "[]"))]
+        added = tuple((e, tensors[f"added.{i}"]) for i, e in enumerate(added_epochs))
     except (KeyError, ValueError, TypeError) as exc:
         raise CorruptFileError(f"{path}: corrupted checkpoint metadata ({exc})") from None
     if phase not in PHASES:
         raise CorruptFileError(f"{path}: corrupted checkpoint metadata (unknown phase {phase!r})")
     if joint is not None and (joint["best_epoch"] < 0 or math.isnan(joint["best_dev_loss"])):
         raise CorruptFileError(f"{path}: corrupted checkpoint metadata (joint phase {joint})")
+    if any(not (1 <= e <= epoch) for e, _ in added) or any(a.ndim != 2 for _, a in added):
+        raise CorruptFileError(f"{path}: corrupted checkpoint (added training states at epochs {added_epochs})")
     if not (0 <= best_epoch <= epoch) or math.isnan(best_dev) or not lrs:
         raise CorruptFileError(f"{path}: corrupted checkpoint metadata (epochs {epoch}, {best_epoch})")
     state: dict[int, dict[str, torch.Tensor]] = {}
@@ -163,7 +175,7 @@ def load_checkpoint(path: Path) -> Checkpoint:
         raise CorruptFileError(f"{path}: corrupted checkpoint: weights are missing")
     return Checkpoint(epoch, policy, lyapunov, BestSoFar(best_epoch, best_dev, {"policy": best_policy,
                       "lyapunov": best_lyapunov}), {"state": state, "lr": lrs}, seconds, config_sha, splits_sha,
-                      phase, joint)
+                      phase, joint, added)
 
 
 def optimizer_state_dict(template: torch.optim.Optimizer, saved: dict, where: Path) -> dict:

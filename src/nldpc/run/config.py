@@ -206,6 +206,10 @@ class TrainingConfig:
     trajectories (:mod:`nldpc.training.adversarial`).
     ``lyapunov_local_decrease`` (quadratic ``V``) then makes ``V`` decrease on the closed
     loop's linearization at the origin as well (:func:`nldpc.training.local_decrease.repair_local_decrease`).
+    ``mine_states > 0`` draws that many initial states from the region at four points of the joint
+    phase, simulates the current policy's closed loop from them, and adds the (at most
+    ``max(1, n_train / 40)`` a round) worst that break the training boxes and that the QP
+    stabilizes to the training states (:mod:`nldpc.training.mining`).
     ``multipliers = "dual_ascent"`` adapts ``Q_h``, ``Q_g`` and ``Q_V`` during the joint phase
     from the dev split's violations (:mod:`nldpc.training.multipliers`): each weight grows by
     ``exp(multiplier_rate)`` after an epoch whose dev term is violated and shrinks back towards
@@ -233,6 +237,7 @@ class TrainingConfig:
     lyapunov_batch_size: int = 0
     lyapunov_lr_schedule: Literal["constant", "cosine"] = "constant"
     lyapunov_adversarial: int = 0
+    mine_states: int = 0
     multipliers: Literal["none", "dual_ascent", "constraints"] = "none"
     multiplier_rate: float = 0.05
     multiplier_max: float = 1000.0
@@ -451,6 +456,7 @@ _RULES: dict[str, _Rule] = {
     "training.lyapunov_near_origin": _NONNEG_INT,
     "training.lyapunov_batch_size": (lambda v: v >= 0, "an integer >= 0 (0 = full batch)", True),
     "training.lyapunov_adversarial": _NONNEG_INT,
+    "training.mine_states": _NONNEG_INT,
     "training.multiplier_rate": _POSITIVE,
     "training.multiplier_max": (lambda v: v >= 1, "a number >= 1", True),
     "evaluation.count": _POSITIVE_INT,

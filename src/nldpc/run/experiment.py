@@ -31,8 +31,9 @@ from ..training.local_lyapunov import local_lyapunov_check
 from ..training.loop import BestSoFar, TrainingDiverged, adamw, train
 from ..training.lyapunov_phase import refine_lyapunov
 from ..training.lyapunov_states import converging_states, near_origin_states
+from ..training.mining import Miner
 from ..training.progress import TrainingCallback, TrainingProgress
-from .build import Splits, build_lyapunov, build_policy, build_problem, make_splits, region_scale
+from .build import Splits, _stabilizable, build_lyapunov, build_policy, build_problem, make_splits, region_scale
 from .checkpoint import (
     CHECKPOINT,
     LOG,
@@ -231,6 +232,9 @@ def _prepare_new(cfg: ExperimentConfig, run_dir: Path, *, source: str | None, ov
     if group is not None and cfg.training.lyapunov_epochs and cfg.training.lyapunov_adversarial:
         raise ConfigError("training.lyapunov_adversarial: not supported with distributed training (torchrun); "
                           f"got {cfg.training.lyapunov_adversarial}, expected 0 there")
+    if group is not None and cfg.training.mine_states:
+        raise ConfigError("training.mine_states: not supported with distributed training (torchrun); "
+                          f"got {cfg.training.mine_states}, expected 0 there")
     tb = _tensorboard_dir(cfg, run_dir, tensorboard)
     try:
         cfg = pin_plant_code(cfg)
@@ -478,6 +482,7 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
     status, message = "complete", ""
     callbacks = _callbacks(cfg, progress, tensorboard) if lead else []  # closed in the finally below
     mult = _multipliers(cfg, fit_problem, run_dir, start, group) if not in_v else None
+    miner = _miner(cfg, fit_problem, problem) if not in_v and t.mine_states else None
     t0 = time.perf_counter()
     try:
         if not in_v:
@@ -487,11 +492,16 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
                 rollout=t.rollout, rollout_steps=t.rollout_steps or None, lr_schedule=t.lr_schedule,
                 grad_clip=t.grad_clip or None, seed=cfg.seed, device=t.device, progress=False, on_epoch=log,
                 start_epoch=start, optimizer_state=opt_state, best=best, stop=lambda: log.stopped,
-                callbacks=callbacks, multipliers=mult, group=group,
+                callbacks=callbacks, multipliers=mult, group=group, augment=miner,
+                added=ckpt.added if ckpt is not None else (),
             )
             joint = {"best_epoch": result.best_epoch, "best_dev_loss": result.best_dev_loss,
                      "train_seconds": (ckpt.train_seconds if ckpt else 0.0) + result.seconds}
             summary.update(joint)
+            if miner is not None:  # rounds of this session (a resumed one logs only its own)
+                before = sum(int(a.shape[0]) for _, a in (ckpt.added if ckpt is not None else ()))
+                summary.update({"mined_states": before + sum(r["added"] for r in miner.log),
+                                "mining_rounds": miner.log})
             if result.stopped_at is not None:
                 status = "interrupted"
                 message = (f"stopped after epoch {result.stopped_at} of {t.epochs}; continue with "
@@ -583,6 +593,17 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
     if status == "diverged":
         raise TrainingDiverged(summary["diverged_epoch"], summary["diverged_term"])
     return run
+
+
+def _miner(cfg: ExperimentConfig, fit_problem: ControlProblem, problem: ControlProblem) -> Miner:
+    """The mining rounds of ``training.mine_states`` (:mod:`nldpc.training.mining`) on ``fit_problem``."""
+    t, s = cfg.training, cfg.initial_states
+    keep = None
+    if s.stabilizable_only:  # the splits' filter, on the same boxes
+        data = _split_problem(cfg, problem).linear_box_data()
+        keep = lambda x: _stabilizable(data, x, None).to(torch.bool)  # noqa: E731
+    return Miner(fit_problem, pool=t.mine_states, per_round=max(1, s.n_train // 40), epochs=t.epochs,
+                 steps=t.rollout_steps or fit_problem.horizon, seed=cfg.seed, keep=keep)
 
 
 def _multipliers(cfg: ExperimentConfig, problem: ControlProblem, run_dir: Path, start: int, group=None):

@@ -236,6 +236,11 @@ class TrainingSummary:
         The kept ``V``'s certificate closes the ball (asymptotic stability on ``{V <= level}``).
     cegis_states, cegis_seconds : int, float or None
         States added to ``V``'s training and dev states, and the wall time of all rounds.
+    mined_states : int or None
+        Training states the joint phase's mining rounds added (``training.mine_states``), all sessions.
+    mining_rounds : list of dict or None
+        This session's rounds: ``epoch``, ``pool``, ``breaking`` (candidates whose closed loop broke a
+        training box), ``added``, ``worst`` (the largest residual of the states added).
     other : dict
         Keys this version does not know (kept, so newer records load).
     """
@@ -271,6 +276,8 @@ class TrainingSummary:
     cegis_ball_closed: bool | None = None
     cegis_states: int | None = None
     cegis_seconds: float | None = None
+    mined_states: int | None = None
+    mining_rounds: list | None = None
     other: dict = field(default_factory=dict)
 
     @classmethod

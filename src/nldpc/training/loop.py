@@ -144,6 +144,8 @@ def train(
     callbacks: Sequence[TrainingCallback] = (),
     multipliers=None,
     group=None,
+    augment: Callable[[int, torch.nn.Module], torch.Tensor | None] | None = None,
+    added: Sequence[tuple[int, torch.Tensor]] = (),
 ) -> TrainingResult:
     """Train policy and Lyapunov function jointly with AdamW (paper Algorithm 1).
 
@@ -199,6 +201,15 @@ def train(
         split, and ends with the same weights (rank ``0``'s initial weights are broadcast
         first). ``stop`` and ``on_epoch`` must then agree across ranks (a collective ``stop``:
         :func:`~nldpc.training.distributed.agreed_stop`). ``None``: one process.
+    augment : callable, optional, keyword-only
+        ``augment(epoch, policy)`` after every epoch's dev pass: states ``(k, nx)`` to add to the
+        training states from the next epoch on, or ``None`` (e.g. a
+        :class:`~nldpc.training.mining.Miner`). Not with ``group``.
+    added : sequence of (int, Tensor), keyword-only
+        States ``augment`` added after the given epochs in earlier sessions (resuming), in order;
+        those of epochs ``<= start_epoch`` are added before the first epoch, and the shuffling is
+        fast-forwarded over the sizes the training set had. The ``on_epoch`` state carries the
+        list so far as ``"added"``.
 
     Returns
     -------
@@ -210,6 +221,8 @@ def train(
         If a loss term or a parameter becomes non-finite.
     """
     _check_options(rollout=rollout, lr_schedule=lr_schedule, epochs=epochs, lr=lr, start_epoch=start_epoch)
+    if group is not None and (augment is not None or added):
+        raise ValueError("train: augment / added (states added during training) are not supported with group")
     device = torch.device(device)
     policy.to(device)
     lyapunov.to(device)
@@ -226,11 +239,21 @@ def train(
         # After the optimizer: its construction imports torch._dynamo (seconds, varying by rank), and
         # this collective is then the last point where the ranks wait for each other before the epochs.
         broadcast_modules(group, policy, lyapunov)
+    added = [(int(e), a) for e, a in added]
+    if any(e > start_epoch for e, _ in added):
+        raise ValueError(f"train: added states after epoch {max(e for e, _ in added)} > start_epoch {start_epoch}")
     gen = torch.Generator().manual_seed(int(seed))
-    for _ in range(start_epoch):  # keep the shuffling sequence of an uninterrupted run
-        torch.randperm(X.shape[0], generator=gen)
-    step = _EpochStep(problem, policy, lyapunov, opt, params, grad_clip=grad_clip,
-                      batch_size=X.shape[0] if not batch_size else min(int(batch_size), X.shape[0]),
+    n = X.shape[0]
+    for ep in range(1, start_epoch + 1):  # keep the shuffling sequence of an uninterrupted run
+        torch.randperm(n, generator=gen)
+        n += sum(a.shape[0] for e, a in added if e == ep)
+    if added:
+        X = torch.cat([X, *[a.to(X) for _, a in added]])
+
+    def batch_of(n: int) -> int:
+        return n if not batch_size else min(int(batch_size), n)
+
+    step = _EpochStep(problem, policy, lyapunov, opt, params, grad_clip=grad_clip, batch_size=batch_of(X.shape[0]),
                       loss_kw={"rollout": rollout, "steps": rollout_steps}, group=group)
     if multipliers is not None:
         step.problem = multipliers.problem()
@@ -253,11 +276,19 @@ def train(
             select.update(multipliers.score(dev_items), epoch, policy, lyapunov)
             step.problem = multipliers.update(dev_items)
             dev_items = {**dev_items, **multipliers.log_items()}
+        new = augment(epoch, policy) if augment is not None and epoch < epochs else None
+        if new is not None and new.shape[0]:
+            new = new.detach().to(X)
+            added.append((epoch, new.cpu()))
+            X = torch.cat([X, new])
+            step.batch_size = batch_of(X.shape[0])
+            dev_items = {**dev_items, "added_states": float(new.shape[0])}
         record = EpochRecord(epoch, sums, dev_items, time.perf_counter() - te, opt.param_groups[0]["lr"])
         history.append(record)
         if on_epoch is not None:
             on_epoch(record, {"epoch": epoch, "policy": policy, "lyapunov": lyapunov, "optimizer": opt,
-                              "best_epoch": select.epoch, "best_dev_loss": select.dev_loss, "best": select.weights})
+                              "best_epoch": select.epoch, "best_dev_loss": select.dev_loss, "best": select.weights,
+                              "added": tuple(added)})
         bar.epoch(record)
         if stop is not None and epoch < epochs and stop():
             stopped_at = epoch
