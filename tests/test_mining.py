@@ -18,10 +18,13 @@ from nldpc.run.experiment import resume_run, training_problem
 from nldpc.training.mining import Miner, breaking_states, mining_epochs
 
 EPOCHS = 24
-# A state box close around the region (|x_i| <= 2 in |x_i| <= 2.6) so that some trajectories break it.
-CONFIG = tiny_config_dict(constraints={"x_min": -2.6, "x_max": 2.6},
-                          training={"epochs": EPOCHS, "checkpoint_every": 3, "mine_states": 2000, "batch_size": 32},
-                          initial_states={"n_train": 80})
+# A state box close around the region (|x_i| <= 2 in |x_i| <= 2.6) and a policy without the LQR
+# base: many trajectories from states the QP stabilizes break the box, so the rounds find some.
+PLAIN = {"constraints": {"x_min": -2.6, "x_max": 2.6},
+         "policy": {"layers": 2, "width": 8, "saturation": "clamp", "zero_at_origin": True, "base": "none"},
+         "training": {"epochs": EPOCHS, "checkpoint_every": 3, "batch_size": 32},
+         "initial_states": {"n_train": 80, "stabilizable_only": True}}
+CONFIG = tiny_config_dict(**{**PLAIN, "training": {**PLAIN["training"], "mine_states": 2000}})
 
 
 @pytest.fixture(scope="module")
@@ -104,9 +107,7 @@ def test_a_mining_run_adds_breaking_states_and_repeats_bit_for_bit(tmp_path, ref
     assert reference.training.other == {}, "mined_states / mining_rounds are typed fields"
     again = nldpc.train_run(nldpc.config_from_dict(CONFIG), tmp_path / "again", progress=False)
     _identical(again, reference)
-    plain = nldpc.train_run(nldpc.config_from_dict(tiny_config_dict(
-        constraints={"x_min": -2.6, "x_max": 2.6}, training={"epochs": EPOCHS, "checkpoint_every": 3, "batch_size": 32},
-        initial_states={"n_train": 80})), tmp_path / "plain", progress=False)
+    plain = nldpc.train_run(nldpc.config_from_dict(tiny_config_dict(**PLAIN)), tmp_path / "plain", progress=False)
     assert not torch.equal(plain.policy.state_dict()["net.0.weight"], reference.policy.state_dict()["net.0.weight"])
 
 
@@ -142,6 +143,44 @@ def test_mining_options_are_checked():
 
     cfg = nldpc.config_from_dict(CONFIG)
     problem = nldpc.build_problem(cfg)
+    nets = nldpc.build_policy(cfg, problem), nldpc.build_lyapunov(cfg, problem)
     with pytest.raises(ValueError, match="start_epoch"):
-        train(problem, nldpc.build_policy(cfg, problem), nldpc.build_lyapunov(cfg, problem),
-              torch.zeros(4, 2), torch.zeros(4, 2), epochs=2, added=[(3, torch.zeros(1, 2))], progress=False)
+        train(problem, *nets, torch.zeros(4, 2), torch.zeros(4, 2), epochs=2, added=[(3, torch.zeros(1, 2))],
+              progress=False)
+    with pytest.raises(ValueError, match="not supported with group"):  # checked before the group is used
+        train(problem, *nets, torch.zeros(4, 2), torch.zeros(4, 2), epochs=2, augment=lambda e, p: None,
+              progress=False, group=object())
+
+
+def test_the_recipe_mines_a_pool_of_fifty_training_splits_unless_told_otherwise():
+    from nldpc.run.recipe import derive_config
+
+    data = tiny_config_dict(recipe="derived")
+    for sec in ("objective", "training", "policy", "lyapunov"):
+        data.pop(sec)
+    data["objective"] = {"Q_x": 5.0, "Q_u": 0.5}
+    data["initial_states"] = {"low": -2.0, "high": 2.0, "n_train": 64}
+    assert derive_config(nldpc.config_from_dict(data)).training.mine_states == 50 * 64
+    data["training"] = {"mine_states": 0}
+    assert derive_config(nldpc.config_from_dict(data)).training.mine_states == 0  # a given value wins
+
+
+@pytest.mark.parametrize("rollout", ["closed_loop", "open_loop"])
+def test_mined_rows_enter_the_constraint_penalties_only(built, rollout):
+    from nldpc.training.loss import nldpc_loss
+
+    cfg, problem, policy = built
+    V = nldpc.build_lyapunov(cfg, problem)
+    gen = torch.Generator().manual_seed(4)
+    X, M = 4 * torch.rand(10, 2, generator=gen) - 2, 6 * torch.rand(3, 2, generator=gen) - 3
+    kw = {"rollout": rollout, "steps": 9}
+    both, _ = nldpc_loss(problem, policy, V, torch.cat([X, M]), cost_rows=10, **kw)
+    alone, _ = nldpc_loss(problem, policy, V, X, **kw)
+    every, _ = nldpc_loss(problem, policy, V, torch.cat([X, M]), **kw)
+    assert torch.allclose(both.objective, alone.objective) and torch.allclose(both.lyapunov, alone.lyapunov)
+    assert torch.allclose(both.state, every.state) and torch.allclose(both.input, every.input)
+    mined, _ = nldpc_loss(problem, policy, V, M, **kw)
+    assert torch.allclose(both.state, (10 * alone.state + 3 * mined.state) / 13)  # each row counts once
+    assert not torch.allclose(mined.state, alone.state)
+    with pytest.raises(ValueError, match="cost_rows"):
+        nldpc_loss(problem, policy, V, X, cost_rows=11, **kw)

@@ -209,7 +209,7 @@ class TrainingConfig:
     ``mine_states > 0`` draws that many initial states from the region at four points of the joint
     phase, simulates the current policy's closed loop from them, and adds the (at most
     ``max(1, n_train / 40)`` a round) worst that break the training boxes and that the QP
-    stabilizes to the training states (:mod:`nldpc.training.mining`).
+    stabilizes to the rollouts of the constraint penalties (:mod:`nldpc.training.mining`).
     ``multipliers = "dual_ascent"`` adapts ``Q_h``, ``Q_g`` and ``Q_V`` during the joint phase
     from the dev split's violations (:mod:`nldpc.training.multipliers`): each weight grows by
     ``exp(multiplier_rate)`` after an epoch whose dev term is violated and shrinks back towards

@@ -73,7 +73,8 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
 10. **Mining** (:mod:`nldpc.training.mining`). ``training.mine_states = 50 n_train``: at four
     points of the joint phase, ``50 n_train`` initial states are drawn from the region, the current
     policy's closed loop is simulated from all of them, and up to ``n_train / 40`` of those whose
-    trajectory breaks the training boxes and that the QP stabilizes join the training states. A
+    trajectory breaks the training boxes and that the QP stabilizes join the rollouts of the
+    constraint penalties (not the objective: as training states they cost PVTOL 4 %). A
     thousand states cover a 6- or 8-dimensional region thinly: without it the policy left the state
     box from 3 (PVTOL) and 1 (random8) of 1000 held-out states, at the region's corners and at the
     first step, with every training and dev trajectory inside; with it, none (one run each).

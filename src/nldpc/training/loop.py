@@ -202,14 +202,14 @@ def train(
         first). ``stop`` and ``on_epoch`` must then agree across ranks (a collective ``stop``:
         :func:`~nldpc.training.distributed.agreed_stop`). ``None``: one process.
     augment : callable, optional, keyword-only
-        ``augment(epoch, policy)`` after every epoch's dev pass: states ``(k, nx)`` to add to the
-        training states from the next epoch on, or ``None`` (e.g. a
-        :class:`~nldpc.training.mining.Miner`). Not with ``group``.
+        ``augment(epoch, policy)`` after every epoch's dev pass: initial states ``(k, nx)`` whose
+        closed-loop rollouts enter the constraint penalties (not the objective, not the decrease)
+        from the next epoch on, weighted as ``k`` more states of the training set; or ``None``
+        (e.g. a :class:`~nldpc.training.mining.Miner`). Not with ``group``.
     added : sequence of (int, Tensor), keyword-only
-        States ``augment`` added after the given epochs in earlier sessions (resuming), in order;
-        those of epochs ``<= start_epoch`` are added before the first epoch, and the shuffling is
-        fast-forwarded over the sizes the training set had. The ``on_epoch`` state carries the
-        list so far as ``"added"``.
+        States ``augment`` returned after the given epochs in earlier sessions (resuming), in
+        order, all of epochs ``<= start_epoch``. The ``on_epoch`` state carries the list so far
+        as ``"added"``.
 
     Returns
     -------
@@ -243,18 +243,13 @@ def train(
     if any(e > start_epoch for e, _ in added):
         raise ValueError(f"train: added states after epoch {max(e for e, _ in added)} > start_epoch {start_epoch}")
     gen = torch.Generator().manual_seed(int(seed))
-    n = X.shape[0]
-    for ep in range(1, start_epoch + 1):  # keep the shuffling sequence of an uninterrupted run
-        torch.randperm(n, generator=gen)
-        n += sum(a.shape[0] for e, a in added if e == ep)
-    if added:
-        X = torch.cat([X, *[a.to(X) for _, a in added]])
-
-    def batch_of(n: int) -> int:
-        return n if not batch_size else min(int(batch_size), n)
-
-    step = _EpochStep(problem, policy, lyapunov, opt, params, grad_clip=grad_clip, batch_size=batch_of(X.shape[0]),
+    for _ in range(start_epoch):  # keep the shuffling sequence of an uninterrupted run
+        torch.randperm(X.shape[0], generator=gen)
+    step = _EpochStep(problem, policy, lyapunov, opt, params, grad_clip=grad_clip,
+                      batch_size=X.shape[0] if not batch_size else min(int(batch_size), X.shape[0]),
                       loss_kw={"rollout": rollout, "steps": rollout_steps}, group=group)
+    if added:
+        step.mined = torch.cat([a.to(X) for _, a in added])
     if multipliers is not None:
         step.problem = multipliers.problem()
     select = _Selection.start(policy, lyapunov, start_epoch, best)
@@ -280,8 +275,7 @@ def train(
         if new is not None and new.shape[0]:
             new = new.detach().to(X)
             added.append((epoch, new.cpu()))
-            X = torch.cat([X, new])
-            step.batch_size = batch_of(X.shape[0])
+            step.mined = new if step.mined is None else torch.cat([step.mined, new])
             dev_items = {**dev_items, "added_states": float(new.shape[0])}
         record = EpochRecord(epoch, sums, dev_items, time.perf_counter() - te, opt.param_groups[0]["lr"])
         history.append(record)
@@ -341,6 +335,7 @@ class _EpochStep:
     batch_size: int
     loss_kw: dict
     group: object = None
+    mined: torch.Tensor | None = None  # states whose rollouts enter the constraint penalties only
 
     def _diverged(self, good: dict, epoch: int, term: str) -> TrainingDiverged:
         _restore(self.policy, self.lyapunov, good)
@@ -353,18 +348,25 @@ class _EpochStep:
         bs, sums = self.batch_size, {}
         for start in range(0, X.shape[0], bs):
             batch = X[perm[start:start + bs]] if bs < X.shape[0] else X
-            terms, _ = nldpc_loss(self.problem, self.policy, self.lyapunov, batch, **self.loss_kw)
+            rows = batch.shape[0]
+            if self.mined is not None:
+                # The mined states ride along in one rollout, for the constraints only: they are the
+                # region's hardest corners, and in the objective's mean they would trade cost for
+                # them (PVTOL: 1.014 -> 1.053 of the optimum when they were training states).
+                batch = torch.cat([batch, self.mined])
+            terms, _ = nldpc_loss(self.problem, self.policy, self.lyapunov, batch, cost_rows=rows, **self.loss_kw)
             bad = terms.first_nonfinite()
             if bad is not None:
                 raise self._diverged(good, epoch, bad)
+            total = terms.total
             self.opt.zero_grad(set_to_none=True)
-            terms.total.backward()
+            total.backward()
             if self.grad_clip:
                 torch.nn.utils.clip_grad_norm_(self.params, self.grad_clip)
             self.opt.step()
             if not _finite(self.policy, self.lyapunov):
                 raise self._diverged(good, epoch, "parameters")
-            w = batch.shape[0] / X.shape[0]
+            w = rows / X.shape[0]
             for k, v in terms.items().items():
                 sums[k] = sums.get(k, 0.0) + w * v
         return sums

@@ -136,6 +136,7 @@ def nldpc_loss(
     *,
     rollout: str = "open_loop",
     steps: int | None = None,
+    cost_rows: int | None = None,
 ) -> tuple[LossTerms, Trajectory]:
     """Evaluate the loss on a batch of initial states.
 
@@ -149,6 +150,10 @@ def nldpc_loss(
     rollout : {"open_loop", "closed_loop"}, keyword-only
     steps : int, optional, keyword-only
         Closed-loop rollout length ``T``; defaults to the horizon. Open loop always uses ``N``.
+    cost_rows : int, optional, keyword-only
+        Only the first ``cost_rows`` rows of ``x0`` enter the objective and the decrease penalty;
+        every row enters the constraint penalties (the rows after them are states mined for the
+        constraints, :mod:`nldpc.training.mining`). Default: all rows.
 
     Returns
     -------
@@ -180,14 +185,19 @@ def nldpc_loss(
     else:
         raise ValueError(f"training.rollout: expected one of {ROLLOUTS}, got {rollout!r}")
     T = traj.steps
+    r = m if cost_rows is None else int(cost_rows)
+    if not 0 < r <= m:
+        raise ValueError(f"nldpc_loss: cost_rows must be in 1..{m} (the batch), got {cost_rows}")
 
-    stage = problem.stage_cost(traj.x[:, :-1], traj.u).sum(1)
+    stage = problem.stage_cost(traj.x[:r, :-1], traj.u[:r]).sum(1)
     if problem.terminal_cost is not None:
-        xT = traj.x[:, -1]
+        xT = traj.x[:r, -1]
         stage = stage + ((xT @ problem.terminal_cost.to(xT)) * xT).sum(-1)
-    objective = stage.sum() / (m * T)
+    objective = stage.sum() / (r * T)
 
-    lyap = decrease_penalty(problem, v_now, v_next, traj.x[:, :-1].reshape(*v_now.shape, nx))
+    rows = v_now.shape[0] * r // m  # closed loop: (m, T) values; open loop: (m T,) flattened row-major
+    lyap = decrease_penalty(problem, v_now[:rows], v_next[:rows],
+                            traj.x[:, :-1].reshape(*v_now.shape, nx)[:rows])
 
     state = problem.state_set.violation(traj.x[:, 1:]).mean()
     inp = problem.input_set.violation(traj.u).mean()

@@ -7,15 +7,19 @@ first step, states between the samples where the first action is too strong. Wit
 ``training.mine_states = n`` the joint phase draws, at four points (after epochs ``E k / 5``),
 a pool of ``n`` initial states from the region of initial states (the train split's own
 distribution), simulates the current policy's closed loop from all of them at once (no
-gradient) over the rollout's length, and adds to the training states the ones whose
-trajectory leaves the training problem's state or input box, at most ``max(1, n_train / 40)``
-a round and only those the linearization's QP brings to the origin within the boxes (the filter
-the splits use, so no unavoidable violation is chased), worst first. The QPs go in chunks of
-``2 per_round``, the breaking states in a random (seeded) order, until the round is full (ten
-chunks at most): in worst-first order they would be spent on states nothing can save (on the
-double integrator all of the worst 500 of 1353 breaking states), in mildest-first order they
-would miss the states that break the box most (on PVTOL, where the QP stabilizes every state of
-the region, a held-out state 0.13 beyond the box stayed after mildest-first rounds).
+gradient) over the rollout's length, and keeps the ones whose trajectory leaves the training
+problem's state or input box, at most ``max(1, n_train / 40)`` a round and only those the
+linearization's QP brings to the origin within the boxes (the filter the splits use, so no
+unavoidable violation is chased), worst first. The QPs go in chunks of ``2 per_round``, the
+breaking states in a random (seeded) order, until the round is full (ten chunks at most): in
+worst-first order they would be spent on states nothing can save (on the double integrator all
+of the worst 500 of 1353 breaking states), in mildest-first order they would miss the states
+that break the box most (on PVTOL a held-out state 0.13 beyond the box stayed after such rounds).
+
+From then on the kept states ride along in every batch's rollout **for the constraint penalties
+only** (``nldpc_loss(..., cost_rows=...)``): they are the region's hardest corners, and as
+ordinary training states they also weighed on the objective's mean, trading cost for them
+(PVTOL: 1.014 -> 1.053 of the optimum, one run each; 1.037 as constraint-only rows).
 
 This is training data, like the ``V`` phase's adversarial states
 (:mod:`nldpc.training.adversarial`): nothing is claimed from it; the held-out evaluation and
@@ -80,7 +84,7 @@ def breaking_states(problem: ControlProblem, policy: torch.nn.Module, pool: torc
 
 
 class Miner:
-    """The joint phase's mining rounds (module docstring) for :func:`nldpc.train`'s ``augment``.
+    """The joint phase's mining rounds (module docstring), :func:`nldpc.train`'s ``augment``.
 
     Parameters
     ----------
