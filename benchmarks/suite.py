@@ -28,6 +28,7 @@ Run (one thread; ``--epochs`` shortens the joint phase for development only)::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import tempfile
@@ -87,8 +88,10 @@ def parse_sets(items: list[str] | None) -> dict:
 
 
 def run_one(name: str, out_dir: Path, *, count: int, epochs: int | None, reuse: bool = False,
-            mpc_horizon: int | None = None, sets: dict | None = None) -> dict:
+            mpc_horizon: int | None = None, sets: dict | None = None, seed: int | None = None) -> dict:
     cfg = nldpc.load_config(ROOT / "configs" / "suite" / f"{name}.toml")
+    if seed is not None:  # the training splits and weights change; the held-out states do not
+        cfg = dataclasses.replace(cfg, seed=int(seed))
     if epochs:
         cfg = with_overrides(cfg, training={"epochs": epochs})
     if sets:  # ablations: these keys count as given, the recipe derives the rest
@@ -196,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default=None)
     p.add_argument("--set", nargs="*", default=None, metavar="SECTION.KEY=VALUE",
                    help="give these knobs (TOML values) instead of the recipe's, e.g. training.epochs=60 (ablations)")
+    p.add_argument("--seed", type=int, default=None, help="the runs' seed instead of the configs' (spread of a result)")
     p.add_argument("--mpc-horizon", type=int, default=None,
                    help="horizon of the nonlinear MPC reference (default: the run's own horizon N, as the "
                         "linear problems' implicit MPC)")
@@ -208,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
         for name in names:
             try:
                 rows.append(run_one(name, runs, count=args.count, epochs=args.epochs, reuse=args.reuse,
-                                    mpc_horizon=args.mpc_horizon, sets=parse_sets(args.set)))
+                                    mpc_horizon=args.mpc_horizon, sets=parse_sets(args.set), seed=args.seed))
             except Exception as exc:  # noqa: BLE001 - a failing problem is reported, not dropped
                 print(f"{name}: FAILED: {type(exc).__name__}: {exc}", flush=True)
                 continue
@@ -216,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     failed = [n for n in names if n not in {r["name"] for r in rows}]
     notes = (f"Joint-phase epochs overridden to {args.epochs} (the recipe's are 300). " if args.epochs else "")
     notes += f"Knobs given on the command line (--set): {' '.join(args.set)}. " if args.set else ""
+    notes += f"Seed {args.seed} instead of the configs'. " if args.seed is not None else ""
     notes += f"Failed to train: {', '.join(failed)}." if failed else ""
     text = _bench.header("Problem suite, default recipe (issue 15)", argv, notes=notes) + "\n" + table(rows) + "\n"
     _bench.write(args.out, text)

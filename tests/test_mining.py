@@ -152,7 +152,7 @@ def test_mining_options_are_checked():
               progress=False, group=object())
 
 
-def test_the_recipe_mines_a_pool_of_fifty_training_splits_unless_told_otherwise():
+def test_the_recipe_leaves_mining_off_and_a_given_pool_wins():
     from nldpc.run.recipe import derive_config
 
     data = tiny_config_dict(recipe="derived")
@@ -160,9 +160,9 @@ def test_the_recipe_mines_a_pool_of_fifty_training_splits_unless_told_otherwise(
         data.pop(sec)
     data["objective"] = {"Q_x": 5.0, "Q_u": 0.5}
     data["initial_states"] = {"low": -2.0, "high": 2.0, "n_train": 64}
-    assert derive_config(nldpc.config_from_dict(data)).training.mine_states == 50 * 64
-    data["training"] = {"mine_states": 0}
-    assert derive_config(nldpc.config_from_dict(data)).training.mine_states == 0  # a given value wins
+    assert derive_config(nldpc.config_from_dict(data)).training.mine_states == 0  # measured, not adopted
+    data["training"] = {"mine_states": 3200}
+    assert derive_config(nldpc.config_from_dict(data)).training.mine_states == 3200
 
 
 @pytest.mark.parametrize("rollout", ["closed_loop", "open_loop"])
@@ -174,13 +174,13 @@ def test_mined_rows_enter_the_constraint_penalties_only(built, rollout):
     gen = torch.Generator().manual_seed(4)
     X, M = 4 * torch.rand(10, 2, generator=gen) - 2, 6 * torch.rand(3, 2, generator=gen) - 3
     kw = {"rollout": rollout, "steps": 9}
-    both, _ = nldpc_loss(problem, policy, V, torch.cat([X, M]), cost_rows=10, **kw)
+    both, traj = nldpc_loss(problem, policy, V, torch.cat([X, M]), cost_rows=10, **kw)
     alone, _ = nldpc_loss(problem, policy, V, X, **kw)
-    every, _ = nldpc_loss(problem, policy, V, torch.cat([X, M]), **kw)
-    assert torch.allclose(both.objective, alone.objective) and torch.allclose(both.lyapunov, alone.lyapunov)
-    assert torch.allclose(both.state, every.state) and torch.allclose(both.input, every.input)
     mined, _ = nldpc_loss(problem, policy, V, M, **kw)
-    assert torch.allclose(both.state, (10 * alone.state + 3 * mined.state) / 13)  # each row counts once
-    assert not torch.allclose(mined.state, alone.state)
+    assert torch.allclose(both.objective, alone.objective) and torch.allclose(both.lyapunov, alone.lyapunov)
+    for name in ("state", "input", "terminal"):  # each row counts once there, the mined ones too
+        want = (10 * getattr(alone, name) + 3 * getattr(mined, name)) / 13
+        assert torch.allclose(getattr(both, name), want), name
+    assert not torch.allclose(mined.state, alone.state) and traj.x.shape[0] == 13
     with pytest.raises(ValueError, match="cost_rows"):
         nldpc_loss(problem, policy, V, X, cost_rows=11, **kw)

@@ -3,7 +3,8 @@
 ``checkpoint.safetensors`` (pickle-free) holds everything an uninterrupted run would have in
 memory at the end of an epoch: the current weights (``policy.*``, ``lyapunov.*``), the best
 dev weights so far (``best.policy.*``, ``best.lyapunov.*``), the AdamW moments and step
-counts (``optimizer.<param>.<name>``), and in its metadata the epoch, the best epoch and dev
+counts (``optimizer.<param>.<name>``), the states the joint phase mined so far (``added.<i>``,
+``training.mine_states``), and in its metadata the epoch, the best epoch and dev
 loss, the learning rates, and the SHA-256 of the config and splits it belongs to. Together
 with the fast-forwarded shuffling generator in :func:`nldpc.train` this makes a resumed run
 reproduce the uninterrupted one.
@@ -73,7 +74,7 @@ class Checkpoint:
         In the ``"lyapunov"`` phase, the completed joint phase's ``best_epoch``,
         ``best_dev_loss`` and ``train_seconds``; ``None`` in the joint phase.
     added : tuple of (int, Tensor)
-        Training states the joint phase added after the given epochs (``training.mine_states``,
+        States the joint phase mined after the given epochs (``training.mine_states``,
         :mod:`nldpc.training.mining`), stored as ``added.<i>`` with their epochs in the metadata.
     """
 
@@ -158,7 +159,7 @@ def load_checkpoint(path: Path) -> Checkpoint:
     if joint is not None and (joint["best_epoch"] < 0 or math.isnan(joint["best_dev_loss"])):
         raise CorruptFileError(f"{path}: corrupted checkpoint metadata (joint phase {joint})")
     if any(not (1 <= e <= epoch) for e, _ in added) or any(a.ndim != 2 for _, a in added):
-        raise CorruptFileError(f"{path}: corrupted checkpoint (added training states at epochs {added_epochs})")
+        raise CorruptFileError(f"{path}: corrupted checkpoint (mined states at epochs {added_epochs})")
     if not (0 <= best_epoch <= epoch) or math.isnan(best_dev) or not lrs:
         raise CorruptFileError(f"{path}: corrupted checkpoint metadata (epochs {epoch}, {best_epoch})")
     state: dict[int, dict[str, torch.Tensor]] = {}

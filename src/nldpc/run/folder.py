@@ -237,7 +237,8 @@ class TrainingSummary:
     cegis_states, cegis_seconds : int, float or None
         States added to ``V``'s training and dev states, and the wall time of all rounds.
     mined_states : int or None
-        Training states the joint phase's mining rounds added (``training.mine_states``), all sessions.
+        States the joint phase's mining rounds added to the constraint penalties' rollouts
+        (``training.mine_states``), all sessions.
     mining_rounds : list of dict or None
         This session's rounds: ``epoch``, ``pool``, ``breaking`` (candidates whose closed loop broke a
         training box), ``added``, ``worst`` (the largest residual of the states added).

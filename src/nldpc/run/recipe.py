@@ -70,14 +70,13 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    ``multipliers = "dual_ascent"`` with ceiling ``multiplier_max = 100``. With the derived
    recipe the splits keep the states the QP brings to the origin inside the *training* box
    (the box less the margin), so the dev violations the multipliers chase are avoidable.
-10. **Mining** (:mod:`nldpc.training.mining`). ``training.mine_states = 50 n_train``: at four
-    points of the joint phase, ``50 n_train`` initial states are drawn from the region, the current
-    policy's closed loop is simulated from all of them, and up to ``n_train / 40`` of those whose
-    trajectory breaks the training boxes and that the QP stabilizes join the rollouts of the
-    constraint penalties (not the objective: as training states they cost PVTOL 4 %). A
-    thousand states cover a 6- or 8-dimensional region thinly: without it the policy left the state
-    box from 3 (PVTOL) and 1 (random8) of 1000 held-out states, at the region's corners and at the
-    first step, with every training and dev trajectory inside; with it, none (one run each).
+10. **No mining** (``training.mine_states = 0``, :mod:`nldpc.training.mining`). Mining the
+    initial states whose closed loop breaks the boxes (``50 n_train`` a round) took the state
+    violations on held-out states to 0 on every problem of the suite (PVTOL 3, random8 1, PVTOL
+    nonlinear 5 before), but it is not derived: on PVTOL's seed 1 the mined states, priced at the
+    multipliers' ``Q_h`` (100 x its start), made the policy so cautious that it reached the origin
+    from 24 % of the held-out states; priced at the start ``Q_h`` they left 4 violations (3
+    without). Measured in ``benchmarks/RESULTS.md``, "Mining the states that break the box".
 11. **Certificate.** ``certify.basin`` on for a finite state box with ``nx <= 3``: the
     certificate also proves the verified basin (:mod:`nldpc.certificates.basin`), whose raster
     of at most ``2^20`` cells is too coarse to prove much in more dimensions (4-D cart-pole:
@@ -249,7 +248,6 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "training.lyapunov_lr": 3e-3,
         "training.lyapunov_steps": ec.steps,
         "training.multiplier_max": 100.0,
-        "training.mine_states": 50 * n_train,
         # The basin's raster (at most 2^20 cells) is fine enough to prove much up to 3 states.
         "certify.basin": bool(finite_box and nx <= 3),
     }

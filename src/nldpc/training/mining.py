@@ -17,9 +17,14 @@ of the worst 500 of 1353 breaking states), in mildest-first order they would mis
 that break the box most (on PVTOL a held-out state 0.13 beyond the box stayed after such rounds).
 
 From then on the kept states ride along in every batch's rollout **for the constraint penalties
-only** (``nldpc_loss(..., cost_rows=...)``): they are the region's hardest corners, and as
-ordinary training states they also weighed on the objective's mean, trading cost for them
-(PVTOL: 1.014 -> 1.053 of the optimum, one run each; 1.037 as constraint-only rows).
+only** (``nldpc_loss(..., cost_rows=...)``), at the training problem's current weights (the
+multipliers' ``Q_h``, ``Q_g``): they are the region's hardest corners, and as ordinary training
+states they also weighed on the objective's mean (PVTOL, seed 0: 1.053 of the optimum, against
+1.014 without mining; as constraint-only rows 1.060, one run each: within the spread).
+
+Not derived by the default recipe: on PVTOL's seed 1 the mined states, at the multipliers'
+``Q_h`` of 100 x its start, made the policy so cautious that it reached the origin from 24 % of
+the held-out states (``benchmarks/RESULTS.md``, "Mining the states that break the box").
 
 This is training data, like the ``V`` phase's adversarial states
 (:mod:`nldpc.training.adversarial`): nothing is claimed from it; the held-out evaluation and
@@ -111,7 +116,7 @@ class Miner:
         self.log: list[dict] = []
 
     def __call__(self, epoch: int, policy: torch.nn.Module) -> torch.Tensor | None:
-        """New training states after ``epoch`` (``None`` when it is not a round's epoch)."""
+        """States mined after ``epoch``, ``(k, nx)`` (``None`` when it is not a round's epoch)."""
         if epoch not in self.rounds:
             return None
         k = self.rounds.index(epoch)
