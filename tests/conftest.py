@@ -101,6 +101,17 @@ def one_thread():
     torch.set_num_threads(before)
 
 
+def train_one_thread(config: dict, run_dir):
+    """``nldpc.train_run`` of a config dict with one torch thread (for module fixtures, which
+    cannot take the function-scoped ``one_thread``); the thread count is restored after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return nldpc.train_run(nldpc.config_from_dict(config), run_dir, progress=False)
+    finally:
+        torch.set_num_threads(before)
+
+
 @pytest.fixture
 def tiny_config():
     return nldpc.config_from_dict(tiny_config_dict())

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import nldpc
-from conftest import tiny_config_dict
+from conftest import tiny_config_dict, train_one_thread
 from nldpc.rollout import closed_loop
 from nldpc.run.checkpoint import load_checkpoint
 from nldpc.run.config import ConfigError
@@ -82,14 +82,7 @@ def test_miner_rounds_caps_filter_and_seed(built):
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        out = tmp_path_factory.mktemp("mined") / "run"
-        run = nldpc.train_run(nldpc.config_from_dict(CONFIG), out, progress=False)
-    finally:
-        torch.set_num_threads(before)
-    return run
+    return train_one_thread(CONFIG, tmp_path_factory.mktemp("mined") / "run")
 
 
 def _identical(a, b) -> None:

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 import nldpc
-from conftest import tiny_config_dict
+from conftest import tiny_config_dict, train_one_thread
 from nldpc.cli import main
 from nldpc.run.checkpoint import load_checkpoint, read_log
 from nldpc.run.config import config_to_toml
@@ -33,13 +33,8 @@ CONFIG = tiny_config_dict(training={"epochs": EPOCHS, "checkpoint_every": 3, "ba
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """The uninterrupted run: its weights and its log."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        out = tmp_path_factory.mktemp("reference")
-        run = nldpc.train_run(nldpc.config_from_dict(CONFIG), out / "run", progress=False)
-    finally:
-        torch.set_num_threads(before)
+    out = tmp_path_factory.mktemp("reference")
+    run = train_one_thread(CONFIG, out / "run")
     return run, read_log(out / "run" / "train_log.jsonl")
 
 
@@ -275,13 +270,8 @@ class _Killed(Exception):
 @pytest.fixture(scope="module")
 def v_reference(tmp_path_factory):
     """The uninterrupted two-phase run: its weights and both logs."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        out = tmp_path_factory.mktemp("v_reference") / "run"
-        run = nldpc.train_run(nldpc.config_from_dict(CONFIG_V), out, progress=False)
-    finally:
-        torch.set_num_threads(before)
+    out = tmp_path_factory.mktemp("v_reference") / "run"
+    run = train_one_thread(CONFIG_V, out)
     return run, read_log(out / "train_log.jsonl"), read_log(out / "lyapunov_log.jsonl")
 
 

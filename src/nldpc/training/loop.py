@@ -202,10 +202,10 @@ def train(
         first). ``stop`` and ``on_epoch`` must then agree across ranks (a collective ``stop``:
         :func:`~nldpc.training.distributed.agreed_stop`). ``None``: one process.
     augment : callable, optional, keyword-only
-        ``augment(epoch, policy)`` after every epoch's dev pass: initial states ``(k, nx)`` whose
-        closed-loop rollouts enter the constraint penalties (not the objective, not the decrease)
-        from the next epoch on, weighted as ``k`` more states of the training set; or ``None``
-        (e.g. a :class:`~nldpc.training.mining.Miner`). Not with ``group``.
+        ``augment(epoch, policy)`` after every epoch's dev pass: initial states ``(k, nx)`` rolled
+        out with every batch from the next epoch on, whose rows count in the constraint penalties'
+        means beside the batch's (not in the objective, not in the decrease); or ``None`` (e.g. a
+        :class:`~nldpc.training.mining.Miner`). Not with ``group``.
     added : sequence of (int, Tensor), keyword-only
         States ``augment`` returned after the given epochs in earlier sessions (resuming), in
         order, all of epochs ``<= start_epoch``. The ``on_epoch`` state carries the list so far
@@ -358,9 +358,8 @@ class _EpochStep:
             bad = terms.first_nonfinite()
             if bad is not None:
                 raise self._diverged(good, epoch, bad)
-            total = terms.total
             self.opt.zero_grad(set_to_none=True)
-            total.backward()
+            terms.total.backward()
             if self.grad_clip:
                 torch.nn.utils.clip_grad_norm_(self.params, self.grad_clip)
             self.opt.step()
