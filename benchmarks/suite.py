@@ -168,6 +168,10 @@ def _mpc_cell(r: dict) -> str:
             + ", " + _mark(r["decrease_mpc"] >= FLOORS["decrease"], f"{100 * r['decrease_mpc']:.1f} %"))
 
 
+def _horizon(r: dict) -> str:
+    return f" (N = {r['mpc_horizon']})" if "mpc_horizon" in r else ""
+
+
 def table(rows: list[dict]) -> str:
     head = ("| problem | nx/nu | N / T | ref. states | reach | state viol. | input viol. | V decrease | "
             "cost / reference | train s (wall / CPU) | MPC-reached states: policy reach, V decrease |")
@@ -182,7 +186,7 @@ def table(rows: list[dict]) -> str:
         secs = _mark(r["seconds"] <= FLOORS["seconds"], f"{r['seconds']:.0f}") + f" / {r['cpu']:.0f}"
         lines.append(f"| {r['name']} | {r['nx']}/{r['nu']} | {r['horizon']} / {r['rollout']} | {ref} | {reach} | "
                      f"{sv} | {iv} | {dec} | {cost} | {secs} | {_mpc_cell(r)} |")
-    notes = [f"* {r['name']}: nonlinear MPC reference (N = {r.get('mpc_horizon', '?')}): {r['ref_notes']}"
+    notes = [f"* {r['name']}: nonlinear MPC reference{_horizon(r)}: {r['ref_notes']}"
              for r in rows if r.get("ref_notes")]
     lines += ["", *notes] if notes else []
     return "\n".join(lines)

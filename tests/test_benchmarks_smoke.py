@@ -176,13 +176,13 @@ def test_suite_table_marks_every_missed_floor():
            "rollout": 30, "n_mpc": 7, "reach_mpc": 1.0, "decrease_mpc": 0.98}
     q_row = {k: v for k, v in row.items() if not k.endswith("_mpc")}
     text = suite.table([row, {**q_row, "name": "q", "linear": False, "reach": 1.0, "input_viol": 0, "cost": 1.02,
-                              "ref_notes": "SQP, 10 QPs per step at most"}])
+                              "ref_notes": "SQP, 10 QPs per step at most", "mpc_horizon": 16}])
     p_line, q_line, _, note = text.splitlines()[2:]
     assert "**99.0 %** (miss)" in p_line and "**2** (miss)" in p_line and "**1.200** (miss)" in p_line
     assert "99.5 %" in p_line  # decrease meets its floor, unmarked
     # A nonlinear problem: the cost against the nonlinear MPC, on the states it stabilizes.
     assert "(miss)" not in q_line and "| 1.020 |" in q_line and "8/10 NMPC" in q_line
-    assert note == "* q: nonlinear MPC reference: SQP, 10 QPs per step at most"
+    assert note == "* q: nonlinear MPC reference (N = 16): SQP, 10 QPs per step at most"  # the run's own N
     # The states implicit MPC brings to the ball: the policy's reach and decrease on them.
     assert p_line.endswith("| 7/10: 100.0 %, **98.0 %** (miss) |") and q_line.endswith("| (NMPC is the reference) |")
     assert suite.parse_sets(["training.epochs=60", 'policy.base="lqr"', "objective.Q_h=1e2"]) == {

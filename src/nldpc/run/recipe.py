@@ -75,8 +75,9 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
     violations on held-out states to 0 on every problem of the suite (PVTOL 3, random8 1, PVTOL
     nonlinear 5 before), but it is not derived: on PVTOL's seed 1 the mined states, priced at the
     multipliers' ``Q_h`` (100 x its start), made the policy so cautious that it reached the origin
-    from 24 % of the held-out states; priced at the start ``Q_h`` they left 4 violations (3
-    without). Measured in ``benchmarks/RESULTS.md``, "Mining the states that break the box".
+    from 24 % of the held-out states (82 % with the price capped at 10 x the start); priced at
+    the start ``Q_h`` they left 4 violations (3 without). Measured in ``benchmarks/RESULTS.md``,
+    "Mining the states that break the box".
 11. **Certificate.** ``certify.basin`` on for a finite state box with ``nx <= 3``: the
     certificate also proves the verified basin (:mod:`nldpc.certificates.basin`), whose raster
     of at most ``2^20`` cells is too coarse to prove much in more dimensions (4-D cart-pole:

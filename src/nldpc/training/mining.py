@@ -24,7 +24,8 @@ states they also weighed on the objective's mean (PVTOL, seed 0: 1.053 of the op
 
 Not derived by the default recipe: on PVTOL's seed 1 the mined states, at the multipliers'
 ``Q_h`` of 100 x its start, made the policy so cautious that it reached the origin from 24 % of
-the held-out states (``benchmarks/RESULTS.md``, "Mining the states that break the box").
+the held-out states (82 % with the price capped at 10 x the start; ``benchmarks/RESULTS.md``,
+"Mining the states that break the box").
 
 This is training data, like the ``V`` phase's adversarial states
 (:mod:`nldpc.training.adversarial`): nothing is claimed from it; the held-out evaluation and
