@@ -20,7 +20,8 @@ From then on the kept states ride along in every batch's rollout **for the const
 only** (``nldpc_loss(..., cost_rows=...)``), at the training problem's current weights (the
 multipliers' ``Q_h``, ``Q_g``): they are the region's hardest corners, and as ordinary training
 states they also weighed on the objective's mean (PVTOL, seed 0: 1.053 of the optimum, against
-1.014 without mining; as constraint-only rows 1.060, one run each: within the spread).
+1.014 without mining; as constraint-only rows 1.060, one run each, and 1.037 with a second
+rollout per batch for them).
 
 Not derived by the default recipe: on PVTOL's seed 1 the mined states, at the multipliers'
 ``Q_h`` of 100 x its start, made the policy so cautious that it reached the origin from 24 % of
