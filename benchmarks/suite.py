@@ -17,8 +17,10 @@ training splits), and reports, on the held-out states that the reference stabili
   those it brings to the origin without a violation (marked "NMPC" in the table);
 * the training time (both phases).
 
-Floors (issue 15): reach >= 99.5 %, 0 violations, decrease >= 99 %, cost <= 1.05, time <= 180 s.
-A missed floor is marked with its value; no problem is dropped.
+Floors (issue 15): reach >= 99.5 %, 0 violations, decrease >= 99 %, cost <= 1.05, time <= 180 s;
+for the wide regions (``*_wide``: the double integrator over ``|x_i| <= 10``, PVTOL over ``|x_i| <= 3``,
+evaluated over 100 steps) reach >= 99 % and 0 violations, their decrease and cost reported without a
+floor. A missed floor is marked with its value; no problem is dropped.
 
 Run (one thread; ``--epochs`` shortens the joint phase for development only)::
 
@@ -49,8 +51,18 @@ from nldpc.evaluation import evaluate  # noqa: E402
 from nldpc.plants.base import LinearPlant  # noqa: E402
 from nldpc.run.config import with_overrides  # noqa: E402
 
-SUITE = ("double_integrator", "pvtol", "pvtol_nonlinear", "pendulum", "cartpole", "coupled4", "random8", "maglev")
+# The wide regions (issue 15's last floor): the shipped linear problems over |x_i| <= 10 and 3.
+WIDE = ("double_integrator_wide", "pvtol_wide")
+SUITE = ("double_integrator", "pvtol", "pvtol_nonlinear", "pendulum", "cartpole", "coupled4", "random8", "maglev",
+         *WIDE)
 FLOORS = {"reach": 0.995, "decrease": 0.99, "cost": 1.05, "seconds": 180.0}
+# A wide region's floors are reach and no violations; its decrease and cost are reported, not floors.
+WIDE_FLOORS = {"reach": 0.99, "decrease": None, "cost": None, "seconds": 180.0}
+
+
+def floors(name: str) -> dict:
+    """The floors of problem ``name``: ``FLOORS``, or ``WIDE_FLOORS`` for a wide region (``None``: no floor)."""
+    return WIDE_FLOORS if name in WIDE else FLOORS
 
 
 def held_out(cfg, nx: int, count: int) -> torch.Tensor:
@@ -161,11 +173,17 @@ def _mark(ok: bool, text: str) -> str:
     return text if ok else f"**{text}** (miss)"
 
 
+def _at_least(value: float, floor: float | None, text: str) -> str:
+    """``text``, marked when ``value`` is below ``floor``, or "(no floor)" where there is none."""
+    return f"{text} (no floor)" if floor is None else _mark(value >= floor, text)
+
+
 def _mpc_cell(r: dict) -> str:
     if "n_mpc" not in r:
         return "n/a" if r["linear"] else "(NMPC is the reference)"
-    return (f"{r['n_mpc']}/{r['n']}: " + _mark(r["reach_mpc"] >= FLOORS["reach"], f"{100 * r['reach_mpc']:.1f} %")
-            + ", " + _mark(r["decrease_mpc"] >= FLOORS["decrease"], f"{100 * r['decrease_mpc']:.1f} %"))
+    f = floors(r["name"])
+    return (f"{r['n_mpc']}/{r['n']}: " + _at_least(r["reach_mpc"], f["reach"], f"{100 * r['reach_mpc']:.1f} %")
+            + ", " + _at_least(r["decrease_mpc"], f["decrease"], f"{100 * r['decrease_mpc']:.1f} %"))
 
 
 def _horizon(r: dict) -> str:
@@ -177,13 +195,15 @@ def table(rows: list[dict]) -> str:
             "cost / reference | train s (wall / CPU) | MPC-reached states: policy reach, V decrease |")
     lines = [head, "|" + "---|" * 11]
     for r in rows:
-        cost = _mark(r["cost"] <= FLOORS["cost"], f"{r['cost']:.3f}")
+        f = floors(r["name"])
+        cost = (f"{r['cost']:.3f} (no floor)" if f["cost"] is None
+                else _mark(r["cost"] <= f["cost"], f"{r['cost']:.3f}"))
         ref = f"{r['n_ref']}/{r['n']}" + ("" if r["linear"] else " NMPC")
-        reach = _mark(r["reach"] >= FLOORS["reach"], f"{100 * r['reach']:.1f} %")
-        dec = _mark(r["decrease"] >= FLOORS["decrease"], f"{100 * r['decrease']:.1f} %")
+        reach = _at_least(r["reach"], f["reach"], f"{100 * r['reach']:.1f} %")
+        dec = _at_least(r["decrease"], f["decrease"], f"{100 * r['decrease']:.1f} %")
         sv = _mark(r["state_viol"] == 0, str(r["state_viol"]))
         iv = _mark(r["input_viol"] == 0, str(r["input_viol"]))
-        secs = _mark(r["seconds"] <= FLOORS["seconds"], f"{r['seconds']:.0f}") + f" / {r['cpu']:.0f}"
+        secs = _mark(r["seconds"] <= f["seconds"], f"{r['seconds']:.0f}") + f" / {r['cpu']:.0f}"
         lines.append(f"| {r['name']} | {r['nx']}/{r['nu']} | {r['horizon']} / {r['rollout']} | {ref} | {reach} | "
                      f"{sv} | {iv} | {dec} | {cost} | {secs} | {_mpc_cell(r)} |")
     notes = [f"* {r['name']}: nonlinear MPC reference{_horizon(r)}: {r['ref_notes']}"

@@ -185,6 +185,13 @@ def test_suite_table_marks_every_missed_floor():
     assert note == "* q: nonlinear MPC reference (N = 16): SQP, 10 QPs per step at most"  # the run's own N
     # The states implicit MPC brings to the ball: the policy's reach and decrease on them.
     assert p_line.endswith("| 7/10: 100.0 %, **98.0 %** (miss) |") and q_line.endswith("| (NMPC is the reference) |")
+    # A wide region: reach >= 99 % and no violations are its floors; decrease and cost are not.
+    wide = suite.table([{**row, "name": "pvtol_wide", "reach": 0.992, "input_viol": 0, "decrease": 0.5,
+                         "reach_mpc": 0.985, "decrease_mpc": 0.5}])
+    w_line = wide.splitlines()[2]
+    assert "| 99.2 % |" in w_line and "| 50.0 % (no floor) |" in w_line and "| 1.200 (no floor) |" in w_line
+    assert w_line.endswith("| 7/10: **98.5 %** (miss), 50.0 % (no floor) |") and w_line.count("(miss)") == 1
+    assert set(suite.WIDE) <= set(suite.SUITE)
     assert suite.parse_sets(["training.epochs=60", 'policy.base="lqr"', "objective.Q_h=1e2"]) == {
         "training": {"epochs": 60}, "policy": {"base": "lqr"}, "objective": {"Q_h": 100.0}}
     with pytest.raises(SystemExit, match="section.key=value"):

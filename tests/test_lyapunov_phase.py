@@ -87,3 +87,42 @@ def test_trajectory_penalty_is_the_full_penalty_value_and_gradient(di_problem, m
             assert (a is None or not a.any()) and (b is None or not b.any())
         else:
             torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-13)
+
+
+@pytest.mark.parametrize("after, every", [(3, 4), (1, 2), (4, 7)])
+def test_thinned_tail_is_the_head_pairs_and_every_kth_tail_pair_weighted(di_problem, after, every):
+    """``thin_every`` keeps the tail pairs k = after, after + every, ... each standing for its share
+    of the tail; the head's pairs all count; the mean is the weighted sum over all T pairs."""
+    from dataclasses import replace
+
+    from nldpc.training.loss import decrease_penalty, trajectory_decrease_penalty
+
+    problem = replace(di_problem, decrease_penalty="relative", decrease_ball=0.05)
+    torch.manual_seed(4)
+    V = nldpc.ICNNLyapunov(2, layers=2, width=8, offset="tangent").double()
+    T = 12
+    x = torch.randn(5, T + 1, 2, dtype=torch.float64) * torch.logspace(0, -2, T + 1, dtype=torch.float64)[:, None]
+    v = V(x.reshape(-1, 2)).reshape(5, T + 1)
+    pair = [decrease_penalty(problem, v[:, k], v[:, k + 1], x[:, k]) for k in range(T)]  # each a mean over 5
+    tail = list(range(after, T, every))
+    want = (sum(pair[:after]) + (T - after) / len(tail) * sum(pair[k] for k in tail)) / T
+    got = trajectory_decrease_penalty(problem, V, x, thin_after=after, thin_every=every)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-15)
+    assert not torch.isclose(got, decrease_penalty(problem, v[:, :-1], v[:, 1:], x[:, :-1]))  # it does thin
+    # every = 1, or no tail: every pair, the unthinned value bit for bit.
+    full = trajectory_decrease_penalty(problem, V, x)
+    for kw in ({"thin_after": after, "thin_every": 1}, {"thin_after": T, "thin_every": every},
+               {"thin_after": 0, "thin_every": every}):
+        assert torch.equal(trajectory_decrease_penalty(problem, V, x, **kw), full)
+
+
+def test_thinning_options_are_checked(di_problem):
+    policy = nldpc.MLPPolicy(2, 1, 3, layers=2, width=8)
+    V = nldpc.ICNNLyapunov(2, layers=2, width=8)
+    X = torch.zeros(4, 2)
+    for kw, msg in (({"thin_every": 0}, "lyapunov_thin_every: expected an integer >= 1, got 0"),
+                    ({"thin_after": -1}, "lyapunov_thin_after: expected an integer >= 0, got -1")):
+        with pytest.raises(ValueError, match=msg):
+            nldpc.refine_lyapunov(di_problem, policy, V, X, X, epochs=1, steps=3, progress=False, **kw)
+    with pytest.raises(nldpc.ConfigError, match="training.lyapunov_thin_every: expected an integer >= 1"):
+        nldpc.config_from_dict(tiny_config_dict(training={"lyapunov_thin_every": 0}))

@@ -131,6 +131,51 @@ def test_v_is_drawn_for_the_regions_size_unless_the_config_says_otherwise():
     assert derive_config(config_from_dict(data)).lyapunov.init_scale == "none"
 
 
+# A sampled double integrator (dt = 0.1): its LQR closed loop is slow and far from normal.
+SLOW = {**PROBLEM_ONLY, "name": "slow", "plant": {"type": "linear", "A": [[1.0, 0.1], [0.0, 1.0]],
+                                                  "B": [[0.005], [0.1]]},
+        "objective": {"Q_x": 1.0, "Q_u": 1.0}, "initial_states": {"low": -1.0, "high": 1.0}}
+
+
+def _closed_loop_gain(data: dict) -> float:
+    A, B = np.array(data["plant"]["A"]), np.array(data["plant"]["B"])
+    q, r = data["objective"]["Q_x"], data["objective"]["Q_u"]
+    P = scipy.linalg.solve_discrete_are(A, B, q * np.eye(2), r * np.eye(1))
+    K = -np.linalg.solve(r * np.eye(1) + B.T @ P @ B, B.T @ P @ A)
+    return float(np.linalg.norm(A + B @ K, 2))
+
+
+def test_the_quadratic_term_is_derived_where_eps_x2_cannot_decrease_along_the_linearized_loop():
+    # ||A + B K||_2 < 1: eps |x|^2, V's form next to the origin, decreases there; no term.
+    g_di, g_slow = _closed_loop_gain(PROBLEM_ONLY), _closed_loop_gain(SLOW)
+    assert g_di < 1 < g_slow  # the two branches
+    di, slow = derive(config_from_dict(PROBLEM_ONLY)), derive(config_from_dict(SLOW))
+    assert di.closed_loop_gain == pytest.approx(g_di, rel=1e-6)
+    assert slow.closed_loop_gain == pytest.approx(g_slow, rel=1e-6)
+    assert di.values["lyapunov.quadratic_rank"] == 0
+    cfg = derive_config(config_from_dict(SLOW))
+    assert cfg.lyapunov.quadratic_rank == 2 and cfg.lyapunov.quadratic_init == "zero"
+    # A quadratic V (given) has no ICNN part to add it to; a rank the config gives wins.
+    assert derive_config(config_from_dict({**SLOW, "lyapunov": {"type": "quadratic"}})).lyapunov.quadratic_rank == 0
+    assert derive_config(config_from_dict({**SLOW, "lyapunov": {"quadratic_rank": 1}})).lyapunov.quadratic_rank == 1
+
+
+def test_the_derived_quadratic_term_leaves_the_joint_phase_bit_for_bit(tmp_path, one_thread):
+    # R = 0 through the joint phase is a stationary point: the policy trains exactly as without the term;
+    # the V phase then starts R at the frozen loop's Lyapunov matrix.
+    small = {"training": {"epochs": 3, "lyapunov_epochs": 2, "lyapunov_samples": 16},
+             "initial_states": {"n_train": 32, "n_dev": 16, "n_test": 8}}
+    runs = {}
+    for rank in (2, 0):
+        cfg = with_overrides(config_from_dict(SLOW), lyapunov={"quadratic_rank": rank}, **small)
+        runs[rank] = nldpc.train_run(cfg, tmp_path / f"r{rank}", progress=False)
+    a, b = runs[2].policy.state_dict(), runs[0].policy.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    R = runs[2].lyapunov.R
+    assert R is not None and bool((R != 0).any())  # started by the V phase
+    assert runs[0].lyapunov.R is None
+
+
 def test_the_local_term_alone_is_accepted_where_the_recipe_derives_the_tangent_offset():
     """Bug: a problem-only config adding ``objective.Q_local`` was refused (the offset's library default
     'value' was checked before the recipe set 'tangent')."""

@@ -37,7 +37,8 @@ def completed_text(cfg) -> str:
         f"# Completed by `nldpc init` from the problem of {cfg.name!r} with the default recipe",
         "# (nldpc.run.recipe). Edit any value: a value given here is used as it is.",
         f"# LQR of the linearization: spectral radius rho = {d.rho:.4g}, time constant tau = {d.tau:.3g} steps;",
-        f"# saturation ratio kappa = {d.kappa:.3g}, settling t_s = {d.settle:.3g} steps; cost scale",
+        f"# ||A + B K||_2 = {d.closed_loop_gain:.3g}; saturation ratio kappa = {d.kappa:.3g}, settling "
+        f"t_s = {d.settle:.3g} steps; cost scale",
         f"# c0 = {d.cost_scale:.4g}; smallest half-widths of the boxes s_x = {d.state_scale:.4g}, "
         f"s_u = {d.input_scale:.4g}.",
     ]

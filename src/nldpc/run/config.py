@@ -204,6 +204,10 @@ class TrainingConfig:
     ``lyapunov_adversarial > 0`` runs that many restarts of a gradient-ascent search for states
     where ``V`` fails to decrease at four points of that phase and adds their converging
     trajectories (:mod:`nldpc.training.adversarial`).
+    ``lyapunov_thin_every = s > 1`` keeps that phase's pairs ``(x_k, x_{k+1})`` from step
+    ``lyapunov_thin_after`` on every ``s``-th, each standing for ``s`` pairs
+    (:func:`nldpc.training.loss.trajectory_decrease_penalty`): a long, slowly converging tail costs
+    a fraction of its ``V`` evaluations.
     ``lyapunov_local_decrease`` (quadratic ``V``) then makes ``V`` decrease on the closed
     loop's linearization at the origin as well (:func:`nldpc.training.local_decrease.repair_local_decrease`).
     ``mine_states > 0`` draws that many initial states from the region at four points of the joint
@@ -237,6 +241,8 @@ class TrainingConfig:
     lyapunov_batch_size: int = 0
     lyapunov_lr_schedule: Literal["constant", "cosine"] = "constant"
     lyapunov_adversarial: int = 0
+    lyapunov_thin_after: int = 0
+    lyapunov_thin_every: int = 1
     mine_states: int = 0
     multipliers: Literal["none", "dual_ascent", "constraints"] = "none"
     multiplier_rate: float = 0.05
@@ -456,6 +462,8 @@ _RULES: dict[str, _Rule] = {
     "training.lyapunov_near_origin": _NONNEG_INT,
     "training.lyapunov_batch_size": (lambda v: v >= 0, "an integer >= 0 (0 = full batch)", True),
     "training.lyapunov_adversarial": _NONNEG_INT,
+    "training.lyapunov_thin_after": _NONNEG_INT,
+    "training.lyapunov_thin_every": _POSITIVE_INT,
     "training.mine_states": _NONNEG_INT,
     "training.multiplier_rate": _POSITIVE,
     "training.multiplier_max": (lambda v: v >= 1, "a number >= 1", True),

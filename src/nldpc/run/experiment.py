@@ -530,7 +530,8 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
                                   stop=lambda: vlog.stopped, callbacks=callbacks, group=group,
                                   batch_size=t.lyapunov_batch_size or None, seed=cfg.seed,
                                   reach_tol=cfg.evaluation.reach_tol,
-                                  lr_schedule=t.lyapunov_lr_schedule, adversarial=t.lyapunov_adversarial)
+                                  lr_schedule=t.lyapunov_lr_schedule, adversarial=t.lyapunov_adversarial,
+                                  thin_after=t.lyapunov_thin_after, thin_every=t.lyapunov_thin_every)
             summary.update({"lyapunov_best_epoch": ref.best_epoch, "lyapunov_dev_penalty": ref.best_dev_loss,
                             "lyapunov_seconds": v_before + ref.seconds, **extra})
             summary["train_seconds"] = joint["train_seconds"] + v_before + ref.seconds

@@ -47,7 +47,17 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    ``pi(0) = 0``, clamped to the input box, inputs scaled by the region (``input_scale``);
    ``width = max(20, 4 nx)``. ``V`` an ICNN of 4 layers of ``max(32, 8 nx)`` with the tangent
    offset (a quadratic ``V`` cannot decrease along the saturated transients: 63 % on the
-   double integrator), its weights drawn for states of the region's size (``init_scale =
+   double integrator), plus the learned quadratic ``x' R'R x`` (``quadratic_rank = nx``,
+   ``quadratic_init = "zero"``: 0 through the joint phase, started at the frozen policy's
+   linearized closed loop's Lyapunov matrix when the ``V`` phase starts) when the LQR's closed
+   loop does not contract the Euclidean norm, ``||A + B K||_2 >= 1``. Why: next to the origin a
+   ReLU ICNN is affine and the tangent offset removes that piece, so ``V = eps |x|^2`` there,
+   which decreases along ``x+ = M x`` only where ``|M x| < |x|``. On the cart-pole
+   (``||A + B K||_2 = 2.87``) half of the 159 held-out trajectories that broke the decrease
+   broke it at ``|x| = 0.010-0.016``, with ``V ~ 3e-7``; with the term 10 of 1000 broke it (84.1
+   -> 99.0 %), the joint phase and so the policy bit for bit the same. Not for the double
+   integrator (``0.71``): there the term cost decrease (97.9 -> 96.8 %). Its weights drawn
+   for states of the region's size (``init_scale =
    "region"``: the states of the maglev plant are millimetres, and with the default draw its
    ``V`` decreased along 73.6 % of the held-out trajectories, and the joint phase's dual ascent
    raised ``Q_V`` to its ceiling, costing 36 % over the nonlinear MPC; drawn at scale, 100 %
@@ -64,10 +74,22 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    batches of 64-512 trajectories gave 98.5-98.8 % decrease but 250 gave 97.9 %, the full
    batch's number: within the spread of the shuffle; 1000 full-batch epochs gave 99.2 % at
    2.7 x the time.)
+   Past the joint phase's rollout ``T`` the phase keeps every ``s``-th pair, ``s = max(1,
+   floor((steps - T) / T))`` (``lyapunov_thin_after = T``, ``lyapunov_thin_every = s``): the
+   transient, which the policy was trained on, is fitted pair by pair, and a long slow tail with
+   at most about ``2 T`` pairs, each standing for ``s``. On the cart-pole (``T = 23`` of 200
+   steps, ``s = 7``) the phase took 275-318 s of its 363 s; the problems whose evaluation is
+   about ``2 T`` steps long keep every pair (``s = 1``).
 9. **Data and optimiser.** Uniform initial states in the region, only those the QP of the
    linearization brings to the origin (``stabilizable_only``), 1000 train + 1000 dev;
-   closed-loop rollouts, AdamW lr ``1e-3`` on scaled inputs, 300 epochs,
-   ``multipliers = "dual_ascent"`` with ceiling ``multiplier_max = 100``. With the derived
+   closed-loop rollouts, AdamW lr ``1e-2`` on scaled inputs, 300 epochs (the dev split picks
+   the epoch), ``multipliers = "dual_ascent"`` with ceiling ``multiplier_max = 100``. Why
+   ``1e-2``: with ``1e-3`` the joint phase had not converged in 300 epochs -- the double
+   integrator's cost was 1.061 x the optimum and its ``V`` decreased along 97.9 %, and over
+   the wide region ``|x_i| <= 10`` the policy crept to the origin, reaching the ball in 50
+   steps from 0.4 % of the stabilizable states (12.2 % after 900 epochs); ``3e-3`` gave
+   91.6 %, ``1e-2`` 100 % (and 1.001, 99.7 % on ``|x_i| <= 4``; PVTOL 1.014 -> 1.009 and 3
+   state violations -> 0). A cosine decay of ``3e-3`` gave 22.5 %. With the derived
    recipe the splits keep the states the QP brings to the origin inside the *training* box
    (the box less the margin), so the dev violations the multipliers chase are avoidable.
 10. **No mining** (``training.mine_states = 0``, :mod:`nldpc.training.mining`). Mining the
@@ -116,6 +138,8 @@ class Derivation:
         Spectral radius, time constant (steps), saturation ratio, ``t_s``, ``c0``, ``s_x``, ``s_u``.
     open_loop_rho : float
         ``lambda``, the spectral radius of the linearization's ``A`` (step 3's cap when ``> 1``).
+    closed_loop_gain : float
+        ``||A + B K||_2`` (step 8: the learned quadratic term when ``>= 1``).
     values : dict
         ``{"section.key": value}`` for every derivable knob.
     """
@@ -128,6 +152,7 @@ class Derivation:
     state_scale: float
     input_scale: float
     open_loop_rho: float
+    closed_loop_gain: float
     values: dict
 
 
@@ -181,6 +206,7 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
     A, B = problem.plant.linearization()
     K, P = _lqr(problem, "the default recipe (recipe = 'derived')")
     rho = float(np.abs(np.linalg.eigvals(A + B @ K)).max())
+    gain = float(np.linalg.norm(A + B @ K, 2))  # step 8: does eps |x|^2 decrease along the linearized loop?
     tau = -1.0 / math.log(max(rho, 1e-12)) if rho > 0 else 0.0
     lo, hi = _region(cfg, problem.state_set, nx)
     gen = np.random.default_rng(0)
@@ -210,6 +236,11 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
     given = cfg.given or frozenset()
     n_train = int(cfg.initial_states.n_train) if "initial_states.n_train" in given else 1000
     ec = cfg.evaluation
+    icnn = "lyapunov.type" not in given or cfg.lyapunov.type == "icnn"
+    # Step 8's thinning, on the rollout and V-phase lengths the run will have (given or derived).
+    head = int(cfg.training.rollout_steps) if "training.rollout_steps" in given else steps
+    head = head or horizon  # (0: the horizon)
+    v_steps = int(cfg.training.lyapunov_steps) if "training.lyapunov_steps" in given else int(ec.steps)
     values = {
         "objective.horizon": horizon,
         "objective.terminal_cost": "dare",
@@ -237,8 +268,11 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "lyapunov.width": max(32, 8 * nx),
         "lyapunov.offset": "tangent",
         "lyapunov.init_scale": "region",
+        # (a V the config makes quadratic has no ICNN part to add the term to)
+        "lyapunov.quadratic_rank": 0 if gain < 1 or not icnn else nx,
+        "lyapunov.quadratic_init": "zero",
         "training.epochs": 300,
-        "training.lr": 1e-3,
+        "training.lr": 1e-2,
         "training.rollout": "closed_loop",
         "training.rollout_steps": steps,
         "training.multipliers": "dual_ascent",
@@ -248,11 +282,13 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "training.lyapunov_samples": 2 * n_train if finite_box else 0,
         "training.lyapunov_lr": 3e-3,
         "training.lyapunov_steps": ec.steps,
+        "training.lyapunov_thin_after": head,
+        "training.lyapunov_thin_every": max(1, (v_steps - head) // head),
         "training.multiplier_max": 100.0,
         # The basin's raster (at most 2^20 cells) is fine enough to prove much up to 3 states.
         "certify.basin": bool(finite_box and nx <= 3),
     }
-    return Derivation(rho, tau, kappa, settle, cost, s_x, s_u, lam, values)
+    return Derivation(rho, tau, kappa, settle, cost, s_x, s_u, lam, gain, values)
 
 
 def _round(v: float) -> float:

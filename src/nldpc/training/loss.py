@@ -86,7 +86,7 @@ def decrease_penalty(
 
 
 def trajectory_decrease_penalty(problem: ControlProblem, lyapunov: torch.nn.Module,
-                                x: torch.Tensor) -> torch.Tensor:
+                                x: torch.Tensor, *, thin_after: int = 0, thin_every: int = 1) -> torch.Tensor:
     """:func:`decrease_penalty` along closed-loop trajectories, ``V`` evaluated only where it counts.
 
     With the relative penalty a pair ``(x_k, x_{k+1})`` with ``||x_k|| < decrease_ball`` contributes
@@ -102,12 +102,25 @@ def trajectory_decrease_penalty(problem: ControlProblem, lyapunov: torch.nn.Modu
         ``V: (batch, nx) -> (batch,)``.
     x : Tensor, shape (m, T + 1, nx)
         Trajectories with ``x[:, k + 1] = F(x[:, k])``.
+    thin_after, thin_every : int, keyword-only
+        With ``thin_every = s > 1`` and ``1 <= thin_after = h < T``, the pairs from step ``h`` on
+        are kept every ``s``-th (``k = h, h + s, ...``), each standing for the ``T - h`` tail
+        pairs in the mean: ``(h P_head + (T - h) P_tail) / T``, with ``P_head`` the penalty of
+        the first ``h`` pairs and ``P_tail`` the mean over the kept tail pairs. A slowly
+        converging tail (the cart-pole's 200 steps) then costs ``V`` evaluations of about
+        ``(T - h) / s`` pairs instead of ``T - h``; ``thin_every = 1`` is every pair.
 
     Returns
     -------
     Tensor, 0-d
     """
     m, t1, nx = x.shape
+    T = t1 - 1
+    if thin_every > 1 and 1 <= thin_after < T:
+        ks = torch.arange(thin_after, T, thin_every, device=x.device)
+        tail = torch.stack([x[:, ks], x[:, ks + 1]], dim=2).reshape(-1, 2, nx)  # each kept pair a trajectory
+        head = trajectory_decrease_penalty(problem, lyapunov, x[:, :thin_after + 1])
+        return (thin_after * head + (T - thin_after) * trajectory_decrease_penalty(problem, lyapunov, tail)) / T
 
     def everywhere() -> torch.Tensor:
         v = lyapunov(x.reshape(-1, nx)).reshape(m, t1)

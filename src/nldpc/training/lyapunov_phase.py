@@ -43,6 +43,8 @@ def refine_lyapunov(
     reach_tol: float = 0.01,
     lr_schedule: str = "constant",
     adversarial: int = 0,
+    thin_after: int = 0,
+    thin_every: int = 1,
 ) -> TrainingResult:
     """Train ``V`` alone on the closed loop of a fixed policy (a second phase after :func:`~nldpc.training.loop.train`).
 
@@ -101,6 +103,9 @@ def refine_lyapunov(
     lr_schedule : {"constant", "cosine"}, keyword-only
         As in :func:`~nldpc.training.loop.train`: cosine decays ``lr`` to 0 over the ``epochs``
         (a resumed phase continues the schedule).
+    thin_after, thin_every : int, keyword-only
+        Both splits' penalty keeps the pairs from step ``thin_after`` on every ``thin_every``-th
+        (:func:`~nldpc.training.loss.trajectory_decrease_penalty`); ``thin_every = 1``: every pair.
 
     Returns
     -------
@@ -126,6 +131,9 @@ def refine_lyapunov(
     if adversarial and (group is not None or start_epoch or best is not None):
         raise ValueError("training.lyapunov_adversarial: not with distributed training or a resumed V phase (the "
                          "states it adds depend on V at its rounds); set it to 0 or restart the phase")
+    for name, v, least in (("lyapunov_thin_after", thin_after, 0), ("lyapunov_thin_every", thin_every, 1)):
+        if not (isinstance(v, int) and v >= least):
+            raise ValueError(f"training.{name}: expected an integer >= {least}, got {v!r}")
     if lr_schedule not in ("constant", "cosine"):
         raise ValueError(f"training.lyapunov_lr_schedule: expected 'constant' or 'cosine', got {lr_schedule!r}")
     m = int(train_states.shape[0])
@@ -160,7 +168,7 @@ def refine_lyapunov(
                 feasible_start(problem, lyapunov, M)
 
     def penalty(x: torch.Tensor) -> torch.Tensor:
-        out = trajectory_decrease_penalty(problem, lyapunov, x)
+        out = trajectory_decrease_penalty(problem, lyapunov, x, thin_after=thin_after, thin_every=thin_every)
         if M is not None:
             out = out + problem.Q_local * local_lyapunov_penalty(problem, policy, lyapunov, M=M).to(out)
         return out
