@@ -82,14 +82,17 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    about ``2 T`` steps long keep every pair (``s = 1``).
 9. **Data and optimiser.** Uniform initial states in the region, only those the QP of the
    linearization brings to the origin (``stabilizable_only``), 1000 train + 1000 dev;
-   closed-loop rollouts, AdamW lr ``1e-2`` on scaled inputs, 300 epochs (the dev split picks
+   closed-loop rollouts, AdamW lr ``5e-3`` on scaled inputs, 300 epochs (the dev split picks
    the epoch), ``multipliers = "dual_ascent"`` with ceiling ``multiplier_max = 100``. Why
-   ``1e-2``: with ``1e-3`` the joint phase had not converged in 300 epochs -- the double
+   ``5e-3``: with ``1e-3`` the joint phase had not converged in 300 epochs -- the double
    integrator's cost was 1.061 x the optimum and its ``V`` decreased along 97.9 %, and over
    the wide region ``|x_i| <= 10`` the policy crept to the origin, reaching the ball in 50
    steps from 0.4 % of the stabilizable states (12.2 % after 900 epochs); ``3e-3`` gave
    91.6 %, ``1e-2`` 100 % (and 1.001, 99.7 % on ``|x_i| <= 4``; PVTOL 1.014 -> 1.009 and 3
-   state violations -> 0). A cosine decay of ``3e-3`` gave 22.5 %. With the derived
+   state violations -> 0), but with ``1e-2`` the pendulum's dev loss was flat from epoch 1
+   and its noise picked epoch 10 (reach 98.6 %), and coupled4 reached 99.3 % of the states
+   implicit MPC brings home; ``5e-3`` gave 99.6 % and 100 %. A cosine decay of ``3e-3`` gave
+   22.5 % on the wide region. With the derived
    recipe the splits keep the states the QP brings to the origin inside the *training* box
    (the box less the margin), so the dev violations the multipliers chase are avoidable.
 10. **No mining** (``training.mine_states = 0``, :mod:`nldpc.training.mining`). Mining the
@@ -272,7 +275,7 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "lyapunov.quadratic_rank": 0 if gain < 1 or not icnn else nx,
         "lyapunov.quadratic_init": "zero",
         "training.epochs": 300,
-        "training.lr": 1e-2,
+        "training.lr": 5e-3,
         "training.rollout": "closed_loop",
         "training.rollout_steps": steps,
         "training.multipliers": "dual_ascent",
