@@ -145,7 +145,8 @@ def test_mining_options_are_checked():
               progress=False, group=object())
 
 
-def test_the_recipe_leaves_mining_off_and_a_given_pool_wins():
+def test_the_recipe_mines_50_n_train_but_not_under_torchrun_and_a_given_pool_wins():
+    from nldpc.run.experiment import _recipe_mining_alone
     from nldpc.run.recipe import derive_config
 
     data = tiny_config_dict(recipe="derived")
@@ -153,9 +154,16 @@ def test_the_recipe_leaves_mining_off_and_a_given_pool_wins():
         data.pop(sec)
     data["objective"] = {"Q_x": 5.0, "Q_u": 0.5}
     data["initial_states"] = {"low": -2.0, "high": 2.0, "n_train": 64}
-    assert derive_config(nldpc.config_from_dict(data)).training.mine_states == 0  # measured, not adopted
-    data["training"] = {"mine_states": 3200}
-    assert derive_config(nldpc.config_from_dict(data)).training.mine_states == 3200
+    user = nldpc.config_from_dict(data)
+    derived = derive_config(user)
+    assert derived.training.mine_states == 50 * 64
+    # Under a process group the recipe's pool is dropped (recorded as 0); one process keeps it.
+    assert _recipe_mining_alone(derived, user.given, object()).training.mine_states == 0
+    assert _recipe_mining_alone(derived, user.given, None) is derived
+    data["training"] = {"mine_states": 100}
+    user = nldpc.config_from_dict(data)
+    assert derive_config(user).training.mine_states == 100
+    assert _recipe_mining_alone(derive_config(user), user.given, object()).training.mine_states == 100
 
 
 @pytest.mark.parametrize("rollout", ["closed_loop", "open_loop"])

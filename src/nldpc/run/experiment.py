@@ -241,9 +241,11 @@ def _prepare_new(cfg: ExperimentConfig, run_dir: Path, *, source: str | None, ov
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
     try:
+        given = cfg.given or frozenset()
         cfg = derive_config(cfg)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}" if source else str(exc)) from None
+    cfg = _recipe_mining_alone(cfg, given, group)
     built = _build(cfg, source)
     try:
         check_regions(cfg, built.problem.nx)  # and the evaluation's files of states, before training
@@ -594,6 +596,14 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
     if status == "diverged":
         raise TrainingDiverged(summary["diverged_epoch"], summary["diverged_term"])
     return run
+
+
+def _recipe_mining_alone(cfg: ExperimentConfig, given: frozenset, group) -> ExperimentConfig:
+    """``cfg`` without the recipe's mining under a process ``group`` (mining runs in one process
+    only; a pool the config gives is refused there before, by :func:`_prepare_new`)."""
+    if group is None or not cfg.training.mine_states or "training.mine_states" in given:
+        return cfg
+    return dataclasses.replace(cfg, training=dataclasses.replace(cfg.training, mine_states=0))
 
 
 def _miner(cfg: ExperimentConfig, fit_problem: ControlProblem, problem: ControlProblem) -> Miner:

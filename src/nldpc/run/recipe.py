@@ -95,14 +95,20 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    22.5 % on the wide region. With the derived
    recipe the splits keep the states the QP brings to the origin inside the *training* box
    (the box less the margin), so the dev violations the multipliers chase are avoidable.
-10. **No mining** (``training.mine_states = 0``, :mod:`nldpc.training.mining`). Mining the
-    initial states whose closed loop breaks the boxes (``50 n_train`` a round) took the state
-    violations on held-out states to 0 on every problem of the suite (PVTOL 3, random8 1, PVTOL
-    nonlinear 5 before), but it is not derived: on PVTOL's seed 1 the mined states, priced at the
-    multipliers' ``Q_h`` (100 x its start), made the policy so cautious that it reached the origin
-    from 24 % of the held-out states (82 % with the price capped at 10 x the start); priced at
-    the start ``Q_h`` they left 4 violations (3 without). Measured in ``benchmarks/RESULTS.md``,
-    "Mining the states that break the box".
+10. **Mining** (``training.mine_states = 50 n_train``, :mod:`nldpc.training.mining`; not under
+    ``torchrun``, which does not support it). At four points of the joint phase the current
+    policy's closed loop is simulated from ``50 n_train`` initial states drawn in the region, and
+    up to ``n_train / 40`` of those that break the training boxes and that the QP stabilizes ride
+    along in the constraint penalties. Why: the held-out states that break the box sit at the
+    region's corners, which 1000 training states in 6-D barely sample (PVTOL: ``|theta_0| > 0.95``,
+    ``thetadot`` beyond 5 after one step, the torque unsaturated). Measured on the suite (commit
+    375f09f with ``--set training.mine_states=50000``, what this derives for 1000 training states):
+    the held-out state violations went to 0 on PVTOL (1 before), PVTOL nonlinear (6) and random8
+    (1), and on the wide PVTOL from 12 to 6; PVTOL's cost rose from 1.008 to 1.030 (seed 1:
+    0 violations, 1.007); the double integrator, cart-pole, maglev, coupled4 and pendulum rows
+    stayed as they were. It was not derived while the joint phase's lr was ``1e-3``: on PVTOL's
+    seed 1 the mined states, priced at the multipliers' ``Q_h`` (100 x its start), then made the
+    policy so cautious that it reached the origin from 24 % of the held-out states.
 11. **Certificate.** ``certify.basin`` on for a finite state box with ``nx <= 3``: the
     certificate also proves the verified basin (:mod:`nldpc.certificates.basin`), whose raster
     of at most ``2^20`` cells is too coarse to prove much in more dimensions (4-D cart-pole:
@@ -288,6 +294,7 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "training.lyapunov_thin_after": head,
         "training.lyapunov_thin_every": max(1, (v_steps - head) // head),
         "training.multiplier_max": 100.0,
+        "training.mine_states": 50 * n_train,
         # The basin's raster (at most 2^20 cells) is fine enough to prove much up to 3 states.
         "certify.basin": bool(finite_box and nx <= 3),
     }
