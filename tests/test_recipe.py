@@ -263,3 +263,17 @@ def test_nldpc_init_writes_the_completed_config_with_comments(tmp_path):
     assert "horizon = 10  # derived" in text and "Q_x = 5.0\n" in text and "# library default" in text
     assert load_config(out) == derive_config(load_config(problem))
     assert main(["init", str(problem), "--out", str(out)]) == 2  # exists: refused without --overwrite
+
+
+def test_the_v_phase_thins_past_the_rollout_the_run_will_have():
+    # The double integrator: T = 25 of 50 steps, every pair; a 200-step evaluation: every 7th past 25.
+    cfg = derive_config(config_from_dict(PROBLEM_ONLY))
+    assert (cfg.training.lyapunov_thin_after, cfg.training.lyapunov_thin_every) == (25, 1)
+    long = {**PROBLEM_ONLY, "evaluation": {"steps": 200}}
+    cfg = derive_config(config_from_dict(long))
+    assert (cfg.training.lyapunov_steps, cfg.training.lyapunov_thin_after, cfg.training.lyapunov_thin_every) == (
+        200, 25, (200 - 25) // 25)
+    # Given lengths are the run's: rollout 0 means the horizon, here the given one.
+    given = {**long, "objective": {**PROBLEM_ONLY["objective"], "horizon": 12}, "training": {"rollout_steps": 0}}
+    cfg = derive_config(config_from_dict(given))
+    assert (cfg.training.lyapunov_thin_after, cfg.training.lyapunov_thin_every) == (12, (200 - 12) // 12)

@@ -54,10 +54,10 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    ReLU ICNN is affine and the tangent offset removes that piece, so ``V = eps |x|^2`` there,
    which decreases along ``x+ = M x`` only where ``|M x| < |x|``. On the cart-pole
    (``||A + B K||_2 = 2.87``) half of the 159 held-out trajectories that broke the decrease
-   broke it at ``|x| = 0.010-0.016``, with ``V ~ 3e-7``; with the term 10 of 1000 broke it (84.1
-   -> 99.0 %), the joint phase and so the policy bit for bit the same. Not for the double
-   integrator (``0.71``): there the term cost decrease (97.9 -> 96.8 %). Its weights drawn
-   for states of the region's size (``init_scale =
+   broke it at ``|x| = 0.010-0.016``, with ``V ~ 3e-7``; with the term (at lr ``1e-3``, no
+   thinning) 10 of 1000 broke it (84.1 -> 99.0 %), the joint phase and so the policy bit for
+   bit the same. Not for the double integrator (``0.71``): there the term cost decrease
+   (97.9 -> 96.8 %). Its weights drawn for states of the region's size (``init_scale =
    "region"``: the states of the maglev plant are millimetres, and with the default draw its
    ``V`` decreased along 73.6 % of the held-out trajectories, and the joint phase's dual ascent
    raised ``Q_V`` to its ceiling, costing 36 % over the nonlinear MPC; drawn at scale, 100 %
@@ -78,7 +78,8 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    floor((steps - T) / T))`` (``lyapunov_thin_after = T``, ``lyapunov_thin_every = s``): the
    transient, which the policy was trained on, is fitted pair by pair, and a long slow tail with
    at most about ``2 T`` pairs, each standing for ``s``. On the cart-pole (``T = 23`` of 200
-   steps, ``s = 7``) the phase took 275-318 s of its 363 s; the problems whose evaluation is
+   steps, ``s = 7``) the phase took 275-318 s of its 363 s, thinned 49-52 s, its ``V``
+   decreasing along 99.6-99.9 % of the held-out trajectories; the problems whose evaluation is
    about ``2 T`` steps long keep every pair (``s = 1``).
 9. **Data and optimiser.** Uniform initial states in the region, only those the QP of the
    linearization brings to the origin (``stabilizable_only``), 1000 train + 1000 dev;
@@ -248,7 +249,7 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
     icnn = "lyapunov.type" not in given or cfg.lyapunov.type == "icnn"
     # Step 8's thinning, on the rollout and V-phase lengths the run will have (given or derived).
     head = int(cfg.training.rollout_steps) if "training.rollout_steps" in given else steps
-    head = head or horizon  # (0: the horizon)
+    head = head or (int(cfg.objective.horizon) if "objective.horizon" in given else horizon)  # (0: the horizon)
     v_steps = int(cfg.training.lyapunov_steps) if "training.lyapunov_steps" in given else int(ec.steps)
     values = {
         "objective.horizon": horizon,
