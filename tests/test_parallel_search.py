@@ -228,6 +228,9 @@ class _Unpicklable:
     def step(self, xb):
         return self.cl.step(xb)
 
+    def vertex_steps(self, xb, u):
+        return self.cl.vertex_steps(xb, u)
+
 
 def test_a_closed_loop_that_does_not_pickle_runs_serially_with_the_reason():
     cl, V, _ = _lqr_loop()

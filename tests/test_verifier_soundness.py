@@ -375,4 +375,6 @@ def test_tightened_ball_image_bound_is_sound_and_tighter():
     inside = (x * x).sum(1) < fine.bound
     sampled = float((fx * fx).sum(1)[inside].max())
     assert sampled <= fine.inner_level * (1 + 1e-6)
-    assert fine.inner_level <= 1.2 * sampled  # refined close to the truth
+    # Refined until the ball's image fits the proven level (where the tightening stops), which the
+    # coarse bound did not; how far below the level it ends depends on the cells' bounds.
+    assert sampled <= fine.inner_level <= fine.bound < coarse.inner_level

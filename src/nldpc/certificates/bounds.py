@@ -198,6 +198,17 @@ def to_centre_radius(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, 
     return c, up(torch.maximum(hi - c, c - lo))
 
 
+def _left(P: torch.Tensor, G: torch.Tensor) -> torch.Tensor:
+    """``P @ G[m]`` for every ``m``: ``P (k, k)``, ``G (M, k, n)``, as one matrix product."""
+    M, k, n = G.shape
+    return (P @ G.transpose(0, 1).reshape(k, M * n)).reshape(k, M, n).transpose(0, 1)
+
+
+def _gram(G: torch.Tensor, PG: torch.Tensor) -> torch.Tensor:
+    """``G[m]' PG[m]`` for every ``m``, ``(M, n, n)``."""
+    return G.transpose(1, 2) @ PG
+
+
 def quad_diff_upper(P: torch.Tensor, xb: LinBounds, yb: LinBounds) -> torch.Tensor:
     """Upper bound of ``y' P y - x' P x`` over each cell, shape ``(M,)``, with ``P`` symmetric.
 
@@ -218,23 +229,26 @@ def quad_diff_upper(P: torch.Tensor, xb: LinBounds, yb: LinBounds) -> torch.Tens
 
     Gy, hy, dy = parts(yb)
     Gx, hx, dx = parts(xb)
-    PGy, PGx = P @ Gy, P @ Gx
-    H = Gy.transpose(1, 2) @ PGy - Gx.transpose(1, 2) @ PGx
+    # Products with the one matrix P as a single matrix product each (broadcast against a batch, torch
+    # copies P per cell); matrix-vector products per cell as broadcast sums. Rounding bounds hold for
+    # any summation order.
+    PGy, PGx = _left(P, Gy), _left(P, Gx)
+    H = _gram(Gy, PGy) - _gram(Gx, PGx)
     H = 0.5 * (H + H.transpose(1, 2))
-    lin = 2.0 * ((hy[:, None, :] @ PGy)[:, 0] - (hx[:, None, :] @ PGx)[:, 0])
+    lin = 2.0 * ((hy[:, :, None] * PGy).sum(1) - (hx[:, :, None] * PGx).sum(1))
     Phy, Phx = hy @ P, hx @ P
     c0 = (Phy * hy).sum(1) - (Phx * hx).sum(1)
     g = gamma(2 * n + 6)
     aGy, aGx, ahy, ahx = Gy.abs(), Gx.abs(), hy.abs(), hx.abs()
-    eH = g * (aGy.transpose(1, 2) @ (Pa @ aGy) + aGx.transpose(1, 2) @ (Pa @ aGx))
+    eH = g * (_gram(aGy, _left(Pa, aGy)) + _gram(aGx, _left(Pa, aGx)))
     lam_up = lambda_max_upper(H)  # proven, not the eigensolver's word
     lam_p = lam_up.clamp(min=0.0)
-    e_lin = g * 2.0 * (((ahy @ Pa)[:, None, :] @ aGy)[:, 0] + ((ahx @ Pa)[:, None, :] @ aGx)[:, 0]).sum(1)
+    e_lin = g * 2.0 * (((ahy @ Pa)[:, :, None] * aGy).sum(1) + ((ahx @ Pa)[:, :, None] * aGx).sum(1)).sum(1)
     e_c0 = g * (((ahy @ Pa) * ahy).sum(1) + ((ahx @ Pa) * ahx).sum(1))
 
     def dev(G, h, d):
         # |2 d' P (G s + h) + d' P d| over the box, for any deviation |d_i| <= d_i.
-        z = (P @ G).abs().sum(2) + (h @ P).abs()
+        z = _left(P, G).abs().sum(2) + (h @ P).abs()
         return 2.0 * (d * z).sum(1) + ((d @ Pa) * d).sum(1)
 
     extra = dev(Gy, hy, dy) + dev(Gx, hx, dx) + n * torch.linalg.matrix_norm(eH) + e_lin + e_c0 + n * lam_p
@@ -246,8 +260,9 @@ def quad_diff_upper(P: torch.Tensor, xb: LinBounds, yb: LinBounds) -> torch.Tens
     for _ in range(12):
         grad = 2.0 * (Hm @ s0[:, :, None])[:, :, 0] + lin
         s0 = (s0 + step[:, None] * grad).clamp(-1.0, 1.0)
-    grad = 2.0 * (Hm @ s0[:, :, None])[:, :, 0] + lin
-    q0 = (s0 * (Hm @ s0[:, :, None])[:, :, 0]).sum(1) + (lin * s0).sum(1) + c0
+    Hs = (Hm @ s0[:, :, None])[:, :, 0]
+    grad = 2.0 * Hs + lin
+    q0 = (s0 * Hs).sum(1) + (lin * s0).sum(1) + c0
     plane = q0 + torch.maximum(grad * (1.0 - s0), grad * (-1.0 - s0)).sum(1)
     # Rounding of q0, of the gradient (|grad_i error| <= gamma (2 sum_j |Hm_ij| + |lin_i|), times |1 -+ s0_i| <= 2)
     # and of Hm = H - lam_p I itself: all below gamma * mag.

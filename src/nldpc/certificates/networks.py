@@ -27,6 +27,7 @@ from ..nn.policy import MLPPolicy, describe_policy
 from ..plants.base import LinearPlant, Plant
 from .bounds import ROUND, LinBounds, down, gamma, imatmul, interval_mul, quad_diff_upper, to_centre_radius, up
 from .relax import Clamp, LeakyReLU, Monotone, ReLU, SmoothReLU, TanhSaturation, relax, scalar_function, square_lines
+from .vertex import vertex_steps
 
 __all__ = ["PolicyModel", "ICNNModel", "QuadraticModel", "ClosedLoopModel", "lyapunov_model",
            "closed_loop_model", "UnsupportedModelError", "check_linear_plant", "cross_check",
@@ -493,6 +494,10 @@ class ClosedLoopModel:
         raw, u = self.policy.bounds(xb)
         nxt = xb.affine(self.A, W_rad=self.A_rad).add(u.affine(self.B, W_rad=self.B_rad))
         return raw, u, nxt
+
+    def vertex_steps(self, xb: LinBounds, u: LinBounds) -> LinBounds | None:
+        """The next state at each vertex of ``u``'s bounds (:func:`~nldpc.certificates.vertex.vertex_steps`)."""
+        return vertex_steps(self, xb, u)
 
 
 def closed_loop_model(plant: Plant, policy: MLPPolicy, *, plant_rtol: float | None = None) -> ClosedLoopModel:

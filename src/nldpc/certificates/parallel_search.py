@@ -70,12 +70,13 @@ def _shares(rows: int, parts: int, chunk: int = _CHUNK, weights: list[float] | N
     return [(cuts[i], cuts[i + 1]) for i in range(k)]
 
 
-def _bound_shares(cl, V, shares: list[tuple[np.ndarray, np.ndarray, bool]], chunk: int) -> tuple[list[dict], float]:
+def _bound_shares(cl, V, shares: list[tuple[np.ndarray, np.ndarray, bool]], chunk: int, margin: float | None = None
+                  ) -> tuple[list[dict], float]:
     """A worker's task: the bounds of each of its shares (numpy arrays: what travels) and the CPU
     seconds they took."""
     cpu = time.process_time()
     out = [{k: v.numpy() for k, v in bound_cells(cl, V, torch.from_numpy(lo), torch.from_numpy(hi), points=points,
-                                                  chunk=chunk).items()} for lo, hi, points in shares]
+                                                  chunk=chunk, margin=margin).items()} for lo, hi, points in shares]
     return out, time.process_time() - cpu
 
 
@@ -104,8 +105,8 @@ class _Farm:
                 self.speed[j] = 0.7 * self.speed[j] + 0.3 * r / t if self._measured[j] else r / t
                 self._measured[j] = True
 
-    def __call__(self, batches: list[tuple[torch.Tensor, torch.Tensor, bool]], chunk: int = _CHUNK
-                 ) -> list[dict[str, torch.Tensor]]:
+    def __call__(self, batches: list[tuple[torch.Tensor, torch.Tensor, bool]], chunk: int = _CHUNK,
+                 margin: float | None = None) -> list[dict[str, torch.Tensor]]:
         """The bounds of every ``(lo, hi, points)`` batch, as :func:`bound_cells` gives them: each
         batch cut in chunk-aligned shares, one task per worker for all its shares (one round trip
         for the lot: the ball's tightening bounds its probe points and its children together)."""
@@ -116,7 +117,8 @@ class _Farm:
         speed = [self.speed[j] for j in up] + [self.speed[-1]]
         cut = [_shares(lo.shape[0], len(up) + 1, chunk, speed) for lo, _, _ in batches]
         if all(len(c) == 1 for c in cut):
-            return [bound_cells(self.cl, self.V, lo, hi, points=pts, chunk=chunk) for lo, hi, pts in batches]
+            return [bound_cells(self.cl, self.V, lo, hi, points=pts, chunk=chunk, margin=margin)
+                    for lo, hi, pts in batches]
         self.batches += 1
         t0 = time.perf_counter()
         arrays = [(lo.contiguous().numpy(), hi.contiguous().numpy(), pts) for lo, hi, pts in batches]
@@ -127,9 +129,9 @@ class _Farm:
                 tasks[j].append((i, (lo[a:b], hi[a:b], pts)))
                 rows[j] += b - a
             rows[-1] += c[-1][1] - c[-1][0]
-        handles = [(j, self.submit(j, [sh for _, sh in t], chunk)) for j, t in enumerate(tasks) if t]
-        here = [bound_cells(self.cl, self.V, lo[c[-1][0]:c[-1][1]], hi[c[-1][0]:c[-1][1]], points=pts, chunk=chunk)
-                for (lo, hi, pts), c in zip(batches, cut, strict=True)]
+        handles = [(j, self.submit(j, [sh for _, sh in t], chunk, margin)) for j, t in enumerate(tasks) if t]
+        here = [bound_cells(self.cl, self.V, lo[c[-1][0]:c[-1][1]], hi[c[-1][0]:c[-1][1]], points=pts, chunk=chunk,
+                            margin=margin) for (lo, hi, pts), c in zip(batches, cut, strict=True)]
         t_here = time.perf_counter() - t0
         parts: list[list[dict]] = [[] for _ in batches]
         took = [0.0] * self.remote
@@ -180,8 +182,8 @@ def _ready() -> None:
     """A no-op task: submitted at the start, it makes the pool start its processes."""
 
 
-def _pool_shares(shares: list, chunk: int) -> tuple[list[dict], float]:
-    return _bound_shares(*_WORKER["models"], shares, chunk)
+def _pool_shares(shares: list, chunk: int, margin: float | None = None) -> tuple[list[dict], float]:
+    return _bound_shares(*_WORKER["models"], shares, chunk, margin)
 
 
 class _RayBounder:
@@ -195,8 +197,8 @@ class _RayBounder:
     def ready(self) -> None:
         """Returns once the actor has started (its models loaded)."""
 
-    def bound(self, shares: list, chunk: int) -> tuple[list[dict], float]:
-        return _bound_shares(self.cl, self.V, shares, chunk)
+    def bound(self, shares: list, chunk: int, margin: float | None = None) -> tuple[list[dict], float]:
+        return _bound_shares(self.cl, self.V, shares, chunk, margin)
 
 
 @contextlib.contextmanager

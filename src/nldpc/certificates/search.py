@@ -37,6 +37,7 @@ import torch
 
 from .bounds import LinBounds, down, up
 from .split_rule import SLIVER, SPLIT_RULES, kink_maps, smear
+from .vertex import repeat_cells
 
 __all__ = ["SearchResult", "Counterexample", "OpenBox", "search_level"]
 
@@ -93,22 +94,29 @@ class SearchResult:
     worker_cpu: float = 0.0
 
 
-def bound_cells(cl, V, lo: torch.Tensor, hi: torch.Tensor, *, points: bool = False, chunk: int = _CHUNK
-                ) -> dict[str, torch.Tensor]:
+def bound_cells(cl, V, lo: torch.Tensor, hi: torch.Tensor, *, points: bool = False, chunk: int = _CHUNK,
+                margin: float | None = None) -> dict[str, torch.Tensor]:
     """Sound bounds of ``V``, ``V(F(x))``, the decrease and the inputs on the cells ``lo <= x <= hi``
     (shape ``(m, n)``), or at the points ``lo`` when ``points``; ``chunk`` cells at a time.
+
+    For a linear closed loop (one with ``vertex_steps``) and a convex ``V``, the decrease and ``V(F(x))``
+    are also bounded at the vertices of the input's bounds (:mod:`~nldpc.certificates.vertex`), and the
+    smaller bound kept: on every cell, or with ``margin`` only on those whose first bound leaves
+    ``V(F(x)) - V(x) >= -margin`` (the others are settled; their bounds are sound, only less tight).
 
     Every cell's bounds come from its own chunk, the chunks start at row 0: a worker that bounds
     rows ``[a, b)`` with ``a`` a multiple of ``chunk`` gives the bits the whole call gives for them.
     Returns ``V_lo, V_hi, dV_lo, dV_hi, VF_lo, VF_hi`` (shape ``(m,)``) and ``u_lo, u_hi`` (``(m, nu)``).
     """
     if lo.shape[0] <= chunk:
-        return _bound_chunk(cl, V, lo, hi, points)
-    parts = [_bound_chunk(cl, V, lo[i:i + chunk], hi[i:i + chunk], points) for i in range(0, lo.shape[0], chunk)]
+        return _bound_chunk(cl, V, lo, hi, points, margin)
+    parts = [_bound_chunk(cl, V, lo[i:i + chunk], hi[i:i + chunk], points, margin)
+             for i in range(0, lo.shape[0], chunk)]
     return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
 
-def _bound_chunk(cl, V, lo: torch.Tensor, hi: torch.Tensor, points: bool) -> dict[str, torch.Tensor]:
+def _bound_chunk(cl, V, lo: torch.Tensor, hi: torch.Tensor, points: bool, margin: float | None = None
+                 ) -> dict[str, torch.Tensor]:
     if points:
         centre, rad = lo, torch.zeros_like(lo)
     else:
@@ -126,9 +134,37 @@ def _bound_chunk(cl, V, lo: torch.Tensor, hi: torch.Tensor, points: bool) -> dic
     vlo, vhi = vx.concretize()
     vlo = V.lower(xb, vx) if not points else vlo[0]
     vflo, vfhi = vf.concretize()
+    vfhi = vfhi[0]
+    vertices = getattr(cl, "vertex_steps", None)  # linear closed loops only
+    if not points and vertices is not None and getattr(V, "convex", False):
+        dhi, vfhi = _at_vertices(vertices, V, xb, u, dhi, vfhi, margin)
     ulo, uhi = u.concretize()
-    return {"V_lo": vlo, "V_hi": vhi[0], "dV_lo": dlo, "dV_hi": dhi, "VF_lo": vflo[0], "VF_hi": vfhi[0],
+    return {"V_lo": vlo, "V_hi": vhi[0], "dV_lo": dlo, "dV_hi": dhi, "VF_lo": vflo[0], "VF_hi": vfhi,
             "u_lo": ulo.T, "u_hi": uhi.T}
+
+
+def _at_vertices(vertices, V, xb: LinBounds, u: LinBounds, dhi: torch.Tensor, vfhi: torch.Tensor,
+                 margin: float | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(dhi, vfhi)`` tightened by the bounds at the vertices of ``u``'s bounds, on the cells the
+    first bound leaves open (``dhi >= -margin``; all of them for ``margin=None``)."""
+    pick = None if margin is None else torch.nonzero(dhi >= -margin)[:, 0]
+    if pick is not None:
+        if pick.numel() == 0:
+            return dhi, vfhi
+        xb, u = LinBounds(xb.C[:, :, pick], xb.D[:, :, pick]), LinBounds(u.C[:, :, pick], u.D[:, :, pick])
+    fv = vertices(xb, u)
+    if fv is None:
+        return dhi, vfhi
+    # V(F(x)) is convex in u: its maximum over u's bounds lies at one of their vertices (see .vertex).
+    nv = fv.M // xb.M
+    _, vfv, dv = V.pair(repeat_cells(xb, nv), fv)
+    vd = dv.reshape(nv, xb.M).max(0).values
+    vh = vfv.concretize()[1][0].reshape(nv, xb.M).max(0).values
+    if pick is None:
+        return torch.minimum(dhi, vd), torch.minimum(vfhi, vh)
+    dhi, vfhi = dhi.clone(), vfhi.clone()
+    dhi[pick], vfhi[pick] = torch.minimum(dhi[pick], vd), torch.minimum(vfhi[pick], vh)
+    return dhi, vfhi
 
 
 class _Search:
@@ -166,8 +202,9 @@ class _Search:
         """:meth:`evaluate` of several ``(lo, hi, points)`` batches in one round trip to the farm's
         workers, each batch bounded as on its own; counts no cells (the caller does)."""
         if self.farm is not None and any(lo.shape[0] > self.chunk for lo, _, _ in batches):
-            return self.farm(batches, self.chunk)
-        return [bound_cells(self.cl, self.V, lo, hi, points=pts, chunk=self.chunk) for lo, hi, pts in batches]
+            return self.farm(batches, self.chunk, self.margin)
+        return [bound_cells(self.cl, self.V, lo, hi, points=pts, chunk=self.chunk, margin=self.margin)
+                for lo, hi, pts in batches]
 
     def keys(self, lo, hi, ev, floor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``(key, inner)`` of each cell (see the module docstring).
