@@ -110,9 +110,11 @@ def cell_rows(run, name, cl, Vm, r, level, widths, count):
     return rows
 
 
-def search_rows(run, name, cl, Vm, xlo, xhi, r, in_box, time_limit):
+def search_rows(run, name, cl, Vm, xlo, xhi, r, in_box, time_limit, bounds=("interval", "vertex")):
     rows = []
     for label, model in (("interval", interval_only(cl)), ("vertex", cl)):
+        if label not in bounds:
+            continue
         w0 = time.perf_counter()
         res = search_level(model, Vm, xlo, xhi, exempt=r, margin=0.0, input_box=in_box, state_box=(xlo, xhi),
                            time_limit=time_limit, seed=0)
@@ -132,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ball", default="auto", help="exempt box half-width, or 'auto' (verify_region's choice)")
     ap.add_argument("--time-limit", type=float, default=150.0, help="seconds per search")
     ap.add_argument("--no-search", action="store_true", help="only the cell statistics")
+    ap.add_argument("--search-bounds", nargs="+", default=["interval", "vertex"], choices=("interval", "vertex"),
+                    help="which bounds the searches use (default both)")
     ap.add_argument("--level", type=float, default=None, help="cells inside {V <= level} (default: a tenth of "
                     "the smallest V at the centres of the state box's faces)")
     ap.add_argument("--width", type=float, nargs="+", default=[0.05, 0.1, 0.2])
@@ -158,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
                 level = 0.1 * float(Vm.bounds(_point(torch.diag(xhi))).concretize()[0].min())
             crow += cell_rows(run, name, cl, Vm, r, level, args.width, args.cells)
             if not args.no_search:
-                srow += search_rows(run, name, cl, Vm, xlo, xhi, r, in_box, args.time_limit)
+                srow += search_rows(run, name, cl, Vm, xlo, xhi, r, in_box, args.time_limit, args.search_bounds)
     text += "\n### Cells\n\n" + _bench.table(
         ["run", "V", "width", "cells", "gap, interval", "gap, vertex", "median ratio", "proven, interval",
          "proven, vertex", "sampled decreasing", "ms / 1024, interval", "ms / 1024, vertex"], crow)

@@ -4,8 +4,8 @@
 ``benchmarks/verify_nonlinear.py``, ``benchmarks/cegis.py``, ``benchmarks/split_rule.py``,
 ``benchmarks/pvtol_diagnosis.py`` and ``benchmarks/pvtol_retrain.py`` (need trained runs) have no tiny size
 and are left out; ``benchmarks/verify_family.py``, ``benchmarks/ball_closure.py``,
-``benchmarks/v_phase_step.py`` and ``benchmarks/verify_roa.py --basin`` run on a tiny run trained here,
-``benchmarks/time_to_verified.py`` on a tiny config.
+``benchmarks/v_phase_step.py``, ``benchmarks/vertex_bound.py`` and ``benchmarks/verify_roa.py --basin`` run on a
+tiny run trained here, ``benchmarks/time_to_verified.py`` on a tiny config.
 
 NeuroMANCER itself runs only where its benchmark venv exists (``.bench-venvs/neuromancer``,
 created by ``benchmarks/training_vs_neuromancer.py``; its import alone takes 30-60 s); the
@@ -288,3 +288,20 @@ def test_verify_roa_with_the_basin_on_a_tiny_run(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     text = out.read_text()
     assert "with the basin: of stabilizable" in text and "the basin's ceiling" in text
+
+
+def test_vertex_bound_on_a_tiny_run(tmp_path):
+    import nldpc
+    from conftest import tiny_config_dict
+
+    cfg = nldpc.config_from_dict(tiny_config_dict(lyapunov={"type": "quadratic"},
+                                                  training={"epochs": 3, "lyapunov_epochs": 3}))
+    nldpc.train_run(cfg, tmp_path / "run", progress=False)
+    out = tmp_path / "vb.md"
+    proc = subprocess.run([sys.executable, str(BENCH / "vertex_bound.py"), "--run", str(tmp_path / "run"),
+                           "--lyapunov", "learned", "dare", "--time-limit", "3", "--cells", "32", "--width", "0.5",
+                           "--ball", "0.2", "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    text = out.read_text()
+    assert "### Cells" in text and "### Search (3 s each)" in text
+    assert "| interval |" in text and "| vertex |" in text and "quadratic (LQR / DARE)" in text
