@@ -259,19 +259,23 @@ def test_time_to_verified_on_a_tiny_config(tmp_path):
     assert "with the basin: of the stabilizable set" in text
 
 
-def test_ball_closure_on_a_tiny_run(tmp_path):
+def _on_tiny_quadratic_run(tmp_path, script: str, *args: str) -> str:
+    """Train a tiny run with a quadratic ``V`` (3 + 3 epochs), run ``script --run RUN ARGS --out FILE``; its text."""
     import nldpc
     from conftest import tiny_config_dict
 
     cfg = nldpc.config_from_dict(tiny_config_dict(lyapunov={"type": "quadratic"},
                                                   training={"epochs": 3, "lyapunov_epochs": 3}))
     nldpc.train_run(cfg, tmp_path / "run", progress=False)
-    out = tmp_path / "bc.md"
-    proc = subprocess.run([sys.executable, str(BENCH / "ball_closure.py"), "--run", str(tmp_path / "run"),
-                           "--time-limit", "10", "--ball", "0.2", "--out", str(out)], capture_output=True, text=True,
-                          timeout=300, cwd=ROOT)
+    out = tmp_path / f"{Path(script).stem}.md"
+    proc = subprocess.run([sys.executable, str(BENCH / script), "--run", str(tmp_path / "run"), *args,
+                           "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    text = out.read_text()
+    return out.read_text()
+
+
+def test_ball_closure_on_a_tiny_run(tmp_path):
+    text = _on_tiny_quadratic_run(tmp_path, "ball_closure.py", "--time-limit", "10", "--ball", "0.2")
     assert "| V itself (close_with_own_quadratic) | 0.2 |" in text and "| linear piece's Lyapunov P" in text
 
 
@@ -291,17 +295,7 @@ def test_verify_roa_with_the_basin_on_a_tiny_run(tmp_path):
 
 
 def test_vertex_bound_on_a_tiny_run(tmp_path):
-    import nldpc
-    from conftest import tiny_config_dict
-
-    cfg = nldpc.config_from_dict(tiny_config_dict(lyapunov={"type": "quadratic"},
-                                                  training={"epochs": 3, "lyapunov_epochs": 3}))
-    nldpc.train_run(cfg, tmp_path / "run", progress=False)
-    out = tmp_path / "vb.md"
-    proc = subprocess.run([sys.executable, str(BENCH / "vertex_bound.py"), "--run", str(tmp_path / "run"),
-                           "--lyapunov", "learned", "dare", "--time-limit", "3", "--cells", "32", "--width", "0.5",
-                           "--ball", "0.2", "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=ROOT)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    text = out.read_text()
+    text = _on_tiny_quadratic_run(tmp_path, "vertex_bound.py", "--lyapunov", "learned", "dare", "--time-limit", "3",
+                                  "--cells", "32", "--width", "0.5", "--ball", "0.2")
     assert "### Cells" in text and "### Search (3 s each)" in text
     assert "| interval |" in text and "| vertex |" in text and "quadratic (LQR / DARE)" in text
