@@ -36,7 +36,7 @@ import _bench  # noqa: E402
 
 import nldpc  # noqa: E402
 from nldpc.certificates.certify import comparison_matrices  # noqa: E402
-from nldpc.certificates.networks import ClosedLoopModel  # noqa: E402
+from nldpc.certificates.networks import ClosedLoopModel, _point  # noqa: E402
 from nldpc.certificates.search import bound_cells, search_level  # noqa: E402
 from nldpc.certificates.verify import _input_mode, _setup  # noqa: E402
 
@@ -81,12 +81,6 @@ def _cells(run, Vm, r: float, level: float, width: float, count: int, seed: int 
     s = torch.cat([s, torch.sign(s[:, :32])], 1)
     pts = (found[:, None, :] + (width / 2) * s).reshape(-1, n)
     return lo, hi, pts
-
-
-def _point(x):
-    from nldpc.certificates.bounds import LinBounds
-
-    return LinBounds.cells(x, torch.zeros_like(x))
 
 
 def cell_rows(run, name, cl, Vm, r, level, widths, count):
