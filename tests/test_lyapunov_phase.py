@@ -9,14 +9,14 @@ import nldpc
 from conftest import tiny_config_dict
 
 
-def _fit(problem, *, batch_size=None, seed=0, epochs=6):
+def _fit(problem, *, batch_size=None, seed=0, epochs=6, lr=1e-2, patience=0):
     torch.manual_seed(0)
     policy = nldpc.MLPPolicy(2, 1, 3, layers=2, width=8, saturation="clamp", u_lower=[-1.0], u_upper=[1.0])
     V = nldpc.ICNNLyapunov(2, layers=2, width=8, offset="tangent")
     gen = torch.Generator().manual_seed(1)
     X, Xdev = 4 * torch.rand(50, 2, generator=gen) - 2, 4 * torch.rand(20, 2, generator=gen) - 2
-    r = nldpc.refine_lyapunov(problem, policy, V, X, Xdev, epochs=epochs, lr=1e-2, steps=8, progress=False,
-                              batch_size=batch_size, seed=seed)
+    r = nldpc.refine_lyapunov(problem, policy, V, X, Xdev, epochs=epochs, lr=lr, steps=8, progress=False,
+                              batch_size=batch_size, seed=seed, patience=patience)
     return r, [p.detach().clone() for p in V.parameters()]
 
 
@@ -126,3 +126,47 @@ def test_thinning_options_are_checked(di_problem):
             nldpc.refine_lyapunov(di_problem, policy, V, X, X, epochs=1, steps=3, progress=False, **kw)
     with pytest.raises(nldpc.ConfigError, match="training.lyapunov_thin_every: expected an integer >= 1"):
         nldpc.config_from_dict(tiny_config_dict(training={"lyapunov_thin_every": 0}))
+
+
+def _stop_epoch(start: float, devs: list[float], patience: int) -> int:
+    """Where the patience rule stops, read off the starting ``V``'s and a full run's dev penalties
+    (an independent count)."""
+    best, at = start, 0
+    for e, d in enumerate(devs, 1):
+        if d < best:
+            best, at = d, e
+        if best == 0 or e - at >= patience:
+            return e
+    return len(devs)
+
+
+def test_patience_stops_where_the_dev_penalty_stalls_and_keeps_the_best_v(di_problem):
+    full, w_full = _fit(di_problem, epochs=60, lr=0.1)
+    devs = [r.dev["lyapunov"] for r in full.history]
+    stop = _stop_epoch(_fit(di_problem, epochs=0)[0].best_dev_loss, devs, 3)
+    assert 3 < stop < 60  # the test's setting does stall (else it tests nothing)
+    r, w = _fit(di_problem, epochs=60, lr=0.1, patience=3)
+    assert [h.epoch for h in r.history] == list(range(1, stop + 1)) and r.stopped_at is None
+    assert [h.dev for h in r.history] == [h.dev for h in full.history[:stop]]
+    # The V of the truncated run's best epoch: a run of exactly `stop` epochs, bit for bit.
+    short, w_short = _fit(di_problem, epochs=stop, lr=0.1)
+    assert (r.best_epoch, r.best_dev_loss) == (short.best_epoch, short.best_dev_loss)
+    assert all(torch.equal(a, b) for a, b in zip(w_short, w, strict=True))
+    if full.best_epoch <= stop:  # nothing later was better: the full run's V itself
+        assert all(torch.equal(a, b) for a, b in zip(w, w_full, strict=True))
+
+
+def test_patience_stops_at_a_zero_dev_penalty(di_problem):
+    from dataclasses import replace
+
+    inside = replace(di_problem, decrease_penalty="relative", decrease_ball=100.0)  # every pair in the ball: 0
+    policy = nldpc.MLPPolicy(2, 1, 3, layers=2, width=8)
+    X = torch.rand(8, 2)
+    for patience, epochs_run in ((0, 5), (50, 1)):
+        V = nldpc.ICNNLyapunov(2, layers=2, width=8)
+        r = nldpc.refine_lyapunov(inside, policy, V, X, X, epochs=5, steps=3, progress=False, patience=patience)
+        assert len(r.history) == epochs_run and r.best_dev_loss == 0 and r.stopped_at is None
+    with pytest.raises(ValueError, match="lyapunov_patience: expected an integer >= 0, got -1"):
+        nldpc.refine_lyapunov(inside, policy, V, X, X, epochs=1, steps=3, progress=False, patience=-1)
+    with pytest.raises(nldpc.ConfigError, match="training.lyapunov_patience: expected an integer >= 0"):
+        nldpc.config_from_dict(tiny_config_dict(training={"lyapunov_patience": -1}))

@@ -116,6 +116,7 @@ def test_v_phase_fits_also_on_the_whole_state_box():
     cfg = derive_config(config_from_dict(data))
     assert cfg.training.lyapunov_region == {"lower": (-10.0, -6.0), "upper": (8.0, 6.0)}
     assert cfg.training.lyapunov_samples == 128 and cfg.training.lyapunov_epochs == 300
+    assert cfg.training.lyapunov_patience == 100
     assert derive_config(config_from_dict(tomllib.loads(config_to_toml(cfg)))) == cfg
     assert derive(config_from_dict(PROBLEM_ONLY)).values["training.lyapunov_samples"] == 2000
     # No finite state box: nothing to draw in, the phase keeps the splits' states only.

@@ -470,3 +470,34 @@ def test_a_v_phase_with_the_search_refuses_to_resume_mid_phase(tmp_path, one_thr
         nldpc.train_run(nldpc.config_from_dict(cfg), run_dir, progress=False, stop=_at_call(JOINT + 5, ctrl_c))
     with pytest.raises(nldpc.ConfigError, match="lyapunov_adversarial.*cannot resume"):
         resume_run(run_dir, progress=False)
+
+
+def test_patience_ends_the_v_phase_early_complete_and_resumes_to_the_same_stop(tmp_path, one_thread):
+    import copy
+
+    data = copy.deepcopy(CONFIG_V)
+    data["training"].update(lyapunov_lr=0.3, lyapunov_epochs=12)  # a step this large stalls within 12 epochs
+    ref = train_one_thread(data, tmp_path / "ref")
+    ref_log = read_log(tmp_path / "ref" / "lyapunov_log.jsonl")
+    data["training"]["lyapunov_patience"] = 2
+    run = train_one_thread(data, tmp_path / "early")
+    info, log = run.info["training"], read_log(tmp_path / "early" / "lyapunov_log.jsonl")
+    stop, best = len(log), info["lyapunov_best_epoch"]
+    assert stop < 12, "the reference never stalls: this test would test nothing"
+    assert info["status"] == "complete" and info["lyapunov_stopped_early_at"] == stop
+    assert run.training.lyapunov_stopped_early_at == stop and run.training.other == {}
+    assert "lyapunov_stopped_early_at" not in ref.info["training"]
+    assert [(r["train"], r["dev"]) for r in log] == [(r["train"], r["dev"]) for r in ref_log[:stop]]
+    devs = [r["dev"]["lyapunov"] for r in log]
+    assert stop - best == 2 or devs[best - 1] == 0  # two epochs without a better one, the last of them here
+    assert all(d >= info["lyapunov_dev_penalty"] for d in devs[best:])
+    if ref.info["training"]["lyapunov_best_epoch"] == best:  # nothing later was better: the same V
+        _identical(run, ref)
+    # Killed in the V phase before the stop: the resumed run stops at the same epoch, with the same V.
+    assert stop > 4
+    killed = tmp_path / "killed"
+    with pytest.raises(_Killed):
+        nldpc.train_run(nldpc.config_from_dict(data), killed, progress=False, stop=_at_call(JOINT + 4, _kill))
+    resumed = resume_run(killed, progress=False)
+    assert resumed.info["training"]["lyapunov_stopped_early_at"] == stop
+    _identical(resumed, run)

@@ -208,6 +208,8 @@ class TrainingConfig:
     ``lyapunov_thin_after`` on every ``s``-th, each standing for ``s`` pairs
     (:func:`nldpc.training.loss.trajectory_decrease_penalty`): a long, slowly converging tail costs
     a fraction of its ``V`` evaluations.
+    ``lyapunov_patience = p > 0`` ends that phase after ``p`` epochs without a better dev penalty
+    (or at a dev penalty of 0), keeping the best epoch's ``V``.
     ``lyapunov_local_decrease`` (quadratic ``V``) then makes ``V`` decrease on the closed
     loop's linearization at the origin as well (:func:`nldpc.training.local_decrease.repair_local_decrease`).
     ``mine_states > 0`` draws that many initial states from the region at four points of the joint
@@ -243,6 +245,7 @@ class TrainingConfig:
     lyapunov_adversarial: int = 0
     lyapunov_thin_after: int = 0
     lyapunov_thin_every: int = 1
+    lyapunov_patience: int = 0
     mine_states: int = 0
     multipliers: Literal["none", "dual_ascent", "constraints"] = "none"
     multiplier_rate: float = 0.05
@@ -464,6 +467,7 @@ _RULES: dict[str, _Rule] = {
     "training.lyapunov_adversarial": _NONNEG_INT,
     "training.lyapunov_thin_after": _NONNEG_INT,
     "training.lyapunov_thin_every": _POSITIVE_INT,
+    "training.lyapunov_patience": (lambda v: v >= 0, "an integer >= 0 (0 = every epoch runs)", True),
     "training.mine_states": _NONNEG_INT,
     "training.multiplier_rate": _POSITIVE,
     "training.multiplier_max": (lambda v: v >= 1, "a number >= 1", True),

@@ -533,9 +533,13 @@ def _session(cfg: ExperimentConfig, run_dir: Path, built: _Built, splits: Splits
                                   batch_size=t.lyapunov_batch_size or None, seed=cfg.seed,
                                   reach_tol=cfg.evaluation.reach_tol,
                                   lr_schedule=t.lyapunov_lr_schedule, adversarial=t.lyapunov_adversarial,
-                                  thin_after=t.lyapunov_thin_after, thin_every=t.lyapunov_thin_every)
+                                  thin_after=t.lyapunov_thin_after, thin_every=t.lyapunov_thin_every,
+                                  patience=t.lyapunov_patience)
             summary.update({"lyapunov_best_epoch": ref.best_epoch, "lyapunov_dev_penalty": ref.best_dev_loss,
                             "lyapunov_seconds": v_before + ref.seconds, **extra})
+            last = ref.history[-1].epoch if ref.history else v_start
+            if ref.stopped_at is None and last < t.lyapunov_epochs:  # training.lyapunov_patience ended it
+                summary["lyapunov_stopped_early_at"] = last
             summary["train_seconds"] = joint["train_seconds"] + v_before + ref.seconds
             if ref.stopped_at is not None:
                 status = "interrupted"

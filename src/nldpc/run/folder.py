@@ -212,6 +212,8 @@ class TrainingSummary:
         Torch threads of the session that wrote the record.
     lyapunov_best_epoch, lyapunov_dev_penalty, lyapunov_seconds : int, float or None
         The V-only phase (``training.lyapunov_epochs``), where it ran.
+    lyapunov_stopped_early_at : int or None
+        The V-only phase's last epoch where ``training.lyapunov_patience`` ended it early (complete).
     lyapunov_extra_states : int or None
         States sampled for the V-only phase beyond the training split.
     lyapunov_local_mu, lyapunov_local_error : float, str or None
@@ -257,6 +259,7 @@ class TrainingSummary:
     lyapunov_dev_penalty: float | None = None
     lyapunov_seconds: float | None = None
     lyapunov_extra_states: int | None = None
+    lyapunov_stopped_early_at: int | None = None
     lyapunov_local_mu: float | None = None
     lyapunov_local_error: str | None = None
     local_lambda_max: float | None = None

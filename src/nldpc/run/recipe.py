@@ -74,6 +74,12 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    batches of 64-512 trajectories gave 98.5-98.8 % decrease but 250 gave 97.9 %, the full
    batch's number: within the spread of the shuffle; 1000 full-batch epochs gave 99.2 % at
    2.7 x the time.)
+   The phase stops early after 100 epochs (a third of them) without a better dev penalty, or
+   at a dev penalty of 0 (``lyapunov_patience = 100``): on the suite's ten problems (commit
+   1581b60's runs) the best epochs were 5-212, and a patience of 100 keeps every one of them
+   (the same ``V``, bit for bit) while skipping 46-295 of the 300 epochs on seven problems
+   (PVTOL 137, the wide PVTOL 153); 50 would have picked another, 9 x worse, epoch on the
+   wide double integrator and on the cart-pole.
    Past the joint phase's rollout ``T`` the phase keeps every ``s``-th pair, ``s = max(1,
    floor((steps - T) / T))`` (``lyapunov_thin_after = T``, ``lyapunov_thin_every = s``): the
    transient, which the policy was trained on, is fitted pair by pair, and a long slow tail with
@@ -294,6 +300,7 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "training.lyapunov_steps": ec.steps,
         "training.lyapunov_thin_after": head,
         "training.lyapunov_thin_every": max(1, (v_steps - head) // head),
+        "training.lyapunov_patience": 100,
         "training.multiplier_max": 100.0,
         "training.mine_states": 50 * n_train,
         # The basin's raster (at most 2^20 cells) is fine enough to prove much up to 3 states.

@@ -45,6 +45,7 @@ def refine_lyapunov(
     adversarial: int = 0,
     thin_after: int = 0,
     thin_every: int = 1,
+    patience: int = 0,
 ) -> TrainingResult:
     """Train ``V`` alone on the closed loop of a fixed policy (a second phase after :func:`~nldpc.training.loop.train`).
 
@@ -106,6 +107,13 @@ def refine_lyapunov(
     thin_after, thin_every : int, keyword-only
         Both splits' penalty keeps the pairs from step ``thin_after`` on every ``thin_every``-th
         (:func:`~nldpc.training.loss.trajectory_decrease_penalty`); ``thin_every = 1``: every pair.
+    patience : int, keyword-only
+        Early stopping: the phase ends after ``patience`` epochs without a lower dev penalty than
+        the best so far, or as soon as the dev penalty is 0 (no later epoch can beat it: the
+        selection keeps the first best). Either way the returned ``V`` is the best epoch's, the
+        same as a full run's whenever no later epoch would have improved on it; ``stopped_at``
+        stays ``None`` (the phase is complete, not interrupted). With ``adversarial`` it starts
+        counting after the last round. 0: every epoch runs.
 
     Returns
     -------
@@ -131,7 +139,8 @@ def refine_lyapunov(
     if adversarial and (group is not None or start_epoch or best is not None):
         raise ValueError("training.lyapunov_adversarial: not with distributed training or a resumed V phase (the "
                          "states it adds depend on V at its rounds); set it to 0 or restart the phase")
-    for name, v, least in (("lyapunov_thin_after", thin_after, 0), ("lyapunov_thin_every", thin_every, 1)):
+    for name, v, least in (("lyapunov_thin_after", thin_after, 0), ("lyapunov_thin_every", thin_every, 1),
+                           ("lyapunov_patience", patience, 0)):
         if not (isinstance(v, int) and v >= least):
             raise ValueError(f"training.{name}: expected an integer >= {least}, got {v!r}")
     if lr_schedule not in ("constant", "cosine"):
@@ -275,6 +284,8 @@ def refine_lyapunov(
         if stop is not None and epoch < epochs and stop():
             stopped_at = epoch
             break
+        if patience and epoch >= max(rounds, default=0) and (best_dev == 0 or epoch - best_epoch >= patience):
+            break  # early stop: the best epoch's V, the phase complete
     bar.close()
     lyapunov.load_state_dict(best_weights)
     return TrainingResult(best_epoch, best_dev, history, time.perf_counter() - t0, stopped_at)
