@@ -122,8 +122,53 @@ def test_unexpected_clarabel_status_raises(monkeypatch: pytest.MonkeyPatch) -> N
         return "MaxIterations", np.zeros(self.qp.nz)
 
     monkeypatch.setattr(optimal_mod._ClarabelHorizonQP, "solve", fake_solve)
+    monkeypatch.setattr(optimal_mod, "_KKT_MAX", 0)  # every state to Clarabel
     with pytest.raises(RuntimeError, match=r"state 0 .*MaxIterations"):
         optimal_costs(A, B, np.array([[0.5, -0.5]]), **KW)
+
+
+def test_states_with_no_active_bound_skip_the_solver_and_get_its_answer(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where the equality-constrained optimum keeps every bound it is the QP's optimum: the
+    verdicts are Clarabel's, the costs and first inputs its own to its tolerance, on a grid that
+    holds interior states, states with active bounds and infeasible ones."""
+    x0 = grid(4.0, 21)
+    calls = {"n": 0}
+    solve = optimal_mod._ClarabelHorizonQP.solve
+
+    def counting(self, x):
+        calls["n"] += 1
+        return solve(self, x)
+
+    monkeypatch.setattr(optimal_mod._ClarabelHorizonQP, "solve", counting)
+    fast = optimal_costs(A, B, x0, **KW)
+    screened = x0.shape[0] - calls["n"]
+    qp = optimal_mod._build_horizon_qp(A, B, steps=50, Q_N=None, **KW)
+    Z, inside = optimal_mod._unconstrained(qp, x0)
+    monkeypatch.setattr(optimal_mod, "_KKT_MAX", 0)
+    ref = optimal_costs(A, B, x0, **KW)
+    assert 0 < screened < int(ref.feasible.sum())  # some states skip the solver, not every feasible one
+    assert 0 < ref.feasible.mean() < 1  # the grid has infeasible states too
+    np.testing.assert_array_equal(fast.feasible, ref.feasible)
+    ok = ref.feasible
+    np.testing.assert_allclose(fast.cost[ok], ref.cost[ok], rtol=1e-6)
+    np.testing.assert_allclose(fast.first_input[ok], ref.first_input[ok], atol=1e-5)
+    # The screened states' answers are exact: their inputs keep the box (with the screen's margin).
+    assert int(inside.sum()) == screened
+    assert (np.abs(Z[inside][:, :50]) <= 1.0 - 1e-6).all()
+
+
+def test_the_screen_checks_the_bounds() -> None:
+    """A state whose unconstrained optimum breaks the input bound is not screened (it is feasible:
+    its cost is the constrained one, higher)."""
+    qp = optimal_mod._build_horizon_qp(A, B, steps=50, Q_N=None, **KW)
+    x0 = np.array([[0.2, -0.1], [3.0, -1.0]])
+    Z, inside = optimal_mod._unconstrained(qp, x0)
+    assert inside.tolist() == [True, False]
+    assert np.abs(Z[1, :50]).max() > 1.0
+    res = optimal_costs(A, B, x0, **KW)
+    assert res.feasible.tolist() == [True, True]
+    free = float(np.einsum("i,ij,j->", Z[1], qp.P.toarray() + np.triu(qp.P.toarray(), 1).T, Z[1])) / 2
+    assert res.cost[1] > free + x0[1] @ Q_X @ x0[1]
 
 
 def test_missing_optional_dependency_message() -> None:

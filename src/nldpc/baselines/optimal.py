@@ -193,6 +193,54 @@ class _ClarabelHorizonQP:
         return str(sol.status).rsplit(".", 1)[-1], np.asarray(sol.x, dtype=float)
 
 
+_KKT_MAX = 4000  # above this many KKT rows the dense solve below is not worth it: every state goes to Clarabel
+
+
+def _unconstrained(qp: _HorizonQP, x0: np.ndarray, *, margin: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """The QP's optimum without its bounds, for every row of ``x0 (m, nx)``, and where it keeps them.
+
+    Without the box the QP is ``min 0.5 z' P z`` subject to ``A_eq z = E x0`` (``E``: ``A`` in the
+    first ``nx`` rows, the dynamics' only dependence on ``x0``), whose KKT system is solved once
+    for all states: ``z = S x0``. Where that ``z`` keeps every bound with ``margin`` to spare (an
+    interior point: the inequality multipliers are 0 and it satisfies the full QP's KKT
+    conditions), it is the constrained optimum itself, unique as ``Q_u`` is positive definite,
+    and no solver is needed. On the double integrator's and PVTOL's regions most states are
+    such states; the rest (bounds active, or infeasible) go to Clarabel.
+
+    Returns
+    -------
+    Z : ndarray, shape (m, nz)
+    inside : ndarray of bool, shape (m,)
+        Rows whose ``Z`` keeps every bound; all ``False`` when the KKT system is too large
+        or singular.
+    """
+    m, nz, n_eq = x0.shape[0], qp.nz, qp.n_eq
+    none = (np.zeros((m, nz)), np.zeros(m, dtype=bool))
+    if m == 0 or nz + n_eq > _KKT_MAX:
+        return none
+    P = qp.P.toarray()
+    H = P + np.triu(P, 1).T  # P holds the upper triangle
+    A_eq = qp.A_eq.toarray()
+    K = np.block([[H, A_eq.T], [A_eq, np.zeros((n_eq, n_eq))]])
+    rhs = np.zeros((nz + n_eq, qp.nx))
+    rhs[nz:nz + qp.nx] = qp.A
+    try:
+        S = np.linalg.solve(K, rhs)[:nz]
+    except np.linalg.LinAlgError:
+        return none
+    Z = x0 @ S.T
+    if not np.all(np.isfinite(Z)):
+        return none
+    n_box = qp.lb.shape[0]
+    zb = Z[:, :n_box]
+    pad = margin * np.maximum(1.0, np.abs(np.where(np.isfinite(qp.ub), qp.ub, 0.0)))
+    pad_lo = margin * np.maximum(1.0, np.abs(np.where(np.isfinite(qp.lb), qp.lb, 0.0)))
+    inside = ((zb <= qp.ub - pad) & (zb >= qp.lb + pad_lo)).all(1)
+    # The equalities, checked on each row (a badly conditioned KKT solve fails here, not silently).
+    res = np.abs(Z @ A_eq.T - x0 @ rhs[nz:].T).max(1) if m else np.zeros(0)
+    return Z, inside & (res <= margin)
+
+
 @dataclass(frozen=True, eq=False)
 class OptimalCosts:
     """Result of :func:`optimal_costs` for ``m`` initial states.
@@ -301,13 +349,17 @@ def optimal_costs(
     qp = _build_horizon_qp(
         A, B, steps=steps, Q_x=Q_x, Q_u=Q_u, Q_N=None, x_lb=x_lb, x_ub=x_ub, u_lb=u_lb, u_ub=u_ub
     )
-    solver = _ClarabelHorizonQP(qp, tol=tol)
     m = x0.shape[0]
     feasible = np.zeros(m, dtype=bool)
     cost = np.full(m, np.nan)
     first_input = np.full((m, nu), np.nan)
+    Z, inside = _unconstrained(qp, x0)
+    solver = _ClarabelHorizonQP(qp, tol=tol) if not inside.all() else None
     for i in range(m):
-        status, z = solver.solve(x0[i])
+        if inside[i]:  # the equality-constrained optimum keeps every bound: it is the QP's solution
+            status, z = "Solved", Z[i]
+        else:
+            status, z = solver.solve(x0[i])
         if status in _ClarabelHorizonQP.SOLVED:
             U, X = qp.split(z)
             Xs = np.vstack([x0[i][None, :], X[:-1]])
