@@ -457,3 +457,67 @@ def test_quad_diff_upper_covers_rounding_when_every_term_cancels(kind, n):
         h00 = float(torch.nextafter(H[m, 0, 0], torch.tensor(float("inf"), dtype=F64)))
         below += Fr(h00) < Q[0][0]
     assert below > 0
+
+
+def _mixed_batch(seed: int, n: int = 2):
+    """Cells of very different scales, with deviations on both sides, and cells with ``h = 0``.
+
+    On the ``h = 0`` cells ``c0 = lin = 0``: the tangent point stays at ``s0 = 0`` and the bound is the
+    ``at_zero`` branch plus the deviation and rounding terms, all tiny next to the other cells' values.
+    """
+    g = torch.Generator().manual_seed(seed)
+    M = 24
+    scale = 10.0 ** torch.randint(-3, 5, (M, 1, 1), generator=g).to(F64)
+    G = [(2 * torch.rand(M, n, n, generator=g, dtype=F64) - 1) * scale * 0.1 for _ in range(2)]
+    h = [(2 * torch.rand(M, n, generator=g, dtype=F64) - 1) * scale[:, :, 0] for _ in range(2)]
+    for hh in h:
+        hh[::4] = 0.0
+    out = []
+    for Gi, hi in zip(G, h, strict=True):
+        b = _affine_in_s(Gi, hi)
+        D = torch.zeros_like(b.C)
+        D[:, n] = (torch.rand(M, n, generator=g, dtype=F64) * 1e-2 * scale[:, :, 0]).T
+        D[:, :n] = (torch.rand(M, n, n, generator=g, dtype=F64) * 1e-3 * scale).permute(1, 2, 0)
+        D[:, :, 1::3] = 0.0  # some cells without deviation
+        out.append(LinBounds(b.C, D))
+    R = torch.rand(n, n, generator=g, dtype=F64)
+    return R @ R.T + 0.3 * torch.eye(n, dtype=F64), out[0], out[1]
+
+
+def _cells_of(b: LinBounds, m: int) -> LinBounds:
+    return LinBounds(b.C[:, :, m:m + 1].clone(), b.D[:, :, m:m + 1].clone())
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_quad_diff_upper_of_a_cell_does_not_depend_on_the_other_cells_of_the_batch(seed):
+    # A reduction over the whole batch where one over a cell's own terms was meant (a deviation, a
+    # |lin| sum, a product norm) changes a small cell's bound by orders of magnitude when it shares
+    # the batch with large ones (mutmut quad_diff_upper 17, 127, 242, 255; tests/MUTANTS.md).
+    P, xb, yb = _mixed_batch(seed)
+    batch = quad_diff_upper(P, xb, yb)
+    alone = torch.cat([quad_diff_upper(P, _cells_of(xb, m), _cells_of(yb, m)) for m in range(xb.M)])
+    assert torch.allclose(batch, alone, rtol=1e-9, atol=0.0), (batch - alone).abs().max()
+    assert bool((batch[::4].abs() < 1e-6 * batch.abs().max()).any())  # the batch does mix scales
+
+
+def test_quad_diff_upper_covers_the_deviation_of_x():
+    # x = hx + delta, |delta_i| <= dx_i (no s-dependence), y = 0: the maximum of -x' P x is at least
+    # its value at delta = 0 and at the box's vertices; a deviation term of x that is subtracted
+    # instead of added (mutmut quad_diff_upper 147) puts the bound below those values.
+    n, M = 2, 30
+    g = torch.Generator().manual_seed(7)
+    C = torch.zeros(n, n + 1, M, dtype=F64)
+    C[:, n] = (2 * torch.rand(n, M, generator=g, dtype=F64) - 1) * 3
+    D = torch.zeros_like(C)
+    D[:, n] = torch.rand(n, M, generator=g, dtype=F64) * 0.5
+    xb = LinBounds(C, D)
+    yb = LinBounds(torch.zeros_like(C), torch.zeros_like(C))
+    P = torch.tensor([[2.0, 0.3], [0.3, 1.0]], dtype=F64)
+    ub = quad_diff_upper(P, xb, yb)
+    Pf = _fr(P)
+    for m in range(M):
+        h, d = _fr(C[:, n, m]), _fr(D[:, n, m])
+        for signs in itertools.product((-1, 0, 1), repeat=n):
+            x = [h[i] + signs[i] * d[i] for i in range(n)]
+            val = -sum(x[i] * Pf[i][j] * x[j] for i in range(n) for j in range(n))
+            assert Fr(float(ub[m])) >= val, (m, signs)

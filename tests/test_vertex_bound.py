@@ -161,3 +161,78 @@ def test_a_nonlinear_loop_has_no_vertex_bound():
     pol = nldpc.MLPPolicy(6, 2, 1, layers=1, width=4).double().eval()
     cl = closed_loop_model(plant, pol)
     assert not hasattr(cl, "vertex_steps")
+
+
+def _synthetic(nu: int, seed: int = 4, rad: float = 0.0):
+    """Cells in 3-D, input bounds with ``nu`` rows (random affine functions and deviations), a plant."""
+    from types import SimpleNamespace
+
+    g = torch.Generator().manual_seed(seed)
+    M, n = 20, 3
+    c = (2 * torch.rand(M, n, generator=g, dtype=F64) - 1) * 2
+    r = torch.rand(M, n, generator=g, dtype=F64) * 0.3 + 0.05
+    xb = LinBounds.cells(c, r)
+    u = LinBounds((2 * torch.rand(nu, n + 1, M, generator=g, dtype=F64) - 1),
+                  torch.rand(nu, n + 1, M, generator=g, dtype=F64) * 0.2)
+    An = torch.as_tensor(A)
+    Bn = (2 * torch.rand(n, nu, generator=g, dtype=F64) - 1)
+    cl = SimpleNamespace(A=An, B=Bn, A_rad=rad * An.abs() + rad if rad else None,
+                         B_rad=rad * Bn.abs() + rad if rad else None)
+    return cl, xb, u, c, r
+
+
+def _vertex_values(cl, u, c, r, S, bits, A_, B_):
+    """``A_ x + B_ u_v(s)`` at the points ``S (M, p, n)`` of every cell, ``(M, p, nx)``."""
+    n = S.shape[-1]
+    take = torch.tensor(bits)[:, None, None]
+    C = torch.where(take, u.C + u.D, u.C - u.D)
+    uv = torch.einsum("jim,mpi->mpj", C[:, :n], S) + C[:, n].T[:, None, :]
+    x = c[:, None, :] + r[:, None, :] * S
+    return x @ A_.T + uv @ B_.T
+
+
+def _inside(fb: LinBounds, S, y, tol=1e-12):
+    """Is ``y (M, p, k)`` within the band of ``fb`` at the points ``S``: centre +- (deviation over the cell)."""
+    n = S.shape[-1]
+    centre = torch.einsum("jim,mpi->mpj", fb.C[:, :n], S) + fb.C[:, n].T[:, None, :]
+    dev = (fb.D[:, :n].abs().sum(1) + fb.D[:, n]).T[:, None, :]
+    return bool(torch.all((y - centre).abs() <= dev + tol))
+
+
+@pytest.mark.parametrize("nu", [1, 3])
+def test_vertex_steps_enumerate_every_vertex_for_any_input_count(nu):
+    # 2^nu vertices (2 nu agrees with it for nu = 1, 2 only: mutmut vertex_steps 3), each the exact
+    # affine next state of its corner, ordered as documented; nu = max_inputs still gets the bound
+    # (mutmut vertex_steps 1).
+    cl, xb, u, c, r = _synthetic(nu)
+    stacked = vertex_steps(cl, xb, u, max_inputs=nu)
+    M = xb.M
+    assert stacked is not None
+    assert stacked.C.shape[2] == 2 ** nu * M
+    assert vertex_steps(cl, xb, u, max_inputs=nu - 1) is None
+    S = torch.rand(M, 30, 3, generator=torch.Generator().manual_seed(9), dtype=F64) * 2 - 1
+    for v, bits in enumerate(itertools.product((False, True), repeat=nu)):
+        fb = LinBounds(stacked.C[:, :, v * M:(v + 1) * M], stacked.D[:, :, v * M:(v + 1) * M])
+        assert _inside(fb, S, _vertex_values(cl, u, c, r, S, bits, cl.A, cl.B))
+        flipped = tuple(not b for b in bits)  # another vertex is not inside (the order is the documented one)
+        assert not _inside(fb, S, _vertex_values(cl, u, c, r, S, flipped, cl.A, cl.B))
+
+
+def test_vertex_steps_cover_every_plant_matrix_within_the_radii():
+    # The plant's matrices are known up to A_rad, B_rad (a decimal plant's rounding, plant_rtol):
+    # every vertex bound must hold for each A, B in those boxes, checked at their extreme points
+    # (mutmut vertex_steps 63, 65, 72, 74 drop one radius).
+    cl, xb, u, c, r = _synthetic(2, rad=1e-3)
+    stacked = vertex_steps(cl, xb, u)
+    M = xb.M
+    g = torch.Generator().manual_seed(12)
+    S = torch.rand(M, 30, 3, generator=g, dtype=F64) * 2 - 1
+    for v, bits in enumerate(itertools.product((False, True), repeat=2)):
+        fb = LinBounds(stacked.C[:, :, v * M:(v + 1) * M], stacked.D[:, :, v * M:(v + 1) * M])
+        for which in ("A", "B", "both"):
+            for _ in range(4):
+                sa = torch.randint(0, 2, cl.A.shape, generator=g).to(F64) * 2 - 1
+                sb = torch.randint(0, 2, cl.B.shape, generator=g).to(F64) * 2 - 1
+                A_ = cl.A + (sa * cl.A_rad if which != "B" else 0.0)
+                B_ = cl.B + (sb * cl.B_rad if which != "A" else 0.0)
+                assert _inside(fb, S, _vertex_values(cl, u, c, r, S, bits, A_, B_)), (v, which)
