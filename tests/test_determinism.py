@@ -40,6 +40,8 @@ def test_same_config_and_seed_give_bit_identical_weights_and_the_folder_records_
     rep = info["reproducibility"]
     assert rep["seed"] == CONFIG["seed"] and rep["evaluation_seed"] == first.config.evaluation.seed
     assert rep["torch_threads"] == torch.get_num_threads() and rep["default_dtype"] == "float32"
+    # The instruction set torch's CPU kernels were chosen for: runs repeat bit for bit only on the same.
+    assert rep["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert set(info["sha256"]) == {"model.safetensors", "config.toml", "splits.safetensors"}
 
 

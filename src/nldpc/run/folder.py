@@ -70,7 +70,13 @@ def versions() -> dict[str, str]:
 
 
 def reproducibility(cfg: ExperimentConfig) -> dict:
-    """Seeds and numerical settings that, with :func:`versions`, repeat a run bit for bit on CPU."""
+    """Seeds and numerical settings that, with :func:`versions`, repeat a run bit for bit on CPU.
+
+    Only on the same kind of processor: torch picks its CPU kernels by instruction set
+    (``cpu_capability``, e.g. ``"AVX2"`` or ``"AVX512"``), whose results differ in the last bits,
+    and training grows those bits into other weights (benchmarks/RESULTS.md, "Problem suite").
+    """
+    capability = getattr(getattr(torch.backends, "cpu", None), "get_cpu_capability", None)
     return {
         "seed": cfg.seed,
         "splits_seed": cfg.seed,
@@ -79,6 +85,7 @@ def reproducibility(cfg: ExperimentConfig) -> dict:
         "default_dtype": str(torch.get_default_dtype()).replace("torch.", ""),
         "deterministic_algorithms": torch.are_deterministic_algorithms_enabled(),
         "device": cfg.training.device,
+        "cpu_capability": capability() if capability is not None else "unknown",
     }
 
 
