@@ -286,3 +286,92 @@ def test_cegis_keeps_the_unrefuted_V_when_no_round_verifies_a_level(tmp_path, on
     assert res.status == "no_counterexample" and res.best_round == 1
     now = run.lyapunov.state_dict()
     assert not all(torch.equal(now[k], V0[k]) for k in V0)  # the retrained V, not round 0's
+
+
+def test_falsifier_is_seeded_by_the_open_cells_of_the_search_at_the_target(monkeypatch, one_thread):
+    # On PVTOL (pvtol_certified.toml, this session's machine) the largest-level search proved 51 and the
+    # target search at 105.7 ended by its time limit with neither proof nor counterexample; the falsifier,
+    # seeded only by the first search's open cells (deep inside the target's level set), found nothing, so
+    # the rounds stopped, and `nldpc certify` then refuted the target at V = 103.7. The target search's open
+    # cells lie on the target's level set, where the falsifier looks: they seed it too.
+    import importlib
+
+    C = importlib.import_module("nldpc.certificates.cegis")  # the module, not the function of that name
+    certs, seeds = [], []
+    real_verify = C.verify_region
+
+    def verify(*args, **kw):
+        c = real_verify(*args, **kw)
+        certs.append((kw.get("target"), c))
+        return c
+
+    class Seen(Exception):
+        pass
+
+    def fals(*args, **kw):  # the seeds of round 0's falsifier are all this test needs
+        seeds.append(kw["seeds"])
+        raise Seen
+
+    monkeypatch.setattr(C, "verify_region", verify)
+    monkeypatch.setattr(C, "falsify", fals)
+    pb, pol, V = _linear_lqr_pair()
+    # A target far above what 300 cells can prove: both searches stop at their cell limit with open cells.
+    cfg = nldpc.config_from_dict(_cegis_dict(target_level=1e3, refute_time=math.inf, verify_cells=300,
+                                             rounds=1)).cegis
+    with pytest.raises(Seen):
+        C.cegis(pb, pol, V, torch.zeros(4, 2), torch.zeros(4, 2), config=cfg)
+    at = next(c for t, c in certs if t is not None)
+    assert at.open_boxes and seeds and seeds[0] is not None
+    lo = torch.tensor([b.lower for b in at.open_boxes], dtype=torch.float64)
+    hi = torch.tensor([b.upper for b in at.open_boxes], dtype=torch.float64)
+    for centre in 0.5 * (lo + hi):
+        assert bool((seeds[0] == centre).all(1).any())
+    first = next(c for t, c in certs if t is None)
+    assert seeds[0].shape[0] == 4 * (len(first.open_boxes) + len(at.open_boxes))
+
+
+def test_with_a_target_the_V_nothing_refuted_wins_over_a_refuted_one_with_a_higher_level(monkeypatch):
+    # Round 0: proven to 50, refuted below the target; round 1: proven to 40, nothing refutes it. Every
+    # earlier V can never reach the target, so the last one is kept (before: round 0's, by its level;
+    # on PVTOL `nldpc certify` then refuted the kept V at its target).
+    import importlib
+    from types import SimpleNamespace
+
+    C = importlib.import_module("nldpc.certificates.cegis")
+    levels = iter([50.0, 40.0])
+
+    def verify(*args, target=None, **kw):
+        level = next(levels) if target is None else 10.0
+        return SimpleNamespace(verified=True, level=level, asymptotically_stable=True, status="time_limit",
+                               open_boxes=(), counterexamples=(), ball=0.2)
+
+    calls = []
+
+    def fals(problem, policy, lyapunov, **kw):
+        calls.append(kw["level"])
+        refuted = len(calls) == 1
+        x = torch.zeros(1 if refuted else 0, 2, dtype=torch.float64)
+        return SimpleNamespace(refuted=refuted, counterexamples=x, values=torch.zeros(x.shape[0]),
+                               conditions=("decrease",) * x.shape[0], refuted_level=99.0 if refuted else math.inf)
+
+    def refine(problem, policy, lyapunov, *args, **kw):
+        with torch.no_grad():
+            lyapunov.L.mul_(2.0)  # round 1's V: L doubled
+
+    monkeypatch.setattr(C, "verify_region", verify)
+    monkeypatch.setattr(C, "falsify", fals)
+    monkeypatch.setattr(C, "refine_lyapunov", refine)
+    pb, pol, _ = _linear_lqr_pair()
+    V = nldpc.QuadraticLyapunov(2)
+    cfg = nldpc.config_from_dict(_cegis_dict(target_level=100.0, refute_time=math.inf, rounds=3)).cegis
+    res = C.cegis(pb, pol, V, torch.zeros(4, 2), torch.zeros(4, 2), config=cfg)
+    assert res.status == "no_counterexample" and calls == [100.0, 100.0]
+    assert res.best_round == 1 and res.certificate.level == 40.0
+    assert torch.equal(V.L.detach(), 2.0 * torch.eye(2))
+    # Without a target the level still decides: round 0's V (proven to 50) is kept.
+    levels = iter([50.0, 40.0])
+    calls.clear()
+    V = nldpc.QuadraticLyapunov(2)
+    cfg = nldpc.config_from_dict(_cegis_dict(rounds=3)).cegis
+    res = C.cegis(pb, pol, V, torch.zeros(4, 2), torch.zeros(4, 2), config=cfg)
+    assert res.best_round == 0 and torch.equal(V.L.detach(), torch.eye(2))

@@ -5,7 +5,8 @@ After the training phases, :func:`cegis` runs rounds of
 1. verify (:func:`~nldpc.certificates.verify_region`, with its time limit) and stop if the target
    level is proven with the ball closed;
 2. falsify (:func:`~nldpc.certificates.falsify.falsify`) at the target level (or for the smallest
-   refuted level), seeded by the centres and corners of the verifier's open cells; with
+   refuted level), seeded by the centres and corners of the verifier's open cells (of both
+   searches below); with
    ``refute_time > 0`` and a target, step 1 also runs the branch and bound at the target level
    itself: if it proves the target with the ball closed that is the round's certificate, else its
    confirmed counterexamples below the target join the falsifier's;
@@ -15,8 +16,9 @@ After the training phases, :func:`cegis` runs rounds of
 
 The policy is never changed. The ``V`` kept is the best verified one over all rounds (ball closed
 first, then the target met, then the level; a tie keeps the earlier round, except that the round
-whose ``V`` nothing refuted, the one that stops the loop, wins it), so a round that makes things worse
-costs only time.
+whose ``V`` nothing refuted, the one that stops the loop, wins it; with a target it wins whatever its
+level, as long as its ball closes as well and it does not lose a met target, since every earlier
+``V`` was refuted below the target), so a round that makes things worse costs only time.
 Every claim is the verifier's: the falsifier and the training only choose what to try next.
 :func:`cegis_run` does this for a run folder (``[cegis]`` of its config), writing
 ``cegis_log.jsonl`` and the ``cegis_*`` fields of the training record.
@@ -106,11 +108,17 @@ def box_level(lyapunov, half_width: float, problem) -> float:
     return float(v.max())
 
 
-def _open_cell_seeds(cert: RegionCertificate) -> torch.Tensor | None:
-    if not cert.open_boxes:
+def _open_cell_seeds(*certs: RegionCertificate | None) -> torch.Tensor | None:
+    """Centres and three corners of the open cells of every given certificate, ``(4 k, nx)``, or ``None``.
+
+    The search at the target level (``refute_time``) leaves its open cells on the target's level set,
+    where the falsifier looks; the largest-level search's lie further in. Both seed it.
+    """
+    boxes = [b for c in certs if c is not None for b in c.open_boxes]
+    if not boxes:
         return None
-    lo = torch.tensor([b.lower for b in cert.open_boxes], dtype=F64)
-    hi = torch.tensor([b.upper for b in cert.open_boxes], dtype=F64)
+    lo = torch.tensor([b.lower for b in boxes], dtype=F64)
+    hi = torch.tensor([b.upper for b in boxes], dtype=F64)
     return torch.cat([0.5 * (lo + hi), lo, hi, torch.cat([lo[:, :1], hi[:, 1:]], 1)])
 
 
@@ -188,6 +196,7 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
                              seed=seed, volume_samples=0, ball=config.ball if config.ball > 0 else "auto")
         n_add, n_ver, tf, tt = -1, -1, math.nan, math.nan
         ver_states = torch.zeros(0, problem.nx, dtype=F64)
+        at = None
         if config.refute_time > 0 and target is not None and not _met(cert, target):
             left = config.time_budget - (time.perf_counter() - t0)
             at = verify_region(problem, policy, lyapunov, name=name, target=target, ball=cert.ball, seed=seed,
@@ -214,7 +223,7 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
         if stop is None:
             tf0 = time.perf_counter()
             fals = falsify(problem, policy, lyapunov, ball=cert.ball, level=target, restarts=config.restarts,
-                           seeds=_open_cell_seeds(cert), seed=seed + k, keep=config.per_round,
+                           seeds=_open_cell_seeds(cert, at), seed=seed + k, keep=config.per_round,
                            time_limit=None if math.isinf(left) else max(1.0, min(10.0, left / 4)))
             found = [fals.counterexamples[torch.argsort(fals.values)[:config.per_round]]] if fals.refuted else []
             tf = time.perf_counter() - tf0
@@ -222,8 +231,13 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
             if cex.shape[0] == 0:
                 stop = "no_counterexample"
                 # a tie goes to this V: nothing refuted it, where every earlier round's V was refuted
-                # (with 6-D traced plants a short search often proves no level at all in any round)
-                if _score(cert, target) >= _score(best_cert, target):
+                # (with 6-D traced plants a short search often proves no level at all in any round).
+                # With a target the level is not compared: every earlier V was refuted below the target
+                # (by the falsifier at the target level, or by the search there), so none of them can
+                # ever reach it, and this one may (on PVTOL the rounds kept a V proven to 46.6 and
+                # refuted at 98.5 < 103.2 over the last round's, proven to 41.8 and not refuted).
+                keep = _score(cert, target)[:2] if target is not None else _score(cert, target)
+                if keep >= (_score(best_cert, target)[:2] if target is not None else _score(best_cert, target)):
                     best, best_cert, best_round = copy.deepcopy(lyapunov.state_dict()), cert, k
             else:
                 box = problem.state_set
