@@ -274,3 +274,57 @@ def test_mpc_infeasible_state_returns_clipped_lqr(lqr: ClippedLQR) -> None:
     # Back in the feasible region, the MPC solves again with OSQP.
     mpc.step(np.array([0.5, -0.5]))
     assert mpc.infeasible_steps == 1 and mpc.clarabel_fallbacks == 1
+
+
+def _screen_against_clarabel(monkeypatch, x0, **kw):
+    """``optimal_costs`` with the screen and with every state sent to Clarabel, side by side."""
+    fast = optimal_costs(A, B, x0, **kw)
+    with monkeypatch.context() as m:
+        m.setattr(optimal_mod, "_KKT_MAX", 0)
+        ref = optimal_costs(A, B, x0, **kw)
+    np.testing.assert_array_equal(fast.feasible, ref.feasible)
+    ok = ref.feasible
+    np.testing.assert_allclose(fast.cost[ok], ref.cost[ok], rtol=1e-6)
+    np.testing.assert_allclose(fast.first_input[ok], ref.first_input[ok], atol=1e-5)
+    return fast
+
+
+def test_the_screen_is_the_optimum_for_a_full_state_weight(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A Q_x with off-diagonal entries: the QP's P is stored as its upper triangle, and the screen's
+    # Hessian must add the strict upper triangle's transpose once (mutmut _unconstrained 17, 21, 22:
+    # a wrong Hessian that a diagonal Q_x cannot tell from the right one).
+    qx = np.array([[5.0, 2.0], [2.0, 3.0]])
+    kw = {**KW, "Q_x": qx}
+    x0 = grid(1.0, 9)
+    qp = optimal_mod._build_horizon_qp(A, B, steps=50, Q_N=None, **kw)
+    assert int(optimal_mod._unconstrained(qp, x0)[1].sum()) > 20  # the screen answers most of them
+    _screen_against_clarabel(monkeypatch, x0, **kw)
+
+
+def test_the_screen_with_unbounded_states(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Only the input is bounded (the states' box infinite): the screen's margins of the infinite
+    # bounds are finite (mutmut _unconstrained 54, 70 fail there) and its verdicts Clarabel's.
+    kw = {**KW, "x_lb": [-np.inf, -np.inf], "x_ub": [np.inf, np.inf]}
+    x0 = grid(4.0, 9)
+    qp = optimal_mod._build_horizon_qp(A, B, steps=50, Q_N=None, **kw)
+    Z, inside = optimal_mod._unconstrained(qp, x0)
+    assert 0 < int(inside.sum()) < x0.shape[0]
+    _screen_against_clarabel(monkeypatch, x0, **kw)
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_the_screen_refuses_an_optimum_just_outside_a_bound(side: float) -> None:
+    # The unconstrained optimum is linear in x0: scaled so that its largest input is 1 + 1e-7 (just
+    # outside |u| <= 1, closer than the screen's margin of 1e-6), it must go to the solver; scaled
+    # to 1 - 1e-5 it is screened (mutmut _unconstrained 80, 82: the margin added on the wrong side).
+    qp = optimal_mod._build_horizon_qp(A, B, steps=50, Q_N=None, **KW)
+    d = side * np.array([[0.3, -0.7]])  # the mirror image reaches the lower bound
+    Z, _ = optimal_mod._unconstrained(qp, d)
+    u = Z[0, :50]
+    k = int(np.argmax(side * u))
+    assert side * u[k] > 0
+    for target, screened in ((1.0 + 1e-7, False), (1.0 - 1e-5, True)):
+        x0 = d * (target / (side * u[k]))
+        Zs, inside = optimal_mod._unconstrained(qp, x0)
+        assert abs(side * Zs[0, k] - target) < 1e-9
+        assert bool(inside[0]) is screened, target
