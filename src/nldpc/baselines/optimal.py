@@ -237,7 +237,7 @@ def _unconstrained(qp: _HorizonQP, x0: np.ndarray, *, margin: float = 1e-6) -> t
     pad_lo = margin * np.maximum(1.0, np.abs(np.where(np.isfinite(qp.lb), qp.lb, 0.0)))
     inside = ((zb <= qp.ub - pad) & (zb >= qp.lb + pad_lo)).all(1)
     # The equalities, checked on each row (a badly conditioned KKT solve fails here, not silently).
-    res = np.abs(Z @ A_eq.T - x0 @ rhs[nz:].T).max(1) if m else np.zeros(0)
+    res = np.abs(Z @ A_eq.T - x0 @ rhs[nz:].T).max(1)  # m >= 1 here (returned above otherwise)
     return Z, inside & (res <= margin)
 
 

@@ -236,8 +236,8 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
                 # (by the falsifier at the target level, or by the search there), so none of them can
                 # ever reach it, and this one may (on PVTOL the rounds kept a V proven to 46.6 and
                 # refuted at 98.5 < 103.2 over the last round's, proven to 41.8 and not refuted).
-                keep = _score(cert, target)[:2] if target is not None else _score(cert, target)
-                if keep >= (_score(best_cert, target)[:2] if target is not None else _score(best_cert, target)):
+                rank = 2 if target is not None else 3  # with a target: ball closed, target met; no level
+                if _score(cert, target)[:rank] >= _score(best_cert, target)[:rank]:
                     best, best_cert, best_round = copy.deepcopy(lyapunov.state_dict()), cert, k
             else:
                 box = problem.state_set
