@@ -111,15 +111,17 @@ def integrate(f: Dynamics, x: torch.Tensor, u: torch.Tensor, dt: float, *, subst
     Tensor, shape (batch, nx)
     """
     h = float(dt) / int(substeps)
+    # torch.add(a, b, alpha=c) is a + c b in one operation: in a training rollout every
+    # operation on the small batch costs its dispatch and an autograd node (7 per RK4 step, not 13).
     for _ in range(int(substeps)):
         k1 = f(x, u)
         if method == "euler":
-            x = x + h * k1
+            x = torch.add(x, k1, alpha=h)
             continue
-        k2 = f(x + (0.5 * h) * k1, u)
-        k3 = f(x + (0.5 * h) * k2, u)
-        k4 = f(x + h * k3, u)
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        k2 = f(torch.add(x, k1, alpha=0.5 * h), u)
+        k3 = f(torch.add(x, k2, alpha=0.5 * h), u)
+        k4 = f(torch.add(x, k3, alpha=h), u)
+        x = torch.add(x, torch.add(torch.add(k1, k2, alpha=2.0), torch.add(k4, k3, alpha=2.0)), alpha=h / 6.0)
     return x
 
 

@@ -100,19 +100,32 @@ def pvtol_dynamics(X: torch.Tensor, U: torch.Tensor, params: PVTOLParameters = P
 
 
 def _hover_deviation_dynamics(params: PVTOLParameters):
-    """``dx/dt`` in deviations from hover, with ``u = (F1, F2 - m g)``, free of the ``m g`` cancellation."""
+    """``dx/dt`` in deviations from hover, with ``u = (F1, F2 - m g)``, free of the ``m g`` cancellation.
+
+    With ``s = sin(theta)`` and ``q = sin^2(theta / 2)`` (so ``cos(theta) = 1 - 2 q``, exact near
+    hover), every term is a constant times one of ``x, u, u s, u q, s, q``, and the derivative is the
+    one product ``[x, u, u s, u q, s, q] @ M``: 9 tensor operations instead of the 29 of the
+    term-by-term form of the same function. A training rollout's operations act on tiny batches
+    and cost their dispatch and autograd node, not their arithmetic, so the count is the cost
+    (``benchmarks/plant_step.py``).
+    """
     p = params
+    A, B = pvtol_linearization(p)
+    M = np.zeros((14, 6))
+    M[:6], M[6:8] = A.T, B.T
+    M[2, 3] = 0.0  # the linear -g theta of xddot is the -g sin(theta) below
+    M[8, 4], M[9, 3] = 1.0 / p.m, -1.0 / p.m  # u s: (u1 sin, -u2 sin) / m into (ydd, xdd)
+    M[10, 3] = M[11, 4] = -2.0 / p.m  # u q: the thrusts' (cos(theta) - 1) u / m
+    M[12, 3] = -p.g  # s: gravity along x
+    M[13, 4] = -2.0 * p.g  # q: g (cos(theta) - 1) along y
+    W = torch.as_tensor(M, dtype=torch.float64)
 
     def f(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        th, xd, yd, thd = x[:, 2], x[:, 3], x[:, 4], x[:, 5]
-        u1, u2 = u[:, 0], u[:, 1]
-        s, co = torch.sin(th), torch.cos(th)
+        th = x[:, 2:3]
+        s = torch.sin(th)
         half = torch.sin(0.5 * th)
-        xdd = (u1 * co - u2 * s - p.c * xd) / p.m - p.g * s
-        # F2 cos(th) - m g = u2 cos(th) + m g (cos(th) - 1), and cos(th) - 1 = -2 sin^2(th / 2).
-        ydd = (u1 * s + u2 * co - p.c * yd) / p.m - 2.0 * p.g * half * half
-        thdd = (p.r / p.J) * u1
-        return torch.stack([xd, yd, thd, xdd, ydd, thdd], dim=-1)
+        q = half * half
+        return torch.cat([x, u, u * s, u * q, s, q], 1) @ W.to(x)
 
     return f
 
