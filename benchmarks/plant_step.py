@@ -12,7 +12,8 @@ process and one thread, that rollout (a fixed ``tanh`` linear policy, a quadrati
 
 and checks that both give the same states and gradients (float64, to rounding). It does the same
 for the suite's other RK4 plants (pendulum, cart-pole, maglev: shipped derivative, old and new
-combination). Median of ``--repeat`` rollouts each, interleaved.
+combination). Median of ``--repeat`` rollouts each, interleaved. A second table compares the
+verifier's bounds through the traced PVTOL step of both forms (mean width over 256 cells).
 
 Run::
 
@@ -101,6 +102,33 @@ def _agree(a, b, x0, K, steps) -> float:
     return max(float((a - b).abs().max() / a.abs().max()) for a, b in zip(out[0], out[1], strict=True))
 
 
+def _widths(old_step, cells: int = 256) -> list[list[str]]:
+    """Mean width of the traced step's bounds over cells of three sizes, the old form and the shipped."""
+    import nldpc
+    from nldpc.certificates.bounds import LinBounds
+    from nldpc.certificates.traced import trace_step
+
+    new = pvtol_nonlinear_plant().double()
+    old = nldpc.ContinuousPlant(_term_by_term(PVTOLParameters()), nx=6, nu=2, dt=new.dt, substeps=new.substeps)
+    old = old.double()
+    old.step = lambda x, u: old_step(x, u)  # traced as written (fx traces the instance's step)
+    gen = torch.Generator().manual_seed(1)
+    x = 2 * torch.rand(cells, 6, generator=gen, dtype=torch.float64) - 1
+    u = 4 * torch.rand(cells, 2, generator=gen, dtype=torch.float64) - 2
+    Cu = torch.zeros(2, 7, cells, dtype=torch.float64)
+    Cu[:, 6] = u.T
+    rows = []
+    for r in (0.02, 0.1, 0.3):
+        w = []
+        for plant in (old, new):
+            out = trace_step(plant).bounds(LinBounds.cells(x, torch.full_like(x, r)),
+                                           LinBounds(Cu, torch.zeros_like(Cu)))
+            lo, hi = out.concretize()
+            w.append(float((hi - lo).mean()))
+        rows.append([f"{r}", f"{w[0]:.4f}", f"{w[1]:.4f}"])
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=1092, help="train states (the suite PVTOL's 1000 + 92 mined)")
@@ -144,6 +172,10 @@ def main(argv: list[str] | None = None) -> int:
                                "old RK4 combination; the other plants: their own derivative, old RK4 combination.")
     text += _bench.table(["plant", "RK4 substeps", "old ms", "shipped ms", "speed-up",
                           "max relative difference (states, gradient; float64)"], rows)
+    old_pv = cases["pvtol_nonlinear"][1]
+    text += "\n\nThe verifier's bounds through the traced PVTOL step (float64; states uniform in `|x_i| <= 1`, "
+    text += "inputs in `|u_i| <= 2`, the state cell of the given half-width, the input fixed):\n\n"
+    text += _bench.table(["cell half-width", "old form: mean width", "shipped: mean width"], _widths(old_pv))
     _bench.write(args.out, text)
     return 0
 
