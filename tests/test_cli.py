@@ -29,7 +29,7 @@ def test_train_evaluate_load_end_to_end(tmp_path, capsys):
         assert (run / name).is_file(), name
     log = [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in log] == [1, 2, 3, 4, 5]
-    assert set(log[0]["train"]) == {"total", "objective", "lyapunov", "state", "input", "terminal", "local"}
+    assert set(log[0]["train"]) == {"total", "objective", "lyapunov", "state", "input", "terminal", "local", "tangent"}
     info = json.loads((run / "model.json").read_text())
     assert info["nx"] == 2 and info["nu"] == 1 and info["seed"] == 3
     assert info["versions"]["torch"] == torch.__version__

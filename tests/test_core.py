@@ -117,7 +117,8 @@ def test_loss_terms_and_decrease_on_closed_loop_map(di_problem):
     x0 = torch.randn(16, 2) * 3
     for rollout in ("open_loop", "closed_loop"):
         terms, traj = nldpc.nldpc_loss(di_problem, pol, V, x0, rollout=rollout, steps=3)
-        assert set(terms.items()) == {"total", "objective", "lyapunov", "state", "input", "terminal", "local"}
+        assert set(terms.items()) == {"total", "objective", "lyapunov", "state", "input", "terminal", "local",
+                                      "tangent"}
         expected = (terms.objective + 2.0 * terms.lyapunov + 10.0 * terms.state + 100.0 * terms.input
                     + 1.0 * terms.terminal)
         assert torch.allclose(terms.total, expected)

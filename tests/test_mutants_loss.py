@@ -174,7 +174,7 @@ def test_first_nonfinite_names_the_first_bad_component_before_the_total():
     from nldpc.training.loss import LossTerms
 
     def terms(**bad):
-        vals = dict(total=1.0, objective=2.0, lyapunov=3.0, state=4.0, input=5.0, terminal=6.0, local=7.0)
+        vals = dict(total=1.0, objective=2.0, lyapunov=3.0, state=4.0, input=5.0, terminal=6.0, local=7.0, tangent=8.0)
         vals.update(bad)
         return LossTerms(**{k: torch.tensor(v) for k, v in vals.items()})
 

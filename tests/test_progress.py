@@ -17,7 +17,7 @@ from nldpc.cli import main
 from nldpc.run.config import ConfigError, config_from_dict
 from nldpc.training.progress import SearchProgress, TrainingProgress
 
-TERMS = ("total", "objective", "lyapunov", "state", "input", "terminal", "local")
+TERMS = ("total", "objective", "lyapunov", "state", "input", "terminal", "local", "tangent")
 
 
 class _TTY(io.StringIO):
@@ -44,7 +44,7 @@ def test_plain_lines_when_not_a_terminal_at_the_configured_interval():
     assert [int(line.split()[2].split("/")[0]) for line in lines] == [1, 25, 50, 75, 100]
     last = lines[-1]
     assert last.startswith("joint epoch 100/100 (100%) total 101 objective 101 lyapunov 101 state 101 input 101 "
-                           "terminal 101 local 101 | dev 0.5 | lr 0.001 |")
+                           "terminal 101 local 101 tangent 101 | dev 0.5 | lr 0.001 |")
     assert "epochs/s, eta" in last
 
 
@@ -58,7 +58,7 @@ def test_terminal_shows_a_tqdm_bar_with_full_term_names():
     text = out.getvalue()
     assert "\r" in text and "3/3" in text and "epoch/s" in text
     final = text.split("\r")[-1]
-    assert "total 4 objective 4 lyapunov 4 state 4 input 4 terminal 4 local 4 | dev 0.5" in final
+    assert "total 4 objective 4 lyapunov 4 state 4 input 4 terminal 4 local 4 tangent 4 | dev 0.5" in final
 
 
 def test_terminal_without_tqdm_gets_the_plain_lines(monkeypatch):

@@ -115,6 +115,9 @@ class ControlProblem:
         (:mod:`nldpc.training.local_lyapunov`); ``0`` (default here) leaves it out.
     local_margin : float
         ``M' P M <= (1 - local_margin) P`` is asked of the linearized closed loop; in ``[0, 1)``.
+    Q_tangent : float
+        Weight of ``||J - K||_F^2 / ||K||_F^2``, the policy's Jacobian at the equilibrium against
+        its LQR base gain (:func:`~nldpc.training.local_lyapunov.tangent_penalty`); ``0`` leaves it out.
     initial_states : InitialStates
     """
 
@@ -136,6 +139,7 @@ class ControlProblem:
     decrease_ball: float = 0.0
     Q_local: float = 0.0
     local_margin: float = 0.05
+    Q_tangent: float = 0.0
 
     def __post_init__(self) -> None:
         nx, nu = self.plant.nx, self.plant.nu
@@ -145,7 +149,7 @@ class ControlProblem:
         object.__setattr__(self, "Q_u", _as_weight("objective.Q_u", self.Q_u, nu))
         if self.terminal_cost is not None:
             object.__setattr__(self, "terminal_cost", _as_weight("objective.terminal_cost", self.terminal_cost, nx))
-        for name in ("Q_V", "Q_h", "Q_g", "Q_terminal", "decrease_rate", "Q_local", "local_margin"):
+        for name in ("Q_V", "Q_h", "Q_g", "Q_terminal", "decrease_rate", "Q_local", "local_margin", "Q_tangent"):
             v = getattr(self, name)
             if not isinstance(v, int | float) or not np.isfinite(v) or v < 0:
                 raise ValueError(f"objective.{name}: expected a finite number >= 0, got {v!r}")

@@ -90,7 +90,7 @@ def build_problem(cfg: ExperimentConfig, plant: Plant | None = None) -> ControlP
             state_set=state_set, input_set=input_set, terminal_set=terminal, initial_states=dist,
             Q_V=o.Q_V, Q_h=o.Q_h, Q_g=o.Q_g, Q_terminal=o.Q_terminal, decrease_rate=o.decrease_rate,
             decrease_penalty=o.decrease_penalty, decrease_ball=o.decrease_ball,
-            Q_local=o.Q_local, local_margin=o.local_margin,
+            Q_local=o.Q_local, local_margin=o.local_margin, Q_tangent=o.Q_tangent,
         )
     except ValueError as exc:
         raise ConfigError(str(exc)) from None

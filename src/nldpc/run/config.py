@@ -108,6 +108,9 @@ class ObjectiveConfig:
     hidden units; that of a ReLU, leaky-ReLU or smoothed-ReLU ICNN is ``eps |x|^2`` whatever
     its weights (the term then bends the policy alone); an ICNN with ``offset = "value"`` has
     no local form and refuses ``Q_local > 0``.
+
+    ``Q_tangent`` weighs ``||J - K||_F^2 / ||K||_F^2``, the policy's Jacobian at the origin against
+    the LQR gain of its base (needs ``policy.base = "lqr"``; :func:`~nldpc.training.local_lyapunov.tangent_penalty`).
     """
 
     horizon: int = 1
@@ -123,6 +126,7 @@ class ObjectiveConfig:
     decrease_ball: float = 0.0
     Q_local: float = 0.0
     local_margin: float = 0.05
+    Q_tangent: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -397,6 +401,11 @@ class ExperimentConfig:
             raise ConfigError("objective.Q_local: the local Lyapunov term needs lyapunov.offset = 'tangent' for an "
                               f"ICNN (with {v.offset!r}, V has no local quadratic form at the origin); "
                               f"got Q_local = {self.objective.Q_local!r}")
+        derived_base = self.recipe == "derived" and self.given is not None and "policy.base" not in self.given
+        if self.objective.Q_tangent > 0 and self.policy.base != "lqr" and not derived_base:
+            raise ConfigError("objective.Q_tangent: the tangent term compares the policy's Jacobian at the origin "
+                              f"with its LQR base; it needs policy.base = 'lqr', got {self.policy.base!r} "
+                              f"(Q_tangent = {self.objective.Q_tangent!r})")
         if v.quadratic_rank > 0 and v.type != "icnn":
             raise ConfigError(f"lyapunov.quadratic_rank: the learned quadratic term is part of an ICNN V "
                               f"(lyapunov.type = 'icnn'), got type {v.type!r} with quadratic_rank = {v.quadratic_rank}")
@@ -433,6 +442,7 @@ _RULES: dict[str, _Rule] = {
     "objective.decrease_rate": (lambda v: 0 <= v < 1, "a number in [0, 1)", True),
     "objective.decrease_ball": _NONNEG,
     "objective.Q_local": _NONNEG,
+    "objective.Q_tangent": _NONNEG,
     "objective.local_margin": (lambda v: 0 <= v < 1, "a number in [0, 1)", True),
     "constraints.training_margin": _NONNEG,
     "initial_states.scale": _NONNEG,

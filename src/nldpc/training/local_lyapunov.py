@@ -42,7 +42,8 @@ import torch
 from ..lqr import discrete_lyapunov
 from ..nn.lyapunov import ICNNLyapunov, QuadraticLyapunov, top_factor
 
-__all__ = ["LocalLyapunov", "local_form", "closed_loop_matrix", "local_excess", "local_lyapunov_penalty",
+__all__ = ["LocalLyapunov", "local_form", "closed_loop_matrix", "policy_jacobian", "tangent_penalty", "local_excess",
+           "local_lyapunov_penalty",
            "local_lyapunov_check", "feasible_start", "quadratic_start"]
 
 
@@ -90,17 +91,49 @@ def closed_loop_matrix(problem, policy: torch.nn.Module) -> torch.Tensor:
     deviation coordinates), computed once per problem.
     """
     A, B = problem.local_linearization
+    J = policy_jacobian(problem, policy)
+    return A.to(J.device) + B.to(J.device) @ J.double()
+
+
+def tangent_penalty(problem, policy: torch.nn.Module) -> torch.Tensor:
+    """``||J - K||_F^2 / ||K||_F^2``: the policy's Jacobian at the origin against its LQR base gain; 0-d float64.
+
+    ``J = d[pi(x)]_0/dx (0)`` (:func:`policy_jacobian`, differentiable in the policy) and ``K`` the
+    first gain of the policy's base (``policy.base_gains[0]``, the LQR gain). Why: near the
+    equilibrium no constraint is active, and there the constrained optimum (MPC with the DARE
+    terminal cost) is the LQR law, so the policy should have its tangent. Trajectories do not hold
+    it: states of size ``1e-3`` cost nothing in the loss, and on the nonlinear PVTOL one run in
+    three let the residual network's gain at the origin drift (spectral radius of the linearized
+    loop 0.945 against the LQR's 0.819; its states converged too slowly to reach the 0.01 ball).
+
+    Raises
+    ------
+    ValueError
+        If the policy has no base gains (``policy.base = "none"``) or they are all 0.
+    """
+    K = getattr(policy, "base_gains", None)
+    if K is None:
+        raise ValueError("objective.Q_tangent: the policy has no LQR base (policy.base = 'lqr' is needed)")
+    K0 = K[0].double()
+    scale = float((K0 * K0).sum())
+    if scale == 0:
+        raise ValueError("objective.Q_tangent: the policy's base gain is 0")
+    J = policy_jacobian(problem, policy).double()
+    return ((J - K0.to(J.device)) ** 2).sum() / scale
+
+
+def policy_jacobian(problem, policy: torch.nn.Module) -> torch.Tensor:
+    """``d[pi(x)]_0/dx`` at the origin, shape ``(nu, nx)`` in the policy's dtype; differentiable in the policy."""
     nx, nu = problem.nx, problem.nu
     p = next(policy.parameters(), None)
     dtype = p.dtype if p is not None else torch.get_default_dtype()
     outer = torch.is_grad_enabled()
     with torch.enable_grad():
-        x0 = torch.zeros(1, nx, dtype=dtype, device=A.device if p is None else p.device, requires_grad=True)
+        x0 = torch.zeros(1, nx, dtype=dtype, device=None if p is None else p.device, requires_grad=True)
         u = policy.first_action(x0)[0]
         rows = [torch.autograd.grad(u[j], x0, create_graph=outer, retain_graph=True, allow_unused=True)[0]
                 for j in range(nu)]
-    J = torch.stack([torch.zeros(nx, dtype=dtype, device=x0.device) if r is None else r[0] for r in rows])
-    return A.to(J.device) + B.to(J.device) @ J.double()
+    return torch.stack([torch.zeros(nx, dtype=dtype, device=x0.device) if r is None else r[0] for r in rows])
 
 
 def local_excess(M: torch.Tensor, P: torch.Tensor) -> torch.Tensor:

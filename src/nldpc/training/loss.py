@@ -10,9 +10,11 @@ For ``m`` initial states and a rollout of ``T`` steps::
       + Q_g * mean_{i,k} ||ReLU(g(u_k))||_2,  k = 0..T-1           (input constraints)
       + Q_f * mean_i ||ReLU(h_f(x_T))||_2                          (terminal set)
       + Q_local * ReLU(e(M, P) + margin)                          (local Lyapunov condition)
+      + Q_tangent * ||J - K||_F^2 / ||K||_F^2                     (the policy's tangent at 0)
 
-The last term is the Lyapunov condition on the closed loop's linearization at the equilibrium
-(:mod:`nldpc.training.local_lyapunov`); it does not depend on the batch.
+The last two terms are the Lyapunov condition on the closed loop's linearization at the
+equilibrium and the policy's Jacobian there against its LQR base gain
+(:mod:`nldpc.training.local_lyapunov`); they do not depend on the batch.
 
 The decrease penalty is always taken on the closed-loop map ``F(x) = f(x, [pi(x)]_0)``
 at the visited states: for a closed-loop rollout ``F(x_k) = x_{k+1}``; for the paper's
@@ -44,6 +46,7 @@ class LossTerms:
     input: torch.Tensor
     terminal: torch.Tensor
     local: torch.Tensor
+    tangent: torch.Tensor
 
     def items(self) -> dict[str, float]:
         """Plain floats by term name, for logs."""
@@ -225,6 +228,12 @@ def nldpc_loss(
         local = local_lyapunov_penalty(problem, policy, lyapunov).to(dtype=x0.dtype, device=x0.device)
     else:
         local = torch.zeros((), dtype=x0.dtype, device=x0.device)
+    if problem.Q_tangent > 0:
+        from .local_lyapunov import tangent_penalty
+
+        tangent = tangent_penalty(problem, policy).to(dtype=x0.dtype, device=x0.device)
+    else:
+        tangent = torch.zeros((), dtype=x0.dtype, device=x0.device)
 
     total = (
         objective
@@ -233,5 +242,6 @@ def nldpc_loss(
         + problem.Q_g * inp
         + problem.Q_terminal * terminal
         + problem.Q_local * local
+        + problem.Q_tangent * tangent
     )
-    return LossTerms(total, objective, lyap, state, inp, terminal, local), traj
+    return LossTerms(total, objective, lyap, state, inp, terminal, local, tangent), traj

@@ -94,6 +94,7 @@ class DualAscent:
     def score(self, dev: Mapping[str, float]) -> float:
         """Dev loss of an epoch priced with the fixed ceiling weights (model selection)."""
         total = dev["objective"] + float(self.base_problem.Q_terminal) * dev.get("terminal", 0.0)
+        total = total + float(self.base_problem.Q_tangent) * dev.get("tangent", 0.0)
         return total + sum(self.max_factor * w0 * dev.get(t, 0.0) for t, w0 in self.base.items())
 
     def log_items(self) -> dict[str, float]:
