@@ -89,3 +89,11 @@ def test_the_recipe_prices_it_as_an_average_step():
     assert d.values["objective.Q_tangent"] == d.values["objective.Q_V"] > 0
     given_none = {**PROBLEM_ONLY, "policy": {"base": "none"}}
     assert derive(config_from_dict(given_none)).values["objective.Q_tangent"] == 0.0
+
+
+def test_model_selection_prices_the_tangent_with_its_weight(di_problem):
+    from nldpc.training.multipliers import DualAscent
+
+    dev = {"objective": 1.0, "lyapunov": 0.0, "state": 0.0, "input": 0.0, "terminal": 0.0, "local": 0.0}
+    m = DualAscent(dataclasses.replace(di_problem, Q_tangent=3.0), rate=0.1, max_factor=10.0)
+    assert m.score({**dev, "tangent": 0.5}) - m.score({**dev, "tangent": 0.0}) == pytest.approx(1.5)
