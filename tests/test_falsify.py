@@ -375,3 +375,29 @@ def test_with_a_target_the_V_nothing_refuted_wins_over_a_refuted_one_with_a_high
     cfg = nldpc.config_from_dict(_cegis_dict(rounds=3)).cegis
     res = C.cegis(pb, pol, V, torch.zeros(4, 2), torch.zeros(4, 2), config=cfg)
     assert res.best_round == 0 and torch.equal(V.L.detach(), torch.eye(2))
+
+
+def test_cegis_refute_cells_bounds_the_target_search_and_rounds_log_both_searches_cells(monkeypatch, one_thread):
+    """``refute_cells`` is the target-level search's cell budget (0: ``verify_cells``), and each round
+    records the cells both searches evaluated, so that a clock-bound run's work can be replayed clock-free."""
+    cegis_mod = sys.modules["nldpc.certificates.cegis"]
+    real = cegis_mod.verify_region
+    seen = []
+
+    def recording(*args, **kwargs):
+        cert = real(*args, **kwargs)
+        seen.append((kwargs.get("target"), kwargs["max_cells"], cert.cells))
+        return cert
+
+    monkeypatch.setattr(cegis_mod, "verify_region", recording)
+    pb, pol, V = _linear_lqr_pair()
+    base = nldpc.config_from_dict(_cegis_dict(target_level=1e6, refute_time=math.inf, verify_cells=300)).cegis
+    for refute_cells, expected in ((0, 300), (40, 40)):
+        seen.clear()
+        cfg = dataclasses.replace(base, refute_cells=refute_cells, rounds=0)  # verify only: V is not retrained
+        res = cegis_mod.cegis(pb, pol, copy.deepcopy(V), torch.zeros(4, 2), torch.zeros(4, 2), config=cfg)
+        (t0, m0, c0), (t1, m1, c1) = seen[:2]
+        assert t0 is None and m0 == 300 and t1 == 1e6 and m1 == expected
+        assert (res.rounds[0].verify_cells, res.rounds[0].refute_cells) == (c0, c1) and c1 > 0
+    with pytest.raises(nldpc.ConfigError, match=r"cegis\.refute_cells"):
+        nldpc.config_from_dict(_cegis_dict(refute_cells=-1))

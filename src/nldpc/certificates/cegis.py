@@ -68,6 +68,8 @@ class CegisRound:
     train_seconds: float
     seconds: float
     verifier_counterexamples: int = -1
+    verify_cells: int = -1
+    refute_cells: int = -1
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -194,14 +196,16 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
         cert = verify_region(problem, policy, lyapunov, name=name,
                              time_limit=_seconds(max(1.0, limit)), max_cells=config.verify_cells,
                              seed=seed, volume_samples=0, ball=config.ball if config.ball > 0 else "auto")
-        n_add, n_ver, tf, tt = -1, -1, math.nan, math.nan
+        n_add, n_ver, tf, tt, at_cells = -1, -1, math.nan, math.nan, -1
+        v_cells = int(cert.cells)  # the largest-level search's work (cells bounded), for a clock-free budget
         ver_states = torch.zeros(0, problem.nx, dtype=F64)
         at = None
         if config.refute_time > 0 and target is not None and not _met(cert, target):
             left = config.time_budget - (time.perf_counter() - t0)
             at = verify_region(problem, policy, lyapunov, name=name, target=target, ball=cert.ball, seed=seed,
-                               volume_samples=0, max_cells=config.verify_cells,
+                               volume_samples=0, max_cells=config.refute_cells or config.verify_cells,
                                time_limit=_seconds(min(config.refute_time, max(1.0, left))))
+            at_cells = int(at.cells)
             if _met(at, target):  # the target level itself proven, ball closed
                 cert = at
             else:  # its confirmed counterexamples below the target join the falsifier's
@@ -256,7 +260,8 @@ def cegis(problem, policy, lyapunov, train_states: torch.Tensor, dev_states: tor
                          target_met=bool(met), counterexamples=-1 if fals is None else len(fals.conditions),
                          refuted_level=math.inf if fals is None else fals.refuted_level, states_added=n_add,
                          verify_seconds=tv, falsify_seconds=tf, train_seconds=tt,
-                         seconds=time.perf_counter() - tr0, verifier_counterexamples=n_ver)
+                         seconds=time.perf_counter() - tr0, verifier_counterexamples=n_ver,
+                         verify_cells=v_cells, refute_cells=at_cells)
         rounds.append(rec)
         if on_round is not None:
             on_round(rec)

@@ -324,7 +324,10 @@ class CegisConfig:
     ``refute_time`` (seconds, default 0 = off; ``inf``: ``verify_cells`` only): with a target that the
     round did not prove, the branch and bound is also run at the target level itself for that long,
     and the counterexamples it confirms below the target join the falsifier's (in 6-D it finds
-    violations that gradient ascent misses; they are rigorous point enclosures, not samples).
+    violations that gradient ascent misses; they are rigorous point enclosures, not samples);
+    ``refute_cells`` bounds the cells of that search (0: ``verify_cells``). Every round's log line
+    has the cells both searches evaluated (``verify_cells``, ``refute_cells``), so a clock-bound
+    run can be turned into a clock-free one of the same work.
     The rounds need the verifier, which sits above the training layer: ``nldpc train`` and ``nldpc run``
     run them after :func:`nldpc.train_run`; in Python call :func:`nldpc.certificates.cegis_run` on the run.
     """
@@ -343,6 +346,7 @@ class CegisConfig:
     verify_cells: int = 20_000_000
     ball: float = 0.0
     refute_time: float = 0.0
+    refute_cells: int = 0
 
     def __post_init__(self) -> None:
         if self.target_level > 0 and self.target_box > 0:
@@ -504,6 +508,7 @@ _RULES: dict[str, _Rule] = {
     "cegis.verify_cells": _POSITIVE_INT,
     "cegis.ball": (lambda v: v >= 0, "a number >= 0 (0 = the verifier's 'auto' choice)", True),
     "certify.time_limit": (lambda v: v > 0, "a number > 0 or inf (seconds; inf: no clock)", False),
+    "cegis.refute_cells": _NONNEG_INT,
     "cegis.refute_time": (lambda v: v >= 0, "a number >= 0 or inf (seconds; 0: off, inf: verify_cells only)",
                           False),
 }
