@@ -343,7 +343,7 @@ def test_with_a_target_the_V_nothing_refuted_wins_over_a_refuted_one_with_a_high
     def verify(*args, target=None, **kw):
         level = next(levels) if target is None else 10.0
         return SimpleNamespace(verified=True, level=level, asymptotically_stable=True, status="time_limit",
-                               open_boxes=(), counterexamples=(), ball=0.2)
+                               open_boxes=(), counterexamples=(), ball=0.2, cells=100)
 
     calls = []
 
