@@ -321,7 +321,7 @@ class CegisConfig:
     containing the box ``|x_i| <= target_box``; or (both 0) as large a level as the rounds reach.
     The ``V`` kept is the best verified one of all rounds; the policy is never changed. ``ball``:
     half-width of the verifier's exempt box ``|x|_inf <= r`` (0: its sampled ``"auto"`` choice, each round).
-    ``refute_time`` (seconds, default 0 = off; ``inf``: ``verify_cells`` only): with a target that the
+    ``refute_time`` (seconds, default 0 = off; ``inf``: the cell budget only): with a target that the
     round did not prove, the branch and bound is also run at the target level itself for that long,
     and the counterexamples it confirms below the target join the falsifier's (in 6-D it finds
     violations that gradient ascent misses; they are rigorous point enclosures, not samples);
@@ -509,7 +509,7 @@ _RULES: dict[str, _Rule] = {
     "cegis.ball": (lambda v: v >= 0, "a number >= 0 (0 = the verifier's 'auto' choice)", True),
     "certify.time_limit": (lambda v: v > 0, "a number > 0 or inf (seconds; inf: no clock)", False),
     "cegis.refute_cells": _NONNEG_INT,
-    "cegis.refute_time": (lambda v: v >= 0, "a number >= 0 or inf (seconds; 0: off, inf: verify_cells only)",
+    "cegis.refute_time": (lambda v: v >= 0, "a number >= 0 or inf (seconds; 0: off, inf: the cell budget only)",
                           False),
 }
 
