@@ -84,9 +84,10 @@ def test_the_loss_adds_q_tangent_times_the_term(di_problem):
     assert float(on.total - off.total) == pytest.approx(3.0 * float(on.tangent), rel=1e-5)
 
 
-def test_the_recipe_prices_it_as_an_average_step():
+def test_the_recipe_prices_a_ten_percent_error_as_an_average_step():
     d = derive(config_from_dict(PROBLEM_ONLY))
-    assert d.values["objective.Q_tangent"] == d.values["objective.Q_V"] > 0
+    assert d.values["objective.Q_tangent"] == pytest.approx(100 * d.values["objective.Q_V"], rel=1e-2)
+    assert d.values["objective.Q_V"] > 0
     given_none = {**PROBLEM_ONLY, "policy": {"base": "none"}}
     assert derive(config_from_dict(given_none)).values["objective.Q_tangent"] == 0.0
 
@@ -97,3 +98,18 @@ def test_model_selection_prices_the_tangent_with_its_weight(di_problem):
     dev = {"objective": 1.0, "lyapunov": 0.0, "state": 0.0, "input": 0.0, "terminal": 0.0, "local": 0.0}
     m = DualAscent(dataclasses.replace(di_problem, Q_tangent=3.0), rate=0.1, max_factor=10.0)
     assert m.score({**dev, "tangent": 0.5}) - m.score({**dev, "tangent": 0.0}) == pytest.approx(1.5)
+
+
+def test_an_override_of_q_tangent_leaves_policy_base_to_the_recipe():
+    # Bug: with_overrides validated as if every key had been given, so the check refused a base
+    # the recipe had not derived yet ('none' before derivation, 'lqr' after).
+    from nldpc.run.config import with_overrides
+    from nldpc.run.recipe import derive_config
+
+    cfg = with_overrides(config_from_dict(PROBLEM_ONLY), objective={"Q_tangent": 2.5})
+    assert "objective.Q_tangent" in cfg.given and "policy.base" not in cfg.given
+    done = derive_config(cfg)
+    assert done.objective.Q_tangent == 2.5 and done.policy.base == "lqr"
+    given_none = with_overrides(config_from_dict({**PROBLEM_ONLY, "policy": {"base": "none"}}), training={"epochs": 3})
+    with pytest.raises(ConfigError, match=r"overrides: objective\.Q_tangent"):
+        with_overrides(given_none, objective={"Q_tangent": 1.0})

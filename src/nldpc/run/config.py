@@ -11,7 +11,7 @@ import difflib
 import math
 import types
 import typing
-from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, replace
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Literal, Union, get_args, get_origin
 
@@ -707,14 +707,19 @@ def config_from_dict(data: dict, *, source: str = "config") -> ExperimentConfig:
     ConfigError
         Naming ``source``, the field, what was expected and what was given.
     """
+    given = given_keys(data)
+    if {"evaluation.boxes", "evaluation.regions"} <= given:
+        raise ConfigError(f"{source}: evaluation: give regions or boxes (the older spelling, cubes only), not both")
+    return _validated(data, source, given)
+
+
+def _validated(data: dict, source: str, given: frozenset[str] | None) -> ExperimentConfig:
+    """The config of ``data``, validated with ``given`` as the keys its author gave (``None``: a
+    config built in code, nothing left for the recipe)."""
     try:
-        given = given_keys(data)
-        cfg = _from_dict(ExperimentConfig, data, "", {"given": given})
-        if {"evaluation.boxes", "evaluation.regions"} <= given:
-            raise ConfigError("evaluation: give regions or boxes (the older spelling, cubes only), not both")
+        return _from_dict(ExperimentConfig, data, "", {"given": given})
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
-    return cfg
 
 
 def given_keys(data: dict) -> frozenset[str]:
@@ -764,10 +769,11 @@ def with_overrides(cfg: ExperimentConfig, **sections: dict) -> ExperimentConfig:
         data["evaluation"].pop("boxes", None)
     elif "boxes" in ev and "regions" not in ev:
         data["evaluation"].pop("regions", None)
-    out = config_from_dict(data, source="overrides")
-    if cfg.given is None:
-        return replace(out, given=None)
-    return replace(out, given=cfg.given | given_keys({s: dict(v) for s, v in sections.items()}))
+    # Validated with the keys given so far plus the overridden ones, not every key of ``data``: a
+    # check that lets the recipe derive a key (``policy.base`` for ``Q_tangent``) must still see it as
+    # left out.
+    given = None if cfg.given is None else cfg.given | given_keys({s: dict(v) for s, v in sections.items()})
+    return _validated(data, "overrides", given)
 
 
 def config_data(cfg: ExperimentConfig) -> dict:

@@ -38,14 +38,18 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    excess costs as much as an average step), ``Q_h = 100 c0 / (T s_x)`` with ``s_x`` the
    smallest finite half-width of the state box (a violation of 1 % of the box costs as much
    as an average step), ``Q_g`` the same with the input box (moot with saturation).
-   ``Q_tangent = c0 / T``: the policy's Jacobian at the origin off its LQR base gain by 100 %
-   (relative Frobenius norm, squared) costs as much as an average step
+   ``Q_tangent = 100 c0 / T``: the policy's Jacobian at the origin off its LQR base gain by 10 %
+   (relative Frobenius norm) costs as much as an average step
    (:func:`~nldpc.training.local_lyapunov.tangent_penalty`). Why: next to the equilibrium no
    constraint is active and the constrained optimum is the LQR law, but states of size ``1e-3``
    cost nothing in the trajectories' loss, so nothing held the residual network's gain there. On
    the nonlinear PVTOL (commit 010791c, seed 1) it drifted to a linearized loop of spectral radius
    0.945 (the LQR's 0.819) and the policy reached the 0.01 ball in 50 steps from 23.5 % of the
-   held-out states; seeds 0 and 2 kept 0.81-0.82 and reached 100 %.
+   held-out states; seeds 0 and 2 kept 0.81-0.82 and reached 100 %. Why 100: the slow pole moves
+   fast with the gain. With ``c0 / T`` (commit 83bccf2) the pendulum's gain stayed 0.8 % off the
+   LQR's, its slowest pole at 0.868 instead of 0.854, and 8 of the 896 held-out states that the
+   nonlinear MPC brings to the 0.01 ball in 50 steps ended at 0.0097-0.0108 (reach 99.1 %); with
+   ``100 c0 / T`` the gain is 0.06 % off, the pole 0.856, and all 896 reach it (cost 1.00004).
 6. **Margin.** ``training_margin = 0.03 s_x``: training keeps 3 % of the smallest half-width
    away from the state box, room for the overshoot of states between the training samples.
 7. **Decrease.** ``decrease_penalty = "relative"``, ``decrease_ball`` = the evaluation's
@@ -275,7 +279,8 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "objective.decrease_rate": _round(min(0.02, (1 - rho**2) / 4)),
         "objective.decrease_ball": ec.ball,
         # (a policy the config gives without the LQR base has no gain to compare with)
-        "objective.Q_tangent": _round(per_step) if "policy.base" not in given or cfg.policy.base == "lqr" else 0.0,
+        "objective.Q_tangent": (_round(100 * per_step) if "policy.base" not in given or cfg.policy.base == "lqr"
+                                else 0.0),
         "constraints.training_margin": _round(0.03 * s_x) if math.isfinite(s_x) else 0.0,
         "initial_states.distribution": "uniform",
         "initial_states.low": [float(v) for v in lo],
