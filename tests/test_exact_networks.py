@@ -101,6 +101,9 @@ def _policy_exact(pol: nldpc.MLPPolicy, x: list) -> tuple:
     raw = list(out)
     if d.zero_at_origin:
         raw = [a - b for a, b in zip(raw, net([conv(0)] * d.nx), strict=True)]
+    if d.base_tangent:
+        J = _tangent_exact(d, conv)
+        raw = [raw[i] - sum(J[i][j] * x[j] / s[j] for j in range(d.nx)) for i in range(d.nu)]
     if d.base_gains is not None:
         K = d.base_gains[0].detach()
         raw = [raw[i] + sum(conv(K[i, j]) * x[j] for j in range(d.nx)) for i in range(d.nu)]
@@ -115,11 +118,29 @@ def _policy_exact(pol: nldpc.MLPPolicy, x: list) -> tuple:
     return out, raw, u
 
 
-def _make_policy(act: str, sat: str, seed: int) -> nldpc.MLPPolicy:
+def _tangent_exact(d, conv) -> list[list]:
+    """``d net(z) / dz`` at ``z = 0``, rows ``0 .. nu-1``, exactly; a unit exactly at its kink takes the
+    slope left of it (as :func:`nldpc.nn.policy.origin_tangent` and autograd do)."""
+    params = dict(d.activation.params)
+    low = conv(params["slope"]) if d.activation.name == "leaky_relu" else conv(0)
+    a, J = None, None
+    for i, lin in enumerate(d.layers):
+        W = [[conv(v) for v in row] for row in lin.weight.detach()]
+        b = [conv(v) for v in lin.bias.detach()] if lin.bias is not None else [conv(0)] * len(W)
+        pre = b if a is None else [sum(w * v for w, v in zip(row, a, strict=True)) + b[r] for r, row in enumerate(W)]
+        J = W if J is None else [[sum(W[r][k] * J[k][c] for k in range(len(J))) for c in range(len(J[0]))]
+                                 for r in range(len(W))]
+        if i < len(d.layers) - 1:
+            J = [[(1 if p > 0 else low) * v for v in row] for p, row in zip(pre, J, strict=True)]
+            a = [_act_exact(d.activation.name, params, v) for v in pre]
+    return J[: d.nu]
+
+
+def _make_policy(act: str, sat: str, seed: int, *, base_tangent: bool = False) -> nldpc.MLPPolicy:
     torch.manual_seed(seed)
     pol = nldpc.MLPPolicy(2, 1, 2, layers=2, width=4, activation_name=act, saturation=sat, u_lower=[-0.6],
                           u_upper=[0.5], zero_at_origin=True, base_gains=np.array([[[0.3, -0.7]], [[0.1, 0.2]]]),
-                          input_scale=[0.3, 3.0])
+                          input_scale=[0.3, 3.0], base_tangent=base_tangent)
     with torch.no_grad():  # decimal-like float32 weights, biases that move the kinks into the cells
         for p in pol.net.parameters():
             p.mul_(3.0).add_(0.1)
@@ -130,12 +151,14 @@ def _make_policy(act: str, sat: str, seed: int) -> nldpc.MLPPolicy:
     return pol.eval()
 
 
-CASES = [("relu", "clamp"), ("leaky_relu", "none"), ("smooth_relu", "clamp"), ("tanh", "tanh"), ("relu", "tanh")]
+CASES = [("relu", "clamp"), ("leaky_relu", "none"), ("smooth_relu", "clamp"), ("tanh", "tanh"), ("relu", "tanh"),
+         ("relu", "clamp", True), ("leaky_relu", "none", True)]
 
 
-@pytest.mark.parametrize(("act", "sat"), CASES)
-def test_policy_bands_contain_the_exact_action_and_are_tight_at_points(act, sat):
-    pol = _make_policy(act, sat, 5)
+@pytest.mark.parametrize("case", CASES)
+def test_policy_bands_contain_the_exact_action_and_are_tight_at_points(case):
+    act, sat, *tangent = case
+    pol = _make_policy(act, sat, 5, base_tangent=bool(tangent))
     model = PolicyModel.from_module(pol)
     centre = torch.tensor([[0.0, 0.0], [0.4, -0.3], [-0.7, 0.9], [0.15, 0.05]], dtype=F64)
     radius = torch.tensor([[0.3, 0.2], [0.1, 0.4], [0.05, 0.05], [1e-3, 2e-3]], dtype=F64)

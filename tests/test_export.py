@@ -177,15 +177,18 @@ CASES = [
     ("softplus", "tanh", "smooth_relu", "value"),
     ("leaky_relu", "clamp", "softplus", "tangent"),
     ("smooth_relu", "tanh", "quadratic", "value"),
+    ("relu+T", "clamp", "relu", "tangent"),  # +T: policy.base_tangent (the gain less the net's tangent at 0)
+    ("leaky_relu+T", "none", "leaky_relu", "value"),
 ]
 
 
 def random_models(act: str, sat: str, v_act: str, offset: str, nx: int = 3, nu: int = 2):
     torch.manual_seed(3)
+    tangent, act = act.endswith("+T"), act.removesuffix("+T")
     policy = nldpc.MLPPolicy(nx, nu, 4, layers=2, width=12, activation_name="gelu" if act == "gelu_tanh" else act,
                              saturation=sat, u_lower=[-1.0, -0.5], u_upper=[2.0, 0.5], zero_at_origin=True,
                              base_gains=np.random.default_rng(0).normal(size=(4, nu, nx)),
-                             input_scale=[2.0, 1.0, 0.5])
+                             input_scale=[2.0, 1.0, 0.5], base_tangent=tangent)
     if act == "gelu_tanh":
         policy.net[1] = policy.net[3] = torch.nn.GELU(approximate="tanh")
     if act == "smooth_relu":

@@ -45,8 +45,9 @@ def closed_loop(plant: Plant, policy: MLPPolicy, x0: torch.Tensor, steps: int) -
     """
     xs, us = [x0], []
     x = x0
+    act = policy.step_function() if hasattr(policy, "step_function") else policy.first_action
     for _ in range(steps):
-        u = policy.first_action(x)
+        u = act(x)
         x = plant.step(x, u)
         xs.append(x)
         us.append(u)

@@ -122,7 +122,8 @@ def _closed_loop_matrix(cl: ClosedLoopModel, masks: list[torch.Tensor]) -> tuple
         Jc, Jr = Jc * slope[:, None], up(Jr * slope[:, None])
         Jc, Jr = imatmul(W, torch.zeros_like(W), Jc, Jr)
     if pol.K is not None:
-        Jc, Jr = Jc + pol.K, up(Jr + gamma(2) * (Jc.abs() + pol.K.abs()))
+        Kr = 0.0 if pol.K_rad is None else pol.K_rad  # (base_tangent: K is an interval)
+        Jc, Jr = Jc + pol.K, up(Jr + Kr + gamma(2) * (Jc.abs() + pol.K.abs()))
     Mc, Mr = imatmul(cl.B, cl.B_rad, Jc, Jr)
     Mc, Mr = cl.A + Mc, up(Mr + cl.A_rad + gamma(2) * (cl.A.abs() + Mc.abs()))
     return Mc, Mr

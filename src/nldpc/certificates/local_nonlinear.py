@@ -97,7 +97,10 @@ def policy_jacobian(pol: PolicyModel, rho, *, kinks: bool = False):
             Jl, Jh = imul(Jl, Jh, gl[:, None], gh[:, None])
             z = _activate(z, pol.act)
     if pol.K is not None:
-        Jl, Jh = iadd(Jl, Jh, pol.K, pol.K)
+        if pol.K_rad is None:
+            Jl, Jh = iadd(Jl, Jh, pol.K, pol.K)
+        else:  # base_tangent: K is an interval
+            Jl, Jh = iadd(Jl, Jh, down(pol.K - pol.K_rad), up(pol.K + pol.K_rad))
     raw, u = pol.bounds(xb)
     rlo, rhi = (t[:, 0] for t in raw.concretize())
     sat = pol.saturation

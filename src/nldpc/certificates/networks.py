@@ -134,7 +134,12 @@ def _monotone(act: Activation, what: str, *, allowed: tuple[str, ...]) -> Monoto
 
 @dataclass(frozen=True, eq=False)
 class PolicyModel:
-    """First action ``u0(x) = sat(net(x / s) - net(0) + K x)`` of an :class:`~nldpc.MLPPolicy`."""
+    """First action ``u0(x) = sat(net(x / s) - net(0) + K x)`` of an :class:`~nldpc.MLPPolicy`.
+
+    With ``base_tangent`` the network's tangent at the origin is part of the linear term:
+    ``K = K_base - J_net(0) / s`` is then an interval matrix, centre ``K`` and radius ``K_rad``
+    (:func:`origin_tangent_enclosure`); ``K_rad`` is ``None`` when ``K`` is exact.
+    """
 
     layers: tuple[tuple[torch.Tensor, torch.Tensor], ...]
     first_rad: torch.Tensor | None
@@ -145,6 +150,7 @@ class PolicyModel:
     sat_box: tuple[torch.Tensor, torch.Tensor] | None
     nx: int
     nu: int
+    K_rad: torch.Tensor | None = None
 
     @classmethod
     def from_module(cls, policy: MLPPolicy) -> PolicyModel:
@@ -174,10 +180,17 @@ class PolicyModel:
             sat = Clamp(lo, hi) if d.saturation == "clamp" else TanhSaturation(lo, hi)
             box = (lo, hi)
         K = d.base_gains[0].detach().to(F64) if d.base_gains is not None else None
-        model = cls(tuple(layers), first_rad, act, None, K, sat, box, d.nx, nu)
+        K_rad = None
+        if d.base_tangent:
+            Jc, Jr = origin_tangent_enclosure(tuple(layers), first_rad, act, d.nx)
+            if K is None:
+                K, K_rad = -Jc, Jr
+            else:
+                K, K_rad = K - Jc, up(Jr + gamma(1) * (K.abs() + Jc.abs()))
+        model = cls(tuple(layers), first_rad, act, None, K, sat, box, d.nx, nu, K_rad)
         if d.zero_at_origin:
             lo, hi = model.net_bounds(_point(torch.zeros(1, d.nx))).concretize()
-            model = cls(tuple(layers), first_rad, act, (lo[:, 0], hi[:, 0]), K, sat, box, d.nx, nu)
+            model = cls(tuple(layers), first_rad, act, (lo[:, 0], hi[:, 0]), K, sat, box, d.nx, nu, K_rad)
         return model
 
     def net_bounds(self, xb: LinBounds) -> LinBounds:
@@ -195,13 +208,45 @@ class PolicyModel:
         if self.offset is not None:
             v = v.shift(-self.offset[1], -self.offset[0])
         if self.K is not None:
-            v = v.add(xb.affine(self.K))
+            v = v.add(xb.affine(self.K, W_rad=self.K_rad))
         return v
 
     def bounds(self, xb: LinBounds) -> tuple[LinBounds, LinBounds]:
         """``(raw, u)``: unsaturated and applied first action, each ``(nu, M)``."""
         raw = self.raw_bounds(xb)
         return raw, (raw if self.saturation is None else _activate(raw, self.saturation))
+
+
+def origin_tangent_enclosure(layers: tuple[tuple[torch.Tensor, torch.Tensor], ...], first_rad: torch.Tensor | None,
+                             act: Monotone, nx: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(centre, radius)`` of ``d net(x / s) / dx`` at ``x = 0``, shape ``(rows, nx)``.
+
+    ``layers`` as :class:`PolicyModel` holds them (``1 / s`` folded into the first, within ``first_rad``).
+    Each hidden unit's slope is enclosed over its pre-activation's interval at 0: ``1`` or the
+    negative slope where the interval has one sign, both (the interval ``[a, 1]``) where it contains 0,
+    so the enclosure holds whichever slope :func:`~nldpc.nn.policy.origin_tangent` took at a kink.
+    """
+    if not isinstance(act, ReLU | LeakyReLU):
+        raise UnsupportedModelError(f"policy.base_tangent: the verifier models it for ReLU and leaky-ReLU units, "
+                                    f"not {type(act).__name__}")
+    neg = act.a if isinstance(act, LeakyReLU) else 0.0
+    z = _point(torch.zeros(1, nx))
+    Jc = Jr = None
+    last = len(layers) - 1
+    for i, (W, b) in enumerate(layers):
+        z = z.affine(W, b, b, W_rad=first_rad if i == 0 else None)
+        if i == 0:
+            Jc, Jr = W, (first_rad if first_rad is not None else torch.zeros_like(W))
+        else:
+            Jc, Jr = imatmul(W, torch.zeros_like(W), Jc, Jr)
+        if i < last:
+            lo, hi = (t[:, 0] for t in z.concretize())
+            sl = torch.where(lo > 0, torch.ones_like(lo), torch.full_like(lo, neg))
+            sh = torch.where(hi < 0, torch.full_like(hi, neg), torch.ones_like(hi))
+            rl, rh = interval_mul(down(Jc - Jr), up(Jc + Jr), sl[:, None], sh[:, None])
+            Jc, Jr = to_centre_radius(rl, rh)
+            z = _activate(z, act)
+    return Jc, Jr
 
 
 @dataclass(frozen=True, eq=False)

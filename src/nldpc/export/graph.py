@@ -52,7 +52,8 @@ class PolicyGraph:
     activation : Activation
         Applied after every layer but the last.
     gain : ndarray, shape (N * nu, nx), or None
-        Linear law added to the last layer (``base_gains``).
+        Linear law added to the last layer (``base_gains``, less the network's tangent at the origin
+        with ``base_tangent``).
     saturation : {"none", "clamp", "tanh"}
     u_lower, u_upper : ndarray, shape (nu,), or None
     x_e : ndarray, shape (nx,)
@@ -155,6 +156,12 @@ def policy_graph(policy: torch.nn.Module, *, x_e=None, u_e=None) -> PolicyGraph:
             net0 = d.network(torch.zeros(1, nx, dtype=torch.float64))
         b[-1] = b[-1] - net0[0].numpy()
     gain = None if d.base_gains is None else _np(d.base_gains, ()).reshape(N * nu, nx)
+    if d.base_tangent:  # J_net(0) / s of the description, in float64, joins the linear law
+        from ..nn.policy import origin_tangent
+
+        with torch.no_grad():
+            tangent = origin_tangent(d.layers, d.activation, torch.float64).numpy() / _np(d.input_scale, ())[None, :]
+        gain = -tangent if gain is None else gain - tangent
     sat = d.saturation
     lo, hi = (None, None) if sat == "none" else (_np(d.u_lower, ()), _np(d.u_upper, ()))
     return PolicyGraph(

@@ -6,6 +6,9 @@ Options beyond the paper, each off by default in the paper configs:
   origin is an equilibrium of the closed loop by construction;
 * ``base_gain`` adds a linear predictive law ``u_k = K (A + B K)^k x0`` (e.g. LQR), so the
   network learns a residual on it;
+* ``base_tangent`` (with ``zero_at_origin``) subtracts the network's tangent at the origin too, so
+  the policy's Jacobian at the origin is exactly the base law's (the LQR gain): next to the
+  equilibrium no constraint is active and the constrained optimum is that law;
 * ``saturation`` maps the output into the input box (``"clamp"`` or a zero-preserving
   ``"tanh"``), so box input constraints hold by construction.
 """
@@ -31,9 +34,37 @@ from .describe import (
 )
 from .fused_relu import MIN_BATCH, relu_network, stack_layers
 
-__all__ = ["MLPPolicy", "SATURATIONS", "PolicyDescription", "describe_policy"]
+__all__ = ["MLPPolicy", "SATURATIONS", "PolicyDescription", "describe_policy", "origin_tangent"]
 
 SATURATIONS = ("none", "clamp", "tanh")
+# Activations whose derivative is a step (a unit's side of its kink), for ``base_tangent``.
+TANGENT_ACTIVATIONS = ("relu", "leaky_relu")
+
+
+def origin_tangent(layers: tuple[Dense, ...], act: Activation | None, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """``d net(z) / dz`` at ``z = 0`` of ``net = L_k o act o ... o act o L_0``, shape ``(out, in)``.
+
+    ``act`` must be piecewise linear (:data:`TANGENT_ACTIVATIONS`): ``W_k D_{k-1} W_{k-1} ... D_0 W_0``
+    with ``D_i`` the slopes of the units at the origin's pre-activations; a unit exactly at its kink
+    takes the slope left of it, as autograd does. Differentiable in the weights (the slopes are
+    constants of the weights' side of each kink). ``dtype``: computed in it (default: the weights').
+    """
+    if act is not None and act.name not in TANGENT_ACTIVATIONS:
+        raise ValueError(f"policy.base_tangent: needs a piecewise-linear activation {TANGENT_ACTIVATIONS}, "
+                         f"got {act.name!r}")
+    a = J = None
+    for i, layer in enumerate(layers):
+        W = layer.weight if dtype is None else layer.weight.to(dtype)
+        pre = W.new_zeros(W.shape[0]) if a is None else W @ a
+        if layer.bias is not None:
+            pre = pre + layer.bias.to(W.dtype)
+        J = W if J is None else W @ J
+        if i < len(layers) - 1:
+            low = 0.0 if act.name == "relu" else act["slope"]
+            slope = torch.where(pre > 0, torch.ones_like(pre), torch.full_like(pre, low))
+            a = apply_activation(act, pre)
+            J = slope[:, None] * J
+    return J
 
 
 class MLPPolicy(torch.nn.Module):
@@ -58,6 +89,9 @@ class MLPPolicy(torch.nn.Module):
     zero_at_origin : bool, keyword-only
     base_gains : array_like, shape (N, nu, nx), optional, keyword-only
         Linear predictive law added to the network output.
+    base_tangent : bool, keyword-only
+        Subtract the network's tangent at the origin, ``J_net(0) x / s``, too (needs ``zero_at_origin``
+        and a piecewise-linear activation): the policy's Jacobian at 0 is the base law's (0 without one).
     input_scale : array_like, shape (nx,), optional, keyword-only
         The network sees ``x / input_scale``.
     """
@@ -78,13 +112,21 @@ class MLPPolicy(torch.nn.Module):
         zero_at_origin: bool = False,
         base_gains=None,
         input_scale=None,
+        base_tangent: bool = False,
     ) -> None:
         super().__init__()
         if saturation not in SATURATIONS:
             raise ValueError(f"policy.saturation: expected one of {SATURATIONS}, got {saturation!r}")
+        if base_tangent and not zero_at_origin:
+            raise ValueError("policy.base_tangent: needs zero_at_origin = true (the network's value at the origin "
+                             "goes with its tangent)")
+        if base_tangent and activation_name not in TANGENT_ACTIVATIONS:
+            raise ValueError(f"policy.base_tangent: needs a piecewise-linear activation {TANGENT_ACTIVATIONS}, "
+                             f"got {activation_name!r}")
         self.nx, self.nu, self.horizon = int(nx), int(nu), int(horizon)
         self.saturation = saturation
         self.zero_at_origin = bool(zero_at_origin)
+        self.base_tangent = bool(base_tangent)
         self.activation_name = activation_name
         dims = [self.nx] + [int(width)] * int(layers)
         mods: list[torch.nn.Module] = []
@@ -129,8 +171,9 @@ class MLPPolicy(torch.nn.Module):
             M = Acl @ M
         return np.stack(out)
 
-    def raw(self, x: torch.Tensor) -> torch.Tensor:
-        """Unsaturated output, shape ``(batch, N, nu)``."""
+    def raw(self, x: torch.Tensor, *, gain: torch.Tensor | None = None) -> torch.Tensor:
+        """Unsaturated output, shape ``(batch, N, nu)``; ``gain``: :meth:`linear_gain`, when the caller
+        already has it for these weights (:meth:`step_function`)."""
         z = x / self.input_scale
         if self.zero_at_origin:
             # net(0) rides along in the same batch: one pass through the network, not two.
@@ -138,9 +181,24 @@ class MLPPolicy(torch.nn.Module):
             v = both[:-1] - both[-1]
         else:
             v = self.network(z)
-        if self.base_gains is not None:
-            v = v + x @ self.base_gains.reshape(-1, self.nx).T
+        G = self.linear_gain() if gain is None else gain
+        if G is not None:
+            v = v + x @ G.T
         return v.reshape(x.shape[0], self.horizon, self.nu)
+
+    def linear_gain(self) -> torch.Tensor | None:
+        """The linear law added to the network's output, shape ``(N * nu, nx)``: the base gains, less
+        ``J_net(0) / s`` with ``base_tangent`` (one product per step, not two); ``None`` without either."""
+        K = None if self.base_gains is None else self.base_gains.reshape(-1, self.nx)
+        if not self.base_tangent:
+            return K
+        T = self.tangent_at_origin() / self.input_scale
+        return -T if K is None else K - T
+
+    def tangent_at_origin(self) -> torch.Tensor:
+        """``d net(z) / dz`` at ``z = 0`` (:func:`origin_tangent`), shape ``(N * nu, nx)``."""
+        layers, act = describe_layers(self.net, "policy.net")
+        return origin_tangent(layers, act)
 
     def network(self, z: torch.Tensor) -> torch.Tensor:
         """``net(z)`` for ``z: (batch, nx)``; shape ``(batch, N * nu)``.
@@ -171,33 +229,45 @@ class MLPPolicy(torch.nn.Module):
             )
         return v
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, *, gain: torch.Tensor | None = None) -> torch.Tensor:
         """Predicted input sequence.
 
         Parameters
         ----------
         x : Tensor, shape (batch, nx)
+        gain : Tensor, shape (N * nu, nx), optional, keyword-only
+            :meth:`linear_gain` of these weights, if the caller has it.
 
         Returns
         -------
         Tensor, shape (batch, N, nu)
         """
-        return self.saturate(self.raw(x))
+        return self.saturate(self.raw(x, gain=gain))
 
-    def first_action(self, x: torch.Tensor) -> torch.Tensor:
+    def first_action(self, x: torch.Tensor, *, gain: torch.Tensor | None = None) -> torch.Tensor:
         """Closed-loop input ``[pi(x)]_0``, shape ``(batch, nu)``."""
-        return self.forward(x)[:, 0]
+        return self.forward(x, gain=gain)[:, 0]
+
+    def step_function(self):
+        """``first_action`` for a rollout under fixed weights: the same values, with :meth:`linear_gain`
+        (with ``base_tangent``: the network's tangent at the origin) computed once here instead of at every
+        step, and in the autograd graph as it would be per step."""
+        if not self.base_tangent:
+            return self.first_action
+        gain = self.linear_gain()
+        return lambda x: self.first_action(x, gain=gain)
 
 
 # The methods that take part in computing ``policy(x)``.
-_POLICY_METHODS = (*MODULE_CALL, "forward", "raw", "network", "saturate", "first_action")
+_POLICY_METHODS = (*MODULE_CALL, "forward", "raw", "network", "saturate", "first_action", "tangent_at_origin",
+                   "linear_gain", "step_function")
 
 
 @dataclass(frozen=True, eq=False)
 class PolicyDescription:
     """What an :class:`MLPPolicy` computes, exactly (see :mod:`nldpc.nn.describe`)::
 
-        pi(x) = sat( net(x / s) - [net(0)] + K x ),   net = L_k o act o ... o act o L_0
+        pi(x) = sat( net(x / s) - [net(0)] + (K - [J_net(0) / s]) x ),   net = L_k o act o ... o act o L_0
 
     Attributes
     ----------
@@ -210,6 +280,8 @@ class PolicyDescription:
         ``s``.
     zero_at_origin : bool
         ``net(0)`` is subtracted.
+    base_tangent : bool
+        ``J_net(0) x / s`` is subtracted (:func:`origin_tangent` of the layers).
     base_gains : Tensor, shape (N, nu, nx), or None
         ``K`` (the ``N`` predicted gains stacked).
     saturation : {"none", "clamp", "tanh"}
@@ -227,6 +299,7 @@ class PolicyDescription:
     saturation: str
     u_lower: torch.Tensor | None
     u_upper: torch.Tensor | None
+    base_tangent: bool = False
 
     def network(self, z: torch.Tensor) -> torch.Tensor:
         """``net(z)`` from the description, in ``z``'s dtype, shape ``(batch, N * nu)``."""
@@ -242,8 +315,12 @@ class PolicyDescription:
         v = self.network(x / self.input_scale.to(dt))
         if self.zero_at_origin:
             v = v - self.network(x.new_zeros(1, self.nx))
-        if self.base_gains is not None:
-            v = v + x @ self.base_gains.to(dt).reshape(-1, self.nx).T
+        G = None if self.base_gains is None else self.base_gains.to(dt).reshape(-1, self.nx)
+        if self.base_tangent:
+            T = origin_tangent(self.layers, self.activation, dt) / self.input_scale.to(dt)
+            G = -T if G is None else G - T
+        if G is not None:
+            v = v + x @ G.T
         v = v.reshape(x.shape[0], self.horizon, self.nu)
         if self.saturation == "clamp":
             return torch.maximum(torch.minimum(v, self.u_upper.to(dt)), self.u_lower.to(dt))
@@ -282,4 +359,5 @@ def describe_policy(policy: torch.nn.Module) -> PolicyDescription:
     return PolicyDescription(
         nx=nx, nu=nu, horizon=N, layers=layers, activation=act, input_scale=policy.input_scale,
         zero_at_origin=bool(policy.zero_at_origin), base_gains=policy.base_gains, saturation=sat,
-        u_lower=None if sat == "none" else policy.u_lower, u_upper=None if sat == "none" else policy.u_upper)
+        u_lower=None if sat == "none" else policy.u_lower, u_upper=None if sat == "none" else policy.u_upper,
+        base_tangent=bool(policy.base_tangent))

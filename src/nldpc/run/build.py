@@ -160,7 +160,7 @@ def build_policy(cfg: ExperimentConfig, problem: ControlProblem) -> MLPPolicy:
             problem.nx, problem.nu, problem.horizon, layers=pc.layers, width=pc.width,
             activation_name=pc.activation, bias=pc.bias, saturation=pc.saturation,
             u_lower=None if sat_box is None else sat_box.lower, u_upper=None if sat_box is None else sat_box.upper,
-            zero_at_origin=pc.zero_at_origin, base_gains=gains, input_scale=scale,
+            zero_at_origin=pc.zero_at_origin, base_gains=gains, input_scale=scale, base_tangent=pc.base_tangent,
         )
     except ValueError as exc:
         raise ConfigError(str(exc)) from None

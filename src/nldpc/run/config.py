@@ -149,7 +149,10 @@ class PolicyConfig:
 
     ``input_scale`` divides the network's input by the state box's half-widths
     (``"state_box"``) or by the region of initial states (``"region"``: ``max(|low|, |high|)``
-    per state for a uniform region, ``3 scale`` for a normal one)."""
+    per state for a uniform region, ``3 scale`` for a normal one).
+    ``base_tangent`` subtracts the network's tangent at the origin as ``zero_at_origin`` subtracts its
+    value, so the policy's Jacobian there is the base law's (:class:`nldpc.MLPPolicy`); it needs
+    ``zero_at_origin`` and a ReLU or leaky-ReLU network."""
 
     layers: int = 4
     width: int = 20
@@ -159,6 +162,7 @@ class PolicyConfig:
     zero_at_origin: bool = False
     base: Literal["none", "lqr"] = "none"
     input_scale: Literal["none", "state_box", "region"] = "none"
+    base_tangent: bool = False
 
 
 @dataclass(frozen=True)
@@ -410,6 +414,14 @@ class ExperimentConfig:
             raise ConfigError("objective.Q_tangent: the tangent term compares the policy's Jacobian at the origin "
                               f"with its LQR base; it needs policy.base = 'lqr', got {self.policy.base!r} "
                               f"(Q_tangent = {self.objective.Q_tangent!r})")
+        pol = self.policy
+        derived_zero = self.recipe == "derived" and self.given is not None and "policy.zero_at_origin" not in self.given
+        if pol.base_tangent and not (pol.zero_at_origin or derived_zero):
+            raise ConfigError("policy.base_tangent: needs policy.zero_at_origin = true (the network's value at the "
+                              "origin goes with its tangent), got zero_at_origin = false")
+        if pol.base_tangent and pol.activation not in ("relu", "leaky_relu"):
+            raise ConfigError("policy.base_tangent: needs a piecewise-linear network, policy.activation = 'relu' or "
+                              f"'leaky_relu', got {pol.activation!r}")
         if v.quadratic_rank > 0 and v.type != "icnn":
             raise ConfigError(f"lyapunov.quadratic_rank: the learned quadratic term is part of an ICNN V "
                               f"(lyapunov.type = 'icnn'), got type {v.type!r} with quadratic_rank = {v.quadratic_rank}")
