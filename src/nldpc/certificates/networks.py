@@ -4,9 +4,9 @@ The verifier reasons about the **real-arithmetic function defined by the stored 
 (float32 weights are exact in float64): the policy's first action, the linear plant
 (within a stated relative radius, by default the float32 rounding of its matrices), and
 the Lyapunov function. Constants the modules compute at run time (``net(0)`` for a policy
-with ``zero_at_origin``, ``g(0)`` and ``grad g(0)`` of an ICNN, ``softplus(U_raw)``) are
-enclosed in intervals, so the bounds hold whatever their exact values. Rounding of the
-policy's own float32 evaluation on a device is not covered.
+with ``zero_at_origin``, its tangent ``J_net(0)`` with ``base_tangent``, ``g(0)`` and ``grad g(0)``
+of an ICNN, ``softplus(U_raw)``) are enclosed in intervals, so the bounds hold whatever their
+exact values. Rounding of the policy's own float32 evaluation on a device is not covered.
 
 The modules are read only through their exact descriptions (:func:`~nldpc.nn.policy.describe_policy`,
 :func:`~nldpc.nn.lyapunov.describe_lyapunov`), the same ones the exporters and the fused training

@@ -92,6 +92,13 @@ class MLPPolicy(torch.nn.Module):
     base_tangent : bool, keyword-only
         Subtract the network's tangent at the origin, ``J_net(0) x / s``, too (needs ``zero_at_origin``
         and a piecewise-linear activation): the policy's Jacobian at 0 is the base law's (0 without one).
+    dead_zone : float, keyword-only
+        ``> 0``: the first layer's biases are kept at most ``-dead_zone`` (:meth:`project_`, after
+        every optimizer step of training), so every first-layer ReLU unit is off where
+        ``w_i' x / s < dead_zone``, a neighbourhood of the origin on which the network is constant:
+        with ``zero_at_origin`` the policy is its base law there, value and Jacobian. A constraint
+        on the weights, not a different function: the verifier and the exporters read the network
+        as it is.
     input_scale : array_like, shape (nx,), optional, keyword-only
         The network sees ``x / input_scale``.
     """
@@ -113,6 +120,7 @@ class MLPPolicy(torch.nn.Module):
         base_gains=None,
         input_scale=None,
         base_tangent: bool = False,
+        dead_zone: float = 0.0,
     ) -> None:
         super().__init__()
         if saturation not in SATURATIONS:
@@ -123,6 +131,13 @@ class MLPPolicy(torch.nn.Module):
         if base_tangent and activation_name not in TANGENT_ACTIVATIONS:
             raise ValueError(f"policy.base_tangent: needs a piecewise-linear activation {TANGENT_ACTIVATIONS}, "
                              f"got {activation_name!r}")
+        dead_zone = float(dead_zone)
+        if not (dead_zone >= 0 and np.isfinite(dead_zone)):
+            raise ValueError(f"policy.dead_zone: expected a finite number >= 0, got {dead_zone!r}")
+        if dead_zone > 0 and (activation_name != "relu" or not bias or int(layers) < 1):
+            raise ValueError("policy.dead_zone: needs a ReLU network with biases and a hidden layer, got "
+                             f"activation {activation_name!r}, bias = {bias}, layers = {layers}")
+        self.dead_zone = dead_zone
         self.nx, self.nu, self.horizon = int(nx), int(nu), int(horizon)
         self.saturation = saturation
         self.zero_at_origin = bool(zero_at_origin)
@@ -160,6 +175,14 @@ class MLPPolicy(torch.nn.Module):
         if tuple(scale.shape) != (self.nx,) or not (scale > 0).all():
             raise ValueError(f"policy.input_scale: expected {self.nx} positive numbers, got {scale.tolist()}")
         self.register_buffer("input_scale", scale.to(dtype))
+        self.project_()
+
+    def project_(self) -> None:
+        """Put the weights back into the set the options ask for (``dead_zone``: the first layer's
+        biases at most ``-dead_zone``); training calls it after every optimizer step."""
+        if self.dead_zone > 0:
+            with torch.no_grad():
+                self.net[0].bias.clamp_(max=-self.dead_zone)
 
     @staticmethod
     def predictive_gains(A: np.ndarray, B: np.ndarray, K: np.ndarray, horizon: int) -> np.ndarray:

@@ -161,6 +161,7 @@ def build_policy(cfg: ExperimentConfig, problem: ControlProblem) -> MLPPolicy:
             activation_name=pc.activation, bias=pc.bias, saturation=pc.saturation,
             u_lower=None if sat_box is None else sat_box.lower, u_upper=None if sat_box is None else sat_box.upper,
             zero_at_origin=pc.zero_at_origin, base_gains=gains, input_scale=scale, base_tangent=pc.base_tangent,
+            dead_zone=pc.dead_zone,
         )
     except ValueError as exc:
         raise ConfigError(str(exc)) from None

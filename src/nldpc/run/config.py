@@ -152,7 +152,9 @@ class PolicyConfig:
     per state for a uniform region, ``3 scale`` for a normal one).
     ``base_tangent`` subtracts the network's tangent at the origin as ``zero_at_origin`` subtracts its
     value, so the policy's Jacobian there is the base law's (:class:`nldpc.MLPPolicy`); it needs
-    ``zero_at_origin`` and a ReLU or leaky-ReLU network."""
+    ``zero_at_origin`` and a ReLU or leaky-ReLU network. ``dead_zone > 0`` keeps the first layer's
+    biases at most ``-dead_zone`` (ReLU only): every first-layer unit is off near the origin, so
+    the network is constant there and, with ``zero_at_origin``, the policy is its base law."""
 
     layers: int = 4
     width: int = 20
@@ -163,6 +165,7 @@ class PolicyConfig:
     base: Literal["none", "lqr"] = "none"
     input_scale: Literal["none", "state_box", "region"] = "none"
     base_tangent: bool = False
+    dead_zone: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -469,6 +472,7 @@ _RULES: dict[str, _Rule] = {
     "initial_states.n_test": _NONNEG_INT,
     "policy.layers": _NONNEG_INT,
     "policy.width": _POSITIVE_INT,
+    "policy.dead_zone": _NONNEG,
     "lyapunov.layers": _POSITIVE_INT,
     "lyapunov.width": _POSITIVE_INT,
     "lyapunov.eps": _POSITIVE,

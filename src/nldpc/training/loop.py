@@ -117,6 +117,13 @@ def _finite(*modules: torch.nn.Module) -> bool:
     return all(torch.isfinite(p).all() for m in modules for p in m.parameters())
 
 
+def _project(policy: torch.nn.Module) -> None:
+    """The policy's own weight constraints after a step (:meth:`nldpc.MLPPolicy.project_`), if it has any."""
+    project = getattr(policy, "project_", None)
+    if callable(project):
+        project()
+
+
 def train(
     problem: ControlProblem,
     policy: torch.nn.Module,
@@ -363,6 +370,7 @@ class _EpochStep:
             if self.grad_clip:
                 torch.nn.utils.clip_grad_norm_(self.params, self.grad_clip)
             self.opt.step()
+            _project(self.policy)
             if not _finite(self.policy, self.lyapunov):
                 raise self._diverged(good, epoch, "parameters")
             w = rows / X.shape[0]
@@ -387,6 +395,7 @@ class _EpochStep:
             if self.grad_clip:
                 torch.nn.utils.clip_grad_norm_(self.params, self.grad_clip)
             self.opt.step()
+            _project(self.policy)
             if not _finite(self.policy, self.lyapunov):
                 raise self._diverged(good, epoch, "parameters")
             w = n / X.shape[0]
