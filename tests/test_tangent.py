@@ -84,9 +84,8 @@ def test_the_loss_adds_q_tangent_times_the_term(di_problem):
     assert float(on.total - off.total) == pytest.approx(3.0 * float(on.tangent), rel=1e-5)
 
 
-def test_the_recipe_prices_it_as_an_average_step_where_the_tangent_is_not_built_in():
-    # (the default, a ReLU policy, gets the base's tangent by construction: tests/test_base_tangent.py)
-    d = derive(config_from_dict({**PROBLEM_ONLY, "policy": {"activation": "tanh"}}))
+def test_the_recipe_prices_it_as_an_average_step():
+    d = derive(config_from_dict(PROBLEM_ONLY))
     assert d.values["objective.Q_tangent"] == d.values["objective.Q_V"] > 0
     given_none = {**PROBLEM_ONLY, "policy": {"base": "none"}}
     assert derive(config_from_dict(given_none)).values["objective.Q_tangent"] == 0.0

@@ -38,25 +38,25 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    excess costs as much as an average step), ``Q_h = 100 c0 / (T s_x)`` with ``s_x`` the
    smallest finite half-width of the state box (a violation of 1 % of the box costs as much
    as an average step), ``Q_g`` the same with the input box (moot with saturation).
-   **The policy's tangent at the origin is the LQR gain**: ``policy.base_tangent = true`` for a
-   ReLU or leaky-ReLU policy with ``zero_at_origin`` and the LQR base (the derived ones): the
-   network's tangent at the origin is subtracted with its value (:class:`nldpc.MLPPolicy`), so the
-   closed loop's linearization at the equilibrium is the LQR's exactly, and ``Q_tangent = 0``.
-   Otherwise (a policy the config gives another activation) ``Q_tangent = c0 / T`` prices
-   ``||J - K||_F^2 / ||K||_F^2`` (:func:`~nldpc.training.local_lyapunov.tangent_penalty`): the
-   Jacobian off the gain by 100 % costs as much as an average step. Why: next to the equilibrium
-   no constraint is active and the constrained optimum is the LQR law, but states of size
-   ``1e-3`` cost nothing in the trajectories' loss, so nothing held the residual network's gain
-   there. On the nonlinear PVTOL (commit 010791c, seed 1) it drifted to a linearized loop of
-   spectral radius 0.945 (the LQR's 0.819) and the policy reached the 0.01 ball in 50 steps from
-   23.5 % of the held-out states. The penalty ``c0 / T`` (commit 83bccf2) brought that seed back to
-   0.883 and 100 %, but left the pendulum's gain 0.8 % off, its slowest pole at 0.868 instead of
-   0.854, and 8 of the 896 held-out states that the nonlinear MPC brings to the 0.01 ball in 50
-   steps ended at 0.0097-0.0108 (reach 99.1 %). ``100 c0 / T`` pinned it (0.06 %, 0.856, 100 %) but
-   on the suite (commit cb67139, seeds 0 / 1) the stiff term fought the rest of the loss: the
-   double integrator's cost rose to 1.042 x the optimum and its decrease fell to 98.3 %, coupled4's
-   decrease to 98.9 %, and the wide PVTOL's state violations went from 5 / 5 to 10 / 31. By
-   construction there is no term to weigh (``results/suite_base_tangent.md``).
+   ``Q_tangent = c0 / T``: the policy's Jacobian at the origin off its LQR base gain by 100 %
+   (relative Frobenius norm, squared) costs as much as an average step
+   (:func:`~nldpc.training.local_lyapunov.tangent_penalty`). Why: next to the equilibrium no
+   constraint is active and the constrained optimum is the LQR law, but states of size ``1e-3``
+   cost nothing in the trajectories' loss, so nothing held the residual network's gain there. On
+   the nonlinear PVTOL (commit 010791c, seed 1) it drifted to a linearized loop of spectral radius
+   0.945 (the LQR's 0.819) and the policy reached the 0.01 ball in 50 steps from 23.5 % of the
+   held-out states; with the term (commit 83bccf2) 0.820 / 0.883 for seeds 0 / 1 and 100 %.
+   It leaves the pendulum's gain 0.8 % off (slowest pole 0.868, the LQR's 0.854), and 8 of the 896
+   held-out states that the nonlinear MPC brings to the 0.01 ball in 50 steps end at 0.0097-0.0108
+   (reach 99.1 %). Three ways to pin the gain were measured on the suite and not adopted
+   (``benchmarks/RESULTS.md``, "Problem suite"): ``100 c0 / T`` (commit cb67139; the stiff term
+   fought the rest of the loss: the double integrator's cost 1.042, decrease 98.3 %, the wide
+   PVTOL's violations 10 / 31); the tangent by construction, ``policy.base_tangent`` (commit
+   2e8af5f; every floor of the problems' own regions met, but the policy is a discontinuous
+   function of the weights, and the wide regions broke: 20 and 76 state violations); and a dead
+   zone of the residual at the origin, ``policy.dead_zone = 0.05`` (commit e4a81d3; the wide double
+   integrator's cost 1.011 / 1.022 instead of 1.121 / 1.041, but the wide PVTOL's violations 8 / 11
+   and the pendulum 99.8 / 99.4 %). Both options stay in the library.
 6. **Margin.** ``training_margin = 0.03 s_x``: training keeps 3 % of the smallest half-width
    away from the state box, room for the overshoot of states between the training samples.
 7. **Decrease.** ``decrease_penalty = "relative"``, ``decrease_ball`` = the evaluation's
@@ -276,10 +276,7 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
     head = int(cfg.training.rollout_steps) if "training.rollout_steps" in given else steps
     head = head or (int(cfg.objective.horizon) if "objective.horizon" in given else horizon)  # (0: the horizon)
     v_steps = int(cfg.training.lyapunov_steps) if "training.lyapunov_steps" in given else int(ec.steps)
-    # Step 5: the base's tangent by construction where the policy allows it (given or derived).
     base_lqr = "policy.base" not in given or cfg.policy.base == "lqr"
-    zero = "policy.zero_at_origin" not in given or cfg.policy.zero_at_origin
-    tangent = bool(base_lqr and zero and cfg.policy.activation in ("relu", "leaky_relu"))
     values = {
         "objective.horizon": horizon,
         "objective.terminal_cost": "dare",
@@ -289,9 +286,8 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "objective.decrease_penalty": "relative",
         "objective.decrease_rate": _round(min(0.02, (1 - rho**2) / 4)),
         "objective.decrease_ball": ec.ball,
-        # (a policy the config gives without the LQR base has no gain to compare with; with the base's
-        # tangent by construction the term is 0)
-        "objective.Q_tangent": _round(per_step) if base_lqr and not tangent else 0.0,
+        # (a policy the config gives without the LQR base has no gain to compare with)
+        "objective.Q_tangent": _round(per_step) if base_lqr else 0.0,
         "constraints.training_margin": _round(0.03 * s_x) if math.isfinite(s_x) else 0.0,
         "initial_states.distribution": "uniform",
         "initial_states.low": [float(v) for v in lo],
@@ -304,7 +300,6 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "policy.saturation": "clamp" if finite_u else "none",
         "policy.zero_at_origin": True,
         "policy.base": "lqr",
-        "policy.base_tangent": tangent,
         "policy.input_scale": "region",
         "lyapunov.type": "icnn",
         "lyapunov.layers": 4,
