@@ -57,6 +57,5 @@ def test_refused_where_it_does_not_hold():
         nldpc.MLPPolicy(2, 1, 3, dead_zone=-0.1)
     with pytest.raises(ConfigError, match=r"policy\.dead_zone"):
         config_from_dict(tiny_config_dict(policy={"dead_zone": -1.0}))
-    cfg = config_from_dict(tiny_config_dict(policy={"dead_zone": 0.1, "activation": "tanh"}))
-    with pytest.raises(ConfigError, match=r"policy\.dead_zone: needs a ReLU network"):
-        nldpc.build_policy(cfg, nldpc.build_problem(cfg))
+    with pytest.raises(ConfigError, match=r"policy\.dead_zone: needs a ReLU network.*'tanh'"):
+        config_from_dict(tiny_config_dict(policy={"dead_zone": 0.1, "activation": "tanh"}))

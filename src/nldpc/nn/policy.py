@@ -9,6 +9,9 @@ Options beyond the paper, each off by default in the paper configs:
 * ``base_tangent`` (with ``zero_at_origin``) subtracts the network's tangent at the origin too, so
   the policy's Jacobian at the origin is exactly the base law's (the LQR gain): next to the
   equilibrium no constraint is active and the constrained optimum is that law;
+* ``dead_zone`` keeps the first layer's ReLU biases at most ``-dead_zone`` (a constraint on the
+  weights that training keeps), so the network is constant near the origin and the policy is its
+  base law there;
 * ``saturation`` maps the output into the input box (``"clamp"`` or a zero-preserving
   ``"tanh"``), so box input constraints hold by construction.
 """

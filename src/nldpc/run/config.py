@@ -425,6 +425,9 @@ class ExperimentConfig:
         if pol.base_tangent and pol.activation not in ("relu", "leaky_relu"):
             raise ConfigError("policy.base_tangent: needs a piecewise-linear network, policy.activation = 'relu' or "
                               f"'leaky_relu', got {pol.activation!r}")
+        if pol.dead_zone > 0 and (pol.activation != "relu" or not pol.bias or pol.layers < 1):
+            raise ConfigError("policy.dead_zone: needs a ReLU network with biases and a hidden layer, got "
+                              f"activation {pol.activation!r}, bias = {pol.bias}, layers = {pol.layers}")
         if v.quadratic_rank > 0 and v.type != "icnn":
             raise ConfigError(f"lyapunov.quadratic_rank: the learned quadratic term is part of an ICNN V "
                               f"(lyapunov.type = 'icnn'), got type {v.type!r} with quadratic_rank = {v.quadratic_rank}")
