@@ -147,3 +147,33 @@ def test_the_recipe_leaves_it_off_and_prices_the_tangent_instead():
     assert "policy.base_tangent" not in v and v["objective.Q_tangent"] == v["objective.Q_V"] > 0
     done = nldpc.run.recipe.derive_config(config_from_dict(PROBLEM_ONLY))
     assert done.policy.base_tangent is False and done.policy.dead_zone == 0.0
+
+
+def test_the_local_closures_see_the_lqr_loop_at_the_origin():
+    # the closures that read the policy's layers and gain directly (certificates/local.py's exactly
+    # linear box, local_nonlinear's Jacobian enclosure) must charge the subtracted tangent: at the
+    # origin's activation pattern the policy's Jacobian is the base gain, exactly
+    from nldpc.certificates.local import _closed_loop_matrix, _linear_box
+    from nldpc.certificates.local_nonlinear import policy_jacobian
+    from nldpc.certificates.networks import closed_loop_model
+
+    torch.manual_seed(4)
+    A, B = np.array(DI_A), np.array(DI_B)
+    K, _ = nldpc.lqr_gain(A, B, 5 * np.eye(2), 0.5 * np.eye(1))
+    pol = nldpc.MLPPolicy(2, 1, 3, layers=2, width=6, saturation="clamp", u_lower=[-1.0], u_upper=[1.0],
+                          zero_at_origin=True, base_gains=nldpc.MLPPolicy.predictive_gains(A, B, K, 3),
+                          input_scale=[4.0, 4.0], base_tangent=True)
+    with torch.no_grad():
+        for p in pol.parameters():
+            p.mul_(3.0)
+    k32 = pol.base_gains[0].double()
+    cl = closed_loop_model(nldpc.LinearPlant(DI_A, DI_B), pol)
+    ok, masks = _linear_box(cl, 1e-4)
+    assert ok
+    Mc, Mr = _closed_loop_matrix(cl, masks)
+    exact = cl.A + cl.B @ k32
+    assert bool(((Mc - Mr <= exact) & (exact <= Mc + Mr)).all()) and float(Mr.max()) < 1e-6
+    Jl, Jh, _, _ = policy_jacobian(cl.policy, 1e-4)
+    assert bool(((Jl <= k32) & (k32 <= Jh)).all()) and float((Jh - Jl).max()) < 1e-9
+    # (the network's own tangent is far from 0: a closure that forgot K - J_net(0) / s would miss K)
+    assert float((cl.policy.K - k32).abs().max()) > 1e-3
