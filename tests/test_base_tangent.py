@@ -177,3 +177,29 @@ def test_the_local_closures_see_the_lqr_loop_at_the_origin():
     assert bool(((Jl <= k32) & (k32 <= Jh)).all()) and float((Jh - Jl).max()) < 1e-9
     # (the network's own tangent is far from 0: a closure that forgot K - J_net(0) / s would miss K)
     assert float((cl.policy.K - k32).abs().max()) > 1e-3
+
+
+def test_a_unit_beside_its_kink_gets_both_slopes_a_float32_evaluation_could_pick():
+    # a second-layer unit whose exact pre-activation at 0 is 1e-9 of its size above its kink: float64
+    # puts it on, float32's rounding (~1e-7) could put it off, and the tangent would then differ by
+    # that unit's whole contribution; the enclosure must hold both
+    pol, _ = _policy("relu", 5)
+    with torch.no_grad():
+        a1 = torch.relu(pol.net[0].bias)
+        W2, b2 = pol.net[2].weight, pol.net[2].bias
+        for j in range(W2.shape[0]):  # the first unit whose side matters
+            keep, size = float(b2[j]), float(W2[j].abs() @ a1)
+            b2[j] = -(W2[j] @ a1) + 1e-9 * size
+            on = pol.tangent_at_origin()
+            b2[j] -= 2e-9 * size
+            off = pol.tangent_at_origin()
+            b2[j] += 2e-9 * size
+            if float((on - off).abs().max()) > 1e-3:
+                break
+            b2[j] = keep
+    assert float((on - off).abs().max()) > 1e-3
+    model = PolicyModel.from_module(pol)
+    Jc, Jr = origin_tangent_enclosure(model.layers, model.first_rad, model.act, 4)
+    for tangent in (on, off):
+        t = (tangent / pol.input_scale)[:2]
+        assert bool(((t >= Jc - Jr) & (t <= Jc + Jr)).all())

@@ -217,21 +217,31 @@ class PolicyModel:
         return raw, (raw if self.saturation is None else _activate(raw, self.saturation))
 
 
+# Relative distance from its kink within which a unit's pre-activation at 0 gets both slopes: far
+# above float32's rounding of a layer (about width * 2^-24 relative to |W| |a| + |b|).
+_TANGENT_SLACK = 2.0**-12
+
+
 def origin_tangent_enclosure(layers: tuple[tuple[torch.Tensor, torch.Tensor], ...], first_rad: torch.Tensor | None,
                              act: Monotone, nx: int) -> tuple[torch.Tensor, torch.Tensor]:
     """``(centre, radius)`` of ``d net(x / s) / dx`` at ``x = 0``, shape ``(rows, nx)``.
 
     ``layers`` as :class:`PolicyModel` holds them (``1 / s`` folded into the first, within ``first_rad``).
     Each hidden unit's slope is enclosed over its pre-activation's interval at 0: ``1`` or the
-    negative slope where the interval has one sign, both (the interval ``[a, 1]``) where it contains 0,
-    so the enclosure holds whichever slope :func:`~nldpc.nn.policy.origin_tangent` took at a kink.
+    negative slope where the interval has one sign, both (the interval ``[a, 1]``) where it comes
+    within ``_TANGENT_SLACK`` of its magnitude of 0. Why the slack: the slope is a step function of the
+    pre-activation, so the float32 evaluation that runs (whose pre-activations are off by its
+    rounding) could pick the other slope of a unit that the exact ones put just beside its kink, and
+    the policy would differ by a linear map, not by a rounding error. With both slopes the enclosure
+    holds whichever one :func:`~nldpc.nn.policy.origin_tangent` takes, in any float format at least
+    as fine as float32 (the first layer's pre-activations at 0 are its biases, exact in any format).
     """
     if not isinstance(act, ReLU | LeakyReLU):
         raise UnsupportedModelError(f"policy.base_tangent: the verifier models it for ReLU and leaky-ReLU units, "
                                     f"not {type(act).__name__}")
     neg = act.a if isinstance(act, LeakyReLU) else 0.0
     z = _point(torch.zeros(1, nx))
-    Jc = Jr = None
+    Jc = Jr = amax = None
     last = len(layers) - 1
     for i, (W, b) in enumerate(layers):
         z = z.affine(W, b, b, W_rad=first_rad if i == 0 else None)
@@ -241,11 +251,16 @@ def origin_tangent_enclosure(layers: tuple[tuple[torch.Tensor, torch.Tensor], ..
             Jc, Jr = imatmul(W, torch.zeros_like(W), Jc, Jr)
         if i < last:
             lo, hi = (t[:, 0] for t in z.concretize())
+            if i > 0:  # (a float evaluation's pre-activations at 0 are off by its rounding, see above)
+                size = up(W.abs() @ amax + b.abs())
+                lo, hi = down(lo - _TANGENT_SLACK * size), up(hi + _TANGENT_SLACK * size)
             sl = torch.where(lo > 0, torch.ones_like(lo), torch.full_like(lo, neg))
             sh = torch.where(hi < 0, torch.full_like(hi, neg), torch.ones_like(hi))
             rl, rh = interval_mul(down(Jc - Jr), up(Jc + Jr), sl[:, None], sh[:, None])
             Jc, Jr = to_centre_radius(rl, rh)
             z = _activate(z, act)
+            alo, ahi = (t[:, 0] for t in z.concretize())
+            amax = torch.maximum(alo.abs(), ahi.abs())
     return Jc, Jr
 
 
