@@ -150,7 +150,8 @@ def test_statistical_alone_chooses_the_ball_by_sampling(tiny_run):
 
 def test_certify_cli_writes_both_certificates(tiny_run, capsys):
     code = main(["--threads", "1", "certify", str(tiny_run), "--m", "2000", "--delta", "1e-6", "--steps", "20",
-                 "--time-limit", "none", "--compare-time-limit", "none", "--max-cells", "200000", "--ball", "0.1"])
+                 "--time-limit", "none", "--compare-time-limit", "none", "--max-cells", "200000", "--ball", "0.1",
+                 "--rtol", "0.002"])
     assert code == 0
     out = capsys.readouterr().out
     assert "STATISTICAL" in out and "vol. fraction" in out
@@ -160,6 +161,7 @@ def test_certify_cli_writes_both_certificates(tiny_run, capsys):
         assert key in p
     assert p["m"] == 2000 and p["delta"] == 1e-6
     assert p["time_limit"] is None and p["compare_time_limit"] is None and p["max_cells"] == 200_000
+    assert p["rtol"] == 0.002 and cert["formal"]["learned"]["rtol"] == 0.002
     stat = cert["statistical"]
     assert stat["m"] == 2000 and stat["delta"] == 1e-6
     # The bounds of the written counts, by the formulas (scipy's beta quantile for Clopper-Pearson).
@@ -215,7 +217,7 @@ def test_certify_bad_input_gives_clear_errors(tiny_run, tmp_path, capsys):
     assert main(["certify", str(broken)]) == 2
     assert "model.safetensors" in capsys.readouterr().err
     for bad in (["--delta", "0"], ["--delta", "1"], ["--m", "0"], ["--time-limit", "0"], ["--time-limit", "never"],
-                ["--compare-time-limit", "-1"], ["--max-cells", "0"]):
+                ["--compare-time-limit", "-1"], ["--max-cells", "0"], ["--rtol", "0"], ["--rtol", "1"]):
         with pytest.raises(SystemExit) as exc:
             main(["certify", str(tiny_run), *bad])
         assert exc.value.code == 2

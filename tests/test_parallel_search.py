@@ -140,7 +140,7 @@ def test_process_pool_gives_the_serial_search_for_any_worker_count():
         assert r.backend == "process pool" and r.workers == k and r.worker_cpu > 0
         _same(r, serial)
     # Stopped by a cell limit: still the serial search's partial result (no timing in it).
-    kw = {**KW, "max_cells": 900}
+    kw = {**KW, "max_cells": serial.cells // 3}
     part = search_level(cl, V, LO, HI, **kw)
     assert part.status == "cell_limit"
     _same(sharded_search_level(cl, V, LO, HI, workers=2, wait_for_workers=True, **kw), part)

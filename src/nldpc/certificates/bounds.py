@@ -93,6 +93,10 @@ class LinBounds:
         """The entries ``z[index]`` (exact)."""
         return LinBounds(self.C[index], self.D[index])
 
+    def cols(self, index: torch.Tensor) -> LinBounds:
+        """The cells ``index`` (exact)."""
+        return LinBounds(self.C[:, :, index], self.D[:, :, index])
+
     def neg(self) -> LinBounds:
         """``-z`` (exact)."""
         return LinBounds(-self.C, self.D)
@@ -105,6 +109,11 @@ class LinBounds:
     def sub(self, other: LinBounds) -> LinBounds:
         """``z - w``."""
         return self.add(other.neg())
+
+    def scale(self, t: torch.Tensor) -> LinBounds:
+        """``t z`` for a factor ``t >= 0`` per cell, shape ``(M,)``."""
+        t = t.to(torch.float64)
+        return LinBounds._fresh(self.C * t, self.D * t, gamma(2) * self.mass * t)
 
     def widen(self, t: torch.Tensor) -> LinBounds:
         """Bounds moved outward by ``t >= 0`` (shape ``(k, M)`` or broadcastable)."""
@@ -209,8 +218,9 @@ def _gram(G: torch.Tensor, PG: torch.Tensor) -> torch.Tensor:
     return G.transpose(1, 2) @ PG
 
 
-def quad_diff_upper(P: torch.Tensor, xb: LinBounds, yb: LinBounds) -> torch.Tensor:
-    """Upper bound of ``y' P y - x' P x`` over each cell, shape ``(M,)``, with ``P`` symmetric.
+def quad_diff_upper(P: torch.Tensor, xb: LinBounds, yb: LinBounds, t: torch.Tensor | None = None) -> torch.Tensor:
+    """Upper bound of ``y' P y - t x' P x`` over each cell, shape ``(M,)``, with ``P`` symmetric and
+    ``t >= 0`` a factor per cell (shape ``(M,)``; ``None``: 1).
 
     Both quantities are affine in the cell variable ``s`` up to their deviations
     (``x = Gx s + hx + dx``, ``|dx| <= D_x``), so the difference is an exact quadratic form in
@@ -229,29 +239,36 @@ def quad_diff_upper(P: torch.Tensor, xb: LinBounds, yb: LinBounds) -> torch.Tens
 
     Gy, hy, dy = parts(yb)
     Gx, hx, dx = parts(xb)
+    # The x part's factor: one more rounding per product with t (a relative u, inside gamma(2n + 8)).
+    one = t is None
+    tt = torch.ones(Gx.shape[0], dtype=Gx.dtype) if one else t.to(Gx.dtype)
     # Products with the one matrix P as a single matrix product each (broadcast against a batch, torch
     # copies P per cell); matrix-vector products per cell as broadcast sums. Rounding bounds hold for
     # any summation order.
     PGy, PGx = _left(P, Gy), _left(P, Gx)
-    H = _gram(Gy, PGy) - _gram(Gx, PGx)
+    Hx = _gram(Gx, PGx)
+    H = _gram(Gy, PGy) - (Hx if one else tt[:, None, None] * Hx)
     H = 0.5 * (H + H.transpose(1, 2))
-    lin = 2.0 * ((hy[:, :, None] * PGy).sum(1) - (hx[:, :, None] * PGx).sum(1))
+    lx = (hx[:, :, None] * PGx).sum(1)
+    lin = 2.0 * ((hy[:, :, None] * PGy).sum(1) - (lx if one else tt[:, None] * lx))
     Phy, Phx = hy @ P, hx @ P
-    c0 = (Phy * hy).sum(1) - (Phx * hx).sum(1)
-    g = gamma(2 * n + 6)
+    cx = (Phx * hx).sum(1)
+    c0 = (Phy * hy).sum(1) - (cx if one else tt * cx)
+    g = gamma(2 * n + 6) if one else gamma(2 * n + 8)
     aGy, aGx, ahy, ahx = Gy.abs(), Gx.abs(), hy.abs(), hx.abs()
-    eH = g * (_gram(aGy, _left(Pa, aGy)) + _gram(aGx, _left(Pa, aGx)))
+    eH = g * (_gram(aGy, _left(Pa, aGy)) + tt[:, None, None] * _gram(aGx, _left(Pa, aGx)))
     lam_up = lambda_max_upper(H)  # proven, not the eigensolver's word
     lam_p = lam_up.clamp(min=0.0)
-    e_lin = g * 2.0 * (((ahy @ Pa)[:, :, None] * aGy).sum(1) + ((ahx @ Pa)[:, :, None] * aGx).sum(1)).sum(1)
-    e_c0 = g * (((ahy @ Pa) * ahy).sum(1) + ((ahx @ Pa) * ahx).sum(1))
+    e_lin = g * 2.0 * (((ahy @ Pa)[:, :, None] * aGy).sum(1)
+                       + tt[:, None] * ((ahx @ Pa)[:, :, None] * aGx).sum(1)).sum(1)
+    e_c0 = g * (((ahy @ Pa) * ahy).sum(1) + tt * ((ahx @ Pa) * ahx).sum(1))
 
     def dev(G, h, d):
         # |2 d' P (G s + h) + d' P d| over the box, for any deviation |d_i| <= d_i.
         z = _left(P, G).abs().sum(2) + (h @ P).abs()
         return 2.0 * (d * z).sum(1) + ((d @ Pa) * d).sum(1)
 
-    extra = dev(Gy, hy, dy) + dev(Gx, hx, dx) + n * torch.linalg.matrix_norm(eH) + e_lin + e_c0 + n * lam_p
+    extra = dev(Gy, hy, dy) + tt * dev(Gx, hx, dx) + n * torch.linalg.matrix_norm(eH) + e_lin + e_c0 + n * lam_p
     # q(s) = s' (H - lam_p I) s + lin' s + c0 is concave: below its tangent plane at any s0. The plane
     # at s0 = 0 gives c0 + sum |lin|; a few projected gradient steps move s0 towards the maximiser.
     Hm = H - lam_p[:, None, None] * torch.eye(n, dtype=H.dtype)

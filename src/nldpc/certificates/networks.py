@@ -435,19 +435,40 @@ class ICNNModel:
 
     def pair(self, xb: LinBounds, fb: LinBounds) -> tuple[LinBounds, LinBounds, torch.Tensor]:
         """``(V(x), V(F(x)), sup (V(F(x)) - V(x)))`` over each cell; the last of shape ``(M,)``."""
+        return self.pair_excess(xb, fb)[:3]
+
+    def pair_excess(self, xb: LinBounds, fb: LinBounds):
+        """:meth:`pair` and ``excess(ts, rows)``: for factors ``ts >= 0`` of shape ``(K, m)`` the bounds of
+        ``sup (V(F(x)) - t V(x))`` over the ``m`` cells ``rows`` (default all), ``(K, m)``."""
         lx, lf = self.learned(xb), self.learned(fb)
         qx, qf = self.quadratic(xb), self.quadratic(fb)
         vx, vf = lx.add(qx), lf.add(qf)
-        diff = vf.sub(vx)
         P, err = self.quadratic_matrix()
-        qd = quad_diff_upper(P, xb, fb)
-        if err is not None:  # x' P x is the float64 P within err entrywise: both forms move by <= |x|' err |x|
-            qd = up(qd + sum(((err @ m) * m).sum(0) for m in (_absmax(xb), _absmax(fb))) * (1 + gamma(2 * self.nx)))
-        split = up(lf.sub(lx).concretize()[1][0] + qd)
-        # The learned parts bounded apart: sup lf - inf lx with inf lx >= 0 (s_out >= 0). Tighter where
-        # lx's lower line dips below 0 (a kink in the cell) and lf is small, as next to the origin.
-        apart = up(up(lf.concretize()[1][0] - lx.concretize()[0][0].clamp(min=0.0)) + qd)
-        return vx, vf, torch.minimum(diff.concretize()[1][0], torch.minimum(split, apart))
+        ax, af = (None, None) if err is None else (_absmax(xb), _absmax(fb))
+
+        def bound(t, xb, fb, vx, vf, lx, lf, ax, af):
+            diff = vf.sub(vx if t is None else vx.scale(t))
+            qd = quad_diff_upper(P, xb, fb, t)
+            if err is not None:  # x' P x is the float64 P within err entrywise: both forms move by <= |x|' err |x|
+                ex, ey = ((err @ ax) * ax).sum(0), ((err @ af) * af).sum(0)
+                qd = (up(qd + (ex + ey) * (1 + gamma(2 * self.nx))) if t is None
+                      else up(qd + (ey + t * ex) * (1 + gamma(2 * self.nx + 2))))
+            split = up((lf.sub(lx if t is None else lx.scale(t))).concretize()[1][0] + qd)
+            # The learned parts bounded apart: sup lf - inf lx with inf lx >= 0 (s_out >= 0). Tighter where
+            # lx's lower line dips below 0 (a kink in the cell) and lf is small, as next to the origin.
+            lxlo = lx.concretize()[0][0].clamp(min=0.0)
+            apart = up(up(lf.concretize()[1][0] - (lxlo if t is None else down(t * lxlo))) + qd)
+            return torch.minimum(diff.concretize()[1][0], torch.minimum(split, apart))
+
+        def excess(ts, rows=None):
+            parts = (xb, fb, vx, vf, lx, lf)
+            absm = (ax, af)
+            if rows is not None:
+                parts = tuple(b.cols(rows) for b in parts)
+                absm = tuple(None if a is None else a[:, rows] for a in absm)
+            return torch.stack([bound(t, *parts, *absm) for t in ts])
+
+        return vx, vf, bound(None, xb, fb, vx, vf, lx, lf, ax, af), excess
 
     def quadratic_matrix(self) -> tuple[torch.Tensor, torch.Tensor | None]:
         """``P = eps I + R'R`` formed in float64 and an entrywise bound of its rounding (``None``: exact)."""
@@ -517,9 +538,21 @@ class QuadraticModel:
 
     def pair(self, xb: LinBounds, fb: LinBounds) -> tuple[LinBounds, LinBounds, torch.Tensor]:
         """``(V(x), V(F(x)), sup (V(F(x)) - V(x)))`` over each cell; the last of shape ``(M,)``."""
+        return self.pair_excess(xb, fb)[:3]
+
+    def pair_excess(self, xb: LinBounds, fb: LinBounds):
+        """:meth:`pair` and ``excess(t, rows)`` (see :meth:`ICNNModel.pair_excess`)."""
         vx, vf = self.bounds(xb), self.bounds(fb)
-        diff = vf.sub(vx)
-        return vx, vf, torch.minimum(diff.concretize()[1][0], quad_diff_upper(self.P, xb, fb))
+
+        def bound(t, xb, fb, vx, vf):
+            diff = vf.sub(vx if t is None else vx.scale(t))
+            return torch.minimum(diff.concretize()[1][0], quad_diff_upper(self.P, xb, fb, t))
+
+        def excess(ts, rows=None):
+            parts = (xb, fb, vx, vf) if rows is None else tuple(b.cols(rows) for b in (xb, fb, vx, vf))
+            return torch.stack([bound(t, *parts) for t in ts])
+
+        return vx, vf, bound(None, xb, fb, vx, vf), excess
 
 
 def lyapunov_model(V: torch.nn.Module) -> ICNNModel | QuadraticModel:

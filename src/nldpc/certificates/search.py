@@ -9,6 +9,12 @@ raises no objection to any level ``c < key``. With ``V_lo <= V`` on ``C`` (sound
   the final partition that meets ``{V <= c}`` is either such a cell or proven decreasing;
 * otherwise the key is ``inf`` if ``V(F(x)) - V(x) < -margin`` and the input bounds hold
   on all of ``C``, else ``V_lo``: no point of ``C`` with ``V(x) <= c < V_lo`` exists;
+* or, for a cell outside ``B_r`` whose inputs hold, a *level key* (the S-procedure,
+  :func:`_level_bounds`): with ``V(F(x)) - (1 + lam) V(x) <= S_M`` on all of ``C`` and ``lam > 0``,
+  the states of ``C`` with ``V(x) <= c`` decrease for every ``c < (-margin - S_M) / lam``, whatever
+  the part of ``C`` above the level does. It settles the cells across ``{V = c}`` next to the states
+  where the decrease vanishes, which input bisection alone refines to a width proportional to the
+  distance to the refuted level (a tangency): the search closes that last gap far sooner;
 * a cell touching the boundary of ``R`` has key at most ``V_lo`` (then ``V > c`` on
   ``dR``, which for convex ``V`` gives ``{V <= c}`` inside ``R``).
 
@@ -115,6 +121,11 @@ def bound_cells(cl, V, lo: torch.Tensor, hi: torch.Tensor, *, points: bool = Fal
     return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
 
+#: The S-procedure's multipliers tried on a cell across a level set, relative to the cell's own guess
+#: (:func:`_level_bounds`): powers of two, so that ``1 + lam`` and ``c lam`` are exact.
+LEVEL_STEPS = (0.25, 1.0, 4.0)
+
+
 def _bound_chunk(cl, V, lo: torch.Tensor, hi: torch.Tensor, points: bool, margin: float | None = None
                  ) -> dict[str, torch.Tensor]:
     if points:
@@ -129,42 +140,90 @@ def _bound_chunk(cl, V, lo: torch.Tensor, hi: torch.Tensor, points: bool, margin
         dlo, dhi = vf.sub(vx).concretize()
         dlo, dhi = dlo[0], dhi[0]
     else:
-        vx, vf, dhi = V.pair(xb, fx)
+        vx, vf, dhi, excess = V.pair_excess(xb, fx)
         dlo = torch.full_like(dhi, -INF)
     vlo, vhi = vx.concretize()
     vlo = V.lower(xb, vx) if not points else vlo[0]
     vflo, vfhi = vf.concretize()
     vfhi = vfhi[0]
     vertices = getattr(cl, "vertex_steps", None)  # linear closed loops only
+    at_v = None
     if not points and vertices is not None and getattr(V, "convex", False):
-        dhi, vfhi = _at_vertices(vertices, V, xb, u, dhi, vfhi, margin)
+        dhi, vfhi, at_v = _at_vertices(vertices, V, xb, u, dhi, vfhi, margin)
     ulo, uhi = u.concretize()
-    return {"V_lo": vlo, "V_hi": vhi[0], "dV_lo": dlo, "dV_hi": dhi, "VF_lo": vflo[0], "VF_hi": vfhi,
-            "u_lo": ulo.T, "u_hi": uhi.T}
+    out = {"V_lo": vlo, "V_hi": vhi[0], "dV_lo": dlo, "dV_hi": dhi, "VF_lo": vflo[0], "VF_hi": vfhi,
+           "u_lo": ulo.T, "u_hi": uhi.T}
+    if not points:
+        out["S_M"], out["S_lam"] = _level_bounds(dhi, vlo, out["V_hi"], margin, excess, at_v)
+    return out
+
+
+def _level_bounds(dhi: torch.Tensor, vlo: torch.Tensor, vhi: torch.Tensor, margin: float | None, excess, at_v
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(S_M, S_lam)``, shape ``(M, K)`` each: ``V(F(x)) - (1 + S_lam) V(x) <= S_M`` on each whole cell
+    (``S_M = +inf`` on the cells that decrease already).
+
+    The S-procedure for a cell across a level set: on its part of ``{V <= c}``,
+    ``V(F(x)) - V(x) <= S_M + lam V(x) <= S_M + lam c``, so that part decreases for every
+    ``c < (-margin - S_M) / lam`` although the part above the level may not: the cells that stall a
+    search next to a tangency, where the level set meets the states whose decrease vanishes. Any
+    ``lam >= 0`` is sound. The guess ``lam0 = 2 sup dV / (sup V - inf V)`` lets the cell's highest
+    states (where ``V(F(x)) - V(x)`` is largest) pay for up to half its range of ``V``; ``lam0``
+    rounded to a power of two times :data:`LEVEL_STEPS` are tried, the search keeps the best
+    (:meth:`_Search.keys`). ``at_v``: ``(pick, nv, excess)`` of the bound at the input's vertices
+    (:func:`_at_vertices`), used instead where it was computed (tighter: convex in the input).
+    """
+    m, K = dhi.numel(), len(LEVEL_STEPS)
+    S, L = torch.full((m, K), INF, dtype=F64), torch.ones((m, K), dtype=F64)
+    rows = torch.nonzero(dhi >= -(margin or 0.0))[:, 0]
+    if rows.numel() == 0:
+        return S, L
+    guess = torch.nan_to_num(2.0 * dhi[rows] / (vhi[rows] - vlo[rows]), nan=1.0, posinf=4.0)
+    lam0 = torch.exp2(torch.round(torch.log2(guess.clamp(2.0**-12, 4.0))))
+    lams = lam0[None, :] * torch.tensor(LEVEL_STEPS, dtype=F64)[:, None]  # (K, r), powers of two
+    ts = 1.0 + lams  # exact
+    if at_v is None:
+        bound = excess(ts, rows)
+    else:
+        pick, nv, vexcess = at_v
+        pos = torch.full((m,), -1, dtype=torch.long)
+        pos[pick] = torch.arange(pick.numel())
+        inv = pos[rows] >= 0
+        bound = torch.full((K, rows.numel()), INF, dtype=F64)
+        if not bool(inv.all()):
+            bound[:, ~inv] = excess(ts[:, ~inv], rows[~inv])
+        if bool(inv.any()):
+            p = pos[rows[inv]]
+            idx = (p[None, :] + pick.numel() * torch.arange(nv)[:, None]).flatten()
+            bound[:, inv] = vexcess(ts[:, inv].repeat(1, nv), idx).reshape(K, nv, p.numel()).max(1).values
+    S[rows], L[rows] = bound.T, lams.T
+    return S, L
 
 
 def _at_vertices(vertices, V, xb: LinBounds, u: LinBounds, dhi: torch.Tensor, vfhi: torch.Tensor,
-                 margin: float | None) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(dhi, vfhi)`` tightened by the bounds at the vertices of ``u``'s bounds, on the cells the
-    first bound leaves open (``dhi >= -margin``; all of them for ``margin=None``)."""
-    pick = None if margin is None else torch.nonzero(dhi >= -margin)[:, 0]
-    if pick is not None:
-        if pick.numel() == 0:
-            return dhi, vfhi
-        xb, u = LinBounds(xb.C[:, :, pick], xb.D[:, :, pick]), LinBounds(u.C[:, :, pick], u.D[:, :, pick])
+                 margin: float | None):
+    """``(dhi, vfhi, at_v)`` tightened by the bounds at the vertices of ``u``'s bounds, on the cells the
+    first bound leaves open (``dhi >= -margin``; all of them for ``margin=None``); ``at_v`` is
+    ``(pick, nv, excess)`` for :func:`_level_bounds` (``None`` where nothing was computed)."""
+    pick = torch.arange(dhi.numel()) if margin is None else torch.nonzero(dhi >= -margin)[:, 0]
+    if pick.numel() == 0:
+        return dhi, vfhi, None
+    whole = margin is None
+    if not whole:
+        xb, u = xb.cols(pick), u.cols(pick)
     fv = vertices(xb, u)
     if fv is None:
-        return dhi, vfhi
+        return dhi, vfhi, None
     # V(F(x)) is convex in u: its maximum over u's bounds lies at one of their vertices (see .vertex).
     nv = fv.M // xb.M
-    _, vfv, dv = V.pair(repeat_cells(xb, nv), fv)
+    _, vfv, dv, excess = V.pair_excess(repeat_cells(xb, nv), fv)
     vd = dv.reshape(nv, xb.M).max(0).values
     vh = vfv.concretize()[1][0].reshape(nv, xb.M).max(0).values
-    if pick is None:
-        return torch.minimum(dhi, vd), torch.minimum(vfhi, vh)
+    if whole:
+        return torch.minimum(dhi, vd), torch.minimum(vfhi, vh), (pick, nv, excess)
     dhi, vfhi = dhi.clone(), vfhi.clone()
     dhi[pick], vfhi[pick] = torch.minimum(dhi[pick], vd), torch.minimum(vfhi[pick], vh)
-    return dhi, vfhi
+    return dhi, vfhi, (pick, nv, excess)
 
 
 class _Search:
@@ -190,6 +249,8 @@ class _Search:
         self.worker_cpu = 0.0  # CPU seconds the farm's workers spent on this search
         self.settled_V: list[torch.Tensor] = []  # V_lo and sup dV of the cells settled as decreasing
         self.settled_dV: list[torch.Tensor] = []
+        self.level_keys = True  # the S-procedure key of a cell across a level set (_level_bound)
+        self.level_cells: list[tuple[torch.Tensor, ...]] = []  # (V_lo, V_hi, M, lam) of those cells
 
     def evaluate(self, lo: torch.Tensor, hi: torch.Tensor, *, points: bool = False) -> dict[str, torch.Tensor]:
         """Sound bounds on the cells ``lo <= x <= hi`` (or at the points ``lo`` when ``points``):
@@ -224,6 +285,21 @@ class _Search:
         boundary = ((lo <= self.lo) | (hi >= self.hi)).any(1)
         if not self.faces:
             boundary = torch.zeros_like(boundary)
+        if self.level_keys and "S_M" in ev:
+            # A cell across {V = c}: the decrease on its part of {V <= c} (_level_bound). Only outside
+            # the exempt box and off the faces, so that a parent's key passed on as its children's
+            # floor stays a lower bound of V wherever V_lo itself is read (the ball's cells, the faces).
+            lam = ev["S_lam"]  # powers of two: num / lam is exact
+            num = down(-self.margin - ev["S_M"])
+            lkeys = torch.where(num > 0, down(num / lam), torch.full_like(num, -INF))
+            lkey, best = lkeys.max(1)
+            lam = lam.gather(1, best[:, None])[:, 0]
+            outside = ((lo >= r) | (hi <= -r)).any(1)
+            use = ~ok & inputs_ok & outside & ~boundary & (lkey > ev["V_lo"])
+            if bool(use.any()):
+                key = torch.where(use, lkey, key)
+                sm = ev["S_M"].gather(1, best[:, None])[:, 0]
+                self.level_cells.append((ev["V_lo"][use], ev["V_hi"][use], sm[use], lam[use], lkey[use]))
         key = torch.where(boundary, torch.minimum(key, ev["V_lo"]), key)
         settled = ok & ~boundary & ~inner
         if bool(settled.any()):
@@ -593,6 +669,14 @@ def _finish(S: _Search, fr: _Frontier, status: str, *, t0: float, check_inner: b
         meet = sv < c_lo
         if bool(meet.any()):
             worst = float(sd[meet].max())
+    if S.level_cells:  # on a cell's part of {V <= c}: dV <= M + lam min(c, sup V)
+        # Only the cells whose key is still at least the bound: one with a lower key was split since,
+        # and its children (settled, or keyed at least the bound) cover it.
+        lv, lh, lm, ll, lk = (torch.cat(p) for p in zip(*S.level_cells, strict=True))
+        meet = (lv < c_lo) & (lk >= c_lo)
+        if bool(meet.any()):
+            cap = torch.minimum(lh, torch.full_like(lh, c_lo))
+            worst = max(worst, float(up(lm + up(ll * cap))[meet].max()))
     return SearchResult(bound=c_lo, refuted=c_hi, inner_level=inner_level, worst_decrease=worst,
                         status=status, counterexamples=tuple(cexs[:10]), open_boxes=boxes, cells=S.cells,
                         seconds=time.perf_counter() - t0, backend=backend, workers=workers, worker_cpu=S.worker_cpu)

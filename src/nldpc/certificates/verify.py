@@ -126,7 +126,9 @@ class RegionCertificate:
         states it reports are re-checked with rigorous enclosures before they bound the search.
     proven_decrease : float
         ``gamma > 0`` with ``V(F(x)) - V(x) <= -gamma`` proven on all of ``Omega`` outside the ball
-        (the worst bound over the cells settled as decreasing; at least ``margin``).
+        (the worst bound over the cells settled as decreasing, and over the cells across the level
+        whose part of ``Omega`` the S-procedure settled; at least ``margin``). Next to a tangency,
+        where the level is decided, it is close to ``margin``.
     backend, workers : str, int
         How the branch and bound ran (``"serial"``, ``"process pool"``, ``"ray"``; see ``workers``
         and ``ray`` of :func:`verify_region`) and on how many processes (this one included).
@@ -215,6 +217,7 @@ def region_statement(c: RegionCertificate) -> str:
                 f"{len(c.open_boxes)} open boxes reported.")
     gam = c.proven_decrease
     steps = f" after at most {math.ceil(c.level / gam):.3g} steps" if gam > 0 else " in finitely many steps"
+    dec = f"<= -{_fmt(gam)} < 0" if gam > 0 else "< 0"  # gamma = margin = 0: each cell's bound is strict
     head = "VERIFIED"
     if c.is_lower_bound:
         why = "the time limit" if c.status == "time_limit" else "the cell limit"
@@ -222,7 +225,7 @@ def region_statement(c: RegionCertificate) -> str:
                 f"higher than c = {_fmt(c.level)})")
     s = (f"{head} by sound bound propagation (float64, outward rounding; not sampled) for V = {c.lyapunov}: "
          f"with Omega = {{x : V(x) <= {_fmt(c.level)}}}, (a) Omega lies inside the state box {box}; "
-         f"(b) the input constraints hold on Omega ({c.inputs}); (c) V(F(x)) - V(x) <= -{_fmt(gam)} < 0 for every x "
+         f"(b) the input constraints hold on Omega ({c.inputs}); (c) V(F(x)) - V(x) {dec} for every x "
          f"in Omega with |x|_inf >= r = {_fmt(c.ball)} (r: {c.ball_source.split(' (')[0]}); "
          f"(d) V(F(x)) <= {_fmt(c.ball_image_level)} <= c for every x in Omega with "
          f"|x|_inf <= {_fmt(c.ball)}. Hence every closed-loop trajectory that starts in Omega stays in Omega, "

@@ -74,6 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "default: the run config's certify.time_limit (90)")
     parser.add_argument("--compare-time-limit", type=_seconds, default=30.0,
                         help="seconds per quadratic V, or 'none'")
+    parser.add_argument("--rtol", type=_unit_interval, default=1e-3,
+                        help="stop each search once the proven level is within this relative distance of a "
+                             "refuted one (status 'converged'; default 1e-3)")
     parser.add_argument("--max-cells", type=positive_int, default=20_000_000,
                         help="cells each verifier search may bound (a limit independent of the machine's speed)")
     parser.add_argument("--no-compare", action="store_true", help="skip the quadratic comparison")
@@ -120,8 +123,9 @@ def run(args: argparse.Namespace) -> int:
         report = certify_run(
             run, m=args.m, delta=args.delta, steps=args.steps, distribution=args.distribution,
             seed=args.seed, ball=args.ball, margin=args.margin, time_limit=limit,
-            compare_time_limit=args.compare_time_limit, max_cells=args.max_cells, statistical=not args.no_statistical,
-            formal=not args.no_formal, compare=not args.no_compare, device=args.device,
+            compare_time_limit=args.compare_time_limit, max_cells=args.max_cells, rtol=args.rtol,
+            statistical=not args.no_statistical, formal=not args.no_formal, compare=not args.no_compare,
+            device=args.device,
             falsify=args.falsify, workers=args.workers, ray=args.ray, target_level=args.level,
             target_box=args.box, basin=args.basin, basin_raster=args.basin_raster,
             progress=None if args.quiet else (lambda s: print(s, file=sys.stderr)),
