@@ -299,3 +299,13 @@ def test_vertex_bound_on_a_tiny_run(tmp_path):
                                   "--cells", "32", "--width", "0.5", "--ball", "0.2")
     assert "### Cells" in text and "### Search (3 s each)" in text
     assert "| interval |" in text and "| vertex |" in text and "quadratic (LQR / DARE)" in text
+
+
+def test_level_keys_on_a_tiny_run(tmp_path):
+    text = _on_tiny_quadratic_run(tmp_path, "level_keys.py", "--lyapunov", "dare", "--time-limit", "2",
+                                  "--rtol", "1e-3")
+    rows = [line for line in text.splitlines() if line.startswith("| di_lqr")]
+    assert len(rows) == 2 and all("| converged |" in r for r in rows)
+    on, off = (int(r.split("|")[8]) for r in rows)
+    assert on < off  # the keys settle the cells across the level set that bisection refines
+    assert text.count("quadratic (LQR / DARE)") == 2

@@ -249,8 +249,8 @@ class _Search:
         self.worker_cpu = 0.0  # CPU seconds the farm's workers spent on this search
         self.settled_V: list[torch.Tensor] = []  # V_lo and sup dV of the cells settled as decreasing
         self.settled_dV: list[torch.Tensor] = []
-        self.level_keys = True  # the S-procedure key of a cell across a level set (_level_bound)
-        self.level_cells: list[tuple[torch.Tensor, ...]] = []  # (V_lo, V_hi, M, lam) of those cells
+        self.level_keys = True  # the S-procedure key of a cell across a level set (_level_bounds)
+        self.level_cells: list[tuple[torch.Tensor, ...]] = []  # (V_lo, V_hi, S_M, lam, key) of those cells
 
     def evaluate(self, lo: torch.Tensor, hi: torch.Tensor, *, points: bool = False) -> dict[str, torch.Tensor]:
         """Sound bounds on the cells ``lo <= x <= hi`` (or at the points ``lo`` when ``points``):
