@@ -14,12 +14,11 @@ import numpy as np
 import pytest
 import torch
 
-import nldpc
 from nldpc.certificates import search as search_mod
 from nldpc.certificates.bounds import LinBounds, quad_diff_upper
-from nldpc.certificates.networks import QuadraticModel, closed_loop_model, lyapunov_model
+from nldpc.certificates.networks import QuadraticModel, closed_loop_model
 from nldpc.certificates.search import bound_cells, search_level
-from test_verifier_soundness import DI_A, DI_B, _cells, linear_policy, lqr, problem
+from test_verifier_soundness import DI_A, DI_B, _cells, linear_policy, lqr, problem, residual_loop
 
 F64 = torch.float64
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -67,16 +66,7 @@ def test_quadratic_difference_with_a_factor_contains_sampled_values(t):
 def test_cell_excess_bounds_contain_sampled_values(kind):
     """``S_M`` of :func:`bound_cells` (at the input's vertices for this linear loop) bounds the sampled
     ``V(F(x)) - (1 + S_lam) V(x)`` on each cell, for every multiplier tried."""
-    K, P = lqr()
-    pol = linear_policy(DI_A, DI_B, K, saturation="clamp", layers=2, width=8, residual=1.0).double()
-    plant = nldpc.LinearPlant(DI_A, DI_B).double()
-    cl = closed_loop_model(plant, pol)
-    torch.manual_seed(7)
-    if kind == "quadratic":
-        V = nldpc.QuadraticLyapunov(2, P=P).double()
-    else:
-        V = nldpc.ICNNLyapunov(2, layers=2, width=8, offset="tangent", eps=0.05).double().eval()
-    m = lyapunov_model(V)
+    plant, pol, cl, V, m = residual_loop(kind)
     c, r, pts = _cells(seed=8)
     for margin in (None, 0.0):
         ev = bound_cells(cl, m, c - r, c + r, margin=margin)
@@ -106,15 +96,22 @@ def test_cell_excess_bounds_contain_sampled_values(kind):
                        torch.ones(c.shape[0], dtype=torch.bool))
 
 
-def _search_state(margin):
+def _saturated_lqr():
+    """The double integrator under ``clamp(K x)`` with the LQR's own ``P``, box ``|x_i| <= 10``:
+    ``(prob, pol, cl, Vm, P, lo, hi)``."""
     K, P = lqr()
     prob = problem(DI_A, DI_B, xbox=10.0)
     pol = linear_policy(DI_A, DI_B, K)
     cl = closed_loop_model(prob.plant, pol)
-    Vm = QuadraticModel.from_matrix(torch.as_tensor(P, dtype=F64))
+    P = torch.as_tensor(P, dtype=F64)
     lo, hi = torch.full((2,), -10.0, dtype=F64), torch.full((2,), 10.0, dtype=F64)
+    return prob, pol, cl, QuadraticModel.from_matrix(P), P, lo, hi
+
+
+def _search_state(margin):
+    prob, pol, cl, Vm, P, lo, hi = _saturated_lqr()
     S = search_mod._Search(cl, Vm, lo, hi, exempt=0.1, margin=margin, input_box=None, state_box=(lo, hi))
-    return S, prob, copy.deepcopy(pol).double(), torch.as_tensor(P, dtype=F64)
+    return S, prob, copy.deepcopy(pol).double(), P
 
 
 @pytest.mark.parametrize("margin", [0.0, 1e-3])
@@ -148,12 +145,7 @@ def test_level_keys_converge_with_fewer_cells_to_the_same_level(monkeypatch):
     """The saturated LQR loop of the double integrator with its own ``P``: the level is set where
     ``{V = c}`` meets the states whose decrease vanishes. With the level keys the search converges
     to the same level with fewer cells; the claimed decrease holds on samples of the set."""
-    K, P = lqr()
-    prob = problem(DI_A, DI_B, xbox=10.0)
-    pol = linear_policy(DI_A, DI_B, K)
-    cl = closed_loop_model(prob.plant, pol)
-    Vm = QuadraticModel.from_matrix(torch.as_tensor(P, dtype=F64))
-    lo, hi = torch.full((2,), -10.0, dtype=F64), torch.full((2,), 10.0, dtype=F64)
+    prob, pol, cl, Vm, Pt, lo, hi = _saturated_lqr()
     kw = dict(exempt=0.1, margin=0.0, state_box=(lo, hi), time_limit=None, rtol=1e-4, probes=256)
     on = search_level(cl, Vm, lo, hi, **kw)
     orig = search_mod._Search.__init__
@@ -170,7 +162,6 @@ def test_level_keys_converge_with_fewer_cells_to_the_same_level(monkeypatch):
     assert any(c.kind == "decrease" for c in on.counterexamples)
     g = torch.Generator().manual_seed(2)
     x = (torch.rand(200_000, 2, generator=g, dtype=F64) * 2 - 1) * 10
-    Pt = torch.as_tensor(P, dtype=F64)
     v = torch.einsum("mi,ij,mj->m", x, Pt, x)
     keep = (v <= on.bound) & (x.abs().amax(1) > 0.1)
     x, v = x[keep], v[keep]

@@ -329,8 +329,9 @@ def test_ball_closure_reports_why_it_cannot_close():
     np.testing.assert_allclose(M, DI_A + DI_B @ np.asarray(K), atol=1e-6)
 
 
-@pytest.mark.parametrize("kind", ["quadratic", "icnn"])
-def test_decrease_bounds_contain_sampled_differences(kind):
+def residual_loop(kind: str):
+    """The double integrator under a saturated LQR law plus a network, float64, with a quadratic (the
+    LQR's ``P``) or a random ICNN ``V``: ``(plant, policy, closed-loop model, V, V's model)``."""
     K, P = lqr()
     pol = linear_policy(DI_A, DI_B, K, saturation="clamp", layers=2, width=8, residual=1.0).double()
     plant = nldpc.LinearPlant(DI_A, DI_B).double()
@@ -340,7 +341,12 @@ def test_decrease_bounds_contain_sampled_differences(kind):
         V = nldpc.QuadraticLyapunov(2, P=P).double()
     else:
         V = nldpc.ICNNLyapunov(2, layers=2, width=8, offset="tangent", eps=0.05).double().eval()
-    m = lyapunov_model(V)
+    return plant, pol, cl, V, lyapunov_model(V)
+
+
+@pytest.mark.parametrize("kind", ["quadratic", "icnn"])
+def test_decrease_bounds_contain_sampled_differences(kind):
+    plant, pol, cl, V, m = residual_loop(kind)
     c, r, pts = _cells(seed=8)
     xb = LinBounds.cells(c, r)
     _, _, fb = cl.step(xb)
