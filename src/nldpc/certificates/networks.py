@@ -15,6 +15,7 @@ kernels read; whatever a description refuses is refused here with :class:`Unsupp
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -437,7 +438,7 @@ class ICNNModel:
         """``(V(x), V(F(x)), sup (V(F(x)) - V(x)))`` over each cell; the last of shape ``(M,)``."""
         return self.pair_excess(xb, fb)[:3]
 
-    def pair_excess(self, xb: LinBounds, fb: LinBounds):
+    def pair_excess(self, xb: LinBounds, fb: LinBounds) -> tuple[LinBounds, LinBounds, torch.Tensor, Callable]:
         """:meth:`pair` and ``excess(ts, rows)``: for factors ``ts >= 0`` of shape ``(K, m)`` the bounds of
         ``sup (V(F(x)) - t V(x))`` over the ``m`` cells ``rows`` (default all), ``(K, m)``."""
         lx, lf = self.learned(xb), self.learned(fb)
@@ -540,7 +541,7 @@ class QuadraticModel:
         """``(V(x), V(F(x)), sup (V(F(x)) - V(x)))`` over each cell; the last of shape ``(M,)``."""
         return self.pair_excess(xb, fb)[:3]
 
-    def pair_excess(self, xb: LinBounds, fb: LinBounds):
+    def pair_excess(self, xb: LinBounds, fb: LinBounds) -> tuple[LinBounds, LinBounds, torch.Tensor, Callable]:
         """:meth:`pair` and ``excess(t, rows)`` (see :meth:`ICNNModel.pair_excess`)."""
         vx, vf = self.bounds(xb), self.bounds(fb)
 
