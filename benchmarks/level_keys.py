@@ -43,19 +43,9 @@ F64 = torch.float64
 
 
 def _search(cl, Vm, lo, hi, *, keys: bool, **kw):
-    orig = search_mod._Search.__init__
-
-    def init(self, *a, **k):
-        orig(self, *a, **k)
-        self.level_keys = keys
-
-    search_mod._Search.__init__ = init
-    try:
-        t0 = time.perf_counter()
-        res = search_mod.search_level(cl, Vm, lo, hi, **kw)
-        return res, time.perf_counter() - t0
-    finally:
-        search_mod._Search.__init__ = orig
+    t0 = time.perf_counter()
+    res = search_mod.search_level(cl, Vm, lo, hi, level_keys=keys, **kw)
+    return res, time.perf_counter() - t0
 
 
 def _row(case, name, keys, res, wall):

@@ -141,21 +141,14 @@ def test_a_level_key_is_a_level_below_which_the_cell_decreases(margin):
     assert len(S.level_cells) == 1 and S.level_cells[0][0].numel() == int(lifted.sum())
 
 
-def test_level_keys_converge_with_fewer_cells_to_the_same_level(monkeypatch):
+def test_level_keys_converge_with_fewer_cells_to_the_same_level():
     """The saturated LQR loop of the double integrator with its own ``P``: the level is set where
     ``{V = c}`` meets the states whose decrease vanishes. With the level keys the search converges
     to the same level with fewer cells; the claimed decrease holds on samples of the set."""
     prob, pol, cl, Vm, Pt, lo, hi = _saturated_lqr()
     kw = dict(exempt=0.1, margin=0.0, state_box=(lo, hi), time_limit=None, rtol=1e-4, probes=256)
     on = search_level(cl, Vm, lo, hi, **kw)
-    orig = search_mod._Search.__init__
-
-    def off_init(self, *a, **k):
-        orig(self, *a, **k)
-        self.level_keys = False
-
-    monkeypatch.setattr(search_mod._Search, "__init__", off_init)
-    off = search_level(cl, Vm, lo, hi, **kw)
+    off = search_level(cl, Vm, lo, hi, level_keys=False, **kw)
     assert on.status == off.status == "converged"
     assert on.cells < 0.8 * off.cells
     assert on.bound == pytest.approx(off.bound, rel=2e-4)

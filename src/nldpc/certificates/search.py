@@ -228,7 +228,7 @@ def _at_vertices(vertices, V, xb: LinBounds, u: LinBounds, dhi: torch.Tensor, vf
 
 class _Search:
     def __init__(self, cl, V, lo, hi, *, exempt, margin, input_box, state_box, split_rule: str = "smear",
-                 faces: bool = True):
+                 faces: bool = True, level_keys: bool = True):
         if split_rule not in SPLIT_RULES:
             raise ValueError(f"split: expected one of {SPLIT_RULES}, got {split_rule!r}")
         self.split_rule = split_rule
@@ -249,7 +249,7 @@ class _Search:
         self.worker_cpu = 0.0  # CPU seconds the farm's workers spent on this search
         self.settled_V: list[torch.Tensor] = []  # V_lo and sup dV of the cells settled as decreasing
         self.settled_dV: list[torch.Tensor] = []
-        self.level_keys = True  # the S-procedure key of a cell across a level set (_level_bounds)
+        self.level_keys = level_keys  # the S-procedure key of a cell across a level set (_level_bounds)
         self.level_cells: list[tuple[torch.Tensor, ...]] = []  # (V_lo, V_hi, S_M, lam, key) of those cells
 
     def evaluate(self, lo: torch.Tensor, hi: torch.Tensor, *, points: bool = False) -> dict[str, torch.Tensor]:
@@ -551,7 +551,8 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
                  target: float | None = None, rtol: float = 1e-3, time_limit: float | None = 60.0,
                  max_cells: int = 20_000_000, batch: int = 4096, probes: int = 4096, seed: int = 0,
                  check_inner: bool = True, inner_time: float | None = None, progress=None,
-                 candidates: torch.Tensor | None = None, split: str = "smear", faces: bool = True) -> SearchResult:
+                 candidates: torch.Tensor | None = None, split: str = "smear", faces: bool = True,
+                 level_keys: bool = True) -> SearchResult:
     """Branch and bound for the largest level (or for ``target``); see the module docstring.
 
     Parameters
@@ -596,6 +597,10 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
         sublevel set must lie inside ``R``). ``False``: the faces cap nothing, so that with a
         ``target`` above ``max V`` on ``R`` the search proves the decrease on **every** cell of ``R``
         outside the exempt box (the ball closure with ``V`` itself, :mod:`~nldpc.certificates.local`).
+    level_keys : bool
+        ``True`` (default): the S-procedure's level keys on cells across a level set (module
+        docstring); ``False``: every cell not proven as a whole is keyed by its ``V_lo`` (for
+        comparison, ``benchmarks/level_keys.py``). Either is sound.
 
     The search on several processes: :func:`~nldpc.certificates.parallel_search.sharded_search_level`.
     """
@@ -603,13 +608,13 @@ def search_level(cl, V, lo, hi, *, exempt: float, margin: float, input_box=None,
                                          state_box=state_box, target=target, rtol=rtol, time_limit=time_limit,
                                          max_cells=max_cells, batch=batch, probes=probes, seed=seed,
                                          check_inner=check_inner, inner_time=inner_time, candidates=candidates,
-                                         split=split, faces=faces)
+                                         split=split, faces=faces, level_keys=level_keys)
     status = _refine(S, fr, t0=t0, progress=progress, **opts)
     return _finish(S, fr, status, t0=t0, inner_time=inner_time, **opts)
 
 
 def _start(cl, V, lo, hi, *, exempt, margin, input_box, state_box, target, rtol, time_limit, max_cells, batch, probes,
-           seed, check_inner, inner_time, candidates, split="smear", farm=None, faces=True
+           seed, check_inner, inner_time, candidates, split="smear", farm=None, faces=True, level_keys=True
            ) -> tuple[_Search, _Frontier, float, dict, float]:
     """The search's first steps (probes, candidates, the root cell): ``(S, fr, t0, opts, inner_time)``;
     ``farm``: where ``S`` bounds its large batches (``None``: here)."""
@@ -620,7 +625,7 @@ def _start(cl, V, lo, hi, *, exempt, margin, input_box, state_box, target, rtol,
     t0 = time.perf_counter()
     lo, hi = lo.to(F64), hi.to(F64)
     S = _Search(cl, V, lo, hi, exempt=exempt, margin=margin, input_box=input_box, state_box=state_box,
-                split_rule=split, faces=faces)
+                split_rule=split, faces=faces, level_keys=level_keys)
     S.farm = farm
     n = lo.numel()
     cexs: list[Counterexample] = []
