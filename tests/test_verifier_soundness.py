@@ -174,6 +174,19 @@ def test_stable_linear_system_level_is_the_analytic_box_limit():
     assert cert.volume_fraction == pytest.approx(math.pi * cert.level / math.sqrt(np.linalg.det(P)) / 36, rel=1e-9)
 
 
+def test_statement_with_no_uniform_decrease_says_strict_decrease():
+    """gamma = margin = 0 (every cell's bound strict, no uniform margin): "< 0", not "<= -0 < 0"."""
+    import dataclasses
+
+    prob = problem([[1.2]], [[1.0]], xbox=10.0)
+    pol = linear_policy([[1.2]], [[1.0]], [[-1.0]], residual=0.0)
+    cert = verify_region(prob, pol, np.eye(1), margin=0.0, time_limit=None, rtol=1e-3, volume_samples=0)
+    assert cert.verified
+    text = dataclasses.replace(cert, proven_decrease=0.0).statement()
+    assert "(c) V(F(x)) - V(x) < 0 for every x" in text and "<= -0 < 0" not in text
+    assert "in finitely many steps" in text
+
+
 def test_one_dimensional_saturated_loop_level_is_analytic():
     """x+ = 1.2 x + clamp(-x): V = x^2 decreases exactly while 0.44 x^2 - 2.4 |x| + 1 < -margin."""
     margin = 1e-6

@@ -286,7 +286,7 @@ class _Search:
         if not self.faces:
             boundary = torch.zeros_like(boundary)
         if self.level_keys and "S_M" in ev:
-            # A cell across {V = c}: the decrease on its part of {V <= c} (_level_bound). Only outside
+            # A cell across {V = c}: the decrease on its part of {V <= c} (_level_bounds). Only outside
             # the exempt box and off the faces, so that a parent's key passed on as its children's
             # floor stays a lower bound of V wherever V_lo itself is read (the ball's cells, the faces).
             lam = ev["S_lam"]  # powers of two: num / lam is exact
