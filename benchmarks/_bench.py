@@ -60,6 +60,47 @@ def code_version() -> str:
 STARTED = code_version()
 
 
+def speed_probe(repeats: int = 30) -> float:
+    """Milliseconds of a fixed training-like workload on one thread (fastest of ``repeats``): lower is faster.
+
+    A closed loop of the double integrator under a 2 x 20 ReLU policy, 25 steps from 1000 fixed
+    states, forward and backward, in float32 -- the small-batch dispatch and autograd work that the
+    training times measure. The same code and the same machine type gave seconds that differed by
+    a third to a half from hour to hour (``benchmarks/RESULTS.md``); a header records this probe when
+    the script started and when it wrote, so that times taken at different hours can be compared.
+    """
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        gen = torch.Generator().manual_seed(0)
+        A = torch.tensor([[1.0, 0.1], [0.0, 1.0]])
+        B = torch.tensor([[0.005], [0.1]])
+        W1, W2 = torch.randn(20, 2, generator=gen), torch.randn(20, 20, generator=gen)
+        W3 = (0.1 * torch.randn(1, 20, generator=gen)).requires_grad_(True)
+        x0 = torch.rand(1000, 2, generator=gen) * 8 - 4
+        times = []
+        for _ in range(int(repeats) + 5):  # the first five warm up (allocator, kernels), not counted
+            t0 = time.perf_counter()
+            x, cost = x0, 0.0
+            for _ in range(25):
+                u = torch.relu(torch.relu(x @ W1.T) @ W2.T) @ W3.T - 0.5 * x[:, 1:]
+                x = x @ A.T + u.clamp(-1.0, 1.0) @ B.T
+                cost = cost + (x * x).sum()
+            cost.backward()
+            W3.grad = None
+            times.append(time.perf_counter() - t0)
+        # The fastest: the machine's own speed, not the share other processes left this one.
+        return float(np.min(times[5:]) * 1e3)
+    finally:
+        torch.set_num_threads(threads)
+
+
+#: The probe when the script started (imported): with the one in :func:`header`, the machine's speed around the run.
+PROBE_START = speed_probe()
+
+
 def command(argv: Sequence[str] | None = None) -> str:
     """The command line that is running, relative to the repository root where possible."""
     exe = Path(sys.executable)
@@ -78,7 +119,9 @@ def header(title: str, argv: Sequence[str] | None, *, extra_versions: Sequence[s
     code = STARTED if now == STARTED else f"{STARTED} when it started (the tree was at {now} when it wrote this)"
     lines = [f"## {title}", "", f"Command: `{command(argv)}`", "", f"Machine: {machine()}", "",
              f"Versions: {versions(*extra_versions)}; code: {code}", "",
-             f"Date: {time.strftime('%Y-%m-%d %H:%M %Z')}. {SHARED_NOTE}"]
+             f"Date: {time.strftime('%Y-%m-%d %H:%M %Z')}. {SHARED_NOTE}", "",
+             f"Speed probe (`_bench.speed_probe`, ms, lower is faster): {PROBE_START:.1f} when it started, "
+             f"{speed_probe():.1f} when it wrote this."]
     if notes:
         lines += ["", notes]
     return "\n".join(lines) + "\n"

@@ -16,6 +16,7 @@ policy, the quality floors) are tested here with a stand-in.
 from __future__ import annotations
 
 import importlib.util
+import re
 import shutil
 import subprocess
 import sys
@@ -43,6 +44,8 @@ def _run(script: str, *args: str, tmp_path: Path, tiny: bool = True) -> str:
     assert proc.returncode == 0, proc.stderr[-3000:]
     text = out.read_text() if tiny else proc.stdout
     assert text.startswith("## ") and "Command: `" in text and "Machine: " in text and "| " in text
+    probe = re.search(r"Speed probe [^:]*: ([0-9.]+) when it started, ([0-9.]+) when it wrote", text)
+    assert probe and all(0 < float(v) < 1e4 for v in probe.groups()), "the header records the speed probe"
     return text
 
 
