@@ -166,8 +166,8 @@ class _LayerByLayerPolicy(nldpc.MLPPolicy):
     """Evaluated layer by layer as NeuroMANCER does (not fused): the same rounding, which its closed
     loops (unstable plant, no saturation) amplify over 50 steps beyond the check below otherwise."""
 
-    def network(self, z: torch.Tensor) -> torch.Tensor:
-        return self.net(z)
+    def network(self, z: torch.Tensor, *, rows: int | None = None) -> torch.Tensor:
+        return self.net(z)[:, :rows]
 
 
 def neuromancer_policy(arrays: dict) -> nldpc.MLPPolicy:

@@ -197,20 +197,22 @@ class MLPPolicy(torch.nn.Module):
             M = Acl @ M
         return np.stack(out)
 
-    def raw(self, x: torch.Tensor, *, gain: torch.Tensor | None = None) -> torch.Tensor:
-        """Unsaturated output, shape ``(batch, N, nu)``; ``gain``: :meth:`linear_gain`, when the caller
-        already has it for these weights (:meth:`step_function`)."""
+    def raw(self, x: torch.Tensor, *, gain: torch.Tensor | None = None, first: bool = False) -> torch.Tensor:
+        """Unsaturated output, shape ``(batch, N, nu)``, or ``(batch, 1, nu)`` with ``first`` (the first
+        input alone, the same function); ``gain``: :meth:`linear_gain`, when the caller already has it
+        for these weights (:meth:`step_function`)."""
+        rows = self.nu if first else None
         z = x / self.input_scale
         if self.zero_at_origin:
             # net(0) rides along in the same batch: one pass through the network, not two.
-            both = self.network(torch.cat([z, torch.zeros_like(z[:1])]))
+            both = self.network(torch.cat([z, torch.zeros_like(z[:1])]), rows=rows)
             v = both[:-1] - both[-1]
         else:
-            v = self.network(z)
+            v = self.network(z, rows=rows)
         G = self.linear_gain() if gain is None else gain
         if G is not None:
-            v = v + x @ G.T
-        return v.reshape(x.shape[0], self.horizon, self.nu)
+            v = v + x @ (G if rows is None else G[:rows]).T
+        return v.reshape(x.shape[0], 1 if first else self.horizon, self.nu)
 
     def linear_gain(self) -> torch.Tensor | None:
         """The linear law added to the network's output, shape ``(N * nu, nx)``: the base gains, less
@@ -226,23 +228,29 @@ class MLPPolicy(torch.nn.Module):
         layers, act = describe_layers(self.net, "policy.net")
         return origin_tangent(layers, act)
 
-    def network(self, z: torch.Tensor) -> torch.Tensor:
-        """``net(z)`` for ``z: (batch, nx)``; shape ``(batch, N * nu)``.
+    def network(self, z: torch.Tensor, *, rows: int | None = None) -> torch.Tensor:
+        """``net(z)`` for ``z: (batch, nx)``; shape ``(batch, N * nu)``, or its first ``rows`` outputs.
 
         A ReLU network (as :func:`~nldpc.nn.describe.describe_layers` reads it: exact
         ``torch.nn.Linear`` and ``torch.nn.ReLU`` modules, no hooks) on a batch of at least
         ``MIN_BATCH`` states runs as one fused product per layer (:mod:`nldpc.nn.fused_relu`), the
-        same function and gradients as ``self.net``; anything else runs ``self.net`` itself.
+        same function and gradients as ``self.net``; anything else runs ``self.net`` itself. With
+        ``rows`` the fused path computes only those rows of the output layer: a closed-loop rollout
+        needs the first input of the ``N``, and the other ``(N - 1) nu`` outputs, their bias, gain,
+        saturation and zero gradients were more than half of a PVTOL rollout's time.
         """
         if z.shape[0] < MIN_BATCH:
-            return self.net(z)
+            return self.net(z)[:, :rows]
         try:  # the same reader as the verifier and the exporter: fused only what it describes exactly
             layers, act = describe_layers(self.net, "policy.net")
         except UndescribableModuleError:
-            return self.net(z)
+            return self.net(z)[:, :rows]
         if act is None or act.name != "relu":
-            return self.net(z)
-        return relu_network(z, stack_layers([d.weight for d in layers], [d.bias for d in layers]))
+            return self.net(z)[:, :rows]
+        A = stack_layers([d.weight for d in layers], [d.bias for d in layers])
+        if rows is not None:
+            A[-1] = A[-1][:rows]
+        return relu_network(z, A)
 
     def saturate(self, v: torch.Tensor) -> torch.Tensor:
         """Map raw inputs into the input box (identity for ``saturation='none'``)."""
@@ -271,8 +279,8 @@ class MLPPolicy(torch.nn.Module):
         return self.saturate(self.raw(x, gain=gain))
 
     def first_action(self, x: torch.Tensor, *, gain: torch.Tensor | None = None) -> torch.Tensor:
-        """Closed-loop input ``[pi(x)]_0``, shape ``(batch, nu)``."""
-        return self.forward(x, gain=gain)[:, 0]
+        """Closed-loop input ``[pi(x)]_0``, shape ``(batch, nu)``: ``forward(x)[:, 0]``, computed alone."""
+        return self.saturate(self.raw(x, gain=gain, first=True))[:, 0]
 
     def step_function(self):
         """``first_action`` for a rollout under fixed weights: the same values, with :meth:`linear_gain`
