@@ -144,7 +144,7 @@ def test_refused_where_it_is_not_defined():
 def test_the_recipe_leaves_it_off_and_prices_the_tangent_instead():
     # (measured: with it the wide regions broke, RESULTS.md "Problem suite"; the option stays)
     v = derive(config_from_dict(PROBLEM_ONLY)).values
-    assert "policy.base_tangent" not in v and v["objective.Q_tangent"] == v["objective.Q_V"] > 0
+    assert "policy.base_tangent" not in v and v["objective.Q_tangent"] > 0
     done = nldpc.run.recipe.derive_config(config_from_dict(PROBLEM_ONLY))
     assert done.policy.base_tangent is False and done.policy.dead_zone == 0.0
 

@@ -84,9 +84,11 @@ def test_the_loss_adds_q_tangent_times_the_term(di_problem):
     assert float(on.total - off.total) == pytest.approx(3.0 * float(on.tangent), rel=1e-5)
 
 
-def test_the_recipe_prices_it_as_an_average_step():
+def test_the_recipe_prices_it_as_ten_average_steps():
     d = derive(config_from_dict(PROBLEM_ONLY))
-    assert d.values["objective.Q_tangent"] == d.values["objective.Q_V"] > 0
+    # Q_V is the average step c0 / T (both rounded to 3 digits from the same c0 / T)
+    assert d.values["objective.Q_tangent"] == pytest.approx(10 * d.values["objective.Q_V"], rel=5e-3)
+    assert d.values["objective.Q_V"] > 0
     given_none = {**PROBLEM_ONLY, "policy": {"base": "none"}}
     assert derive(config_from_dict(given_none)).values["objective.Q_tangent"] == 0.0
 

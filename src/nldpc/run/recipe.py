@@ -38,17 +38,21 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    excess costs as much as an average step), ``Q_h = 100 c0 / (T s_x)`` with ``s_x`` the
    smallest finite half-width of the state box (a violation of 1 % of the box costs as much
    as an average step), ``Q_g`` the same with the input box (moot with saturation).
-   ``Q_tangent = c0 / T``: the policy's Jacobian at the origin off its LQR base gain by 100 %
-   (relative Frobenius norm, squared) costs as much as an average step
+   ``Q_tangent = 10 c0 / T``: the policy's Jacobian at the origin off its LQR base gain by about
+   32 % (relative Frobenius norm, squared: 0.1) costs as much as an average step
    (:func:`~nldpc.training.local_lyapunov.tangent_penalty`). Why: next to the equilibrium no
    constraint is active and the constrained optimum is the LQR law, but states of size ``1e-3``
    cost nothing in the trajectories' loss, so nothing held the residual network's gain there. On
    the nonlinear PVTOL (commit 010791c, seed 1) it drifted to a linearized loop of spectral radius
    0.945 (the LQR's 0.819) and the policy reached the 0.01 ball in 50 steps from 23.5 % of the
    held-out states; with the term (commit 83bccf2) 0.820 / 0.883 for seeds 0 / 1 and 100 %.
-   It leaves the pendulum's gain 0.8 % off (slowest pole 0.868, the LQR's 0.854), and 8 of the 896
-   held-out states that the nonlinear MPC brings to the 0.01 ball in 50 steps end at 0.0097-0.0108
-   (reach 99.1 %). Three ways to pin the gain were measured on the suite and not adopted
+   Why 10: with ``c0 / T`` (commit 83bccf2) the pendulum's gain stayed 0.8 % off (slowest pole
+   0.868, the LQR's 0.854), and 8 of the 896 held-out states that the nonlinear MPC brings to the
+   0.01 ball in 50 steps ended at 0.0097-0.0108 (reach 99.1 / 99.4 % for seeds 0 / 1, floor 99.5 %);
+   with ``10 c0 / T`` (commit 8c24193, both seeds on all ten problems) 99.7 / 99.7 %, and no other
+   problem's row moved beyond its seed-to-seed spread (the wide PVTOL's violations 6 / 5 against
+   5 / 5, the wide double integrator's cost 1.104 / 1.042 against 1.121 / 1.041).
+   Three ways to pin the gain harder were measured on the suite and not adopted
    (``benchmarks/RESULTS.md``, "Problem suite"): ``100 c0 / T`` (commit cb67139; the stiff term
    fought the rest of the loss: the double integrator's cost 1.042, decrease 98.3 %, the wide
    PVTOL's violations 10 / 31); the tangent by construction, ``policy.base_tangent`` (commit
@@ -287,7 +291,7 @@ def derive(cfg: ExperimentConfig, plant: Plant | None = None) -> Derivation:
         "objective.decrease_rate": _round(min(0.02, (1 - rho**2) / 4)),
         "objective.decrease_ball": ec.ball,
         # (a policy the config gives without the LQR base has no gain to compare with)
-        "objective.Q_tangent": _round(per_step) if base_lqr else 0.0,
+        "objective.Q_tangent": _round(10 * per_step) if base_lqr else 0.0,
         "constraints.training_margin": _round(0.03 * s_x) if math.isfinite(s_x) else 0.0,
         "initial_states.distribution": "uniform",
         "initial_states.low": [float(v) for v in lo],
