@@ -237,7 +237,8 @@ class MLPPolicy(torch.nn.Module):
         same function and gradients as ``self.net``; anything else runs ``self.net`` itself. With
         ``rows`` the fused path computes only those rows of the output layer: a closed-loop rollout
         needs the first input of the ``N``, and the other ``(N - 1) nu`` outputs, their bias, gain,
-        saturation and zero gradients were more than half of a PVTOL rollout's time.
+        saturation and zero gradients were 28-35 % of a PVTOL training rollout's time
+        (``benchmarks/first_action.py``).
         """
         if z.shape[0] < MIN_BATCH:
             return self.net(z)[:, :rows]

@@ -49,7 +49,8 @@ From the linearization ``(A, B)`` at the origin and the stage weights:
    Why 10: with ``c0 / T`` (commit 83bccf2) the pendulum's gain stayed 0.8 % off (slowest pole
    0.868, the LQR's 0.854), and 8 of the 896 held-out states that the nonlinear MPC brings to the
    0.01 ball in 50 steps ended at 0.0097-0.0108 (reach 99.1 / 99.4 % for seeds 0 / 1, floor 99.5 %);
-   with ``10 c0 / T`` (commit 8c24193, both seeds on all ten problems) 99.7 / 99.7 %, and no other
+   with ``10 c0 / T`` (commit 82241e7 with this line, both seeds on all ten problems) 99.7 / 99.7 %
+   (100.0 / 99.8 % at commit 92f382c), and no other
    problem's row moved beyond its seed-to-seed spread (the wide PVTOL's violations 6 / 5 against
    5 / 5, the wide double integrator's cost 1.104 / 1.042 against 1.121 / 1.041).
    Three ways to pin the gain harder were measured on the suite and not adopted
