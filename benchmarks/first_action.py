@@ -22,6 +22,7 @@ Run::
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 import sys
 import time
@@ -69,9 +70,8 @@ def _time(plant, policy, act, x0, steps) -> float:
 
 def _same(problem, policy, x0, steps) -> float:
     """Largest difference of the loss and the weights' gradients between the two paths (float64)."""
-    plant = problem.plant
-    pol = policy.double()
-    plant.to(torch.float64) if hasattr(plant, "to") else None
+    plant = copy.deepcopy(problem.plant).to(torch.float64)  # copies: the timed modules stay float32
+    pol = copy.deepcopy(policy).double()
     x = x0.double()
     out = []
     for act in (lambda z: pol(z)[:, 0], pol.first_action):
@@ -87,8 +87,6 @@ def _same(problem, policy, x0, steps) -> float:
     scale = max(float(a.abs().max()) for a in ga)
     for a, b in zip(ga, gb, strict=True):
         rel = max(rel, float((a - b).abs().max()) / scale)
-    policy.float()
-    plant.to(torch.float32) if hasattr(plant, "to") else None
     return rel
 
 

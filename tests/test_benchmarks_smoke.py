@@ -312,3 +312,11 @@ def test_level_keys_on_a_tiny_run(tmp_path):
     on, off = (int(r.split("|")[8]) for r in rows)
     assert on < off  # the keys settle the cells across the level set that bisection refines
     assert text.count("quadratic (LQR / DARE)") == 2
+
+
+def test_first_action_paths_agree(tmp_path):
+    text = _run("first_action.py", tmp_path=tmp_path)
+    rows = [line.split("|") for line in text.splitlines() if line.startswith("| double_integrator")
+            or line.startswith("| pvtol ")]
+    assert len(rows) == 2
+    assert all(float(r[-2]) < 1e-9 for r in rows)  # the same function: loss and gradients to rounding
