@@ -8,7 +8,10 @@ process and one thread, that rollout (a fixed ``tanh`` linear policy, a quadrati
 
 * the term-by-term PVTOL model (29 operations per derivative) with the RK4 step written as
   ``x + (h / 2) * k`` (13 operations of combination per substep): the code before ``plant_step``;
-* the shipped :func:`nldpc.plants.pvtol.pvtol_nonlinear_plant` (12 per derivative, 7 per substep);
+* the shipped :func:`nldpc.plants.pvtol.pvtol_nonlinear_plant` (12 per derivative, 7 per substep),
+  whose step, where gradients are recorded, runs the hand-written reverse pass of
+  :mod:`nldpc.plants.pvtol_rk4`; the row "pvtol_nonlinear, reverse pass" compares it with autograd
+  through the same formula (``ContinuousPlant.step``, the code before it);
 
 and checks that both give the same states and gradients (float64, to rounding). It does the same
 for the suite's other RK4 plants (pendulum, cart-pole, maglev: shipped derivative, old and new
@@ -34,6 +37,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _bench  # noqa: E402
 
+from nldpc.plants.continuous import ContinuousPlant  # noqa: E402
 from nldpc.plants.pvtol import PVTOLParameters, pvtol_nonlinear_plant  # noqa: E402
 
 SUITE = _bench.ROOT / "configs" / "suite"
@@ -142,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
 
     pv = pvtol_nonlinear_plant()
     cases = {"pvtol_nonlinear": (pv, lambda x, u: _old_rk4(_term_by_term(PVTOLParameters()), x, u, pv.dt,
-                                                           pv.substeps))}
+                                                           pv.substeps)),
+             "pvtol_nonlinear, reverse pass": (pv, lambda x, u: ContinuousPlant.step(pv, x, u))}
     for name in ("pendulum", "cartpole", "maglev"):
         plant = _suite_plant(name)
         cases[name] = (plant, lambda x, u, p=plant: _old_rk4(p.derivative, x, u, p.dt, p.substeps))
@@ -169,7 +174,9 @@ def main(argv: list[str] | None = None) -> int:
                          notes=f"One thread; median of {args.repeat} epochs each, interleaved, in one process: "
                                f"{args.batch} states x {args.steps} steps forward and backward, then {args.dev} "
                                "forward (a fixed tanh linear policy). PVTOL: old = term-by-term derivative and "
-                               "old RK4 combination; the other plants: their own derivative, old RK4 combination.")
+                               "old RK4 combination; PVTOL, reverse pass: old = autograd through the shipped "
+                               "formula, shipped = its hand-written reverse pass (nldpc.plants.pvtol_rk4); the "
+                               "other plants: their own derivative, old RK4 combination.")
     text += _bench.table(["plant", "RK4 substeps", "old ms", "shipped ms", "speed-up",
                           "max relative difference (states, gradient; float64)"], rows)
     old_pv = cases["pvtol_nonlinear"][1]

@@ -27,7 +27,7 @@ from .operating_point import OperatingPoint
 __all__ = [
     "PVTOLParameters", "pvtol_dynamics", "pvtol_linearization", "pvtol_operating_point",
     "pvtol_linear_plant", "pvtol_nonlinear_plant", "PVTOL_STATE_NAMES", "PVTOL_STATE_UNITS",
-    "PVTOL_INPUT_NAMES", "PVTOL_INPUT_UNITS",
+    "PVTOL_INPUT_NAMES", "PVTOL_INPUT_UNITS", "HoverPVTOLPlant",
 ]
 
 PVTOL_STATE_NAMES = ("x", "y", "theta", "xdot", "ydot", "thetadot")
@@ -127,7 +127,25 @@ def _hover_deviation_dynamics(params: PVTOLParameters):
         q = half * half
         return torch.cat([x, u, u * s, u * q, s, q], 1) @ W.to(x)
 
+    f.W = W  # for HoverPVTOLPlant's reverse pass (nldpc.plants.pvtol_rk4)
     return f
+
+
+class HoverPVTOLPlant(ContinuousPlant):
+    """The nonlinear PVTOL in deviations from hover: a :class:`ContinuousPlant` of
+    :func:`_hover_deviation_dynamics` whose RK4 step, where gradients are recorded, runs
+    :class:`~nldpc.plants.pvtol_rk4.HoverRK4` (the same values, a hand-written reverse pass: a
+    training epoch's plant work about halved, ``benchmarks/plant_step.py``). Anything else (no
+    gradient, Euler, a traced or symbolic call such as the verifier's) runs the plain formula."""
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        if (self.method == "rk4" and type(x) is torch.Tensor and type(u) is torch.Tensor  # noqa: E721 - not proxies
+                and torch.is_grad_enabled() and (x.requires_grad or u.requires_grad)
+                and x.dim() == 2 and u.dim() == 2 and x.dtype == u.dtype):
+            from .pvtol_rk4 import HoverRK4
+
+            return HoverRK4.apply(x, u, self.f.W.to(x), self.dt / self.substeps, self.substeps)
+        return super().step(x, u)
 
 
 def pvtol_linearization(params: PVTOLParameters = PVTOLParameters()) -> tuple[np.ndarray, np.ndarray]:
@@ -206,7 +224,7 @@ def pvtol_nonlinear_plant(*, dt: float = 0.2, substeps: int = 4, discretization:
     op = pvtol_operating_point(params, x_e=x_e, u_e=u_e)
     hover = np.allclose(op.x_e[2:], 0.0) and np.allclose(op.u_e, (0.0, params.hover_thrust), rtol=0, atol=1e-9)
     if hover:
-        return ContinuousPlant(_hover_deviation_dynamics(params), nx=6, nu=2, dt=dt, substeps=substeps,
+        return HoverPVTOLPlant(_hover_deviation_dynamics(params), nx=6, nu=2, dt=dt, substeps=substeps,
                                method=discretization, operating_point=op, coordinates="deviation")
 
     def f(X: torch.Tensor, U: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,104 @@
+"""The nonlinear PVTOL's RK4 interval with a hand-written reverse pass, for training rollouts.
+
+The hover-deviation dynamics (:func:`nldpc.plants.pvtol._hover_deviation_dynamics`) is
+``f(x, u) = [x, u, u s, u q, s, q] @ W`` with ``s = sin(theta)``, ``q = sin^2(theta / 2)``. A
+training rollout differentiates 47 RK4 intervals of 4 substeps, 16 evaluations of ``f`` each,
+on a batch of about a thousand states: every operation costs its dispatch and an autograd
+node, not its arithmetic, and autograd's reverse pass records and replays about 30 nodes per
+evaluation. :class:`HoverRK4` runs the forward pass without recording (the same operations in
+the same order as :func:`nldpc.plants.continuous.integrate` with that ``f``, so the same values
+bit for bit) and computes the vector-Jacobian product of the whole interval by hand:
+
+* ``f``'s Jacobians are ``df/dx = Wx' + e_theta (cos(theta) a + sin(theta) / 2 b)'`` and
+  ``df/du = Wu' + s Ws' + q Wq'``, with ``a = u Ws + w_s`` and ``b = u Wq + w_q`` constant over
+  the interval (``u`` is held);
+* the RK4 stages are reversed in order (``k4`` to ``k1``), and the input's cotangent is summed
+  over all stages before three matrix products.
+
+Only the training path uses it (:meth:`nldpc.plants.pvtol.HoverPVTOLPlant.step` with real
+tensors that require gradients); evaluation, export and the verifier's trace run the plain
+formula. ``benchmarks/plant_step.py`` times both; ``tests/test_pvtol_rk4.py`` checks values and
+gradients against autograd.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.autograd.function import once_differentiable
+
+__all__ = ["HoverRK4"]
+
+
+def _f(x: torch.Tensor, u: torch.Tensor, W: torch.Tensor, saved: list) -> torch.Tensor:
+    """The dynamics exactly as the plain formula computes it; ``(s, q)`` appended to ``saved``."""
+    th = x[:, 2:3]
+    s = torch.sin(th)
+    half = torch.sin(0.5 * th)
+    q = half * half
+    saved.append((th, s, q))
+    return torch.cat([x, u, u * s, u * q, s, q], 1) @ W
+
+
+class HoverRK4(torch.autograd.Function):
+    """``x(t + dt)`` by ``substeps`` RK4 steps of the hover dynamics, ``u`` held; differentiable once.
+
+    ``apply(x, u, W, h, substeps)``: ``x`` (batch, 6), ``u`` (batch, 2), ``W`` (14, 6) in ``x``'s
+    dtype, ``h = dt / substeps``. Returns (batch, 6). ``W`` gets no gradient.
+    """
+
+    @staticmethod
+    def forward(ctx, x, u, W, h: float, substeps: int):  # noqa: D102 - see the class
+        stages: list = []
+        with torch.no_grad():
+            for _ in range(substeps):
+                k1 = _f(x, u, W, stages)
+                k2 = _f(torch.add(x, k1, alpha=0.5 * h), u, W, stages)
+                k3 = _f(torch.add(x, k2, alpha=0.5 * h), u, W, stages)
+                k4 = _f(torch.add(x, k3, alpha=h), u, W, stages)
+                x = torch.add(x, torch.add(torch.add(k1, k2, alpha=2.0), torch.add(k4, k3, alpha=2.0)),
+                              alpha=h / 6.0)
+        th = torch.cat([t for t, _, _ in stages], 1)  # (batch, 4 substeps): one cos in the reverse pass
+        s = torch.cat([v for _, v, _ in stages], 1)
+        q = torch.cat([v for _, _, v in stages], 1)
+        ctx.save_for_backward(u, W, th, s, q)
+        ctx.h = h
+        return x
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g):  # noqa: D102 - see the class
+        u, W, th, s, q = ctx.saved_tensors
+        h = ctx.h
+        # Transposed, (6, batch): a row per state, so theta's is contiguous and W @ v^T is the fast
+        # product (for (batch, 6) @ (6, 6) the kernel is about twice as slow here).
+        Wx = W[:6].contiguous()
+        uT = u.T
+        aT = torch.addmm(W[12][:, None], W[8:10].T, uT)  # d f / d s per state, (6, batch)
+        bT = torch.addmm(W[13][:, None], W[10:12].T, uT)  # d f / d q
+        thT, sT, qT = th.T, s.T, q.T  # (stages, batch)
+        # d f / d theta at every stage: cos(theta) a + sin(theta) / 2 b, (stages, 6, batch)
+        DT = torch.addcmul(torch.cos(thT)[:, None, :] * aT[None], (0.5 * sT)[:, None, :], bT[None])
+        vs: list[torch.Tensor] = []  # every stage's cotangent: the input's gradient at the end
+
+        def vjp(i: int, v: torch.Tensor) -> torch.Tensor:
+            """``(v' df/dx)'`` at stage ``i``, ``v`` of shape (6, batch)."""
+            vs.append(v)
+            t = Wx @ v
+            t[2] += (v * DT[i]).sum(0)
+            return t
+
+        gT = g.T.contiguous()
+        for k in reversed(range(thT.shape[0] // 4)):
+            i = 4 * k
+            g6 = gT * (h / 6.0)
+            g3 = g6 * 2.0
+            t4 = vjp(i + 3, g6)
+            t3 = vjp(i + 2, torch.add(g3, t4, alpha=h))
+            t2 = vjp(i + 1, torch.add(g3, t3, alpha=0.5 * h))
+            t1 = vjp(i, torch.add(g6, t2, alpha=0.5 * h))
+            gT = gT + ((t4 + t3) + (t2 + t1))
+        V = torch.stack(vs[::-1])  # (stages, 6, batch), in the order of th, s, q
+        guT = W[6:8] @ V.sum(0)
+        guT = torch.addmm(guT, W[8:10], (V * sT[:, None, :]).sum(0))
+        guT = torch.addmm(guT, W[10:12], (V * qT[:, None, :]).sum(0))
+        return gT.T, guT.T, None, None, None
