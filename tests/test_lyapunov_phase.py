@@ -89,6 +89,35 @@ def test_trajectory_penalty_is_the_full_penalty_value_and_gradient(di_problem, m
             torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-13)
 
 
+@pytest.mark.parametrize("kind", ["icnn", "quadratic"])
+def test_a_network_V_is_gathered_up_to_nine_tenths_of_the_states_a_quadratic_up_to_half(di_problem, kind):
+    """Two thirds of the states needed: an ICNN V sees only those (its layers cost more than the
+    gather), a quadratic V sees every state (the gather would cost more than it saves); the
+    penalty is the full one either way."""
+    from dataclasses import replace
+
+    from nldpc.training.loss import decrease_penalty, trajectory_decrease_penalty
+
+    problem = replace(di_problem, decrease_penalty="relative", decrease_ball=0.3)
+    rows = []
+    base = nldpc.ICNNLyapunov if kind == "icnn" else nldpc.QuadraticLyapunov
+
+    class Counted(base):
+        def forward(self, y):
+            rows.append(y.shape[0])
+            return super().forward(y)
+
+    torch.manual_seed(4)
+    V = (Counted(2, layers=2, width=8, offset="tangent") if kind == "icnn" else Counted(2)).double()
+    x = torch.randn(7, 6, 2, dtype=torch.float64) + 1.0
+    x[:, 3:] *= 0.01  # x_0, x_1, x_2 outside the ball: they and x_3 are needed, 28 of 42 states
+    got = trajectory_decrease_penalty(problem, V, x)
+    assert rows == ([28] if kind == "icnn" else [42])
+    v = V(x.reshape(-1, 2)).reshape(7, 6)
+    torch.testing.assert_close(got, decrease_penalty(problem, v[:, :-1], v[:, 1:], x[:, :-1]), rtol=1e-12,
+                               atol=1e-15)
+
+
 @pytest.mark.parametrize("after, every", [(3, 4), (1, 2), (4, 7)])
 def test_thinned_tail_is_the_head_pairs_and_every_kth_tail_pair_weighted(di_problem, after, every):
     """``thin_every`` keeps the tail pairs k = after, after + every, ... each standing for its share

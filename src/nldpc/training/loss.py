@@ -27,6 +27,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from ..nn.lyapunov import QuadraticLyapunov
 from ..problem import ControlProblem
 from ..rollout import Trajectory, closed_loop, open_loop
 
@@ -94,7 +95,8 @@ def trajectory_decrease_penalty(problem: ControlProblem, lyapunov: torch.nn.Modu
 
     With the relative penalty a pair ``(x_k, x_{k+1})`` with ``||x_k|| < decrease_ball`` contributes
     exactly 0, so ``V`` is evaluated only at the ``x_k`` outside the ball and their successors
-    when those are at most half the states (on a converged trajectory most states lie inside it:
+    when those are at most nine tenths of the states (half for a :class:`~nldpc.QuadraticLyapunov`,
+    cheaper per state than the gather; on a converged trajectory most states lie inside it:
     58 % on the double integrator's ``V`` phase); the mean is still over every pair. The value is that of
     ``decrease_penalty(problem, V(x[:, :-1]), V(x[:, 1:]), x[:, :-1])``.
 
@@ -135,7 +137,10 @@ def trajectory_decrease_penalty(problem: ControlProblem, lyapunov: torch.nn.Modu
     need = torch.zeros((m, t1), dtype=torch.bool, device=x.device)
     need[:, :-1] = outside
     need[:, 1:] |= outside
-    if 2 * int(need.sum()) > need.numel():  # the gather would cost more than it saves (PVTOL's quadratic V)
+    # A quadratic V costs less per state than the gather and scatter (PVTOL's, 57 % needed): the
+    # gather only below half the states. A network's cost is its layers': the gather pays from
+    # a tenth saved (DI seed 5's ICNN V phase at 52.5 % needed: 47 ms a step against 94 ms).
+    if int(need.sum()) > (0.5 if isinstance(lyapunov, QuadraticLyapunov) else 0.9) * need.numel():
         return everywhere()
     if not need.any():  # every state in the ball: the penalty is 0, still a function of V's weights
         need[0, 0] = True
