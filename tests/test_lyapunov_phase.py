@@ -118,49 +118,6 @@ def test_a_network_V_is_gathered_up_to_nine_tenths_of_the_states_a_quadratic_up_
                                atol=1e-15)
 
 
-def test_the_joint_phase_loss_reads_V_only_where_a_pair_counts_with_the_same_gradients(di_problem):
-    """nldpc_loss's closed-loop decrease term gathers the needed states like the V phase: V sees
-    only those, and the loss and the gradients of the policy and of V are those of V on every state."""
-    import copy
-    from dataclasses import replace
-
-    from nldpc.training.loss import decrease_penalty, nldpc_loss
-
-    problem = replace(di_problem, decrease_penalty="relative", decrease_ball=0.3,
-                      plant=copy.deepcopy(di_problem.plant).double())
-    torch.manual_seed(5)
-    policy = nldpc.MLPPolicy(2, 1, horizon=problem.horizon, layers=2, width=8).double()
-    rows = []
-
-    class Counted(nldpc.ICNNLyapunov):
-        def forward(self, y):
-            rows.append(y.shape[0])
-            return super().forward(y)
-
-    V = Counted(2, layers=2, width=8, offset="tangent").double()
-    x0 = torch.randn(9, 2, dtype=torch.float64)
-    x0[:4] *= 0.05  # trajectories that start in the ball: their pairs count for nothing
-    terms, traj = nldpc_loss(problem, policy, V, x0, rollout="closed_loop", steps=6)
-    outside = traj.x[:, :-1].norm(dim=-1) >= 0.3
-    need = torch.zeros(9, 7, dtype=torch.bool)
-    need[:, :-1] = outside
-    need[:, 1:] |= outside
-    assert 0 < int(need.sum()) <= 0.9 * need.numel() and rows == [int(need.sum())]
-    params = list(policy.parameters()) + list(V.parameters())
-    got = torch.autograd.grad(terms.lyapunov, params, allow_unused=True, retain_graph=True)
-    v = V(traj.x.reshape(-1, 2)).reshape(9, 7)
-    want_val = decrease_penalty(problem, v[:, :-1], v[:, 1:], traj.x[:, :-1])
-    want = torch.autograd.grad(want_val, params, allow_unused=True)
-    assert float(want_val.detach()) > 0
-    torch.testing.assert_close(terms.lyapunov, want_val, rtol=1e-12, atol=1e-15)
-    scale = max(float(b.abs().max()) for b in want if b is not None)  # some entries are 0 up to rounding
-    for a, b in zip(got, want, strict=True):
-        if a is None or b is None:
-            assert (a is None or not a.any()) and (b is None or not b.any())
-        else:
-            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-11 * scale)
-
-
 @pytest.mark.parametrize("after, every", [(3, 4), (1, 2), (4, 7)])
 def test_thinned_tail_is_the_head_pairs_and_every_kth_tail_pair_weighted(di_problem, after, every):
     """``thin_every`` keeps the tail pairs k = after, after + every, ... each standing for its share

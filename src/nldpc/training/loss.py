@@ -184,13 +184,11 @@ def nldpc_loss(
     plant = problem.plant
     nx = problem.nx
     m = x0.shape[0]
-    gather = rollout == "closed_loop" and not isinstance(lyapunov, QuadraticLyapunov)
     if rollout == "closed_loop":
         traj = closed_loop(plant, policy, x0, steps or problem.horizon)
-        if not gather:  # a quadratic V costs less per state than the gather: every state, as before
-            # F(x_k) = x_{k+1}: one evaluation of V on all visited states serves both sides.
-            v_all = lyapunov(traj.x.reshape(-1, nx)).reshape(traj.x.shape[:2])
-            v_now, v_next = v_all[:, :-1], v_all[:, 1:]
+        # F(x_k) = x_{k+1}: one evaluation of V on all visited states serves both sides.
+        v_all = lyapunov(traj.x.reshape(-1, nx)).reshape(traj.x.shape[:2])
+        v_now, v_next = v_all[:, :-1], v_all[:, 1:]
     elif rollout == "open_loop":
         traj = open_loop(plant, policy, x0)
         flat = traj.x[:, :-1].reshape(-1, nx)
@@ -218,12 +216,9 @@ def nldpc_loss(
         stage = stage + ((xT @ problem.terminal_cost.to(xT)) * xT).sum(-1)
     objective = stage.sum() / (r * T)
 
-    if gather:  # V only where a pair counts (the first r rows, outside the decrease ball), as in the V phase
-        lyap = trajectory_decrease_penalty(problem, lyapunov, traj.x[:r])
-    else:
-        rows = v_now.shape[0] * r // m  # closed loop: (m, T) values; open loop: (m T,) flattened row-major
-        lyap = decrease_penalty(problem, v_now[:rows], v_next[:rows],
-                                traj.x[:, :-1].reshape(*v_now.shape, nx)[:rows])
+    rows = v_now.shape[0] * r // m  # closed loop: (m, T) values; open loop: (m T,) flattened row-major
+    lyap = decrease_penalty(problem, v_now[:rows], v_next[:rows],
+                            traj.x[:, :-1].reshape(*v_now.shape, nx)[:rows])
 
     state = problem.state_set.violation(traj.x[:, 1:]).mean()
     inp = problem.input_set.violation(traj.u).mean()
