@@ -135,11 +135,12 @@ class HoverPVTOLPlant(ContinuousPlant):
     """The nonlinear PVTOL in deviations from hover: a :class:`ContinuousPlant` of
     :func:`_hover_deviation_dynamics` whose RK4 step, where gradients are recorded, runs
     :class:`~nldpc.plants.pvtol_rk4.HoverRK4` (the same values, a hand-written reverse pass: a
-    training epoch's plant work about halved, ``benchmarks/plant_step.py``). Anything else (no
+    training epoch's plant work 1.4-1.6 x cheaper, ``benchmarks/plant_step.py``). Anything else (no
     gradient, Euler, a traced or symbolic call such as the verifier's) runs the plain formula."""
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        if (self.method == "rk4" and type(x) is torch.Tensor and type(u) is torch.Tensor  # noqa: E721 - not proxies
+        # Plain tensors only: the verifier's fx trace passes proxies, and must record the formula.
+        if (self.method == "rk4" and type(x) is torch.Tensor and type(u) is torch.Tensor
                 and torch.is_grad_enabled() and (x.requires_grad or u.requires_grad)
                 and x.dim() == 2 and u.dim() == 2 and x.dtype == u.dtype):
             from .pvtol_rk4 import HoverRK4

@@ -57,7 +57,7 @@ class HoverRK4(torch.autograd.Function):
                 k4 = _f(torch.add(x, k3, alpha=h), u, W, stages)
                 x = torch.add(x, torch.add(torch.add(k1, k2, alpha=2.0), torch.add(k4, k3, alpha=2.0)),
                               alpha=h / 6.0)
-        th = torch.cat([t for t, _, _ in stages], 1)  # (batch, 4 substeps): one cos in the reverse pass
+        th = torch.cat([t for t, _, _ in stages], 1)  # (batch, 4 x substeps stages): one cos in the reverse pass
         s = torch.cat([v for _, v, _ in stages], 1)
         q = torch.cat([v for _, _, v in stages], 1)
         ctx.save_for_backward(u, W, th, s, q)
