@@ -120,14 +120,16 @@ def _hover_deviation_dynamics(params: PVTOLParameters):
     M[13, 4] = -2.0 * p.g  # q: g (cos(theta) - 1) along y
     W = torch.as_tensor(M, dtype=torch.float64)
 
-    def f(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    def f(x: torch.Tensor, u: torch.Tensor, saved: list | None = None) -> torch.Tensor:
         th = x[:, 2:3]
         s = torch.sin(th)
         half = torch.sin(0.5 * th)
         q = half * half
+        if saved is not None:  # HoverPVTOLPlant's reverse pass reads every stage's theta, s and q
+            saved.append((th, s, q))
         return torch.cat([x, u, u * s, u * q, s, q], 1) @ W.to(x)
 
-    f.W = W  # for HoverPVTOLPlant's reverse pass (nldpc.plants.pvtol_rk4)
+    f.W = W  # ... and the matrix (nldpc.plants.pvtol_rk4)
     return f
 
 
@@ -145,7 +147,7 @@ class HoverPVTOLPlant(ContinuousPlant):
                 and x.dim() == 2 and u.dim() == 2 and x.dtype == u.dtype):
             from .pvtol_rk4 import HoverRK4
 
-            return HoverRK4.apply(x, u, self.f.W.to(x), self.dt / self.substeps, self.substeps)
+            return HoverRK4.apply(x, u, self.f, self.dt, self.substeps)
         return super().step(x, u)
 
 

@@ -5,9 +5,9 @@ The hover-deviation dynamics (:func:`nldpc.plants.pvtol._hover_deviation_dynamic
 training rollout differentiates 47 RK4 intervals of 4 substeps, 16 evaluations of ``f`` each,
 on a batch of about a thousand states: every operation costs its dispatch and an autograd
 node, not its arithmetic, and autograd's reverse pass records and replays about 30 nodes per
-evaluation. :class:`HoverRK4` runs the forward pass without recording (the same operations in
-the same order as :func:`nldpc.plants.continuous.integrate` with that ``f``, so the same values
-bit for bit) and computes the vector-Jacobian product of the whole interval by hand:
+evaluation. :class:`HoverRK4` runs the forward pass without recording (``integrate`` with that
+``f``, recording each stage's ``theta``, ``s`` and ``q``: the same values bit for bit) and computes
+the vector-Jacobian product of the whole interval by hand:
 
 * ``f``'s Jacobians are ``df/dx = Wx' + e_theta (cos(theta) a + sin(theta) / 2 b)'`` and
   ``df/du = Wu' + s Ws' + q Wq'``, with ``a = u Ws + w_s`` and ``b = u Wq + w_q`` constant over
@@ -26,42 +26,30 @@ from __future__ import annotations
 import torch
 from torch.autograd.function import once_differentiable
 
+from .continuous import integrate
+
 __all__ = ["HoverRK4"]
-
-
-def _f(x: torch.Tensor, u: torch.Tensor, W: torch.Tensor, saved: list) -> torch.Tensor:
-    """The dynamics exactly as the plain formula computes it; ``(s, q)`` appended to ``saved``."""
-    th = x[:, 2:3]
-    s = torch.sin(th)
-    half = torch.sin(0.5 * th)
-    q = half * half
-    saved.append((th, s, q))
-    return torch.cat([x, u, u * s, u * q, s, q], 1) @ W
 
 
 class HoverRK4(torch.autograd.Function):
     """``x(t + dt)`` by ``substeps`` RK4 steps of the hover dynamics, ``u`` held; differentiable once.
 
-    ``apply(x, u, W, h, substeps)``: ``x`` (batch, 6), ``u`` (batch, 2), ``W`` (14, 6) in ``x``'s
-    dtype, ``h = dt / substeps``. Returns (batch, 6). ``W`` gets no gradient.
+    ``apply(x, u, f, dt, substeps)``: ``x`` (batch, 6), ``u`` (batch, 2), ``f`` the dynamics of
+    :func:`~nldpc.plants.pvtol._hover_deviation_dynamics` (its ``f.W`` the (14, 6) matrix, its
+    ``saved`` keyword the stages' record). Returns (batch, 6), computed by
+    :func:`~nldpc.plants.continuous.integrate` itself.
     """
 
     @staticmethod
-    def forward(ctx, x, u, W, h: float, substeps: int):  # noqa: D102 - see the class
+    def forward(ctx, x, u, f, dt: float, substeps: int):  # noqa: D102 - see the class
         stages: list = []
         with torch.no_grad():
-            for _ in range(substeps):
-                k1 = _f(x, u, W, stages)
-                k2 = _f(torch.add(x, k1, alpha=0.5 * h), u, W, stages)
-                k3 = _f(torch.add(x, k2, alpha=0.5 * h), u, W, stages)
-                k4 = _f(torch.add(x, k3, alpha=h), u, W, stages)
-                x = torch.add(x, torch.add(torch.add(k1, k2, alpha=2.0), torch.add(k4, k3, alpha=2.0)),
-                              alpha=h / 6.0)
+            x = integrate(lambda y, v: f(y, v, stages), x, u, dt, substeps=substeps, method="rk4")
         th = torch.cat([t for t, _, _ in stages], 1)  # (batch, 4 x substeps stages): one cos in the reverse pass
         s = torch.cat([v for _, v, _ in stages], 1)
         q = torch.cat([v for _, _, v in stages], 1)
-        ctx.save_for_backward(u, W, th, s, q)
-        ctx.h = h
+        ctx.save_for_backward(u, f.W.to(x), th, s, q)
+        ctx.h = float(dt) / int(substeps)
         return x
 
     @staticmethod
