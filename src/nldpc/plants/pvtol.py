@@ -23,6 +23,7 @@ import torch
 
 from .continuous import ContinuousLinearPlant, ContinuousPlant
 from .operating_point import OperatingPoint
+from .pvtol_rk4 import HoverRK4
 
 __all__ = [
     "PVTOLParameters", "pvtol_dynamics", "pvtol_linearization", "pvtol_operating_point",
@@ -145,8 +146,6 @@ class HoverPVTOLPlant(ContinuousPlant):
         if (self.method == "rk4" and type(x) is torch.Tensor and type(u) is torch.Tensor
                 and torch.is_grad_enabled() and (x.requires_grad or u.requires_grad)
                 and x.dim() == 2 and u.dim() == 2 and x.dtype == u.dtype):
-            from .pvtol_rk4 import HoverRK4
-
             return HoverRK4.apply(x, u, self.f, self.dt, self.substeps)
         return super().step(x, u)
 
