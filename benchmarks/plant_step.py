@@ -9,9 +9,10 @@ process and one thread, that rollout (a fixed ``tanh`` linear policy, a quadrati
 * the term-by-term PVTOL model (29 operations per derivative) with the RK4 step written as
   ``x + (h / 2) * k`` (13 operations of combination per substep): the code before ``plant_step``;
 * the shipped :func:`nldpc.plants.pvtol.pvtol_nonlinear_plant` (12 per derivative, 7 per substep),
-  whose step, where gradients are recorded, runs the hand-written reverse pass of
-  :mod:`nldpc.plants.pvtol_rk4`; the row "pvtol_nonlinear, reverse pass" compares it with autograd
-  through the same formula (``ContinuousPlant.step``, the code before it);
+  whose step runs the RK4 interval in the transposed ``(6, batch)`` layout and, where gradients
+  are recorded, the hand-written reverse pass of :mod:`nldpc.plants.pvtol_rk4`; the row
+  "pvtol_nonlinear, reverse pass" compares it with autograd through the formula in the
+  ``(batch, 6)`` layout (``ContinuousPlant.step``, the code before it);
 
 and checks that both give the same states and gradients (float64, to rounding). It does the same
 for the suite's other RK4 plants (pendulum, cart-pole, maglev: shipped derivative, old and new
@@ -175,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
                                f"{args.batch} states x {args.steps} steps forward and backward, then {args.dev} "
                                "forward (a fixed tanh linear policy). PVTOL: old = term-by-term derivative and "
                                "old RK4 combination; PVTOL, reverse pass: old = autograd through the shipped "
-                               "formula, shipped = its hand-written reverse pass (nldpc.plants.pvtol_rk4); the "
+                               "formula, shipped = the transposed interval and its hand-written reverse pass "
+                               "(nldpc.plants.pvtol_rk4); the "
                                "other plants: their own derivative, old RK4 combination.")
     text += _bench.table(["plant", "RK4 substeps", "old ms", "shipped ms", "speed-up",
                           "max relative difference (states, gradient; float64)"], rows)

@@ -15,7 +15,7 @@ def _plain(plant, x, u):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("substeps", [1, 4])
-def test_values_are_the_plain_steps_bit_for_bit_and_gradients_agree(dtype, substeps):
+def test_values_are_the_formulas_to_rounding_and_gradients_agree(dtype, substeps):
     plant = nldpc.pvtol_nonlinear_plant(substeps=substeps)
     assert isinstance(plant, HoverPVTOLPlant)
     torch.manual_seed(0)
@@ -32,7 +32,15 @@ def test_values_are_the_plain_steps_bit_for_bit_and_gradients_agree(dtype, subst
         gx, gu = torch.autograd.grad((y * w).sum() + (y[:, 2] ** 2).sum(), (x, u))
         out.append((y.detach(), gx, gu))
     (y1, gx1, gu1), (y2, gx2, gu2) = out
-    assert torch.equal(y1, y2)
+    # The transposed layout sums the products in another order: the formula's values to rounding.
+    scale = y2.abs().max()
+    eps = torch.finfo(dtype).eps
+    assert (y1 - y2).abs().max() <= 64 * eps * scale
+    with torch.no_grad():  # the no-gradient path (dev pass, mining, evaluation) gives those values bit for bit
+        y3 = x0
+        for _ in range(5):
+            y3 = plant.step(y3, u0)
+    assert torch.equal(y3, y1)
     tol = {"rtol": 2e-5, "atol": 1e-5} if dtype == torch.float32 else {"rtol": 1e-11, "atol": 1e-12}
     torch.testing.assert_close(gx1, gx2, **tol)
     torch.testing.assert_close(gu1, gu2, **tol)
@@ -46,22 +54,25 @@ def test_gradcheck_against_finite_differences():
     assert torch.autograd.gradcheck(plant.step, (x, u))
 
 
-def test_the_fast_path_runs_only_where_gradients_are_recorded(monkeypatch):
-    """Without gradients, for Euler and for inputs that need none, the plain formula runs."""
-    from nldpc.plants import pvtol_rk4
+def test_the_transposed_layout_runs_on_plain_tensors_and_the_function_where_gradients_are_recorded(monkeypatch):
+    """No gradients: the transposed interval; recorded gradients: the Function; Euler: the formula."""
+    from nldpc.plants import pvtol, pvtol_rk4
 
     calls = []
-    real = pvtol_rk4.HoverRK4.apply
-    monkeypatch.setattr(pvtol_rk4.HoverRK4, "apply", lambda *a: calls.append(1) or real(*a))
+    real, real_t = pvtol_rk4.HoverRK4.apply, pvtol.rk4_transposed
+    monkeypatch.setattr(pvtol_rk4.HoverRK4, "apply", lambda *a: calls.append("function") or real(*a))
+    monkeypatch.setattr(pvtol, "rk4_transposed", lambda *a: calls.append("transposed") or real_t(*a))
     x, u = torch.randn(4, 6), torch.randn(4, 2)
     plant = nldpc.pvtol_nonlinear_plant()
     with torch.no_grad():
         plant.step(x.requires_grad_(), u)
     plant.step(x.detach(), u)
+    assert calls == ["transposed", "transposed"]
+    calls.clear()
     nldpc.pvtol_nonlinear_plant(discretization="euler").step(x.requires_grad_(), u)
     assert calls == []
     plant.step(x, u)
-    assert calls == [1]
+    assert calls == ["function"]
 
 
 def test_linearization_and_the_verifiers_trace_are_unchanged():

@@ -23,7 +23,7 @@ import torch
 
 from .continuous import ContinuousLinearPlant, ContinuousPlant
 from .operating_point import OperatingPoint
-from .pvtol_rk4 import HoverRK4
+from .pvtol_rk4 import HoverRK4, rk4_transposed
 
 __all__ = [
     "PVTOLParameters", "pvtol_dynamics", "pvtol_linearization", "pvtol_operating_point",
@@ -121,32 +121,33 @@ def _hover_deviation_dynamics(params: PVTOLParameters):
     M[13, 4] = -2.0 * p.g  # q: g (cos(theta) - 1) along y
     W = torch.as_tensor(M, dtype=torch.float64)
 
-    def f(x: torch.Tensor, u: torch.Tensor, saved: list | None = None) -> torch.Tensor:
+    def f(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         th = x[:, 2:3]
         s = torch.sin(th)
         half = torch.sin(0.5 * th)
         q = half * half
-        if saved is not None:  # HoverPVTOLPlant's reverse pass reads every stage's theta, s and q
-            saved.append((th, s, q))
         return torch.cat([x, u, u * s, u * q, s, q], 1) @ W.to(x)
 
-    f.W = W  # ... and the matrix (nldpc.plants.pvtol_rk4)
+    f.W = W  # the matrix, for the transposed RK4 interval (nldpc.plants.pvtol_rk4)
     return f
 
 
 class HoverPVTOLPlant(ContinuousPlant):
     """The nonlinear PVTOL in deviations from hover: a :class:`ContinuousPlant` of
-    :func:`_hover_deviation_dynamics` whose RK4 step, where gradients are recorded, runs
-    :class:`~nldpc.plants.pvtol_rk4.HoverRK4` (the same values, a hand-written reverse pass: a
-    training epoch's plant work 1.4-1.6 x cheaper, ``benchmarks/plant_step.py``). Anything else (no
-    gradient, Euler, a traced or symbolic call such as the verifier's) runs the plain formula."""
+    :func:`_hover_deviation_dynamics` whose RK4 step, on plain 2-D tensors, runs
+    :func:`~nldpc.plants.pvtol_rk4.rk4_transposed` (the same function in the ``(6, batch)`` layout,
+    equal to rounding: the interval 2.4 x faster), and where gradients are recorded
+    :class:`~nldpc.plants.pvtol_rk4.HoverRK4` (those values, a hand-written reverse pass). Euler, and a
+    traced or symbolic call such as the verifier's, run the formula
+    (``benchmarks/plant_step.py`` times them)."""
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         # Plain tensors only: the verifier's fx trace passes proxies, and must record the formula.
         if (self.method == "rk4" and type(x) is torch.Tensor and type(u) is torch.Tensor
-                and torch.is_grad_enabled() and (x.requires_grad or u.requires_grad)
                 and x.dim() == 2 and u.dim() == 2 and x.dtype == u.dtype):
-            return HoverRK4.apply(x, u, self.f, self.dt, self.substeps)
+            if torch.is_grad_enabled() and (x.requires_grad or u.requires_grad):
+                return HoverRK4.apply(x, u, self.f, self.dt, self.substeps)
+            return rk4_transposed(x, u, self.f.W, self.dt, self.substeps)
         return super().step(x, u)
 
 
