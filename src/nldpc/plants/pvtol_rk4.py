@@ -31,6 +31,8 @@ from __future__ import annotations
 import torch
 from torch.autograd.function import once_differentiable
 
+from .continuous import integrate
+
 __all__ = ["HoverRK4", "rk4_transposed"]
 
 
@@ -52,28 +54,23 @@ def rk4_transposed(x: torch.Tensor, u: torch.Tensor, W: torch.Tensor, dt: float,
     Returns
     -------
     Tensor, shape (batch, 6)
-        The step of :func:`~nldpc.plants.continuous.integrate` with the same ``f`` and the same
-        RK4 combination, computed in the ``(6, batch)`` layout (equal to rounding).
+        :func:`~nldpc.plants.continuous.integrate` itself, on the states and inputs transposed to the
+        ``(6, batch)`` and ``(2, batch)`` layout with ``f`` written for it (equal to the formula's
+        step to rounding).
     """
     WT = W.to(x).T.contiguous()  # (6, 14)
-    xT, uT = x.T.contiguous(), u.T.contiguous()
-    h = float(dt) / int(substeps)
 
-    def f(yT: torch.Tensor) -> torch.Tensor:
+    def f(yT: torch.Tensor, vT: torch.Tensor) -> torch.Tensor:
         th = yT[2]
         s = torch.sin(th)
         half = torch.sin(0.5 * th)
         q = half * half
         if stages is not None:
             stages.append((th, s, q))
-        return WT @ torch.cat([yT, uT, uT * s, uT * q, s[None], q[None]], 0)
+        return WT @ torch.cat([yT, vT, vT * s, vT * q, s[None], q[None]], 0)
 
-    for _ in range(int(substeps)):  # integrate()'s combination, operation for operation
-        k1 = f(xT)
-        k2 = f(torch.add(xT, k1, alpha=0.5 * h))
-        k3 = f(torch.add(xT, k2, alpha=0.5 * h))
-        k4 = f(torch.add(xT, k3, alpha=h))
-        xT = torch.add(xT, torch.add(torch.add(k1, k2, alpha=2.0), torch.add(k4, k3, alpha=2.0)), alpha=h / 6.0)
+    # integrate() only adds and scales its states elementwise: it runs unchanged on the transposed ones.
+    xT = integrate(f, x.T.contiguous(), u.T.contiguous(), dt, substeps=substeps, method="rk4")
     return xT.T.contiguous()
 
 
