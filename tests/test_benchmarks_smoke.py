@@ -320,3 +320,12 @@ def test_first_action_paths_agree(tmp_path):
             or line.startswith("| pvtol ")]
     assert len(rows) == 2
     assert all(float(r[-2]) < 1e-9 for r in rows)  # the same function: loss and gradients to rounding
+
+
+def test_safety_filter_on_a_tiny_run(tmp_path):
+    text = _on_tiny_quadratic_run(tmp_path, "safety_filter.py", "--steps", "2", "--count", "30")
+    rows = [line.split(" | ") for line in text.splitlines()
+            if line.startswith("| run | seed ") and "filter horizon" not in line]
+    assert len(rows) == 2 and rows[0][2] == "none" and rows[1][2] == "2"
+    assert rows[0][6].startswith("0 of ")  # no filter: nothing changed
+    assert all(int(r[3]) == int(rows[0][3]) for r in rows)  # the same reference states for every horizon
